@@ -1,0 +1,225 @@
+"""Typed, validated configuration objects built from plain dataclasses.
+
+Any dataclass whose fields are declared with `setting(...)` can be loaded from YAML with
+`from_mapping`. Unknown keys, wrong types and out-of-range values raise `ConfigError`
+with one line naming the file, the dotted key, the bad value and what is allowed.
+
+Supported field types: bool, int, float, str, ``Literal[...]``, ``list[float]`` /
+``list[int]`` / ``list[str]`` (optionally of a fixed length), nested dataclasses, lists of
+dataclasses, and ``X | None``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Any, Literal, get_args, get_origin
+
+from rodservo.errors import ConfigError
+
+
+def setting(default: Any = dataclasses.MISSING, *, min: float | None = None,
+            max: float | None = None, length: int | None = None, doc: str = "",
+            default_factory: Any = dataclasses.MISSING, gt: float | None = None,
+            choices: tuple | None = None):
+    """A config field with bounds (`min`/`max` inclusive, `gt` exclusive) and a doc line."""
+    meta = {"min": min, "max": max, "gt": gt, "length": length, "doc": doc, "choices": choices}
+    if default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    if isinstance(default, (list, dict)):
+        value = default
+        return dataclasses.field(default_factory=lambda: _copy(value), metadata=meta)
+    if dataclasses.is_dataclass(default):
+        value = default
+        return dataclasses.field(default_factory=lambda: dataclasses.replace(value), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _copy(v):
+    import copy
+
+    return copy.deepcopy(v)
+
+
+def _type_name(tp) -> str:
+    if get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if _is_optional(tp):
+        return _type_name(_strip_optional(tp)) + " or null"
+    if get_origin(tp) in (list, tuple):
+        return f"a list of {_type_name(get_args(tp)[0])}"
+    if dataclasses.is_dataclass(tp):
+        return "a mapping"
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(tp, str(tp))
+
+
+def _is_optional(tp) -> bool:
+    origin = get_origin(tp)
+    return origin in (typing.Union, types.UnionType) and type(None) in get_args(tp)
+
+
+def _strip_optional(tp):
+    args = [a for a in get_args(tp) if a is not type(None)]
+    return args[0]
+
+
+class _Ctx:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, value: Any, allowed: str) -> typing.NoReturn:
+        shown = repr(value)
+        if len(shown) > 60:
+            shown = shown[:57] + "..."
+        where = f"{self.source}: " if self.source else ""
+        raise ConfigError(f"{where}{key or '<top>'}: {shown} is not allowed; expected {allowed}")
+
+
+def _convert(tp, value, key: str, meta: dict, ctx: _Ctx):
+    if _is_optional(tp):
+        if value is None:
+            return None
+        tp = _strip_optional(tp)
+    origin = get_origin(tp)
+    if origin is Literal:
+        allowed = get_args(tp)
+        if value not in allowed or isinstance(value, bool) != isinstance(allowed[0], bool):
+            ctx.fail(key, value, _type_name(tp))
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            ctx.fail(key, value, "a mapping of " + ", ".join(f.name for f in dataclasses.fields(tp)))
+        return from_mapping(tp, value, source=ctx.source, prefix=key)
+    if origin in (list, tuple):
+        (inner,) = get_args(tp)[:1]
+        if not isinstance(value, (list, tuple)):
+            ctx.fail(key, value, _type_name(tp) + _len_text(meta))
+        if meta.get("length") is not None and len(value) != meta["length"]:
+            ctx.fail(key, value, _type_name(tp) + _len_text(meta))
+        inner_meta = {k: v for k, v in meta.items() if k != "length"}
+        return [_convert(inner, v, f"{key}[{i}]", inner_meta, ctx) for i, v in enumerate(value)]
+    if tp is bool:
+        if not isinstance(value, bool):
+            ctx.fail(key, value, "true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            ctx.fail(key, value, "an integer" + _range_text(meta))
+        _check_range(value, key, meta, ctx, "an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            ctx.fail(key, value, "a finite number" + _range_text(meta))
+        value = float(value)
+        _check_range(value, key, meta, ctx, "a number")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            ctx.fail(key, value, "a string")
+        if meta.get("choices") and value not in meta["choices"]:
+            ctx.fail(key, value, "one of " + ", ".join(repr(c) for c in meta["choices"]))
+        return value
+    raise TypeError(f"unsupported config type {tp!r} for {key}")
+
+
+def _len_text(meta) -> str:
+    return f" of length {meta['length']}" if meta.get("length") is not None else ""
+
+
+def _range_text(meta) -> str:
+    lo, hi, gt = meta.get("min"), meta.get("max"), meta.get("gt")
+    parts = []
+    if gt is not None:
+        parts.append(f"> {gt:g}")
+    if lo is not None:
+        parts.append(f">= {lo:g}")
+    if hi is not None:
+        parts.append(f"<= {hi:g}")
+    return (" " + " and ".join(parts)) if parts else ""
+
+
+def _check_range(value, key, meta, ctx, kind):
+    lo, hi, gt = meta.get("min"), meta.get("max"), meta.get("gt")
+    if (lo is not None and value < lo) or (hi is not None and value > hi) or (gt is not None and value <= gt):
+        ctx.fail(key, value, kind + _range_text(meta))
+
+
+_HINTS: dict[type, dict] = {}
+
+
+def _hints(cls) -> dict:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def from_mapping(cls, data: dict | None, *, source: str = "", prefix: str = ""):
+    """Build dataclass `cls` from a mapping, validating every key (see module docstring)."""
+    ctx = _Ctx(source)
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        ctx.fail(prefix, data, "a mapping")
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if k not in fields:
+            close = ", ".join(sorted(fields))
+            where = f"{source}: " if source else ""
+            raise ConfigError(f"{where}{key}: unknown key; allowed keys here: {close}")
+        f = fields[k]
+        kwargs[k] = _convert(hints[k], v, key, dict(f.metadata), ctx)
+    try:
+        obj = cls(**kwargs)
+    except TypeError as exc:  # a required field is missing
+        where = f"{source}: " if source else ""
+        raise ConfigError(f"{where}{prefix or '<top>'}: {exc}") from None
+    check = getattr(obj, "validate", None)
+    if callable(check):
+        try:
+            check()
+        except ConfigError as exc:
+            where = f"{source}: " if source else ""
+            raise ConfigError(f"{where}{prefix + '.' if prefix else ''}{exc}") from None
+    return obj
+
+
+def to_mapping(obj) -> Any:
+    """The plain-data form of a config object (for YAML output and run logs)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_mapping(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_mapping(v) for v in obj]
+    return obj
+
+
+def describe(cls, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """(key, type, default, doc) rows for every setting: the README's config reference."""
+    rows = []
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        tp = hints[f.name]
+        base = _strip_optional(tp) if _is_optional(tp) else tp
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            default = f.default_factory()  # type: ignore[misc]
+        else:
+            default = None
+        if dataclasses.is_dataclass(base):
+            rows.append((key, "mapping", "", f.metadata.get("doc", "")))
+            rows.extend(describe(base, key))
+            continue
+        inner = get_args(base)[0] if get_origin(base) in (list, tuple) else None
+        if inner is not None and dataclasses.is_dataclass(inner):
+            rows.append((key, "list of mappings", "", f.metadata.get("doc", "")))
+            rows.extend(describe(inner, key + "[]"))
+            continue
+        doc = f.metadata.get("doc", "")
+        rng = _range_text(f.metadata).strip()
+        rows.append((key, _type_name(tp) + (f" ({rng})" if rng else ""), repr(to_mapping(default)), doc))
+    return rows

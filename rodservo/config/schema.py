@@ -1,0 +1,218 @@
+"""The configuration schema: every key a YAML file may hold, with its type, range and meaning.
+
+`Config()` (all defaults) *is* the packaged simulated dry-run configuration; the file
+`config/sim.yaml` spells the same values out for users to copy and edit (a test checks that
+the two agree). Units: metres, radians, seconds, pixels.
+
+Poses: each arm's gripper pose is ``(x, y, theta)`` in that arm's *base frame* (what the
+UR controller reports). ``base_pose`` places each arm's base in a common table frame; it is
+used by the simulator and by the gripper-distance safety limit (the controller itself never
+uses it: no calibration is needed to servo).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from rodservo.config.fields import setting
+from rodservo.config.perception_schema import CameraConfig, PerceptionConfig
+from rodservo.config.ur5_schema import UR5Config
+from rodservo.errors import ConfigError
+
+
+@dataclass
+class ArmConfig:
+    """One arm: where it is, where it starts, where it may go and how fast."""
+
+    name: str = setting("arm", doc="arm name used in messages and logs")
+    host: str = setting("127.0.0.1", doc="controller IP address (ur5 driver)")
+    base_pose: list[float] = setting([0.0, 0.0, 0.0], length=3,
+                                     doc="arm base in the table frame: x [m], y [m], yaw [rad]")
+    start_pose: list[float] = setting([0.35, 0.0, 0.0], length=3,
+                                      doc="gripper start pose in the base frame (sim start; home for targets)")
+    workspace_min: list[float] = setting([0.29, -0.06, -0.35], length=3,
+                                         doc="lower corner of the gripper's allowed box: x, y [m], theta [rad]")
+    workspace_max: list[float] = setting([0.41, 0.06, 0.35], length=3,
+                                         doc="upper corner of the gripper's allowed box")
+    saturation: list[float] = setting([0.01, 0.01, 0.1], length=3, gt=0.0,
+                                      doc="velocity limits |vx|, |vy| [m/s], |wz| [rad/s] (paper: 0.01, 0.01, 0.1)")
+    acceleration: list[float] = setting([0.1, 1.0], length=2, gt=0.0,
+                                        doc="acceleration limits: linear [m/s^2], angular [rad/s^2]")
+
+    def validate(self) -> None:
+        for i, ax in enumerate("x y theta".split()):
+            if self.workspace_min[i] >= self.workspace_max[i]:
+                raise ConfigError(f"workspace_min.{ax}: {self.workspace_min[i]} must be below "
+                                  f"workspace_max.{ax} ({self.workspace_max[i]})")
+            if not (self.workspace_min[i] <= self.start_pose[i] <= self.workspace_max[i]):
+                raise ConfigError(f"start_pose[{i}]: {self.start_pose[i]} is outside the workspace "
+                                  f"[{self.workspace_min[i]}, {self.workspace_max[i]}]")
+
+
+def _default_arms() -> list[ArmConfig]:
+    return [
+        ArmConfig(name="left", host="192.168.1.101", base_pose=[-0.55, 0.0, 0.0]),
+        ArmConfig(name="right", host="192.168.1.102", base_pose=[0.55, 0.0, math.pi]),
+    ]
+
+
+@dataclass
+class SimRobotConfig:
+    """The in-process simulated arms (driver `sim`)."""
+
+    latency_s: float = setting(0.0, min=0.0, max=1.0, doc="command latency [s]")
+    pose_noise: list[float] = setting([0.0, 0.0, 0.0], length=3, min=0.0,
+                                      doc="std of the noise on read-back poses (m, m, rad)")
+    command_noise: float = setting(0.0, min=0.0, max=0.5, doc="relative std of multiplicative velocity noise")
+
+
+@dataclass
+class FakeRobotConfig:
+    """The hardware stand-in for HIL tests (driver `fake`): a threaded arm at its own rate."""
+
+    rate_hz: float = setting(125.0, min=10.0, max=1000.0, doc="controller rate of the fake arm [Hz]")
+    latency_s: float = setting(0.008, min=0.0, max=1.0, doc="command latency [s]")
+    call_timeout_s: float = setting(0.05, gt=0.0, max=5.0, doc="bound on each driver call [s]")
+
+
+@dataclass
+class RobotConfig:
+    """The arms, their limits, and the driver that talks to them."""
+
+    driver: Literal["sim", "fake", "ur5"] = setting("sim", doc="robot driver")
+    arms: list[ArmConfig] = setting(default_factory=_default_arms, doc="one entry per arm (1 or 2)")
+    gripper_distance: list[float] = setting([0.25, 0.47], length=2, min=0.0,
+                                            doc="allowed distance between the two grippers [m] (keep below rod length)")
+    stop_timeout_s: float = setting(0.5, gt=0.0, max=5.0, doc="bound on stopping every arm [s]")
+    sim: SimRobotConfig = setting(default_factory=SimRobotConfig)
+    fake: FakeRobotConfig = setting(default_factory=FakeRobotConfig)
+    ur5: UR5Config = setting(default_factory=UR5Config)
+
+    def validate(self) -> None:
+        if not 1 <= len(self.arms) <= 2:
+            raise ConfigError(f"arms: {len(self.arms)} arms given; 1 or 2 are allowed")
+        names = [a.name for a in self.arms]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"arms: names {names} must be distinct")
+        if self.gripper_distance[0] >= self.gripper_distance[1]:
+            raise ConfigError(f"gripper_distance: {self.gripper_distance} must be [min, max] with min < max")
+
+
+@dataclass
+class RodConfig:
+    """The simulated rod (sim only; the controller knows nothing of it)."""
+
+    length: float = setting(0.5, gt=0.0, max=5.0, doc="rod length [m]")
+    segments: int = setting(100, min=8, max=2000, doc="segments of the discretised elastica")
+    mode: Literal["dual", "single"] = setting("dual", doc="dual: both ends held; single: first end fixed (paper's sim)")
+    fixed_end: list[float] = setting([-0.2, 0.0, 0.0], length=3,
+                                     doc="table-frame pose of the fixed end in mode 'single'")
+    buckle: Literal["up", "down"] = setting("up", doc="initial buckling direction of a compressed rod")
+
+
+@dataclass
+class FeaturesConfig:
+    """Shape features s = f(c̄) (paper Section III-A)."""
+
+    kind: Literal["dae", "pca"] = setting("pca", doc="feature extractor")
+    p: int = setting(6, min=1, max=64, doc="feature dimension (paper: 4; >= q so every pose direction is seen)")
+    model: str | None = setting(None, doc="model file; null = the packaged model for kind/p "
+                                          "(pca without a model is fitted on simulated shapes)")
+    max_reconstruction_px: float = setting(8.0, gt=0.0, doc="mean reconstruction error that flags a shape as out of the training data")
+
+
+@dataclass
+class ExplorationConfig:
+    """Small non-collinear motions that give J_0 by least squares."""
+
+    step_s: float = setting(0.3, gt=0.0, max=5.0,
+                            doc="each motion lasts this long at saturation speed along one axis [s]")
+    settle_cycles: int = setting(2, min=0, max=100, doc="cycles waited after each motion before measuring")
+
+
+@dataclass
+class EstimatorConfig:
+    """Online Jacobian estimator (paper eq. 9-13, see controller/estimators.py)."""
+
+    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("bfgs", doc="Broyden-type update")
+    min_step: float = setting(0.05, gt=0.0,
+                              doc="accumulated motion (in saturation-seconds) needed before an update")
+    eps: float = setting(1e-9, gt=0.0, doc="relative threshold under which an update's denominator counts as zero")
+    max_condition: float = setting(1e6, gt=1.0, doc="updates that would make cond(J) exceed this are refused")
+    exploration: ExplorationConfig = setting(default_factory=ExplorationConfig)
+
+
+@dataclass
+class MPCConfig:
+    """Velocity command by MPC (paper eq. 15-19; exact minimiser of (17))."""
+
+    horizon: int = setting(10, min=1, max=1000, doc="prediction horizon H [cycles]")
+    alpha: float = setting(0.9, gt=0.0, max=1.0, doc="discount α in (0, 1]")
+    rho: float = setting(0.3, gt=0.0, doc="sliding-surface rate ρ (β = e^-ρ)")
+    q: list[float] = setting([0.05], min=0.0,
+                             doc="Q: one weight (Q = q·I) or one per command axis, in saturation-scaled units")
+    coefficients: Literal["exact", "paper"] = setting("exact", doc="exact minimiser of (17), or the paper's (19)")
+
+
+@dataclass
+class ConvergenceConfig:
+    """When the shape counts as reached."""
+
+    t3_px: float = setting(1.5, gt=0.0, doc="mean per-point distance to the target centerline [px]")
+    hold_s: float = setting(0.5, min=0.0, doc="the error must stay below threshold this long [s]")
+
+
+@dataclass
+class TargetConfig:
+    """The target shape c̄*: recorded at a pose (paper V-D), read from a file, or a random reachable pose."""
+
+    mode: Literal["pose", "file", "random"] = setting("random", doc="how the target is obtained")
+    pose: list[float] | None = setting(None, doc="target gripper poses (3 per arm, base frames) for mode 'pose'")
+    file: str | None = setting(None, doc="centerline file (.npy or .json, N×2 pixels) for mode 'file'")
+    seed: int = setting(1, min=0, doc="seed of mode 'random'")
+    record_speed: float = setting(1.0, gt=0.0, max=1.0, doc="fraction of saturation used to move to / from the target pose")
+
+
+@dataclass
+class LoopConfig:
+    """The fixed-rate servo loop."""
+
+    rate_hz: float = setting(30.0, min=1.0, max=500.0, doc="loop rate [Hz]")
+    max_consecutive_overruns: int = setting(15, min=1, doc="this many overruns in a row stop the run")
+    max_seconds: float | None = setting(120.0, gt=0.0, doc="time limit of a run [s] (exit 3); null = none")
+    hold_timeout_s: float = setting(2.0, gt=0.0, doc="a 'hold' fault that lasts longer stops the run [s]")
+
+
+@dataclass
+class Config:
+    """A whole rodservo configuration (see README, 'Configuration')."""
+
+    loop: LoopConfig = setting(default_factory=LoopConfig)
+    robot: RobotConfig = setting(default_factory=RobotConfig)
+    rod: RodConfig = setting(default_factory=RodConfig)
+    camera: CameraConfig = setting(default_factory=CameraConfig)
+    perception: PerceptionConfig = setting(default_factory=PerceptionConfig)
+    features: FeaturesConfig = setting(default_factory=FeaturesConfig)
+    estimator: EstimatorConfig = setting(default_factory=EstimatorConfig)
+    mpc: MPCConfig = setting(default_factory=MPCConfig)
+    convergence: ConvergenceConfig = setting(default_factory=ConvergenceConfig)
+    target: TargetConfig = setting(default_factory=TargetConfig)
+
+    def validate(self) -> None:
+        q = 3 * len(self.robot.arms)
+        if len(self.mpc.q) not in (1, q):
+            raise ConfigError(f"mpc.q: {self.mpc.q} has {len(self.mpc.q)} entries; 1 or {q} (one per command axis) allowed")
+        if self.target.mode == "pose":
+            if self.target.pose is None or len(self.target.pose) != q:
+                raise ConfigError(f"target.pose: {self.target.pose!r} must list {q} numbers (3 per arm) for mode 'pose'")
+        if self.target.mode == "file" and not self.target.file:
+            raise ConfigError("target.file: null; a centerline file is needed for mode 'file'")
+        if self.rod.mode == "single" and len(self.robot.arms) != 1:
+            raise ConfigError(f"rod.mode: 'single' needs exactly one arm, {len(self.robot.arms)} given")
+        if self.rod.mode == "dual" and len(self.robot.arms) != 2:
+            raise ConfigError(f"rod.mode: 'dual' needs exactly two arms, {len(self.robot.arms)} given")
+
+    @property
+    def n_axes(self) -> int:
+        return 3 * len(self.robot.arms)

@@ -1,0 +1,131 @@
+"""Device interfaces: robot drivers and cameras.
+
+The loop talks to hardware only through these two small interfaces (connect / read / send /
+stop / disconnect, and connect / read_latest / disconnect). Every implementation — `sim`
+(in-process), `fake` (hardware stand-in for HIL tests), `ur5` (RTDE), `opencv`, `replay` —
+follows the same contract:
+
+* ``RobotDriver.send(command)`` takes the stacked per-arm velocity command
+  ``[vx, vy, wz]`` for each arm (base frame, m/s and rad/s, shape ``(3 * n_arms,)``) and
+  returns the command that was actually sent (after the driver's own last-line checks).
+  It never blocks longer than its configured bound.
+* ``RobotDriver.stop(timeout)`` commands zero velocity to every arm and returns within
+  ``timeout`` seconds whatever the hardware does; it returns True when every arm confirmed.
+* ``RobotDriver.read()`` returns a `RobotState`: per arm its pose ``(x, y, theta)`` in the
+  arm's base frame, the controller timestamp of that state and a health verdict.
+* ``Camera.read_latest()`` returns the newest `Frame` (or None when there is none yet),
+  stamped with its capture time on the loop's clock.
+
+Lifecycle (as in ros2_control): unconfigured → ``connect()`` → inactive (connected, idle,
+readable) → the loop sends commands (active) → ``stop()`` → ``disconnect()``.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+AXES_PER_ARM = 3  # vx [m/s], vy [m/s], wz [rad/s]; pose is x [m], y [m], theta [rad]
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """One arm's state as read back from its controller."""
+
+    name: str
+    pose: np.ndarray  # (3,) x [m], y [m], theta [rad] in the arm's base frame
+    timestamp: float  # the controller's own time stamp of this state [s]
+    connected: bool = True
+    healthy: bool = True
+    reason: str = ""  # why not healthy (protective stop, program stopped, stale state, ...)
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """All arms' states from one ``read()``; ``t_read`` is the host clock time of the read."""
+
+    arms: tuple[ArmState, ...]
+    t_read: float
+
+    @property
+    def pose_vector(self) -> np.ndarray:
+        """The stacked poses r = [x1, y1, θ1, x2, y2, θ2, ...] (the paper's r_k)."""
+        return np.concatenate([a.pose for a in self.arms]).astype(float)
+
+    @property
+    def healthy(self) -> bool:
+        return all(a.connected and a.healthy for a in self.arms)
+
+    @property
+    def fault_reason(self) -> str:
+        for a in self.arms:
+            if not a.connected:
+                return f"arm '{a.name}': {a.reason or 'connection lost'}"
+            if not a.healthy:
+                return f"arm '{a.name}': {a.reason or 'unhealthy'}"
+        return ""
+
+
+class RobotDriver(ABC):
+    """A set of arms commanded by stacked velocity vectors (see module docstring)."""
+
+    arm_names: tuple[str, ...] = ()
+
+    @property
+    def n_axes(self) -> int:
+        return AXES_PER_ARM * len(self.arm_names)
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Connect to every arm and leave them idle (no motion). Raises DriverError."""
+
+    @abstractmethod
+    def read(self) -> RobotState:
+        """The newest state of every arm. Never blocks longer than the driver's bound."""
+
+    @abstractmethod
+    def send(self, command: np.ndarray) -> np.ndarray:
+        """Send a velocity command (3 per arm); return what was actually sent."""
+
+    @abstractmethod
+    def stop(self, timeout: float = 0.5) -> bool:
+        """Command zero velocity to every arm; return within `timeout`; True when confirmed."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Release the connections (after `stop`). Safe to call more than once."""
+
+    def describe(self) -> dict:
+        """Short facts for the status display and `rodservo check`."""
+        return {"driver": type(self).__name__, "arms": list(self.arm_names)}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image with its capture time on the loop's clock."""
+
+    image: np.ndarray  # H×W×3 BGR uint8
+    timestamp: float  # capture time [s], same clock as the loop
+    index: int  # frame counter from the device (repeats mean a frozen camera)
+    truth: np.ndarray | None = None  # (N, 2) true centerline in pixels (simulated cameras only)
+    meta: dict = field(default_factory=dict)
+
+
+class Camera(ABC):
+    """A source of frames; ``read_latest`` hands out only the newest frame."""
+
+    width: int = 640
+    height: int = 480
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the device. Raises DriverError when it cannot."""
+
+    @abstractmethod
+    def read_latest(self) -> Frame | None:
+        """The newest frame, or None if none has arrived yet. Raises DriverError if lost."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Close the device. Safe to call more than once."""
