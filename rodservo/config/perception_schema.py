@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from rodservo.config.fields import setting
+from rodservo.errors import ConfigError
 
 
 @dataclass
@@ -22,6 +23,44 @@ class SimCameraConfig:
     marker_offset: float = setting(0.03, min=0.0, max=0.5, doc="marker distance behind the gripper along its axis [m]")
     noise_std: float = setting(0.0, min=0.0, max=100.0, doc="std of additive pixel noise")
     blur_px: float = setting(0.0, min=0.0, max=20.0, doc="Gaussian blur sigma [px]")
+    occluder_color: list[int] = setting([120, 160, 215], length=3, min=0, max=255,
+                                        doc="colour of occluders drawn for occlusion tests (skin, B, G, R)")
+    seed: int = setting(0, min=0, doc="seed of the rendering noise")
+
+
+@dataclass
+class OpenCVCameraConfig:
+    """A V4L2 / UVC camera through cv2.VideoCapture (driver `opencv`)."""
+
+    backend: Literal["any", "v4l2", "dshow", "msmf", "avfoundation", "gstreamer", "ffmpeg"] = setting(
+        "any", doc="cv2 capture backend")
+    fourcc: str = setting("MJPG", doc="pixel format requested (4 characters, e.g. MJPG, YUYV); empty = leave as is")
+    buffer_size: int = setting(1, min=0, max=64, doc="driver buffer in frames (1 = lowest latency; 0 = leave as is)")
+    auto_exposure: bool = setting(False, doc="let the camera control exposure (false: locked at `exposure`)")
+    exposure: float | None = setting(None, doc="exposure value in the backend's units (V4L2: 100 µs steps); null = leave as is")
+    auto_white_balance: bool = setting(False, doc="let the camera control white balance (false: locked)")
+    white_balance_k: float | None = setting(None, gt=1000.0, max=12000.0,
+                                            doc="white balance temperature [K] when locked; null = leave as is")
+    gain: float | None = setting(None, min=0.0, doc="sensor gain (backend units); null = leave as is")
+    resize: bool = setting(False, doc="resize frames to width×height when the camera delivers another size (else: error)")
+    open_timeout_s: float = setting(3.0, gt=0.0, max=60.0, doc="time allowed for the first frame after opening [s]")
+    lost_timeout_s: float = setting(0.5, gt=0.0, max=60.0,
+                                    doc="no good frame (read fails / device closed) for this long = camera lost [s]")
+    freeze_timeout_s: float = setting(1.0, gt=0.0, max=60.0,
+                                      doc="identical frames for this long = frozen camera [s]")
+    black_level: float = setting(8.0, min=0.0, max=255.0, doc="mean grey level under which a frame counts as black")
+    black_timeout_s: float = setting(0.5, gt=0.0, max=60.0, doc="black frames for this long = camera fault [s]")
+
+
+@dataclass
+class ReplayConfig:
+    """Recorded frames played back as a camera (driver `replay`)."""
+
+    path: str = setting("", doc="a video file or a folder of images (played in name order)")
+    rate: float | None = setting(None, gt=0.0, max=1000.0,
+                                 doc="playback rate [Hz]; null = the video's recorded rate (folders: camera.fps)")
+    at_end: Literal["error", "loop", "hold"] = setting(
+        "error", doc="after the last frame: fault 'replay ended', start again, or keep the last frame (it goes stale)")
 
 
 @dataclass
@@ -35,6 +74,45 @@ class CameraConfig:
     fps: float = setting(30.0, gt=0.0, max=1000.0, doc="frame rate [Hz]")
     max_frame_age_s: float = setting(0.1, gt=0.0, doc="older frames are refused by the loop (no motion on stale images)")
     sim: SimCameraConfig = setting(default_factory=SimCameraConfig)
+    opencv: OpenCVCameraConfig = setting(default_factory=OpenCVCameraConfig)
+    replay: ReplayConfig = setting(default_factory=ReplayConfig)
+
+    def validate(self) -> None:
+        if self.driver == "replay" and not self.replay.path:
+            raise ConfigError("replay.path: empty; a video file or image folder is needed for driver 'replay'")
+        if self.opencv.fourcc and len(self.opencv.fourcc) != 4:
+            raise ConfigError(f"opencv.fourcc: {self.opencv.fourcc!r} must have 4 characters (or be empty)")
+
+
+@dataclass
+class SOMConfig:
+    """The batch SOM that turns the rod mask into an ordered chain (controller/centerline.py)."""
+
+    max_samples: int = setting(1200, min=50, max=100000, doc="mask pixels used per extraction (evenly subsampled)")
+    cold_iterations: int = setting(14, min=1, max=500, doc="batch iterations from a cold start")
+    warm_iterations: int = setting(3, min=1, max=100, doc="batch iterations warm-started from the previous chain")
+    sigma_start: float = setting(0.25, gt=0.0, max=1.0, doc="cold start: initial neighbourhood width (fraction of N)")
+    sigma_end: float = setting(0.6, min=0.0, max=10.0, doc="final neighbourhood width [nodes] (the last iteration uses 0)")
+    end_correction: bool = setting(True, doc="extend the end nodes to the rod's tips (a plain SOM stops ~half a spacing short)")
+    end_inset: Literal["half_width", "none"] = setting(
+        "half_width", doc="tip = mask extent minus half the rod width (round ends), or the extent itself (square ends)")
+
+
+@dataclass
+class ValidityConfig:
+    """When a centerline counts as valid (the loop never acts on an invalid one)."""
+
+    min_area_px: int = setting(300, min=1, doc="fewer rod pixels than this: no rod in view")
+    min_marker_area_px: int = setting(20, min=1, doc="red blobs smaller than this are not markers")
+    length_tolerance: float = setting(0.15, gt=0.0, max=1.0,
+                                      doc="chain length may differ from the expected rod length by this fraction")
+    max_gap_px: float = setting(4.0, gt=0.0, doc="a chain node farther than half-width + this from every rod pixel = gap (rod cut/occluded)")
+    max_turn_deg: float = setting(100.0, gt=0.0, max=180.0, doc="turn between consecutive chain segments above this = fold")
+    max_jump_px: float = setting(25.0, gt=0.0, doc="mean point motion from the last valid frame above this = jump")
+    jump_reset_frames: int = setting(15, min=1, doc="after this many invalid frames in a row the jump check restarts")
+    max_components: int = setting(1, min=1, max=10, doc="more large mask pieces than this = rod cut in two / occluded")
+    min_component_fraction: float = setting(0.05, gt=0.0, max=1.0,
+                                            doc="mask pieces smaller than this fraction of the largest are dropped as noise")
 
 
 @dataclass
@@ -43,3 +121,21 @@ class PerceptionConfig:
 
     source: Literal["image", "truth"] = setting("truth", doc="centerline from the image pipeline, or the simulator's truth")
     n_points: int = setting(50, min=4, max=1000, doc="centerline points N")
+    marker_hsv_low: list[int] = setting([0, 120, 70], length=3, min=0, max=255,
+                                        doc="red marker HSV lower bound (H in 0..180); hue wraps: see marker_hue_wrap")
+    marker_hsv_high: list[int] = setting([10, 255, 255], length=3, min=0, max=255, doc="red marker HSV upper bound")
+    marker_hue_wrap: int = setting(170, min=0, max=180,
+                                   doc="also accept hue >= this (red wraps around 180); 180 = no wrap")
+    rod_segmentation: Literal["dark", "hsv"] = setting("dark", doc="rod pixels: darker than rod_value_max, or inside the HSV range")
+    rod_value_max: int = setting(120, min=0, max=255, doc="'dark': HSV value (max of B, G, R) at or below which a pixel is rod")
+    rod_hsv_low: list[int] = setting([0, 0, 0], length=3, min=0, max=255, doc="'hsv': rod HSV lower bound")
+    rod_hsv_high: list[int] = setting([180, 255, 120], length=3, min=0, max=255, doc="'hsv': rod HSV upper bound")
+    opening_px: int = setting(3, min=0, max=31, doc="morphological opening kernel size [px] (0 = none)")
+    roi_margin_px: int = setting(30, min=0, max=2000, doc="margin added around the region the rod can occupy [px]")
+    marker_search_scale: int = setting(2, min=1, max=8, doc="markers are searched on an image shrunk by this factor")
+    expected_length_px: float | None = setting(None, gt=0.0,
+                                               doc="rod length in the image [px]; null = learned at the first valid frame")
+    orient: Literal["right_marker", "first_u"] = setting(
+        "right_marker", doc="first point = the one nearest the right marker (paper), or the one with larger u")
+    som: SOMConfig = setting(default_factory=SOMConfig)
+    validity: ValidityConfig = setting(default_factory=ValidityConfig)

@@ -1,0 +1,61 @@
+"""`rodservo collect`: training centerlines from random robot motions (see rodservo.learning.collect)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="config file (default: the packaged simulated config)")
+    parser.add_argument("--samples", type=int, default=40000, help="valid samples to collect (default 40000)")
+    parser.add_argument("--out", required=True, help="dataset folder (chunk_*.npz + manifest.json)")
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
+    parser.add_argument("--driver", choices=["sim", "fake", "ur5"], help="robot driver (default: robot.driver)")
+    parser.add_argument("--source", choices=["truth", "image"],
+                        help="sim: centerline from the simulator's truth or the rendered image (default: perception.source)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (chunk i uses (seed, i))")
+    parser.add_argument("--chunk-size", type=int, default=2000, help="samples per chunk file (default 2000)")
+    parser.add_argument("--step-s", type=float, default=0.3,
+                        help="sim: largest step between samples, in seconds of saturation speed (default 0.3)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="sim: parallel worker processes (default: the CPU count, at most 8)")
+    parser.add_argument("--via-drivers", action="store_true",
+                        help="with driver sim: move through the driver + CommandLimiter loop like real arms (slow)")
+    parser.add_argument("--speed", type=float, default=1.0, help="arms: fraction of the saturation speed (default 1)")
+    parser.add_argument("--record-every", type=int, default=3, help="arms: record a sample every this many cycles")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    import dataclasses
+
+    from rodservo.config import load_config
+    from rodservo.errors import InputError
+    from rodservo.learning.collect import collect_to_folder, default_workers
+
+    cfg = load_config(args.config)
+    if args.driver:
+        cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, driver=args.driver))
+    if args.source:
+        cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source=args.source))
+    if not 0 < args.speed <= 1:
+        raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction in (0, 1]")
+    if args.step_s <= 0:
+        raise InputError(f"--step-s: {args.step_s} is not allowed; expected > 0")
+    if args.record_every < 1:
+        raise InputError(f"--record-every: {args.record_every} is not allowed; expected >= 1")
+    workers = args.workers if args.workers is not None else default_workers()
+    if workers < 1:
+        raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
+    rep = collect_to_folder(cfg, args.out, args.samples, seed=args.seed, source=cfg.perception.source,
+                            driver=cfg.robot.driver, chunk_size=args.chunk_size, step_s=args.step_s,
+                            resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
+                            record_every=args.record_every, show_progress=not args.no_progress)
+    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons.items())) or "none"
+    print(f"collected {rep.samples} samples in {rep.chunks_done}/{rep.chunks_total} chunks "
+          f"({rep.resumed_chunks} kept from before) in {rep.seconds:.1f} s; "
+          f"skipped {rep.skipped} invalid frames (this run: {reasons}) → {args.out}")
+    if not rep.complete:
+        print("collection incomplete: run again with --resume", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,94 @@
+"""`rodservo train`: fit the DAE (paper) or PCA feature model on a collected dataset."""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="dataset folder written by 'rodservo collect'")
+    parser.add_argument("--out", required=True, help="model file to write (.pt)")
+    parser.add_argument("--features", choices=["dae", "pca"], default="dae", help="model kind (default dae)")
+    parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 4, the paper's)")
+    parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
+    parser.add_argument("--epochs", type=int, default=300, help="most epochs (early stopping ends sooner; default 300)")
+    parser.add_argument("--patience", type=int, default=25, help="epochs without validation gain before stopping")
+    parser.add_argument("--batch-size", type=int, default=500, help="mini-batch (paper: 500)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam initial learning rate (paper: 0.001)")
+    parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
+                        help="batch-norm after each hidden layer (paper's experiment; default on)")
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="held-out validation share (default 0.1)")
+    parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--seed", type=int, default=0, help="seed: same data + seed → same model")
+    parser.add_argument("--samples", type=int, default=None, help="use only the first this many samples")
+    parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
+    parser.add_argument("--config", help="check the data against this config (N, image size) before training")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    import time
+
+    from rodservo.controller.features import save_feature_map
+    from rodservo.errors import InputError
+    from rodservo.learning.dataset import load_dataset
+    from rodservo.learning.train import TrainSettings, fit_pca, train_dae
+
+    p = args.p if args.p is not None else (args.k if args.k is not None else 4)
+    if args.p is not None and args.k is not None and args.p != args.k:
+        raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
+    if not 1 <= p <= 64:
+        raise InputError(f"--p: {p} is not allowed; expected 1..64")
+    if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or args.lr <= 0:
+        raise InputError("--epochs >= 1, --batch-size >= 2, 0 <= --val-fraction < 0.9 and --lr > 0 are required")
+    t0 = time.perf_counter()
+    ds = load_dataset(args.data, limit=args.samples)
+    if args.config:
+        from rodservo.config import load_config
+
+        cfg = load_config(args.config)
+        if ds.n_points != cfg.perception.n_points:
+            raise InputError(f"{args.data}: data has N = {ds.n_points} points, {args.config} asks for "
+                             f"perception.n_points = {cfg.perception.n_points}")
+        size = ds.meta.get("image_size")
+        if size and list(size) != [cfg.camera.width, cfg.camera.height]:
+            raise InputError(f"{args.data}: data is from {size[0]}x{size[1]} images, {args.config} has "
+                             f"{cfg.camera.width}x{cfg.camera.height}")
+    meta = {k: ds.meta[k] for k in ("image_size", "camera", "source", "driver", "rod", "n_arms") if k in ds.meta}
+    meta["data"] = str(args.data)
+    print(f"data: {len(ds)} samples, N = {ds.n_points}, from {args.data} (loaded in {time.perf_counter() - t0:.1f} s)")
+    if args.features == "pca":
+        fm = fit_pca(ds.centerlines, p, meta, seed=args.seed, val_fraction=args.val_fraction)
+        save_feature_map(fm, args.out)
+        print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
+        return 0
+    settings = TrainSettings(p=p, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
+                             lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
+                             device=args.device, threads=args.threads,
+                             storage_dtype="float16" if args.float16 else "float32",
+                             max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    res = _train_with_bar(ds.centerlines, settings, meta, not args.no_progress)
+    save_feature_map(res.model, args.out)
+    m = res.model.meta
+    print(f"DAE p = {p}: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); best epoch {res.best_epoch}, "
+          f"validation RMS {m['val_rms_px']:.3f} px, mean per-point error {m['val_mean_px']:.3f} px → {args.out}")
+    return 0
+
+
+def _train_with_bar(c, settings, meta, show):
+    from rodservo.learning.train import train_dae
+
+    if not show:
+        return train_dae(c, settings, meta)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    with Progress(TextColumn("[bold]train DAE"), BarColumn(), MofNCompleteColumn(), TextColumn("epochs"),
+                  TextColumn("train {task.fields[tr]} px  val {task.fields[va]} px  lr {task.fields[lr]}"),
+                  TimeElapsedColumn(), TimeRemainingColumn()) as bar:
+        task = bar.add_task("train", total=settings.epochs, tr="-", va="-", lr="-")
+
+        def progress(epoch, epochs, tr, va, lr):
+            bar.update(task, completed=epoch, tr=f"{tr:.3f}", va=f"{va:.3f}", lr=f"{lr:.0e}")
+
+        return train_dae(c, settings, meta, progress)

@@ -1,0 +1,473 @@
+"""Rod centerline from a binary mask: a fast batch SOM, validity verdicts, reference methods.
+
+Public library function: `som_centerline(mask, n_points=50, init=None, ...)` → (N, 2) pixel
+(u, v) points, ordered along the rod, at equal arc-length spacing, the ends on the rod's tips.
+
+The model is the paper's 1-D self-organising map (Section III-B): N neurons on a chain, each
+mask pixel pulls its winning neuron (eq. 3) and the neurons in a winning field around it
+(eq. 4), the field shrinking to zero. Here it is run in *batch* form — every (subsampled) mask
+pixel is assigned to its winner at once and each neuron moves to the neighbourhood-weighted
+mean of the pixels won by it and by its chain neighbours (Gaussian neighbourhood of width σ
+nodes, σ shrinking geometrically, the last iteration σ = 0, i.e. plain centroids). This is the
+same fixed point as the per-sample form, reached in ~15 vectorised iterations from a straight
+initial chain, or in 2-3 iterations warm-started from the previous frame's chain.
+
+A SOM's end neurons sit at the centroid of the last cell, about half a node spacing inside the
+rod's tips. `som_centerline` corrects this: each end node is moved along the chain's end
+tangent to the extent of the mask there (minus half the rod width for round ends, the
+default, which matches the renderer; ``end_inset="none"`` for square-cut ends), and the chain is
+then resampled at equal arc length.
+
+Orientation: a warm-started chain keeps the order of `init`; a cold one starts at the end with
+the larger u. The image pipeline re-orients the chain so that its first point is the one nearest
+the right gripper's marker (paper V-A).
+
+Reference methods, for `rodservo bench centerline` (paper Table III):
+`som_per_sample` (the paper's eq. 3-4 verbatim), `competitive_learning` (winner-take-all +
+the nearest-neighbour sort of [12]), `skeleton_centerline` (the previous method: Zhang–Suen
+thinning, walk the skeleton in order, resample to N).
+
+`assess_centerline` gives the validity verdict (`CenterlineResult`) the loop relies on: mask
+area, chain length against the expected rod length, rod width (overlaps), folds and
+self-crossings, gaps (a rod cut in two), and the jump from the last valid frame.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from rodservo.geometry import polyline_length, resample_polyline
+
+__all__ = [
+    "CenterlineResult", "SOMFit", "som_centerline", "som_fit", "mask_points", "assess_centerline",
+    "orient_chain", "som_per_sample", "competitive_learning", "sort_nearest_neighbour",
+    "zhang_suen_thinning", "skeleton_centerline", "chain_self_intersects",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# results
+
+
+@dataclass
+class CenterlineResult:
+    """A centerline with its verdict. The loop never acts on ``valid == False``."""
+
+    points: np.ndarray | None  # (N, 2) pixels (u, v), first point nearest the right marker
+    valid: bool
+    reason: str = ""  # one line; empty when valid
+    confidence: float = 0.0  # 0..1, a rough quality score (1 = every check well inside its bound)
+    length_px: float = 0.0  # chain length
+    area_px: int = 0  # rod pixels in the mask
+    half_width_px: float = 0.0  # estimated rod half-width (area / length / 2)
+    warm: bool = False  # warm-started from the previous chain
+    markers: np.ndarray | None = None  # (2, 2) marker pixels: right, left (image pipeline only)
+    roi: tuple[int, int, int, int] | None = None  # (u0, v0, u1, v1), u1/v1 exclusive
+    mask: np.ndarray | None = None  # ROI-sized uint8 mask (image pipeline only)
+    timings: dict = field(default_factory=dict)  # step → seconds
+    timestamp: float | None = None
+
+
+@dataclass
+class SOMFit:
+    """What `som_fit` found besides the chain (used by the validity checks)."""
+
+    points: np.ndarray  # (n_points, 2) the final chain
+    nodes: np.ndarray  # (N, 2) raw SOM nodes before end correction / resampling
+    counts: np.ndarray  # (N,) samples won by each node in the last iteration
+    node_gap: np.ndarray  # (N,) distance of each node to its nearest sample [px]
+    area: int  # mask pixels
+    half_width: float  # estimated half-width [px]
+    iterations: int
+
+
+# --------------------------------------------------------------------------------------------
+# batch SOM
+
+
+def mask_points(mask: np.ndarray, offset=(0, 0)) -> np.ndarray:
+    """(M, 2) float32 pixel (u, v) of the non-zero pixels of a mask, plus `offset` (u0, v0)."""
+    m = mask if mask.dtype == np.uint8 else (np.asarray(mask) != 0).astype(np.uint8)
+    nz = cv2.findNonZero(m)
+    if nz is None:
+        return np.zeros((0, 2), np.float32)
+    pts = nz.reshape(-1, 2).astype(np.float32)
+    if offset[0] or offset[1]:
+        pts += np.asarray(offset, np.float32)
+    return pts
+
+
+def _subsample(pts: np.ndarray, max_samples: int) -> np.ndarray:
+    step = int(np.ceil(len(pts) / max(1, max_samples)))
+    return pts[::step] if step > 1 else pts
+
+
+def _line_init(pts: np.ndarray, n: int) -> np.ndarray:
+    """N nodes on the principal axis of the points, spanning their extent, larger u first."""
+    mean = pts.mean(axis=0)
+    c = np.cov((pts - mean).T)
+    w, v = np.linalg.eigh(c)
+    axis = v[:, -1]
+    if axis[0] < 0:
+        axis = -axis
+    t = (pts - mean) @ axis
+    lo, hi = np.percentile(t, [1, 99]) if len(t) > 20 else (t.min(), t.max())
+    s = np.linspace(hi, lo, n)
+    return (mean[None, :] + s[:, None] * axis[None, :]).astype(np.float64)
+
+
+def _neighbourhood(n: int, sigma: float) -> np.ndarray:
+    idx = np.arange(n, dtype=np.float64)
+    d = idx[:, None] - idx[None, :]
+    return np.exp(-0.5 * (d / sigma) ** 2)
+
+
+def _batch_som(P: np.ndarray, W: np.ndarray, sigmas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batch SOM iterations; returns (nodes, counts, last squared distances M×N)."""
+    n = len(W)
+    Pd = P.astype(np.float64)
+    p2 = np.einsum("ij,ij->i", Pd, Pd)
+    W = W.copy()
+    cnt = np.zeros(n)
+    d2 = None
+    for sigma in sigmas:
+        d2 = (W * W).sum(1)[None, :] - 2.0 * (Pd @ W.T)
+        win = np.argmin(d2, axis=1)
+        cnt = np.bincount(win, minlength=n).astype(np.float64)
+        sx = np.bincount(win, Pd[:, 0], minlength=n)
+        sy = np.bincount(win, Pd[:, 1], minlength=n)
+        if sigma > 0.05:
+            H = _neighbourhood(n, sigma)
+            num = H @ np.stack([sx, sy], axis=1)
+            den = H @ cnt
+        else:
+            num = np.stack([sx, sy], axis=1)
+            den = cnt
+        ok = den > 1e-9
+        W[ok] = num[ok] / den[ok, None]
+    d2 = d2 + p2[:, None]
+    return W, cnt, d2
+
+
+def _extend_end(W: np.ndarray, full: np.ndarray, end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
+    """Move node `end` along the end tangent to the mask's extent there, minus `inset`."""
+    t = W[end] - W[inward]
+    norm = np.hypot(t[0], t[1])
+    if norm < 1e-9:
+        return W[end]
+    t = t / norm
+    rel = full - W[end]
+    along = rel @ t
+    across = np.abs(rel @ np.array([-t[1], t[0]]))
+    sel = (along > -norm) & (across < 2.0 * half_width + 2.0)
+    if not np.any(sel):
+        return W[end]
+    ext = float(along[sel].max()) - inset
+    return W[end] + max(ext, 0.0) * t
+
+
+def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
+            iterations: int | None = None, warm_iterations: int = 3, cold_iterations: int = 14,
+            max_samples: int = 1200, sigma_start: float = 0.25, sigma_end: float = 0.6,
+            end_correction: bool = True, end_inset: str = "half_width", n_nodes: int | None = None,
+            coarse_nodes: int = 12) -> SOMFit:
+    """Batch SOM on (M, 2) pixel points (see module docstring); returns the chain and diagnostics."""
+    full = np.asarray(pts, dtype=np.float32)
+    if len(full) < 4:
+        raise ValueError(f"som_fit: {len(full)} mask pixels; at least 4 are needed")
+    n = int(n_nodes or n_points)
+    P = _subsample(full, max_samples)
+    if init is not None:
+        W0 = np.asarray(init, dtype=np.float64)
+        if len(W0) != n:
+            W0 = resample_polyline(W0, n)
+        k = int(iterations or warm_iterations)
+        sig = [min(1.0, sigma_end * 1.5)] * max(0, k - 2) + ([sigma_end] if k >= 2 else []) + [0.0]
+        sig = sig[-k:] if k > 0 else [0.0]
+    else:
+        # coarse to fine: unfold a short chain on few samples, then refine with n nodes
+        k = int(iterations or cold_iterations)
+        nc = int(min(n, max(4, coarse_nodes)))
+        Pc = _subsample(P, max(50, 12 * nc * 3))
+        Wc = _line_init(Pc, nc)
+        s0 = max(sigma_start * nc * 4, 1.0)
+        Wc, _, _ = _batch_som(Pc, Wc, list(np.geomspace(s0, 0.5, max(2, k))) + [0.0])
+        if nc >= 3:  # put the coarse ends on the tips before refining
+            hw = 0.5 * len(full) / max(polyline_length(Wc) * (1.0 + 1.0 / (nc - 1)), 1.0)
+            e0 = _extend_end(Wc, full, 0, 1, hw, hw)
+            e1 = _extend_end(Wc, full, nc - 1, nc - 2, hw, hw)
+            Wc[0], Wc[-1] = e0, e1
+        W0 = resample_polyline(Wc, n)
+        sig = [sigma_end * 2.0, sigma_end * 1.5, sigma_end, 0.0]
+    W, cnt, d2 = _batch_som(P, W0, sig)
+    node_gap = np.sqrt(np.maximum(d2.min(axis=0), 0.0))
+    raw_len = polyline_length(W)
+    spacing = raw_len / max(1, n - 1)
+    area = len(full)
+    half_width = 0.5 * area / max(raw_len + spacing, 1.0)
+    out = W.copy()
+    if end_correction and n >= 3:
+        inset = half_width if end_inset == "half_width" else 0.0
+        inward = 2 if n >= 5 else 1
+        out[0] = _extend_end(W, full, 0, inward, half_width, inset)
+        out[-1] = _extend_end(W, full, n - 1, n - 1 - inward, half_width, inset)
+    chain = resample_polyline(out, n_points)
+    if len(chain) >= 2:  # refine the width with the corrected length
+        half_width = 0.5 * area / max(polyline_length(chain) + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)
+    return SOMFit(points=chain, nodes=W, counts=cnt, node_gap=node_gap, area=area,
+                  half_width=float(half_width), iterations=len(sig))
+
+
+def som_centerline(mask: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
+                   offset=(0, 0), iterations: int | None = None, max_samples: int = 1200,
+                   end_correction: bool = True, end_inset: str = "half_width", **kwargs) -> np.ndarray:
+    """Ordered centerline of the rod in a binary `mask`: (n_points, 2) pixel (u, v) points.
+
+    Equal arc-length spacing; the first and last points on the rod's tips (see module
+    docstring for the end correction). `init`: the previous chain (N, 2) in image pixels for a
+    warm start (a few iterations; the result keeps its order); None = cold start from the
+    mask's principal axis (the result starts at the end with the larger u). `offset`: (u0, v0)
+    of the mask's top-left pixel in the image, when `mask` is a crop. Other keyword arguments go
+    to `som_fit` (cold_iterations, warm_iterations, sigma_start, sigma_end, n_nodes).
+    Raises ValueError when the mask has fewer than 4 pixels.
+    """
+    pts = mask_points(mask, offset)
+    fit = som_fit(pts, n_points, init, iterations=iterations, max_samples=max_samples,
+                  end_correction=end_correction, end_inset=end_inset, **kwargs)
+    return fit.points
+
+
+# --------------------------------------------------------------------------------------------
+# verdicts
+
+
+def orient_chain(points: np.ndarray, right_marker=None) -> np.ndarray:
+    """First point nearest `right_marker` (u, v); without one, the end with the larger u first."""
+    p = np.asarray(points)
+    if right_marker is not None:
+        r = np.asarray(right_marker, float)
+        if np.hypot(*(p[-1] - r)) < np.hypot(*(p[0] - r)):
+            return p[::-1].copy()
+        return p
+    return p[::-1].copy() if p[-1, 0] > p[0, 0] else p
+
+
+def chain_self_intersects(points: np.ndarray) -> bool:
+    """True when two non-adjacent segments of the polyline cross."""
+    p = np.asarray(points, float)
+    a, b = p[:-1], p[1:]
+    n = len(a)
+    if n < 3:
+        return False
+    d = b - a
+
+    def cross(u, v):
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    ai, di = a[:, None, :], d[:, None, :]
+    aj, dj = a[None, :, :], d[None, :, :]
+    denom = cross(di, dj)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cross(aj - ai, dj) / denom
+        s = cross(aj - ai, di) / denom
+    hit = (np.abs(denom) > 1e-12) & (t > 0) & (t < 1) & (s > 0) & (s < 1)
+    iu = np.triu_indices(n, k=2)
+    return bool(np.any(hit[iu]))
+
+
+def max_turn_deg(points: np.ndarray) -> float:
+    """Largest turn between consecutive segments [deg]."""
+    d = np.diff(np.asarray(points, float), axis=0)
+    ang = np.arctan2(d[:, 1], d[:, 0])
+    turn = np.abs((np.diff(ang) + np.pi) % (2 * np.pi) - np.pi)
+    return float(np.degrees(turn.max())) if len(turn) else 0.0
+
+
+def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_half_width: float | None = None,
+                      previous: np.ndarray | None = None, min_area: int = 300, length_tolerance: float = 0.15,
+                      max_gap_px: float = 4.0, max_turn: float = 100.0, max_jump_px: float = 25.0,
+                      width_tolerance: float = 0.6) -> tuple[bool, str, float]:
+    """(valid, reason, confidence) for a SOM fit. Checks, in order: area, gaps, folds / self-
+    crossing, length against `expected_length`, width against `expected_half_width` (a rod
+    lying over itself is wider), and the mean jump from `previous` (same orientation)."""
+    pts = fit.points
+    scores = []
+    if fit.area < min_area:
+        return False, f"no rod: mask area {fit.area} px < {min_area}", 0.0
+    gap_bound = fit.half_width + max_gap_px
+    worst_gap = float(fit.node_gap.max())
+    if worst_gap > gap_bound:
+        j = int(np.argmax(fit.node_gap))
+        return False, f"gap in the rod: node {j} is {worst_gap:.1f} px from any rod pixel (cut or occluded)", 0.0
+    scores.append(1.0 - worst_gap / gap_bound)
+    turn = max_turn_deg(pts)
+    if turn > max_turn:
+        return False, f"fold: chain turns {turn:.0f} deg between two segments (max {max_turn:.0f})", 0.0
+    if chain_self_intersects(pts):
+        return False, "fold: the chain crosses itself", 0.0
+    scores.append(1.0 - turn / max_turn)
+    length = polyline_length(pts)
+    if expected_length:
+        rel = length / expected_length - 1.0
+        if abs(rel) > length_tolerance:
+            return False, (f"length {length:.0f} px is {rel * 100:+.0f}% off the expected {expected_length:.0f} px "
+                           f"(tolerance {length_tolerance * 100:.0f}%)"), 0.0
+        scores.append(1.0 - abs(rel) / length_tolerance)
+    if expected_half_width:
+        relw = fit.half_width / expected_half_width - 1.0
+        if abs(relw) > width_tolerance:
+            return False, (f"rod width {2 * fit.half_width:.1f} px vs {2 * expected_half_width:.1f} px expected "
+                           "(rod over itself, or not the rod)"), 0.0
+    if previous is not None and len(previous) == len(pts):
+        jump = float(np.mean(np.linalg.norm(pts - previous, axis=1)))
+        if jump > max_jump_px:
+            return False, f"jump: points moved {jump:.1f} px on average since the last valid frame (max {max_jump_px:.0f})", 0.0
+        scores.append(1.0 - jump / max_jump_px)
+    return True, "", float(np.clip(min(scores), 0.0, 1.0))
+
+
+# --------------------------------------------------------------------------------------------
+# reference methods (benchmark)
+
+
+def som_per_sample(mask: np.ndarray, n_points: int = 50, *, steps: int = 20000, alpha0: float = 0.5,
+                   radius0: float | None = None, rng: np.random.Generator | None = None, offset=(0, 0),
+                   init: np.ndarray | None = None) -> np.ndarray:
+    """The paper's SOM (Section III-B, eq. 3-4) verbatim: one random (normalised) sample per
+    step, its winner, a winning field of radius r(k) = r0(1 − k/T) shrinking to zero, and
+    α(k, d) = α0(1 − k/T)e^(−d), d the chain distance to the winner. Returns the chain oriented
+    like `som_centerline` (no end correction, no resampling: the paper's output)."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    pts = mask_points(mask, offset).astype(np.float64)
+    lo = pts.min(axis=0)
+    scale = float(max(np.ptp(pts, axis=0).max(), 1.0))
+    X = (pts - lo) / scale  # step 2: normalised samples
+    n = n_points
+    W = ((_line_init(pts, n) if init is None else np.asarray(init, float)) - lo) / scale
+    r0 = float(radius0 if radius0 is not None else n / 2)
+    order = rng.integers(0, len(X), size=steps)
+    for k in range(steps):
+        x = X[order[k]]
+        diff = W - x
+        j = int(np.argmin(diff[:, 0] ** 2 + diff[:, 1] ** 2))  # eq. 3
+        frac = 1.0 - k / steps
+        r = int(r0 * frac)
+        a, b = max(0, j - r), min(n, j + r + 1)
+        d = np.abs(np.arange(a, b) - j)
+        alpha = alpha0 * frac * np.exp(-d)  # eq. 4
+        W[a:b] -= alpha[:, None] * diff[a:b]
+    return orient_chain(W * scale + lo)
+
+
+def sort_nearest_neighbour(points: np.ndarray, start=None) -> np.ndarray:
+    """The sorting step of [12]: start at the point nearest `start` (default: the point farthest
+    from the centroid) and repeatedly go to the nearest unvisited point."""
+    p = np.asarray(points, float)
+    n = len(p)
+    if start is None:
+        i = int(np.argmax(np.linalg.norm(p - p.mean(axis=0), axis=1)))
+    else:
+        i = int(np.argmin(np.linalg.norm(p - np.asarray(start, float), axis=1)))
+    D = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+    seen = np.zeros(n, bool)
+    order = [i]
+    seen[i] = True
+    for _ in range(n - 1):
+        d = np.where(seen, np.inf, D[i])
+        i = int(np.argmin(d))
+        order.append(i)
+        seen[i] = True
+    return p[order]
+
+
+def competitive_learning(mask: np.ndarray, n_points: int = 50, *, steps: int = 20000, alpha0: float = 0.3,
+                         rng: np.random.Generator | None = None, offset=(0, 0), start=None) -> np.ndarray:
+    """Winner-take-all competitive learning [27]: only the winner moves, α = α0(1 − k/T); the
+    unordered result is then sorted by `sort_nearest_neighbour` from `start` (the right end)."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    pts = mask_points(mask, offset).astype(np.float64)
+    W = pts[rng.choice(len(pts), size=n_points, replace=len(pts) < n_points)].copy()
+    order = rng.integers(0, len(pts), size=steps)
+    for k in range(steps):
+        x = pts[order[k]]
+        diff = W - x
+        j = int(np.argmin(diff[:, 0] ** 2 + diff[:, 1] ** 2))
+        W[j] -= alpha0 * (1.0 - k / steps) * diff[j]
+    if start is None:
+        start = pts[np.argmax(pts[:, 0])]
+    return sort_nearest_neighbour(W, start)
+
+
+def zhang_suen_thinning(mask: np.ndarray) -> np.ndarray:
+    """Zhang–Suen thinning (1984) of a binary mask, in numpy; returns a bool skeleton."""
+    img = np.pad((np.asarray(mask) != 0).astype(np.uint8), 1)
+    while True:
+        changed = False
+        for step in (0, 1):
+            p = img
+            P2, P3, P4 = p[:-2, 1:-1], p[:-2, 2:], p[1:-1, 2:]
+            P5, P6, P7 = p[2:, 2:], p[2:, 1:-1], p[2:, :-2]
+            P8, P9 = p[1:-1, :-2], p[:-2, :-2]
+            nb = [P2, P3, P4, P5, P6, P7, P8, P9]
+            B = sum(x.astype(np.int16) for x in nb)
+            A = sum(((nb[i] == 0) & (nb[(i + 1) % 8] == 1)).astype(np.int16) for i in range(8))
+            if step == 0:
+                c1 = (P2 * P4 * P6) == 0
+                c2 = (P4 * P6 * P8) == 0
+            else:
+                c1 = (P2 * P4 * P8) == 0
+                c2 = (P2 * P6 * P8) == 0
+            rm = (p[1:-1, 1:-1] == 1) & (B >= 2) & (B <= 6) & (A == 1) & c1 & c2
+            if rm.any():
+                img[1:-1, 1:-1][rm] = 0
+                changed = True
+        if not changed:
+            break
+    return img[1:-1, 1:-1].astype(bool)
+
+
+def _longest_skeleton_path(skel: np.ndarray) -> np.ndarray:
+    """Ordered (K, 2) pixel (u, v) of the longest path through an 8-connected skeleton."""
+    vs, us = np.nonzero(skel)
+    if len(us) == 0:
+        return np.zeros((0, 2))
+    index = {(int(v), int(u)): i for i, (v, u) in enumerate(zip(vs, us))}
+    nbrs = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+    adj = [[index[(v + dv, u + du)] for dv, du in nbrs if (v + dv, u + du) in index] for v, u in zip(vs, us)]
+
+    def bfs(src):
+        dist = np.full(len(us), -1)
+        prev = np.full(len(us), -1)
+        dist[src] = 0
+        q = deque([src])
+        while q:
+            i = q.popleft()
+            for j in adj[i]:
+                if dist[j] < 0:
+                    dist[j] = dist[i] + 1
+                    prev[j] = i
+                    q.append(j)
+        return dist, prev
+
+    d0, _ = bfs(0)
+    a = int(np.argmax(d0))
+    d1, prev = bfs(a)
+    b = int(np.argmax(d1))
+    path = [b]
+    while path[-1] != a:
+        path.append(int(prev[path[-1]]))
+    return np.stack([us[path], vs[path]], axis=1).astype(float)
+
+
+def skeleton_centerline(mask: np.ndarray, n_points: int = 50, *, offset=(0, 0)) -> np.ndarray:
+    """The previous method [12]: thin the mask to a skeleton, walk it in order (longest path),
+    resample to N points at equal arc length; larger-u end first."""
+    skel = zhang_suen_thinning(mask)
+    path = _longest_skeleton_path(skel)
+    if len(path) < 2:
+        raise ValueError("skeleton_centerline: empty skeleton")
+    path = path + np.asarray(offset, float)
+    return orient_chain(resample_polyline(path, n_points))

@@ -1,0 +1,259 @@
+"""Camera frame → rod centerline (paper Section V-A), stateful, warm-started, with a verdict.
+
+Steps, each timed (`CenterlineResult.timings`, seconds):
+
+1. ``markers``: HSV segmentation of the red markers beside the grippers (on an image shrunk by
+   `marker_search_scale`), the two largest blobs → two marker points, told apart as right
+   (larger u, or nearest the previous right marker) and left.
+2. ``segment``: the ROI that can hold the rod — around the previous chain when there is a
+   valid one, else the ellipse with the markers as foci and the expected rod length (+ margin)
+   as major axis, else the whole image — and the rod pixels in it (darker than
+   `rod_value_max`, or inside an HSV range).
+3. ``opening``: morphological opening, then connected components: specks are dropped, more than
+   `validity.max_components` large pieces = a rod cut in two (occlusion).
+4. ``som``: the batch SOM (`controller.centerline.som_fit`), warm-started from the previous
+   valid chain; oriented so that the first point is the one nearest the right marker.
+5. ``checks``: `assess_centerline` (area, gaps, folds, length, width, jump); a warm start that
+   fails the checks is retried once from a cold start.
+
+The expected rod length and width in pixels come from the config or are learned at the first
+valid frame (`reset(forget=True)` forgets them).
+"""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from rodservo.config.perception_schema import PerceptionConfig
+from rodservo.controller.centerline import CenterlineResult, assess_centerline, mask_points, orient_chain, som_fit
+from rodservo.geometry import polyline_length
+
+_perf = time.perf_counter
+
+
+class ImagePipeline:
+    """frame → markers → ROI → mask → opening → SOM → oriented, checked centerline."""
+
+    def __init__(self, cfg: PerceptionConfig | None = None, width: int = 640, height: int = 480):
+        self.cfg = cfg or PerceptionConfig()
+        self.width, self.height = int(width), int(height)
+        k = int(self.cfg.opening_px)
+        self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
+        self.expected_length: float | None = self.cfg.expected_length_px
+        self.expected_half_width: float | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, forget: bool = False) -> None:
+        """Drop the warm start (next frame is a cold start); `forget` also drops learned sizes."""
+        self._prev: np.ndarray | None = None  # last valid chain
+        self._prev_markers: np.ndarray | None = None
+        self._invalid_streak = 0
+        if forget:
+            self.expected_length = self.cfg.expected_length_px
+            self.expected_half_width = None
+
+    @property
+    def previous(self) -> np.ndarray | None:
+        return None if self._prev is None else self._prev.copy()
+
+    # ------------------------------------------------------------------ steps
+    def find_markers(self, image: np.ndarray) -> np.ndarray:
+        """(K, 2) marker pixels, K ≤ 2, largest blobs first; with 2: row 0 right, row 1 left."""
+        c = self.cfg
+        s = int(c.marker_search_scale)
+        small = image if s == 1 else cv2.resize(image, (image.shape[1] // s, image.shape[0] // s),
+                                                interpolation=cv2.INTER_AREA)
+        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        lo, hi = np.array(c.marker_hsv_low, np.uint8), np.array(c.marker_hsv_high, np.uint8)
+        m = cv2.inRange(hsv, lo, hi)
+        if c.marker_hue_wrap < 180:
+            lo2 = np.array([c.marker_hue_wrap, lo[1], lo[2]], np.uint8)
+            hi2 = np.array([180, hi[1], hi[2]], np.uint8)
+            m = cv2.bitwise_or(m, cv2.inRange(hsv, lo2, hi2))
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        min_area = max(1.0, c.validity.min_marker_area_px / (s * s))
+        blobs = []
+        for cnt in contours:
+            x, y, w, h = cv2.boundingRect(cnt)
+            mo = cv2.moments(m[y:y + h, x:x + w], binaryImage=True)
+            if mo["m00"] >= min_area:
+                blobs.append((mo["m00"], (x + mo["m10"] / mo["m00"], y + mo["m01"] / mo["m00"])))
+        blobs.sort(key=lambda b: -b[0])
+        pts = np.array([b[1] for b in blobs[:2]], float).reshape(-1, 2) * s + (s - 1) / 2.0
+        if len(pts) == 2:
+            if self._prev_markers is not None:
+                keep = np.linalg.norm(pts - self._prev_markers, axis=1).sum()
+                swap = np.linalg.norm(pts[::-1] - self._prev_markers, axis=1).sum()
+                if swap < keep:
+                    pts = pts[::-1]
+            elif pts[1, 0] > pts[0, 0]:
+                pts = pts[::-1]
+        return pts
+
+    def roi(self, markers: np.ndarray) -> tuple[int, int, int, int]:
+        """(u0, v0, u1, v1) of the region that can hold the rod (see module docstring)."""
+        margin = float(self.cfg.roi_margin_px)
+        if self._prev is not None:
+            pts = np.concatenate([self._prev, markers])
+            lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+        elif self.expected_length and len(markers) == 2:
+            c = markers.mean(axis=0)
+            d = markers[0] - markers[1]
+            half_d = 0.5 * float(np.hypot(*d))
+            a = max(0.5 * self.expected_length, half_d) + margin
+            b = np.sqrt(max(a * a - half_d * half_d, 0.0)) + margin
+            th = np.arctan2(d[1], d[0])
+            ex = np.sqrt((a * np.cos(th)) ** 2 + (b * np.sin(th)) ** 2)
+            ey = np.sqrt((a * np.sin(th)) ** 2 + (b * np.cos(th)) ** 2)
+            lo, hi = c - (ex, ey), c + (ex, ey)
+        else:
+            return 0, 0, self.width, self.height
+        u0, v0 = max(0, int(np.floor(lo[0]))), max(0, int(np.floor(lo[1])))
+        u1, v1 = min(self.width, int(np.ceil(hi[0])) + 1), min(self.height, int(np.ceil(hi[1])) + 1)
+        return u0, v0, max(u0 + 1, u1), max(v0 + 1, v1)
+
+    def segment(self, image: np.ndarray, roi) -> np.ndarray:
+        """uint8 0/255 rod mask of the ROI crop (before opening)."""
+        u0, v0, u1, v1 = roi
+        crop = image[v0:v1, u0:u1]
+        c = self.cfg
+        if c.rod_segmentation == "dark":
+            t = int(c.rod_value_max)
+            return cv2.inRange(crop, (0, 0, 0), (t, t, t))
+        hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
+        return cv2.inRange(hsv, np.array(c.rod_hsv_low, np.uint8), np.array(c.rod_hsv_high, np.uint8))
+
+    def clean(self, mask: np.ndarray) -> tuple[np.ndarray, int]:
+        """Opening, then keep the largest piece; returns (mask, number of large pieces)."""
+        if self._kernel is not None:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if len(contours) <= 1:
+            return mask, len(contours)
+        areas = np.array([max(cv2.contourArea(cnt), 0.5 * len(cnt)) for cnt in contours])
+        best = int(np.argmax(areas))
+        big = areas >= max(self.cfg.validity.min_component_fraction * areas[best], 1.0)
+        keep = np.zeros_like(mask)
+        cv2.drawContours(keep, contours, best, 255, -1)
+        return cv2.bitwise_and(mask, keep), int(big.sum())
+
+    # ------------------------------------------------------------------ main
+    def extract(self, image: np.ndarray, timestamp: float | None = None) -> CenterlineResult:
+        """One frame (H×W×3 BGR uint8) → `CenterlineResult` (check `.valid` before use)."""
+        c, v = self.cfg, self.cfg.validity
+        tm: dict[str, float] = {}
+        t0 = _perf()
+        markers = self.find_markers(image)
+        t1 = _perf()
+        tm["markers"] = t1 - t0
+        if len(markers) < 2:
+            tm["total"] = _perf() - t0
+            return self._fail(f"markers: {len(markers)} of 2 red markers found", markers, None, None, tm, timestamp)
+        roi = self.roi(markers)
+        raw = self.segment(image, roi)
+        t2 = _perf()
+        tm["segment"] = t2 - t1
+        mask, pieces = self.clean(raw)
+        t3 = _perf()
+        tm["opening"] = t3 - t2
+        pts = mask_points(mask, roi[:2])
+        if len(pts) < v.min_area_px:
+            tm["total"] = _perf() - t0
+            return self._fail(f"no rod: mask area {len(pts)} px < {v.min_area_px}", markers, roi, mask, tm, timestamp,
+                              area=len(pts))
+        if pieces > v.max_components:
+            tm["total"] = _perf() - t0
+            return self._fail(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
+                              timestamp, area=len(pts))
+        prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
+        warm = self._prev is not None
+        fit, ok, reason, conf = self._fit_and_check(pts, self._prev if warm else None, markers[0], prev)
+        if warm and not ok:
+            fit2, ok2, reason2, conf2 = self._fit_and_check(pts, None, markers[0], prev)
+            if ok2:
+                fit, ok, reason, conf, warm = fit2, ok2, reason2, conf2, False
+        t4 = _perf()
+        tm["som"] = t4 - t3
+        tm["total"] = t4 - t0
+        result = CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf,
+                                  length_px=polyline_length(fit.points), area_px=fit.area,
+                                  half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=mask,
+                                  timings=tm, timestamp=timestamp)
+        self._prev_markers = markers
+        if ok:
+            self._prev = fit.points
+            self._invalid_streak = 0
+            if self.expected_length is None:
+                self.expected_length = result.length_px
+            if self.expected_half_width is None:
+                self.expected_half_width = fit.half_width
+        else:
+            self._invalid_streak += 1
+            if self._invalid_streak >= v.jump_reset_frames:
+                self._prev = None
+        return result
+
+    __call__ = extract
+
+    def _fit_and_check(self, pts, init, right_marker, prev):
+        c, v, s = self.cfg, self.cfg.validity, self.cfg.som
+        fit = som_fit(pts, c.n_points, init, warm_iterations=s.warm_iterations, cold_iterations=s.cold_iterations,
+                      max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
+                      end_correction=s.end_correction, end_inset=s.end_inset)
+        if c.orient == "right_marker":
+            fit.points = orient_chain(fit.points, right_marker)
+        elif init is None:
+            fit.points = orient_chain(fit.points)
+        ok, reason, conf = assess_centerline(
+            fit, expected_length=self.expected_length, expected_half_width=self.expected_half_width,
+            previous=prev, min_area=v.min_area_px, length_tolerance=v.length_tolerance, max_gap_px=v.max_gap_px,
+            max_turn=v.max_turn_deg, max_jump_px=v.max_jump_px)
+        return fit, ok, reason, conf
+
+    def _fail(self, reason, markers, roi, mask, tm, timestamp, area=0) -> CenterlineResult:
+        self._invalid_streak += 1
+        if self._invalid_streak >= self.cfg.validity.jump_reset_frames:
+            self._prev = None
+        return CenterlineResult(points=None, valid=False, reason=reason, markers=markers, roi=roi, mask=mask,
+                                area_px=int(area), timings=tm, timestamp=timestamp)
+
+    # ------------------------------------------------------------------ drawing
+    @staticmethod
+    def draw(image: np.ndarray, result: CenterlineResult) -> np.ndarray:
+        """A copy of `image` with the ROI (blue), mask (green tint), markers (green), the chain
+        (yellow, first point red) and the verdict written on it."""
+        out = image.copy()
+        if result.roi is not None:
+            u0, v0, u1, v1 = result.roi
+            if result.mask is not None and result.mask.shape == (v1 - v0, u1 - u0):
+                sub = out[v0:v1, u0:u1]
+                on = result.mask > 0
+                sub[on] = (0.5 * sub[on] + 0.5 * np.array([0, 200, 0])).astype(np.uint8)
+            cv2.rectangle(out, (u0, v0), (u1 - 1, v1 - 1), (255, 128, 0), 1)
+        if result.markers is not None:
+            for i, m in enumerate(np.asarray(result.markers).reshape(-1, 2)):
+                cv2.circle(out, (int(round(m[0])), int(round(m[1]))), 6, (0, 255, 0), 2)
+                cv2.putText(out, "R" if i == 0 else "L", (int(m[0]) + 8, int(m[1]) - 8), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.5, (0, 255, 0), 1, cv2.LINE_AA)
+        if result.points is not None:
+            p = np.round(result.points * 16).astype(np.int32).reshape(-1, 1, 2)
+            color = (0, 230, 255) if result.valid else (0, 0, 255)
+            cv2.polylines(out, [p], False, color, 1, cv2.LINE_AA, 4)
+            for q in result.points:
+                cv2.circle(out, (int(round(q[0])), int(round(q[1]))), 2, color, -1)
+            q0 = result.points[0]
+            cv2.circle(out, (int(round(q0[0])), int(round(q0[1]))), 4, (0, 0, 255), -1)
+        text = "valid" if result.valid else f"INVALID: {result.reason}"
+        if result.valid:
+            text += f"  conf {result.confidence:.2f}  L {result.length_px:.0f}px"
+        if "total" in result.timings:
+            text += f"  {result.timings['total'] * 1e3:.1f} ms"
+        cv2.putText(out, text[:90], (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, text[:90], (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        return out
+
+
+CenterlineExtractor = ImagePipeline

@@ -1,0 +1,136 @@
+"""Recorded frames as a camera: a video file, or a folder of images played in name order.
+
+Frame i is due at t0 + i / rate, t0 the clock time of `connect()`; `read_latest` returns the
+newest due frame stamped with that time (on the loop's clock, so a `SimClock` replays
+deterministically). rate: `camera.replay.rate`, else the video's recorded rate, else
+`camera.fps`. After the last frame: `at_end` = 'error' (DriverError 'replay ended'), 'loop',
+or 'hold' (the last frame is kept and goes stale; the loop refuses it by age).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rodservo.clock import Clock, RealClock
+from rodservo.config.perception_schema import CameraConfig
+from rodservo.drivers.base import Camera, Frame
+from rodservo.errors import DriverError
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
+
+
+class ReplayCamera(Camera):
+    """Video file or image folder → frames at the recorded or a given rate."""
+
+    def __init__(self, cfg: CameraConfig, clock: Clock | None = None):
+        self.cfg = cfg
+        self.clock = clock or RealClock()
+        self.path = Path(cfg.replay.path)
+        self.width, self.height = int(cfg.width), int(cfg.height)
+        self._files: list[Path] | None = None
+        self._cap = None
+        self._n = 0
+        self._rate = float(cfg.fps)
+        self._t0 = 0.0
+        self._pos = -1  # index of the frame currently held
+        self._img: np.ndarray | None = None
+        self._connected = False
+        self._base = 0  # frames played in earlier loops
+
+    def connect(self) -> None:
+        if not self.path.exists():
+            raise DriverError(f"replay: {self.path} not found", "camera")
+        if self.path.is_dir():
+            self._files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            self._n = len(self._files)
+            if self._n == 0:
+                raise DriverError(f"replay: no images in {self.path}", "camera")
+            recorded = None
+        else:
+            self._open_video()
+            recorded = self._cap.get(cv2.CAP_PROP_FPS) or None
+            n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+            self._n = n if n > 0 else 1 << 62
+        self._rate = float(self.cfg.replay.rate or (recorded if recorded and recorded > 0 else self.cfg.fps))
+        self._t0 = self.clock.now()
+        self._pos, self._img, self._base = -1, None, 0
+        self._connected = True
+
+    def _open_video(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+        self._cap = cv2.VideoCapture(str(self.path))
+        if not self._cap.isOpened():
+            raise DriverError(f"replay: cannot open video {self.path}", "camera")
+
+    @property
+    def rate(self) -> float:
+        return self._rate
+
+    def _load(self, i: int) -> np.ndarray | None:
+        if self._files is not None:
+            img = cv2.imread(str(self._files[i]), cv2.IMREAD_COLOR)
+            if img is None:
+                raise DriverError(f"replay: cannot read {self._files[i]}", "camera")
+            return img
+        img = None
+        while self._pos < i:  # decode forward, dropping frames that were not picked in time
+            ok, img = self._cap.read()
+            if not ok:
+                return None
+            self._pos += 1
+        return img
+
+    def read_latest(self) -> Frame | None:
+        if not self._connected:
+            raise DriverError("replay: not connected", "camera")
+        now = self.clock.now()
+        due = int(np.floor((now - self._t0) * self._rate + 1e-9))
+        if due < 0:
+            return None
+        i = due - self._base
+        if i >= self._n:
+            mode = self.cfg.replay.at_end
+            if mode == "error":
+                raise DriverError(f"replay ended: {self._n} frames of {self.path} played", "camera")
+            if mode == "loop":
+                loops = i // self._n
+                self._base += loops * self._n
+                i -= loops * self._n
+                self._pos = -1
+                if self._files is None:
+                    self._open_video()
+            else:
+                i = self._n - 1
+        if i != getattr(self, "_held", None) or self._img is None:
+            if self._files is None and i < self._pos:
+                self._open_video()
+                self._pos = -1
+            img = self._load(i) if self._files is not None or i > self._pos else self._img
+            if img is None:  # the video ended earlier than its frame count said
+                self._n = max(1, self._pos + 1)
+                if self.cfg.replay.at_end == "error":
+                    raise DriverError(f"replay ended: {self._n} frames of {self.path} played", "camera")
+                img = self._img
+                if img is None:
+                    raise DriverError(f"replay: no frame could be decoded from {self.path}", "camera")
+                i = self._pos
+            if self._files is not None:
+                self._pos = i
+            if img.shape[1] != self.width or img.shape[0] != self.height:
+                img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_AREA)
+            self._img, self._held = img, i
+        index = self._base + self._held
+        return Frame(image=self._img, timestamp=self._t0 + index / self._rate, index=index,
+                     meta={"source": str(self.path)})
+
+    def disconnect(self) -> None:
+        self._connected = False
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    def describe(self) -> dict:
+        return {"driver": "replay", "path": str(self.path), "frames": self._n, "rate": self._rate}

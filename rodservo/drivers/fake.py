@@ -1,0 +1,237 @@
+"""The `fake` robot driver: a hardware stand-in for hardware-in-the-loop tests.
+
+Unlike `sim` (integrated in the caller's thread on the loop's clock), each fake arm runs in a
+controller thread at its own rate (125 Hz default), like a real arm controller: commands
+reach it after a latency, it integrates them with acceleration limits, it stamps its state
+with its own controller time, and it acknowledges each command. The driver side never
+blocks: `send` posts the command, `read` returns the newest published state and judges
+health from it (connection, protective/emergency stop, program running, controller time
+advancing, commands acknowledged within `call_timeout_s`).
+
+It records every command it received, moves the simulated rod (the sim camera renders from
+its true arm poses), and can be told to fail, now or at a given run time:
+``disconnect``, ``protective_stop``, ``emergency_stop``, ``program_stopped``, ``frozen``
+(state stops updating), ``slow`` (acknowledges late), ``die`` (controller thread ends).
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+
+from rodservo.clock import Clock, RealClock
+from rodservo.config.schema import Config
+from rodservo.drivers.base import ArmState, RobotDriver, RobotState
+from rodservo.drivers.sim import SimArm
+from rodservo.errors import DriverError
+
+FAULTS = ("disconnect", "protective_stop", "emergency_stop", "program_stopped", "frozen", "slow", "die")
+
+
+class _FakeArmController:
+    """One arm's controller thread (the 'hardware')."""
+
+    def __init__(self, name: str, pose, acceleration, rate_hz: float, latency_s: float):
+        self.name = name
+        self.arm = SimArm(pose, acceleration)
+        self.dt = 1.0 / rate_hz
+        self.latency = latency_s
+        self.lock = threading.Lock()
+        self.inbox: collections.deque = collections.deque()  # (host time due, seq, command)
+        self.active = np.zeros(3)
+        self.controller_time = 0.0
+        self.acked_seq = 0
+        self.faults: set[str] = set()
+        self.slow_s = 0.3
+        self.received: list[tuple[float, np.ndarray]] = []
+        self.published = (self.arm.pose.copy(), 0.0, 0)  # pose, controller time, acked seq
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=f"fake-arm-{name}", daemon=True)
+
+    def start(self):
+        self.thread.start()
+
+    def shutdown(self):
+        self._stop.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout=1.0)
+
+    def _run(self):
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += self.dt
+            with self.lock:
+                if "die" in self.faults:
+                    return
+                now = time.monotonic()
+                delay = self.latency + (self.slow_s if "slow" in self.faults else 0.0)
+                while self.inbox and self.inbox[0][0] + delay <= now:
+                    _, seq, cmd = self.inbox.popleft()
+                    if "disconnect" not in self.faults:
+                        self.received.append((now, cmd.copy()))
+                        self.active = cmd
+                        self.acked_seq = seq
+                stopped = self.faults & {"protective_stop", "emergency_stop", "program_stopped"}
+                self.arm.halted = bool(stopped)
+                if "frozen" not in self.faults:
+                    self.arm.step(self.dt, self.active)
+                    self.controller_time += self.dt
+                    self.published = (self.arm.pose.copy(), self.controller_time, self.acked_seq)
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+
+class FakeRobotDriver(RobotDriver):
+    """Threaded fake arms with fault injection (see module docstring)."""
+
+    def __init__(self, cfg: Config, clock: Clock | None = None):
+        self.cfg = cfg
+        self.clock = clock or RealClock()
+        self.arm_names = tuple(a.name for a in cfg.robot.arms)
+        fc = cfg.robot.fake
+        self.call_timeout = fc.call_timeout_s
+        self.stale_after = max(0.05, 5.0 / fc.rate_hz)
+        self.controllers = [_FakeArmController(a.name, a.start_pose, a.acceleration, fc.rate_hz, fc.latency_s)
+                            for a in cfg.robot.arms]
+        self._seq = 0
+        self._sent_at: dict[int, float] = {}  # seq → host time sent (oldest unacknowledged)
+        self._last_ts = [(-1.0, 0.0)] * len(self.controllers)  # (controller time, host time it changed)
+        self._scheduled: list[tuple[float, str, str]] = []  # (run time, arm, fault)
+        self._t0 = None
+        self.connected = False
+        self.commands_sent: list[tuple[float, np.ndarray]] = []
+
+    # -- fault injection ---------------------------------------------------
+    def inject(self, arm: str, fault: str, at: float | None = None) -> None:
+        """Make `arm` fail with `fault` now, or at run time `at` [s after connect]."""
+        if fault not in FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; allowed: {', '.join(FAULTS)}")
+        if arm not in self.arm_names:
+            raise ValueError(f"unknown arm {arm!r}; arms: {', '.join(self.arm_names)}")
+        if at is None:
+            c = self.controllers[self.arm_names.index(arm)]
+            with c.lock:
+                c.faults.add(fault)
+        else:
+            self._scheduled.append((float(at), arm, fault))
+
+    def clear(self, arm: str, fault: str) -> None:
+        c = self.controllers[self.arm_names.index(arm)]
+        with c.lock:
+            c.faults.discard(fault)
+
+    def _apply_scheduled(self):
+        if self._t0 is None or not self._scheduled:
+            return
+        t = self.clock.now() - self._t0
+        due = [s for s in self._scheduled if s[0] <= t]
+        for s in due:
+            self._scheduled.remove(s)
+            self.inject(s[1], s[2])
+
+    # -- RobotDriver -------------------------------------------------------
+    def connect(self) -> None:
+        if self.connected:
+            return
+        for c in self.controllers:
+            c.start()
+        deadline = time.monotonic() + 1.0
+        while any(c.published[1] <= 0 for c in self.controllers):
+            if time.monotonic() > deadline:
+                raise DriverError("fake driver: controller did not start", "robot")
+            time.sleep(0.002)
+        self._t0 = self.clock.now()
+        self.connected = True
+
+    def true_pose_vector(self) -> np.ndarray:
+        """The arms' true poses (what the camera sees), even when their state is frozen."""
+        poses = []
+        for c in self.controllers:
+            with c.lock:
+                poses.append(c.arm.pose.copy())
+        return np.concatenate(poses)
+
+    def read(self) -> RobotState:
+        if not self.connected:
+            raise DriverError("fake driver: read before connect", "robot")
+        self._apply_scheduled()
+        host_now = time.monotonic()
+        arms = []
+        for i, c in enumerate(self.controllers):
+            with c.lock:
+                pose, ctime, acked = c.published
+                faults = set(c.faults)
+                alive = c.thread.is_alive()
+            last_ctime, changed_at = self._last_ts[i]
+            if ctime != last_ctime:
+                self._last_ts[i] = (ctime, host_now)
+                changed_at = host_now
+            reason = ""
+            connected = "disconnect" not in faults and alive
+            if not alive:
+                reason = "controller not responding (died)"
+            elif "disconnect" in faults:
+                reason = "connection lost"
+            elif "emergency_stop" in faults:
+                reason = "emergency stop"
+            elif "protective_stop" in faults:
+                reason = "protective stop"
+            elif "program_stopped" in faults:
+                reason = "control program not running"
+            elif host_now - changed_at > self.stale_after:
+                reason = f"state not updating for {host_now - changed_at:.2f} s"
+            else:
+                oldest = min((t for s, t in self._sent_at.items() if s > acked), default=None)
+                if oldest is not None and host_now - oldest > self.call_timeout + c.latency + 2 * c.dt:
+                    reason = f"command not acknowledged within {host_now - oldest:.2f} s (slow controller)"
+            arms.append(ArmState(c.name, pose.copy(), ctime, connected=connected, healthy=not reason,
+                                 reason=reason))
+        acked_all = min(c.published[2] for c in self.controllers)
+        for s in [s for s in self._sent_at if s <= acked_all]:
+            del self._sent_at[s]
+        return RobotState(tuple(arms), self.clock.now())
+
+    def send(self, command: np.ndarray) -> np.ndarray:
+        cmd = np.asarray(command, dtype=float).reshape(-1).copy()
+        if cmd.shape != (self.n_axes,) or not np.all(np.isfinite(cmd)):
+            cmd = np.zeros(self.n_axes)
+        self._seq += 1
+        now = time.monotonic()
+        if len(self._sent_at) < 1000:
+            self._sent_at[self._seq] = now
+        for i, c in enumerate(self.controllers):
+            with c.lock:
+                c.inbox.append((now, self._seq, cmd[3 * i:3 * i + 3].copy()))
+        self.commands_sent.append((self.clock.now(), cmd.copy()))
+        return cmd
+
+    def stop(self, timeout: float = 0.5) -> bool:
+        """Zero velocity to every arm at once (bypassing latency); True if all acknowledge in time."""
+        deadline = time.monotonic() + timeout
+        self._seq += 1
+        seq = self._seq
+        for c in self.controllers:
+            with c.lock:
+                c.inbox.clear()
+                c.inbox.append((time.monotonic() - c.latency, seq, np.zeros(3)))
+        self.commands_sent.append((self.clock.now(), np.zeros(self.n_axes)))
+        while time.monotonic() < deadline:
+            if all(c.published[2] >= seq for c in self.controllers):
+                return True
+            time.sleep(0.002)
+        return False
+
+    def disconnect(self) -> None:
+        if not self.connected:
+            return
+        self.stop(timeout=0.2)
+        for c in self.controllers:
+            c.shutdown()
+        self.connected = False
+
+    def received(self, arm: str) -> list[tuple[float, np.ndarray]]:
+        """Every command the arm's controller received: (host time, [vx, vy, wz])."""
+        c = self.controllers[self.arm_names.index(arm)]
+        with c.lock:
+            return list(c.received)

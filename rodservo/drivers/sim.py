@@ -1,0 +1,170 @@
+"""In-process simulated arms and camera (driver `sim`, camera `sim`).
+
+`SimRobotDriver` integrates each arm's commanded base-frame velocity with acceleration
+limits on the loop's clock (real or simulated), with optional latency and noise.
+`SimCamera` renders the rod between the grippers' poses (from a pose source: the sim arms'
+true poses, or for hardware-in-the-loop runs the poses measured by another driver) through
+the simulated pinhole camera, and returns the true centerline with each frame.
+"""
+from __future__ import annotations
+
+import collections
+from typing import Callable
+
+import numpy as np
+
+from rodservo.clock import Clock
+from rodservo.config.schema import Config
+from rodservo.drivers.base import ArmState, Camera, Frame, RobotDriver, RobotState
+from rodservo.errors import DriverError, RodUnreachable
+from rodservo.sim.world import SimWorld
+
+
+class SimArm:
+    """A planar arm tip (x, y, theta) tracking a velocity command under acceleration limits."""
+
+    def __init__(self, pose, acceleration=(0.1, 1.0)):
+        self.pose = np.asarray(pose, dtype=float).copy()
+        self.velocity = np.zeros(3)
+        self.acc = np.array([acceleration[0], acceleration[0], acceleration[1]], dtype=float)
+        self.halted = False
+
+    def step(self, dt: float, target_velocity: np.ndarray) -> None:
+        """Advance `dt` seconds toward `target_velocity` (per-axis acceleration limits)."""
+        if dt <= 0:
+            return
+        tv = np.zeros(3) if self.halted else np.asarray(target_velocity, dtype=float)
+        dv = np.clip(tv - self.velocity, -self.acc * dt, self.acc * dt)
+        v_new = self.velocity + dv
+        self.pose = self.pose + 0.5 * (self.velocity + v_new) * dt
+        self.velocity = v_new
+
+
+class SimRobotDriver(RobotDriver):
+    """Simulated arms on the loop's clock (see module docstring)."""
+
+    max_substep = 0.005
+
+    def __init__(self, cfg: Config, clock: Clock, rng: np.random.Generator | None = None):
+        self.cfg = cfg
+        self.clock = clock
+        self.arm_names = tuple(a.name for a in cfg.robot.arms)
+        self.arms = [SimArm(a.start_pose, a.acceleration) for a in cfg.robot.arms]
+        self.latency = cfg.robot.sim.latency_s
+        self.pose_noise = np.tile(np.asarray(cfg.robot.sim.pose_noise, dtype=float), len(self.arms))
+        self.command_noise = cfg.robot.sim.command_noise
+        self.rng = rng or np.random.default_rng(0)
+        self._pending: collections.deque = collections.deque()  # (t_apply, command)
+        self._active = np.zeros(3 * len(self.arms))
+        self._t = None
+        self.connected = False
+        self.sent: list[tuple[float, np.ndarray]] = []
+        self.keep_history = False
+
+    # -- simulation -------------------------------------------------------
+    def _advance(self, t: float) -> None:
+        if self._t is None:
+            self._t = t
+            return
+        while self._t < t:
+            t_next = min(t, self._t + self.max_substep)
+            if self._pending and self._pending[0][0] <= t_next:
+                t_next = max(self._t, self._pending[0][0])
+            dt = t_next - self._t
+            for i, arm in enumerate(self.arms):
+                arm.step(dt, self._active[3 * i:3 * i + 3])
+            self._t = t_next
+            while self._pending and self._pending[0][0] <= self._t:
+                self._active = self._pending.popleft()[1]
+
+    def true_pose_vector(self) -> np.ndarray:
+        """The arms' true poses now (for the sim camera)."""
+        self._advance(self.clock.now())
+        return np.concatenate([a.pose for a in self.arms])
+
+    # -- RobotDriver ------------------------------------------------------
+    def connect(self) -> None:
+        self.connected = True
+        self._t = self.clock.now()
+
+    def read(self) -> RobotState:
+        if not self.connected:
+            raise DriverError("sim driver: read before connect", "robot")
+        t = self.clock.now()
+        self._advance(t)
+        poses = np.concatenate([a.pose for a in self.arms])
+        if np.any(self.pose_noise > 0):
+            poses = poses + self.rng.normal(0.0, 1.0, poses.shape) * self.pose_noise
+        arms = tuple(ArmState(name, poses[3 * i:3 * i + 3].copy(), t) for i, name in enumerate(self.arm_names))
+        return RobotState(arms, t)
+
+    def send(self, command: np.ndarray) -> np.ndarray:
+        cmd = np.asarray(command, dtype=float).reshape(-1).copy()
+        if cmd.shape != (self.n_axes,) or not np.all(np.isfinite(cmd)):
+            cmd = np.zeros(self.n_axes)  # last line of defence: refuse, send zero
+        t = self.clock.now()
+        self._advance(t)
+        applied = cmd
+        if self.command_noise > 0:
+            applied = cmd * (1.0 + self.rng.normal(0.0, self.command_noise, cmd.shape))
+        if self.latency > 0:
+            self._pending.append((t + self.latency, applied))
+        else:
+            self._active = applied
+        if self.keep_history:
+            self.sent.append((t, cmd.copy()))
+        return cmd
+
+    def stop(self, timeout: float = 0.5) -> bool:
+        self._pending.clear()
+        self._active = np.zeros(self.n_axes)
+        return True
+
+    def disconnect(self) -> None:
+        self.stop()
+        self.connected = False
+
+
+class SimCamera(Camera):
+    """Renders the simulated rod between the grippers' poses (see module docstring)."""
+
+    def __init__(self, cfg: Config, world: SimWorld, pose_source: Callable[[], np.ndarray], clock: Clock,
+                 render: bool = True, rng: np.random.Generator | None = None):
+        from rodservo.sim.camera import PinholeCamera
+
+        self.cfg = cfg
+        self.world = world
+        self.pose_source = pose_source
+        self.clock = clock
+        self.width, self.height = cfg.camera.width, cfg.camera.height
+        self.camera = PinholeCamera(cfg.camera.sim, self.width, self.height)
+        self.render = render
+        self.rng = rng or np.random.default_rng(1)
+        self.occluders: list = []
+        self._index = 0
+        self.connected = False
+
+    def connect(self) -> None:
+        self.connected = True
+
+    def read_latest(self) -> Frame | None:
+        from rodservo.sim.camera import render_scene, true_centerline_px
+
+        if not self.connected:
+            raise DriverError("sim camera: read before connect", "camera")
+        t = self.clock.now()
+        r = self.pose_source()
+        try:
+            points = self.world.rod_points(r)
+        except RodUnreachable as exc:
+            raise DriverError(f"sim camera: {exc}", "camera") from None
+        truth = true_centerline_px(self.camera, points, self.cfg.perception.n_points)
+        image = None
+        if self.render:
+            image = render_scene(self.camera, self.cfg.camera.sim, points, self.world.marker_grippers(r),
+                                 rng=self.rng, occluders=self.occluders or None)
+        self._index += 1
+        return Frame(image=image, timestamp=t, index=self._index, truth=truth)
+
+    def disconnect(self) -> None:
+        self.connected = False

@@ -1,0 +1,630 @@
+"""Training data from random robot motions (paper Section IV-A, V-B: 40 000 samples).
+
+Each sample is the centerline c̄ (N pixel points, first at the right gripper), the stacked
+gripper poses r (3 per arm, base frames) and a time stamp.
+
+Motion: a random-waypoint walk. Waypoints are drawn uniformly inside every arm's workspace
+box and accepted only if the safety limits accept them (`CommandLimiter.pose_violation`:
+the box and `robot.gripper_distance` between the grippers in the table frame). The walk goes
+to each waypoint in straight small steps (at most `step_s` seconds of saturation speed per
+axis) and records a sample after every step; a step whose pose the limits refuse ends that
+leg and a new waypoint is drawn. Small steps keep the rod on a continuous equilibrium branch
+(the solver warm-starts from the previous shape); it may still snap through, as a real rod.
+
+Chunks: the data is produced in chunks of `chunk_size` valid samples. Chunk i is a walk of
+its own, seeded by (seed, i) and started from the configured start poses and buckle, so chunks are independent: they can be made in parallel worker
+processes, and `--resume` regenerates exactly the missing ones — an interrupted and resumed
+collection gives the same dataset as an uninterrupted one.
+
+Two paths:
+
+* ``driver sim`` (default): the fast path — SimWorld solves the rod at each pose directly,
+  the centerline comes from the simulator's truth or from the rendered image through the
+  image pipeline (`source`).
+* a real driver (``ur5``, ``fake``; or ``sim`` with ``via_drivers``): the arms move at the
+  configured saturation speed (times `speed`) through the factory driver and the central
+  `CommandLimiter`, at the loop rate, and the camera's frames are read through the image
+  pipeline; a sample is recorded every `record_every` cycles.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rodservo.config.schema import Config
+from rodservo.errors import InputError, RodUnreachable
+
+try:
+    from rodservo.sim.rod import RodSolveError as _RodSolveError
+except ImportError:  # pragma: no cover
+    class _RodSolveError(Exception):
+        pass
+
+# ---------------------------------------------------------------------------------------
+# helpers shared by both paths
+
+
+def _camera(cfg: Config):
+    from rodservo.sim.camera import PinholeCamera
+
+    if hasattr(PinholeCamera, "from_config"):
+        return PinholeCamera.from_config(cfg.camera.sim, cfg.camera.width, cfg.camera.height)
+    return PinholeCamera(cfg.camera.sim, cfg.camera.width, cfg.camera.height)
+
+
+def _limits(cfg: Config):
+    from rodservo.controller.safety import CommandLimiter
+
+    return CommandLimiter(cfg)
+
+
+class PoseSampler:
+    """Random safe poses and safe straight-line steps (see module docstring)."""
+
+    def __init__(self, cfg: Config, rng: np.random.Generator, margin: float = 0.0):
+        arms = cfg.robot.arms
+        self.lo = np.concatenate([a.workspace_min for a in arms]).astype(float)
+        self.hi = np.concatenate([a.workspace_max for a in arms]).astype(float)
+        pad = margin * (self.hi - self.lo)
+        self.lo, self.hi = self.lo + pad, self.hi - pad
+        self.start = np.concatenate([a.start_pose for a in arms]).astype(float)
+        self.limiter = _limits(cfg)
+        self.rng = rng
+
+    def safe(self, r: np.ndarray) -> bool:
+        return not self.limiter.pose_violation(r)
+
+    def waypoint(self, tries: int = 1000) -> np.ndarray:
+        for _ in range(tries):
+            r = self.rng.uniform(self.lo, self.hi)
+            if self.safe(r):
+                return r
+        raise InputError("collect: no pose inside the workspace boxes satisfies robot.gripper_distance "
+                         "(check the arms' workspace_min/max and robot.gripper_distance)")
+
+
+def step_sizes(cfg: Config, step_s: float) -> np.ndarray:
+    """Largest step per axis: `step_s` seconds at each axis's saturation speed."""
+    return np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float) * float(step_s)
+
+
+def collection_meta(cfg: Config, *, source: str, driver: str, seed: int, chunk_size: int, step_s: float) -> dict:
+    """What a dataset records about how it was made (checked by --resume, copied into models)."""
+    from rodservo.controller.features import camera_meta
+
+    return {
+        "n_points": int(cfg.perception.n_points),
+        "image_size": [int(cfg.camera.width), int(cfg.camera.height)],
+        "camera": camera_meta(cfg),
+        "source": source,
+        "driver": driver,
+        "seed": int(seed),
+        "chunk_size": int(chunk_size),
+        "step_s": float(step_s),
+        "n_arms": len(cfg.robot.arms),
+        "rod": {"mode": cfg.rod.mode, "length": float(cfg.rod.length), "segments": int(cfg.rod.segments)},
+        "workspace_min": [list(map(float, a.workspace_min)) for a in cfg.robot.arms],
+        "workspace_max": [list(map(float, a.workspace_max)) for a in cfg.robot.arms],
+        "gripper_distance": [float(v) for v in cfg.robot.gripper_distance],
+    }
+
+
+# keys that must match for --resume to continue a dataset
+RESUME_KEYS = ("n_points", "image_size", "camera", "source", "driver", "seed", "chunk_size", "step_s", "n_arms",
+               "rod", "workspace_min", "workspace_max", "gripper_distance")
+
+
+def _inside(c: np.ndarray, cfg: Config, margin: float = 2.0) -> bool:
+    """Every point inside the image (a real camera sees nothing else)."""
+    return bool(np.all(c >= margin) and np.all(c[:, 0] <= cfg.camera.width - 1 - margin)
+                and np.all(c[:, 1] <= cfg.camera.height - 1 - margin))
+
+
+class _Extractor:
+    """Centerline from a rendered image through the project's image pipeline."""
+
+    def __init__(self, cfg: Config):
+        from rodservo.controller import image_pipeline as ip
+
+        for name in ("make_extractor", "from_config"):
+            if hasattr(ip, name):
+                self.impl = getattr(ip, name)(cfg)
+                break
+        else:
+            cls = getattr(ip, "ImagePipeline", None) or getattr(ip, "CenterlineExtractor", None)
+            if cls is None:
+                raise InputError("--source image: rodservo.controller.image_pipeline has no extractor")
+            self.impl = cls.from_config(cfg) if hasattr(cls, "from_config") else cls(cfg)
+
+    def __call__(self, image):
+        res = self.impl.extract(image)
+        return (np.asarray(res.points) if res.valid else None), (res.reason or "invalid centerline")
+
+    def reset(self):
+        if hasattr(self.impl, "reset"):
+            self.impl.reset()
+
+
+def limit_blas_threads(n: int = 1) -> int | None:
+    """Limit numpy's OpenBLAS to `n` threads (the rod solver's small products run several times
+    faster single-threaded, and parallel workers must not fight over the cores). Returns the
+    previous thread count (None if OpenBLAS was not found)."""
+    import ctypes
+    import glob
+
+    done = None
+    libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
+    for lib in glob.glob(os.path.join(libdir, "*openblas*")):
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                     "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(handle, name, None)
+            if fn is not None:
+                get = getattr(handle, name.replace("set_", "get_"), None)
+                done = int(get()) if get is not None else None
+                fn(int(n))
+                break
+    return done
+
+
+# ---------------------------------------------------------------------------------------
+# the fast simulated path
+
+
+@dataclass
+class ChunkResult:
+    index: int
+    centerlines: np.ndarray
+    poses: np.ndarray
+    t: np.ndarray
+    skipped: int = 0
+    reasons: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def sim_chunk(cfg: Config, index: int, n_samples: int, *, seed: int, source: str = "truth",
+              step_s: float = 0.3, progress=None, max_skip_fraction: float = 0.5) -> ChunkResult:
+    """One chunk of `n_samples` valid samples from its own random walk (see module docstring).
+    `progress(k)` is called with the number of new samples now and then."""
+    from rodservo.sim.camera import render_scene, true_centerline_px
+    from rodservo.sim.world import SimWorld
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([int(seed), int(index)])
+    world = SimWorld(cfg)
+    world.reset()
+    camera = _camera(cfg)
+    sampler = PoseSampler(cfg, rng)
+    dmax = step_sizes(cfg, step_s)
+    extractor = _Extractor(cfg) if source == "image" else None
+    n = cfg.perception.n_points
+
+    cs = np.empty((n_samples, n, 2), np.float32)
+    ps = np.empty((n_samples, len(dmax)))
+    ts = np.empty(n_samples)
+    k = skipped = 0
+    reasons: dict[str, int] = {}
+    t_sim = 0.0
+    r = sampler.start.copy()
+    if not sampler.safe(r):
+        raise InputError(f"collect: the start poses are outside the safety limits ({sampler.limiter.pose_violation(r)})")
+    reported = 0
+    while k < n_samples:
+        goal = sampler.waypoint()
+        steps = int(np.ceil(np.max(np.abs(goal - r) / dmax)))
+        origin = r.copy()
+        for j in range(1, steps + 1):
+            nxt = origin + (goal - origin) * (j / steps)
+            if not sampler.safe(nxt):
+                break  # this leg leaves the limits (distance is not convex): new waypoint
+            r = nxt
+            t_sim += step_s
+            try:
+                points = world.rod_points(r)
+            except (RodUnreachable, _RodSolveError) as exc:
+                why = "unreachable" if isinstance(exc, RodUnreachable) else "solver did not converge"
+                skipped += 1
+                reasons[why] = reasons.get(why, 0) + 1
+                world.reset()
+                continue
+            if extractor is None:
+                c = true_centerline_px(camera, points, n)
+                ok = bool(np.all(np.isfinite(c)))
+                why = "not finite"
+                if ok and not _inside(c, cfg):
+                    ok, why = False, "outside the image"
+            else:
+                image = render_scene(camera, cfg.camera.sim, points, world.marker_grippers(r), rng=rng)
+                c, why = extractor(image)
+                ok = c is not None and c.shape == (n, 2) and bool(np.all(np.isfinite(c)))
+            if not ok:
+                skipped += 1
+                reasons[why] = reasons.get(why, 0) + 1
+                if skipped > max(100, max_skip_fraction * n_samples):
+                    raise InputError(f"collect: chunk {index}: {skipped} invalid centerlines "
+                                     f"(most common: {max(reasons, key=reasons.get)!r})")
+                continue
+            cs[k], ps[k], ts[k] = c, r, t_sim
+            k += 1
+            if progress is not None and k - reported >= 50:
+                progress(k - reported)
+                reported = k
+            if k >= n_samples:
+                break
+    if progress is not None and k > reported:
+        progress(k - reported)
+    return ChunkResult(index, cs, ps, ts, skipped, reasons, time.perf_counter() - t0)
+
+
+def collect_arrays(cfg: Config, n_samples: int, *, seed: int = 0, source: str = "truth", step_s: float = 0.3,
+                   chunk_size: int = 2000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-memory collection (no files): (centerlines (M, N, 2), poses (M, q), t (M,))."""
+    out = []
+    for i in range(int(np.ceil(n_samples / chunk_size))):
+        m = min(chunk_size, n_samples - i * chunk_size)
+        out.append(sim_chunk(cfg, i, m, seed=seed, source=source, step_s=step_s))
+    return (np.concatenate([o.centerlines for o in out]).astype(np.float64),
+            np.concatenate([o.poses for o in out]), np.concatenate([o.t for o in out]))
+
+
+# ---------------------------------------------------------------------------------------
+# chunked collection to a folder (both paths)
+
+
+class Stop(Exception):
+    """SIGTERM received: finish nothing more, keep what is written."""
+
+
+def _plan(samples: int, chunk_size: int) -> list[tuple[int, int]]:
+    n_chunks = int(np.ceil(samples / chunk_size))
+    return [(i, min(chunk_size, samples - i * chunk_size)) for i in range(n_chunks)]
+
+
+_QUEUE = None
+
+
+def _worker_init(queue):
+    # The parent handles Ctrl-C / SIGTERM and terminates the workers (SIGTERM, default action).
+    global _QUEUE
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    limit_blas_threads(1)
+    _QUEUE = queue
+
+
+def _worker(job):
+    cfg, index, n, seed, source, step_s, out, header = job
+    from rodservo.learning.dataset import write_chunk
+
+    def progress(k):
+        if _QUEUE is not None:
+            _QUEUE.put(k)
+
+    res = sim_chunk(cfg, index, n, seed=seed, source=source, step_s=step_s, progress=progress)
+    entry = write_chunk(out, index, res.centerlines, res.poses, res.t,
+                        dict(header, skipped=res.skipped, reasons=res.reasons, seconds=round(res.seconds, 3)))
+    return entry, res.reasons, res.seconds
+
+
+@dataclass
+class CollectReport:
+    samples: int
+    skipped: int
+    chunks_done: int
+    chunks_total: int
+    seconds: float
+    resumed_chunks: int
+    complete: bool
+    reasons: dict
+
+
+def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int = 0, source: str | None = None,
+                      driver: str | None = None, chunk_size: int = 2000, step_s: float = 0.3,
+                      resume: bool = False, workers: int = 1, via_drivers: bool = False, speed: float = 1.0,
+                      record_every: int = 3, show_progress: bool = True) -> CollectReport:
+    """Collect `samples` samples into `out` in chunks (see module docstring and dataset.py)."""
+    from rodservo.learning import dataset as dsio
+
+    out = Path(out)
+    source = source or cfg.perception.source
+    driver = driver or cfg.robot.driver
+    if samples < 1:
+        raise InputError(f"--samples: {samples} is not allowed; expected >= 1")
+    if chunk_size < 1:
+        raise InputError(f"--chunk-size: {chunk_size} is not allowed; expected >= 1")
+    path_kind = "sim" if (driver == "sim" and not via_drivers) else "robot"
+    meta = collection_meta(cfg, source=source, driver=driver if path_kind == "robot" else "sim", seed=seed,
+                           chunk_size=chunk_size, step_s=step_s)
+    meta["path"] = path_kind
+
+    existing = dsio.scan_chunks(out)
+    manifest = dsio.read_manifest(out) if out.is_dir() else None
+    if (existing or manifest) and not resume:
+        raise InputError(f"{out}: already holds a dataset ({len(existing)} chunks); "
+                         f"use --resume to continue it, or another --out")
+    if resume and manifest is not None:
+        old = manifest.get("meta") or {}
+        for key in RESUME_KEYS:
+            if key in old and old[key] != meta[key]:
+                raise InputError(f"{out}: cannot resume: the dataset was collected with {key} = {old[key]!r}, "
+                                 f"this run has {meta[key]!r}")
+    out.mkdir(parents=True, exist_ok=True)
+    dsio.remove_temporaries(out)
+
+    plan = _plan(samples, chunk_size)
+    entries: dict[int, dict] = {}
+    for idx, path in existing.items():
+        h = dsio.read_chunk_header(path)
+        for key in RESUME_KEYS:
+            if key in h and h[key] != meta[key]:
+                raise InputError(f"{path}: cannot resume: chunk collected with {key} = {h[key]!r}, "
+                                 f"this run has {meta[key]!r}")
+        entries[idx] = {"file": path.name, "index": idx, "samples": int(h["samples"]),
+                        "skipped": int(h.get("skipped", 0))}
+    todo = [(i, n) for i, n in plan if not (i in entries and entries[i]["samples"] == n)]
+    resumed = len(plan) - len(todo)
+    planned = {i for i, _ in plan}
+    kept = [e for i, e in entries.items() if i in planned and i not in {j for j, _ in todo}]
+    reasons: dict[str, int] = {}
+    stats = {"seconds": 0.0}
+    if manifest is not None:
+        stats["seconds"] = float((manifest.get("stats") or {}).get("seconds", 0.0))
+    done_samples = sum(e["samples"] for e in kept)
+    dsio.write_manifest(out, meta, kept, complete=not todo, stats=stats)
+
+    header = dict(meta)
+    t0 = time.perf_counter()
+    interrupted = False
+
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum, frame):
+        raise Stop()
+
+    signal.signal(signal.SIGTERM, on_term)
+    blas_before = limit_blas_threads(1) if path_kind == "sim" else None
+    progress = _Progress(samples, done_samples, show_progress,
+                         f"collect {path_kind}/{source} → {out}")
+    try:
+        with progress:
+            if path_kind == "robot":
+                for index, n in todo:
+                    res = robot_chunk(cfg, index, n, seed=seed, speed=speed, record_every=record_every,
+                                      source=source, progress=progress.advance)
+                    e = dsio.write_chunk(out, index, res.centerlines, res.poses, res.t,
+                                         dict(header, skipped=res.skipped, reasons=res.reasons))
+                    kept.append(e)
+                    _merge(reasons, res.reasons)
+                    dsio.write_manifest(out, meta, kept, complete=len(kept) == len(plan),
+                                        stats={"seconds": stats["seconds"] + time.perf_counter() - t0})
+            elif workers <= 1 or len(todo) <= 1:
+                for index, n in todo:
+                    e, rs, _ = _run_inline(cfg, index, n, seed, source, step_s, out, header, progress)
+                    kept.append(e)
+                    _merge(reasons, rs)
+                    dsio.write_manifest(out, meta, kept, complete=len(kept) == len(plan),
+                                        stats={"seconds": stats["seconds"] + time.perf_counter() - t0})
+            else:
+                _run_pool(cfg, todo, seed, source, step_s, out, header, workers, progress, kept, reasons,
+                          lambda: dsio.write_manifest(out, meta, kept, complete=len(kept) == len(plan),
+                                                      stats={"seconds": stats["seconds"] + time.perf_counter() - t0}))
+    except (KeyboardInterrupt, Stop):
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        if blas_before:
+            limit_blas_threads(blas_before)
+        # record every chunk that made it to disk (workers may have finished one after the last update)
+        final = {}
+        for idx, path in dsio.scan_chunks(out).items():
+            if idx in planned:
+                h = dsio.read_chunk_header(path)
+                final[idx] = {"file": path.name, "index": idx, "samples": int(h["samples"]),
+                              "skipped": int(h.get("skipped", 0))}
+        complete = all(i in final and final[i]["samples"] == n for i, n in plan)
+        seconds = stats["seconds"] + time.perf_counter() - t0
+        dsio.write_manifest(out, meta, list(final.values()), complete=complete, stats={"seconds": round(seconds, 2)})
+        dsio.remove_temporaries(out)
+    if interrupted:
+        raise KeyboardInterrupt
+    return CollectReport(samples=sum(e["samples"] for e in final.values()),
+                         skipped=sum(e["skipped"] for e in final.values()),
+                         chunks_done=len(final), chunks_total=len(plan), seconds=time.perf_counter() - t0,
+                         resumed_chunks=resumed, complete=complete, reasons=reasons)
+
+
+def _merge(total: dict, part: dict) -> None:
+    for k, v in part.items():
+        total[k] = total.get(k, 0) + v
+
+
+def _run_inline(cfg, index, n, seed, source, step_s, out, header, progress):
+    from rodservo.learning.dataset import write_chunk
+
+    res = sim_chunk(cfg, index, n, seed=seed, source=source, step_s=step_s, progress=progress.advance)
+    progress.skipped(res.skipped)
+    entry = write_chunk(out, index, res.centerlines, res.poses, res.t,
+                        dict(header, skipped=res.skipped, reasons=res.reasons, seconds=round(res.seconds, 3)))
+    return entry, res.reasons, res.seconds
+
+
+def _run_pool(cfg, todo, seed, source, step_s, out, header, workers, progress, kept, reasons, update_manifest):
+    import multiprocessing as mp
+    import queue as _queue
+
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    manager_q = ctx.Queue()
+    pool = ctx.Pool(processes=min(workers, len(todo)), initializer=_worker_init, initargs=(manager_q,))
+    try:
+        jobs = [(cfg, i, n, seed, source, step_s, str(out), header) for i, n in todo]
+        pending = pool.imap_unordered(_worker, jobs)
+        remaining = len(jobs)
+        while remaining:
+            try:
+                entry, rs, _ = pending.next(timeout=0.2)
+            except mp.TimeoutError:
+                entry = None
+            while True:
+                try:
+                    progress.advance(manager_q.get_nowait())
+                except _queue.Empty:
+                    break
+            if entry is not None:
+                remaining -= 1
+                kept.append(entry)
+                _merge(reasons, rs)
+                progress.skipped(entry.get("skipped", 0))
+                update_manifest()
+        pool.close()
+        pool.join()
+    except BaseException:
+        pool.terminate()
+        pool.join()
+        raise
+
+
+# ---------------------------------------------------------------------------------------
+# the robot path (real arms, or the sim/fake drivers through the factory)
+
+
+def robot_chunk(cfg: Config, index: int, n_samples: int, *, seed: int, speed: float = 1.0, record_every: int = 3,
+                source: str = "image", progress=None, max_cycles: int | None = None) -> ChunkResult:
+    """One chunk on the arms: random safe waypoints, driven at `speed`·saturation through the
+    CommandLimiter at the loop rate; samples from the camera (image pipeline, or the sim
+    camera's truth when `source` is 'truth' and the camera gives one)."""
+    from rodservo.clock import RealClock, SimClock
+    from rodservo.drivers.factory import PoseTap, make_camera, make_robot
+
+    t0 = time.perf_counter()
+    simulated = cfg.robot.driver == "sim"
+    clock = SimClock() if simulated else RealClock()
+    rng = np.random.default_rng([int(seed), int(index)])
+    sampler = PoseSampler(cfg, rng, margin=0.05)  # stay off the box walls: the limiter would stall us
+    limiter = sampler.limiter
+    sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float) * float(speed)
+    dt = 1.0 / cfg.loop.rate_hz
+    robot = make_robot(cfg, clock)
+    tap = None
+    if cfg.camera.driver == "sim" and not hasattr(robot, "true_pose_vector"):
+        tap = PoseTap(np.concatenate([a.start_pose for a in cfg.robot.arms]))
+    camera = make_camera(cfg, clock, pose_source=tap, robot=robot)
+    extractor = _Extractor(cfg) if source == "image" else None
+    n = cfg.perception.n_points
+    cs = np.empty((n_samples, n, 2), np.float32)
+    ps = np.empty((n_samples, 3 * len(cfg.robot.arms)))
+    ts = np.empty(n_samples)
+    k = skipped = cycle = 0
+    reasons: dict[str, int] = {}
+    goal = None
+    last_index = None
+    robot.connect()
+    try:
+        camera.connect()
+        t_next = clock.now()
+        while k < n_samples:
+            if max_cycles is not None and cycle >= max_cycles:
+                break
+            cycle += 1
+            state = robot.read()
+            if not state.healthy:
+                from rodservo.errors import DriverError
+
+                raise DriverError(state.fault_reason, "robot")
+            pose = state.pose_vector
+            if tap is not None:
+                tap.update(pose)
+            if goal is None or np.all(np.abs(goal - pose) <= sat * dt * 1.5):
+                goal = sampler.waypoint()
+            v = (goal - pose) / dt
+            scale = np.max(np.abs(v) / sat)
+            if scale > 1:
+                v = v / scale
+            cmd, info = limiter.limit(v, pose)
+            if info.modified and not np.any(np.abs(cmd) > 1e-9):
+                goal = None  # the limiter blocks this leg: pick another waypoint
+            robot.send(cmd)
+            if cycle % record_every == 0:
+                frame = camera.read_latest()
+                if frame is not None and frame.index != last_index:
+                    last_index = frame.index
+                    if extractor is None and frame.truth is not None:
+                        c, why = np.asarray(frame.truth), "no truth"
+                    elif extractor is not None and frame.image is not None:
+                        c, why = extractor(frame.image)
+                    else:
+                        c, why = None, "no image"
+                    if c is None or c.shape != (n, 2) or not np.all(np.isfinite(c)):
+                        skipped += 1
+                        reasons[why] = reasons.get(why, 0) + 1
+                    else:
+                        cs[k], ps[k], ts[k] = c, pose, frame.timestamp
+                        k += 1
+                        if progress is not None:
+                            progress(1)
+            t_next += dt
+            clock.sleep_until(t_next)
+    finally:
+        try:
+            robot.stop(cfg.robot.stop_timeout_s)
+        finally:
+            robot.disconnect()
+            camera.disconnect()
+    return ChunkResult(index, cs[:k], ps[:k], ts[:k], skipped, reasons, time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------
+# progress display
+
+
+class _Progress:
+    """A rich progress bar (samples, rate, ETA, skipped), or nothing."""
+
+    def __init__(self, total: int, done: int, enabled: bool, title: str):
+        self.total, self.done, self.enabled, self.title = total, done, enabled, title
+        self._skipped = 0
+        self._bar = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
+                                       TimeElapsedColumn, TimeRemainingColumn)
+
+            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TaskProgressColumn(), TextColumn("{task.fields[rate]}"),
+                                 TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                                 TextColumn("skipped {task.fields[skipped]}"), transient=False)
+            self._bar.__enter__()
+            self._task = self._bar.add_task(self.title, total=self.total, completed=self.done,
+                                            rate="", skipped=0)
+            self._t0 = time.perf_counter()
+            self._n0 = self.done
+        return self
+
+    def advance(self, k: int) -> None:
+        self.done += int(k)
+        if self._bar is not None:
+            el = time.perf_counter() - self._t0
+            rate = (self.done - self._n0) / el if el > 0 else 0.0
+            self._bar.update(self._task, completed=self.done, rate=f"{rate:,.0f}/s", skipped=self._skipped)
+
+    def skipped(self, k: int) -> None:
+        self._skipped += int(k)
+        if self._bar is not None:
+            self._bar.update(self._task, skipped=self._skipped)
+
+    def __exit__(self, *exc):
+        if self._bar is not None:
+            self._bar.__exit__(*exc)
+        return False
+
+
+def default_workers() -> int:
+    return max(1, min(os.cpu_count() or 1, 8))

@@ -1,0 +1,193 @@
+"""Training of the feature models: the paper's DAE (Section IV-A, V-B) and the PCA baseline.
+
+DAE training (paper): Adam, learning rate 0.001 (halved when the validation loss stalls),
+batch 500, squared reconstruction loss on normalised inputs (see `rodservo.controller.dae`),
+optional batch-norm. A held-out validation split (whole blocks of consecutive samples, so
+neighbours along a random walk do not leak into it) drives early stopping; the weights of
+the best validation epoch are kept. A fixed seed gives the same model (same machine, same
+thread count).
+"""
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rodservo.controller.dae import DEFAULT_HIDDEN, DAEFeatures, build_autoencoder
+from rodservo.controller.features import PCAFeatures, data_hash
+from rodservo.errors import InputError
+
+
+@dataclass
+class TrainSettings:
+    p: int = 4
+    hidden: tuple = DEFAULT_HIDDEN
+    batchnorm: bool = True
+    epochs: int = 300
+    batch_size: int = 500
+    lr: float = 1e-3
+    val_fraction: float = 0.1
+    patience: int = 25  # epochs without validation improvement before stopping
+    lr_patience: int = 8  # epochs without improvement before the learning rate is halved
+    min_lr: float = 1e-5
+    seed: int = 0
+    device: str = "cpu"
+    threads: int | None = None
+    storage_dtype: str = "float32"  # weights in the model file: float32 or float16
+    max_seconds: float | None = None  # stop training after this long (best weights kept)
+
+
+@dataclass
+class TrainResult:
+    model: object
+    history: list = field(default_factory=list)  # per epoch: (epoch, train_px, val_px, lr)
+    best_epoch: int = 0
+    seconds: float = 0.0
+    stopped: str = ""
+
+
+def split_blocks(n: int, val_fraction: float, seed: int, block: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) indices: whole blocks of `block` consecutive samples go to validation."""
+    if n < 4:
+        raise InputError(f"dataset has {n} samples; at least 4 are needed to train")
+    n_blocks = max(2, int(np.ceil(n / block)))
+    block = int(np.ceil(n / n_blocks))
+    rng = np.random.default_rng([int(seed), 7])
+    n_val = max(1, int(round(val_fraction * n_blocks))) if val_fraction > 0 else 0
+    val_blocks = set(rng.permutation(n_blocks)[:n_val].tolist())
+    b = np.arange(n) // block
+    is_val = np.isin(b, list(val_blocks))
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:
+    mean = x.mean(axis=0)
+    scale = float(np.sqrt(np.mean((x - mean) ** 2)))
+    return mean, max(scale, 1e-6)
+
+
+def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | None = None,
+              progress=None) -> TrainResult:
+    """Train a DAE on (M, N, 2) pixel centerlines. `progress(epoch, epochs, train_px, val_px, lr)`
+    is called after each epoch. The losses reported are RMS per coordinate in pixels."""
+    import torch
+
+    s = settings
+    c = np.asarray(centerlines, dtype=np.float64)
+    m, n_points = len(c), c.shape[1]
+    x_all = c.reshape(m, -1)
+    tr, va = split_blocks(m, s.val_fraction, s.seed)
+    mean, scale = _normalisation(x_all[tr])
+
+    if s.device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device {s.device}: CUDA is not available (this torch build: {torch.__version__})")
+    device = torch.device(s.device)
+    old_threads = torch.get_num_threads()
+    if s.threads:
+        torch.set_num_threads(int(s.threads))
+    try:
+        torch.manual_seed(s.seed)
+        gen = torch.Generator().manual_seed(int(s.seed))
+        model = build_autoencoder(n_points, s.p, s.hidden, s.batchnorm).to(device)
+        xn = torch.as_tensor((x_all - mean) / scale, dtype=torch.float32)
+        x_tr = xn[torch.as_tensor(tr)].to(device)
+        x_va = xn[torch.as_tensor(va)].to(device) if len(va) else x_tr
+        opt = torch.optim.Adam(model.parameters(), lr=s.lr)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
+                                                           patience=s.lr_patience, min_lr=s.min_lr)
+        best = (float("inf"), 0, None)
+        history = []
+        t0 = time.perf_counter()
+        stopped = "epochs"
+        for epoch in range(1, s.epochs + 1):
+            model.train()
+            perm = torch.randperm(len(x_tr), generator=gen).to(device)
+            total, count = 0.0, 0
+            for i in range(0, len(perm), s.batch_size):
+                idx = perm[i:i + s.batch_size]
+                if len(idx) < 2 and s.batchnorm:
+                    continue  # batch-norm needs two samples
+                xb = x_tr[idx]
+                loss = torch.mean((model(xb) - xb) ** 2)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.item() * len(idx)
+                count += len(idx)
+            model.eval()
+            with torch.inference_mode():
+                val = float(torch.mean((model(x_va) - x_va) ** 2))
+            train_px = float(np.sqrt(total / max(count, 1))) * scale
+            val_px = float(np.sqrt(val)) * scale
+            lr = opt.param_groups[0]["lr"]
+            history.append((epoch, train_px, val_px, lr))
+            sched.step(val)
+            if val < best[0] * (1 - 1e-4):
+                best = (val, epoch, copy.deepcopy(model.state_dict()))
+            if progress is not None:
+                progress(epoch, s.epochs, train_px, val_px, lr)
+            if epoch - best[1] >= s.patience:
+                stopped = f"early stop (no validation gain for {s.patience} epochs)"
+                break
+            if s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds:
+                stopped = f"time limit {s.max_seconds:g} s"
+                break
+        seconds = time.perf_counter() - t0
+        model.load_state_dict(best[2])
+        model.eval()
+        model = model.to("cpu")
+    finally:
+        torch.set_num_threads(old_threads)
+
+    meta = dict(meta or {})
+    meta.update({
+        "architecture": [2 * n_points, *[int(h) for h in s.hidden], int(s.p)],
+        "decoder": [int(s.p), *[int(h) for h in reversed(s.hidden)], 2 * n_points],
+        "activation": "relu",
+        "batchnorm": bool(s.batchnorm),
+        "normalisation": "x = (c - mean) / scale (per-coordinate mean, one scalar scale)",
+        "optimizer": f"adam lr {s.lr:g} batch {s.batch_size}",
+        "seed": int(s.seed),
+        "epochs_run": len(history),
+        "best_epoch": int(best[1]),
+        "val_rms_px": float(np.sqrt(best[0]) * scale),
+        "train_samples": int(len(tr)),
+        "val_samples": int(len(va)),
+        "samples": int(m),
+        "train_seconds": round(seconds, 2),
+        "stopped": stopped,
+        "storage_dtype": s.storage_dtype,
+        "torch": torch.__version__,
+    })
+    meta.setdefault("data_hash", data_hash(x_all))
+    fm = DAEFeatures.from_module(model, mean, scale, meta)
+    if s.storage_dtype == "float16":
+        fm = _round_trip_float16(fm)
+    fm.meta["val_mean_px"] = float(fm.reconstruction_error(c[va] if len(va) else c[tr]).mean())
+    return TrainResult(fm, history, int(best[1]), seconds, stopped)
+
+
+def _round_trip_float16(fm: DAEFeatures) -> DAEFeatures:
+    """The model as it will be after float16 storage of its weights (so reported accuracy is true);
+    falls back to float32 storage if a weight does not fit float16."""
+    st = fm.state()
+    if not all(np.all(np.isfinite(v)) for k, v in st.items() if k.endswith("_w")):
+        fm.meta["storage_dtype"] = "float32"
+        return fm
+    return DAEFeatures.from_state(st, fm.meta)
+
+
+def fit_pca(centerlines: np.ndarray, k: int, meta: dict | None = None, seed: int = 0,
+            val_fraction: float = 0.1) -> PCAFeatures:
+    """PCA baseline fitted on the same training split as the DAE would use."""
+    c = np.asarray(centerlines, dtype=np.float64)
+    tr, va = split_blocks(len(c), val_fraction, seed)
+    meta = dict(meta or {})
+    meta.setdefault("data_hash", data_hash(c.reshape(len(c), -1)))
+    meta.update({"train_samples": int(len(tr)), "val_samples": int(len(va)), "samples": int(len(c)),
+                 "seed": int(seed)})
+    fm = PCAFeatures.fit(c[tr], k, meta)
+    fm.meta["val_mean_px"] = float(fm.reconstruction_error(c[va] if len(va) else c[tr]).mean())
+    return fm

@@ -1,0 +1,696 @@
+"""Quasi-static planar elastic rod (discrete Euler elastica) held at both ends.
+
+Model
+-----
+The rod is inextensible and unshearable, of length ``L``, with bending stiffness ``EI``.
+Its shape is described by the tangent angle ``theta(s)``, ``0 <= s <= L``; the centreline is
+``r(s) = r0 + int_0^s (cos theta, sin theta) ds``. A gripper at each end imposes a position
+and a tangent direction (a clamp): ``theta(0) = phi0``, ``theta(L) = phi1``,
+``r(0) = p0`` and ``r(L) = p1``. The quasi-static shape is a *stable* minimum of the bending
+energy (Euler elastica)::
+
+    E[theta] / EI = int_0^L kappa^2 ds = int_0^L theta'(s)^2 ds            (1)
+
+subject to the end-position constraints ``int_0^L cos theta ds = x1 - x0`` and
+``int_0^L sin theta ds = y1 - y0``. (``energy`` follows this convention; the classical strain
+energy ``1/2 EI int kappa^2 ds`` is half of it. Forces below are the physical ones.)
+
+Discretisation
+--------------
+``n`` rigid segments of length ``ds = L/n`` with angles ``theta_1..theta_n`` (the unknowns),
+so the nodes are equally spaced by construction. Read as piecewise-linear finite elements for
+``theta`` whose nodes are the segment midpoints plus the two clamped ends (half-length end
+elements), energy (1) is exactly::
+
+    E = sum_{i=1}^{n-1} (theta_{i+1} - theta_i)^2 / ds
+        + (theta_1 - phi0)^2 / (ds/2) + (phi1 - theta_n)^2 / (ds/2)               (2)
+
+and the constraints are the midpoint rule ``c(theta) = ds * sum_i (cos theta_i, sin theta_i)
+- (dx, dy) = 0`` (3), which is also exactly where the chain's last node lies. The scheme is
+second-order accurate in ``ds``.
+
+Solver
+------
+Newton's method on the KKT conditions of (2)-(3), ``grad E + A^T mu = 0``, ``c = 0``, with
+``A = dc/dtheta`` (2 x n). The Hessian of the Lagrangian is tridiagonal,
+``H = K + diag(-ds (mu_x cos theta_i + mu_y sin theta_i))`` with ``K`` the constant stiffness
+matrix of (2), so each Newton step is one O(n) LDL^T factorisation of ``H`` (Thomas algorithm)
+with three right-hand sides and a 2 x 2 Schur complement ``S = A H^-1 A^T`` for the
+multipliers. Each solve is warm-started from the previous shape and multipliers, so a small
+pose change (a 30 Hz control step) takes 2-3 Newton iterations and the rod stays on its
+branch.
+
+Stability (second-order check): the equilibrium is a strict local minimum iff the Hessian of
+the Lagrangian restricted to the tangent space of the constraints is positive definite, i.e.
+iff the KKT matrix has inertia (n, 2, 0). With ``H = L D L^T`` that inertia is
+``In(H) + In(-S)``, so the test is ``#negative pivots of H + #positive eigenvalues of S == 2``,
+which costs nothing extra.
+
+When Newton fails (no convergence, a huge step) or lands on an unstable equilibrium -- the
+branch being followed has ended at a fold, i.e. the rod snaps through -- the solver falls back
+to a robust energy descent on the constraint manifold (a saddle-free Newton method in the
+null space of ``A``, dense, with line search on the energy), which reaches the neighbouring
+stable shape, then polishes it with the fast Newton iteration. Large pose changes are split
+into sub-steps (continuation) so the quasi-static path is followed.
+
+The module also gives the closed-form clamped-clamped elastica
+(:func:`clamped_elastica_midheight`) used to check the solver.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rodservo.errors import RodservoError, RodUnreachable
+
+__all__ = [
+    "ElasticRod",
+    "RodShape",
+    "RodSolveError",
+    "REACH_MARGIN",
+    "elliptic_ke",
+    "clamped_elastica_modulus",
+    "clamped_elastica_midheight",
+    "clamped_elastica_force",
+]
+
+#: ends must be closer than ``L * (1 - REACH_MARGIN)``; beyond that the rod would have to stretch
+REACH_MARGIN = 1e-4
+
+_TWO_PI = 2.0 * math.pi
+
+
+class RodSolveError(RodservoError):
+    """The elastica solver found no equilibrium (should not happen for a reachable pose)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Closed-form elastica (check of the solver)
+# --------------------------------------------------------------------------------------------
+
+def elliptic_ke(k):
+    """Complete elliptic integrals ``K(k)`` and ``E(k)`` of modulus ``k`` (not parameter m = k^2).
+
+    Arithmetic-geometric mean: ``a_0 = 1, b_0 = sqrt(1 - k^2), c_0 = k``;
+    ``a_{j+1} = (a_j + b_j)/2, b_{j+1} = sqrt(a_j b_j), c_{j+1} = (a_j - b_j)/2``; then
+    ``K = pi / (2 a_inf)`` and ``E = K (1 - sum_j 2^(j-1) c_j^2)``. Vectorised; ``0 <= k < 1``.
+    """
+    k = np.asarray(k, dtype=float)
+    if np.any(~np.isfinite(k)) or np.any(np.abs(k) >= 1.0):
+        raise ValueError("elliptic_ke: modulus must satisfy |k| < 1")
+    a = np.ones_like(k)
+    b = np.sqrt(1.0 - k * k)
+    total = 0.5 * k * k            # 2^(-1) c_0^2
+    power = 0.5
+    for _ in range(60):
+        c = 0.5 * (a - b)
+        a, b = 0.5 * (a + b), np.sqrt(a * b)
+        power *= 2.0
+        total = total + power * c * c
+        if np.all(np.abs(c) <= 1e-17 * a):
+            break
+    kk = np.pi / (2.0 * a)
+    return kk, kk * (1.0 - total)
+
+
+def clamped_elastica_modulus(d_over_L):
+    """Elliptic modulus ``k`` of the first (symmetric) buckling mode of a clamped-clamped elastica.
+
+    Both ends clamped at tangent angle 0, chord ``d``: the solution is
+    ``sin(theta/2) = k sn(lambda s, k)`` with ``lambda = 4 K(k) / L`` (inflection points at L/4
+    and 3L/4), whose end-to-end distance gives ``d/L = 2 E(k)/K(k) - 1``. Solved for ``k`` by
+    bisection (the right side decreases monotonically from 1 at k = 0). Vectorised.
+    """
+    r = np.asarray(d_over_L, dtype=float)
+    if np.any(~np.isfinite(r)) or np.any(r > 1.0) or np.any(r <= -1.0):
+        raise ValueError("clamped_elastica: d/L must lie in (-1, 1]")
+    lo = np.zeros_like(r)
+    hi = np.full_like(r, 1.0 - 1e-15)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        kk, ee = elliptic_ke(mid)
+        too_short = (2.0 * ee / kk - 1.0) < r     # d/L(mid) < target: k too large
+        hi = np.where(too_short, mid, hi)
+        lo = np.where(too_short, lo, mid)
+    k = 0.5 * (lo + hi)
+    return float(k) if k.ndim == 0 else k
+
+
+def clamped_elastica_midheight(d_over_L):
+    """Midpoint height ``h/L`` of the clamped-clamped elastica (first mode), closed form.
+
+    With ``sin(theta/2) = k sn(u)``, ``dy/ds = sin theta = 2 k sn(u) dn(u)``; integrating over
+    the quarter from a clamp to the inflection point gives ``2k/lambda``, so the midpoint lies
+    at ``h = 4k/lambda = L k / K(k)``, with ``k`` from ``d/L = 2E(k)/K(k) - 1``. Vectorised.
+    """
+    k = np.asarray(clamped_elastica_modulus(d_over_L), dtype=float)
+    kk, _ = elliptic_ke(k)
+    h = k / kk
+    return float(h) if h.ndim == 0 else h
+
+
+def clamped_elastica_force(d_over_L):
+    """Axial compressive force ``P L^2 / EI = (4 K(k))^2`` of the clamped-clamped elastica.
+
+    The elastica equation ``EI theta'' + P sin theta = 0`` has ``lambda^2 = P/EI`` and
+    ``lambda = 4K(k)/L`` for the first mode. Vectorised.
+    """
+    k = np.asarray(clamped_elastica_modulus(d_over_L), dtype=float)
+    kk, _ = elliptic_ke(k)
+    p = (4.0 * kk) ** 2
+    return float(p) if p.ndim == 0 else p
+
+
+# --------------------------------------------------------------------------------------------
+# Result type
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RodShape:
+    """One equilibrium shape of the rod.
+
+    ``points`` (n+1, 2): nodes from the start to the end, spaced ``L/n`` along the rod;
+    ``angles`` (n,): segment tangent angles [rad] (continuous, not wrapped);
+    ``energy``: ``int kappa^2 ds`` = bending energy / EI [1/m] (eq. 1; twice the classical
+    ``1/2 int kappa^2``); ``iterations``: Newton (and descent) iterations this solve used;
+    ``stable``: the constrained Hessian is positive definite (a strict local minimum);
+    ``start``/``end``: the imposed poses (x, y, phi) with the angles as used (unwrapped);
+    ``force``: force / EI [1/m^2] that the *end* gripper applies to the rod (the start gripper
+    applies the opposite); negative along the chord = compression;
+    ``method``: "newton", "substeps", "descent" (a snap-through or a cold start), "cached".
+    """
+
+    points: np.ndarray
+    angles: np.ndarray
+    energy: float
+    iterations: int
+    stable: bool
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    force: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    method: str = "newton"
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.angles)
+
+    @property
+    def length(self) -> float:
+        """Rod length, the sum of the (equal) segment lengths."""
+        return float(np.sum(np.linalg.norm(np.diff(self.points, axis=0), axis=1)))
+
+    @property
+    def curvature(self) -> np.ndarray:
+        """Curvature [1/m] at the n-1 interior nodes, ``(theta_{i+1} - theta_i) / ds``."""
+        ds = self.length / self.n_segments
+        return np.diff(self.angles) / ds
+
+    def point_at(self, s) -> np.ndarray:
+        """Centreline point(s) at arc length ``s`` from the start (linear between nodes)."""
+        s = np.asarray(s, dtype=float)
+        grid = np.linspace(0.0, self.length, len(self.points))
+        out = np.stack([np.interp(s, grid, self.points[:, 0]), np.interp(s, grid, self.points[:, 1])], axis=-1)
+        return out
+
+    def resample(self, n_points: int) -> np.ndarray:
+        """``n_points`` centreline points at equal arc length, both ends included (n_points >= 2)."""
+        if n_points < 2:
+            raise ValueError("resample: n_points must be >= 2")
+        return self.point_at(np.linspace(0.0, self.length, int(n_points)))
+
+
+def _freeze(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+# --------------------------------------------------------------------------------------------
+# O(n) tridiagonal LDL^T solve with three right-hand sides (the hot path)
+# --------------------------------------------------------------------------------------------
+
+def _tridiag_solve3(diag, off, r0, r1, r2, tiny):
+    """Solve ``T x = r`` for three right-hand sides, T symmetric tridiagonal (no pivoting).
+
+    LDL^T (Thomas algorithm) on Python floats: for n ~ 100 this beats numpy's per-call
+    overhead and LAPACK's dense solve. Returns ``(x0, x1, x2, n_negative_pivots)``; the count
+    of negative pivots is the number of negative eigenvalues of T (Sylvester). A pivot smaller
+    than ``tiny`` in magnitude is replaced by ``+-tiny`` (the Newton iteration absorbs it).
+    """
+    dg = diag.tolist()
+    of = off.tolist()
+    a = r0.tolist()
+    b = r1.tolist()
+    c = r2.tolist()
+    n = len(dg)
+    piv = [0.0] * n
+    d = dg[0]
+    if -tiny < d < tiny:
+        d = tiny if d >= 0.0 else -tiny
+    piv[0] = d
+    neg = 1 if d < 0.0 else 0
+    ya, yb, yc = a[0], b[0], c[0]
+    for i in range(1, n):
+        e = of[i - 1]
+        m = e / d
+        d = dg[i] - m * e
+        if -tiny < d < tiny:
+            d = tiny if d >= 0.0 else -tiny
+        piv[i] = d
+        if d < 0.0:
+            neg += 1
+        ya = a[i] - m * ya
+        yb = b[i] - m * yb
+        yc = c[i] - m * yc
+        a[i] = ya
+        b[i] = yb
+        c[i] = yc
+    xa, xb, xc = ya / d, yb / d, yc / d
+    a[-1], b[-1], c[-1] = xa, xb, xc
+    for i in range(n - 2, -1, -1):
+        e = of[i]
+        d = piv[i]
+        xa = (a[i] - e * xa) / d
+        xb = (b[i] - e * xb) / d
+        xc = (c[i] - e * xc) / d
+        a[i] = xa
+        b[i] = xb
+        c[i] = xc
+    return np.array(a), np.array(b), np.array(c), neg
+
+
+# --------------------------------------------------------------------------------------------
+# The rod
+# --------------------------------------------------------------------------------------------
+
+def _parse_pose(name: str, pose) -> tuple[float, float, float]:
+    try:
+        vals = tuple(float(v) for v in pose)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected (x, y, phi), got {pose!r}") from exc
+    if len(vals) != 3:
+        raise ValueError(f"{name}: expected (x, y, phi), got {len(vals)} values")
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{name}: pose must be finite, got {vals}")
+    return vals
+
+
+def _nearest_turn(angle: float, ref: float) -> float:
+    """``angle + 2 pi m`` closest to ``ref``."""
+    return angle + _TWO_PI * round((ref - angle) / _TWO_PI)
+
+
+class ElasticRod:
+    """Planar inextensible elastic rod clamped at both ends; quasi-static, warm-started.
+
+    ``ElasticRod(length, n_segments=100, buckle="up")``; ``solve(start, end)`` returns the
+    stable equilibrium (:class:`RodShape`) for the end poses ``(x, y, phi)``, continuing the
+    branch of the previous solve (see the module docstring for the model and method).
+    ``buckle`` ("up" or "down") is the side of the start->end chord a compressed rod bends to
+    when there is no previous shape (first solve, or after :meth:`reset`).
+    """
+
+    #: Newton iterations before the fast path gives up and the descent fallback runs
+    max_newton_iter = 12
+    #: a fast-path Newton step larger than this [rad] is treated as a failure (fold nearby)
+    max_newton_step = 0.3
+    #: pose changes larger than these are split into sub-steps (continuation)
+    substep_translation = 0.05   # fraction of the rod length
+    substep_rotation = 0.25      # rad
+    max_substeps = 64
+
+    def __init__(self, length: float = 0.5, n_segments: int = 100, buckle: str = "up"):
+        length = float(length)
+        if not math.isfinite(length) or length <= 0.0:
+            raise ValueError(f"ElasticRod: length must be a positive finite number, got {length}")
+        if int(n_segments) != n_segments or n_segments < 4:
+            raise ValueError(f"ElasticRod: n_segments must be an integer >= 4, got {n_segments}")
+        self._L = length
+        self._n = n = int(n_segments)
+        self._ds = ds = length / n
+        # eq. (2): E = sum_j w_j (ext_{j+1} - ext_j)^2, ext = [phi0, theta_1..theta_n, phi1]
+        w = np.full(n + 1, 1.0 / ds)
+        w[0] = w[-1] = 2.0 / ds
+        self._w = w
+        self._kdiag = 2.0 * (w[:-1] + w[1:])          # diagonal of K = Hessian of (2)
+        self._koff = -2.0 * w[1:-1]                    # off-diagonal of K
+        self._kdense: np.ndarray | None = None
+        # smallest stiffness eigenvalue ~ 2 pi^2 ds / L^2: the scale of well-conditioned modes
+        self._kmin = 2.0 * math.pi ** 2 * ds / length ** 2
+        self._tiny_pivot = 1e-13 * float(self._kdiag.max())
+        self._gtol = 1e-9 * self._kmin                # gradient tolerance (~1e-9 rad error)
+        self._ctol = 1e-10 * length                   # end-position tolerance [m]
+        self._buckle = self._check_buckle(buckle)
+        self._state: dict | None = None
+        self._last: RodShape | None = None
+
+    # -- public ----------------------------------------------------------------------------
+
+    @property
+    def length(self) -> float:
+        return self._L
+
+    @property
+    def n_segments(self) -> int:
+        return self._n
+
+    @property
+    def ds(self) -> float:
+        """Segment length L/n [m]."""
+        return self._ds
+
+    @property
+    def buckle(self) -> str:
+        return self._buckle
+
+    @property
+    def last_shape(self) -> RodShape | None:
+        """The shape of the last successful solve, or None after construction / reset."""
+        return self._last
+
+    def reset(self, buckle: str | None = None) -> None:
+        """Forget the warm start (the next solve starts cold); optionally change ``buckle``."""
+        if buckle is not None:
+            self._buckle = self._check_buckle(buckle)
+        self._state = None
+        self._last = None
+
+    def reachable(self, start, end) -> bool:
+        """True when the end positions are closer than ``L (1 - REACH_MARGIN)``."""
+        x0, y0, _ = _parse_pose("start", start)
+        x1, y1, _ = _parse_pose("end", end)
+        return math.hypot(x1 - x0, y1 - y0) < self._L * (1.0 - REACH_MARGIN)
+
+    def solve(self, start, end) -> RodShape:
+        """Stable equilibrium of the rod for the end poses, continuing the previous branch.
+
+        ``start = (x0, y0, phi0)``: first end's position [m] and the tangent there, pointing
+        into the rod [rad]; ``end = (x1, y1, phi1)``: second end's position and tangent,
+        oriented along the rod from start to end. Angles may differ from the previous call's
+        by whole turns; they are unwrapped to the nearest continuation.
+        Raises ``RodUnreachable`` when the ends are too far apart for the rod, ``ValueError``
+        for non-finite or malformed input, ``RodSolveError`` if no equilibrium is found.
+        """
+        x0, y0, p0 = _parse_pose("start", start)
+        x1, y1, p1 = _parse_pose("end", end)
+        dist = math.hypot(x1 - x0, y1 - y0)
+        limit = self._L * (1.0 - REACH_MARGIN)
+        if dist >= limit:
+            raise RodUnreachable(
+                f"grippers are {dist:.4f} m apart but the {self._L:g} m rod reaches at most "
+                f"{limit:.4f} m: move them closer")
+        st = self._state
+        if st is not None:
+            q0, q1 = st["pose"][2], st["pose"][5]
+            p0 = _nearest_turn(p0, q0)
+            p1 = _nearest_turn(p1, q1)
+        else:
+            chord = math.atan2(y1 - y0, x1 - x0) if dist > 0.0 else p0
+            p0 = _nearest_turn(p0, chord)
+            p1 = _nearest_turn(p1, chord)
+        pose = (x0, y0, p0, x1, y1, p1)
+
+        if st is None:
+            theta, mu, stable, iters = self._cold_solve(pose)
+            method = "descent"
+        elif pose == st["pose"]:
+            theta, mu, stable, iters, method = st["theta"], st["mu"], st["stable"], 0, "cached"
+        else:
+            theta, mu, stable, iters, method = self._continue(st, pose)
+
+        self._state = {"pose": pose, "theta": theta, "mu": mu, "stable": stable}
+        self._last = self._make_shape(theta, mu, pose, iters, stable, method)
+        return self._last
+
+    # -- internals ---------------------------------------------------------------------------
+
+    @staticmethod
+    def _check_buckle(buckle: str) -> str:
+        if buckle not in ("up", "down"):
+            raise ValueError(f"buckle must be 'up' or 'down', got {buckle!r}")
+        return buckle
+
+    def _continue(self, st: dict, pose: tuple):
+        """Warm-started solve from the previous state, in sub-steps if the pose jumped."""
+        old = st["pose"]
+        move = max(math.hypot(pose[0] - old[0], pose[1] - old[1]),
+                   math.hypot(pose[3] - old[3], pose[4] - old[4])) / self._L
+        turn = max(abs(pose[2] - old[2]), abs(pose[5] - old[5]))
+        m = max(1, math.ceil(max(move / self.substep_translation, turn / self.substep_rotation) - 1e-12))
+        m = min(m, self.max_substeps)
+        theta, mu = st["theta"], st["mu"]
+        total = 0
+        method = "newton" if m == 1 else "substeps"
+        stable = st["stable"]
+        for j in range(1, m + 1):
+            t = j / m
+            sub = pose if j == m else tuple(a + t * (b - a) for a, b in zip(old, pose))
+            res = self._newton(theta, mu, sub, self.max_newton_iter)
+            if res is not None:
+                th, mu_n, stable_n, it = res
+                total += it
+                if stable_n is None:          # converged without refactorising: unchanged
+                    stable_n = stable
+                if stable_n:
+                    theta, mu, stable = th, mu_n, True
+                    continue
+            # Newton failed or reached an unstable equilibrium: the branch has ended here
+            # (snap-through) or the step was too hard; descend to the neighbouring minimum.
+            theta, mu, stable, it = self._robust(theta, sub)
+            total += it
+            method = "descent"
+        return theta, mu, stable, total, method
+
+    def _cold_solve(self, pose: tuple):
+        """First solve: an initial guess bent to the ``buckle`` side, then energy descent."""
+        return self._robust(self._initial_guess(pose), pose)
+
+    def _initial_guess(self, pose: tuple) -> np.ndarray:
+        """Tangent angles in the chord frame: linear between the end angles plus a first-mode
+        bump ``a sin(2 pi s / L)`` whose amplitude makes the chord length about right; the bump
+        lies on the +y side of the chord for buckle="up", -y for "down"."""
+        x0, y0, p0, x1, y1, p1 = pose
+        dist = math.hypot(x1 - x0, y1 - y0)
+        chord = math.atan2(y1 - y0, x1 - x0) if dist > 0.0 else p0
+        s = (np.arange(self._n) + 0.5) / self._n
+        base = (p0 - chord) * (1.0 - s) + (p1 - chord) * s
+        bump = np.sin(_TWO_PI * s)
+        target = dist / self._L
+        sign = 1.0 if self._buckle == "up" else -1.0
+
+        def chord_len(a):
+            return float(np.mean(np.cos(base + sign * a * bump)))
+
+        lo, hi = 0.0, 2.4   # chord_len decreases in a on [0, 2.4] for moderate end angles
+        if chord_len(lo) > target:
+            if chord_len(hi) > target:
+                lo = hi
+            for _ in range(50):
+                mid = 0.5 * (lo + hi)
+                if chord_len(mid) > target:
+                    lo = mid
+                else:
+                    hi = mid
+        return chord + base + sign * lo * bump
+
+    # fast path ---------------------------------------------------------------------------
+
+    def _newton(self, theta: np.ndarray, mu: np.ndarray, pose: tuple, max_iter: int):
+        """Newton iteration on the KKT system of (2)-(3), O(n) per iteration.
+
+        Returns ``(theta, mu, stable, iterations)`` or None on failure. ``stable`` is the
+        inertia test of the last factorisation (None if none was needed).
+        """
+        x0, y0, p0, x1, y1, p1 = pose
+        dx, dy = x1 - x0, y1 - y0
+        ds, w = self._ds, self._w
+        kdiag, koff = self._kdiag, self._koff
+        theta = np.array(theta, dtype=float)
+        mux, muy = float(mu[0]), float(mu[1])
+        ext = np.empty(self._n + 2)
+        ext[0], ext[-1] = p0, p1
+        stable = None
+        for it in range(max_iter + 1):
+            cs = np.cos(theta)
+            sn = np.sin(theta)
+            ext[1:-1] = theta
+            wd = w * np.diff(ext)
+            g_e = 2.0 * (wd[:-1] - wd[1:])                 # grad of (2)
+            a1 = -ds * sn                                   # rows of A = dc/dtheta
+            a2 = ds * cs
+            cx = ds * float(cs.sum()) - dx
+            cy = ds * float(sn.sum()) - dy
+            grad = g_e + mux * a1 + muy * a2                # grad of the Lagrangian
+            # converged: constraints met and gradient below tolerance (or its round-off floor)
+            gtol = max(self._gtol, 1e-12 * (float(np.abs(g_e).max()) + ds * (abs(mux) + abs(muy))))
+            if abs(cx) < self._ctol and abs(cy) < self._ctol and float(np.abs(grad).max()) < gtol:
+                return theta, np.array([mux, muy]), stable, it
+            if it == max_iter:
+                return None
+            hdiag = kdiag - ds * (mux * cs + muy * sn)
+            u, v1, v2, neg = _tridiag_solve3(hdiag, koff, g_e, a1, a2, self._tiny_pivot)
+            s11 = float(a1 @ v1)
+            s12 = float(a1 @ v2)
+            s21 = float(a2 @ v1)
+            s22 = float(a2 @ v2)
+            s12 = s21 = 0.5 * (s12 + s21)
+            det = s11 * s22 - s12 * s21
+            if not math.isfinite(det) or abs(det) <= 1e-300:
+                return None
+            r1 = cx - float(a1 @ u)
+            r2 = cy - float(a2 @ u)
+            mux = (s22 * r1 - s12 * r2) / det
+            muy = (s11 * r2 - s21 * r1) / det
+            delta = -u - mux * v1 - muy * v2
+            step = float(np.abs(delta).max())
+            if not math.isfinite(step) or step > self.max_newton_step:
+                return None
+            # positive eigenvalues of the 2x2 Schur complement S
+            tr = s11 + s22
+            pos_s = 1 if det < 0.0 else (2 if tr > 0.0 else 0)
+            stable = (neg + pos_s) == 2
+            theta = theta + delta
+            if step < 1e-11:                                # at round-off level
+                return theta, np.array([mux, muy]), stable, it + 1
+        return None
+
+    # robust path -------------------------------------------------------------------------
+
+    def _robust(self, theta: np.ndarray, pose: tuple):
+        """Energy descent to a stable minimum, then Newton polish. Returns
+        ``(theta, mu, stable, iterations)``; raises RodSolveError if nothing converges."""
+        theta, mu, it = self._descend(theta, pose)
+        res = self._newton(theta, mu, pose, 30)
+        if res is None:
+            raise RodSolveError(
+                f"elastica solver did not converge for start={pose[:3]}, end={pose[3:]}")
+        th, mu_n, stable, it2 = res
+        if stable is None:
+            stable = self._is_stable(th, mu_n, pose)
+        return th, mu_n, bool(stable), it + it2
+
+    def _constraint(self, theta: np.ndarray, dx: float, dy: float):
+        ds = self._ds
+        return ds * float(np.cos(theta).sum()) - dx, ds * float(np.sin(theta).sum()) - dy
+
+    def _energy(self, theta: np.ndarray, p0: float, p1: float) -> float:
+        """Discrete bending energy (2), ``int kappa^2 ds``."""
+        d = np.diff(np.concatenate(([p0], theta, [p1])))
+        return float(np.sum(self._w * d * d))
+
+    def _project(self, theta: np.ndarray, dx: float, dy: float):
+        """Restore the end-position constraints (3) by minimum-norm Gauss-Newton corrections."""
+        ds = self._ds
+        for _ in range(40):
+            cs, sn = np.cos(theta), np.sin(theta)
+            cx, cy = ds * float(cs.sum()) - dx, ds * float(sn.sum()) - dy
+            if abs(cx) < self._ctol and abs(cy) < self._ctol:
+                return theta, True
+            a1, a2 = -ds * sn, ds * cs
+            g11, g12, g22 = float(a1 @ a1), float(a1 @ a2), float(a2 @ a2)
+            reg = 1e-12 * (g11 + g22)
+            g11 += reg
+            g22 += reg
+            det = g11 * g22 - g12 * g12
+            y1 = (g22 * cx - g12 * cy) / det
+            y2 = (g11 * cy - g12 * cx) / det
+            corr = a1 * y1 + a2 * y2
+            big = float(np.abs(corr).max())
+            if big > 0.5:
+                corr *= 0.5 / big
+            theta = theta - corr
+        return theta, False
+
+    def _lagrangian_parts(self, theta, pose):
+        x0, y0, p0, x1, y1, p1 = pose
+        ds = self._ds
+        cs, sn = np.cos(theta), np.sin(theta)
+        d = np.diff(np.concatenate(([p0], theta, [p1])))
+        wd = self._w * d
+        g_e = 2.0 * (wd[:-1] - wd[1:])
+        a = np.stack([-ds * sn, ds * cs])                  # A (2 x n)
+        return cs, sn, g_e, a
+
+    def _dense_k(self) -> np.ndarray:
+        if self._kdense is None:
+            k = np.diag(self._kdiag)
+            idx = np.arange(self._n - 1)
+            k[idx, idx + 1] = self._koff
+            k[idx + 1, idx] = self._koff
+            self._kdense = k
+        return self._kdense
+
+    def _reduced_hessian(self, theta, pose):
+        """Least-squares multipliers, null-space basis Z of A and ``Z^T H Z`` (dense)."""
+        cs, sn, g_e, a = self._lagrangian_parts(theta, pose)
+        mu = -np.linalg.solve(a @ a.T, a @ g_e)
+        h = self._dense_k() - np.diag(self._ds * (mu[0] * cs + mu[1] * sn))
+        q, _ = np.linalg.qr(a.T, mode="complete")
+        z = q[:, 2:]
+        return mu, z, z.T @ h @ z, z.T @ g_e
+
+    def _is_stable(self, theta, mu, pose) -> bool:
+        _, z, hr, _ = self._reduced_hessian(theta, pose)
+        return bool(np.linalg.eigvalsh(hr)[0] > 0.0)
+
+    def _descend(self, theta: np.ndarray, pose: tuple, max_iter: int = 500):
+        """Saddle-free Newton descent of the energy on the constraint manifold.
+
+        Each iteration: least-squares multipliers, reduced gradient ``Z^T grad E`` and reduced
+        Hessian ``Z^T H Z`` (Z: orthonormal null space of A), step ``-V |W|^-1 V^T g`` (negative
+        curvature turned into descent; at a saddle, a step along the most negative
+        eigenvector), projected back onto the constraints, with backtracking on the energy.
+        Stops near a minimum whose reduced Hessian is positive definite (Newton polishes it).
+        Dense O(n^3) per iteration: only for cold starts and snap-throughs.
+        """
+        x0, y0, p0, x1, y1, p1 = pose
+        dx, dy = x1 - x0, y1 - y0
+        theta, _ = self._project(np.array(theta, dtype=float), dx, dy)
+        energy = self._energy(theta, p0, p1)
+        floor = 1e-3 * self._kmin
+        mu = np.zeros(2)
+        it = 0
+        for it in range(1, max_iter + 1):
+            mu, z, hr, gr = self._reduced_hessian(theta, pose)
+            wv, vv = np.linalg.eigh(hr)
+            coef = vv.T @ gr
+            gnorm = float(np.abs(gr).max())
+            if wv[0] > floor and gnorm < 1e-6 * self._kmin:
+                break                               # in the basin of a stable minimum
+            pr = -vv @ (coef / np.maximum(np.abs(wv), floor))
+            if wv[0] < -floor and float(np.abs(pr).max()) < 0.05:
+                sgn = -1.0 if coef[0] > 0.0 else 1.0   # escape a saddle along negative curvature
+                pr = pr + 0.1 * sgn * vv[:, 0]
+            p = z @ pr
+            big = float(np.abs(p).max())
+            if big > 0.3:
+                p *= 0.3 / big
+                pr = pr * (0.3 / big)
+            pred = -float(gr @ pr)                  # first-order decrease (>= 0)
+            alpha = 1.0
+            accepted = False
+            for _ in range(40):
+                trial, ok = self._project(theta + alpha * p, dx, dy)
+                if ok:
+                    e_t = self._energy(trial, p0, p1)
+                    if e_t < energy - 1e-4 * alpha * pred or (e_t < energy and pred <= 1e-14):
+                        theta, energy, accepted = trial, e_t, True
+                        break
+                alpha *= 0.5
+            if not accepted:
+                break                                # no descent possible: hand over to Newton
+        return theta, mu, it
+
+    def _make_shape(self, theta, mu, pose, iters, stable, method) -> RodShape:
+        x0, y0, p0, x1, y1, p1 = pose
+        ds = self._ds
+        pts = np.empty((self._n + 1, 2))
+        pts[0] = (x0, y0)
+        pts[1:, 0] = x0 + ds * np.cumsum(np.cos(theta))
+        pts[1:, 1] = y0 + ds * np.cumsum(np.sin(theta))
+        force = -0.5 * np.asarray(mu, dtype=float)
+        return RodShape(points=_freeze(pts), angles=_freeze(theta), energy=self._energy(theta, p0, p1),
+                        iterations=int(iters), stable=bool(stable), start=(x0, y0, p0), end=(x1, y1, p1),
+                        force=_freeze(force), method=method)
