@@ -61,6 +61,10 @@ def load_features(cfg: Config):
     fc = cfg.features
     path = fc.model
     if path is None:
+        if cfg.camera.driver != "sim":
+            raise InputError(f"features.model: null, but the packaged models were made from simulated images; "
+                             f"make one of this rod and camera ('rodservo collect', 'rodservo train') "
+                             f"and set features.model (camera.driver is {cfg.camera.driver!r})")
         finder = getattr(F, "packaged_model_path", None)
         candidate = finder(fc.kind, fc.p) if finder else None
         if candidate is not None and Path(candidate).is_file():

@@ -58,20 +58,26 @@ def analytic_rod_px(kind: str, length: float = 500.0, rng: np.random.Generator |
 
 def markers_for(rod_px: np.ndarray, offset_px: float) -> np.ndarray:
     """Marker pixels behind each end (left, right), along the rod's end tangents."""
-    d0 = rod_px[0] - rod_px[3]
-    d1 = rod_px[-1] - rod_px[-4]
+    k = min(3, len(rod_px) - 1)
+    d0 = rod_px[0] - rod_px[k]
+    d1 = rod_px[-1] - rod_px[-1 - k]
     return np.stack([rod_px[0] + offset_px * d0 / np.hypot(*d0), rod_px[-1] + offset_px * d1 / np.hypot(*d1)])
 
 
 def _random_shadow(rod_px: np.ndarray, rng) -> list[Shadow]:
     out = []
+    total = 1.0
     for _ in range(rng.integers(1, 3)):
+        f = float(rng.uniform(0.65, 0.85))
+        if total * f < 0.62:  # overlapping shadows no darker than ~0.6 of the table
+            break
+        total *= f
         c = rod_px[rng.integers(len(rod_px) // 5, 4 * len(rod_px) // 5)] + rng.normal(0, 20, 2)
         ang = rng.uniform(0, np.pi)
         w, h = rng.uniform(60, 160), rng.uniform(40, 120)
         R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
         poly = (np.array([[-w, -h], [w, -h], [w, h], [-w, h]]) / 2) @ R.T + c
-        out.append(Shadow(poly, factor=float(rng.uniform(0.6, 0.8)), blur_px=float(rng.uniform(2, 8))))
+        out.append(Shadow(poly, factor=f, blur_px=float(rng.uniform(2, 8))))
     return out
 
 

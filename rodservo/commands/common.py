@@ -57,6 +57,8 @@ def load_with_overrides(args) -> Config:
         data["robot"]["driver"] = args.driver
     if getattr(args, "camera", None):
         data["camera"]["driver"] = args.camera
+    elif getattr(args, "driver", None) == "sim":
+        data["camera"]["driver"] = "sim"  # a dry run simulates the camera too, unless --camera says otherwise
     for item in getattr(args, "arm_host", []) or []:
         name, sep, host = item.partition("=")
         if not sep or not host:

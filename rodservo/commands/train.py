@@ -12,6 +12,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
     parser.add_argument("--epochs", type=int, default=300, help="most epochs (early stopping ends sooner; default 300)")
     parser.add_argument("--patience", type=int, default=25, help="epochs without validation gain before stopping")
+    parser.add_argument("--hidden", default="1200,160,128,64",
+                        help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
     parser.add_argument("--batch-size", type=int, default=500, help="mini-batch (paper: 500)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam initial learning rate (paper: 0.001)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
@@ -42,6 +44,12 @@ def run(args) -> int:
         raise InputError(f"--p: {p} is not allowed; expected 1..64")
     if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or args.lr <= 0:
         raise InputError("--epochs >= 1, --batch-size >= 2, 0 <= --val-fraction < 0.9 and --lr > 0 are required")
+    try:
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+    except ValueError:
+        hidden = ()
+    if not hidden or min(hidden) < 1:
+        raise InputError(f"--hidden: {args.hidden!r} is not allowed; expected sizes like 1200,160,128,64")
     t0 = time.perf_counter()
     ds = load_dataset(args.data, limit=args.samples)
     if args.config:
@@ -63,7 +71,7 @@ def run(args) -> int:
         save_feature_map(fm, args.out)
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
         return 0
-    settings = TrainSettings(p=p, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
+    settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
                              lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
@@ -79,8 +87,16 @@ def run(args) -> int:
 def _train_with_bar(c, settings, meta, show):
     from rodservo.learning.train import train_dae
 
+    import sys
+
     if not show:
         return train_dae(c, settings, meta)
+    if not sys.stdout.isatty():  # a log file: a line every 10 epochs
+        def line(epoch, epochs, tr, va, lr):
+            if epoch % 10 == 0 or epoch == 1:
+                print(f"epoch {epoch}/{epochs}: train {tr:.3f} px, val {va:.3f} px (RMS), lr {lr:.0e}", flush=True)
+
+        return train_dae(c, settings, meta, line)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     with Progress(TextColumn("[bold]train DAE"), BarColumn(), MofNCompleteColumn(), TextColumn("epochs"),

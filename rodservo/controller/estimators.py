@@ -48,6 +48,8 @@ def r1_update(J, u, y, eps=1e-9):
 def sr1_update(J, u, y, eps=1e-9):
     """Symmetric-rank-one form (eq. 11, consistent reading): J + r rᵀJ / (rᵀJu)."""
     r = y - J @ u
+    if np.linalg.norm(r) <= eps * np.linalg.norm(y):
+        return J.copy(), ""  # the model already predicts y: nothing to change
     Ju = J @ u
     den = float(r @ Ju)
     if abs(den) <= eps * (np.linalg.norm(r) * np.linalg.norm(Ju) + 1e-300) or abs(den) < 1e-300:

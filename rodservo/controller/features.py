@@ -121,6 +121,13 @@ def data_hash(array: np.ndarray) -> str:
     return hashlib.sha256(a.tobytes()).hexdigest()[:16]
 
 
+def _plain(meta: dict) -> dict:
+    """Meta as plain JSON-able data (what weights_only loading accepts)."""
+    import json
+
+    return json.loads(json.dumps(meta, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
 def save_feature_map(fm: FeatureMap, path: str | Path) -> None:
     """Write a model file (torch.save of plain data; loadable with weights_only=True)."""
     import torch
@@ -130,7 +137,7 @@ def save_feature_map(fm: FeatureMap, path: str | Path) -> None:
         "kind": fm.kind,
         "n_points": fm.n_points,
         "p": fm.p,
-        "meta": fm.meta,
+        "meta": _plain(fm.meta),
         "state": {k: (torch.as_tensor(v) if isinstance(v, np.ndarray) else v) for k, v in fm.state().items()},
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -93,10 +93,10 @@ class ImagePipeline:
                 pts = pts[::-1]
         return pts
 
-    def roi(self, markers: np.ndarray) -> tuple[int, int, int, int]:
+    def roi(self, markers: np.ndarray, use_previous: bool = True) -> tuple[int, int, int, int]:
         """(u0, v0, u1, v1) of the region that can hold the rod (see module docstring)."""
         margin = float(self.cfg.roi_margin_px)
-        if self._prev is not None:
+        if use_previous and self._prev is not None:
             pts = np.concatenate([self._prev, markers])
             lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
         elif self.expected_length and len(markers) == 2:
@@ -151,8 +151,41 @@ class ImagePipeline:
         tm["markers"] = t1 - t0
         if len(markers) < 2:
             tm["total"] = _perf() - t0
-            return self._fail(f"markers: {len(markers)} of 2 red markers found", markers, None, None, tm, timestamp)
-        roi = self.roi(markers)
+            result = self._result(f"markers: {len(markers)} of 2 red markers found", markers, None, None, tm, timestamp)
+            self._invalid_streak += 1
+            if self._invalid_streak >= v.jump_reset_frames:
+                self._prev = None
+            return result
+        warm = self._prev is not None
+        if warm and self._prev_markers is not None and len(self._prev_markers) == 2:
+            if np.abs(markers - self._prev_markers).max() > v.max_jump_px:
+                warm = False  # the grippers jumped: search the whole region again
+        result = self._attempt(image, markers, warm, tm, t0, t1, timestamp)
+        if warm and not result.valid:  # the rod may have left the tight ROI: retry from cold
+            tm2: dict[str, float] = {"markers": tm["markers"]}
+            tr = _perf()
+            cold = self._attempt(image, markers, False, tm2, t0, tr, timestamp)
+            cold.timings["retry"] = _perf() - tr  # seconds spent on the cold retry
+            cold.timings["total"] = _perf() - t0
+            if cold.valid or cold.points is not None or result.points is None:
+                result = cold
+        self._prev_markers = markers
+        if result.valid:
+            self._prev = result.points
+            self._invalid_streak = 0
+            if self.expected_length is None:
+                self.expected_length = result.length_px
+            if self.expected_half_width is None:
+                self.expected_half_width = result.half_width_px
+        else:
+            self._invalid_streak += 1
+            if self._invalid_streak >= v.jump_reset_frames:
+                self._prev = None
+        return result
+
+    def _attempt(self, image, markers, warm, tm, t0, t1, timestamp) -> CenterlineResult:
+        v = self.cfg.validity
+        roi = self.roi(markers, use_previous=warm)
         raw = self.segment(image, roi)
         t2 = _perf()
         tm["segment"] = t2 - t1
@@ -162,39 +195,21 @@ class ImagePipeline:
         pts = mask_points(mask, roi[:2])
         if len(pts) < v.min_area_px:
             tm["total"] = _perf() - t0
-            return self._fail(f"no rod: mask area {len(pts)} px < {v.min_area_px}", markers, roi, mask, tm, timestamp,
-                              area=len(pts))
+            return self._result(f"no rod: mask area {len(pts)} px < {v.min_area_px}", markers, roi, mask, tm,
+                                timestamp, area=len(pts))
         if pieces > v.max_components:
             tm["total"] = _perf() - t0
-            return self._fail(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
-                              timestamp, area=len(pts))
+            return self._result(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
+                                timestamp, area=len(pts))
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
-        warm = self._prev is not None
         fit, ok, reason, conf = self._fit_and_check(pts, self._prev if warm else None, markers[0], prev)
-        if warm and not ok:
-            fit2, ok2, reason2, conf2 = self._fit_and_check(pts, None, markers[0], prev)
-            if ok2:
-                fit, ok, reason, conf, warm = fit2, ok2, reason2, conf2, False
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
-        result = CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf,
-                                  length_px=polyline_length(fit.points), area_px=fit.area,
-                                  half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=mask,
-                                  timings=tm, timestamp=timestamp)
-        self._prev_markers = markers
-        if ok:
-            self._prev = fit.points
-            self._invalid_streak = 0
-            if self.expected_length is None:
-                self.expected_length = result.length_px
-            if self.expected_half_width is None:
-                self.expected_half_width = fit.half_width
-        else:
-            self._invalid_streak += 1
-            if self._invalid_streak >= v.jump_reset_frames:
-                self._prev = None
-        return result
+        return CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf,
+                                length_px=polyline_length(fit.points), area_px=fit.area,
+                                half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=mask,
+                                timings=tm, timestamp=timestamp)
 
     __call__ = extract
 
@@ -213,10 +228,8 @@ class ImagePipeline:
             max_turn=v.max_turn_deg, max_jump_px=v.max_jump_px)
         return fit, ok, reason, conf
 
-    def _fail(self, reason, markers, roi, mask, tm, timestamp, area=0) -> CenterlineResult:
-        self._invalid_streak += 1
-        if self._invalid_streak >= self.cfg.validity.jump_reset_frames:
-            self._prev = None
+    @staticmethod
+    def _result(reason, markers, roi, mask, tm, timestamp, area=0) -> CenterlineResult:
         return CenterlineResult(points=None, valid=False, reason=reason, markers=markers, roi=roi, mask=mask,
                                 area_px=int(area), timings=tm, timestamp=timestamp)
 

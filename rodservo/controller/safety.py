@@ -91,6 +91,10 @@ class CommandLimiter:
         else:
             if self._limit_workspace(cmd.copy(), pose, LimitInfo()) or self._limit_distance(cmd.copy(), pose, LimitInfo()):
                 cmd[:] = 0.0
+        # removing a radial part can turn a saturated vector past an axis limit: scale again
+        # (scaling down keeps the workspace and distance verdicts)
+        cmd, scale2 = saturate(cmd, self.saturation)
+        info.scale *= scale2
         return cmd, info
 
     def _limit_workspace(self, cmd: np.ndarray, pose: np.ndarray, info: LimitInfo) -> bool:

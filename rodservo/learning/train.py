@@ -159,7 +159,7 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         "train_seconds": round(seconds, 2),
         "stopped": stopped,
         "storage_dtype": s.storage_dtype,
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
     })
     meta.setdefault("data_hash", data_hash(x_all))
     fm = DAEFeatures.from_module(model, mean, scale, meta)

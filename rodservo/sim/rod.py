@@ -336,7 +336,6 @@ class ElasticRod:
         self._w = w
         self._kdiag = 2.0 * (w[:-1] + w[1:])          # diagonal of K = Hessian of (2)
         self._koff = -2.0 * w[1:-1]                    # off-diagonal of K
-        self._kdense: np.ndarray | None = None
         # smallest stiffness eigenvalue ~ 2 pi^2 ds / L^2: the scale of well-conditioned modes
         self._kmin = 2.0 * math.pi ** 2 * ds / length ** 2
         self._tiny_pivot = 1e-13 * float(self._kdiag.max())
@@ -561,19 +560,27 @@ class ElasticRod:
     def _robust(self, theta: np.ndarray, pose: tuple):
         """Energy descent to a stable minimum, then Newton polish. Returns
         ``(theta, mu, stable, iterations)``; raises RodSolveError if nothing converges."""
-        theta, mu, it = self._descend(theta, pose)
-        res = self._newton(theta, mu, pose, 30)
-        if res is None:
-            raise RodSolveError(
-                f"elastica solver did not converge for start={pose[:3]}, end={pose[3:]}")
-        th, mu_n, stable, it2 = res
-        if stable is None:
-            stable = self._is_stable(th, mu_n, pose)
-        return th, mu_n, bool(stable), it + it2
-
-    def _constraint(self, theta: np.ndarray, dx: float, dy: float):
-        ds = self._ds
-        return ds * float(np.cos(theta).sum()) - dx, ds * float(np.sin(theta).sum()) - dy
+        total = 0
+        handover = 0.05
+        best = None
+        for _ in range(4):
+            theta, mu, it = self._descend(theta, pose, handover)
+            total += it
+            res = self._newton(theta, mu, pose, 30)
+            if res is not None:
+                th, mu_n, stable, it2 = res
+                total += it2
+                if stable is None:
+                    stable = self._kkt_step(th, mu_n, pose, 0.0)[3]
+                if stable:
+                    return th, mu_n, True, total
+                best = (th, mu_n)
+                theta = th                  # an unstable equilibrium: descend from it again
+            handover *= 0.1                 # get closer before handing over to Newton
+        if best is not None:
+            return best[0], best[1], False, total
+        raise RodSolveError(
+            f"elastica solver did not converge for start={pose[:3]}, end={pose[3:]}")
 
     def _energy(self, theta: np.ndarray, p0: float, p1: float) -> float:
         """Discrete bending energy (2), ``int kappa^2 ds``."""
@@ -603,84 +610,138 @@ class ElasticRod:
             theta = theta - corr
         return theta, False
 
-    def _lagrangian_parts(self, theta, pose):
+    def _kkt_step(self, theta, mu, pose, sigma, rhs=None):
+        """One shifted KKT solve: ``[H + sigma I, A^T; A, 0] [delta; mu'] = -[grad E; c]``.
+
+        ``mu`` sets the Hessian ``H`` (eq. in the module docstring). With ``rhs`` given
+        (a vector v), solves ``[H + sigma I, A^T; A, 0] [x; l] = [v; 0]`` instead (inverse
+        iteration). Returns ``(delta_or_x, mu_new, grad_E, inertia_ok)`` where inertia_ok
+        means the reduced Hessian of ``H + sigma I`` is positive definite; None if singular.
+        """
         x0, y0, p0, x1, y1, p1 = pose
         ds = self._ds
         cs, sn = np.cos(theta), np.sin(theta)
         d = np.diff(np.concatenate(([p0], theta, [p1])))
         wd = self._w * d
         g_e = 2.0 * (wd[:-1] - wd[1:])
-        a = np.stack([-ds * sn, ds * cs])                  # A (2 x n)
-        return cs, sn, g_e, a
+        a1, a2 = -ds * sn, ds * cs
+        hdiag = self._kdiag - ds * (mu[0] * cs + mu[1] * sn) + sigma
+        first = g_e if rhs is None else rhs
+        u, v1, v2, neg = _tridiag_solve3(hdiag, self._koff, first, a1, a2, self._tiny_pivot)
+        s11, s12, s21, s22 = float(a1 @ v1), float(a1 @ v2), float(a2 @ v1), float(a2 @ v2)
+        s12 = s21 = 0.5 * (s12 + s21)
+        det = s11 * s22 - s12 * s21
+        if not math.isfinite(det) or abs(det) <= 1e-300:
+            return None
+        if rhs is None:
+            r1 = ds * float(cs.sum()) - (x1 - x0) - float(a1 @ u)
+            r2 = ds * float(sn.sum()) - (y1 - y0) - float(a2 @ u)
+            sign = -1.0
+        else:
+            r1, r2 = float(a1 @ u), float(a2 @ u)
+            sign = 1.0
+        m1 = (s22 * r1 - s12 * r2) / det
+        m2 = (s11 * r2 - s21 * r1) / det
+        x = sign * u - m1 * v1 - m2 * v2
+        pos_s = 1 if det < 0.0 else (2 if s11 + s22 > 0.0 else 0)
+        return x, np.array([m1, m2]), g_e, (neg + pos_s) == 2
 
-    def _dense_k(self) -> np.ndarray:
-        if self._kdense is None:
-            k = np.diag(self._kdiag)
-            idx = np.arange(self._n - 1)
-            k[idx, idx + 1] = self._koff
-            k[idx + 1, idx] = self._koff
-            self._kdense = k
-        return self._kdense
+    def _ls_multipliers(self, theta, g_e):
+        """Least-squares multipliers ``mu = -(A A^T)^-1 A grad E`` (2 x 2 solve)."""
+        ds = self._ds
+        a1, a2 = -ds * np.sin(theta), ds * np.cos(theta)
+        g11, g12, g22 = float(a1 @ a1), float(a1 @ a2), float(a2 @ a2)
+        b1, b2 = float(a1 @ g_e), float(a2 @ g_e)
+        det = g11 * g22 - g12 * g12
+        if det <= 1e-300:
+            return np.zeros(2)
+        return -np.array([(g22 * b1 - g12 * b2) / det, (g11 * b2 - g12 * b1) / det])
 
-    def _reduced_hessian(self, theta, pose):
-        """Least-squares multipliers, null-space basis Z of A and ``Z^T H Z`` (dense)."""
-        cs, sn, g_e, a = self._lagrangian_parts(theta, pose)
-        mu = -np.linalg.solve(a @ a.T, a @ g_e)
-        h = self._dense_k() - np.diag(self._ds * (mu[0] * cs + mu[1] * sn))
-        q, _ = np.linalg.qr(a.T, mode="complete")
-        z = q[:, 2:]
-        return mu, z, z.T @ h @ z, z.T @ g_e
+    def _negative_curvature(self, theta, mu, pose, sigma, iters: int = 12):
+        """Direction of most negative curvature of the reduced Hessian (inverse iteration on
+        the KKT matrix shifted by ``sigma``, which makes the reduced matrix positive definite)."""
+        rng = np.random.default_rng(12345)             # deterministic symmetry breaking
+        v = rng.standard_normal(self._n)
+        for _ in range(iters):
+            res = self._kkt_step(theta, mu, pose, sigma, rhs=v)
+            if res is None:
+                break
+            x = res[0]
+            nrm = float(np.abs(x).max())
+            if not math.isfinite(nrm) or nrm == 0.0:
+                break
+            v = x / nrm
+        return v
 
-    def _is_stable(self, theta, mu, pose) -> bool:
-        _, z, hr, _ = self._reduced_hessian(theta, pose)
-        return bool(np.linalg.eigvalsh(hr)[0] > 0.0)
+    def _descend(self, theta: np.ndarray, pose: tuple, handover: float = 0.05,
+                 max_iter: int = 400):
+        """Energy descent on the constraint manifold (inertia-corrected Newton), O(n) a step.
 
-    def _descend(self, theta: np.ndarray, pose: tuple, max_iter: int = 500):
-        """Saddle-free Newton descent of the energy on the constraint manifold.
-
-        Each iteration: least-squares multipliers, reduced gradient ``Z^T grad E`` and reduced
-        Hessian ``Z^T H Z`` (Z: orthonormal null space of A), step ``-V |W|^-1 V^T g`` (negative
-        curvature turned into descent; at a saddle, a step along the most negative
-        eigenvector), projected back onto the constraints, with backtracking on the energy.
-        Stops near a minimum whose reduced Hessian is positive definite (Newton polishes it).
-        Dense O(n^3) per iteration: only for cold starts and snap-throughs.
+        Each iteration: least-squares multipliers; the smallest shift ``sigma`` in
+        ``{0, s0, 4 s0, ...}`` for which the reduced Hessian of ``H + sigma I`` is positive
+        definite (inertia test); the KKT step with that Hessian, a descent direction of the
+        energy on the manifold; projection back onto the constraints and backtracking on the
+        energy. At a saddle (tiny step with sigma > 0) it moves along the direction of most
+        negative curvature. Stops when sigma = 0 and the step is below ``handover`` [rad]:
+        the iterate is then in the basin of a stable minimum, which Newton polishes.
         """
         x0, y0, p0, x1, y1, p1 = pose
         dx, dy = x1 - x0, y1 - y0
         theta, _ = self._project(np.array(theta, dtype=float), dx, dy)
         energy = self._energy(theta, p0, p1)
-        floor = 1e-3 * self._kmin
+        s0 = self._kmin
+        sigma_prev = 0.0
         mu = np.zeros(2)
         it = 0
         for it in range(1, max_iter + 1):
-            mu, z, hr, gr = self._reduced_hessian(theta, pose)
-            wv, vv = np.linalg.eigh(hr)
-            coef = vv.T @ gr
-            gnorm = float(np.abs(gr).max())
-            if wv[0] > floor and gnorm < 1e-6 * self._kmin:
-                break                               # in the basin of a stable minimum
-            pr = -vv @ (coef / np.maximum(np.abs(wv), floor))
-            if wv[0] < -floor and float(np.abs(pr).max()) < 0.05:
-                sgn = -1.0 if coef[0] > 0.0 else 1.0   # escape a saddle along negative curvature
-                pr = pr + 0.1 * sgn * vv[:, 0]
-            p = z @ pr
-            big = float(np.abs(p).max())
-            if big > 0.3:
-                p *= 0.3 / big
-                pr = pr * (0.3 / big)
-            pred = -float(gr @ pr)                  # first-order decrease (>= 0)
+            d = np.diff(np.concatenate(([p0], theta, [p1])))
+            wd = self._w * d
+            mu = self._ls_multipliers(theta, 2.0 * (wd[:-1] - wd[1:]))
+            sigma = 0.0 if sigma_prev < 4.0 * s0 else sigma_prev / 4.0
+            res = None
+            for _ in range(60):
+                res = self._kkt_step(theta, mu, pose, sigma)
+                if res is not None and res[3]:
+                    break
+                sigma = max(4.0 * sigma, s0)
+            if res is None or not res[3]:
+                break
+            delta, mu_k, g_e, _ = res
+            sigma_prev = sigma
+            step = float(np.abs(delta).max())
+            if sigma == 0.0 and step < handover:
+                mu = mu_k
+                break
+            pred = -float(g_e @ delta)
+            if sigma > 0.0 and step < 1e-3:
+                # (near) a saddle: leave along the most negative curvature, either way
+                v = self._negative_curvature(theta, mu, pose, sigma)
+                best = None
+                for sgn in (1.0, -1.0):
+                    trial, ok = self._project(theta + 0.1 * sgn * v, dx, dy)
+                    if ok:
+                        e_t = self._energy(trial, p0, p1)
+                        if e_t < energy and (best is None or e_t < best[1]):
+                            best = (trial, e_t)
+                if best is None:
+                    break
+                theta, energy = best
+                continue
+            if step > 0.3:
+                delta = delta * (0.3 / step)
+                pred *= 0.3 / step
             alpha = 1.0
             accepted = False
-            for _ in range(40):
-                trial, ok = self._project(theta + alpha * p, dx, dy)
+            for _ in range(30):
+                trial, ok = self._project(theta + alpha * delta, dx, dy)
                 if ok:
                     e_t = self._energy(trial, p0, p1)
-                    if e_t < energy - 1e-4 * alpha * pred or (e_t < energy and pred <= 1e-14):
+                    if e_t <= energy - 1e-4 * alpha * max(pred, 0.0) and e_t <= energy:
                         theta, energy, accepted = trial, e_t, True
                         break
                 alpha *= 0.5
             if not accepted:
-                break                                # no descent possible: hand over to Newton
+                break
         return theta, mu, it
 
     def _make_shape(self, theta, mu, pose, iters, stable, method) -> RodShape:

@@ -293,6 +293,8 @@ class Robot:
         self.servers: dict[str, asyncio.base_events.Server] = {}
         self.frozen_backlog: list = []
         self.n_ticks = 0
+        self.speedl_packages = 0  # speedL data packages received
+        self.speedl_seen = 0  # ... of which the script has taken the time of
         if opts.program_running:
             self._start_program()
 
@@ -363,6 +365,8 @@ class Robot:
                 self.in_double[int(name.rsplit("_", 1)[1])] = float(val)
         if cmd is not None:
             self.last_input = time.monotonic()
+            if cmd == CMD_SPEEDL:
+                self.speedl_packages += 1
             if cmd != 0:
                 row = {"id": cmd, "name": CMD_NAMES.get(cmd, f"cmd{cmd}")}
                 if cmd == CMD_SPEEDL or cmd == CMD_SPEEDJ:
@@ -412,7 +416,9 @@ class Robot:
             if not all(math.isfinite(v) for v in vals):
                 self.stop_program("runtime error: non-finite speedL argument", at_once=False)
                 return False
-            if cmd == CMD_SPEEDL:
+            if cmd == CMD_SPEEDL and self.speedl_packages != self.speedl_seen:
+                # a new speedL call (the script re-reads the same registers every cycle)
+                self.speedl_seen = self.speedl_packages
                 self.target = list(d[0:6])
                 self.accel = max(1e-6, d[6])
                 self.speed_until = now + d[7] if (self.o.speedl_time_stops and d[7] > 0) else math.inf
@@ -518,10 +524,7 @@ class Robot:
             self.frozen = True
             return "ok frozen"
         if cmd == "thaw":
-            self.frozen = False
-            backlog, self.frozen_backlog = self.frozen_backlog, []
-            for fn in backlog:
-                fn()
+            self.thaw()
             return "ok thawed"
         if cmd == "unlock":
             if self.safety_bits & (1 << SAFETY_PROTECTIVE):
@@ -536,7 +539,7 @@ class Robot:
             self.robot_mode = ROBOT_MODE_RUNNING
             self.slow = 0.0
             self.no_script = False
-            self.fault("thaw")
+            self.thaw()
             if self.runtime != PLAYING:
                 self.runtime = STOPPED
             return "ok reset"
@@ -551,6 +554,12 @@ class Robot:
             self.loop.call_soon(self.loop.stop)
             return "ok bye"
         return f"error unknown command {cmd!r}"
+
+    def thaw(self) -> None:
+        self.frozen = False
+        backlog, self.frozen_backlog = self.frozen_backlog, []
+        for fn in backlog:
+            fn()
 
     def drop(self, refuse_s: float) -> None:
         for c in list(self.rtde_conns) + [c for c in self.other_conns if not isinstance(c, ControlConn)]:

@@ -1,0 +1,63 @@
+# rodservo — simulated dry run (the packaged default: `rodservo run --driver sim` uses these values).
+# Every key not written here keeps its default; `rodservo config --reference` lists them all.
+# Units: metres, radians, seconds, pixels. Poses are (x, y, theta) in each arm's base frame.
+
+loop:
+  rate_hz: 30.0              # fixed loop rate
+  max_seconds: 120.0         # time limit of a run (exit code 3)
+
+robot:
+  driver: sim                # sim | fake | ur5
+  arms:
+    - name: left
+      host: 192.168.1.101
+      base_pose: [-0.55, 0.0, 0.0]            # arm base in the table frame (sim and distance limit only)
+      start_pose: [0.35, 0.0, 0.0]
+      workspace_min: [0.29, -0.06, -0.35]
+      workspace_max: [0.41, 0.06, 0.35]
+      saturation: [0.01, 0.01, 0.1]           # |vx|, |vy| [m/s], |wz| [rad/s] (paper V-D)
+    - name: right
+      host: 192.168.1.102
+      base_pose: [0.55, 0.0, 3.141592653589793]
+      start_pose: [0.35, 0.0, 0.0]
+      workspace_min: [0.29, -0.06, -0.35]
+      workspace_max: [0.41, 0.06, 0.35]
+      saturation: [0.01, 0.01, 0.1]
+  gripper_distance: [0.25, 0.47]              # [m]; below the rod length, so it is never over-stretched
+
+rod:
+  length: 0.5
+  segments: 100
+  mode: dual                 # dual: both ends held; single: one end fixed (the paper's simulation)
+
+camera:
+  driver: sim
+  width: 640
+  height: 480
+  max_frame_age_s: 0.1
+
+perception:
+  source: truth              # truth (simulator) | image (rendered frame -> mask -> SOM)
+  n_points: 50
+
+features:
+  kind: pca                  # pca | dae
+  p: 6                       # >= the 6 command axes; the paper's p = 4 leaves 2 pose directions unseen
+
+estimator:
+  kind: bfgs                 # r1 | sr1 | dfp | bfgs
+
+mpc:
+  horizon: 10
+  alpha: 0.9
+  rho: 0.3
+  q: [0.05]
+  coefficients: exact
+
+convergence:
+  t3_px: 1.5
+  hold_s: 0.5
+
+target:
+  mode: random               # random reachable pose | pose | file
+  seed: 1

@@ -1,0 +1,580 @@
+"""The `ur5` driver: two (or one) UR arms over RTDE (ur_rtde), planar velocity control.
+
+Command space per arm: ``[vx, vy, wz]`` in the arm's base frame, sent as
+``speedL([vx, vy, 0, 0, 0, wz], acceleration, speedl_time)``. Pose read back per arm:
+``x, y`` of ``getActualTCPPose()`` and ``theta``, the yaw of the TCP frame about base z
+(``atan2(R[1,0], R[0,0])`` of the rotation vector), unwrapped continuously.
+
+Why worker processes. ur_rtde's constructors hold the GIL while they wait, ``speedStop`` can
+block for minutes, getters return stale values after a disconnect and ``speedL`` returns True
+on a dead connection. So each arm's ``RTDEControlInterface`` + ``RTDEReceiveInterface`` live in
+a worker process of their own (multiprocessing, spawn). The loop and the worker share two small
+blocks of memory (seqlocked arrays of doubles, no locks, no pipes):
+
+* the command block (driver → worker): the newest command, its post time, a mode (run / stop
+  / shutdown) and a stop counter. ``send()`` and ``stop()`` write it and return at once.
+* the state block (worker → driver): the newest pose, controller time stamp, connection,
+  runtime and safety status, a heartbeat, the last stop confirmed. ``read()`` copies it.
+
+Layers that stop the arm when something goes wrong:
+
+1. the driver refuses a bad command (non-finite, above saturation, leaving the workspace box,
+   gripper distance out of range, an arm unhealthy) and sends zero instead (`last_refusal`);
+2. the worker replaces a command the loop has not renewed within ``command_hold_s`` (default
+   ``speedl_time``) by zero velocity, and stops the arm if the driver's process dies;
+3. the controller's RTDE watchdog (``setWatchdog(watchdog_hz)``) stops the program when the
+   worker stops sending (the worker kicks it while idle);
+4. an arm whose worker stops answering (heartbeat older than ``call_timeout_s``), whose
+   connection drops, whose time stamp stops advancing (``stale_timeout_s``), whose program is
+   not running, or that is protective- or emergency-stopped is reported unhealthy by
+   ``read()`` with a one-line reason; the loop then stops both arms and exits 1.
+
+Health verdicts latch: once an arm was unhealthy it stays so until ``connect()`` again
+(``reconnect()`` builds new workers and new interfaces; the library's own reconnect is not used).
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import signal
+import time
+
+import numpy as np
+
+from rodservo.clock import Clock, RealClock
+from rodservo.drivers.base import AXES_PER_ARM, ArmState, RobotDriver, RobotState
+from rodservo.errors import DriverError
+from rodservo.geometry import base_to_world
+
+# --- shared memory layout --------------------------------------------------------------------
+# command block
+C_SEQ, C_CMD_SEQ, C_T_POST, C_VX, C_VY, C_WZ, C_MODE, C_STOP_SEQ = range(8)
+C_LEN = 8
+MODE_IDLE, MODE_RUN, MODE_STOP, MODE_SHUTDOWN = 0, 1, 2, 3
+# state block
+(S_SEQ, S_PHASE, S_HEARTBEAT, S_X, S_Y, S_Z, S_RX, S_RY, S_RZ, S_TS, S_CONNECTED, S_RUNTIME, S_SAFETY,
+ S_STATUS, S_SENT_SEQ, S_SENT_T, S_SENT_OK, S_STOP_SEQ, S_STOP_OK, S_TS_ADVANCED, S_N_SENDS, S_ROBOT_MODE,
+ S_SAFETY_MODE, S_MAX_CALL, S_HAVE_STATE) = range(25)
+S_LEN = 25
+PHASE_STARTING, PHASE_CONNECTING, PHASE_READY, PHASE_FAILED, PHASE_LOST, PHASE_EXITED = range(6)
+ERR_LEN = 600
+
+PLAYING = 2
+RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
+BIT_PROTECTIVE, BIT_SAFEGUARD, BIT_SYSTEM_ESTOP, BIT_ROBOT_ESTOP, BIT_ESTOP, BIT_VIOLATION, BIT_FAULT = 2, 4, 5, 6, 7, 8, 9
+
+
+def _write_block(arr, values: dict) -> None:
+    """Seqlock write (single writer): odd sequence while writing, even when done."""
+    arr[0] = arr[0] + 1.0
+    for k, v in values.items():
+        arr[k] = v
+    arr[0] = arr[0] + 1.0
+
+
+def _read_block(arr, tries: int = 40) -> list[float] | None:
+    """Seqlock read; None when no consistent copy was had (bounded: a few tries, a few yields)."""
+    for i in range(tries):
+        s1 = arr[0]
+        if not int(s1) % 2:
+            data = arr[:]
+            if arr[0] == s1:
+                return data
+        if i >= tries // 2:
+            time.sleep(0)  # let a preempted writer finish
+    return None
+
+
+def _write_text(buf, text: str) -> None:
+    raw = text.encode("utf-8", "replace")[: ERR_LEN - 1]
+    buf[: len(raw) + 1] = raw + b"\0"
+
+
+def _read_text(buf) -> str:
+    raw = bytes(buf[:])
+    return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+
+
+def rotvec_yaw(rv) -> float:
+    """Yaw of a rotation vector's frame about base z: atan2(R[1,0], R[0,0])."""
+    rx, ry, rz = (float(v) for v in rv)
+    th = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if th < 1e-12:
+        return 0.0
+    kx, ky, kz = rx / th, ry / th, rz / th
+    c, s, v = math.cos(th), math.sin(th), 1.0 - math.cos(th)
+    r00 = kx * kx * v + c
+    r10 = ky * kx * v + kz * s
+    return math.atan2(r10, r00)
+
+
+# --- the worker process ----------------------------------------------------------------------
+
+def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int) -> None:  # pragma: no cover - child
+    """One arm: own the ur_rtde interfaces, forward commands, publish state. Runs in a child process."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the loop, which stops us
+    except (ValueError, OSError):
+        pass
+    term = []
+    try:
+        signal.signal(signal.SIGTERM, lambda *_: term.append(1))  # stop the arm, then leave
+    except (ValueError, OSError):
+        pass
+    now = time.monotonic
+    _write_block(st, {S_PHASE: PHASE_CONNECTING, S_HEARTBEAT: now()})
+    try:
+        import rtde_control
+        import rtde_receive
+
+        freq = float(ucfg["rtde_frequency"])
+        recv = rtde_receive.RTDEReceiveInterface(host, freq, list(ucfg["receive_variables"]))
+        if not recv.isConnected():
+            raise RuntimeError("receive interface not connected")
+        ctrl = rtde_control.RTDEControlInterface(host, freq)
+        if not ctrl.isProgramRunning():
+            raise RuntimeError("control script is not running after connect")
+        if ucfg["watchdog_hz"] > 0 and not ctrl.setWatchdog(float(ucfg["watchdog_hz"])):
+            raise RuntimeError("setWatchdog refused by the controller")
+    except Exception as exc:  # noqa: BLE001 - every library failure ends the worker with its text
+        _write_text(err, f"{type(exc).__name__}: {exc}")
+        _write_block(st, {S_PHASE: PHASE_FAILED, S_HEARTBEAT: now()})
+        os._exit(0)
+
+    accel = float(ucfg["acceleration"])
+    t_speedl = float(ucfg["speedl_time"])
+    hold = float(ucfg["command_hold_s"] or ucfg["speedl_time"])
+    keepalive = float(ucfg["keepalive_s"])
+    decel = float(ucfg["stop_deceleration"])
+    poll = float(ucfg["poll_s"])
+    zero6 = [0.0] * 6
+
+    last_cmd_seq = 0.0
+    last_stop_seq = 0.0
+    last_send = 0.0
+    active = False  # a non-zero velocity may be in force
+    last_ts = -1.0
+    ts_advanced = now()
+    n_sends = 0
+    max_call = 0.0
+    playing = True
+    sent_seq, sent_t, sent_ok = 0.0, 0.0, 1.0
+    stop_seq_done, stop_ok = 0.0, 0.0
+
+    def timed(fn, *args):
+        nonlocal max_call
+        t0 = now()
+        try:
+            ok = bool(fn(*args))
+        except Exception:  # noqa: BLE001
+            ok = False
+        max_call = max(max_call, now() - t0)
+        return ok
+
+    def halt():
+        if playing:
+            timed(ctrl.speedL, zero6, decel, t_speedl)
+            timed(ctrl.speedStop, decel)
+
+    while True:
+        t = now()
+        if term or os.getppid() != parent_pid:  # terminated, or the driver's process died: stop, leave
+            halt()
+            os._exit(0)
+        c = _read_block(cmd)
+        mode = int(c[C_MODE]) if c else MODE_IDLE
+        if mode == MODE_SHUTDOWN:
+            halt()
+            if playing:
+                timed(ctrl.stopScript)
+            _write_block(st, {S_PHASE: PHASE_EXITED, S_HEARTBEAT: now()})
+            try:
+                ctrl.disconnect()
+                recv.disconnect()
+            except Exception:  # noqa: BLE001
+                pass
+            os._exit(0)
+        if c and mode == MODE_STOP and c[C_STOP_SEQ] != last_stop_seq:
+            last_stop_seq = c[C_STOP_SEQ]
+            ok1 = timed(ctrl.speedL, zero6, decel, t_speedl) if playing else False
+            ok2 = timed(ctrl.speedStop, decel) if playing else False
+            n_sends += 2
+            active = False
+            last_send = now()
+            stop_seq_done, stop_ok = last_stop_seq, float(ok1 and ok2)
+        elif c and mode == MODE_RUN and playing:
+            fresh = t - c[C_T_POST] < hold
+            v6 = [c[C_VX], c[C_VY], 0.0, 0.0, 0.0, c[C_WZ]]
+            if c[C_CMD_SEQ] != last_cmd_seq and fresh:
+                last_cmd_seq = c[C_CMD_SEQ]
+                ok = timed(ctrl.speedL, v6, accel, t_speedl)
+                n_sends += 1
+                last_send = now()
+                active = any(v6)
+                sent_seq, sent_t, sent_ok = last_cmd_seq, last_send, float(ok)
+            elif t - last_send >= keepalive:
+                if fresh and active:
+                    timed(ctrl.speedL, v6, accel, t_speedl)
+                elif active:  # the loop stopped renewing its command: zero velocity
+                    timed(ctrl.speedL, zero6, accel, t_speedl)
+                    active = False
+                else:
+                    timed(ctrl.kickWatchdog)
+                n_sends += 1
+                last_send = now()
+        elif playing and t - last_send >= keepalive:
+            if active:
+                timed(ctrl.speedL, zero6, accel, t_speedl)
+                active = False
+            else:
+                timed(ctrl.kickWatchdog)
+            last_send = now()
+        # --- state
+        try:
+            connected = bool(recv.isConnected() and ctrl.isConnected())
+            pose = list(recv.getActualTCPPose())
+            ts = float(recv.getTimestamp())
+            runtime = int(recv.getRuntimeState())
+            safety = int(recv.getSafetyStatusBits())
+            status = int(recv.getRobotStatus())
+            rmode = int(recv.getRobotMode())
+            smode = int(recv.getSafetyMode())
+        except Exception as exc:  # noqa: BLE001
+            _write_text(err, f"reading state failed: {type(exc).__name__}: {exc}")
+            _write_block(st, {S_PHASE: PHASE_LOST, S_CONNECTED: 0.0, S_HEARTBEAT: now()})
+            os._exit(0)
+        playing = runtime == PLAYING
+        if ts != last_ts:
+            last_ts, ts_advanced = ts, now()
+        if len(pose) != 6:
+            pose = [math.nan] * 6
+        vals = {S_HEARTBEAT: now(), S_X: pose[0], S_Y: pose[1], S_Z: pose[2], S_RX: pose[3], S_RY: pose[4],
+                S_RZ: pose[5], S_TS: ts, S_CONNECTED: float(connected), S_RUNTIME: runtime, S_SAFETY: safety,
+                S_STATUS: status, S_SENT_SEQ: sent_seq, S_SENT_T: sent_t, S_SENT_OK: sent_ok,
+                S_STOP_SEQ: stop_seq_done, S_STOP_OK: stop_ok, S_TS_ADVANCED: ts_advanced, S_N_SENDS: n_sends,
+                S_ROBOT_MODE: rmode, S_SAFETY_MODE: smode, S_MAX_CALL: max_call, S_HAVE_STATE: 1.0,
+                S_PHASE: PHASE_READY}
+        if not connected:
+            # Never let the library reconnect behind our back: latch, report and leave.
+            _write_text(err, "RTDE connection to the controller lost")
+            vals[S_PHASE] = PHASE_LOST
+            _write_block(st, vals)
+            os._exit(0)
+        _write_block(st, vals)
+        dt = poll - (now() - t)
+        if dt > 0:
+            time.sleep(dt)
+
+
+# --- the driver --------------------------------------------------------------------------------
+
+class _Arm:
+    def __init__(self, cfg, index: int):
+        self.cfg = cfg
+        self.index = index
+        self.name = cfg.name
+        self.host = cfg.host
+        self.proc: mp.process.BaseProcess | None = None
+        self.cmd = None
+        self.st = None
+        self.err = None
+        self.cmd_seq = 0
+        self.stop_seq = 0
+        self.theta: float | None = None
+        self.fault = ""  # latched unhealthy reason
+        self.last_state: list | None = None
+        self.connected = False
+
+
+class UR5Driver(RobotDriver):
+    """UR arms over RTDE, one worker process per arm (see module docstring)."""
+
+    def __init__(self, robot_cfg, clock: Clock | None = None):
+        self.cfg = robot_cfg
+        self.ucfg = robot_cfg.ur5
+        self.clock = clock or RealClock()
+        self.arm_names = tuple(a.name for a in robot_cfg.arms)
+        self._arms = [_Arm(a, i) for i, a in enumerate(robot_cfg.arms)]
+        self._connected = False
+        self.last_refusal: str | None = None
+        self.refusals = 0
+        self.hold_s = float(self.ucfg.command_hold_s or self.ucfg.speedl_time)
+        self._ctx = mp.get_context("spawn")
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def connect(self) -> None:
+        if self._connected:
+            return
+        u = self.ucfg
+        ucfg = {k: getattr(u, k) for k in ("rtde_frequency", "speedl_time", "acceleration", "watchdog_hz",
+                                            "keepalive_s", "command_hold_s", "stop_deceleration", "poll_s",
+                                            "receive_variables")}
+        ucfg["receive_variables"] = list(ucfg["receive_variables"])
+        for arm in self._arms:
+            arm.cmd = self._ctx.RawArray("d", C_LEN)
+            arm.st = self._ctx.RawArray("d", S_LEN)
+            arm.err = self._ctx.RawArray("c", ERR_LEN)
+            arm.cmd_seq = arm.stop_seq = 0
+            arm.theta = None
+            arm.fault = ""
+            arm.last_state = None
+            arm.proc = self._ctx.Process(target=_worker_main, name=f"rodservo-ur5-{arm.name}", daemon=True,
+                                         args=(arm.name, arm.host, ucfg, arm.cmd, arm.st, arm.err, os.getpid()))
+            arm.proc.start()
+        deadline = time.monotonic() + u.connect_timeout_s
+        failure = None
+        pending = list(self._arms)
+        while pending and failure is None:
+            for arm in list(pending):
+                s = _read_block(arm.st)
+                phase = int(s[S_PHASE]) if s else PHASE_STARTING
+                if phase == PHASE_READY and s[S_HAVE_STATE]:
+                    pending.remove(arm)
+                elif phase in (PHASE_FAILED, PHASE_LOST, PHASE_EXITED):
+                    failure = (arm, _read_text(arm.err) or "worker failed")
+                elif not arm.proc.is_alive():
+                    failure = (arm, f"driver worker died during connect (exit code {arm.proc.exitcode})")
+            if pending and failure is None:
+                if time.monotonic() > deadline:
+                    arm = pending[0]
+                    failure = (arm, f"no answer from the controller within {u.connect_timeout_s:g} s")
+                else:
+                    time.sleep(0.005)
+        if failure is not None:
+            self._kill_all()
+            arm, msg = failure
+            raise DriverError(f"arm '{arm.name}' ({arm.host}): cannot connect: {msg}", source="ur5")
+        for arm in self._arms:
+            arm.connected = True
+        self._connected = True
+
+    def reconnect(self) -> None:
+        """New workers, new ur_rtde interfaces (the library's own reconnect is not used)."""
+        self.disconnect()
+        self.connect()
+
+    def disconnect(self) -> None:
+        if not any(a.proc is not None for a in self._arms):
+            self._connected = False
+            return
+        for arm in self._arms:
+            if arm.proc is not None and arm.proc.is_alive():
+                self._post(arm, mode=MODE_SHUTDOWN)
+        deadline = time.monotonic() + self.ucfg.disconnect_timeout_s
+        for arm in self._arms:
+            if arm.proc is not None:
+                arm.proc.join(max(0.0, deadline - time.monotonic()))
+        self._kill_all()
+
+    def _kill_all(self) -> None:
+        for arm in self._arms:
+            p = arm.proc
+            if p is not None:
+                if p.is_alive():
+                    p.kill()
+                p.join(2.0)
+                try:
+                    p.close()
+                except ValueError:
+                    pass
+            arm.proc = None
+            arm.connected = False
+        self._connected = False
+
+    def kill_worker(self, name: str) -> None:
+        """Kill one arm's worker (its controller's watchdog then stops the arm)."""
+        for arm in self._arms:
+            if arm.name == name and arm.proc is not None and arm.proc.is_alive():
+                arm.proc.kill()
+
+    def __del__(self):  # best effort: never leave workers behind
+        try:
+            self._kill_all()
+        except Exception:  # noqa: BLE001
+            pass
+
+    # --- state ------------------------------------------------------------------------------
+    def _post(self, arm: _Arm, *, mode: int, v=(0.0, 0.0, 0.0)) -> None:
+        vals = {C_MODE: float(mode), C_T_POST: time.monotonic()}
+        if mode == MODE_RUN:
+            arm.cmd_seq += 1
+            vals.update({C_CMD_SEQ: float(arm.cmd_seq), C_VX: float(v[0]), C_VY: float(v[1]), C_WZ: float(v[2])})
+        elif mode == MODE_STOP:
+            arm.stop_seq += 1
+            vals.update({C_STOP_SEQ: float(arm.stop_seq), C_VX: 0.0, C_VY: 0.0, C_WZ: 0.0})
+        _write_block(arm.cmd, vals)
+
+    def _arm_state(self, arm: _Arm, t: float) -> tuple[ArmState, list | None]:
+        u = self.ucfg
+        where = f"(controller {arm.host})"
+        if arm.proc is None or arm.st is None:
+            return ArmState(arm.name, np.full(3, np.nan), math.nan, connected=False, healthy=False,
+                            reason=f"not connected {where}"), None
+        s = _read_block(arm.st)
+        if s is None:  # the worker was preempted in the middle of a write: use the last snapshot
+            s = arm.last_state
+        else:
+            arm.last_state = s
+        reason, connected = "", True
+        if s is None:
+            reason = f"driver worker state unreadable {where}"
+        elif not s[S_HAVE_STATE]:
+            reason, connected = f"no state received yet {where}", False
+        if s is not None and not reason:
+            phase = int(s[S_PHASE])
+            alive = arm.proc.is_alive()
+            bits = int(s[S_SAFETY])
+            if phase == PHASE_LOST:
+                reason, connected = f"{_read_text(arm.err) or 'connection lost'} {where}", False
+            elif not alive or phase == PHASE_EXITED:
+                reason, connected = f"driver worker died (exit code {arm.proc.exitcode}) {where}", False
+            elif t - s[S_HEARTBEAT] > u.call_timeout_s:
+                reason, connected = (f"driver worker not answering for {t - s[S_HEARTBEAT]:.2f} s "
+                                     f"(stuck in a ur_rtde call?) {where}"), False
+            elif not s[S_CONNECTED]:
+                reason, connected = f"RTDE connection lost {where}", False
+            elif bits & ((1 << BIT_ESTOP) | (1 << BIT_ROBOT_ESTOP) | (1 << BIT_SYSTEM_ESTOP)):
+                reason = f"emergency stop {where}"
+            elif bits & (1 << BIT_PROTECTIVE):
+                reason = f"protective stop {where}"
+            elif bits & (1 << BIT_SAFEGUARD):
+                reason = f"safeguard stop {where}"
+            elif bits & ((1 << BIT_VIOLATION) | (1 << BIT_FAULT)):
+                reason = f"safety fault (safety status bits {bits:#x}) {where}"
+            elif int(s[S_RUNTIME]) != PLAYING:
+                rs = RUNTIME_NAMES.get(int(s[S_RUNTIME]), str(int(s[S_RUNTIME])))
+                reason = f"control program not running (runtime state {rs}) {where}"
+            elif t - s[S_TS_ADVANCED] > u.stale_timeout_s:
+                reason = f"controller state stale: time stamp not advancing for {t - s[S_TS_ADVANCED]:.2f} s {where}"
+        if reason and not arm.fault:
+            arm.fault = reason
+        if arm.fault:
+            reason = arm.fault
+            if "connection" in reason or "worker" in reason or "not connected" in reason:
+                connected = False
+        if s is not None and s[S_HAVE_STATE]:
+            yaw = rotvec_yaw(s[S_RX:S_RZ + 1])
+            if arm.theta is None or not math.isfinite(arm.theta):
+                arm.theta = yaw
+            else:
+                arm.theta = arm.theta + (yaw - arm.theta + math.pi) % (2 * math.pi) - math.pi
+            pose = np.array([s[S_X], s[S_Y], arm.theta], dtype=float)
+            ts = float(s[S_TS])
+        else:
+            pose, ts = np.full(3, np.nan), math.nan
+        return ArmState(arm.name, pose, ts, connected=connected, healthy=not reason, reason=reason), s
+
+    def read(self) -> RobotState:
+        t = time.monotonic()
+        arms = tuple(self._arm_state(a, t)[0] for a in self._arms)
+        return RobotState(arms=arms, t_read=self.clock.now())
+
+    # --- commands ------------------------------------------------------------------------------
+    def check_command(self, cmd: np.ndarray, state: RobotState) -> str:
+        """'' when `cmd` may be sent, else the reason it is refused (the last line of defence)."""
+        n = self.n_axes
+        if cmd.shape != (n,):
+            return f"command has shape {cmd.shape}; ({n},) expected"
+        if not np.all(np.isfinite(cmd)):
+            i = int(np.flatnonzero(~np.isfinite(cmd))[0])
+            return f"non-finite command value {cmd[i]} at index {i}"
+        u = self.ucfg
+        h = self.hold_s
+        world_now, world_next = [], []
+        for i, (arm, a) in enumerate(zip(self._arms, state.arms)):
+            v = cmd[AXES_PER_ARM * i: AXES_PER_ARM * (i + 1)]
+            if not np.any(v):
+                pass
+            elif not (a.connected and a.healthy):
+                return f"arm '{arm.name}' is not healthy ({a.reason})"
+            sat = np.asarray(arm.cfg.saturation, float)
+            for k, ax in enumerate(("vx", "vy", "wz")):
+                if abs(v[k]) > sat[k] * (1.0 + u.saturation_tolerance) + 1e-12:
+                    return f"arm '{arm.name}' {ax} = {v[k]:.6g} exceeds saturation {sat[k]:g}"
+            if not np.all(np.isfinite(a.pose)):
+                if np.any(v):
+                    return f"arm '{arm.name}': no pose known yet"
+                world_now.append(None)
+                world_next.append(None)
+                continue
+            lo = np.asarray(arm.cfg.workspace_min, float) - np.asarray(u.workspace_tolerance, float)
+            hi = np.asarray(arm.cfg.workspace_max, float) + np.asarray(u.workspace_tolerance, float)
+            nxt = a.pose + v * h
+            for k, ax in enumerate(("x", "y", "theta")):
+                if (nxt[k] > hi[k] and v[k] > 0) or (nxt[k] < lo[k] and v[k] < 0):
+                    return (f"arm '{arm.name}' would leave its workspace: {ax} -> {nxt[k]:.4f} "
+                            f"outside [{arm.cfg.workspace_min[k]:g}, {arm.cfg.workspace_max[k]:g}]")
+            world_now.append(base_to_world(arm.cfg.base_pose, a.pose)[:2])
+            world_next.append(base_to_world(arm.cfg.base_pose, nxt)[:2])
+        if len(self._arms) == 2 and all(w is not None for w in world_now + world_next):
+            d0 = float(np.linalg.norm(world_now[0] - world_now[1]))
+            d1 = float(np.linalg.norm(world_next[0] - world_next[1]))
+            dmin, dmax = self.cfg.gripper_distance
+            tol = u.distance_tolerance
+            if (d1 > dmax + tol and d1 > d0) or (d1 < dmin - tol and d1 < d0):
+                return f"gripper distance would become {d1:.4f} m, outside [{dmin:g}, {dmax:g}]"
+        return ""
+
+    def send(self, command: np.ndarray) -> np.ndarray:
+        if not self._connected:
+            raise DriverError("ur5 driver: send() before connect()", source="ur5")
+        try:
+            cmd = np.asarray(command, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            cmd = np.full(self.n_axes + 1, np.nan)
+        reason = self.check_command(cmd, self.read())
+        if reason:
+            self.last_refusal = reason
+            self.refusals += 1
+            out = np.zeros(self.n_axes)
+        else:
+            out = cmd.copy()
+        for i, arm in enumerate(self._arms):
+            if arm.proc is not None:
+                self._post(arm, mode=MODE_RUN, v=out[AXES_PER_ARM * i: AXES_PER_ARM * (i + 1)])
+        return out
+
+    def stop(self, timeout: float = 0.5) -> bool:
+        deadline = time.monotonic() + max(0.0, float(timeout))
+        waiting = []
+        for arm in self._arms:
+            if arm.proc is not None and arm.cmd is not None:
+                self._post(arm, mode=MODE_STOP)
+                waiting.append(arm)
+        confirmed = {a.name: False for a in self._arms}
+        while waiting:
+            for arm in list(waiting):
+                s = _read_block(arm.st)
+                if s is not None and s[S_STOP_SEQ] >= arm.stop_seq:
+                    confirmed[arm.name] = bool(s[S_STOP_OK])
+                    waiting.remove(arm)
+                elif arm.proc is None or not arm.proc.is_alive():
+                    waiting.remove(arm)
+            if not waiting:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            time.sleep(min(0.001, left))
+        self.last_stop = confirmed
+        return all(confirmed.values())
+
+    def describe(self) -> dict:
+        u = self.ucfg
+        d = super().describe()
+        d.update(hosts={a.name: a.host for a in self._arms}, connected=self._connected,
+                 speedl_time=u.speedl_time, acceleration=u.acceleration, watchdog_hz=u.watchdog_hz,
+                 command_hold_s=self.hold_s, rtde_frequency=u.rtde_frequency)
+        return d
+
+    def worker_stats(self) -> dict:
+        """Per arm: commands sent, the longest ur_rtde call seen in the worker [s], stop status."""
+        out = {}
+        for arm in self._arms:
+            s = _read_block(arm.st) if arm.st is not None else None
+            if s:
+                out[arm.name] = {"sends": int(s[S_N_SENDS]), "max_call_s": s[S_MAX_CALL],
+                                 "runtime_state": RUNTIME_NAMES.get(int(s[S_RUNTIME]), "?"),
+                                 "safety_status_bits": int(s[S_SAFETY]), "timestamp": s[S_TS]}
+        return out

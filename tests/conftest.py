@@ -1,0 +1,34 @@
+"""Shared fixtures: small, fast configurations of the simulated rig."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from rodservo.config.schema import Config  # noqa: E402
+
+
+def near_target_config(**changes) -> Config:
+    """Default sim config with a close target pose, so a real-time run converges in seconds."""
+    cfg = Config()
+    cfg.target.mode = "pose"
+    cfg.target.pose = [0.36, 0.012, 0.08, 0.34, -0.01, -0.06]
+    cfg.loop.max_seconds = 40.0
+    for k, v in changes.items():
+        section, key = k.split("__")
+        setattr(getattr(cfg, section), key, v)
+    return cfg
+
+
+@pytest.fixture
+def near_cfg():
+    return near_target_config()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

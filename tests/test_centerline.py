@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+
+from rodservo.bench.centerline import analytic_rod_px, errors, make_frame
+from rodservo.controller import centerline as cl
+from rodservo.geometry import polyline_length
+
+
+def _mask(img, t=120):
+    return (img.max(axis=2) <= t).astype(np.uint8)
+
+
+@pytest.mark.parametrize("kind", ["straight", "bent", "s_shape", "strong", "random"])
+def test_som_accuracy_order_ends(kind):
+    rng = np.random.default_rng(["straight", "bent", "s_shape", "strong", "random"].index(kind) + 11)
+    img, rod, truth = make_frame(kind, "noise", rng)
+    pts = cl.som_centerline(_mask(img), 50)
+    assert pts.shape == (50, 2)
+    mean, worst, end, oriented = errors(pts, rod, truth)
+    assert mean < 1.0 and worst < 4.0 and end < 2.0
+    assert pts[0, 0] >= pts[-1, 0]  # cold start: larger-u end first
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert seg.std() / seg.mean() < 0.02  # equal arc-length spacing
+    assert abs(polyline_length(pts) - 500.0) < 6.0
+
+
+def test_warm_start_keeps_order_and_accuracy():
+    rng = np.random.default_rng(5)
+    img, rod, truth = make_frame("s_shape", "clean", rng)
+    cold = cl.som_centerline(_mask(img), 50)
+    rev = cold[::-1].copy()
+    warm = cl.som_centerline(_mask(img), 50, init=rev)
+    assert np.linalg.norm(warm[0] - rev[0]) < 3.0  # the order of init is kept
+    mean, worst, end, _ = errors(warm, rod, truth)
+    assert mean < 1.0 and worst < 4.0 and end < 2.0
+
+
+def test_offset_for_crops():
+    img, rod, truth = make_frame("bent", "clean", np.random.default_rng(2))
+    m = _mask(img)
+    full = cl.som_centerline(m, 50)
+    crop = cl.som_centerline(m[50:, 20:], 50, offset=(20, 50))
+    assert np.abs(full - crop).max() < 0.5
+
+
+def test_orient_chain_by_marker():
+    p = np.stack([np.linspace(0, 100, 10), np.zeros(10)], axis=1)
+    assert cl.orient_chain(p, (105, 0))[0, 0] == 100
+    assert cl.orient_chain(p, (-5, 0))[0, 0] == 0
+
+
+def test_self_intersection_and_turn():
+    t = np.linspace(-np.pi, np.pi, 60)
+    loop = np.stack([20 * t - 50 * np.sin(t), 50 * np.cos(t)], axis=1)  # prolate cycloid: one loop
+    assert cl.chain_self_intersects(loop)
+    assert cl.chain_self_intersects(np.array([[0, 0], [10, 0], [10, 10], [5, -5]], float))
+    assert not cl.chain_self_intersects(np.stack([t, np.sin(t)], axis=1))
+    assert cl.max_turn_deg(np.array([[0, 0], [10, 0], [0, 0.5]])) > 170
+
+
+def test_reference_methods_run():
+    img, rod, truth = make_frame("bent", "clean", np.random.default_rng(3))
+    m = _mask(img)
+    sk = cl.skeleton_centerline(m, 50)
+    assert errors(sk, rod, truth)[0] < 1.0
+    ps = cl.som_per_sample(m, 50, steps=3000)
+    assert ps.shape == (50, 2) and errors(ps, rod, truth)[0] < 3.0
+    c = cl.competitive_learning(m, 50, steps=3000, start=truth[0])
+    assert c.shape == (50, 2)
+
+
+def test_zhang_suen_thins_a_bar():
+    m = np.zeros((20, 60), np.uint8)
+    m[8:13, 5:55] = 1
+    sk = cl.zhang_suen_thinning(m)
+    assert sk[:, 20:40].sum(axis=0).max() == 1  # one pixel wide
+    assert sk.sum() > 30
+
+
+def test_assess_verdicts():
+    img, rod, truth = make_frame("bent", "clean", np.random.default_rng(4))
+    fit = cl.som_fit(cl.mask_points(_mask(img)), 50)
+    ok, reason, conf = cl.assess_centerline(fit, expected_length=500.0, expected_half_width=4.0)
+    assert ok and reason == "" and 0 < conf <= 1
+    ok, reason, _ = cl.assess_centerline(fit, expected_length=700.0)
+    assert not ok and "length" in reason
+    ok, reason, _ = cl.assess_centerline(fit, expected_length=500.0, previous=fit.points + 40.0)
+    assert not ok and "jump" in reason
+
+
+def test_empty_mask_raises():
+    with pytest.raises(ValueError):
+        cl.som_centerline(np.zeros((10, 10), np.uint8))

@@ -1,0 +1,93 @@
+"""Data collection: safe random motions, chunked files, interruption and resume."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rodservo.config.schema import Config
+from rodservo.controller.safety import CommandLimiter
+from rodservo.errors import InputError
+from rodservo.learning import dataset as dsio
+from rodservo.learning.collect import collect_to_folder, sim_chunk, step_sizes
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_sim_chunk_poses_safe_small_steps_and_oriented():
+    cfg = Config()
+    res = sim_chunk(cfg, 0, 300, seed=3)
+    lim = CommandLimiter(cfg)
+    assert res.centerlines.shape == (300, cfg.perception.n_points, 2)
+    assert all(lim.pose_violation(r) == "" for r in res.poses)
+    steps = np.abs(np.diff(res.poses, axis=0))
+    assert np.all(steps <= step_sizes(cfg, 0.3) * (1 + 1e-9) + 1e-12)
+    assert np.all(np.diff(res.t) > 0)
+    # first point at the right gripper: the right arm's gripper has the larger table x
+    assert np.all(res.centerlines[:, 0, 0] > res.centerlines[:, -1, 0])
+    assert np.all((res.centerlines >= 0) & (res.centerlines[..., :1] < cfg.camera.width))
+
+
+def test_sim_chunk_deterministic_per_seed_and_index():
+    cfg = Config()
+    a = sim_chunk(cfg, 2, 100, seed=1)
+    b = sim_chunk(cfg, 2, 100, seed=1)
+    c = sim_chunk(cfg, 3, 100, seed=1)
+    assert np.array_equal(a.centerlines, b.centerlines)
+    assert not np.array_equal(a.centerlines, c.centerlines)
+
+
+def test_collect_folder_manifest_refuse_and_resume(tmp_path):
+    cfg = Config()
+    out = tmp_path / "d"
+    rep = collect_to_folder(cfg, out, 450, chunk_size=200, show_progress=False)
+    assert rep.complete and rep.samples == 450 and rep.chunks_total == 3
+    man = dsio.read_manifest(out)
+    assert man["complete"] and man["samples"] == 450 and [c["samples"] for c in man["chunks"]] == [200, 200, 50]
+    ds = dsio.load_dataset(out)
+    assert ds.centerlines.shape == (450, 50, 2) and ds.poses.shape == (450, 6)
+    with pytest.raises(InputError, match="--resume"):
+        collect_to_folder(cfg, out, 450, chunk_size=200, show_progress=False)
+    with pytest.raises(InputError, match="seed"):
+        collect_to_folder(cfg, out, 450, chunk_size=200, seed=5, resume=True, show_progress=False)
+    rep2 = collect_to_folder(cfg, out, 650, chunk_size=200, resume=True, show_progress=False)
+    assert rep2.resumed_chunks == 2 and rep2.samples == 650  # chunk 2 grows from 50 to 200, chunk 3 is new
+
+
+def _chunk_bytes(folder: Path) -> dict[int, bytes]:
+    return {i: p.read_bytes() for i, p in dsio.scan_chunks(folder).items()}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_interrupted_collect_resumes_without_losing_chunks(tmp_path, sig):
+    out = tmp_path / "d"
+    cmd = [sys.executable, "-m", "rodservo.cli", "collect", "--samples", "6000", "--chunk-size", "150",
+           "--out", str(out), "--no-progress", "--workers", "2", "--seed", "4"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 20
+    while time.time() < deadline and len(dsio.scan_chunks(out)) < 3:
+        time.sleep(0.01)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode != 0, "the run must not report success when interrupted"
+    before = _chunk_bytes(out)
+    assert 3 <= len(before) < 40, f"kill came too late ({len(before)} chunks)"
+    assert not list(out.glob(".chunk_*"))  # no temporaries left
+    man = dsio.read_manifest(out)
+    assert not man["complete"] and {c["index"] for c in man["chunks"]} == set(before)
+    r = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    after = _chunk_bytes(out)
+    assert len(after) == 40 and all(after[i] == b for i, b in before.items())  # finished chunks kept as they were
+    ds = dsio.load_dataset(out)
+    assert len(ds) == 6000 and dsio.read_manifest(out)["complete"]
+    # the resumed dataset is the one an uninterrupted run gives
+    ref = sim_chunk(Config(), 39, 150, seed=4)
+    assert np.array_equal(ds.centerlines[-150:], ref.centerlines)

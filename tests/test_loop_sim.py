@@ -1,0 +1,145 @@
+"""The servo loop in simulation (simulated clock): phases, convergence, holds, faults, schedule."""
+import numpy as np
+import pytest
+
+from conftest import near_target_config
+from rodservo.clock import RealClock, SimClock
+from rodservo.controller.estimators import ESTIMATORS
+from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT, EXIT_TIME_LIMIT, ServoLoop
+from rodservo.runlog import RunLog, read_runlog
+from rodservo.session import build_session
+
+
+def make_loop(cfg, clock=None, log=None, **kw):
+    clock = clock or SimClock()
+    s = build_session(cfg, clock, **kw)
+    s.robot.connect()
+    s.camera.connect()
+    loop = ServoLoop(cfg, s.robot, s.camera, s.features, s.servo, clock, extractor=s.extractor, log=log,
+                     pose_tap=s.pose_tap)
+    return loop, s
+
+
+@pytest.mark.parametrize("kind", ESTIMATORS)
+def test_each_estimator_converges_to_the_recorded_target(kind):
+    cfg = near_target_config()
+    cfg.estimator.kind = kind
+    loop, s = make_loop(cfg)
+    res = loop.run(max_seconds=60)
+    assert res.exit_code == EXIT_CONVERGED, res.reason
+    assert res.summary["final_t3_px"] <= 2.0
+    assert s.servo.target is not None and s.servo.target.pose is not None
+    assert res.summary["stop_confirmed"] is True
+    assert np.all(s.robot._active == 0)  # stopped at the end
+
+
+def test_schedule_is_absolute_and_logged(tmp_path):
+    cfg = near_target_config()
+    log = RunLog(tmp_path / "run.jsonl")
+    loop, _ = make_loop(cfg, log=log)
+    res = loop.run(max_seconds=5)
+    log.close()
+    assert res.exit_code == EXIT_TIME_LIMIT
+    recs = read_runlog(tmp_path / "run.jsonl")
+    ts = np.array([r["t"] for r in recs if r["type"] == "cycle"])
+    np.testing.assert_allclose(ts - ts[0], np.arange(len(ts)) / 30, atol=2e-6)  # k·dt, no drift (log keeps 6 decimals)
+    assert recs[-1]["type"] == "summary" and recs[-1]["outcome"] == "time_limit"
+    assert any(r.get("name") == "stop" for r in recs)
+
+
+def test_every_command_sent_is_within_saturation():
+    cfg = near_target_config()
+    loop, s = make_loop(cfg)
+    s.robot.keep_history = True
+    loop.run(max_seconds=60)
+    sent = np.array([c for _, c in s.robot.sent])
+    assert len(sent) > 100
+    assert np.all(np.abs(sent) <= loop.limiter.saturation * (1 + 1e-9))
+    assert np.all(s.robot._active == 0)  # stop() zeroed the arms at the end
+
+
+class _Boom:
+    def __init__(self, inner, after, exc):
+        self.inner, self.after, self.exc, self.n = inner, after, exc, 0
+        self.p, self.n_points = inner.p, inner.n_points
+
+    def encode(self, c):
+        self.n += 1
+        if self.n > self.after:
+            if self.exc == "nan":
+                return np.full(self.p, np.nan)
+            raise RuntimeError("feature model exploded")
+        return self.inner.encode(c)
+
+
+@pytest.mark.parametrize("exc,match", [("raise", "internal error: RuntimeError"), ("nan", "not finite")])
+def test_exceptions_and_nan_features_stop_the_robots(exc, match):
+    cfg = near_target_config()
+    loop, s = make_loop(cfg)
+    loop.features = _Boom(s.features, 100, exc)
+    res = loop.run(max_seconds=60)
+    assert res.exit_code == EXIT_FAULT
+    assert match in res.reason
+    assert res.summary["stop_confirmed"] is True
+    assert np.all(s.robot._active == 0)
+
+
+class _StaleCamera:
+    """Frames stop being fresh after `after` reads (a frozen camera)."""
+
+    def __init__(self, inner, after):
+        self.inner, self.after, self.n, self.last = inner, after, 0, None
+
+    def connect(self):
+        pass
+
+    def disconnect(self):
+        pass
+
+    def read_latest(self):
+        self.n += 1
+        if self.n <= self.after or self.last is None:
+            self.last = self.inner.read_latest()
+        return self.last
+
+
+def test_stale_frames_hold_then_stop_after_the_hold_timeout():
+    cfg = near_target_config()
+    cfg.loop.hold_timeout_s = 1.0
+    loop, s = make_loop(cfg)
+    loop.camera = _StaleCamera(s.camera, 90)
+    res = loop.run(max_seconds=60)
+    assert res.exit_code == EXIT_FAULT
+    assert "hold for more than 1 s: camera frame too old" in res.reason
+    # during the hold nothing moved: all commands after the freeze (+ the age limit) were zero
+    assert res.summary["fault_to_stop_s"] is not None and res.summary["fault_to_stop_s"] < 0.05
+
+
+def test_time_limit_gives_exit_3():
+    cfg = near_target_config()
+    loop, _ = make_loop(cfg)
+    res = loop.run(max_seconds=2.0)
+    assert res.exit_code == EXIT_TIME_LIMIT and res.outcome == "time_limit"
+
+
+class _SlowCamera(_StaleCamera):
+    def __init__(self, inner, delay):
+        super().__init__(inner, 10**9)
+        self.delay = delay
+
+    def read_latest(self):
+        import time
+
+        time.sleep(self.delay)
+        return self.inner.read_latest()
+
+
+def test_repeated_overruns_stop_the_run_and_the_schedule_skips_ahead():
+    cfg = near_target_config()
+    cfg.loop.max_consecutive_overruns = 5
+    clock = RealClock()
+    loop, s = make_loop(cfg, clock=clock)
+    loop.camera = _SlowCamera(s.camera, 0.045)  # every cycle longer than 33 ms
+    res = loop.run(max_seconds=10)
+    assert res.exit_code == EXIT_FAULT and "overruns in a row" in res.reason
+    assert loop.overruns == 5 and loop.cycles == 5  # skipped ahead: one cycle per overrun, no burst
