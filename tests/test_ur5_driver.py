@@ -213,7 +213,7 @@ def test_fault_makes_the_arm_unhealthy_within_bound_and_stop_still_returns(fault
             pass
     else:
         assert fake_pair["left"].command(line).startswith("ok")
-    s, waited = wait_until(lambda: (lambda st: st if not st.healthy else None)(d.read()), 2.0, step=1 / 30)
+    s, waited = wait_until(lambda: (lambda st: st if not st.healthy else None)(d.read()), 2.0, step=0.002)
     assert s is not None, f"{fault}: never reported unhealthy"
     assert waited < FAULT_BOUND_S, f"{fault}: reported after {waited:.3f} s"
     reason = s.fault_reason

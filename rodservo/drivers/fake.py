@@ -101,6 +101,7 @@ class FakeRobotDriver(RobotDriver):
         self._t0 = None
         self.connected = False
         self.commands_sent: list[tuple[float, np.ndarray]] = []
+        self.stop_calls: list[float] = []  # clock times of each stop() call
 
     # -- fault injection ---------------------------------------------------
     def inject(self, arm: str, fault: str, at: float | None = None) -> None:
@@ -208,6 +209,7 @@ class FakeRobotDriver(RobotDriver):
 
     def stop(self, timeout: float = 0.5) -> bool:
         """Zero velocity to every arm at once (bypassing latency); True if all acknowledge in time."""
+        self.stop_calls.append(self.clock.now())
         deadline = time.monotonic() + timeout
         self._seq += 1
         seq = self._seq

@@ -129,17 +129,9 @@ class _Extractor:
     """Centerline from a rendered image through the project's image pipeline."""
 
     def __init__(self, cfg: Config):
-        from rodservo.controller import image_pipeline as ip
+        from rodservo.controller.image_pipeline import ImagePipeline
 
-        for name in ("make_extractor", "from_config"):
-            if hasattr(ip, name):
-                self.impl = getattr(ip, name)(cfg)
-                break
-        else:
-            cls = getattr(ip, "ImagePipeline", None) or getattr(ip, "CenterlineExtractor", None)
-            if cls is None:
-                raise InputError("--source image: rodservo.controller.image_pipeline has no extractor")
-            self.impl = cls.from_config(cfg) if hasattr(cls, "from_config") else cls(cfg)
+        self.impl = ImagePipeline(cfg.perception, cfg.camera.width, cfg.camera.height)
 
     def __call__(self, image):
         res = self.impl.extract(image)

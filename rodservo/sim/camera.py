@@ -84,14 +84,18 @@ def _densify(poly: np.ndarray, max_len: float) -> np.ndarray:
     p = np.asarray(poly, float)
     seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
     k = np.maximum(1, np.ceil(seg / max_len).astype(int))
-    parts = [p[i] + (p[i + 1] - p[i]) * (np.arange(k[i])[:, None] / k[i]) for i in range(len(seg))]
-    return np.concatenate(parts + [p[-1:]], axis=0)
+    i = np.repeat(np.arange(len(seg)), k)
+    f = (np.arange(len(i)) - np.repeat(np.cumsum(k) - k, k)) / np.repeat(k, k)
+    return np.concatenate([p[i] + (p[i + 1] - p[i]) * f[:, None], p[-1:]], axis=0)
 
 
-def polyline_distance_px(width: int, height: int, poly_px: np.ndarray, radius: float) -> np.ndarray:
-    """Exact distance [px] of every pixel centre to a polyline, where it is below `radius`
-    (+1); elsewhere +inf. float32 (height, width)."""
-    dist = np.full(height * width, np.inf, np.float32)
+def polyline_distance_px(width: int, height: int, poly_px: np.ndarray, radius: float,
+                         box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """Exact distance [px] of pixel centres to a polyline, where it is below `radius` (+1);
+    elsewhere +inf. float32 array over `box` = (u0, v0, u1, v1) (default: the whole image)."""
+    u0, v0, u1, v1 = box if box is not None else (0, 0, width, height)
+    bw, bh = u1 - u0, v1 - v0
+    dist = np.full(bh * bw, np.inf, np.float32)
     p = np.asarray(poly_px, float).reshape(-1, 2)
     if len(p) == 1:
         p = np.concatenate([p, p])
@@ -99,20 +103,23 @@ def polyline_distance_px(width: int, height: int, poly_px: np.ndarray, radius: f
     a, b = p[:-1], p[1:]
     r = float(radius) + 1.0
     K = int(np.ceil(3.0 + 2 * r)) + 2
-    corner = np.floor(np.minimum(a, b) - r).astype(int)  # (S, 2)
-    off = np.arange(K)
+    corner = np.floor(np.minimum(a, b) - r).astype(np.int32)  # (S, 2)
+    off = np.arange(K, dtype=np.int32)
     gu = corner[:, 0, None, None] + off[None, None, :]  # (S, 1, K)
     gv = corner[:, 1, None, None] + off[None, :, None]  # (S, K, 1)
-    gu, gv = np.broadcast_arrays(gu, gv)
-    d = b - a
+    d = (b - a).astype(np.float32)
     l2 = np.maximum((d ** 2).sum(1), 1e-12)[:, None, None]
-    t = np.clip(((gu - a[:, 0, None, None]) * d[:, 0, None, None] + (gv - a[:, 1, None, None]) * d[:, 1, None, None]) / l2, 0, 1)
-    du = gu - (a[:, 0, None, None] + t * d[:, 0, None, None])
-    dv = gv - (a[:, 1, None, None] + t * d[:, 1, None, None])
-    dd = np.sqrt(du * du + dv * dv).astype(np.float32)
-    ok = (gu >= 0) & (gu < width) & (gv >= 0) & (gv < height) & (dd <= r)
-    np.minimum.at(dist, (gv[ok] * width + gu[ok]), dd[ok])
-    return dist.reshape(height, width)
+    ax, ay = a[:, 0, None, None].astype(np.float32), a[:, 1, None, None].astype(np.float32)
+    dx, dy = d[:, 0, None, None], d[:, 1, None, None]
+    ru, rv = gu - ax, gv - ay
+    t = np.clip((ru * dx + rv * dy) / l2, 0.0, 1.0)
+    du, dv = ru - t * dx, rv - t * dy
+    dd = np.sqrt(du * du + dv * dv)
+    gu, gv = np.broadcast_arrays(gu, gv)
+    ok = (gu >= u0) & (gu < u1) & (gv >= v0) & (gv < v1) & (dd <= r)
+    idx = ((gv[ok] - v0) * bw + (gu[ok] - u0)).astype(np.intp)  # intp: the fast path of ufunc.at
+    np.minimum.at(dist, idx, dd[ok].astype(np.float32))
+    return dist.reshape(bh, bw)
 
 
 def _blend(img: np.ndarray, coverage: np.ndarray, color) -> None:
@@ -128,8 +135,14 @@ def draw_rod_px(image: np.ndarray, rod_px: np.ndarray, width_px: float, color) -
     anti-aliasing (coverage = clip(width/2 + 0.5 − distance, 0, 1))."""
     h, w = image.shape[:2]
     half = 0.5 * float(width_px)
-    dist = polyline_distance_px(w, h, rod_px, half + 1.0)
-    _blend(image, np.clip(half + 0.5 - dist, 0.0, 1.0), color)
+    p = np.asarray(rod_px, float).reshape(-1, 2)
+    lo = np.floor(p.min(axis=0) - half - 2).astype(int)
+    hi = np.ceil(p.max(axis=0) + half + 3).astype(int)
+    box = (max(0, lo[0]), max(0, lo[1]), min(w, hi[0]), min(h, hi[1]))
+    if box[0] >= box[2] or box[1] >= box[3]:
+        return
+    dist = polyline_distance_px(w, h, p, half + 1.0, box)
+    _blend(image[box[1]:box[3], box[0]:box[2]], np.clip(half + 0.5 - dist, 0.0, 1.0), color)
 
 
 def draw_disc_px(image: np.ndarray, center_px, radius_px: float, color) -> None:
@@ -150,8 +163,8 @@ def draw_disc_px(image: np.ndarray, center_px, radius_px: float, color) -> None:
 def render_px(width: int, height: int, style: SimCameraConfig, rod_px: np.ndarray, markers_px: np.ndarray,
               rng: np.random.Generator | None = None, occluders=None, shadows=None) -> np.ndarray:
     """Render a scene given in pixels: background, rod, marker discs, occluders, shadows, noise, blur."""
-    img = np.empty((height, width, 3), np.uint8)
-    img[:] = np.asarray(style.background, np.uint8)
+    row = np.tile(np.asarray(style.background, np.uint8), width).reshape(1, width, 3)
+    img = np.repeat(row, height, axis=0)  # (a broadcast fill is ~50x slower)
     draw_rod_px(img, np.asarray(rod_px, float), style.rod_width_px, style.rod_color)
     for m in np.asarray(markers_px, float).reshape(-1, 2):
         draw_disc_px(img, m, style.marker_radius_px, style.marker_color)

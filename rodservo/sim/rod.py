@@ -179,7 +179,9 @@ class RodShape:
     ``start``/``end``: the imposed poses (x, y, phi) with the angles as used (unwrapped);
     ``force``: force / EI [1/m^2] that the *end* gripper applies to the rod (the start gripper
     applies the opposite); negative along the chord = compression;
-    ``method``: "newton", "substeps", "descent" (a snap-through or a cold start), "cached".
+    ``method``: how it was found: "newton" (the fast path), "substeps" (a large pose change
+    split into sub-steps), "descent" (energy descent: the branch ended, a snap-through),
+    "cold" (first solve: continuation from a neutral pose), "cached" (same pose again).
     """
 
     points: np.ndarray
@@ -413,7 +415,7 @@ class ElasticRod:
 
         if st is None:
             theta, mu, stable, iters = self._cold_solve(pose)
-            method = "descent"
+            method = "cold"
         elif pose == st["pose"]:
             theta, mu, stable, iters, method = st["theta"], st["mu"], st["stable"], 0, "cached"
         else:
@@ -463,8 +465,22 @@ class ElasticRod:
         return theta, mu, stable, total, method
 
     def _cold_solve(self, pose: tuple):
-        """First solve: an initial guess bent to the ``buckle`` side, then energy descent."""
-        return self._robust(self._initial_guess(pose), pose)
+        """First solve, by continuation from a neutral pose.
+
+        The neutral pose has the same end positions and both end tangents along the chord,
+        where the rod is the symmetric first mode bent to the ``buckle`` side (an initial
+        guess and energy descent find it reliably). The end angles are then turned to the
+        requested ones in sub-steps, as if the grippers had rotated quasi-statically.
+        """
+        x0, y0, p0, x1, y1, p1 = pose
+        chord = math.atan2(y1 - y0, x1 - x0) if (x1, y1) != (x0, y0) else p0
+        neutral = (x0, y0, chord, x1, y1, chord)
+        theta, mu, stable, iters = self._robust(self._initial_guess(neutral), neutral)
+        if pose == neutral:
+            return theta, mu, stable, iters
+        st = {"pose": neutral, "theta": theta, "mu": mu, "stable": stable}
+        theta, mu, stable, more, _ = self._continue(st, pose)
+        return theta, mu, stable, iters + more
 
     def _initial_guess(self, pose: tuple) -> np.ndarray:
         """Tangent angles in the chord frame: linear between the end angles plus a first-mode
