@@ -141,3 +141,33 @@ def test_hsv_rod_segmentation():
     img, rod, truth = make_frame("s_shape", "clean", np.random.default_rng(2))
     res = ImagePipeline(cfg).extract(img)
     assert res.valid and errors(res.points, rod, truth)[0] < 1.0
+
+
+def test_snapshot_command_writes_annotated_frame(tmp_path):
+    import argparse
+
+    from rodservo.commands import snapshot
+    from rodservo.drivers.base import Camera, Frame
+
+    img, rod, truth = make_frame("bent", "noise", np.random.default_rng(9))
+
+    class StillCamera(Camera):
+        def connect(self):
+            self.k = 0
+
+        def read_latest(self):
+            self.k += 1
+            return Frame(image=img, timestamp=0.0, index=self.k)
+
+        def disconnect(self):
+            pass
+
+    p = argparse.ArgumentParser()
+    snapshot.add_arguments(p)
+    out = tmp_path / "snap.png"
+    args = p.parse_args(["--out", str(out), "--frames", "2"])
+    assert snapshot.run(args, camera_factory=lambda cfg, clock: StillCamera()) == 0
+    import cv2
+
+    saved = cv2.imread(str(out))
+    assert saved.shape == img.shape and not np.array_equal(saved, img)

@@ -137,10 +137,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
 
 
-def _stats(times, errs) -> dict:
+def _stats(times, errs, cpu) -> dict:
     t = np.asarray(times) * 1e3
+    c = np.asarray(cpu) * 1e3
     e = np.asarray(errs)
     return {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+            "cpu_median_ms": float(np.median(c)), "cpu_p99_ms": float(np.percentile(c, 99)),
             "mean_px": float(e[:, 0].mean()), "max_px": float(e[:, 1].max()),
             "end_mean_px": float(e[:, 2].mean()), "end_max_px": float(e[:, 2].max()),
             "oriented": float(e[:, 3].mean()), "n": int(len(e))}
@@ -159,18 +161,21 @@ def run(args) -> int:
     if args.skip_slow:
         methods = ["skeleton", "som_cold", "som_warm"]
     times = {m: [] for m in methods}
+    cpu_times = {m: [] for m in methods}
     errs = {m: [] for m in methods}
     per_shape = {}
     stage_cold, stage_warm, stage_errs, invalid = [], [], [], []
+    stage_cold_cpu, stage_warm_cpu = [], []
 
     def timed(fn, reps):
-        best = []
+        wall, cpu = [], []
         out = None
         for _ in range(reps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             out = fn()
-            best.append(time.perf_counter() - t0)
-        return out, float(np.median(best))
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+        return out, (float(np.median(wall)), float(np.median(cpu)))
 
     fi = 0
     for kind in SHAPES:
@@ -186,7 +191,9 @@ def run(args) -> int:
             pimg, _, _ = make_frame(kind, cond, np.random.default_rng(frng.integers(1 << 30)), style, rod_px=prev_rod)
             pipe = ImagePipeline(cfg, 640, 480)
             pres = pipe.extract(pimg)  # learns the length, gives the warm start
+            c0 = time.thread_time()
             res_warm = pipe.extract(img)
+            stage_warm_cpu.append(time.thread_time() - c0)
             stage_warm.append(res_warm.timings["total"])
             if not res_warm.valid:
                 invalid.append(f"{kind}/{cond}: {res_warm.reason}")
@@ -194,7 +201,9 @@ def run(args) -> int:
                 stage_errs.append(errors(res_warm.points, rod, truth))
             cold_pipe = ImagePipeline(cfg, 640, 480)
             cold_pipe.expected_length = pipe.expected_length
+            c0 = time.thread_time()
             rc = cold_pipe.extract(img)
+            stage_cold_cpu.append(time.thread_time() - c0)
             stage_cold.append(rc.timings["total"])
             mask, off = rc.mask, rc.roi[:2]
             pts = cl.mask_points(mask, off)
@@ -217,18 +226,21 @@ def run(args) -> int:
                         continue
                     out, dt = timed(lambda: cl.som_fit(cl.mask_points(mask, off), N, init, **fit_kw).points,
                                     args.repeat)
-                times[m].append(dt)
+                times[m].append(dt[0])
+                cpu_times[m].append(dt[1])
                 e = errors(out, rod, truth)
                 errs[m].append(e)
                 per_shape.setdefault(m, {}).setdefault(kind, []).append(e)
-    rows = {m: _stats(times[m], errs[m]) for m in methods if errs[m]}
+    rows = {m: _stats(times[m], errs[m], cpu_times[m]) for m in methods if errs[m]}
     print(f"rodservo bench centerline: {fi} rendered 640x480 frames ({', '.join(SHAPES)}; "
           f"{', '.join(CONDITIONS)}), rod {500} px, N = {N}, mask → ordered centerline")
-    print(f"{'method':16s} {'median ms':>9s} {'p99 ms':>8s} {'mean px':>8s} {'max px':>7s} "
-          f"{'end mean':>8s} {'end max':>8s} {'oriented':>8s}")
+    print("times: wall clock (median, p99 over frames of the per-frame median) and thread CPU time")
+    print(f"{'method':16s} {'median ms':>9s} {'p99 ms':>8s} {'cpu med':>8s} {'cpu p99':>8s} {'mean px':>8s} "
+          f"{'max px':>7s} {'end mean':>8s} {'end max':>8s} {'oriented':>8s}")
     for m, r in rows.items():
-        print(f"{m:16s} {r['median_ms']:9.3f} {r['p99_ms']:8.3f} {r['mean_px']:8.3f} {r['max_px']:7.2f} "
-              f"{r['end_mean_px']:8.2f} {r['end_max_px']:8.2f} {r['oriented'] * 100:7.0f}%")
+        print(f"{m:16s} {r['median_ms']:9.3f} {r['p99_ms']:8.3f} {r['cpu_median_ms']:8.3f} {r['cpu_p99_ms']:8.3f} "
+              f"{r['mean_px']:8.3f} {r['max_px']:7.2f} {r['end_mean_px']:8.2f} {r['end_max_px']:8.2f} "
+              f"{r['oriented'] * 100:7.0f}%")
     print("per shape, max distance / end max [px]:")
     for m in rows:
         cells = []
@@ -237,10 +249,13 @@ def run(args) -> int:
             cells.append(f"{kind} {e[:, 1].max():.2f}/{e[:, 2].max():.2f}")
         print(f"  {m:16s} " + "  ".join(cells))
     sw, sc = np.asarray(stage_warm) * 1e3, np.asarray(stage_cold) * 1e3
+    swc, scc = np.asarray(stage_warm_cpu) * 1e3, np.asarray(stage_cold_cpu) * 1e3
     se = np.asarray(stage_errs) if stage_errs else np.zeros((0, 4))
     print(f"frame → centerline stage (markers, ROI, mask, opening, SOM, checks): "
           f"warm p50 {np.median(sw):.2f} ms p99 {np.percentile(sw, 99):.2f} ms; "
           f"cold p50 {np.median(sc):.2f} ms p99 {np.percentile(sc, 99):.2f} ms")
+    print(f"  thread CPU time: warm p50 {np.median(swc):.2f} ms p99 {np.percentile(swc, 99):.2f} ms; "
+          f"cold p50 {np.median(scc):.2f} ms p99 {np.percentile(scc, 99):.2f} ms")
     if len(se):
         print(f"  pipeline output (warm): mean {se[:, 0].mean():.3f} px, max {se[:, 1].max():.2f} px, "
               f"end max {se[:, 2].max():.2f} px, first point at the right gripper {se[:, 3].mean() * 100:.0f}%, "

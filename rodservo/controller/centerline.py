@@ -126,47 +126,51 @@ def _neighbourhood(n: int, sigma: float) -> np.ndarray:
 
 
 def _batch_som(P: np.ndarray, W: np.ndarray, sigmas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batch SOM iterations; returns (nodes, counts, last squared distances M×N)."""
+    """Batch SOM iterations (float32); returns (nodes float64, counts, last squared distances M×N)."""
     n = len(W)
-    Pd = P.astype(np.float64)
-    p2 = np.einsum("ij,ij->i", Pd, Pd)
-    W = W.copy()
+    Pf = np.ascontiguousarray(P, dtype=np.float32)
+    W = np.asarray(W, dtype=np.float32).copy()
+    px, py = Pf[:, 0], Pf[:, 1]
     cnt = np.zeros(n)
     d2 = None
     for sigma in sigmas:
-        d2 = (W * W).sum(1)[None, :] - 2.0 * (Pd @ W.T)
-        win = np.argmin(d2, axis=1)
+        d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
+        win = d2.argmin(axis=1)
         cnt = np.bincount(win, minlength=n).astype(np.float64)
-        sx = np.bincount(win, Pd[:, 0], minlength=n)
-        sy = np.bincount(win, Pd[:, 1], minlength=n)
+        sums = np.stack([np.bincount(win, px, minlength=n), np.bincount(win, py, minlength=n)], axis=1)
         if sigma > 0.05:
             H = _neighbourhood(n, sigma)
-            num = H @ np.stack([sx, sy], axis=1)
+            sums = H @ sums
             den = H @ cnt
         else:
-            num = np.stack([sx, sy], axis=1)
             den = cnt
         ok = den > 1e-9
-        W[ok] = num[ok] / den[ok, None]
-    d2 = d2 + p2[:, None]
-    return W, cnt, d2
+        W[ok] = (sums[ok] / den[ok, None]).astype(np.float32)
+    d2 = d2 + np.einsum("ij,ij->i", Pf, Pf)[:, None]
+    return W.astype(np.float64), cnt, d2
 
 
 def _extend_end(W: np.ndarray, full: np.ndarray, end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
-    """Move node `end` along the end tangent to the mask's extent there, minus `inset`."""
+    """Move node `end` along the end tangent to the mask's extent there, minus `inset`, and
+    sideways onto the middle of the mask pixels at the tip (the end of a curved rod leaves
+    the tangent line)."""
     t = W[end] - W[inward]
     norm = np.hypot(t[0], t[1])
     if norm < 1e-9:
         return W[end]
     t = t / norm
+    nrm = np.array([-t[1], t[0]])
     rel = full - W[end]
     along = rel @ t
-    across = np.abs(rel @ np.array([-t[1], t[0]]))
-    sel = (along > -norm) & (across < 2.0 * half_width + 2.0)
+    across = rel @ nrm
+    sel = (along > -norm) & (np.abs(across) < 2.0 * half_width + 2.0)
     if not np.any(sel):
         return W[end]
-    ext = float(along[sel].max()) - inset
-    return W[end] + max(ext, 0.0) * t
+    a_sel = along[sel]
+    ext = float(a_sel.max())
+    tip = (a_sel > ext - 2.0 * half_width) & (a_sel > 0.0)
+    side = float(across[sel][tip].mean()) if np.any(tip) else 0.0
+    return W[end] + max(ext - inset, 0.0) * t + side * nrm
 
 
 def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
@@ -255,27 +259,28 @@ def orient_chain(points: np.ndarray, right_marker=None) -> np.ndarray:
     return p[::-1].copy() if p[-1, 0] > p[0, 0] else p
 
 
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
 def chain_self_intersects(points: np.ndarray) -> bool:
     """True when two non-adjacent segments of the polyline cross."""
     p = np.asarray(points, float)
-    a, b = p[:-1], p[1:]
-    n = len(a)
+    n = len(p) - 1
     if n < 3:
         return False
-    d = b - a
-
-    def cross(u, v):
-        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-    ai, di = a[:, None, :], d[:, None, :]
-    aj, dj = a[None, :, :], d[None, :, :]
-    denom = cross(di, dj)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = cross(aj - ai, dj) / denom
-        s = cross(aj - ai, di) / denom
-    hit = (np.abs(denom) > 1e-12) & (t > 0) & (t < 1) & (s > 0) & (s < 1)
-    iu = np.triu_indices(n, k=2)
-    return bool(np.any(hit[iu]))
+    if n not in _PAIRS:
+        _PAIRS[n] = np.triu_indices(n, k=2)
+    i, j = _PAIRS[n]
+    a, d = p[:-1], np.diff(p, axis=0)
+    ai, di, aj, dj = a[i], d[i], a[j], d[j]
+    r = aj - ai
+    denom = di[:, 0] * dj[:, 1] - di[:, 1] * dj[:, 0]
+    tn = r[:, 0] * dj[:, 1] - r[:, 1] * dj[:, 0]
+    sn = r[:, 0] * di[:, 1] - r[:, 1] * di[:, 0]
+    sgn = np.sign(denom)
+    tn, sn, den = tn * sgn, sn * sgn, np.abs(denom)
+    hit = (den > 1e-12) & (tn > 0) & (tn < den) & (sn > 0) & (sn < den)
+    return bool(hit.any())
 
 
 def max_turn_deg(points: np.ndarray) -> float:

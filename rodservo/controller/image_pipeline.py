@@ -264,8 +264,11 @@ class ImagePipeline:
             text += f"  conf {result.confidence:.2f}  L {result.length_px:.0f}px"
         if "total" in result.timings:
             text += f"  {result.timings['total'] * 1e3:.1f} ms"
-        cv2.putText(out, text[:90], (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, text[:90], (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        text = text[:100]
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        cv2.rectangle(out, (4, 4), (12 + tw, 12 + th), (0, 0, 0), -1)
+        cv2.putText(out, text, (8, 8 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 255) if result.valid else (80, 80, 255), 1, cv2.LINE_AA)
         return out
 
 

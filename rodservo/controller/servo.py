@@ -107,14 +107,27 @@ class ShapeServo:
         self._below_since: float | None = None
         self.servo_started_at: float | None = None
         self.converged_at: float | None = None
+        self.reached_at: float | None = None  # start of the final below-threshold stretch
         self.e_norm = float("nan")
         self.t3 = float("nan")
+        if self.phase == "explore":
+            self._start_explore(None)
+
+    def retarget(self, target: Target | None = None, target_pose: np.ndarray | None = None) -> None:
+        """Start over with a new target (recorded at `target_pose` when `target` is None)."""
+        self.target = target
+        self.target_pose = None if target_pose is None else np.asarray(target_pose, dtype=float)
+        self.phase = "record_target" if target is None else "explore"
+        self._sub, self._record, self._explore_plan, self._explore_pairs = None, [], [], []
+        self._below_since = self.servo_started_at = self.converged_at = self.reached_at = None
+        if target is not None:
+            self._start_explore(None)
 
     # -- helpers -----------------------------------------------------------
     def scaled(self, r: np.ndarray) -> np.ndarray:
         return np.asarray(r, dtype=float) / self.sat
 
-    def _start_explore(self, r):
+    def _start_explore(self, r=None):
         step = self.cfg.estimator.exploration.step_s
         plan = []
         for i in range(self.q):
@@ -215,6 +228,7 @@ class ShapeServo:
             if obs.t - self._below_since >= cc.hold_s:
                 self.phase = "converged"
                 self.converged_at = obs.t
+                self.reached_at = self._below_since
                 info.phase = "converged"
                 return np.zeros(self.q), info
         else:

@@ -174,7 +174,8 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
 
     def halt():
         if playing:
-            timed(ctrl.speedL, zero6, decel, t_speedl)
+            if active:
+                timed(ctrl.speedL, zero6, decel, t_speedl)
             timed(ctrl.speedStop, decel)
 
     while True:

@@ -545,7 +545,9 @@ class ElasticRod:
             if it == max_iter:
                 return None
             hdiag = kdiag - ds * (mux * cs + muy * sn)
-            u, v1, v2, neg = _tridiag_solve3(hdiag, koff, g_e, a1, a2, self._tiny_pivot)
+            # solve for the multiplier *increments* with the Lagrangian gradient on the right:
+            # errors then scale with the residual even when H itself is nearly singular
+            u, v1, v2, neg = _tridiag_solve3(hdiag, koff, grad, a1, a2, self._tiny_pivot)
             s11 = float(a1 @ v1)
             s12 = float(a1 @ v2)
             s21 = float(a2 @ v1)
@@ -556,9 +558,11 @@ class ElasticRod:
                 return None
             r1 = cx - float(a1 @ u)
             r2 = cy - float(a2 @ u)
-            mux = (s22 * r1 - s12 * r2) / det
-            muy = (s11 * r2 - s21 * r1) / det
-            delta = -u - mux * v1 - muy * v2
+            dmx = (s22 * r1 - s12 * r2) / det
+            dmy = (s11 * r2 - s21 * r1) / det
+            mux += dmx
+            muy += dmy
+            delta = -u - dmx * v1 - dmy * v2
             step = float(np.abs(delta).max())
             if not math.isfinite(step) or step > self.max_newton_step:
                 return None
@@ -642,7 +646,7 @@ class ElasticRod:
         g_e = 2.0 * (wd[:-1] - wd[1:])
         a1, a2 = -ds * sn, ds * cs
         hdiag = self._kdiag - ds * (mu[0] * cs + mu[1] * sn) + sigma
-        first = g_e if rhs is None else rhs
+        first = g_e + mu[0] * a1 + mu[1] * a2 if rhs is None else rhs
         u, v1, v2, neg = _tridiag_solve3(hdiag, self._koff, first, a1, a2, self._tiny_pivot)
         s11, s12, s21, s22 = float(a1 @ v1), float(a1 @ v2), float(a2 @ v1), float(a2 @ v2)
         s12 = s21 = 0.5 * (s12 + s21)
@@ -659,6 +663,8 @@ class ElasticRod:
         m1 = (s22 * r1 - s12 * r2) / det
         m2 = (s11 * r2 - s21 * r1) / det
         x = sign * u - m1 * v1 - m2 * v2
+        if rhs is None:
+            m1, m2 = m1 + mu[0], m2 + mu[1]
         pos_s = 1 if det < 0.0 else (2 if s11 + s22 > 0.0 else 0)
         return x, np.array([m1, m2]), g_e, (neg + pos_s) == 2
 

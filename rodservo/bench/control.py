@@ -1,0 +1,138 @@
+"""`rodservo bench control`: the paper's Table II, done properly.
+
+A fixed, seeded set of random reachable targets in the dual-arm simulator; every estimator
+starts from the same home pose for each target. The target shape c̄* is what the paper's
+procedure would record (the simulator moved continuously to the target pose). Runs on a
+simulated clock (as fast as the CPU allows; the loop's compute time is measured on the wall
+clock). Reported per estimator: success rate, median time from the start of servoing until
+the shape is reached (T3 below `convergence.t3_px`, held), the ratio of that time to the
+shortest time the saturation allows for the target's pose change (max_i |Δr_i| / v_max,i),
+final T3, and the loop's compute time per cycle.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from rodservo.commands.common import add_config_arguments, load_with_overrides
+
+
+def add_arguments(p):
+    add_config_arguments(p)
+    p.add_argument("--targets", type=int, default=20, help="number of random targets")
+    p.add_argument("--seed", type=int, default=1, help="seed of the target set")
+    p.add_argument("--estimators", default="r1,sr1,dfp,bfgs", help="comma-separated estimators")
+    p.add_argument("--max-seconds", type=float, default=60.0, help="time limit per target (simulated seconds)")
+    p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
+    p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
+
+
+def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
+    sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+    return float(np.max(np.abs(goal - home) / sat))
+
+
+def run_one(cfg, features, target, estimator: str, max_seconds: float) -> dict:
+    from rodservo.clock import SimClock
+    from rodservo.controller.servo import ShapeServo
+    from rodservo.drivers.factory import make_camera, make_robot
+    from rodservo.loop import ServoLoop
+    from rodservo.sim.world import SimWorld
+
+    clock = SimClock()
+    robot = make_robot(cfg, clock)
+    camera = make_camera(cfg, clock, world=SimWorld(cfg), robot=robot)
+    extractor = None
+    if cfg.perception.source == "image":
+        from rodservo.controller.image_pipeline import CenterlineExtractor
+
+        extractor = CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
+    servo = ShapeServo(cfg, features.encode, target=target, estimator=estimator)
+    robot.connect()
+    camera.connect()
+    loop = ServoLoop(cfg, robot, camera, features, servo, clock, extractor=extractor)
+    res = loop.run(max_seconds=max_seconds)
+    reach = None
+    if servo.reached_at is not None and servo.servo_started_at is not None:
+        reach = servo.reached_at - servo.servo_started_at
+    return {"outcome": res.outcome, "reason": res.reason, "reach_s": reach,
+            "explore_s": servo.servo_started_at, "final_t3_px": res.summary["final_t3_px"],
+            "cycle_compute": loop.cycle_times, "overruns": loop.overruns}
+
+
+def run(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from rodservo.session import home_pose, load_features, simulated_target
+    from rodservo.sim.sampling import random_reachable_pose
+
+    cfg = load_with_overrides(args)
+    console = Console(stderr=False, width=200)
+    features = load_features(cfg)
+    home = home_pose(cfg)
+    rng = np.random.default_rng(args.seed)
+    poses = [random_reachable_pose(cfg, rng) for _ in range(args.targets)]
+    targets = [simulated_target(cfg, pose, features) for pose in poses]
+    bounds = [saturation_bound(cfg, home, pose) for pose in poses]
+    kinds = [k.strip() for k in args.estimators.split(",") if k.strip()]
+    console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed}), features "
+                  f"{cfg.features.kind} p={features.p}, perception {cfg.perception.source}, "
+                  f"T3 threshold {cfg.convergence.t3_px} px held {cfg.convergence.hold_s} s, "
+                  f"success = converged within {args.ratio_limit:g}× the saturation bound")
+    results = {}
+    t_wall = time.perf_counter()
+    for kind in kinds:
+        rows = []
+        for i, (target, bound) in enumerate(zip(targets, bounds)):
+            r = run_one(cfg, features, target, kind, args.max_seconds)
+            r["bound_s"] = bound
+            r["ratio"] = None if r["reach_s"] is None else r["reach_s"] / bound
+            r["success"] = r["outcome"] == "converged" and r["ratio"] is not None and r["ratio"] <= args.ratio_limit
+            rows.append(r)
+        results[kind] = rows
+    table = Table(title="Table II (simulation, dual arm, 30 Hz)")
+    for col in ("estimator", "success", "converged", "median reach [s]", "median ratio", "max ratio",
+                "median final T3 [px]", "max final T3 [px]", "cycle p50 [ms]", "cycle p99 [ms]", "overruns"):
+        table.add_column(col, justify="right")
+    summary = {}
+    for kind, rows in results.items():
+        conv = [r for r in rows if r["outcome"] == "converged"]
+        ratios = [r["ratio"] for r in conv if r["ratio"] is not None]
+        reach = [r["reach_s"] for r in conv if r["reach_s"] is not None]
+        t3 = [r["final_t3_px"] for r in rows if r["final_t3_px"] is not None]
+        cyc = np.concatenate([r["cycle_compute"] for r in rows]) * 1000
+        s = {"success": sum(r["success"] for r in rows), "converged": len(conv), "n": len(rows),
+             "median_reach_s": float(np.median(reach)) if reach else None,
+             "median_ratio": float(np.median(ratios)) if ratios else None,
+             "max_ratio": float(np.max(ratios)) if ratios else None,
+             "median_t3": float(np.median(t3)) if t3 else None, "max_t3": float(np.max(t3)) if t3 else None,
+             "cycle_p50_ms": float(np.percentile(cyc, 50)), "cycle_p99_ms": float(np.percentile(cyc, 99)),
+             "overruns": int(sum(r["overruns"] for r in rows))}
+        summary[kind] = s
+
+        def f(x, fmt="{:.2f}"):
+            return "-" if x is None else fmt.format(x)
+
+        table.add_row(kind, f"{s['success']}/{s['n']}", f"{s['converged']}/{s['n']}", f(s["median_reach_s"]),
+                      f(s["median_ratio"]), f(s["max_ratio"]), f(s["median_t3"]), f(s["max_t3"]),
+                      f(s["cycle_p50_ms"]), f(s["cycle_p99_ms"]), str(s["overruns"]))
+    console.print(table)
+    console.print(f"saturation bound per target [s]: median {np.median(bounds):.2f}, "
+                  f"min {np.min(bounds):.2f}, max {np.max(bounds):.2f}; J_0 exploration "
+                  f"{results[kinds[0]][0]['explore_s']:.2f} s before servoing (not counted in the ratio); "
+                  f"wall time {time.perf_counter() - t_wall:.1f} s")
+    for kind, rows in results.items():
+        bad = [(i, r["outcome"], r["ratio"], r["final_t3_px"]) for i, r in enumerate(rows) if not r["success"]]
+        if bad:
+            console.print(f"  {kind} misses: " + "; ".join(
+                f"#{i} {o} ratio {'-' if q is None else f'{q:.2f}'} T3 {'-' if t is None else f'{t:.1f}'}"
+                for i, o, q, t in bad))
+    if args.json:
+        out = {k: [{kk: vv for kk, vv in r.items() if kk != "cycle_compute"} for r in rows]
+               for k, rows in results.items()}
+        with open(args.json, "w") as fh:
+            json.dump({"summary": summary, "runs": out, "bounds": bounds}, fh, indent=1, default=float)
+    return 0

@@ -1,0 +1,167 @@
+"""`rodservo check`: pre-flight. Connect to the arms and the camera, report, move nothing.
+
+Checks, one line each (OK / FAIL / WARN), exit 0 when none failed, 1 otherwise (2: bad config):
+
+* each arm connects within ``robot.ur5.connect_timeout_s`` (the control script starts);
+* its state is healthy (connected, program running, no protective / emergency stop) and its
+  controller time stamp advances;
+* its gripper pose lies inside the arm's workspace box; how far it is from ``start_pose``;
+* the distance between the two grippers is inside ``robot.gripper_distance``;
+* the camera opens and delivers a frame (unless ``--no-camera``).
+
+No motion command is ever sent; the arms are left idle and the control scripts are stopped
+on the way out.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.errors import RodservoError
+
+
+def add_arguments(p):
+    add_config_arguments(p)
+    p.add_argument("--no-camera", action="store_true", help="check the arms only")
+    p.add_argument("--camera-timeout", type=float, default=3.0, metavar="S",
+                   help="wait this long for the first camera frame [s]")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
+
+
+class _Report:
+    def __init__(self, as_json: bool):
+        self.rows: list[dict] = []
+        self.as_json = as_json
+
+    def add(self, status: str, what: str, detail: str = "") -> None:
+        self.rows.append({"status": status, "check": what, "detail": detail})
+        if not self.as_json:
+            print(f"{status:<4} {what}" + (f": {detail}" if detail else ""), file=sys.stderr, flush=True)
+
+    @property
+    def failed(self) -> bool:
+        return any(r["status"] == "FAIL" for r in self.rows)
+
+
+def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
+    from rodservo.drivers.factory import make_robot
+    from rodservo.geometry import base_to_world
+
+    rc = cfg.robot
+    robot = make_robot(cfg, clock)
+    hosts = ", ".join(f"{a.name}={a.host}" for a in rc.arms)
+    t0 = time.monotonic()
+    try:
+        robot.connect()
+    except RodservoError as exc:
+        rep.add("FAIL", f"connect {rc.driver} arms ({hosts})", str(exc))
+        robot.disconnect()
+        return None
+    try:
+        rep.add("OK", f"connect {rc.driver} arms ({hosts})", f"{time.monotonic() - t0:.2f} s")
+        s1 = robot.read()
+        time.sleep(0.2)
+        s2 = robot.read()
+        poses = []
+        for arm, a1, a2 in zip(rc.arms, s1.arms, s2.arms):
+            label = f"arm '{arm.name}'"
+            if not (a2.connected and a2.healthy):
+                rep.add("FAIL", f"{label} state", a2.reason or "unhealthy")
+            elif not a2.timestamp > a1.timestamp:
+                rep.add("FAIL", f"{label} state", f"controller time stamp not advancing ({a2.timestamp})")
+            else:
+                rep.add("OK", f"{label} state", f"healthy, time stamp advancing ({a2.timestamp - a1.timestamp:.3f} s "
+                                                f"in 0.2 s)")
+            pose = np.asarray(a2.pose, float)
+            poses.append(pose)
+            if not np.all(np.isfinite(pose)):
+                rep.add("FAIL", f"{label} pose", "unknown")
+                continue
+            lo, hi = np.asarray(arm.workspace_min), np.asarray(arm.workspace_max)
+            shown = f"x {pose[0]:.4f} m, y {pose[1]:.4f} m, theta {pose[2]:.4f} rad"
+            outside = [ax for k, ax in enumerate(("x", "y", "theta")) if not lo[k] <= pose[k] <= hi[k]]
+            if outside:
+                rep.add("FAIL", f"{label} pose inside its workspace", f"{shown}: {', '.join(outside)} outside "
+                        f"[{list(arm.workspace_min)}, {list(arm.workspace_max)}]")
+            else:
+                rep.add("OK", f"{label} pose inside its workspace", shown)
+            off = pose - np.asarray(arm.start_pose, float)
+            dist = float(np.hypot(off[0], off[1]))
+            status = "OK" if dist < 0.01 and abs(off[2]) < 0.05 else "WARN"
+            rep.add(status, f"{label} distance from start_pose", f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad")
+        if len(rc.arms) == 2 and all(np.all(np.isfinite(p)) for p in poses):
+            w = [base_to_world(a.base_pose, p)[:2] for a, p in zip(rc.arms, poses)]
+            d = float(np.linalg.norm(w[0] - w[1]))
+            dmin, dmax = rc.gripper_distance
+            rep.add("OK" if dmin <= d <= dmax else "FAIL", "gripper distance",
+                    f"{d:.4f} m (allowed [{dmin:g}, {dmax:g}]; from base_pose, roughly measured)")
+        if hasattr(robot, "describe"):
+            facts = robot.describe()
+            rep.add("OK", "driver", ", ".join(f"{k}={v}" for k, v in facts.items() if k not in ("arms",)))
+        return np.concatenate(poses) if poses else None
+    finally:
+        robot.disconnect()
+
+
+def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:
+    from rodservo.drivers.factory import PoseTap, make_camera
+    from rodservo.session import home_pose
+
+    kind = cfg.camera.driver
+    try:
+        tap = None
+        if kind == "sim":
+            tap = PoseTap(poses if poses is not None and np.all(np.isfinite(poses)) else home_pose(cfg))
+        cam = make_camera(cfg, clock, pose_source=tap)
+    except RodservoError as exc:
+        rep.add("FAIL", f"camera ({kind})", str(exc))
+        return
+    try:
+        cam.connect()
+        t0 = time.monotonic()
+        frames = []
+        while time.monotonic() - t0 < timeout and len(frames) < 5:
+            f = cam.read_latest()
+            if f is not None and (not frames or f.index != frames[-1].index):
+                frames.append(f)
+            time.sleep(0.005)
+        if not frames:
+            rep.add("FAIL", f"camera ({kind})", f"no frame within {timeout:g} s")
+            return
+        h, w = frames[0].image.shape[:2]
+        detail = f"{w}x{h}, first frame after {frames[0].timestamp - t0:.2f} s" if frames[0].timestamp >= t0 \
+            else f"{w}x{h}"
+        if len(frames) > 1:
+            dt = (frames[-1].timestamp - frames[0].timestamp) / (len(frames) - 1)
+            if dt > 0:
+                detail += f", ~{1 / dt:.0f} fps"
+        ok = (w, h) == (cfg.camera.width, cfg.camera.height)
+        rep.add("OK" if ok else "FAIL", f"camera ({kind})",
+                detail + ("" if ok else f" (config says {cfg.camera.width}x{cfg.camera.height})"))
+    except RodservoError as exc:
+        rep.add("FAIL", f"camera ({kind})", str(exc))
+    finally:
+        cam.disconnect()
+
+
+def run(args) -> int:
+    from rodservo.clock import RealClock
+
+    cfg = load_with_overrides(args)
+    rep = _Report(args.json)
+    clock = RealClock()
+    poses = _check_robot(cfg, rep, clock)
+    if args.no_camera:
+        rep.add("SKIP", "camera", "--no-camera")
+    else:
+        _check_camera(cfg, rep, clock, poses, args.camera_timeout)
+    if args.json:
+        print(json.dumps({"ok": not rep.failed, "checks": rep.rows}, indent=2))
+    else:
+        print(("rodservo check: FAILED" if rep.failed else "rodservo check: all OK") + " (nothing was moved)",
+              file=sys.stderr)
+    return 1 if rep.failed else 0

@@ -1,0 +1,76 @@
+"""`rodservo snapshot`: save one annotated camera frame (markers, ROI, mask, centerline).
+
+Opens the configured camera (`camera.driver`; the simulated one renders the rod at the arms'
+start poses), waits for a frame, runs the image pipeline on it and writes the frame with the
+overlay to `--out` (and the raw frame to `--raw` if asked). Prints one line: the verdict, the
+chain length and the stage time. Moves nothing. Exit 0 when a frame was saved (whatever the
+verdict), 1 when the camera gave no frame, 2 on bad usage.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.errors import ConfigError, DriverError
+
+
+def add_arguments(p) -> None:
+    add_config_arguments(p)
+    p.add_argument("--out", required=True, metavar="PNG", help="annotated image to write")
+    p.add_argument("--raw", metavar="PNG", help="also write the unannotated frame here")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a frame")
+    p.add_argument("--frames", type=int, default=1,
+                   help="run the pipeline on this many frames (warm start) and save the last")
+
+
+def open_camera(cfg, clock):
+    """The configured camera (a function so that tests and tools can point it elsewhere)."""
+    from rodservo.drivers.factory import PoseTap, make_camera
+    from rodservo.session import home_pose
+
+    cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source="image"))  # render images
+    pose = PoseTap(home_pose(cfg)) if cfg.camera.driver == "sim" else None
+    return make_camera(cfg, clock, pose_source=pose)
+
+
+def run(args, camera_factory=None) -> int:
+    import cv2
+
+    from rodservo.clock import RealClock
+    from rodservo.controller.image_pipeline import ImagePipeline
+
+    cfg = load_with_overrides(args)
+    out = Path(args.out)
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp"):
+        raise ConfigError(f"--out: {args.out!r} must end in .png, .jpg or .bmp")
+    clock = RealClock()
+    camera = (camera_factory or open_camera)(cfg, clock)
+    pipe = ImagePipeline(cfg.perception, cfg.camera.width, cfg.camera.height)
+    camera.connect()
+    try:
+        frame, result, last_index = None, None, None
+        deadline = time.monotonic() + args.timeout
+        done = 0
+        while done < max(1, args.frames) and time.monotonic() < deadline:
+            f = camera.read_latest()
+            if f is None or f.image is None or f.index == last_index:
+                time.sleep(0.005)
+                continue
+            frame, last_index = f, f.index
+            result = pipe.extract(f.image, timestamp=f.timestamp)
+            done += 1
+        if frame is None:
+            raise DriverError(f"snapshot: no frame from camera '{cfg.camera.driver}' within {args.timeout:g} s", "camera")
+    finally:
+        camera.disconnect()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), ImagePipeline.draw(frame.image, result)):
+        raise ConfigError(f"--out: cannot write {out}")
+    if args.raw:
+        cv2.imwrite(str(args.raw), frame.image)
+    verdict = "valid" if result.valid else f"INVALID ({result.reason})"
+    extra = f", length {result.length_px:.0f} px, confidence {result.confidence:.2f}" if result.points is not None else ""
+    print(f"snapshot: {out} — centerline {verdict}{extra}, {result.timings.get('total', 0) * 1e3:.1f} ms")
+    return 0
