@@ -126,6 +126,7 @@ class ServoLoop:
         self.stop_latency: float | None = None
         self.fault_at: float | None = None
         self._phase_logged = None
+        self.last_frame = None
         self._starts: collections.deque = collections.deque(maxlen=max(2, int(2 * cfg.loop.rate_hz)))
         arm_names = [a.name for a in cfg.robot.arms]
         self.axis_names = [f"{n}.{ax}" for n in arm_names for ax in ("vx", "vy", "wz")]
@@ -145,6 +146,7 @@ class ServoLoop:
         ts = time.perf_counter()
         frame = self.camera.read_latest()
         stages["camera"] = time.perf_counter() - ts
+        self.last_frame = frame
         obs = Observation(t0, r)
         if frame is None:
             return obs, "no camera frame yet"

@@ -104,6 +104,8 @@ def run(args) -> int:
         from rodservo.recorder import VideoRecorder
 
         recorder = VideoRecorder(args.record, cfg)
+        if hasattr(session.camera, "render"):
+            session.camera.render = True  # the video needs the rendered view even when perception uses truth
     status = NullStatus() if args.quiet else (PlainStatus(board) if args.no_status or not sys.stderr.isatty()
                                               else LiveStatus(board))
     loop = ServoLoop(cfg, session.robot, session.camera, session.features, session.servo, clock,

@@ -88,10 +88,12 @@ class CameraConfig:
 class SOMConfig:
     """The batch SOM that turns the rod mask into an ordered chain (controller/centerline.py)."""
 
-    max_samples: int = setting(1200, min=50, max=100000, doc="mask pixels used per extraction (evenly subsampled)")
-    cold_iterations: int = setting(14, min=1, max=500, doc="batch iterations from a cold start")
-    warm_iterations: int = setting(3, min=1, max=100, doc="batch iterations warm-started from the previous chain")
-    sigma_start: float = setting(0.25, gt=0.0, max=1.0, doc="cold start: initial neighbourhood width (fraction of N)")
+    max_samples: int = setting(800, min=50, max=100000, doc="mask pixels used per extraction (evenly subsampled)")
+    cold_iterations: int = setting(10, min=1, max=500,
+                                   doc="cold start: iterations of the coarse 12-node chain (then 4 with all N nodes)")
+    warm_iterations: int = setting(2, min=1, max=100, doc="batch iterations warm-started from the previous chain")
+    sigma_start: float = setting(1.0, gt=0.0, max=4.0,
+                                 doc="cold start: initial neighbourhood width (fraction of the coarse chain's length)")
     sigma_end: float = setting(0.6, min=0.0, max=10.0, doc="final neighbourhood width [nodes] (the last iteration uses 0)")
     end_correction: bool = setting(True, doc="extend the end nodes to the rod's tips (a plain SOM stops ~half a spacing short)")
     end_inset: Literal["half_width", "none"] = setting(

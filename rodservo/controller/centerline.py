@@ -107,22 +107,32 @@ def _subsample(pts: np.ndarray, max_samples: int) -> np.ndarray:
 
 def _line_init(pts: np.ndarray, n: int) -> np.ndarray:
     """N nodes on the principal axis of the points, spanning their extent, larger u first."""
-    mean = pts.mean(axis=0)
-    c = np.cov((pts - mean).T)
-    w, v = np.linalg.eigh(c)
-    axis = v[:, -1]
+    p = np.asarray(pts, dtype=np.float64)
+    mean = p.mean(axis=0)
+    q = p - mean
+    cxx, cyy, cxy = float(q[:, 0] @ q[:, 0]), float(q[:, 1] @ q[:, 1]), float(q[:, 0] @ q[:, 1])
+    ang = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
+    axis = np.array([np.cos(ang), np.sin(ang)])
     if axis[0] < 0:
         axis = -axis
-    t = (pts - mean) @ axis
-    lo, hi = np.percentile(t, [1, 99]) if len(t) > 20 else (t.min(), t.max())
-    s = np.linspace(hi, lo, n)
-    return (mean[None, :] + s[:, None] * axis[None, :]).astype(np.float64)
+    t = q @ axis
+    s = np.linspace(t.max(), t.min(), n)
+    return mean[None, :] + s[:, None] * axis[None, :]
+
+
+_H_CACHE: dict[tuple[int, float], np.ndarray] = {}
 
 
 def _neighbourhood(n: int, sigma: float) -> np.ndarray:
-    idx = np.arange(n, dtype=np.float64)
-    d = idx[:, None] - idx[None, :]
-    return np.exp(-0.5 * (d / sigma) ** 2)
+    key = (n, round(float(sigma), 6))
+    H = _H_CACHE.get(key)
+    if H is None:
+        idx = np.arange(n, dtype=np.float64)
+        d = idx[:, None] - idx[None, :]
+        H = np.exp(-0.5 * (d / sigma) ** 2)
+        if len(_H_CACHE) < 512:
+            _H_CACHE[key] = H
+    return H
 
 
 def _batch_som(P: np.ndarray, W: np.ndarray, sigmas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,10 +169,12 @@ def _extend_end(W: np.ndarray, full: np.ndarray, end: int, inward: int, half_wid
     if norm < 1e-9:
         return W[end]
     t = t / norm
-    nrm = np.array([-t[1], t[0]])
-    rel = full - W[end]
-    along = rel @ t
-    across = rel @ nrm
+    nrm = np.array([-t[1], t[0]], np.float32)
+    reach = 2.0 * norm + 4.0 * half_width + 4.0  # the end cell and the cap lie within this radius
+    rel = full - W[end].astype(np.float32)
+    near = rel[np.einsum("ij,ij->i", rel, rel) < reach * reach]
+    along = near @ t.astype(np.float32)
+    across = near @ nrm
     sel = (along > -norm) & (np.abs(across) < 2.0 * half_width + 2.0)
     if not np.any(sel):
         return W[end]
@@ -174,8 +186,8 @@ def _extend_end(W: np.ndarray, full: np.ndarray, end: int, inward: int, half_wid
 
 
 def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
-            iterations: int | None = None, warm_iterations: int = 3, cold_iterations: int = 14,
-            max_samples: int = 1200, sigma_start: float = 0.25, sigma_end: float = 0.6,
+            iterations: int | None = None, warm_iterations: int = 2, cold_iterations: int = 10,
+            max_samples: int = 800, sigma_start: float = 1.0, sigma_end: float = 0.6,
             end_correction: bool = True, end_inset: str = "half_width", n_nodes: int | None = None,
             coarse_nodes: int = 12) -> SOMFit:
     """Batch SOM on (M, 2) pixel points (see module docstring); returns the chain and diagnostics."""
@@ -197,7 +209,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
         nc = int(min(n, max(4, coarse_nodes)))
         Pc = _subsample(P, max(50, 12 * nc * 3))
         Wc = _line_init(Pc, nc)
-        s0 = max(sigma_start * nc * 4, 1.0)
+        s0 = max(sigma_start * nc, 1.0)
         Wc, _, _ = _batch_som(Pc, Wc, list(np.geomspace(s0, 0.5, max(2, k))) + [0.0])
         if nc >= 3:  # put the coarse ends on the tips before refining
             hw = 0.5 * len(full) / max(polyline_length(Wc) * (1.0 + 1.0 / (nc - 1)), 1.0)
@@ -226,7 +238,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
 
 
 def som_centerline(mask: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
-                   offset=(0, 0), iterations: int | None = None, max_samples: int = 1200,
+                   offset=(0, 0), iterations: int | None = None, max_samples: int = 800,
                    end_correction: bool = True, end_inset: str = "half_width", **kwargs) -> np.ndarray:
     """Ordered centerline of the rod in a binary `mask`: (n_points, 2) pixel (u, v) points.
 

@@ -47,11 +47,18 @@ iff the KKT matrix has inertia (n, 2, 0). With ``H = L D L^T`` that inertia is
 which costs nothing extra.
 
 When Newton fails (no convergence, a huge step) or lands on an unstable equilibrium -- the
-branch being followed has ended at a fold, i.e. the rod snaps through -- the solver falls back
-to a robust energy descent on the constraint manifold (a saddle-free Newton method in the
-null space of ``A``, dense, with line search on the energy), which reaches the neighbouring
-stable shape, then polishes it with the fast Newton iteration. Large pose changes are split
-into sub-steps (continuation) so the quasi-static path is followed.
+branch being followed has ended at a fold or bifurcation, i.e. the rod snaps through -- the
+solver falls back to an energy descent on the constraint manifold: inertia-corrected Newton
+steps (the Hessian is shifted by ``sigma I`` until the inertia test passes, which makes the
+step a descent direction), projection back onto the constraints and backtracking on the
+energy, and a step along the direction of most negative curvature (inverse iteration) at a
+saddle. It is O(n) per iteration too and reaches the neighbouring stable shape, which the
+fast Newton iteration then polishes. Large pose changes are split into sub-steps
+(continuation) so the quasi-static path is followed; the first solve continues from a
+neutral pose (end tangents along the chord, bent to the ``buckle`` side).
+
+Angles are unwrapped to the turn nearest the previous call's, so one call should not turn a
+gripper by more than pi.
 
 The module also gives the closed-form clamped-clamped elastica
 (:func:`clamped_elastica_midheight`) used to check the solver.
@@ -90,12 +97,12 @@ class RodSolveError(RodservoError):
 # Closed-form elastica (check of the solver)
 # --------------------------------------------------------------------------------------------
 
-def elliptic_ke(k):
-    """Complete elliptic integrals ``K(k)`` and ``E(k)`` of modulus ``k`` (not parameter m = k^2).
+def _agm(k):
+    """AGM iteration for modulus k: returns ``(K(k), t(k))`` with ``E = K (1 - t)``.
 
-    Arithmetic-geometric mean: ``a_0 = 1, b_0 = sqrt(1 - k^2), c_0 = k``;
-    ``a_{j+1} = (a_j + b_j)/2, b_{j+1} = sqrt(a_j b_j), c_{j+1} = (a_j - b_j)/2``; then
-    ``K = pi / (2 a_inf)`` and ``E = K (1 - sum_j 2^(j-1) c_j^2)``. Vectorised; ``0 <= k < 1``.
+    ``a_0 = 1, b_0 = sqrt(1 - k^2), c_0 = k``; ``a_{j+1} = (a_j + b_j)/2``,
+    ``b_{j+1} = sqrt(a_j b_j)``, ``c_{j+1} = (a_j - b_j)/2``; ``K = pi / (2 a_inf)`` and
+    ``t = sum_j 2^(j-1) c_j^2`` (accurate for small k, where t ~ k^2/2).
     """
     k = np.asarray(k, dtype=float)
     if np.any(~np.isfinite(k)) or np.any(np.abs(k) >= 1.0):
@@ -111,7 +118,17 @@ def elliptic_ke(k):
         total = total + power * c * c
         if np.all(np.abs(c) <= 1e-17 * a):
             break
-    kk = np.pi / (2.0 * a)
+    return np.pi / (2.0 * a), total
+
+
+def elliptic_ke(k):
+    """Complete elliptic integrals ``K(k)`` and ``E(k)`` of modulus ``k`` (not parameter m = k^2).
+
+    Arithmetic-geometric mean: ``a_0 = 1, b_0 = sqrt(1 - k^2), c_0 = k``;
+    ``a_{j+1} = (a_j + b_j)/2, b_{j+1} = sqrt(a_j b_j), c_{j+1} = (a_j - b_j)/2``; then
+    ``K = pi / (2 a_inf)`` and ``E = K (1 - sum_j 2^(j-1) c_j^2)``. Vectorised; ``|k| < 1``.
+    """
+    kk, total = _agm(k)
     return kk, kk * (1.0 - total)
 
 
@@ -120,21 +137,23 @@ def clamped_elastica_modulus(d_over_L):
 
     Both ends clamped at tangent angle 0, chord ``d``: the solution is
     ``sin(theta/2) = k sn(lambda s, k)`` with ``lambda = 4 K(k) / L`` (inflection points at L/4
-    and 3L/4), whose end-to-end distance gives ``d/L = 2 E(k)/K(k) - 1``. Solved for ``k`` by
-    bisection (the right side decreases monotonically from 1 at k = 0). Vectorised.
+    and 3L/4), whose end-to-end distance gives ``d/L = 2 E(k)/K(k) - 1``, i.e.
+    ``1 - d/L = 2 t(k)`` with ``E = K (1 - t)``. Solved for ``k`` by bisection (t increases
+    monotonically from 0 at k = 0), in that form so that it stays accurate near d = L.
+    Vectorised.
     """
     r = np.asarray(d_over_L, dtype=float)
     if np.any(~np.isfinite(r)) or np.any(r > 1.0) or np.any(r <= -1.0):
         raise ValueError("clamped_elastica: d/L must lie in (-1, 1]")
+    slack = 0.5 * (1.0 - r)
     lo = np.zeros_like(r)
     hi = np.full_like(r, 1.0 - 1e-15)
-    for _ in range(60):
+    for _ in range(100):
         mid = 0.5 * (lo + hi)
-        kk, ee = elliptic_ke(mid)
-        too_short = (2.0 * ee / kk - 1.0) < r     # d/L(mid) < target: k too large
-        hi = np.where(too_short, mid, hi)
-        lo = np.where(too_short, lo, mid)
-    k = 0.5 * (lo + hi)
+        too_bent = _agm(mid)[1] > slack
+        hi = np.where(too_bent, mid, hi)
+        lo = np.where(too_bent, lo, mid)
+    k = np.where(slack > 0.0, 0.5 * (lo + hi), 0.0)
     return float(k) if k.ndim == 0 else k
 
 
@@ -200,8 +219,8 @@ class RodShape:
 
     @property
     def length(self) -> float:
-        """Rod length, the sum of the (equal) segment lengths."""
-        return float(np.sum(np.linalg.norm(np.diff(self.points, axis=0), axis=1)))
+        """Rod length: n times the (equal) segment length."""
+        return float(np.hypot(*(self.points[1] - self.points[0]))) * len(self.angles)
 
     @property
     def curvature(self) -> np.ndarray:
@@ -600,7 +619,8 @@ class ElasticRod:
         if best is not None:
             return best[0], best[1], False, total
         raise RodSolveError(
-            f"elastica solver did not converge for start={pose[:3]}, end={pose[3:]}")
+            f"elastica solver did not converge for start={pose[:3]}, end={pose[3:]} "
+            "(reset() starts again from a fresh shape)")
 
     def _energy(self, theta: np.ndarray, p0: float, p1: float) -> float:
         """Discrete bending energy (2), ``int kappa^2 ds``."""
