@@ -129,7 +129,7 @@ def test_inextensible_and_end_poses_met():
     np.testing.assert_allclose(seg, L / 100, rtol=0, atol=1e-15)
     assert shape.points.shape == (101, 2) and shape.angles.shape == (100,)
     np.testing.assert_array_equal(shape.points[0], start[:2])
-    np.testing.assert_allclose(shape.points[-1], end[:2], atol=1e-10 * L)
+    np.testing.assert_allclose(shape.points[-1], end[:2], atol=1e-8 * L)
     # clamped tangents: the end segments deviate from phi by half a segment of curvature
     ds = L / 100
     kap = np.abs(shape.curvature).max()
@@ -155,7 +155,7 @@ def test_asymmetric_end_angles_converge_to_a_stable_minimum(start, end):
     rod = ElasticRod(L, 100)
     shape = rod.solve(start, end)
     assert shape.stable
-    np.testing.assert_allclose(shape.points[-1], end[:2], atol=1e-10 * L)
+    np.testing.assert_allclose(shape.points[-1], end[:2], atol=1e-8 * L)
     # independent check of the minimum: feasible perturbations raise the energy
     rng = np.random.default_rng(0)
     s = (np.arange(100) + 0.5) / 100

@@ -105,6 +105,29 @@ def _subsample(pts: np.ndarray, max_samples: int) -> np.ndarray:
     return pts[::step] if step > 1 else pts
 
 
+def _pool(pts: np.ndarray, max_samples: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pool pixels into f×f blocks so that about `max_samples` remain: (block centroids,
+    pixel counts). Exact first moments, no aliasing (a raster-order stride biases the
+    centroids of a diagonal rod by ~1 px); f = 1 returns the pixels themselves."""
+    m = len(pts)
+    f = int(np.ceil(np.sqrt(m / max(1, max_samples))))
+    if f <= 1:
+        return pts, None
+    u = pts[:, 0].astype(np.int64)
+    v = pts[:, 1].astype(np.int64)
+    u0, v0 = u.min(), v.min()
+    bu, bv = (u - u0) // f, (v - v0) // f
+    nb = int(bu.max()) + 1
+    key = bv * nb + bu
+    size = int(key.max()) + 1
+    cnt = np.bincount(key, minlength=size)
+    su = np.bincount(key, pts[:, 0], minlength=size)
+    sv = np.bincount(key, pts[:, 1], minlength=size)
+    nz = np.flatnonzero(cnt)
+    c = cnt[nz].astype(np.float64)
+    return np.stack([su[nz] / c, sv[nz] / c], axis=1).astype(np.float32), c.astype(np.float32)
+
+
 def _line_init(pts: np.ndarray, n: int) -> np.ndarray:
     """N nodes on the principal axis of the points, spanning their extent, larger u first."""
     p = np.asarray(pts, dtype=np.float64)
@@ -135,18 +158,23 @@ def _neighbourhood(n: int, sigma: float) -> np.ndarray:
     return H
 
 
-def _batch_som(P: np.ndarray, W: np.ndarray, sigmas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Batch SOM iterations (float32); returns (nodes float64, counts, last squared distances M×N)."""
+def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batch SOM iterations (float32) on samples P with optional weights; returns (nodes
+    float64, per-node weight won, last squared distances M×N)."""
     n = len(W)
     Pf = np.ascontiguousarray(P, dtype=np.float32)
     W = np.asarray(W, dtype=np.float32).copy()
-    px, py = Pf[:, 0], Pf[:, 1]
+    if weights is None:
+        px, py = Pf[:, 0], Pf[:, 1]
+    else:
+        px, py = Pf[:, 0] * weights, Pf[:, 1] * weights
     cnt = np.zeros(n)
     d2 = None
     for sigma in sigmas:
         d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
         win = d2.argmin(axis=1)
-        cnt = np.bincount(win, minlength=n).astype(np.float64)
+        cnt = np.bincount(win, weights, minlength=n).astype(np.float64)
         sums = np.stack([np.bincount(win, px, minlength=n), np.bincount(win, py, minlength=n)], axis=1)
         if sigma > 0.05:
             H = _neighbourhood(n, sigma)
@@ -160,7 +188,7 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas) -> tuple[np.ndarray, np.nda
     return W.astype(np.float64), cnt, d2
 
 
-def _extend_end(W: np.ndarray, full: np.ndarray, end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
+def _extend_end(W: np.ndarray, full: tuple[np.ndarray, np.ndarray], end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
     """Move node `end` along the end tangent to the mask's extent there, minus `inset`, and
     sideways onto the middle of the mask pixels at the tip (the end of a curved rod leaves
     the tangent line)."""
@@ -171,10 +199,12 @@ def _extend_end(W: np.ndarray, full: np.ndarray, end: int, inward: int, half_wid
     t = t / norm
     nrm = np.array([-t[1], t[0]], np.float32)
     reach = 2.0 * norm + 4.0 * half_width + 4.0  # the end cell and the cap lie within this radius
-    rel = full - W[end].astype(np.float32)
-    near = rel[np.einsum("ij,ij->i", rel, rel) < reach * reach]
-    along = near @ t.astype(np.float32)
-    across = near @ nrm
+    fx, fy = full
+    dx, dy = fx - np.float32(W[end, 0]), fy - np.float32(W[end, 1])
+    keep = (dx * dx + dy * dy) < reach * reach
+    dx, dy = dx[keep], dy[keep]
+    along = dx * np.float32(t[0]) + dy * np.float32(t[1])
+    across = dx * nrm[0] + dy * nrm[1]
     sel = (along > -norm) & (np.abs(across) < 2.0 * half_width + 2.0)
     if not np.any(sel):
         return W[end]
@@ -195,7 +225,8 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     if len(full) < 4:
         raise ValueError(f"som_fit: {len(full)} mask pixels; at least 4 are needed")
     n = int(n_nodes or n_points)
-    P = _subsample(full, max_samples)
+    P, wts = _pool(full, max_samples)
+    fxy = (np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1]))
     if init is not None:
         W0 = np.asarray(init, dtype=np.float64)
         if len(W0) != n:
@@ -207,18 +238,19 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
         # coarse to fine: unfold a short chain on few samples, then refine with n nodes
         k = int(iterations or cold_iterations)
         nc = int(min(n, max(4, coarse_nodes)))
-        Pc = _subsample(P, max(50, 12 * nc * 3))
+        step = int(np.ceil(len(P) / max(50, 36 * nc)))
+        Pc, wc = P[::step], (None if wts is None else wts[::step])
         Wc = _line_init(Pc, nc)
         s0 = max(sigma_start * nc, 1.0)
-        Wc, _, _ = _batch_som(Pc, Wc, list(np.geomspace(s0, 0.5, max(2, k))) + [0.0])
+        Wc, _, _ = _batch_som(Pc, Wc, list(np.geomspace(s0, 0.5, max(2, k))) + [0.0], wc)
         if nc >= 3:  # put the coarse ends on the tips before refining
             hw = 0.5 * len(full) / max(polyline_length(Wc) * (1.0 + 1.0 / (nc - 1)), 1.0)
-            e0 = _extend_end(Wc, full, 0, 1, hw, hw)
-            e1 = _extend_end(Wc, full, nc - 1, nc - 2, hw, hw)
+            e0 = _extend_end(Wc, fxy, 0, 1, hw, hw)
+            e1 = _extend_end(Wc, fxy, nc - 1, nc - 2, hw, hw)
             Wc[0], Wc[-1] = e0, e1
         W0 = resample_polyline(Wc, n)
         sig = [sigma_end * 2.0, sigma_end * 1.5, sigma_end, 0.0]
-    W, cnt, d2 = _batch_som(P, W0, sig)
+    W, cnt, d2 = _batch_som(P, W0, sig, wts)
     node_gap = np.sqrt(np.maximum(d2.min(axis=0), 0.0))
     raw_len = polyline_length(W)
     spacing = raw_len / max(1, n - 1)
@@ -228,8 +260,8 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     if end_correction and n >= 3:
         inset = half_width if end_inset == "half_width" else 0.0
         inward = 2 if n >= 5 else 1
-        out[0] = _extend_end(W, full, 0, inward, half_width, inset)
-        out[-1] = _extend_end(W, full, n - 1, n - 1 - inward, half_width, inset)
+        out[0] = _extend_end(W, fxy, 0, inward, half_width, inset)
+        out[-1] = _extend_end(W, fxy, n - 1, n - 1 - inward, half_width, inset)
     chain = resample_polyline(out, n_points)
     if len(chain) >= 2:  # refine the width with the corrected length
         half_width = 0.5 * area / max(polyline_length(chain) + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)

@@ -47,6 +47,7 @@ class _FakeArmController:
         self.slow_s = 0.3
         self.received: list[tuple[float, np.ndarray]] = []
         self.published = (self.arm.pose.copy(), 0.0, 0)  # pose, controller time, acked seq
+        self.scheduled: list[tuple[float, str]] = []  # (host monotonic time, fault) applied by the thread
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"fake-arm-{name}", daemon=True)
 
@@ -63,9 +64,12 @@ class _FakeArmController:
         while not self._stop.is_set():
             next_t += self.dt
             with self.lock:
+                now = time.monotonic()
+                for item in [x for x in self.scheduled if x[0] <= now]:
+                    self.scheduled.remove(item)
+                    self.faults.add(item[1])
                 if "die" in self.faults:
                     return
-                now = time.monotonic()
                 delay = self.latency + (self.slow_s if "slow" in self.faults else 0.0)
                 while self.inbox and self.inbox[0][0] + delay <= now:
                     _, seq, cmd = self.inbox.popleft()
@@ -99,37 +103,34 @@ class FakeRobotDriver(RobotDriver):
         self._last_ts = [(-1.0, 0.0)] * len(self.controllers)  # (controller time, host time it changed)
         self._scheduled: list[tuple[float, str, str]] = []  # (run time, arm, fault)
         self._t0 = None
+        self._t0_host = None
         self.connected = False
         self.commands_sent: list[tuple[float, np.ndarray]] = []
         self.stop_calls: list[float] = []  # clock times of each stop() call
 
     # -- fault injection ---------------------------------------------------
     def inject(self, arm: str, fault: str, at: float | None = None) -> None:
-        """Make `arm` fail with `fault` now, or at run time `at` [s after connect]."""
+        """Make `arm` fail with `fault` now, or at run time `at` [s after connect]; the arm's
+        controller thread applies it at that time, whatever the loop is doing."""
         if fault not in FAULTS:
             raise ValueError(f"unknown fault {fault!r}; allowed: {', '.join(FAULTS)}")
         if arm not in self.arm_names:
             raise ValueError(f"unknown arm {arm!r}; arms: {', '.join(self.arm_names)}")
+        c = self.controllers[self.arm_names.index(arm)]
         if at is None:
-            c = self.controllers[self.arm_names.index(arm)]
             with c.lock:
                 c.faults.add(fault)
-        else:
+        elif self._t0_host is None:
             self._scheduled.append((float(at), arm, fault))
+        else:
+            with c.lock:
+                c.scheduled.append((self._t0_host + float(at), fault))
 
     def clear(self, arm: str, fault: str) -> None:
         c = self.controllers[self.arm_names.index(arm)]
         with c.lock:
             c.faults.discard(fault)
 
-    def _apply_scheduled(self):
-        if self._t0 is None or not self._scheduled:
-            return
-        t = self.clock.now() - self._t0
-        due = [s for s in self._scheduled if s[0] <= t]
-        for s in due:
-            self._scheduled.remove(s)
-            self.inject(s[1], s[2])
 
     # -- RobotDriver -------------------------------------------------------
     def connect(self) -> None:
@@ -143,7 +144,11 @@ class FakeRobotDriver(RobotDriver):
                 raise DriverError("fake driver: controller did not start", "robot")
             time.sleep(0.002)
         self._t0 = self.clock.now()
+        self._t0_host = time.monotonic()
         self.connected = True
+        for at, arm, fault in self._scheduled:
+            self.inject(arm, fault, at=at)
+        self._scheduled.clear()
 
     def true_pose_vector(self) -> np.ndarray:
         """The arms' true poses (what the camera sees), even when their state is frozen."""
@@ -156,7 +161,6 @@ class FakeRobotDriver(RobotDriver):
     def read(self) -> RobotState:
         if not self.connected:
             raise DriverError("fake driver: read before connect", "robot")
-        self._apply_scheduled()
         host_now = time.monotonic()
         arms = []
         for i, c in enumerate(self.controllers):

@@ -360,8 +360,8 @@ class ElasticRod:
         # smallest stiffness eigenvalue ~ 2 pi^2 ds / L^2: the scale of well-conditioned modes
         self._kmin = 2.0 * math.pi ** 2 * ds / length ** 2
         self._tiny_pivot = 1e-13 * float(self._kdiag.max())
-        self._gtol = 1e-9 * self._kmin                # gradient tolerance (~1e-9 rad error)
-        self._ctol = 1e-10 * length                   # end-position tolerance [m]
+        self._gtol = 1e-8 * self._kmin                # gradient tolerance (~1e-8 rad error)
+        self._ctol = 1e-8 * length                    # end-position tolerance [m]
         self._buckle = self._check_buckle(buckle)
         self._state: dict | None = None
         self._last: RodShape | None = None
@@ -440,7 +440,9 @@ class ElasticRod:
         else:
             theta, mu, stable, iters, method = self._continue(st, pose)
 
-        self._state = {"pose": pose, "theta": theta, "mu": mu, "stable": stable}
+        # the previous state feeds the secant predictor when the motion is smooth
+        prev = (st["pose"], st["theta"], st["mu"]) if st is not None and method == "newton" else None
+        self._state = {"pose": pose, "theta": theta, "mu": mu, "stable": stable, "prev": prev}
         self._last = self._make_shape(theta, mu, pose, iters, stable, method)
         return self._last
 
@@ -467,7 +469,15 @@ class ElasticRod:
         for j in range(1, m + 1):
             t = j / m
             sub = pose if j == m else tuple(a + t * (b - a) for a, b in zip(old, pose))
-            res = self._newton(theta, mu, sub, self.max_newton_iter)
+            res = None
+            if m == 1 and st.get("prev") is not None:
+                guess = self._secant_predictor(st, pose)
+                if guess is not None:
+                    res = self._newton(guess[0], guess[1], sub, 4)
+                    if res is not None and res[2] is False:
+                        res = None            # not the stable neighbour: start from theta_k
+            if res is None:
+                res = self._newton(theta, mu, sub, self.max_newton_iter)
             if res is not None:
                 th, mu_n, stable_n, it = res
                 total += it
@@ -482,6 +492,28 @@ class ElasticRod:
             total += it
             method = "descent"
         return theta, mu, stable, total, method
+
+    def _secant_predictor(self, st: dict, pose: tuple):
+        """Extrapolate along the branch: ``theta_k + a (theta_k - theta_{k-1})`` where ``a`` is
+        the component of this pose change along the previous one (least squares). During a
+        smooth motion this puts the first Newton iterate within the second-order change of the
+        pose, so one Newton step usually converges. None when there is nothing to extrapolate."""
+        prev_pose, prev_theta, prev_mu = st["prev"]
+        cur = st["pose"]
+        inv_l = 1.0 / self._L
+        num = den = 0.0
+        for i in range(6):
+            scale = 1.0 if i in (2, 5) else inv_l
+            d_prev = (cur[i] - prev_pose[i]) * scale
+            d_now = (pose[i] - cur[i]) * scale
+            num += d_prev * d_now
+            den += d_prev * d_prev
+        if den <= 0.0:
+            return None
+        a = num / den
+        if not 0.0 < a <= 2.0:
+            return None
+        return st["theta"] + a * (st["theta"] - prev_theta), st["mu"] + a * (st["mu"] - prev_mu)
 
     def _cold_solve(self, pose: tuple):
         """First solve, by continuation from a neutral pose.

@@ -1010,9 +1010,9 @@ class FakeURProcess:
         args = [sys.executable, "-m", "rodservo.testing.fake_ur", "--host", host, "--control-port", "0",
                 "--idle-exit", "120", "--max-lifetime", "1800"]
         if pose is not None:
-            args += ["--pose", ",".join(repr(float(v)) for v in pose)]
+            args += ["--pose=" + ",".join(repr(float(v)) for v in pose)]
         elif planar_pose is not None:
-            args += ["--planar-pose", ",".join(repr(float(v)) for v in planar_pose)]
+            args += ["--planar-pose=" + ",".join(repr(float(v)) for v in planar_pose)]
         if self.record:
             args += ["--record", self.record]
         args += list(extra_args or [])

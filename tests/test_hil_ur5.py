@@ -1,0 +1,144 @@
+"""Hardware-in-the-loop: `rodservo run --driver ur5` against two fake UR controllers.
+
+The real ur_rtde wheel (in the driver's worker processes) talks RTDE to two fake controllers
+(own processes, 127.0.0.2 and 127.0.0.3, started at config/dual_ur5.yaml's start poses); the
+simulated camera renders the rod between the grippers' *measured* poses. The fake controllers
+record every command they receive, so the test checks what reached the "robots".
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rodservo.config import load_config
+from rodservo.testing.fake_ur import FakeURProcess, tool_down_pose
+from tests.ur_fixtures import _port_free, needs_ur_rtde, wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config" / "dual_ur5.yaml"
+HOSTS = {"left": "127.0.0.2", "right": "127.0.0.3"}
+FAULT_BOUND_S = 0.5
+
+
+def _have_run_command() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("rodservo.commands.run") is not None
+
+
+pytestmark = [needs_ur_rtde,
+              pytest.mark.skipif(not _have_run_command(), reason="`rodservo run` (rodservo/commands/run.py) "
+                                                                "is not there yet")]
+
+
+@pytest.fixture
+def fakes(tmp_path):
+    cfg = load_config(CONFIG)
+    for host in HOSTS.values():
+        ok, _ = wait_until(lambda: all(_port_free(host, p) for p in (30004, 30003, 29999)), 30, step=0.2)
+        assert ok, f"ports 30004/30003/29999 on {host} are taken by another process"
+    record = tmp_path / "controllers.jsonl"
+    started = {}
+    try:
+        for arm in cfg.robot.arms:
+            x, y, th = arm.start_pose
+            started[arm.name] = FakeURProcess(HOSTS[arm.name], tool_down_pose(x, y, th, z=0.2), record=record)
+        yield cfg, started
+    finally:
+        for f in started.values():
+            f.stop()
+
+
+def _run_cmd(tmp_path, max_seconds: float):
+    cmd = [sys.executable, "-m", "rodservo.cli", "run", "--config", str(CONFIG), "--driver", "ur5",
+           "--camera", "sim", "--no-status", "--max-seconds", str(max_seconds),
+           "--summary-json", str(tmp_path / "summary.json"), "--log-dir", str(tmp_path / "runs")]
+    for name, host in HOSTS.items():
+        cmd += ["--arm-host", f"{name}={host}"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return cmd, env
+
+
+def _check_commands(cfg, fakes):
+    """Every speedL finite, planar and within saturation; a stop after the last motion."""
+    for arm in cfg.robot.arms:
+        rows = fakes[arm.name].records("command")
+        speedl = [r for r in rows if r["name"] == "speedL"]
+        assert speedl, f"arm '{arm.name}' received no speedL"
+        sat = arm.saturation
+        for r in speedl:
+            xd = r["xd"]
+            assert all(math.isfinite(v) for v in xd), r
+            assert xd[2] == 0.0 and xd[3] == 0.0 and xd[4] == 0.0, r  # planar: vz, wx, wy zero
+            assert abs(xd[0]) <= sat[0] * (1 + 1e-6) and abs(xd[1]) <= sat[1] * (1 + 1e-6), r
+            assert abs(xd[5]) <= sat[2] * (1 + 1e-6), r
+            assert r["acceleration"] == cfg.robot.ur5.acceleration and r["time"] == cfg.robot.ur5.speedl_time
+        assert any(any(r["xd"]) for r in speedl), f"arm '{arm.name}' was never moved"
+        i_last_motion = max(i for i, r in enumerate(rows) if r["name"] == "speedL" and any(r["xd"]))
+        after = [r["name"] for r in rows[i_last_motion + 1:]]
+        assert "speedStop" in after, f"arm '{arm.name}': no speedStop after the last motion ({after[-5:]})"
+        yield arm.name, len(speedl), rows
+
+
+def test_hil_run_converges_and_every_command_is_within_limits(fakes, tmp_path):
+    cfg, started = fakes
+    cmd, env = _run_cmd(tmp_path, 90)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env, cwd=tmp_path)
+    tail = "\n".join(line for line in p.stderr.splitlines() if not line.startswith("RTDE"))[-3000:]
+    assert p.returncode == 0, f"rodservo run exited {p.returncode}:\n{tail}"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "converged", summary
+    assert summary["stop_confirmed"] is True
+    for name, n, rows in _check_commands(cfg, started):
+        print(f"{name}: {n} speedL, all within saturation; last: {[r['name'] for r in rows[-3:]]}")
+    for f in started.values():  # the arms were left stopped, the control scripts ended
+        st = f.status()
+        assert st["velocity"] == [0.0] * 6 and st["runtime_state"] == "STOPPED"
+
+
+@pytest.mark.parametrize("fault,words", [("protective_stop", "protective stop"),
+                                         ("drop 5", "connection")])
+def test_hil_fault_mid_run_stops_both_arms_and_exits_1(fault, words, fakes, tmp_path):
+    cfg, started = fakes
+    cmd, env = _run_cmd(tmp_path, 60)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    try:
+        def moving():
+            if p.poll() is not None:
+                return True
+            rows = started["left"].records("command")
+            return sum(1 for r in rows if r["name"] == "speedL" and any(r["xd"])) >= 30
+
+        ok, _ = wait_until(moving, 60, step=0.1)
+        assert ok and p.poll() is None, "the run did not get to moving the arms"
+        t_fault = time.monotonic()
+        assert started["left"].command(fault).startswith("ok")
+        out, err = p.communicate(timeout=30)
+        t_exit = time.monotonic()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    reason = [line for line in err.splitlines() if line.startswith("rodservo: stopped:")]
+    assert p.returncode == 1, err[-2000:]
+    assert reason and "arm 'left'" in reason[-1] and words in reason[-1], err[-2000:]
+    # the other arm was commanded to stop within the bound
+    right = started["right"].records("command")
+    stops = [r for r in right if r["name"] == "speedStop" and r["mono"] >= t_fault]
+    assert stops, "the right arm was not stopped"
+    latency = stops[0]["mono"] - t_fault
+    moving_after = [r for r in right if r["name"] == "speedL" and any(r["xd"]) and r["mono"] > stops[0]["mono"]]
+    assert not moving_after, "the right arm was moved after the stop"
+    left_after = [r for r in started["left"].records("command") if r["name"] == "speedL" and any(r["xd"])
+                  and r["mono"] > t_fault + FAULT_BOUND_S]
+    assert not left_after, "the faulted arm was still commanded to move"
+    print(f"{fault}: right arm speedStop {latency * 1000:.0f} ms after the fault; "
+          f"process exit after {t_exit - t_fault:.2f} s; {reason[-1]}")
+    assert latency < FAULT_BOUND_S
