@@ -309,3 +309,81 @@ def test_reconnect_builds_new_workers(fake_pair, driver_on):
     st0 = d.read()
     assert st0.healthy, st0.fault_reason
     assert len(fake_pair.events("left", "script_started")) == 2
+
+
+def test_drop_with_immediate_reconnect_is_still_a_fault(fake_pair, driver_on):
+    """The library would reconnect (and re-upload its script) behind our back: the driver latches instead."""
+    d = driver_on()
+    fake_pair["left"].command("drop 0")
+    s, waited = wait_until(lambda: (lambda st: st if not st.healthy else None)(d.read()), 1.0, step=0.002)
+    assert s and waited < FAULT_BOUND_S and "connection" in s.fault_reason
+    time.sleep(0.3)
+    assert not d.read().healthy  # latched
+    assert len(fake_pair.events("left", "script_started")) == 1  # no second script behind our back
+
+
+def test_worker_stops_the_arm_when_the_driver_process_dies(fake_pair, tmp_path):
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import os, signal, time, numpy as np
+        from tests.ur_fixtures import robot_config
+        from rodservo.drivers.ur5 import UR5Driver
+        if __name__ == "__main__":
+            d = UR5Driver(robot_config({fake_pair.hosts!r}, command_hold_s=1.0))
+            d.connect()
+            for _ in range(10):
+                d.send(np.array([0.01, 0, 0, 0.01, 0, 0]))
+                time.sleep(0.03)
+            print("KILL", time.monotonic(), flush=True)
+            os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    script = tmp_path / "victim.py"
+    script.write_text(code)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60, cwd=root,
+                       env=dict(os.environ, PYTHONPATH=root))
+    t_kill = float([ln for ln in p.stdout.splitlines() if ln.startswith("KILL")][0].split()[1])
+    for arm in ("left", "right"):
+        stops, _ = wait_until(lambda: [c for c in fake_pair.commands(arm, "speedStop") if c["mono"] > t_kill], 2.0)
+        assert stops, f"arm '{arm}' not stopped after its driver died"
+        assert stops[0]["mono"] - t_kill < 0.1
+        ok, _ = wait_until(lambda: fake_pair[arm].status()["velocity"] == [0.0] * 6, 1.0)
+        assert ok
+
+
+def _check_cmd(pair, *extra):
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "rodservo.cli", "check", "--config", os.path.join(root, "config", "dual_ur5.yaml"),
+           "--arm-host", f"left={pair.hosts['left']}", "--arm-host", f"right={pair.hosts['right']}", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root,
+                          env=dict(os.environ, PYTHONPATH=root))
+
+
+def test_check_command_reports_and_moves_nothing(fake_pair):
+    p = _check_cmd(fake_pair, "--camera", "sim")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "all OK" in p.stderr and "OK   arm 'left' state" in p.stderr and "camera (sim)" in p.stderr
+    for arm in ("left", "right"):
+        names = {c["name"] for c in fake_pair.commands(arm)}
+        assert "speedL" not in names, names  # nothing was moved
+        assert fake_pair[arm].status()["runtime_state"] == "STOPPED"  # script stopped on the way out
+
+
+def test_check_command_fails_on_a_protective_stop_naming_the_arm(fake_pair):
+    fake_pair["right"].command("protective_stop")
+    p = _check_cmd(fake_pair, "--no-camera", "--json")
+    assert p.returncode == 1
+    import json
+
+    res = json.loads(p.stdout)
+    assert not res["ok"]
+    fails = [r for r in res["checks"] if r["status"] == "FAIL"]
+    assert any("arm 'right'" in r["check"] or "arm 'right'" in r["detail"] for r in fails), fails

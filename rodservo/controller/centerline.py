@@ -260,8 +260,10 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     if end_correction and n >= 3:
         inset = half_width if end_inset == "half_width" else 0.0
         inward = 2 if n >= 5 else 1
-        out[0] = _extend_end(W, fxy, 0, inward, half_width, inset)
-        out[-1] = _extend_end(W, fxy, n - 1, n - 1 - inward, half_width, inset)
+        tip0 = _extend_end(W, fxy, 0, inward, half_width, inset)
+        tip1 = _extend_end(W, fxy, n - 1, n - 1 - inward, half_width, inset)
+        # keep the end nodes as vertices (they lie on the rod): a curved end is not cut short
+        out = np.concatenate([tip0[None], W, tip1[None]])
     chain = resample_polyline(out, n_points)
     if len(chain) >= 2:  # refine the width with the corrected length
         half_width = 0.5 * area / max(polyline_length(chain) + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)

@@ -36,9 +36,12 @@ Newton's method on the KKT conditions of (2)-(3), ``grad E + A^T mu = 0``, ``c =
 ``H = K + diag(-ds (mu_x cos theta_i + mu_y sin theta_i))`` with ``K`` the constant stiffness
 matrix of (2), so each Newton step is one O(n) LDL^T factorisation of ``H`` (Thomas algorithm)
 with three right-hand sides and a 2 x 2 Schur complement ``S = A H^-1 A^T`` for the
-multipliers. Each solve is warm-started from the previous shape and multipliers, so a small
-pose change (a 30 Hz control step) takes 2-3 Newton iterations and the rod stays on its
-branch.
+multipliers (solved for the increments, so round-off scales with the residual even where
+``H`` itself is singular). Each solve is warm-started from the previous shape and multipliers,
+extrapolated along the branch (secant predictor) during a smooth motion, so a small pose
+change (a 30 Hz control step) takes 1-2 Newton iterations and the rod stays on its branch.
+Converged means end-position error < 1e-8 L and Lagrangian gradient < 1e-8 of the smallest
+stiffness eigenvalue (angles to ~1e-8 rad).
 
 Stability (second-order check): the equilibrium is a strict local minimum iff the Hessian of
 the Lagrangian restricted to the tangent space of the constraints is positive definite, i.e.
@@ -523,7 +526,7 @@ class ElasticRod:
         guess and energy descent find it reliably). The end angles are then turned to the
         requested ones in sub-steps, as if the grippers had rotated quasi-statically.
         """
-        x0, y0, p0, x1, y1, p1 = pose
+        x0, y0, p0, x1, y1, _ = pose
         chord = math.atan2(y1 - y0, x1 - x0) if (x1, y1) != (x0, y0) else p0
         neutral = (x0, y0, chord, x1, y1, chord)
         theta, mu, stable, iters = self._robust(self._initial_guess(neutral), neutral)
