@@ -20,6 +20,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # headless; must precede pyplot
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.transforms  # noqa: E402,F401
 import numpy as np  # noqa: E402
 
 PHASE_COLORS = {
@@ -43,15 +44,28 @@ def mark_phases(ax, phases: Sequence[tuple[float, str]], t_end: float | None = N
     if not phases:
         return
     ends = [t for t, _ in phases[1:]] + [t_end if t_end is not None else phases[-1][0]]
-    y_top = ax.get_ylim()[1]
+    trans = matplotlib.transforms.blended_transform_factory(ax.transData, ax.transAxes)
     for (t0, name), t1 in zip(phases, ends):
         color = PHASE_COLORS.get(name, "#eeeeee")
         if t1 > t0:
             ax.axvspan(t0, t1, color=color, alpha=0.5, lw=0, zorder=0)
         ax.axvline(t0, color="0.5", lw=0.8, ls=":", zorder=1)
         if label:
-            ax.text(t0, y_top, " " + name, rotation=90, va="top", ha="left", fontsize=7, color="0.35",
-                    clip_on=True)
+            ax.text(t0, 1.01, name, transform=trans, rotation=25, va="bottom", ha="left", fontsize=7,
+                    color="0.3")
+
+
+def mark_holds_and_stop(ax, holds=(), stop=None, label: bool = True) -> None:
+    """Hatch the hold stretches [(t0, t1)] and draw the end of a run that did not converge."""
+    for i, (t0, t1) in enumerate(holds):
+        ax.axvspan(t0, max(t1, t0 + 1e-3), facecolor="none", edgecolor="tab:red", hatch="///", lw=0, alpha=0.6,
+                   zorder=1, label="hold (no valid observation)" if (label and i == 0) else None)
+    if stop is not None:
+        t, text = stop
+        ax.axvline(t, color="tab:red", lw=1.5, zorder=3)
+        if label:
+            ax.text(t, ax.get_ylim()[0], " " + text, rotation=90, va="bottom", ha="right", fontsize=7,
+                    color="tab:red", clip_on=True)
 
 
 def _finite_or_nan(x) -> np.ndarray:
@@ -61,7 +75,7 @@ def _finite_or_nan(x) -> np.ndarray:
 
 
 def plot_t3_and_commands(path, t, t3, sent, saturation, axis_names, phases=(), t3_threshold=None,
-                         t3_derived=None, title="") -> Path:
+                         t3_derived=None, title="", holds=(), stop=None) -> Path:
     """T3 over time (top) and each sent command axis with its ±saturation band (paper Fig. 10)."""
     t = np.asarray(t, dtype=float)
     t3 = _finite_or_nan(t3)
@@ -85,10 +99,11 @@ def plot_t3_and_commands(path, t, t3, sent, saturation, axis_names, phases=(), t
     if finite.size and finite.max() > 0 and finite.max() / max(finite[finite > 0].min(), 1e-9) > 50:
         ax.set_yscale("log")
         ax.set_ylim(bottom=max(finite[finite > 0].min(), 1e-2 * (t3_threshold or 1.0)))
-    ax.legend(loc="lower left", fontsize=8)
     ax.grid(alpha=0.3)
     t_end = float(t[-1]) if len(t) else None
     mark_phases(ax, phases, t_end)
+    mark_holds_and_stop(ax, holds, stop)
+    ax.legend(loc="lower left", fontsize=8)
     styles = ["-", "-", "-"]
     colors = ["tab:blue", "tab:orange", "tab:green"]
     for a in range(n_arms):
@@ -108,6 +123,7 @@ def plot_t3_and_commands(path, t, t3, sent, saturation, axis_names, phases=(), t
         ax.legend(loc="upper right", fontsize=7, ncol=3)
         ax.grid(alpha=0.3)
         mark_phases(ax, phases, t_end, label=False)
+        mark_holds_and_stop(ax, holds, stop, label=False)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(title or "T3 and the velocity command (paper Fig. 10/18)", fontsize=10)
     fig.tight_layout()
@@ -159,7 +175,8 @@ def plot_centerline_progress(path, centerlines: Sequence[np.ndarray], times: Seq
     return _save(fig, path)
 
 
-def plot_error_and_condition(path, t, e_norm, cond, phases=(), updates_t=None, title="") -> Path:
+def plot_error_and_condition(path, t, e_norm, cond, phases=(), updates_t=None, title="", holds=(),
+                             stop=None) -> Path:
     """‖e‖ (feature error) and the condition number of Ĵ over time, log scales."""
     t = np.asarray(t, dtype=float)
     e = _finite_or_nan(e_norm)
@@ -181,6 +198,7 @@ def plot_error_and_condition(path, t, e_norm, cond, phases=(), updates_t=None, t
             ax.set_ylabel(name)
         ax.grid(alpha=0.3, which="both")
         mark_phases(ax, phases, t_end, label=ax is axes[0])
+        mark_holds_and_stop(ax, holds, stop, label=ax is axes[0])
     if updates_t is not None and len(updates_t):
         for tu in updates_t:
             axes[1].axvline(tu, color="tab:purple", alpha=0.08, lw=0.6)
@@ -220,5 +238,50 @@ def plot_jacobian_validation(path, series: dict, title="", circle_start: float |
     axes[0].legend(loc="upper left", fontsize=7, ncol=6)
     axes[-1].set_xlabel("t [s] (simulated)")
     fig.suptitle(title or "Jacobian validation along the circle (paper Fig. 8/16)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_circle_setup(path, t, poses, samples, title="") -> Path:
+    """Fig. 7: (a) each gripper's path (x, y relative to its start, base frame) and its heading over
+    time; (b) measured centerlines and their reconstruction from the features (decode(s))."""
+    t = np.asarray(t, dtype=float)
+    poses = np.asarray(poses, dtype=float)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), gridspec_kw={"width_ratios": [1, 1.2, 1.6]})
+    n_arms = poses.shape[1] // 3 if poses.ndim == 2 else 0
+    colors = ["tab:blue", "tab:red", "tab:green", "tab:purple"]
+    for a in range(n_arms):
+        xy = poses[:, 3 * a:3 * a + 2] - poses[0, 3 * a:3 * a + 2]
+        axes[0].plot(1000 * xy[:, 0], 1000 * xy[:, 1], color=colors[a % 4], lw=1.6 - 0.6 * a,
+                     ls="-" if a == 0 else "--", label=f"arm {a}")
+        axes[0].plot(0, 0, "k+")
+        axes[1].plot(t, poses[:, 3 * a + 2], color=colors[a % 4], lw=1.0, label=f"arm {a} θ")
+    axes[0].set_aspect("equal", adjustable="datalim")
+    axes[0].set_xlabel("Δx [mm] (base frame)")
+    axes[0].set_ylabel("Δy [mm]")
+    axes[0].set_title("(a) gripper paths (incl. the J_0 exploration)", fontsize=9)
+    axes[0].legend(fontsize=7)
+    axes[0].grid(alpha=0.3)
+    axes[1].set_xlabel("t [s] (0 = circle start; before: J_0 exploration)")
+    axes[1].set_ylabel("θ [rad]")
+    axes[1].set_title("(a) gripper headings", fontsize=9)
+    axes[1].legend(fontsize=7)
+    axes[1].grid(alpha=0.3)
+    ax = axes[2]
+    cmap = plt.get_cmap("viridis")
+    for i, (ts, c, rec) in enumerate(samples):
+        col = cmap(i / max(1, len(samples) - 1))
+        ax.plot(c[:, 0], c[:, 1], color=col, lw=2.0, label=f"measured t = {ts:.1f} s")
+        if rec is not None:
+            ax.plot(rec[:, 0], rec[:, 1], color="tab:red", lw=1.0, ls="--",
+                    label="reconstruction" if i == 0 else None)
+    ax.invert_yaxis()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("u [px]")
+    ax.set_ylabel("v [px] (down)")
+    ax.set_title("(b) centerline (solid) vs decode(f(c̄)) (red dashed)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, path)

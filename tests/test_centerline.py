@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rodservo.bench.centerline import analytic_rod_px, errors, make_frame
+from rodservo.bench.centerline import errors, make_frame
 from rodservo.controller import centerline as cl
 from rodservo.geometry import polyline_length
 
@@ -91,3 +91,27 @@ def test_assess_verdicts():
 def test_empty_mask_raises():
     with pytest.raises(ValueError):
         cl.som_centerline(np.zeros((10, 10), np.uint8))
+
+
+def test_right_marker_orientation():
+    img, rod, truth = make_frame("bent", "clean", np.random.default_rng(6))
+    m = _mask(img)
+    left_end = truth[-1]
+    pts = cl.som_centerline(m, 50, right_marker=left_end + (-30.0, 0.0))
+    assert np.hypot(*(pts[0] - left_end)) < 2.0  # first point = the end nearest the given marker
+
+
+def test_bench_centerline_smoke(tmp_path, capsys):
+    import argparse
+    import json
+
+    from rodservo.bench import centerline as bench
+
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    out = tmp_path / "b.json"
+    args = p.parse_args(["--frames", "1", "--skip-slow", "--repeat", "1", "--json", str(out)])
+    assert bench.run(args) == 0
+    data = json.loads(out.read_text())
+    assert data["methods"]["som_cold"]["mean_px"] < 1.0 and not data["invalid"]
+    assert "som_warm" in capsys.readouterr().out

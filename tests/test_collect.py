@@ -15,7 +15,7 @@ from rodservo.config.schema import Config
 from rodservo.controller.safety import CommandLimiter
 from rodservo.errors import InputError
 from rodservo.learning import dataset as dsio
-from rodservo.learning.collect import collect_to_folder, sim_chunk, step_sizes
+from rodservo.learning.collect import collect_to_folder, limit_blas_threads, sim_chunk, step_sizes
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -67,7 +67,7 @@ def _chunk_bytes(folder: Path) -> dict[int, bytes]:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_interrupted_collect_resumes_without_losing_chunks(tmp_path, sig):
     out = tmp_path / "d"
-    cmd = [sys.executable, "-m", "rodservo.cli", "collect", "--samples", "6000", "--chunk-size", "150",
+    cmd = [sys.executable, "-m", "rodservo.cli", "collect", "--samples", "2400", "--chunk-size", "80",
            "--out", str(out), "--no-progress", "--workers", "2", "--seed", "4"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -78,16 +78,21 @@ def test_interrupted_collect_resumes_without_losing_chunks(tmp_path, sig):
     _, err = proc.communicate(timeout=20)
     assert proc.returncode != 0, "the run must not report success when interrupted"
     before = _chunk_bytes(out)
-    assert 3 <= len(before) < 40, f"kill came too late ({len(before)} chunks)"
+    assert 3 <= len(before) < 30, f"kill came too late ({len(before)} chunks)"
     assert not list(out.glob(".chunk_*"))  # no temporaries left
     man = dsio.read_manifest(out)
     assert not man["complete"] and {c["index"] for c in man["chunks"]} == set(before)
     r = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     after = _chunk_bytes(out)
-    assert len(after) == 40 and all(after[i] == b for i, b in before.items())  # finished chunks kept as they were
+    assert len(after) == 30 and all(after[i] == b for i, b in before.items())  # finished chunks kept as they were
     ds = dsio.load_dataset(out)
-    assert len(ds) == 6000 and dsio.read_manifest(out)["complete"]
+    assert len(ds) == 2400 and dsio.read_manifest(out)["complete"]
     # the resumed dataset is the one an uninterrupted run gives
-    ref = sim_chunk(Config(), 39, 150, seed=4)
-    assert np.array_equal(ds.centerlines[-150:], ref.centerlines)
+    before_threads = limit_blas_threads(1)  # as the collect command runs the solver
+    try:
+        ref = sim_chunk(Config(), 29, 80, seed=4)
+    finally:
+        if before_threads:
+            limit_blas_threads(before_threads)
+    assert np.array_equal(ds.centerlines[-80:], ref.centerlines)

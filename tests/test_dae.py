@@ -91,3 +91,22 @@ def test_loop_encoder_is_fast_at_full_size():
         fm.encode(c)
         ts.append(time.perf_counter() - t0)
     assert np.median(ts) < 0.3e-3, f"median encode {np.median(ts) * 1e3:.3f} ms"
+
+
+def test_train_command_end_to_end(tmp_path):
+    from rodservo.cli import main
+    from rodservo.config.schema import Config
+    from rodservo.learning.collect import collect_to_folder
+
+    data = tmp_path / "data"
+    collect_to_folder(Config(), data, 600, chunk_size=300, show_progress=False)
+    out = tmp_path / "m.pt"
+    assert main(["train", "--data", str(data), "--p", "3", "--hidden", "32,16", "--epochs", "2",
+                 "--threads", "1", "--no-progress", "--out", str(out)]) == 0
+    fm = load_feature_map(out)
+    assert fm.kind == "dae" and fm.p == 3 and fm.meta["image_size"] == [640, 480]
+    assert fm.meta["camera"]["focal_px"] == 1000.0 and len(fm.meta["data_hash"]) == 16
+    fm.check_compatible(50, (640, 480))
+    assert main(["train", "--data", str(data), "--features", "pca", "--k", "4", "--out", str(tmp_path / "p.pt")]) == 0
+    assert load_feature_map(tmp_path / "p.pt").p == 4
+    assert main(["train", "--data", str(tmp_path / "nothing"), "--out", str(out)]) == 2

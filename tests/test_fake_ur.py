@@ -231,3 +231,24 @@ def test_exits_by_itself_when_its_parent_dies(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_exits_by_itself_when_idle_and_parses_negative_planar_poses(tmp_path):
+    host = free_loopback_hosts(1)[0]
+    rec = tmp_path / "idle.jsonl"
+    p = subprocess.Popen([sys.executable, "-m", "rodservo.testing.fake_ur", "--host", host,
+                          "--planar-pose=-0.3,-0.05,-1.2", "--idle-exit", "1", "--record", str(rec)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        p.wait(timeout=10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, p.stderr.read()
+    import json
+
+    rows = [json.loads(line) for line in rec.read_text().splitlines()]
+    assert rows[0]["event"] == "started"
+    assert rows[0]["pose"][:3] == pytest.approx([-0.3, -0.05, 0.2])
+    assert yaw_of_rotvec(rows[0]["pose"][3:]) == pytest.approx(-1.2)
+    assert rows[-1]["event"] == "exit" and "idle" in rows[-1]["why"]

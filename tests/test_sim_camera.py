@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from rodservo.config.perception_schema import SimCameraConfig
 from rodservo.sim.camera import (PinholeCamera, Shadow, marker_points_xy, render_px, render_scene,

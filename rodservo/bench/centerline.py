@@ -134,6 +134,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--repeat", type=int, default=5, help="timing repeats of the fast methods per frame")
     parser.add_argument("--steps", type=int, default=20000, help="samples T of the per-sample SOM and of CL")
     parser.add_argument("--skip-slow", action="store_true", help="skip the per-sample SOM and CL")
+    parser.add_argument("--sequence", type=int, default=300,
+                        help="frames of a moving rod run through one warm pipeline (stage p50/p99); 0 = skip")
     parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
 
 
@@ -146,6 +148,40 @@ def _stats(times, errs, cpu) -> dict:
             "mean_px": float(e[:, 0].mean()), "max_px": float(e[:, 1].max()),
             "end_mean_px": float(e[:, 2].mean()), "end_max_px": float(e[:, 2].max()),
             "oriented": float(e[:, 3].mean()), "n": int(len(e))}
+
+
+def _sequence(cfg, style, n: int, rng) -> dict:
+    """A rod morphing and drifting slowly (≈ 1 px per frame) through one warm pipeline."""
+    frames = []
+    for k in range(n):
+        ph = 2 * np.pi * k / max(n, 1)
+        t = np.linspace(0.0, 1.0, 400)
+        th = 0.9 * np.sin(2 * np.pi * t + 0.5 * np.sin(ph)) * (0.6 + 0.4 * np.cos(ph)) + 0.2 * np.sin(2 * ph)
+        ds = 500.0 / 399
+        xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(th[:-1]), np.sin(th[:-1])], 1) * ds, axis=0)])
+        xy += np.array([320.0, 240.0]) - 0.5 * (xy.max(axis=0) + xy.min(axis=0)) + 20 * np.array([np.sin(ph), np.cos(2 * ph)])
+        frames.append(make_frame("random", CONDITIONS[k % 2], rng, style, rod_px=xy))
+    pipe = ImagePipeline(cfg, 640, 480)
+    wall, cpu, errs, invalid, steps = [], [], [], 0, {}
+    for img, rod, truth in frames:
+        c0 = time.thread_time()
+        res = pipe.extract(img)
+        cpu.append(time.thread_time() - c0)
+        wall.append(res.timings["total"])
+        for k, v in res.timings.items():
+            steps.setdefault(k, []).append(v)
+        if res.valid:
+            errs.append(errors(res.points, rod, truth))
+        else:
+            invalid += 1
+    w, c = np.asarray(wall[1:]) * 1e3, np.asarray(cpu[1:]) * 1e3  # the first frame is a cold start
+    e = np.asarray(errs)
+    return {"frames": n, "wall_p50": float(np.median(w)), "wall_p99": float(np.percentile(w, 99)),
+            "wall_max": float(w.max()), "cpu_p50": float(np.median(c)), "cpu_p99": float(np.percentile(c, 99)),
+            "mean_px": float(e[:, 0].mean()), "max_px": float(e[:, 1].max()), "end_max_px": float(e[:, 2].max()),
+            "invalid": invalid,
+            "steps": {k: (float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3)) for k, v in steps.items()
+                      if k != "total"}}
 
 
 def run(args) -> int:
@@ -185,7 +221,6 @@ def run(args) -> int:
             frng = np.random.default_rng(args.seed * 1000 + fi)
             fi += 1
             # the previous frame: the same rod, moved ~1 px (a 30 Hz loop at saturation moves ≲ 0.5 px)
-            prev_rod = None
             img, rod, truth = make_frame(kind, cond, frng, style, variant=variant)
             prev_rod = rod + np.array([0.7, -0.5]) + 0.01 * (rod - rod.mean(axis=0))
             pimg, _, _ = make_frame(kind, cond, np.random.default_rng(frng.integers(1 << 30)), style, rod_px=prev_rod)
@@ -233,7 +268,8 @@ def run(args) -> int:
                 per_shape.setdefault(m, {}).setdefault(kind, []).append(e)
     rows = {m: _stats(times[m], errs[m], cpu_times[m]) for m in methods if errs[m]}
     print(f"rodservo bench centerline: {fi} rendered 640x480 frames ({', '.join(SHAPES)}; "
-          f"{', '.join(CONDITIONS)}), rod {500} px, N = {N}, mask → ordered centerline")
+          f"{', '.join(CONDITIONS)}), rod 500 px, N = {N}, mask → ordered centerline "
+          f"(per-sample SOM and CL: T = {args.steps} samples)")
     print("times: wall clock (median, p99 over frames of the per-frame median) and thread CPU time")
     print(f"{'method':16s} {'median ms':>9s} {'p99 ms':>8s} {'cpu med':>8s} {'cpu p99':>8s} {'mean px':>8s} "
           f"{'max px':>7s} {'end mean':>8s} {'end max':>8s} {'oriented':>8s}")
@@ -267,9 +303,16 @@ def run(args) -> int:
         print(f"speed-up: this SOM cold {r['som_per_sample']['median_ms'] / r['som_cold']['median_ms']:.0f}x, "
               f"warm {r['som_per_sample']['median_ms'] / r['som_warm']['median_ms']:.0f}x vs the per-sample SOM; "
               f"cold {r['skeleton']['median_ms'] / r['som_cold']['median_ms']:.1f}x vs the skeleton method")
+    seq = _sequence(cfg, style, args.sequence, rng) if args.sequence > 0 else None
+    if seq:
+        print(f"moving-rod sequence, {seq['frames']} frames through one pipeline (warm): wall p50 {seq['wall_p50']:.2f} ms "
+              f"p99 {seq['wall_p99']:.2f} ms max {seq['wall_max']:.2f} ms; thread CPU p50 {seq['cpu_p50']:.2f} ms "
+              f"p99 {seq['cpu_p99']:.2f} ms; mean {seq['mean_px']:.3f} px, max {seq['max_px']:.2f} px, "
+              f"end max {seq['end_max_px']:.2f} px, invalid {seq['invalid']}")
+        print("  per step p50/p99 [ms]: " + "  ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}" for k, v in seq["steps"].items()))
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"methods": rows, "stage_warm_ms": {"p50": float(np.median(sw)), "p99": float(np.percentile(sw, 99))},
                        "stage_cold_ms": {"p50": float(np.median(sc)), "p99": float(np.percentile(sc, 99))},
-                       "invalid": invalid}, f, indent=1)
+                       "invalid": invalid, "sequence": seq}, f, indent=1)
     return 0

@@ -24,11 +24,12 @@ import numpy as np
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="config file (default: the packaged simulated config)")
     parser.add_argument("--data", help="dataset folder to train on (default: collect --samples simulated samples)")
-    parser.add_argument("--samples", type=int, default=20000, help="training samples (default 20000)")
+    parser.add_argument("--samples", type=int, default=12000, help="training samples (default 12000)")
     parser.add_argument("--test", type=int, default=100, help="held-out test shapes (paper: 100)")
     parser.add_argument("--p", default="2-9", help="feature dimensions, e.g. '2-9' or '4,6' (default 2-9)")
-    parser.add_argument("--epochs", type=int, default=80, help="most epochs per DAE (default 80)")
-    parser.add_argument("--patience", type=int, default=15, help="early-stopping patience (epochs)")
+    parser.add_argument("--epochs", type=int, default=40,
+                        help="epochs per DAE (cosine learning-rate schedule over them; default 40)")
+    parser.add_argument("--patience", type=int, default=25, help="early-stopping patience (epochs)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch threads for training (default: torch's)")
@@ -149,7 +150,7 @@ def run(args) -> int:
         limit_blas_threads(blas)
     t_data = time.perf_counter() - t_start
     print(f"settings: train {len(train)} samples ({where}), test {len(test)} held-out shapes, N = {train.shape[1]}, "
-          f"p = {ps}, DAE epochs <= {args.epochs} (patience {args.patience}), batch 500, Adam 1e-3, "
+          f"p = {ps}, DAE epochs <= {args.epochs} (patience {args.patience}), batch 500, Adam 1e-3 cosine, "
           f"batchnorm {'on' if args.batchnorm else 'off'}, seed {args.seed}; data in {t_data:.1f} s")
 
     pca2 = fit_pca(train, 2, val_fraction=0.0)

@@ -82,6 +82,35 @@ class RunData:
                 out.append((float(c["t"]), str(ph)))
         return out
 
+    def hold_spans(self) -> list[tuple[float, float]]:
+        spans, start, last = [], None, None
+        for c in self.cycles:
+            if c.get("hold"):
+                start = float(c["t"]) if start is None else start
+                last = float(c["t"])
+            elif start is not None:
+                spans.append((start, float(c["t"])))
+                start = None
+        if start is not None:
+            spans.append((start, last))
+        return spans
+
+    def stop_mark(self) -> tuple[float, str] | None:
+        """(t, text) of the end of a run that did not converge; None for a converged run."""
+        outcome = (self.summary or {}).get("outcome")
+        reason = (self.summary or {}).get("reason")
+        t = None
+        for ev in reversed(self.events):
+            if ev.get("name") == "stop":
+                outcome = outcome or ev.get("outcome")
+                reason = reason or ev.get("reason")
+                t = ev.get("t") if isinstance(ev.get("t"), (int, float)) else None
+                break
+        if outcome == "converged":
+            return None
+        t = float(self.cycles[-1]["t"]) if t is None else float(t)
+        return t, f"{outcome or 'log ends'}: {reason or 'no stop record'}"[:80]
+
     @property
     def outcome(self) -> str:
         if self.summary:
@@ -212,7 +241,8 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     files = [plots.plot_t3_and_commands(out / "t3_commands.png", t, t3, sent, run.saturation(q), run.axis_names(q),
                                         phases=phases, t3_threshold=conv, t3_derived=t3_derived,
-                                        title="T3 and the sent command (Fig. 10/18)\n" + title_tail)]
+                                        title="T3 and the sent command (Fig. 10/18)\n" + title_tail,
+                                        holds=run.hold_spans(), stop=run.stop_mark())]
     cs, ts, labels = pick_progress(run, n_trans)
     if cs:
         cam = run.config.get("camera") or {}
@@ -227,7 +257,8 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
     upd_t = t[np.array([bool(c.get("upd")) for c in cyc], dtype=bool)]
     files.append(plots.plot_error_and_condition(out / "error_condition.png", t, e, cond, phases=phases,
                                                 updates_t=upd_t,
-                                                title="‖e‖ and cond(Ĵ) (log scale)\n" + title_tail))
+                                                title="‖e‖ and cond(Ĵ) (log y where the range exceeds 10×)\n" + title_tail,
+                                                holds=run.hold_spans(), stop=run.stop_mark()))
     return files
 
 

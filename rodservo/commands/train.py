@@ -11,6 +11,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 4, the paper's)")
     parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
     parser.add_argument("--epochs", type=int, default=300, help="most epochs (early stopping ends sooner; default 300)")
+    parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
+                        help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
+                             "or halved when validation stalls")
     parser.add_argument("--patience", type=int, default=25, help="epochs without validation gain before stopping")
     parser.add_argument("--hidden", default="1200,160,128,64",
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
@@ -72,7 +75,7 @@ def run(args) -> int:
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
         return 0
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
-                             lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
+                             lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
                              max_seconds=args.max_minutes * 60 if args.max_minutes else None)

@@ -18,7 +18,7 @@ class UR5Config:
     watchdog_hz: float = setting(10.0, min=0.0, max=125.0,
                                  doc="controller RTDE watchdog: the program stops when commands arrive slower "
                                      "than this [Hz] (0 = off)")
-    keepalive_s: float = setting(0.02, gt=0.0, max=0.5,
+    keepalive_s: float = setting(0.04, gt=0.0, max=0.5,
                                  doc="the arm's worker re-sends (or kicks the watchdog) at least this often [s]")
     command_hold_s: float | None = setting(None, gt=0.0, max=1.0,
                                            doc="a command not renewed by the loop within this is replaced by zero "

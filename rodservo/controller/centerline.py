@@ -5,21 +5,26 @@ Public library function: `som_centerline(mask, n_points=50, init=None, ...)` →
 
 The model is the paper's 1-D self-organising map (Section III-B): N neurons on a chain, each
 mask pixel pulls its winning neuron (eq. 3) and the neurons in a winning field around it
-(eq. 4), the field shrinking to zero. Here it is run in *batch* form — every (subsampled) mask
-pixel is assigned to its winner at once and each neuron moves to the neighbourhood-weighted
-mean of the pixels won by it and by its chain neighbours (Gaussian neighbourhood of width σ
-nodes, σ shrinking geometrically, the last iteration σ = 0, i.e. plain centroids). This is the
-same fixed point as the per-sample form, reached in ~15 vectorised iterations from a straight
-initial chain, or in 2-3 iterations warm-started from the previous frame's chain.
+(eq. 4), the field shrinking to zero. Here it is run in *batch* form — every mask sample is
+assigned to its winner at once and each neuron moves to the neighbourhood-weighted mean of the samples won by it and by its chain
+neighbours (Gaussian neighbourhood of width σ nodes, σ shrinking, the last iteration σ = 0, i.e.
+plain centroids). This is the fixed point the per-sample form approaches. The samples are the
+mask pixels pooled into f×f blocks (block centroid, weighted by its pixel count; f chosen so
+that about `max_samples` remain): exact first moments, no aliasing. A cold start unfolds a
+coarse 12-node chain from the mask's principal axis (10 cheap iterations), puts its ends on the
+tips and refines it with all N nodes (4 iterations); a warm start from the previous frame's
+chain needs 2 iterations.
 
 A SOM's end neurons sit at the centroid of the last cell, about half a node spacing inside the
 rod's tips. `som_centerline` corrects this: each end node is moved along the chain's end
 tangent to the extent of the mask there (minus half the rod width for round ends, the
-default, which matches the renderer; ``end_inset="none"`` for square-cut ends), and the chain is
-then resampled at equal arc length.
+default, which matches the renderer; ``end_inset="none"`` for square-cut ends) and sideways to
+the middle of the tip's pixels; the old end nodes stay as vertices and the chain is resampled
+at equal arc length.
 
-Orientation: a warm-started chain keeps the order of `init`; a cold one starts at the end with
-the larger u. The image pipeline re-orients the chain so that its first point is the one nearest
+Orientation: with `right_marker` the first point is the end nearest it; otherwise a
+warm-started chain keeps the order of `init` and a cold one starts at the end with the larger
+u. The image pipeline re-orients the chain so that its first point is the one nearest
 the right gripper's marker (paper V-A).
 
 Reference methods, for `rodservo bench centerline` (paper Table III):
@@ -273,13 +278,16 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
 
 def som_centerline(mask: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
                    offset=(0, 0), iterations: int | None = None, max_samples: int = 800,
-                   end_correction: bool = True, end_inset: str = "half_width", **kwargs) -> np.ndarray:
+                   end_correction: bool = True, end_inset: str = "half_width", right_marker=None,
+                   **kwargs) -> np.ndarray:
     """Ordered centerline of the rod in a binary `mask`: (n_points, 2) pixel (u, v) points.
 
     Equal arc-length spacing; the first and last points on the rod's tips (see module
-    docstring for the end correction). `init`: the previous chain (N, 2) in image pixels for a
-    warm start (a few iterations; the result keeps its order); None = cold start from the
-    mask's principal axis (the result starts at the end with the larger u). `offset`: (u0, v0)
+    docstring for the end correction). Order: with `right_marker` (u, v) given, the first
+    point is the end nearest it (the paper's convention); otherwise a warm start keeps the order
+    of `init` and a cold start begins at the end with the larger u. `init`: the previous chain
+    (N, 2) in image pixels for a warm start (a few iterations); None = cold start from the
+    mask's principal axis. `offset`: (u0, v0)
     of the mask's top-left pixel in the image, when `mask` is a crop. Other keyword arguments go
     to `som_fit` (cold_iterations, warm_iterations, sigma_start, sigma_end, n_nodes).
     Raises ValueError when the mask has fewer than 4 pixels.
@@ -287,6 +295,8 @@ def som_centerline(mask: np.ndarray, n_points: int = 50, init: np.ndarray | None
     pts = mask_points(mask, offset)
     fit = som_fit(pts, n_points, init, iterations=iterations, max_samples=max_samples,
                   end_correction=end_correction, end_inset=end_inset, **kwargs)
+    if right_marker is not None:
+        return orient_chain(fit.points, right_marker)
     return fit.points
 
 

@@ -65,7 +65,7 @@ class ImagePipeline:
         c = self.cfg
         s = int(c.marker_search_scale)
         small = image if s == 1 else cv2.resize(image, (image.shape[1] // s, image.shape[0] // s),
-                                                interpolation=cv2.INTER_AREA)
+                                                interpolation=cv2.INTER_NEAREST)
         hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
         lo, hi = np.array(c.marker_hsv_low, np.uint8), np.array(c.marker_hsv_high, np.uint8)
         m = cv2.inRange(hsv, lo, hi)
@@ -143,7 +143,7 @@ class ImagePipeline:
     # ------------------------------------------------------------------ main
     def extract(self, image: np.ndarray, timestamp: float | None = None) -> CenterlineResult:
         """One frame (H×W×3 BGR uint8) → `CenterlineResult` (check `.valid` before use)."""
-        c, v = self.cfg, self.cfg.validity
+        v = self.cfg.validity
         tm: dict[str, float] = {}
         t0 = _perf()
         markers = self.find_markers(image)

@@ -55,6 +55,8 @@ class OpenCVCamera(Camera):
         self._count = 0
         self._reported: dict = {}
         self._last_good = 0.0
+        self._last_return = 0.0  # when read() last returned (good or not)
+        self._why = ""  # why the last read failed
 
     # ------------------------------------------------------------------ lifecycle
     def _device(self):
@@ -76,7 +78,8 @@ class OpenCVCamera(Camera):
         self._configure(cap)
         self._error = None
         self._stop.clear()
-        self._last_good = self.clock.now()
+        self._last_good = self._last_return = self.clock.now()
+        self._why = ""
         self._thread = threading.Thread(target=self._grab_loop, name="camera-grab", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.ocfg.open_timeout_s
@@ -166,7 +169,9 @@ class OpenCVCamera(Camera):
             else:
                 why = "device closed" if not opened else "read failed"
             now = self.clock.now()
+            self._last_return = now
             if not ok or img is None or getattr(img, "size", 0) == 0:
+                self._why = why
                 fail_since = now if fail_since is None else fail_since
                 if now - fail_since >= o.lost_timeout_s:
                     self._fail(f"lost: {why} for {now - fail_since:.2f} s")
@@ -213,9 +218,13 @@ class OpenCVCamera(Camera):
             raise DriverError(err, "camera")
         if self._thread is None:
             raise DriverError(f"camera {self.cfg.device!r}: not connected", "camera")
-        age = self.clock.now() - last
+        now = self.clock.now()
+        age = now - last
         if age > self.ocfg.lost_timeout_s:
-            self._fail(f"lost: no frame for {age:.2f} s (read hangs)")
+            if now - self._last_return <= self.ocfg.lost_timeout_s and self._why:
+                self._fail(f"lost: {self._why} for {age:.2f} s")
+            else:
+                self._fail(f"lost: no frame for {age:.2f} s (read hangs)")
             raise DriverError(self._error, "camera")
         return frame
 

@@ -38,6 +38,7 @@ import math
 import multiprocessing as mp
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -302,6 +303,7 @@ class UR5Driver(RobotDriver):
         self.refusals = 0
         self.hold_s = float(self.ucfg.command_hold_s or self.ucfg.speedl_time)
         self._ctx = mp.get_context("spawn")
+        self._write_lock = threading.Lock()  # one writer per command block, even if stop() comes from a thread
 
     # --- lifecycle -----------------------------------------------------------------------------
     def connect(self) -> None:
@@ -397,14 +399,16 @@ class UR5Driver(RobotDriver):
 
     # --- state ------------------------------------------------------------------------------
     def _post(self, arm: _Arm, *, mode: int, v=(0.0, 0.0, 0.0)) -> None:
-        vals = {C_MODE: float(mode), C_T_POST: time.monotonic()}
-        if mode == MODE_RUN:
-            arm.cmd_seq += 1
-            vals.update({C_CMD_SEQ: float(arm.cmd_seq), C_VX: float(v[0]), C_VY: float(v[1]), C_WZ: float(v[2])})
-        elif mode == MODE_STOP:
-            arm.stop_seq += 1
-            vals.update({C_STOP_SEQ: float(arm.stop_seq), C_VX: 0.0, C_VY: 0.0, C_WZ: 0.0})
-        _write_block(arm.cmd, vals)
+        with self._write_lock:
+            vals = {C_MODE: float(mode), C_T_POST: time.monotonic()}
+            if mode == MODE_RUN:
+                arm.cmd_seq += 1
+                vals.update({C_CMD_SEQ: float(arm.cmd_seq), C_VX: float(v[0]), C_VY: float(v[1]),
+                             C_WZ: float(v[2])})
+            elif mode == MODE_STOP:
+                arm.stop_seq += 1
+                vals.update({C_STOP_SEQ: float(arm.stop_seq), C_VX: 0.0, C_VY: 0.0, C_WZ: 0.0})
+            _write_block(arm.cmd, vals)
 
     def _arm_state(self, arm: _Arm, t: float) -> tuple[ArmState, list | None]:
         u = self.ucfg

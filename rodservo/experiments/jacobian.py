@@ -175,7 +175,7 @@ def check_trajectory(cfg: Config, spec: CircleSpec, home: np.ndarray, seconds: f
         ratio = float(np.max(np.abs(v) / sat))
         if ratio > 0.9:
             raise ConfigError(f"experiment jacobian: the circle needs {ratio:.2f}× the saturation speed at "
-                              f"t = {t:.2f} s; use a longer --period / --rot-period or a smaller radius")
+                              f"t = {t:.2f} s; use a longer --period / --rot-period / --ramp or a smaller radius")
 
 
 def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: float, window_s: float = 1.0,
@@ -293,7 +293,7 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
         tick()
         r, c, s = measure()
     t_circle = clock.now()
-    home_c = r.copy()  # circle around where exploration ended (≈ the start pose)
+    home_c = home  # the circle is around the start pose (exploration ends there)
     names = list(kinds) + ["j0", "true"]
     tracks = {n: Track(n, s.copy(), window_s) for n in names}
     anchor_r, anchor_s = r / sat, s.copy()
@@ -301,9 +301,8 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
     J_true_at = 0
     steps = 0
     du_norm, dy_norm = [], []
-    sample_at = set(np.round(np.linspace(0, seconds, n_samples)).tolist()) if n_samples else set()
+    next_sample = list(np.linspace(0.0, 0.999 * seconds, n_samples)) if n_samples else []
     sample_c = []
-    next_sample = sorted(sample_at)
     wall0 = time.perf_counter()
     while True:
         tc = clock.now() - t_circle
@@ -312,7 +311,7 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
         # command for the next interval: feed-forward + P on the pose error at the next tick
         t_next = tc + dt
         ref = circle_reference(spec, home_c, t_next)
-        v = circle_velocity(spec, home_c, tc + 0.5 * dt) + spec.gain * (ref - r) * 0.5
+        v = circle_velocity(spec, home_c, tc + 0.5 * dt) + spec.gain * (ref - r)
         send(v, r)
         tick()
         r, c, s = measure()

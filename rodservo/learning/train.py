@@ -1,6 +1,7 @@
 """Training of the feature models: the paper's DAE (Section IV-A, V-B) and the PCA baseline.
 
-DAE training (paper): Adam, learning rate 0.001 (halved when the validation loss stalls),
+DAE training (paper): Adam, initial learning rate 0.001 (then cosine-annealed to 1e-5 over the
+epochs, or halved when the validation loss stalls: `schedule`),
 batch 500, squared reconstruction loss on normalised inputs (see `rodservo.controller.dae`),
 optional batch-norm. A held-out validation split (whole blocks of consecutive samples, so
 neighbours along a random walk do not leak into it) drives early stopping; the weights of
@@ -30,7 +31,8 @@ class TrainSettings:
     lr: float = 1e-3
     val_fraction: float = 0.1
     patience: int = 25  # epochs without validation improvement before stopping
-    lr_patience: int = 8  # epochs without improvement before the learning rate is halved
+    schedule: str = "cosine"  # learning rate: 'cosine' (lr → min_lr over `epochs`) or 'plateau' (halve on stalls)
+    lr_patience: int = 8  # plateau: epochs without improvement before the learning rate is halved
     min_lr: float = 1e-5
     seed: int = 0
     device: str = "cpu"
@@ -95,8 +97,13 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         x_tr = xn[torch.as_tensor(tr)].to(device)
         x_va = xn[torch.as_tensor(va)].to(device) if len(va) else x_tr
         opt = torch.optim.Adam(model.parameters(), lr=s.lr)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
-                                                           patience=s.lr_patience, min_lr=s.min_lr)
+        if s.schedule == "plateau":
+            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
+                                                               patience=s.lr_patience, min_lr=s.min_lr)
+        elif s.schedule == "cosine":
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs), eta_min=s.min_lr)
+        else:
+            raise InputError(f"schedule: {s.schedule!r} is not allowed; expected 'cosine' or 'plateau'")
         best = (float("inf"), 0, None)
         history = []
         t0 = time.perf_counter()
@@ -123,7 +130,10 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
             val_px = float(np.sqrt(val)) * scale
             lr = opt.param_groups[0]["lr"]
             history.append((epoch, train_px, val_px, lr))
-            sched.step(val)
+            if s.schedule == "plateau":
+                sched.step(val)
+            else:
+                sched.step()
             if val < best[0] * (1 - 1e-4):
                 best = (val, epoch, copy.deepcopy(model.state_dict()))
             if progress is not None:
@@ -148,7 +158,7 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         "activation": "relu",
         "batchnorm": bool(s.batchnorm),
         "normalisation": "x = (c - mean) / scale (per-coordinate mean, one scalar scale)",
-        "optimizer": f"adam lr {s.lr:g} batch {s.batch_size}",
+        "optimizer": f"adam lr {s.lr:g} ({s.schedule}) batch {s.batch_size}",
         "seed": int(s.seed),
         "epochs_run": len(history),
         "best_epoch": int(best[1]),
@@ -165,7 +175,7 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
     fm = DAEFeatures.from_module(model, mean, scale, meta)
     if s.storage_dtype == "float16":
         fm = _round_trip_float16(fm)
-    fm.meta["val_mean_px"] = float(fm.reconstruction_error(c[va] if len(va) else c[tr]).mean())
+    _val_stats(fm, c[va] if len(va) else c[tr])
     return TrainResult(fm, history, int(best[1]), seconds, stopped)
 
 
@@ -189,5 +199,13 @@ def fit_pca(centerlines: np.ndarray, k: int, meta: dict | None = None, seed: int
     meta.update({"train_samples": int(len(tr)), "val_samples": int(len(va)), "samples": int(len(c)),
                  "seed": int(seed)})
     fm = PCAFeatures.fit(c[tr], k, meta)
-    fm.meta["val_mean_px"] = float(fm.reconstruction_error(c[va] if len(va) else c[tr]).mean())
+    _val_stats(fm, c[va] if len(va) else c[tr])
     return fm
+
+
+def _val_stats(fm, c_val: np.ndarray) -> None:
+    """Validation reconstruction error (mean per-point px): mean, p95, p99, max, in the meta —
+    what a loop can set its out-of-training-data threshold from."""
+    e = fm.reconstruction_error(c_val)
+    fm.meta.update({"val_mean_px": float(e.mean()), "val_p95_px": float(np.percentile(e, 95)),
+                    "val_p99_px": float(np.percentile(e, 99)), "val_max_px": float(e.max())})
