@@ -228,8 +228,6 @@ def plot_jacobian_validation(path, series: dict, title="", circle_start: float |
             tt = np.asarray(s["jt"] if key == "jerr" else s["t"], dtype=float)
             ls = ":" if name in ("j0", "true") else "-"
             ax.plot(tt, y, lw=1.0, ls=ls, color=ESTIMATOR_COLORS.get(name), label=name)
-        if key != "t1":
-            pass
         ax.set_yscale("log")
         ax.set_ylabel(label, fontsize=8)
         ax.grid(alpha=0.3, which="both")

@@ -1,7 +1,6 @@
 """The loopback fake UR controller, driven by the REAL ur_rtde wheel (no mocks)."""
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import pytest
 
 from rodservo.testing.fake_ur import (FakeURProcess, matrix_to_rotvec, rotvec_to_matrix, tool_down_pose,
                                       yaw_of_rotvec)
-from tests.ur_fixtures import free_loopback_hosts, needs_ur_rtde, wait_until
+from ur_fixtures import free_loopback_hosts, needs_ur_rtde, wait_until
 
 
 @pytest.mark.parametrize("theta", [-3.0, -1.0, -0.3, 0.0, 0.2, 1.5, 3.1])

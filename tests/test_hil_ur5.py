@@ -19,7 +19,7 @@ import pytest
 
 from rodservo.config import load_config
 from rodservo.testing.fake_ur import FakeURProcess, tool_down_pose
-from tests.ur_fixtures import _port_free, needs_ur_rtde, wait_until
+from ur_fixtures import _port_free, needs_ur_rtde, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"

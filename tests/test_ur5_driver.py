@@ -14,7 +14,7 @@ import pytest
 from rodservo.drivers.ur5 import UR5Driver, rotvec_yaw
 from rodservo.errors import DriverError
 from rodservo.testing.fake_ur import tool_down_pose
-from tests.ur_fixtures import driver_on, fake_pair, make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
+from ur_fixtures import driver_on, fake_pair, make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
 
 pytestmark = needs_ur_rtde
 
@@ -261,7 +261,7 @@ def test_frozen_controller_bounded_by_connect_timeout(make_pair):
 
 
 def test_no_controller_at_all(make_pair):
-    from tests.ur_fixtures import free_loopback_hosts
+    from ur_fixtures import free_loopback_hosts
 
     h = free_loopback_hosts(2)
     d = UR5Driver(robot_config({"left": h[0], "right": h[1]}, connect_timeout_s=5.0))

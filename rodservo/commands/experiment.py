@@ -90,6 +90,8 @@ def run_jacobian(args) -> int:
                       ramp=ramp)
     out = Path(args.out) if args.out else Path("runs") / time.strftime("jacobian-%Y%m%d-%H%M%S")
     check_trajectory(cfg, spec, home_pose(cfg), args.seconds)  # before the slow parts
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
     wall = time.perf_counter()
     features = load_features(cfg)
     print(f"experiment jacobian: {args.seconds:g} s of circle (radius {spec.radius * 1000:g} mm, period "
@@ -110,7 +112,11 @@ def run_jacobian(args) -> int:
             "min_step": cfg.estimator.min_step, "eps": cfg.estimator.eps,
             "max_condition": cfg.estimator.max_condition, "estimators": kinds, "config": cfg.source
             if hasattr(cfg, "source") else None}
-    files = write_outputs(res, summary, out, meta)
+    try:
+        files = write_outputs(res, summary, out, meta)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write the results ({exc.strerror or exc.__class__.__name__})") \
+            from None
     print(f"{res.steps} steps ({res.cycles} cycles incl. {res.explore_pairs} J_0 motions, {res.holds} without a "
           f"valid centerline); cond(J_0) {res.info['J0_condition']:.3g}, cond(J_true) at the end "
           f"{res.info['true_condition_final']:.3g}; T1/T2 in feature units, Δr in saturation-seconds")

@@ -249,7 +249,9 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
         size = (cam.get("width"), cam.get("height")) if cam.get("width") else None
         files.append(plots.plot_centerline_progress(out / "centerline_progress.png", cs, ts, target=target,
                                                     image_size=size, labels=labels,
-                                                    title="centerline progress (Fig. 9/17)\n" + title_tail))
+                                                    title="centerline progress (Fig. 9/17)"
+                                                    + ("" if target is not None else " — no target in the log")
+                                                    + "\n" + title_tail))
     else:
         run.notes.append("no cycle has a centerline: centerline_progress.png not written")
     e = np.array([_num(c, "e") for c in cyc])
@@ -257,7 +259,8 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
     upd_t = t[np.array([bool(c.get("upd")) for c in cyc], dtype=bool)]
     files.append(plots.plot_error_and_condition(out / "error_condition.png", t, e, cond, phases=phases,
                                                 updates_t=upd_t,
-                                                title="‖e‖ and cond(Ĵ) (log y where the range exceeds 10×)\n" + title_tail,
+                                                title="‖e‖ and cond(Ĵ) (log y where the range exceeds 10×)\n"
+                                                + title_tail,
                                                 holds=run.hold_spans(), stop=run.stop_mark()))
     return files
 
@@ -267,7 +270,11 @@ def run(args) -> int:
         raise InputError(f"--transitions: {args.transitions} is not allowed; expected 0 or more")
     data = load_run(args.runlog)
     out = Path(args.out) if args.out else data.path.parent / "plots"
-    files = make_figures(data, out, args.transitions)
+    try:
+        files = make_figures(data, out, args.transitions)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write the figures ({exc.strerror or exc.__class__.__name__})") \
+            from None
     holds = sum(1 for c in data.cycles if c.get("hold"))
     print(f"{data.path}: {len(data.cycles)} cycles, {data.phases()[-1][1]} at the end, {data.outcome}"
           + (f", {holds} hold cycles" if holds else "")

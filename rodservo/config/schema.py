@@ -136,7 +136,7 @@ class EstimatorConfig:
     """Online Jacobian estimator (paper eq. 9-13, see controller/estimators.py)."""
 
     kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("bfgs", doc="Broyden-type update")
-    min_step: float = setting(0.05, gt=0.0,
+    min_step: float = setting(0.2, gt=0.0,
                               doc="accumulated motion (in saturation-seconds) needed before an update")
     eps: float = setting(1e-9, gt=0.0, doc="relative threshold under which an update's denominator counts as zero")
     max_condition: float = setting(1e6, gt=1.0, doc="updates that would make cond(J) exceed this are refused")

@@ -209,148 +209,150 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
     n_points = cfg.perception.n_points
     robot.connect()
     camera.connect()
+    try:
 
-    holds = 0
-    cycles = 0
-    poses, pose_t = [], []
+        holds = 0
+        cycles = 0
+        poses, pose_t = [], []
 
-    def measure():
-        """One cycle's measurement: (r, c, s) or (r, None, None) when the centerline is not valid."""
-        nonlocal holds, cycles
-        state = robot.read()
-        if not state.healthy:
-            raise Fault(state.fault_reason, "robot")
-        r = np.asarray(state.pose_vector, dtype=float)
-        frame = camera.read_latest()
-        cycles += 1
-        poses.append(r)
-        pose_t.append(clock.now())
-        if frame is None:
-            holds += 1
-            return r, None, None
-        if extractor is None:
-            c = np.asarray(frame.truth, dtype=float)
-        else:
-            res = extractor.extract(frame.image)
-            if not res.valid:
+        def measure():
+            """One cycle's measurement: (r, c, s) or (r, None, None) when the centerline is not valid."""
+            nonlocal holds, cycles
+            state = robot.read()
+            if not state.healthy:
+                raise Fault(state.fault_reason, "robot")
+            r = np.asarray(state.pose_vector, dtype=float)
+            frame = camera.read_latest()
+            cycles += 1
+            poses.append(r)
+            pose_t.append(clock.now())
+            if frame is None:
                 holds += 1
                 return r, None, None
-            c = np.asarray(res.points, dtype=float)
-        s = np.asarray(features.encode(c), dtype=float)
-        if not np.all(np.isfinite(s)):
-            raise Fault("features are not finite (NaN/inf from the feature model)", "features")
-        return r, c, s
+            if extractor is None:
+                c = np.asarray(frame.truth, dtype=float)
+            else:
+                res = extractor.extract(frame.image)
+                if not res.valid:
+                    holds += 1
+                    return r, None, None
+                c = np.asarray(res.points, dtype=float)
+            s = np.asarray(features.encode(c), dtype=float)
+            if not np.all(np.isfinite(s)):
+                raise Fault("features are not finite (NaN/inf from the feature model)", "features")
+            return r, c, s
 
-    def send(v, r):
-        limited, _ = limiter.limit(np.asarray(v, dtype=float), r)
-        robot.send(limited)
+        def send(v, r):
+            limited, _ = limiter.limit(np.asarray(v, dtype=float), r)
+            robot.send(limited)
 
-    t0 = clock.now()
-    k = 0
+        t0 = clock.now()
+        k = 0
 
-    def tick():
-        nonlocal k
-        k += 1
-        clock.sleep_until(t0 + k * dt)
+        def tick():
+            nonlocal k
+            k += 1
+            clock.sleep_until(t0 + k * dt)
 
-    # -- J_0: ± one motion per axis, as the servo's exploration ---------------
-    ex = cfg.estimator.exploration
-    n_move = max(1, int(round(ex.step_s / dt)))
-    pairs = []
-    r, c, s = measure()
-    for i in range(q):
-        for sign in (1.0, -1.0):
-            while s is None:  # wait for a valid observation before a motion
-                send(np.zeros(q), r)
-                tick()
-                r, c, s = measure()
-            r0, s0 = r / sat, s
-            v = np.zeros(q)
-            v[i] = sign * sat[i]
-            for _ in range(n_move):
-                send(v, r)
-                tick()
-                r, c, s = measure()
-            for _ in range(ex.settle_cycles + 1):
-                send(np.zeros(q), r)
-                tick()
-                r, c, s = measure()
-            if s is not None:
-                pairs.append((r / sat - r0, s - s0))
-    U = np.array([p[0] for p in pairs])
-    Y = np.array([p[1] for p in pairs])
-    try:
-        J0 = initial_jacobian(U, Y)
-    except ValueError as exc:
-        raise Fault(f"J_0: {exc}", "experiment") from None
-
-    # -- the circle -----------------------------------------------------------
-    ec = cfg.estimator
-    ests = {kind: JacobianEstimator(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition)
-            for kind in kinds}
-    while s is None:
-        send(np.zeros(q), r)
-        tick()
+        # -- J_0: ± one motion per axis, as the servo's exploration ---------------
+        ex = cfg.estimator.exploration
+        n_move = max(1, int(round(ex.step_s / dt)))
+        pairs = []
         r, c, s = measure()
-    t_circle = clock.now()
-    home_c = home  # the circle is around the start pose (exploration ends there)
-    names = list(kinds) + ["j0", "true"]
-    tracks = {n: Track(n, s.copy(), window_s) for n in names}
-    anchor_r, anchor_s = r / sat, s.copy()
-    J_true = true_jacobian(fd_world, fd_cam, features, robot.true_pose_vector(), sat, n_points)
-    J_true_at = 0
-    steps = 0
-    du_norm, dy_norm = [], []
-    next_sample = list(np.linspace(0.0, 0.999 * seconds, n_samples)) if n_samples else []
-    sample_c = []
-    wall0 = time.perf_counter()
-    while True:
-        tc = clock.now() - t_circle
-        if tc >= seconds:
-            break
-        # command for the next interval: feed-forward + P on the pose error at the next tick
-        t_next = tc + dt
-        ref = circle_reference(spec, home_c, t_next)
-        v = circle_velocity(spec, home_c, tc + 0.5 * dt) + spec.gain * (ref - r)
-        send(v, r)
-        tick()
-        r, c, s = measure()
-        if s is None:
-            continue
-        tnow = clock.now() - t_circle
-        if next_sample and tnow >= next_sample[0] - 1e-9:
-            next_sample.pop(0)
-            sample_c.append((tnow, c.copy(), np.asarray(features.decode(s), dtype=float)
-                             if hasattr(features, "decode") else None))
-        u = r / sat - anchor_r
-        if np.linalg.norm(u) < ec.min_step:
-            continue
-        y = s - anchor_s
-        steps += 1
-        du_norm.append(float(np.linalg.norm(u)))
-        dy_norm.append(float(np.linalg.norm(y)))
-        for kind, est in ests.items():
-            tr = tracks[kind]
-            tr.predict(tnow, est.J, u, y, s)
-            res = est.update(u, y)
-            tr.applied.append(res.applied)
-            tr.reason.append(res.reason)
-            tr.cond.append(est.condition)
-        tracks["j0"].predict(tnow, J0, u, y, s)
-        tracks["true"].predict(tnow, J_true, u, y, s)
-        if steps - J_true_at >= truth_every:
-            J_true = true_jacobian(fd_world, fd_cam, features, robot.true_pose_vector(), sat, n_points)
-            J_true_at = steps
-            nJ = float(np.linalg.norm(J_true))
-            for kind, est in ests.items():
-                tracks[kind].jt.append(tnow)
-                tracks[kind].jerr.append(float(np.linalg.norm(est.J - J_true)) / nJ)
-            tracks["j0"].jt.append(tnow)
-            tracks["j0"].jerr.append(float(np.linalg.norm(J0 - J_true)) / nJ)
+        for i in range(q):
+            for sign in (1.0, -1.0):
+                while s is None:  # wait for a valid observation before a motion
+                    send(np.zeros(q), r)
+                    tick()
+                    r, c, s = measure()
+                r0, s0 = r / sat, s
+                v = np.zeros(q)
+                v[i] = sign * sat[i]
+                for _ in range(n_move):
+                    send(v, r)
+                    tick()
+                    r, c, s = measure()
+                for _ in range(ex.settle_cycles + 1):
+                    send(np.zeros(q), r)
+                    tick()
+                    r, c, s = measure()
+                if s is not None:
+                    pairs.append((r / sat - r0, s - s0))
+        U = np.array([p[0] for p in pairs])
+        Y = np.array([p[1] for p in pairs])
+        try:
+            J0 = initial_jacobian(U, Y)
+        except ValueError as exc:
+            raise Fault(f"J_0: {exc}", "experiment") from None
+
+        # -- the circle -----------------------------------------------------------
+        ec = cfg.estimator
+        ests = {kind: JacobianEstimator(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition)
+                for kind in kinds}
+        while s is None:
+            send(np.zeros(q), r)
+            tick()
+            r, c, s = measure()
+        t_circle = clock.now()
+        home_c = home  # the circle is around the start pose (exploration ends there)
+        names = list(kinds) + ["j0", "true"]
+        tracks = {n: Track(n, s.copy(), window_s) for n in names}
         anchor_r, anchor_s = r / sat, s.copy()
-        if progress is not None and steps % 100 == 0:
-            progress(f"  step {steps}, t {tnow:.1f} s of {seconds:g} s (wall {time.perf_counter() - wall0:.1f} s)")
-    robot.stop()
+        J_true = true_jacobian(fd_world, fd_cam, features, robot.true_pose_vector(), sat, n_points)
+        J_true_at = 0
+        steps = 0
+        du_norm, dy_norm = [], []
+        next_sample = list(np.linspace(0.0, 0.999 * seconds, n_samples)) if n_samples else []
+        sample_c = []
+        wall0 = time.perf_counter()
+        while True:
+            tc = clock.now() - t_circle
+            if tc >= seconds:
+                break
+            # command for the next interval: feed-forward + P on the pose error at the next tick
+            t_next = tc + dt
+            ref = circle_reference(spec, home_c, t_next)
+            v = circle_velocity(spec, home_c, tc + 0.5 * dt) + spec.gain * (ref - r)
+            send(v, r)
+            tick()
+            r, c, s = measure()
+            if s is None:
+                continue
+            tnow = clock.now() - t_circle
+            if next_sample and tnow >= next_sample[0] - 1e-9:
+                next_sample.pop(0)
+                sample_c.append((tnow, c.copy(), np.asarray(features.decode(s), dtype=float)
+                                 if hasattr(features, "decode") else None))
+            u = r / sat - anchor_r
+            if np.linalg.norm(u) < ec.min_step:
+                continue
+            y = s - anchor_s
+            steps += 1
+            du_norm.append(float(np.linalg.norm(u)))
+            dy_norm.append(float(np.linalg.norm(y)))
+            for kind, est in ests.items():
+                tr = tracks[kind]
+                tr.predict(tnow, est.J, u, y, s)
+                res = est.update(u, y)
+                tr.applied.append(res.applied)
+                tr.reason.append(res.reason)
+                tr.cond.append(est.condition)
+            tracks["j0"].predict(tnow, J0, u, y, s)
+            tracks["true"].predict(tnow, J_true, u, y, s)
+            if steps - J_true_at >= truth_every:
+                J_true = true_jacobian(fd_world, fd_cam, features, robot.true_pose_vector(), sat, n_points)
+                J_true_at = steps
+                nJ = float(np.linalg.norm(J_true))
+                for kind, est in ests.items():
+                    tracks[kind].jt.append(tnow)
+                    tracks[kind].jerr.append(float(np.linalg.norm(est.J - J_true)) / nJ)
+                tracks["j0"].jt.append(tnow)
+                tracks["j0"].jerr.append(float(np.linalg.norm(J0 - J_true)) / nJ)
+            anchor_r, anchor_s = r / sat, s.copy()
+            if progress is not None and steps % 100 == 0:
+                progress(f"  step {steps}, t {tnow:.1f} s of {seconds:g} s (wall {time.perf_counter() - wall0:.1f} s)")
+    finally:
+        robot.stop()  # every way out stops the (simulated) arms
     info = {"skipped": {k: dict(e.skipped) for k, e in ests.items()},
             "updates": {k: e.updates for k, e in ests.items()},
             "final_condition": {k: e.condition for k, e in ests.items()},
@@ -423,6 +425,23 @@ def format_table(summary: dict, res: JacobianResult) -> str:
     return "\n".join(lines)
 
 
+def _plain(v):
+    """numpy and tuples → JSON types, non-finite floats → null (full precision kept)."""
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (float, np.floating)):
+        return float(v) if math.isfinite(float(v)) else None
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
+
+
 def write_outputs(res: JacobianResult, summary: dict, out: Path, meta: dict) -> list[Path]:
     from rodservo import plots
 
@@ -447,8 +466,7 @@ def write_outputs(res: JacobianResult, summary: dict, out: Path, meta: dict) -> 
            "series": {n: {"t": tr.t, "T1": tr.t1, "T1w": tr.t1w, "T2": tr.t2, "jerr_t": tr.jt, "jerr": tr.jerr}
                       for n, tr in res.tracks.items()}}
     with open(js, "w") as fh:
-        json.dump(doc, fh, indent=1, default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
-                  else float(o))
+        json.dump(_plain(doc), fh, indent=1, allow_nan=False)
     files.append(js)
     series = {n: {"t": tr.t, "t1": tr.t1, "t1w": tr.t1w, "t2": tr.t2, "jt": tr.jt, "jerr": tr.jerr}
               for n, tr in res.tracks.items()}

@@ -6,6 +6,9 @@ the same process as its client would freeze both)::
 
     python -m rodservo.testing.fake_ur --host 127.0.0.2 --pose 0.35,0,0.2,3.1416,0,0 \\
         --record left.jsonl --control-port 0
+    python -m rodservo.testing.fake_ur --host 127.0.0.3 --planar-pose=0.35,-0.02,0.1   # x, y, yaw
+
+(write ``--pose=-0.1,...`` with ``=`` when the first number is negative.)
 
 What it speaks (see docs/ur_rtde_notes.md):
 
