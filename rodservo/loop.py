@@ -127,6 +127,7 @@ class ServoLoop:
         self.fault_at: float | None = None
         self._phase_logged = None
         self.last_frame = None
+        self.last_centerline = None
         self._starts: collections.deque = collections.deque(maxlen=max(2, int(2 * cfg.loop.rate_hz)))
         arm_names = [a.name for a in cfg.robot.arms]
         self.axis_names = [f"{n}.{ax}" for n in arm_names for ax in ("vx", "vy", "wz")]
@@ -160,9 +161,14 @@ class ServoLoop:
             c = np.asarray(frame.truth, dtype=float)
         else:
             res = self.extractor.extract(frame.image)
+            self.last_centerline = res
             if not res.valid:
                 stages["centerline"] = time.perf_counter() - ts
                 return obs, f"centerline not valid: {res.reason}"
+            if res.confidence < self.cfg.perception.min_confidence:
+                stages["centerline"] = time.perf_counter() - ts
+                return obs, (f"centerline confidence {res.confidence:.2f} below "
+                             f"{self.cfg.perception.min_confidence:.2f} (rod partly hidden?)")
             c = np.asarray(res.points, dtype=float)
         stages["centerline"] = time.perf_counter() - ts
         ts = time.perf_counter()

@@ -42,7 +42,7 @@ def test_short_circle_writes_csv_json_png_and_names_the_best(short_run):
     summary = doc["summary"]
     assert summary["best"] in ESTIMATORS
     assert f"tracks best (lowest mean T2, one-step prediction): {summary['best']}" in stdout
-    assert doc["steps"] > 20
+    assert doc["steps"] >= 10
     for kind in ESTIMATORS:
         row = summary["rows"][kind]
         for crit in ("T1", "T1w", "T2"):

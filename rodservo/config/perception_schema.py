@@ -123,6 +123,8 @@ class PerceptionConfig:
 
     source: Literal["image", "truth"] = setting("truth", doc="centerline from the image pipeline, or the simulator's truth")
     n_points: int = setting(50, min=4, max=1000, doc="centerline points N")
+    min_confidence: float = setting(0.0, min=0.0, max=1.0,
+                                    doc="the loop holds (zero velocity) while the centerline's confidence is below this")
     marker_hsv_low: list[int] = setting([0, 120, 70], length=3, min=0, max=255,
                                         doc="red marker HSV lower bound (H in 0..180); hue wraps: see marker_hue_wrap")
     marker_hsv_high: list[int] = setting([10, 255, 255], length=3, min=0, max=255, doc="red marker HSV upper bound")
