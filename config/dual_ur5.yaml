@@ -59,7 +59,7 @@ features:
   p: 6
 
 estimator:
-  kind: bfgs
+  kind: r1                                    # r1 tracks the Jacobian best (rodservo experiment jacobian); bfgs = the paper
 
 mpc:
   horizon: 10

@@ -45,7 +45,7 @@ features:
   p: 6                       # >= the 6 command axes; the paper's p = 4 leaves 2 pose directions unseen
 
 estimator:
-  kind: bfgs                 # r1 | sr1 | dfp | bfgs
+  kind: r1                   # r1 | sr1 | dfp | bfgs (r1 tracks J best on the circle, see README)
 
 mpc:
   horizon: 10

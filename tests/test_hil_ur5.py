@@ -98,6 +98,9 @@ def test_hil_run_converges_and_every_command_is_within_limits(fakes, tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "converged", summary
     assert summary["stop_confirmed"] is True
+    cc = summary.get("cycle_compute_s", {})
+    print(f"converged: duration {summary['duration_s']:.1f} s, cycles {summary['cycles']}, "
+          f"final T3 {summary.get('final_t3_px')}, overruns {summary['overruns']}, cycle p99 {cc.get('p99')}")
     for name, n, rows in _check_commands(cfg, started):
         print(f"{name}: {n} speedL, all within saturation; last: {[r['name'] for r in rows[-3:]]}")
     for f in started.values():  # the arms were left stopped, the control scripts ended

@@ -135,7 +135,7 @@ class ExplorationConfig:
 class EstimatorConfig:
     """Online Jacobian estimator (paper eq. 9-13, see controller/estimators.py)."""
 
-    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("bfgs", doc="Broyden-type update")
+    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("r1", doc="Broyden-type update (r1 tracks best: rodservo experiment jacobian)")
     min_step: float = setting(0.2, gt=0.0,
                               doc="accumulated motion (in saturation-seconds) needed before an update")
     eps: float = setting(1e-9, gt=0.0, doc="relative threshold under which an update's denominator counts as zero")
