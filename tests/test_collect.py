@@ -96,3 +96,26 @@ def test_interrupted_collect_resumes_without_losing_chunks(tmp_path, sig):
         if before_threads:
             limit_blas_threads(before_threads)
     assert np.array_equal(ds.centerlines[-80:], ref.centerlines)
+
+
+def test_robot_path_through_drivers_and_limiter(tmp_path):
+    """The path used on real arms (factory driver + CommandLimiter at the loop rate), on the sim driver."""
+    cfg = Config()
+    rep = collect_to_folder(cfg, tmp_path / "d", 40, chunk_size=20, via_drivers=True, record_every=2,
+                            show_progress=False)
+    assert rep.complete and rep.samples == 40
+    ds = dsio.load_dataset(tmp_path / "d")
+    lim = CommandLimiter(cfg)
+    assert all(lim.pose_violation(r) == "" for r in ds.poses)
+    assert ds.meta["path"] == "robot"
+    speed = np.abs(np.diff(ds.poses[:20], axis=0)) / np.diff(ds.t[:20])[:, None]
+    assert np.all(speed <= np.tile([0.01, 0.01, 0.1], 2) * 1.05)  # never above the saturation
+
+
+def test_image_source_gives_centerlines_close_to_truth():
+    cfg = Config()
+    img = sim_chunk(cfg, 0, 8, seed=2, source="image")
+    truth = sim_chunk(cfg, 0, 8, seed=2, source="truth")
+    if img.skipped == 0:
+        assert np.abs(img.centerlines - truth.centerlines).mean() < 1.5
+    assert img.centerlines.shape == (8, 50, 2)

@@ -108,8 +108,9 @@ def test_hil_run_converges_and_every_command_is_within_limits(fakes, tmp_path):
         assert st["velocity"] == [0.0] * 6 and st["runtime_state"] == "STOPPED"
 
 
-@pytest.mark.parametrize("fault,words", [("protective_stop", "protective stop"),
-                                         ("drop 5", "connection")])
+@pytest.mark.parametrize("fault,words", [("protective_stop", "protective stop"), ("estop", "emergency stop"),
+                                         ("drop 5", "connection"), ("die", "connection"),
+                                         ("freeze", "stale")])
 def test_hil_fault_mid_run_stops_both_arms_and_exits_1(fault, words, fakes, tmp_path):
     cfg, started = fakes
     cmd, env = _run_cmd(tmp_path, 60)
@@ -124,7 +125,11 @@ def test_hil_fault_mid_run_stops_both_arms_and_exits_1(fault, words, fakes, tmp_
         ok, _ = wait_until(moving, 60, step=0.1)
         assert ok and p.poll() is None, "the run did not get to moving the arms"
         t_fault = time.monotonic()
-        assert started["left"].command(fault).startswith("ok")
+        try:
+            answer = started["left"].command(fault, timeout=1.0)
+        except OSError:
+            answer = ""
+        assert answer.startswith("ok") or fault == "die", answer
         out, err = p.communicate(timeout=30)
         t_exit = time.monotonic()
     finally:

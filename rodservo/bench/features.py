@@ -119,7 +119,6 @@ def held_out(cfg, n_test: int, seed: int) -> np.ndarray:
 
 
 def run(args) -> int:
-    import dataclasses
 
     from rodservo.config import load_config
     from rodservo.errors import InputError

@@ -38,7 +38,7 @@ def run(args) -> int:
     from rodservo.controller.features import save_feature_map
     from rodservo.errors import InputError
     from rodservo.learning.dataset import load_dataset
-    from rodservo.learning.train import TrainSettings, fit_pca, train_dae
+    from rodservo.learning.train import TrainSettings, fit_pca
 
     p = args.p if args.p is not None else (args.k if args.k is not None else 4)
     if args.p is not None and args.k is not None and args.p != args.k:

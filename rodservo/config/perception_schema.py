@@ -115,6 +115,18 @@ class ValidityConfig:
     max_components: int = setting(1, min=1, max=10, doc="more large mask pieces than this = rod cut in two / occluded")
     min_component_fraction: float = setting(0.05, gt=0.0, max=1.0,
                                             doc="mask pieces smaller than this fraction of the largest are dropped as noise")
+    max_hidden_fraction: float = setting(
+        0.25, min=0.0, max=0.9,
+        doc="occlusion: up to this fraction of the chain may be hidden (by a hand, a tool) and bridged from the "
+            "previous chain, when the gap is covered by something other than the table; 0 = any gap is invalid")
+    occluder_min_contrast: float = setting(
+        40.0, gt=0.0, max=255.0,
+        doc="occlusion: a gap pixel within this grey-level distance (max over B, G, R) of the table colour shows "
+            "the table (rod cut or moved), not an occluder")
+    max_end_shift_px: float | None = setting(
+        15.0, gt=0.0,
+        doc="each chain end's distance to its marker may differ from the one learned at the first unoccluded "
+            "frame by this much (a hidden or slipped end); null = no check")
 
 
 @dataclass
@@ -123,8 +135,12 @@ class PerceptionConfig:
 
     source: Literal["image", "truth"] = setting("truth", doc="centerline from the image pipeline, or the simulator's truth")
     n_points: int = setting(50, min=4, max=1000, doc="centerline points N")
-    min_confidence: float = setting(0.0, min=0.0, max=1.0,
-                                    doc="the loop holds (zero velocity) while the centerline's confidence is below this")
+    min_confidence: float = setting(
+        0.85, min=0.0, max=1.0,
+        doc="the loop holds (zero velocity) while the centerline's confidence is below this. confidence = "
+            "fraction of the chain seen on rod pixels (1.0 unoccluded, ~0.8 with a fifth hidden) x the margin of "
+            "the validity checks (1 well inside every bound, 0.5 at a bound); 0.85 holds while more than ~15% of "
+            "the rod is hidden and resumes when it is seen again")
     marker_hsv_low: list[int] = setting([0, 120, 70], length=3, min=0, max=255,
                                         doc="red marker HSV lower bound (H in 0..180); hue wraps: see marker_hue_wrap")
     marker_hsv_high: list[int] = setting([10, 255, 255], length=3, min=0, max=255, doc="red marker HSV upper bound")

@@ -29,7 +29,7 @@ class UR5Config:
     stop_deceleration: float = setting(0.5, gt=0.0, max=5.0, doc="speedStop deceleration [m/s^2]")
     poll_s: float = setting(0.002, gt=0.0, max=0.05, doc="worker poll period for new commands and state [s]")
     saturation_tolerance: float = setting(1e-6, min=0.0, max=0.1,
-                                          doc="relative tolerance on |axis| <= saturation before a command is refused")
+                                          doc="relative tolerance on abs(axis) <= saturation before a command is refused")
     workspace_tolerance: list[float] = setting([0.001, 0.001, 0.01], length=3, min=0.0,
                                                doc="tolerance of the workspace box check: x, y [m], theta [rad]")
     distance_tolerance: float = setting(0.002, min=0.0, max=0.1, doc="tolerance of the gripper-distance check [m]")

@@ -64,7 +64,8 @@ class CenterlineResult:
     points: np.ndarray | None  # (N, 2) pixels (u, v), first point nearest the right marker
     valid: bool
     reason: str = ""  # one line; empty when valid
-    confidence: float = 0.0  # 0..1, a rough quality score (1 = every check well inside its bound)
+    confidence: float = 0.0  # 0..1: support × the checks' margin (see `assess_centerline`)
+    support: float = 0.0  # fraction of the chain seen on rod pixels (1.0 unoccluded); the rest was bridged
     length_px: float = 0.0  # chain length
     area_px: int = 0  # rod pixels in the mask
     half_width_px: float = 0.0  # estimated rod half-width (area / length / 2)
@@ -87,6 +88,10 @@ class SOMFit:
     area: int  # mask pixels
     half_width: float  # estimated half-width [px]
     iterations: int
+    hidden: np.ndarray | None = None  # (N,) bool: raw nodes with no rod pixel near them, held from `init`
+    support: float = 1.0  # fraction of the final chain's points lying on the mask (seen)
+    point_support: np.ndarray | None = None  # (n_points,) bool, per final chain point
+    support_radius: float = 0.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -163,12 +168,55 @@ def _neighbourhood(n: int, sigma: float) -> np.ndarray:
     return H
 
 
-def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _fill_hidden(W: np.ndarray, W0: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """Hidden nodes := their `W0` position + the displacement of the visible nodes across the
+    chain (normal to it), linearly interpolated along the chain between the visible stretches
+    on either side (a hidden run at an end moves with its nearest visible node)."""
+    idx = np.arange(len(W))
+    vis = ~hidden
+    D = np.asarray(W, np.float64) - W0
+    # only the motion across the chain: a visible node next to a gap is pulled along the chain
+    # into its one-sided cell (as an end node is), which would otherwise drag the gap along
+    t = np.gradient(W0, axis=0)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+    D = D - (D * t).sum(1, keepdims=True) * t
+    out = np.asarray(W, np.float64).copy()
+    for k in (0, 1):
+        out[hidden, k] = W0[hidden, k] + np.interp(idx[hidden], idx[vis], D[vis, k])
+    return out
+
+
+def _resample_smooth(points: np.ndarray, n: int) -> np.ndarray:
+    """Like `resample_polyline`, but on the Catmull–Rom curve through the vertices (chord-length
+    steps): resampling a curved chain on its chords pulls it inwards a little each time, which
+    adds up over the frames a hidden stretch is carried from one chain to the next."""
+    p = np.asarray(points, float)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    p = p[keep]
+    if len(p) < 4:
+        return resample_polyline(points, n)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, cum[-1], n)
+    i = np.clip(np.searchsorted(cum, t, side="right") - 1, 0, len(seg) - 1)
+    u = ((t - cum[i]) / seg[i])[:, None]
+    q = np.concatenate([2 * p[:1] - p[1:2], p, 2 * p[-1:] - p[-2:-1]])  # reflected end points
+    p0, p1, p2, p3 = q[i], q[i + 1], q[i + 2], q[i + 3]
+    u2, u3 = u * u, u * u * u
+    out = 0.5 * ((2 * p1) + (-p0 + p2) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u2 + (-p0 + 3 * p1 - 3 * p2 + p3) * u3)
+    out[0], out[-1] = p[0], p[-1]
+    return out
+
+
+def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None = None,
+               hidden: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Batch SOM iterations (float32) on samples P with optional weights; returns (nodes
-    float64, per-node weight won, last squared distances M×N)."""
+    float64, per-node weight won, last squared distances M×N). `hidden` (N bool): nodes that
+    win no samples and follow their visible neighbours (`_fill_hidden`) — an occluded stretch."""
     n = len(W)
     Pf = np.ascontiguousarray(P, dtype=np.float32)
+    W0 = np.asarray(W, dtype=np.float64)
     W = np.asarray(W, dtype=np.float32).copy()
     if weights is None:
         px, py = Pf[:, 0], Pf[:, 1]
@@ -178,7 +226,12 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
     d2 = None
     for sigma in sigmas:
         d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
-        win = d2.argmin(axis=1)
+        if hidden is not None:
+            d2w = d2.copy()
+            d2w[:, hidden] = np.inf
+            win = d2w.argmin(axis=1)
+        else:
+            win = d2.argmin(axis=1)
         cnt = np.bincount(win, weights, minlength=n).astype(np.float64)
         sums = np.stack([np.bincount(win, px, minlength=n), np.bincount(win, py, minlength=n)], axis=1)
         if sigma > 0.05:
@@ -188,7 +241,13 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
         else:
             den = cnt
         ok = den > 1e-9
+        if hidden is not None:
+            ok &= ~hidden
         W[ok] = (sums[ok] / den[ok, None]).astype(np.float32)
+        if hidden is not None:
+            W = _fill_hidden(W, W0, hidden).astype(np.float32)
+    if hidden is not None:  # distances to the final nodes
+        d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
     d2 = d2 + np.einsum("ij,ij->i", Pf, Pf)[:, None]
     return W.astype(np.float64), cnt, d2
 
@@ -224,8 +283,16 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
             iterations: int | None = None, warm_iterations: int = 2, cold_iterations: int = 10,
             max_samples: int = 800, sigma_start: float = 1.0, sigma_end: float = 0.6,
             end_correction: bool = True, end_inset: str = "half_width", n_nodes: int | None = None,
-            coarse_nodes: int = 12) -> SOMFit:
-    """Batch SOM on (M, 2) pixel points (see module docstring); returns the chain and diagnostics."""
+            coarse_nodes: int = 12, occlusion: bool = False, support_radius: float | None = None,
+            expected_half_width: float | None = None) -> SOMFit:
+    """Batch SOM on (M, 2) pixel points (see module docstring); returns the chain and diagnostics.
+
+    `occlusion` (warm start only): nodes of `init` with no point within `support_radius`
+    (default: expected half-width, or one estimated from the mask, + 4 px) are *hidden*: they
+    win no samples and keep the previous chain's shape, moved with their visible neighbours
+    (`_fill_hidden`); an end whose node is hidden keeps its previous (moved) position, no end
+    correction. `SOMFit.support` is the fraction of the final chain's points that lie on the
+    mask (a point within half the half-width + 2.5 px; 1.0 = all of the chain seen)."""
     full = np.asarray(pts, dtype=np.float32)
     if len(full) < 4:
         raise ValueError(f"som_fit: {len(full)} mask pixels; at least 4 are needed")
@@ -240,6 +307,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
         sig = [min(1.0, sigma_end * 1.5)] * max(0, k - 2) + ([sigma_end] if k >= 2 else []) + [0.0]
         sig = sig[-k:] if k > 0 else [0.0]
     else:
+        occlusion = False
         # coarse to fine: unfold a short chain on few samples, then refine with n nodes
         k = int(iterations or cold_iterations)
         nc = int(min(n, max(4, coarse_nodes)))
@@ -255,25 +323,52 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
             Wc[0], Wc[-1] = e0, e1
         W0 = resample_polyline(Wc, n)
         sig = [sigma_end * 2.0, sigma_end * 1.5, sigma_end, 0.0]
-    W, cnt, d2 = _batch_som(P, W0, sig, wts)
+    area = len(full)
+    hidden = None
+    radius = 0.0
+    if occlusion:
+        hw0 = expected_half_width or 0.5 * area / max(polyline_length(W0), 1.0)
+        radius = float(support_radius if support_radius is not None else hw0 + 4.0)
+        Pf = P.astype(np.float64)
+        g0 = ((W0 * W0).sum(1)[None, :] - 2.0 * (Pf @ W0.T) + (Pf * Pf).sum(1)[:, None]).min(axis=0)
+        hidden = g0 > radius * radius
+        if hidden.sum() > n - 2:  # (almost) nothing of the previous chain is visible: plain fit
+            hidden = None
+        elif not hidden.any():
+            hidden = None
+    W, cnt, d2 = _batch_som(P, W0, sig, wts, hidden)
     node_gap = np.sqrt(np.maximum(d2.min(axis=0), 0.0))
     raw_len = polyline_length(W)
     spacing = raw_len / max(1, n - 1)
-    area = len(full)
-    half_width = 0.5 * area / max(raw_len + spacing, 1.0)
+    seen = 1.0 if hidden is None else 1.0 - hidden.mean()
+    half_width = 0.5 * area / max(seen * raw_len + spacing, 1.0)
     out = W.copy()
     if end_correction and n >= 3:
         inset = half_width if end_inset == "half_width" else 0.0
         inward = 2 if n >= 5 else 1
-        tip0 = _extend_end(W, fxy, 0, inward, half_width, inset)
-        tip1 = _extend_end(W, fxy, n - 1, n - 1 - inward, half_width, inset)
+        ends = []
+        for end, inw in ((0, inward), (n - 1, n - 1 - inward)):
+            if hidden is not None and (hidden[end] or hidden[inw]):
+                ends.append(None)  # an occluded end stays where the previous chain had it
+            else:
+                ends.append(_extend_end(W, fxy, end, inw, half_width, inset))
         # keep the end nodes as vertices (they lie on the rod): a curved end is not cut short
-        out = np.concatenate([tip0[None], W, tip1[None]])
-    chain = resample_polyline(out, n_points)
+        out = np.concatenate([[e] for e in ends[:1] if e is not None] + [W] + [[e] for e in ends[1:] if e is not None])
+    chain = resample_polyline(out, n_points) if hidden is None else _resample_smooth(out, n_points)
     if len(chain) >= 2:  # refine the width with the corrected length
-        half_width = 0.5 * area / max(polyline_length(chain) + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)
+        half_width = 0.5 * area / max(seen * polyline_length(chain) + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)
+    if not radius:
+        radius = float(half_width + 4.0)
+    support, psup = 1.0, None
+    if len(chain) >= 2:  # a chain point is seen when it lies on the mask (a pooled sample near it)
+        seen_r = 0.5 * half_width + 2.5
+        Pf = P.astype(np.float64)
+        gc = ((chain * chain).sum(1)[None, :] - 2.0 * (Pf @ chain.T) + (Pf * Pf).sum(1)[:, None]).min(axis=0)
+        psup = gc <= seen_r * seen_r
+        support = float(psup.mean())
     return SOMFit(points=chain, nodes=W, counts=cnt, node_gap=node_gap, area=area,
-                  half_width=float(half_width), iterations=len(sig))
+                  half_width=float(half_width), iterations=len(sig), hidden=hidden, support=support,
+                  point_support=psup, support_radius=radius)
 
 
 def som_centerline(mask: np.ndarray, n_points: int = 50, init: np.ndarray | None = None, *,
@@ -347,47 +442,97 @@ def max_turn_deg(points: np.ndarray) -> float:
     return float(np.degrees(turn.max())) if len(turn) else 0.0
 
 
+def _margin(x: float) -> float:
+    """Score of a check at `x` = value / bound (valid: x <= 1): 1 up to half the bound, then
+    falling linearly to 0.5 at the bound."""
+    return float(np.clip(1.5 - max(x, 0.5), 0.5, 1.0))
+
+
 def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_half_width: float | None = None,
                       previous: np.ndarray | None = None, min_area: int = 300, length_tolerance: float = 0.15,
                       max_gap_px: float = 4.0, max_turn: float = 100.0, max_jump_px: float = 25.0,
-                      width_tolerance: float = 0.6) -> tuple[bool, str, float]:
+                      width_tolerance: float = 0.6, max_hidden_fraction: float = 0.0,
+                      occluder_explains: bool | None = None) -> tuple[bool, str, float]:
     """(valid, reason, confidence) for a SOM fit. Checks, in order: area, gaps, folds / self-
     crossing, length against `expected_length`, width against `expected_half_width` (a rod
-    lying over itself is wider), and the mean jump from `previous` (same orientation)."""
+    lying over itself is wider), and the mean jump from `previous` (same orientation).
+
+    Gaps: a node farther than half-width + `max_gap_px` from every rod pixel is a gap (rod
+    cut, or hidden). It is accepted as an *occlusion* only when the fit bridged it from the
+    previous chain (`fit.hidden`, a warm start with occlusion on), the hidden part of the chain
+    is at most `max_hidden_fraction`, and `occluder_explains` is not False (the image pipeline
+    checks that something other than the table covers the gap; False = table visible where the
+    rod was: cut or moved).
+
+    confidence = support × margin: support = fraction of the chain seen on rod pixels
+    (`fit.support`: 1.0 unoccluded, ~0.8 with a fifth hidden); margin = the smallest score of
+    the checks (gap, turn, length, width, jump), each 1 while the value is under half its bound,
+    falling to 0.5 at the bound (a valid but borderline frame is not trusted fully)."""
     pts = fit.points
     scores = []
     if fit.area < min_area:
         return False, f"no rod: mask area {fit.area} px < {min_area}", 0.0
     gap_bound = fit.half_width + max_gap_px
-    worst_gap = float(fit.node_gap.max())
-    if worst_gap > gap_bound:
-        j = int(np.argmax(fit.node_gap))
-        return False, f"gap in the rod: node {j} is {worst_gap:.1f} px from any rod pixel (cut or occluded)", 0.0
-    scores.append(1.0 - worst_gap / gap_bound)
+    gaps = fit.node_gap
+    over = gaps > gap_bound
+    hidden_frac = 1.0 - float(fit.support)
+    if over.any():
+        j = int(np.argmax(np.where(over, gaps, -1.0)))
+        bridged = fit.hidden is not None and bool(np.all(fit.hidden[over]))
+        if not bridged or max_hidden_fraction <= 0.0:
+            return False, f"gap in the rod: node {j} is {gaps[j]:.1f} px from any rod pixel (cut or occluded)", 0.0
+        if hidden_frac > max_hidden_fraction:
+            return False, (f"occluded: {hidden_frac * 100:.0f}% of the rod hidden (more than "
+                           f"{max_hidden_fraction * 100:.0f}% allowed)"), 0.0
+        if occluder_explains is False:
+            return False, (f"gap in the rod: node {j} is {gaps[j]:.1f} px from any rod pixel and the table "
+                           "shows there (rod cut or moved, not covered)"), 0.0
+        gaps = gaps[~over]
+    worst_gap = float(gaps.max()) if len(gaps) else 0.0
+    scores.append(_margin(worst_gap / gap_bound))
     turn = max_turn_deg(pts)
     if turn > max_turn:
         return False, f"fold: chain turns {turn:.0f} deg between two segments (max {max_turn:.0f})", 0.0
     if chain_self_intersects(pts):
         return False, "fold: the chain crosses itself", 0.0
-    scores.append(1.0 - turn / max_turn)
+    scores.append(_margin(turn / max_turn))
     length = polyline_length(pts)
     if expected_length:
         rel = length / expected_length - 1.0
         if abs(rel) > length_tolerance:
             return False, (f"length {length:.0f} px is {rel * 100:+.0f}% off the expected {expected_length:.0f} px "
                            f"(tolerance {length_tolerance * 100:.0f}%)"), 0.0
-        scores.append(1.0 - abs(rel) / length_tolerance)
+        scores.append(_margin(abs(rel) / length_tolerance))
     if expected_half_width:
         relw = fit.half_width / expected_half_width - 1.0
         if abs(relw) > width_tolerance:
             return False, (f"rod width {2 * fit.half_width:.1f} px vs {2 * expected_half_width:.1f} px expected "
                            "(rod over itself, or not the rod)"), 0.0
+        scores.append(_margin(abs(relw) / width_tolerance))
+        # local width: pixels won per node over the node spacing, 3-node average, interior nodes
+        # seen on both sides (a stretch of rod lying beside / over itself is locally ~2x wide)
+        n = len(fit.nodes)
+        if n >= 9 and fit.counts is not None and len(fit.counts) == n:
+            spacing = polyline_length(fit.nodes) / (n - 1)
+            w = np.convolve(np.asarray(fit.counts, float), np.ones(3) / 3.0, mode="same") / max(spacing, 1e-9)
+            ok = np.ones(n, bool)
+            ok[:3] = ok[-3:] = False
+            if fit.hidden is not None:
+                near = np.convolve(fit.hidden.astype(float), np.ones(5), mode="same") > 0
+                ok &= ~near
+            if ok.any():
+                k = int(np.argmax(np.where(ok, w, -1.0)))
+                rel_local = w[k] / (2.0 * expected_half_width) - 1.0
+                if rel_local > width_tolerance:
+                    return False, (f"rod width {w[k]:.1f} px at node {k} vs {2 * expected_half_width:.1f} px expected "
+                                   "(rod beside or over itself, or not the rod)"), 0.0
     if previous is not None and len(previous) == len(pts):
         jump = float(np.mean(np.linalg.norm(pts - previous, axis=1)))
         if jump > max_jump_px:
             return False, f"jump: points moved {jump:.1f} px on average since the last valid frame (max {max_jump_px:.0f})", 0.0
-        scores.append(1.0 - jump / max_jump_px)
-    return True, "", float(np.clip(min(scores), 0.0, 1.0))
+        scores.append(_margin(jump / max_jump_px))
+    support = float(np.clip(fit.support, 0.0, 1.0))
+    return True, "", float(np.clip(support * min(scores), 0.0, 1.0))
 
 
 # --------------------------------------------------------------------------------------------

@@ -10,14 +10,27 @@ Steps, each timed (`CenterlineResult.timings`, seconds):
    as major axis, else the whole image — and the rod pixels in it (darker than
    `rod_value_max`, or inside an HSV range).
 3. ``opening``: morphological opening, then connected components: specks are dropped, more than
-   `validity.max_components` large pieces = a rod cut in two (occlusion).
+   `validity.max_components` large pieces = a rod cut in two (occlusion). On a warm start the
+   pieces that lie along the previous chain count as one (a rod cut in two by an occluder).
 4. ``som``: the batch SOM (`controller.centerline.som_fit`), warm-started from the previous
    valid chain; oriented so that the first point is the one nearest the right marker.
-5. ``checks``: `assess_centerline` (area, gaps, folds, length, width, jump); a warm start that
-   fails the checks is retried once from a cold start.
+5. ``checks``: `assess_centerline` (area, gaps, folds, length, width, jump) and the distance of
+   each end to its marker; a warm start that fails the checks is retried once from a cold start.
+
+Occlusion (a hand or a tool over part of the rod): on a warm start, the previous chain's nodes
+with no rod pixel near them are *hidden*: they keep the previous chain's shape, moved with
+their visible neighbours, and an occluded end stays where it was. This is accepted when the
+hidden part is at most `validity.max_hidden_fraction` of the chain and the image over it is not
+the table (`validity.occluder_min_contrast`; the table colour is the median of the ROI's
+non-rod pixels) — table there means the rod was cut or moved. A cold start cannot bridge
+anything: a rod in pieces is invalid, and a hidden end shows as a chain end off its usual
+distance to the marker (`validity.max_end_shift_px`, learned at the first unoccluded frame).
+`confidence` = the fraction of the chain seen × the checks' margin, so a partly hidden rod
+gives a valid, continuous, but low-confidence centerline (the loop holds below
+`perception.min_confidence`).
 
 The expected rod length and width in pixels come from the config or are learned at the first
-valid frame (`reset(forget=True)` forgets them).
+valid unoccluded frame (`reset(forget=True)` forgets them), as are the end-to-marker distances.
 """
 from __future__ import annotations
 
@@ -43,6 +56,7 @@ class ImagePipeline:
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
         self.expected_length: float | None = self.cfg.expected_length_px
         self.expected_half_width: float | None = None
+        self.expected_end_marker: np.ndarray | None = None  # (2,) px: right end ↔ right marker, left ↔ left
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -54,6 +68,7 @@ class ImagePipeline:
         if forget:
             self.expected_length = self.cfg.expected_length_px
             self.expected_half_width = None
+            self.expected_end_marker = None
 
     @property
     def previous(self) -> np.ndarray | None:
@@ -126,8 +141,12 @@ class ImagePipeline:
         hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
         return cv2.inRange(hsv, np.array(c.rod_hsv_low, np.uint8), np.array(c.rod_hsv_high, np.uint8))
 
-    def clean(self, mask: np.ndarray) -> tuple[np.ndarray, int]:
-        """Opening, then keep the largest piece; returns (mask, number of large pieces)."""
+    def clean(self, mask: np.ndarray, corridor: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+        """Opening, then keep the largest piece; returns (mask, number of large pieces).
+
+        `corridor` (ROI-sized uint8, the previous chain drawn thick): the large pieces lying
+        (≥ 80 % of their pixels) in it are all kept and count as one piece — a rod cut in two
+        by an occluder; whether that gap is acceptable is for the checks to say."""
         if self._kernel is not None:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -137,8 +156,44 @@ class ImagePipeline:
         best = int(np.argmax(areas))
         big = areas >= max(self.cfg.validity.min_component_fraction * areas[best], 1.0)
         keep = np.zeros_like(mask)
+        if corridor is not None:
+            along = []
+            for i in np.flatnonzero(big):
+                one = np.zeros_like(mask)
+                cv2.drawContours(one, contours, int(i), 255, -1)
+                one = cv2.bitwise_and(mask, one)
+                n_all = cv2.countNonZero(one)
+                n_in = cv2.countNonZero(cv2.bitwise_and(one, corridor))
+                if n_all and n_in >= 0.8 * n_all:
+                    along.append(int(i))
+            if len(along) >= 2:
+                for i in along:
+                    cv2.drawContours(keep, contours, i, 255, -1)
+                return cv2.bitwise_and(mask, keep), int(big.sum()) - len(along) + 1
         cv2.drawContours(keep, contours, best, 255, -1)
         return cv2.bitwise_and(mask, keep), int(big.sum())
+
+    def table_colour(self, crop: np.ndarray, raw: np.ndarray) -> np.ndarray | None:
+        """Median B, G, R of the non-rod pixels of an ROI crop (every 6th pixel), or None."""
+        sub, m = crop[::6, ::6], raw[::6, ::6]
+        px = sub[m == 0]
+        if len(px) < 20:
+            return None
+        return np.median(px.reshape(-1, 3), axis=0)
+
+    def occluder_explains(self, image: np.ndarray, points: np.ndarray, table) -> bool:
+        """True when the image at the hidden chain `points` is not the table (something covers
+        the rod there); False when most of it shows the table or lies outside the image."""
+        if table is None or len(points) == 0:
+            return False
+        q = np.round(points).astype(int)
+        h, w = image.shape[:2]
+        inside = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        if not inside.all():
+            return False
+        col = image[q[:, 1], q[:, 0]].astype(float)
+        is_table = np.abs(col - np.asarray(table, float)[None, :]).max(axis=1) < self.cfg.validity.occluder_min_contrast
+        return bool(is_table.mean() <= 0.25)
 
     # ------------------------------------------------------------------ main
     def extract(self, image: np.ndarray, timestamp: float | None = None) -> CenterlineResult:
@@ -173,10 +228,13 @@ class ImagePipeline:
         if result.valid:
             self._prev = result.points
             self._invalid_streak = 0
-            if self.expected_length is None:
-                self.expected_length = result.length_px
-            if self.expected_half_width is None:
-                self.expected_half_width = result.half_width_px
+            if result.support >= 1.0:  # learn sizes from an unoccluded frame only
+                if self.expected_length is None:
+                    self.expected_length = result.length_px
+                if self.expected_half_width is None:
+                    self.expected_half_width = result.half_width_px
+                if self.expected_end_marker is None and self.cfg.orient == "right_marker":
+                    self.expected_end_marker = self._end_marker(result.points, markers)
         else:
             self._invalid_streak += 1
             if self._invalid_streak >= v.jump_reset_frames:
@@ -189,7 +247,14 @@ class ImagePipeline:
         raw = self.segment(image, roi)
         t2 = _perf()
         tm["segment"] = t2 - t1
-        mask, pieces = self.clean(raw)
+        occl = warm and v.max_hidden_fraction > 0 and self._prev is not None
+        corridor = None
+        if occl:
+            corridor = np.zeros_like(raw)
+            hw = self.expected_half_width or 0.5 * self.cfg.opening_px + 4.0
+            poly = np.round((self._prev - np.asarray(roi[:2], float)) * 16).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(corridor, [poly], False, 255, int(2 * (hw + v.max_gap_px + 4)) | 1, cv2.LINE_8, 4)
+        mask, pieces = self.clean(raw, corridor)
         t3 = _perf()
         tm["opening"] = t3 - t2
         pts = mask_points(mask, roi[:2])
@@ -202,30 +267,59 @@ class ImagePipeline:
             return self._result(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
                                 timestamp, area=len(pts))
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
-        fit, ok, reason, conf = self._fit_and_check(pts, self._prev if warm else None, markers[0], prev)
+        u0, v0, u1, v1 = roi
+        explain = (lambda hidden_pts: self.occluder_explains(
+            image, hidden_pts, self.table_colour(image[v0:v1, u0:u1], raw))) if occl else None
+        fit, ok, reason, conf = self._fit_and_check(pts, self._prev if warm else None, markers[0], prev,
+                                                    occlusion=occl, explain=explain)
+        if ok and self.expected_end_marker is not None and v.max_end_shift_px is not None:
+            shift = np.abs(self._end_marker(fit.points, markers) - self.expected_end_marker)
+            k = int(np.argmax(shift))
+            if shift[k] > v.max_end_shift_px:
+                ok, conf = False, 0.0
+                reason = (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
+                          f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped")
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
-        return CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf,
+        return CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf, support=float(fit.support),
                                 length_px=polyline_length(fit.points), area_px=fit.area,
                                 half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=mask,
                                 timings=tm, timestamp=timestamp)
 
     __call__ = extract
 
-    def _fit_and_check(self, pts, init, right_marker, prev):
+    @staticmethod
+    def _end_marker(points: np.ndarray, markers: np.ndarray) -> np.ndarray:
+        """(2,) distances: first chain point ↔ right marker, last ↔ left marker [px]."""
+        return np.array([np.hypot(*(points[0] - markers[0])), np.hypot(*(points[-1] - markers[1]))])
+
+    def _fit_and_check(self, pts, init, right_marker, prev, occlusion=False, explain=None):
         c, v, s = self.cfg, self.cfg.validity, self.cfg.som
         fit = som_fit(pts, c.n_points, init, warm_iterations=s.warm_iterations, cold_iterations=s.cold_iterations,
                       max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
-                      end_correction=s.end_correction, end_inset=s.end_inset)
+                      end_correction=s.end_correction, end_inset=s.end_inset, occlusion=occlusion,
+                      support_radius=(self.expected_half_width + v.max_gap_px) if self.expected_half_width else None,
+                      expected_half_width=self.expected_half_width)
+        flip = False
         if c.orient == "right_marker":
-            fit.points = orient_chain(fit.points, right_marker)
+            oriented = orient_chain(fit.points, right_marker)
+            flip = oriented is not fit.points
+            fit.points = oriented
         elif init is None:
-            fit.points = orient_chain(fit.points)
+            oriented = orient_chain(fit.points)
+            flip = oriented is not fit.points
+            fit.points = oriented
+        if flip and fit.point_support is not None:
+            fit.point_support = fit.point_support[::-1].copy()
+        explains = None
+        if fit.hidden is not None and explain is not None and fit.point_support is not None:
+            explains = explain(fit.points[~fit.point_support])
         ok, reason, conf = assess_centerline(
             fit, expected_length=self.expected_length, expected_half_width=self.expected_half_width,
             previous=prev, min_area=v.min_area_px, length_tolerance=v.length_tolerance, max_gap_px=v.max_gap_px,
-            max_turn=v.max_turn_deg, max_jump_px=v.max_jump_px)
+            max_turn=v.max_turn_deg, max_jump_px=v.max_jump_px,
+            max_hidden_fraction=v.max_hidden_fraction if occlusion else 0.0, occluder_explains=explains)
         return fit, ok, reason, conf
 
     @staticmethod
@@ -261,7 +355,7 @@ class ImagePipeline:
             cv2.circle(out, (int(round(q0[0])), int(round(q0[1]))), 4, (0, 0, 255), -1)
         text = "valid" if result.valid else f"INVALID: {result.reason}"
         if result.valid:
-            text += f"  conf {result.confidence:.2f}  L {result.length_px:.0f}px"
+            text += f"  conf {result.confidence:.2f}  seen {result.support * 100:.0f}%  L {result.length_px:.0f}px"
         if "total" in result.timings:
             text += f"  {result.timings['total'] * 1e3:.1f} ms"
         text = text[:100]

@@ -361,13 +361,23 @@ class UR5Driver(RobotDriver):
         if not any(a.proc is not None for a in self._arms):
             self._connected = False
             return
+        t_post = time.monotonic()
         for arm in self._arms:
             if arm.proc is not None and arm.proc.is_alive():
                 self._post(arm, mode=MODE_SHUTDOWN)
-        deadline = time.monotonic() + self.ucfg.disconnect_timeout_s
-        for arm in self._arms:
-            if arm.proc is not None:
-                arm.proc.join(max(0.0, deadline - time.monotonic()))
+        deadline = t_post + self.ucfg.disconnect_timeout_s
+        grace = max(0.5, self.ucfg.call_timeout_s)
+        while time.monotonic() < deadline:
+            alive = [a for a in self._arms if a.proc is not None and a.proc.is_alive()]
+            if not alive:
+                break
+            for arm in alive:
+                s = _read_block(arm.st)
+                # a worker stuck in a ur_rtde call (frozen controller) never gets to shut down: kill it now
+                if (s is not None and int(s[S_PHASE]) != PHASE_EXITED and s[S_HEARTBEAT] < t_post
+                        and time.monotonic() - t_post > grace):
+                    arm.proc.kill()
+            time.sleep(0.005)
         self._kill_all()
 
     def _kill_all(self) -> None:

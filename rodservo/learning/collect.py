@@ -12,15 +12,18 @@ leg and a new waypoint is drawn. Small steps keep the rod on a continuous equili
 (the solver warm-starts from the previous shape); it may still snap through, as a real rod.
 
 Chunks: the data is produced in chunks of `chunk_size` valid samples. Chunk i is a walk of
-its own, seeded by (seed, i) and started from the configured start poses and buckle, so chunks are independent: they can be made in parallel worker
-processes, and `--resume` regenerates exactly the missing ones — an interrupted and resumed
+its own, seeded by (seed, i) and started from the configured start poses and buckle, so
+chunks are independent: they can be made in parallel worker processes (numpy's BLAS is held
+to one thread per process: faster for the solver's small products, and the same numbers
+whatever the number of workers), and `--resume` regenerates exactly the missing ones — an interrupted and resumed
 collection gives the same dataset as an uninterrupted one.
 
 Two paths:
 
 * ``driver sim`` (default): the fast path — SimWorld solves the rod at each pose directly,
   the centerline comes from the simulator's truth or from the rendered image through the
-  image pipeline (`source`).
+  image pipeline (`source`). Shapes that leave the image are skipped (a camera sees nothing
+  there), as are poses the solver cannot hold; both are counted by reason.
 * a real driver (``ur5``, ``fake``; or ``sim`` with ``via_drivers``): the arms move at the
   configured saturation speed (times `speed`) through the factory driver and the central
   `CommandLimiter`, at the loop rate, and the camera's frames are read through the image
