@@ -128,6 +128,7 @@ class ServoLoop:
         self._phase_logged = None
         self.last_frame = None
         self.last_centerline = None
+        self.reconstruction_px = float("nan")
         self._starts: collections.deque = collections.deque(maxlen=max(2, int(2 * cfg.loop.rate_hz)))
         arm_names = [a.name for a in cfg.robot.arms]
         self.axis_names = [f"{n}.{ax}" for n in arm_names for ax in ("vx", "vy", "wz")]
@@ -177,6 +178,14 @@ class ServoLoop:
         if not np.all(np.isfinite(s)):
             raise Fault("features are not finite (NaN/inf from the feature model)", "features")
         obs.c, obs.s = c, s
+        decode = getattr(self.features, "decode", None)
+        if decode is not None:  # far outside the training data? (reconstruction error, mean px)
+            self.reconstruction_px = float(np.mean(np.linalg.norm(decode(s) - c, axis=1)))
+            stages["features"] = time.perf_counter() - ts
+            limit = self.cfg.features.max_reconstruction_px
+            if self.reconstruction_px > limit:
+                return obs, (f"shape outside the feature model's training data (reconstruction error "
+                             f"{self.reconstruction_px:.1f} px > {limit:g} px)")
         return obs, ""
 
     def _cycle(self, t0: float) -> dict:
@@ -295,6 +304,7 @@ class ServoLoop:
             self.log.write("cycle", t=t, phase=info.phase, note=info.note, r=obs.r, s=obs.s, c=obs.c,
                            cmd=rec["v"], sent=rec["sent"], e=info.e_norm, t3=info.t3, cond=info.cond,
                            upd=info.updated, hold=rec["hold"], compute=compute, stages=rec["stages"],
+                           rec_px=self.reconstruction_px,
                            sat_scale=rec["limit"].scale, ws=rec["limit"].workspace_axes,
                            dist=rec["limit"].distance_limited)
         if self.board is not None:
@@ -307,12 +317,14 @@ class ServoLoop:
                 flags.append("workspace limit")
             if rec["limit"].distance_limited:
                 flags.append("gripper-distance limit")
+            if self.reconstruction_px > self.cfg.features.max_reconstruction_px:
+                flags.append(f"OUT OF TRAINING DATA: reconstruction {self.reconstruction_px:.1f} px")
             self.board.publish({
                 "t": t, "phase": info.phase, "note": info.note, "cycles": self.cycles,
                 "rate_hz": self._rate(), "target_hz": self.cfg.loop.rate_hz, "p50": pc["p50"], "p99": pc["p99"],
                 "max": pc["max"], "overruns": self.overruns,
                 "stages": {k: v for k, v in rec["stages"].items()},
-                "e_norm": info.e_norm, "t3": info.t3, "cond": info.cond,
+                "e_norm": info.e_norm, "t3": info.t3, "cond": info.cond, "rec_px": self.reconstruction_px,
                 "updates": est.updates if est else 0, "command": rec["sent"].tolist(),
                 "saturation": self.limiter.saturation.tolist(), "axis_names": self.axis_names,
                 "driver": self.robot.describe().get("driver", ""), "flags": flags})

@@ -51,6 +51,7 @@ def render_table(snap: dict):
         t.add_row("stages [ms]", "  ".join(f"{k} {_fmt_ms(v)}" for k, v in stages.items()))
     t.add_row("feature error ‖e‖", f"{snap.get('e_norm', float('nan')):.3f}")
     t.add_row("shape error T3", f"{snap.get('t3', float('nan')):.2f} px (mean per point)")
+    t.add_row("feature reconstruction", f"{snap.get('rec_px', float('nan')):.2f} px (mean per point)")
     t.add_row("Jacobian cond", f"{snap.get('cond', float('nan')):.3g}   updates {snap.get('updates', 0)}")
     cmd, sat = snap.get("command"), snap.get("saturation")
     names = snap.get("axis_names", [])

@@ -143,3 +143,20 @@ def test_repeated_overruns_stop_the_run_and_the_schedule_skips_ahead():
     res = loop.run(max_seconds=10)
     assert res.exit_code == EXIT_FAULT and "overruns in a row" in res.reason
     assert loop.overruns == 5 and loop.cycles == 5  # skipped ahead: one cycle per overrun, no burst
+
+
+def test_shape_outside_the_training_data_is_flagged_and_held():
+    from rodservo.controller.features import PCAFeatures
+
+    cfg = near_target_config()
+    cfg.loop.hold_timeout_s = 0.5
+    loop, s = make_loop(cfg)
+    # a model fitted on straight-ish random lines knows nothing of the buckled rod
+    rng = np.random.default_rng(0)
+    lines = np.linspace(0, 1, 50)[None, :, None] * rng.uniform(100, 500, (40, 1, 2)) + rng.uniform(0, 50, (40, 1, 2))
+    loop.features = PCAFeatures.fit(lines, 6)
+    s.servo.encode = loop.features.encode
+    res = loop.run(max_seconds=10)
+    assert res.exit_code == EXIT_FAULT
+    assert "outside the feature model's training data" in res.reason
+    assert loop.reconstruction_px > cfg.features.max_reconstruction_px

@@ -119,7 +119,8 @@ class FeaturesConfig:
     p: int = setting(6, min=1, max=64, doc="feature dimension (paper: 4; >= q so every pose direction is seen)")
     model: str | None = setting(None, doc="model file; null = the packaged model for kind/p "
                                           "(pca without a model is fitted on simulated shapes)")
-    max_reconstruction_px: float = setting(8.0, gt=0.0, doc="mean reconstruction error that flags a shape as out of the training data")
+    max_reconstruction_px: float = setting(8.0, gt=0.0, doc="mean reconstruction error [px] above which a shape counts as outside "
+                                                           "the model's training data: flagged and held (no motion)")
 
 
 @dataclass

@@ -33,8 +33,20 @@ the nearest-neighbour sort of [12]), `skeleton_centerline` (the previous method:
 thinning, walk the skeleton in order, resample to N).
 
 `assess_centerline` gives the validity verdict (`CenterlineResult`) the loop relies on: mask
-area, chain length against the expected rod length, rod width (overlaps), folds and
-self-crossings, gaps (a rod cut in two), and the jump from the last valid frame.
+area, chain length against the expected rod length, rod width (overall and local: a stretch
+lying beside or over itself), folds and self-crossings, gaps (a rod cut in two), and the jump
+from the last valid frame.
+
+Occlusion (beyond the paper, which assumes none): with ``som_fit(..., occlusion=True)`` and a
+warm start, the previous chain's nodes with no mask pixel near them are *hidden*: they win no
+samples and keep the previous chain's shape, moved across the chain with their visible
+neighbours (interpolated between the visible stretches; a hidden end follows its nearest
+visible node and gets no end correction). Such a chain is resampled on a Catmull–Rom curve
+(chord resampling would flatten a bridged bend a little every frame). `SOMFit.support` is the
+fraction of the final chain lying on the mask; `assess_centerline` accepts the gap as an
+occlusion only when it was bridged, is at most `max_hidden_fraction` of the chain, and the
+caller says something other than the table covers it; confidence = support × the checks'
+margin (1.0 unoccluded and well inside every bound, ~0.8 with a fifth hidden).
 """
 from __future__ import annotations
 
