@@ -72,7 +72,7 @@ def test_the_hand_leaving_restores_full_confidence():
 def _cut_image(rod, gap_px=40):
     """The rod really cut in two: the table shows in the gap."""
     n = len(rod)
-    img = render_px(640, 480, STYLE, rod[: n // 2 - gap_px // 2 // 1], markers_for(rod, 30.0),
+    img = render_px(640, 480, STYLE, rod[: n // 2 - gap_px // 2], markers_for(rod, 30.0),
                     rng=np.random.default_rng(0))
     from rodservo.sim.camera import draw_rod_px
 

@@ -127,6 +127,7 @@ def run(args) -> int:
     min_conf = cfg.min_confidence
     groups = {}  # (phase, level) → lists
     examples = []
+    cold_reasons: dict[str, int] = {}
     fi = 0
     for level in LEVELS:
         for shape in SHAPES:
@@ -167,6 +168,10 @@ def run(args) -> int:
                         g["confs"].append(rc.confidence if rc.valid else 0.0)
                         if rc.valid:
                             g["errs"].append(errors(rc.points, rod, truth))
+                        elif level > 0:
+                            key = ("end off its marker distance" if "marker (max" in rc.reason else
+                                   "length off" if rc.reason.startswith("length") else rc.reason.split(":")[0])
+                            cold_reasons[key] = cold_reasons.get(key, 0) + 1
     rows = {f"{ph}@{lv:.2f}": _row(g["errs"], g["confs"], g["valid"], g["times"], min_conf)
             for (ph, lv), g in groups.items()}
     n_cases = fi
@@ -187,9 +192,13 @@ def run(args) -> int:
             print(f"{lv * 100:5.0f}% {ph:>5s} {r['n']:4d} {r['valid'] * 100:5.0f}% {r['mean_px']:8.2f} {r['max_px']:7.2f} "
                   f"{r['end_mean_px']:8.2f} {r['end_max_px']:8.2f} {r['conf_min']:8.2f} {r['conf_med']:5.2f} "
                   f"{r['conf_max']:5.2f} {r['hold'] * 100:5.0f}% {r['ms_p50']:7.2f} {r['ms_max']:7.2f}")
+    if cold_reasons:
+        print("cold start on an occluded frame, why invalid: " +
+              ", ".join(f"{k} ×{v}" for k, v in sorted(cold_reasons.items(), key=lambda kv: -kv[1])))
     for line in examples[:8]:
         print("  invalid:", line)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"rows": rows, "min_confidence": min_conf, "examples": examples}, f, indent=1)
+            json.dump({"rows": rows, "min_confidence": min_conf, "examples": examples, "cold_reasons": cold_reasons},
+                      f, indent=1)
     return 0
