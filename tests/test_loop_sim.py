@@ -160,3 +160,33 @@ def test_shape_outside_the_training_data_is_flagged_and_held():
     assert res.exit_code == EXIT_FAULT
     assert "outside the feature model's training data" in res.reason
     assert loop.reconstruction_px > cfg.features.max_reconstruction_px
+
+
+def test_a_diverging_jacobian_estimate_stops_the_run():
+    cfg = near_target_config()
+    loop, s = make_loop(cfg)
+    wrong = []
+
+    def flip(lp, rec):  # from the start of servoing the estimate stays sign-flipped (a broken estimator)
+        if lp.servo.phase == "servo":
+            if not wrong:
+                wrong.append(-lp.servo.estimator.J.copy())
+            lp.servo.estimator.J = wrong[0].copy()
+
+    loop.on_cycle = flip
+    res = loop.run(max_seconds=60)
+    assert res.exit_code == EXIT_FAULT and "feature error diverging" in res.reason
+
+
+def test_arms_that_do_not_follow_starve_the_estimator_and_stop_the_run():
+    cfg = near_target_config()
+    loop, s = make_loop(cfg)
+
+    def jam(lp, rec):  # the arms stop following commands once servoing starts
+        if lp.servo.phase == "servo":
+            for arm in s.robot.arms:
+                arm.halted = True
+
+    loop.on_cycle = jam
+    res = loop.run(max_seconds=60)
+    assert res.exit_code == EXIT_FAULT and "starved" in res.reason

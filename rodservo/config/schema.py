@@ -142,6 +142,11 @@ class EstimatorConfig:
     eps: float = setting(1e-9, gt=0.0, doc="relative threshold under which an update's denominator counts as zero")
     max_condition: float = setting(1e6, gt=1.0, doc="updates that would make cond(J) exceed this are refused")
     exploration: ExplorationConfig = setting(default_factory=ExplorationConfig)
+    divergence_factor: float = setting(3.0, gt=1.0,
+                                       doc="stop when ‖e‖ stays above this × its best value so far (diverging estimate)")
+    divergence_s: float = setting(1.5, gt=0.0, doc="... for this long [s]")
+    starved_s: float = setting(2.0, gt=0.0,
+                               doc="stop when motion is commanded but the arms move less than min_step for this long [s]")
 
 
 @dataclass

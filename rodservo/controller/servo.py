@@ -21,6 +21,7 @@ import numpy as np
 from rodservo.config.schema import Config
 from rodservo.controller.estimators import JacobianEstimator, initial_jacobian
 from rodservo.controller.mpc import MPCController
+from rodservo.errors import Fault
 
 PHASES = ("connect", "record_target", "explore", "servo", "converged", "stopped")
 
@@ -110,6 +111,10 @@ class ShapeServo:
         self.reached_at: float | None = None  # start of the final below-threshold stretch
         self.e_norm = float("nan")
         self.t3 = float("nan")
+        self._best_e = float("inf")
+        self._above_since: float | None = None
+        self._last_update_t: float | None = None
+        self._commanding = False
         if self.phase == "explore":
             self._start_explore(None)
 
@@ -120,6 +125,7 @@ class ShapeServo:
         self.phase = "record_target" if target is None else "explore"
         self._sub, self._record, self._explore_plan, self._explore_pairs = None, [], [], []
         self._below_since = self.servo_started_at = self.converged_at = self.reached_at = None
+        self._best_e, self._above_since, self._last_update_t, self._commanding = float("inf"), None, None, False
         if target is not None:
             self._start_explore(None)
 
@@ -145,6 +151,7 @@ class ShapeServo:
         if self.phase == "record_target":
             return self._step_record(obs)
         if obs.c is None or obs.s is None:
+            self._last_update_t = None  # a hold is not starvation: the clock restarts after it
             return zero, StepInfo(self.phase, note="no valid observation: hold")
         if self.phase == "explore":
             return self._step_explore(obs)
@@ -188,6 +195,7 @@ class ShapeServo:
                                                    max_condition=ec.max_condition)
                 self.phase = "servo"
                 self.servo_started_at = obs.t
+                self._last_update_t = obs.t
                 self._anchor = (self.scaled(obs.r), obs.s.copy())
                 return self._step_servo(obs)
             d = self._explore_plan.pop(0)
@@ -209,15 +217,33 @@ class ShapeServo:
     def _step_servo(self, obs):
         est = self.estimator
         info = StepInfo("servo")
+        if self._last_update_t is None:
+            self._last_update_t = obs.t
         # Broyden update (eq. 9-13) on motion accumulated since the last update
         r_s = self.scaled(obs.r)
         u_acc = r_s - self._anchor[0]
+        ec = self.cfg.estimator
         if np.linalg.norm(u_acc) >= est.min_step:
             res = est.update(u_acc, obs.s - self._anchor[1])
             info.updated, info.skip_reason = res.applied, res.reason
             self._anchor = (r_s, obs.s.copy())
+            self._last_update_t = obs.t
+        elif self._last_update_t is not None and obs.t - self._last_update_t > ec.starved_s and \
+                self._commanding:
+            raise Fault(f"Jacobian updates starved: motion commanded but the arms moved less than "
+                        f"{est.min_step:g} saturation-seconds in {ec.starved_s:g} s", "estimator")
         e = self.target.s - obs.s
         self.e_norm = info.e_norm = float(np.linalg.norm(e))
+        # a diverging estimate drives the error up: stop instead of chasing it
+        self._best_e = min(self._best_e, self.e_norm)
+        if self.e_norm > ec.divergence_factor * self._best_e:
+            if self._above_since is None:
+                self._above_since = obs.t
+            elif obs.t - self._above_since > ec.divergence_s:
+                raise Fault(f"feature error diverging: ‖e‖ {self.e_norm:.3g} > {ec.divergence_factor:g} × its best "
+                            f"{self._best_e:.3g} for {ec.divergence_s:g} s", "estimator")
+        else:
+            self._above_since = None
         self.t3 = info.t3 = shape_error_px(obs.c, self.target.c)
         info.cond = est.condition
         # convergence: T3 below threshold for hold_s
@@ -234,4 +260,7 @@ class ShapeServo:
         else:
             self._below_since = None
         u = self.mpc.command(est.J, e)  # scaled increment per cycle
-        return u * self.sat / self.dt, info
+        v = u * self.sat / self.dt
+        # "commanding" = asking for at least a fifth of full speed on some axis (after saturation)
+        self._commanding = bool(np.max(np.abs(v) / self.sat) >= 0.2)
+        return v, info
