@@ -15,18 +15,23 @@ from pathlib import Path
 import numpy as np
 
 
-def _plain(v):
+def to_plain(v, digits: int | None = 6):
+    """numpy / tuples → JSON types; non-finite floats → null; floats rounded to `digits` (None: kept)."""
     if isinstance(v, np.ndarray):
-        return [_plain(x) for x in v.tolist()]
+        return to_plain(v.tolist(), digits)
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
     if isinstance(v, (np.floating, float)):
         f = float(v)
-        return round(f, 6) if math.isfinite(f) else None
+        if not math.isfinite(f):
+            return None
+        return f if digits is None else round(f, digits)
     if isinstance(v, (np.integer,)):
         return int(v)
     if isinstance(v, dict):
-        return {str(k): _plain(x) for k, x in v.items()}
+        return {str(k): to_plain(x, digits) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
+        return [to_plain(x, digits) for x in v]
     return v
 
 
@@ -41,7 +46,7 @@ class RunLog:
     def write(self, kind: str, **fields) -> None:
         if self._f.closed:
             return
-        rec = {"type": kind, **_plain(fields)}
+        rec = {"type": kind, **to_plain(fields)}
         self._f.write(json.dumps(rec, separators=(",", ":")) + "\n")
         self._f.flush()
 

@@ -129,6 +129,27 @@ def simulated_target(cfg: Config, pose: np.ndarray, features) -> Target:
     return Target(c, np.asarray(features.encode(c), dtype=float), np.asarray(pose, dtype=float))
 
 
+def make_extractor(cfg: Config):
+    """The image pipeline when `perception.source` is 'image', else None."""
+    if cfg.perception.source != "image":
+        return None
+    from rodservo.controller.image_pipeline import CenterlineExtractor
+
+    return CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
+
+
+def sim_rig(cfg: Config, clock: Clock | None = None):
+    """(clock, robot, camera, extractor): the simulated arms and camera on one (simulated) clock."""
+    from rodservo.clock import SimClock
+    from rodservo.drivers.factory import make_camera, make_robot
+    from rodservo.sim.world import SimWorld
+
+    clock = clock or SimClock()
+    robot = make_robot(cfg, clock)
+    camera = make_camera(cfg, clock, world=SimWorld(cfg), robot=robot)
+    return clock, robot, camera, make_extractor(cfg)
+
+
 def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target: bool = False,
                   features=None, estimator: str | None = None) -> Session:
     """Everything a run needs; nothing is connected yet."""
@@ -146,12 +167,8 @@ def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target
         pose_tap = PoseTap(home_pose(cfg))  # HIL: render the rod between the measured poses
     camera = make_camera(cfg, clock, world=world, pose_source=pose_tap, robot=robot)
     features = features if features is not None else load_features(cfg)
-    extractor = None
-    if cfg.perception.source == "image":
-        from rodservo.controller.image_pipeline import CenterlineExtractor
-
-        extractor = CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
-    elif cfg.camera.driver != "sim":
+    extractor = make_extractor(cfg)
+    if extractor is None and cfg.camera.driver != "sim":
         raise ConfigError(f"perception.source: 'truth' needs camera.driver 'sim' (camera.driver is "
                           f"{cfg.camera.driver!r}); use perception.source: image")
     target, target_pose = None, None

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import time
 
 import numpy as np
 
@@ -66,21 +65,16 @@ def render_table(snap: dict):
     return t
 
 
-class LiveStatus:
-    """rich.Live display in a background thread."""
+class _StatusThread:
+    """A daemon thread that renders the board every `period` seconds until `stop()`."""
 
-    def __init__(self, board: StatusBoard, hz: float = 8.0):
-        self.board, self.period = board, 1.0 / hz
+    def __init__(self, board: StatusBoard, period: float):
+        self.board, self.period = board, period
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="status", daemon=True)
 
-    def _run(self):
-        from rich.live import Live
-
-        with Live(render_table({}), refresh_per_second=1 / self.period, transient=False) as live:
-            while not self._stop.wait(self.period):
-                live.update(render_table(self.board.snapshot()))
-            live.update(render_table(self.board.snapshot()))
+    def _run(self):  # pragma: no cover - interface
+        raise NotImplementedError
 
     def start(self):
         self._thread.start()
@@ -91,14 +85,27 @@ class LiveStatus:
         self._thread.join(timeout=2.0)
 
 
-class PlainStatus:
+class LiveStatus(_StatusThread):
+    """rich.Live display in a background thread."""
+
+    def __init__(self, board: StatusBoard, hz: float = 8.0):
+        super().__init__(board, 1.0 / hz)
+
+    def _run(self):
+        from rich.live import Live
+
+        with Live(render_table({}), refresh_per_second=1 / self.period, transient=False) as live:
+            while not self._stop.wait(self.period):
+                live.update(render_table(self.board.snapshot()))
+            live.update(render_table(self.board.snapshot()))
+
+
+class PlainStatus(_StatusThread):
     """One plain log line a second (for --no-status, CI, and pipes)."""
 
     def __init__(self, board: StatusBoard, period: float = 1.0, stream=None):
-        self.board, self.period = board, period
+        super().__init__(board, period)
         self.stream = stream or sys.stderr
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="status", daemon=True)
 
     def _line(self, s: dict) -> str:
         return (f"[{s.get('t', 0):7.2f}s] {s.get('phase', '?'):<13} T3 {s.get('t3', float('nan')):7.2f} px  "
@@ -111,14 +118,6 @@ class PlainStatus:
             if s:
                 print(self._line(s), file=self.stream, flush=True)
 
-    def start(self):
-        self._thread.start()
-        return self
-
-    def stop(self):
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-
 
 class NullStatus:
     def start(self):
@@ -126,7 +125,3 @@ class NullStatus:
 
     def stop(self):
         pass
-
-
-def wait_briefly():  # pragma: no cover - helper for interactive use
-    time.sleep(0.05)

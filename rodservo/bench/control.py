@@ -35,20 +35,11 @@ def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
 
 
 def run_one(cfg, features, target, estimator: str, max_seconds: float) -> dict:
-    from rodservo.clock import SimClock
     from rodservo.controller.servo import ShapeServo
-    from rodservo.drivers.factory import make_camera, make_robot
     from rodservo.loop import ServoLoop
-    from rodservo.sim.world import SimWorld
+    from rodservo.session import sim_rig
 
-    clock = SimClock()
-    robot = make_robot(cfg, clock)
-    camera = make_camera(cfg, clock, world=SimWorld(cfg), robot=robot)
-    extractor = None
-    if cfg.perception.source == "image":
-        from rodservo.controller.image_pipeline import CenterlineExtractor
-
-        extractor = CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
+    clock, robot, camera, extractor = sim_rig(cfg)
     servo = ShapeServo(cfg, features.encode, target=target, estimator=estimator)
     robot.connect()
     camera.connect()

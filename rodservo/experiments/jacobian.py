@@ -182,22 +182,13 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
                             kinds=ESTIMATORS, truth_every: int = 1, n_samples: int = 4,
                             progress=None) -> JacobianResult:
     """Run the circle in the simulator and track every estimator (see the module docstring)."""
-    from rodservo.clock import SimClock
     from rodservo.controller.safety import CommandLimiter
-    from rodservo.drivers.factory import make_camera, make_robot
-    from rodservo.session import home_pose, sim_camera_model
+    from rodservo.session import home_pose, sim_camera_model, sim_rig
     from rodservo.sim.world import SimWorld
 
     if cfg.robot.driver != "sim" or cfg.camera.driver != "sim":
         raise ConfigError("experiment jacobian runs in the simulator: robot.driver and camera.driver must be 'sim'")
-    clock = SimClock()
-    robot = make_robot(cfg, clock)
-    camera = make_camera(cfg, clock, world=SimWorld(cfg), robot=robot)
-    extractor = None
-    if cfg.perception.source == "image":
-        from rodservo.controller.image_pipeline import CenterlineExtractor
-
-        extractor = CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
+    clock, robot, camera, extractor = sim_rig(cfg)
     limiter = CommandLimiter(cfg)
     sat = limiter.saturation
     q = sat.size
@@ -426,20 +417,10 @@ def format_table(summary: dict, res: JacobianResult) -> str:
 
 
 def _plain(v):
-    """numpy and tuples → JSON types, non-finite floats → null (full precision kept)."""
-    if isinstance(v, np.ndarray):
-        return _plain(v.tolist())
-    if isinstance(v, (float, np.floating)):
-        return float(v) if math.isfinite(float(v)) else None
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, dict):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    return v
+    """JSON types at full precision (see `rodservo.runlog.to_plain`)."""
+    from rodservo.runlog import to_plain
+
+    return to_plain(v, digits=None)
 
 
 def write_outputs(res: JacobianResult, summary: dict, out: Path, meta: dict) -> list[Path]:
