@@ -129,6 +129,8 @@ class ServoLoop:
         self.last_frame = None
         self.last_centerline = None
         self.reconstruction_px = float("nan")
+        self._follow: collections.deque = collections.deque()
+        self._last_r: np.ndarray | None = None
         self._starts: collections.deque = collections.deque(maxlen=max(2, int(2 * cfg.loop.rate_hz)))
         arm_names = [a.name for a in cfg.robot.arms]
         self.axis_names = [f"{n}.{ax}" for n in arm_names for ax in ("vx", "vy", "wz")]
@@ -212,9 +214,34 @@ class ServoLoop:
         limited, linfo = self.limiter.limit(v, obs.r)
         sent = self.robot.send(limited)
         stages["send"] = time.perf_counter() - ts
+        self._check_following(t0, obs.r)
         self.last_sent = np.asarray(sent, dtype=float)
         return {"obs": obs, "info": info, "v": v, "sent": self.last_sent, "limit": linfo, "stages": stages,
                 "hold": hold}
+
+    def _check_following(self, t: float, r: np.ndarray) -> None:
+        """Stop when motion is commanded but the arms do not move (a robot that does not follow
+        its commands also starves the Jacobian updates): over the last `estimator.starved_s`,
+        the path the sent commands ask for against the path the measured poses travel, per axis
+        in saturation-seconds."""
+        sat = self.limiter.saturation
+        asked = np.abs(self.last_sent) / sat * self.dt
+        moved = np.abs(r - self._last_r) / sat if self._last_r is not None else np.zeros_like(asked)
+        self._last_r = np.asarray(r, dtype=float).copy()
+        self._follow.append((t, asked, moved))
+        window = self.cfg.estimator.starved_s
+        while self._follow and t - self._follow[0][0] > window:
+            self._follow.popleft()
+        if len(self._follow) < 2 or t - self._follow[0][0] < 0.9 * window:
+            return
+        asked_sum = sum(a for _, a, _ in self._follow)
+        moved_sum = sum(m for _, _, m in self._follow)
+        i = int(np.argmax(asked_sum))
+        if asked_sum[i] >= 0.3 * window and moved_sum[i] < 0.2 * asked_sum[i]:
+            self.fault_at = t
+            raise Fault(f"arms not following commands: axis {self.axis_names[i]} was commanded "
+                        f"{asked_sum[i] * sat[i]:.4g} but moved {moved_sum[i] * sat[i]:.4g} in {window:g} s "
+                        f"(Jacobian updates starved)", "robot")
 
     # -- the run -----------------------------------------------------------
     def run(self, max_seconds: float | None = None) -> RunResult:

@@ -189,4 +189,4 @@ def test_arms_that_do_not_follow_starve_the_estimator_and_stop_the_run():
 
     loop.on_cycle = jam
     res = loop.run(max_seconds=60)
-    assert res.exit_code == EXIT_FAULT and "starved" in res.reason
+    assert res.exit_code == EXIT_FAULT and "arms not following commands" in res.reason

@@ -8,6 +8,13 @@ and at k = p (the fair one). Two error measures, both in pixels, averaged over t
 * mean per-point distance  (1/N) Σ_i ‖c_i − ĉ_i‖   (the project's unit, as T3), and
 * whole-vector norm        ‖c̄ − ĉ‖₂ over the 2N coordinates (the paper's ‖c̄ − ĉ‖).
 
+The default (12 000 fresh simulated samples, 40 epochs per DAE) is the quick version
+(about 6 CPU-minutes on two cores). The paper-sized run trains on a collected 40 000-sample set
+(last chunk held out for the test shapes):
+``rodservo bench features --data data/sim40k --samples 40000 --epochs 45``
+(about 12 minutes on two idle cores; at the quick setting the DAEs are undertrained and lose
+to PCA from p = 6 on).
+
 Encoder inference time per frame (one centerline, the loop's call) is measured for the numpy
 inference path (`DAEFeatures.encode`, batch-norm folded) and, for comparison, for the torch
 module under `inference_mode` with one thread.

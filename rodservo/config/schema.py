@@ -146,7 +146,8 @@ class EstimatorConfig:
                                        doc="stop when ‖e‖ stays above this × its best value so far (diverging estimate)")
     divergence_s: float = setting(1.5, gt=0.0, doc="... for this long [s]")
     starved_s: float = setting(2.0, gt=0.0,
-                               doc="stop when motion is commanded but the arms move less than min_step for this long [s]")
+                               doc="stop when the arms travel less than a fifth of the path the sent commands ask "
+                                   "for over this window [s] (arms not following; updates starved)")
 
 
 @dataclass

@@ -114,7 +114,6 @@ class ShapeServo:
         self._best_e = float("inf")
         self._above_since: float | None = None
         self._last_update_t: float | None = None
-        self._commanding = False
         if self.phase == "explore":
             self._start_explore(None)
 
@@ -125,7 +124,7 @@ class ShapeServo:
         self.phase = "record_target" if target is None else "explore"
         self._sub, self._record, self._explore_plan, self._explore_pairs = None, [], [], []
         self._below_since = self.servo_started_at = self.converged_at = self.reached_at = None
-        self._best_e, self._above_since, self._last_update_t, self._commanding = float("inf"), None, None, False
+        self._best_e, self._above_since, self._last_update_t = float("inf"), None, None
         if target is not None:
             self._start_explore(None)
 
@@ -228,10 +227,6 @@ class ShapeServo:
             info.updated, info.skip_reason = res.applied, res.reason
             self._anchor = (r_s, obs.s.copy())
             self._last_update_t = obs.t
-        elif self._last_update_t is not None and obs.t - self._last_update_t > ec.starved_s and \
-                self._commanding:
-            raise Fault(f"Jacobian updates starved: motion commanded but the arms moved less than "
-                        f"{est.min_step:g} saturation-seconds in {ec.starved_s:g} s", "estimator")
         e = self.target.s - obs.s
         self.e_norm = info.e_norm = float(np.linalg.norm(e))
         # a diverging estimate drives the error up: stop instead of chasing it
@@ -260,7 +255,4 @@ class ShapeServo:
         else:
             self._below_since = None
         u = self.mpc.command(est.J, e)  # scaled increment per cycle
-        v = u * self.sat / self.dt
-        # "commanding" = asking for at least a fifth of full speed on some axis (after saturation)
-        self._commanding = bool(np.max(np.abs(v) / self.sat) >= 0.2)
-        return v, info
+        return u * self.sat / self.dt, info
