@@ -129,6 +129,10 @@ class ServoLoop:
         self.last_frame = None
         self.last_centerline = None
         self.reconstruction_px = float("nan")
+        # a model's own validation errors widen the limit (a coarse model is not "out of data" everywhere)
+        meta = getattr(features, "meta", {}) or {}
+        self.reconstruction_limit = max(cfg.features.max_reconstruction_px, 2.0 * float(meta.get("val_p99_px", 0.0)),
+                                        3.0 * float(meta.get("val_mean_px", 0.0)))
         self._follow: collections.deque = collections.deque()
         self._last_r: np.ndarray | None = None
         self._starts: collections.deque = collections.deque(maxlen=max(2, int(2 * cfg.loop.rate_hz)))
@@ -184,7 +188,7 @@ class ServoLoop:
         if decode is not None:  # far outside the training data? (reconstruction error, mean px)
             self.reconstruction_px = float(np.mean(np.linalg.norm(decode(s) - c, axis=1)))
             stages["features"] = time.perf_counter() - ts
-            limit = self.cfg.features.max_reconstruction_px
+            limit = self.reconstruction_limit
             if self.reconstruction_px > limit:
                 return obs, (f"shape outside the feature model's training data (reconstruction error "
                              f"{self.reconstruction_px:.1f} px > {limit:g} px)")
@@ -344,7 +348,7 @@ class ServoLoop:
                 flags.append("workspace limit")
             if rec["limit"].distance_limited:
                 flags.append("gripper-distance limit")
-            if self.reconstruction_px > self.cfg.features.max_reconstruction_px:
+            if self.reconstruction_px > self.reconstruction_limit:
                 flags.append(f"OUT OF TRAINING DATA: reconstruction {self.reconstruction_px:.1f} px")
             self.board.publish({
                 "t": t, "phase": info.phase, "note": info.note, "cycles": self.cycles,

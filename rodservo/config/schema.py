@@ -120,7 +120,8 @@ class FeaturesConfig:
     model: str | None = setting(None, doc="model file; null = the packaged model for kind/p "
                                           "(pca without a model is fitted on simulated shapes)")
     max_reconstruction_px: float = setting(8.0, gt=0.0, doc="mean reconstruction error [px] above which a shape counts as outside "
-                                                           "the model's training data: flagged and held (no motion)")
+                                                           "the model's training data: flagged and held (no motion); "
+                                                           "raised to 2× the model's validation p99 / 3× its mean where larger")
 
 
 @dataclass
