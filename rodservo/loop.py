@@ -20,6 +20,7 @@ one ``finally`` that stops the robots within `robot.stop_timeout_s`.
 """
 from __future__ import annotations
 
+import array
 import collections
 import math
 import signal
@@ -114,8 +115,9 @@ class ServoLoop:
         self.on_cycle = on_cycle  # test hook: called with (loop, cycle record) each cycle
         self.limiter = CommandLimiter(cfg)
         self.dt = 1.0 / cfg.loop.rate_hz
-        self.cycle_times: list[float] = []
-        self.stage_times: dict[str, list[float]] = {}
+        # compact float64 arrays: a 30-minute run stores 54 000 cycles in ~0.4 MB per series
+        self.cycle_times: array.array = array.array("d")
+        self.stage_times: dict[str, array.array] = {}
         self.overruns = 0
         self.cycles = 0
         self.hold_since: float | None = None
@@ -268,7 +270,7 @@ class ServoLoop:
                 self.cycles += 1
                 self.cycle_times.append(compute)
                 for name, val in rec["stages"].items():
-                    self.stage_times.setdefault(name, []).append(val)
+                    self.stage_times.setdefault(name, array.array("d")).append(val)
                 self._starts.append(t0)
                 self._record(t0 - t_start, rec, compute)
                 if self.on_cycle is not None:
