@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import array
 import collections
+import gc
 import math
 import signal
 import time
@@ -252,6 +253,10 @@ class ServoLoop:
     # -- the run -----------------------------------------------------------
     def run(self, max_seconds: float | None = None) -> RunResult:
         outcome, reason, code = "fault", "", EXIT_FAULT
+        # Everything built so far (torch, cv2, the models) is long-lived: a full collection walks
+        # it in ~80 ms, more than two cycles. Freezing it keeps the collector's pauses short.
+        gc.collect()
+        gc.freeze()
         t_start = self.clock.now()
         try:
             k = 0
@@ -316,6 +321,7 @@ class ServoLoop:
             if self.log:
                 self.log.event("stop", t=t_stop - t_start, confirmed=self.stop_confirmed, outcome=outcome,
                                reason=reason, stop_call_s=self.clock.now() - t_stop)
+        gc.unfreeze()
         summary = self.summary(outcome, reason, self.clock.now() - t_start)
         if self.log:
             self.log.write("summary", **summary)
