@@ -119,6 +119,7 @@ class ServoLoop:
         # compact float64 arrays: a 30-minute run stores 54 000 cycles in ~0.4 MB per series
         self.cycle_times: array.array = array.array("d")
         self.stage_times: dict[str, array.array] = {}
+        self.wake_lateness: array.array = array.array("d")
         self.overruns = 0
         self.cycles = 0
         self.hold_since: float | None = None
@@ -264,6 +265,7 @@ class ServoLoop:
             while True:
                 deadline = t_start + k * self.dt
                 self.clock.sleep_until(deadline)
+                self.wake_lateness.append(self.clock.now() - deadline)  # the OS's share of an overrun
                 if self.stop.requested:
                     outcome, reason, code = "interrupted", self.stop.reason, EXIT_FAULT
                     self.fault_at = self.clock.now()
@@ -392,6 +394,7 @@ class ServoLoop:
             "final_t3_px": None if not np.isfinite(sv.t3) else sv.t3,
             "final_e_norm": None if not np.isfinite(sv.e_norm) else sv.e_norm,
             "cycle_compute_s": percentiles(self.cycle_times),
+            "wake_lateness_s": percentiles(self.wake_lateness),
             "stage_s": {k: percentiles(v) for k, v in self.stage_times.items()},
             "overruns": self.overruns,
             "jacobian_updates": est.updates if est else 0,

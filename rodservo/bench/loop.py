@@ -91,6 +91,9 @@ def run(args) -> int:
     p50, p99, mx = _pc(loop.cycle_times)
     print(f"\nwhole run: {loop.cycles} cycles, {loop.overruns} overruns, outcome {res.outcome}")
     print(f"cycle compute  p50 {p50:.2f} ms  p99 {p99:.2f} ms  max {mx:.2f} ms  (budget {1000 / cfg.loop.rate_hz:.1f} ms)")
+    a, b, c = _pc(loop.wake_lateness)
+    print(f"wake-up lateness (sleep → cycle start, the OS's share) p50 {a:.3f} ms  p99 {b:.3f} ms  max {c:.2f} ms; "
+          f"cycles started > 10 ms late: {int(np.sum(np.asarray(loop.wake_lateness) > 0.010))}")
     for name, vals in loop.stage_times.items():
         a, b, c = _pc(vals)
         print(f"  {name:<11} p50 {a:6.3f} ms  p99 {b:6.3f} ms  max {c:7.3f} ms")
@@ -104,6 +107,7 @@ def run(args) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"reports": reports, "cycles": loop.cycles, "overruns": loop.overruns,
+                       "wake_lateness_ms": _pc(loop.wake_lateness),
                        "p50_ms": p50, "p99_ms": p99, "max_ms": mx,
                        "stages": {k: _pc(v) for k, v in loop.stage_times.items()}}, fh, indent=1)
     return 0 if res.outcome in ("time_limit", "converged") else 1
