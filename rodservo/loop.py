@@ -131,6 +131,7 @@ class ServoLoop:
         self.fault_at: float | None = None
         self._phase_logged = None
         self.last_frame = None
+        self.last_state = None
         self.last_centerline = None
         self.reconstruction_px = float("nan")
         # a model's own validation errors widen the limit (a coarse model is not "out of data" everywhere)
@@ -149,6 +150,7 @@ class ServoLoop:
         ts = time.perf_counter()
         state = self.robot.read()
         stages["robot"] = time.perf_counter() - ts
+        self.last_state = state
         if not state.healthy:
             self.fault_at = t0
             raise Fault(state.fault_reason, "robot")
@@ -368,7 +370,14 @@ class ServoLoop:
                 "e_norm": info.e_norm, "t3": info.t3, "cond": info.cond, "rec_px": self.reconstruction_px,
                 "updates": est.updates if est else 0, "command": rec["sent"].tolist(),
                 "saturation": self.limiter.saturation.tolist(), "axis_names": self.axis_names,
-                "driver": self.robot.describe().get("driver", ""), "flags": flags})
+                "driver": self._driver_text(), "flags": flags})
+
+    def _driver_text(self) -> str:
+        name = self.robot.describe().get("driver", "")
+        if self.last_state is None:
+            return name
+        arms = ", ".join(f"{a.name} {'ok' if a.connected and a.healthy else a.reason}" for a in self.last_state.arms)
+        return f"{name}: {arms}"
 
     def _rate(self) -> float:
         """Cycles per second over the last ~2 s of loop time."""
