@@ -41,46 +41,17 @@ def sim_camera_model(cfg: Config):
     return PinholeCamera(cfg.camera.sim, cfg.camera.width, cfg.camera.height)
 
 
-def fit_pca_on_simulation(cfg: Config, k: int, n: int = 600, seed: int = 0):
-    """PCA features fitted on simulated shapes (a random walk through the workspace)."""
-    from rodservo.controller.features import PCAFeatures
-    from rodservo.sim.camera import true_centerline_px
-    from rodservo.sim.sampling import random_walk_shapes
-
-    cam = sim_camera_model(cfg)
-    shapes = random_walk_shapes(cfg, n, np.random.default_rng(seed))
-    C = np.array([true_centerline_px(cam, pts, cfg.perception.n_points) for _, pts in shapes])
-    return PCAFeatures.fit(C, k, meta={"image_size": [cfg.camera.width, cfg.camera.height],
-                                       "source": f"fitted on {n} simulated shapes"})
-
-
 def load_features(cfg: Config):
-    """The feature map the config asks for (model file, packaged model, or PCA fitted on the sim)."""
-    from rodservo.controller import features as F
+    """The feature map the config asks for: `features.model`, else the packaged model for
+    kind/p, else (pca) PCA fitted on simulated shapes — the last two only for the simulated
+    camera, since the packaged models were made from simulated images."""
+    from rodservo.controller.features import feature_map_from_config
 
-    fc = cfg.features
-    path = fc.model
-    if path is None:
-        if cfg.camera.driver != "sim":
-            raise InputError(f"features.model: null, but the packaged models were made from simulated images; "
-                             f"make one of this rod and camera ('rodservo collect', 'rodservo train') "
-                             f"and set features.model (camera.driver is {cfg.camera.driver!r})")
-        finder = getattr(F, "packaged_model_path", None)
-        candidate = finder(fc.kind, fc.p) if finder else None
-        if candidate is not None and Path(candidate).is_file():
-            path = str(candidate)
-    if path is None:
-        if fc.kind == "pca":
-            return fit_pca_on_simulation(cfg, fc.p)
-        raise InputError(f"features.model: null, and no packaged {fc.kind} model with p = {fc.p}; "
-                         f"train one with 'rodservo train' and set features.model")
-    fm = F.load_feature_map(path)
-    if fm.kind != fc.kind:
-        raise InputError(f"{path}: a {fm.kind} model, but features.kind is {fc.kind!r}")
-    if fm.p != fc.p:
-        raise InputError(f"{path}: model has p = {fm.p}, but features.p is {fc.p}")
-    fm.check_compatible(cfg.perception.n_points, (cfg.camera.width, cfg.camera.height), source=str(path))
-    return fm
+    if cfg.features.model is None and cfg.camera.driver != "sim":
+        raise InputError(f"features.model: null, but the packaged models were made from simulated images; "
+                         f"make one of this rod and camera ('rodservo collect', 'rodservo train') "
+                         f"and set features.model (camera.driver is {cfg.camera.driver!r})")
+    return feature_map_from_config(cfg)
 
 
 def load_target_file(path: str, n_points: int) -> np.ndarray:

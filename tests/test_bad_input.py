@@ -11,12 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rodservo.cli import main
-from rodservo.config import Config, ConfigError, config_from_mapping, describe, to_mapping
+from rodservo.config import Config, ConfigError, config_from_mapping, describe
 from rodservo.controller.features import PCAFeatures, load_feature_map, save_feature_map
 from rodservo.errors import InputError, RodservoError
 from rodservo.session import load_target_file

@@ -1,7 +1,5 @@
 """The README's library example runs; the config reference is up to date."""
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]

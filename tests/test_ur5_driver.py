@@ -205,7 +205,6 @@ def test_fault_makes_the_arm_unhealthy_within_bound_and_stop_still_returns(fault
         time.sleep(1 / 30)
     st0 = d.read()
     assert st0.healthy, st0.fault_reason
-    t_fault = time.monotonic()
     if fault == "die":
         try:
             fake_pair["left"].command(line, timeout=0.5)

@@ -241,7 +241,6 @@ def run(args) -> int:
             stage_cold_cpu.append(time.thread_time() - c0)
             stage_cold.append(rc.timings["total"])
             mask, off = rc.mask, rc.roi[:2]
-            pts = cl.mask_points(mask, off)
             right = rc.markers[0]
             init = pres.points if pres.valid else None
             for m in methods:
