@@ -63,9 +63,9 @@ class StepInfo:
 class _MoveTo:
     """Drive the poses to `goal` at a fraction of saturation (P control, then settle)."""
 
-    def __init__(self, goal, sat, dt, speed=1.0, gain=2.0, tol=None, settle=3):
+    def __init__(self, goal, sat, speed=1.0, gain=2.0, tol=None, settle=3):
         self.goal = np.asarray(goal, dtype=float)
-        self.sat, self.dt, self.speed, self.gain = sat, dt, speed, gain
+        self.sat, self.speed, self.gain = sat, speed, gain
         self.tol = np.asarray(tol if tol is not None else sat * 0.02)
         self.settle, self.count = settle, 0
 
@@ -113,9 +113,8 @@ class ShapeServo:
         self.t3 = float("nan")
         self._best_e = float("inf")
         self._above_since: float | None = None
-        self._last_update_t: float | None = None
         if self.phase == "explore":
-            self._start_explore(None)
+            self._start_explore()
 
     def retarget(self, target: Target | None = None, target_pose: np.ndarray | None = None) -> None:
         """Start over with a new target (recorded at `target_pose` when `target` is None)."""
@@ -124,15 +123,15 @@ class ShapeServo:
         self.phase = "record_target" if target is None else "explore"
         self._sub, self._record, self._explore_plan, self._explore_pairs = None, [], [], []
         self._below_since = self.servo_started_at = self.converged_at = self.reached_at = None
-        self._best_e, self._above_since, self._last_update_t = float("inf"), None, None
+        self._best_e, self._above_since = float("inf"), None
         if target is not None:
-            self._start_explore(None)
+            self._start_explore()
 
     # -- helpers -----------------------------------------------------------
     def scaled(self, r: np.ndarray) -> np.ndarray:
         return np.asarray(r, dtype=float) / self.sat
 
-    def _start_explore(self, r=None):
+    def _start_explore(self):
         step = self.cfg.estimator.exploration.step_s
         plan = []
         for i in range(self.q):
@@ -150,7 +149,6 @@ class ShapeServo:
         if self.phase == "record_target":
             return self._step_record(obs)
         if obs.c is None or obs.s is None:
-            self._last_update_t = None  # a hold is not starvation: the clock restarts after it
             return zero, StepInfo(self.phase, note="no valid observation: hold")
         if self.phase == "explore":
             return self._step_explore(obs)
@@ -163,7 +161,7 @@ class ShapeServo:
         zero = np.zeros(self.q)
         speed = self.cfg.target.record_speed
         if self._sub is None:
-            self._sub = ("to_target", _MoveTo(self.target_pose, self.sat, self.dt, speed))
+            self._sub = ("to_target", _MoveTo(self.target_pose, self.sat, speed))
         stage, mover = self._sub
         if stage in ("to_target", "home"):
             v, done = mover.command(obs.r)
@@ -171,7 +169,7 @@ class ShapeServo:
                 self._sub = ("record", None)
                 self._record = []
             elif done:
-                self._start_explore(obs.r)
+                self._start_explore()
             return v, StepInfo("record_target", note=stage)
         # stage == record: average a few valid frames at rest
         if obs.c is not None:
@@ -179,7 +177,7 @@ class ShapeServo:
         if len(self._record) >= 5:
             c_star = np.mean(self._record, axis=0)
             self.target = Target(c_star, np.asarray(self.encode(c_star), dtype=float), obs.r.copy())
-            self._sub = ("home", _MoveTo(self.home, self.sat, self.dt, speed))
+            self._sub = ("home", _MoveTo(self.home, self.sat, speed))
         return zero, StepInfo("record_target", note="recording")
 
     def _step_explore(self, obs):
@@ -194,7 +192,6 @@ class ShapeServo:
                                                    max_condition=ec.max_condition)
                 self.phase = "servo"
                 self.servo_started_at = obs.t
-                self._last_update_t = obs.t
                 self._anchor = (self.scaled(obs.r), obs.s.copy())
                 return self._step_servo(obs)
             d = self._explore_plan.pop(0)
@@ -216,8 +213,6 @@ class ShapeServo:
     def _step_servo(self, obs):
         est = self.estimator
         info = StepInfo("servo")
-        if self._last_update_t is None:
-            self._last_update_t = obs.t
         # Broyden update (eq. 9-13) on motion accumulated since the last update
         r_s = self.scaled(obs.r)
         u_acc = r_s - self._anchor[0]
@@ -226,7 +221,6 @@ class ShapeServo:
             res = est.update(u_acc, obs.s - self._anchor[1])
             info.updated, info.skip_reason = res.applied, res.reason
             self._anchor = (r_s, obs.s.copy())
-            self._last_update_t = obs.t
         e = self.target.s - obs.s
         self.e_norm = info.e_norm = float(np.linalg.norm(e))
         # a diverging estimate drives the error up: stop instead of chasing it
