@@ -6,7 +6,7 @@ can call it too, or assemble the pieces themselves.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,6 @@ class Session:
     extractor: object = None
     world: object = None
     pose_tap: object = None
-    notes: list[str] = field(default_factory=list)
 
 
 def home_pose(cfg: Config) -> np.ndarray:
