@@ -56,10 +56,10 @@ def fakes(tmp_path):
             f.stop()
 
 
-def _run_cmd(tmp_path, max_seconds: float):
+def _run_cmd(tmp_path, max_seconds: float, extra=()):
     cmd = [sys.executable, "-m", "rodservo.cli", "run", "--config", str(CONFIG), "--driver", "ur5",
            "--camera", "sim", "--no-status", "--max-seconds", str(max_seconds),
-           "--summary-json", str(tmp_path / "summary.json"), "--log-dir", str(tmp_path / "runs")]
+           "--summary-json", str(tmp_path / "summary.json"), "--log-dir", str(tmp_path / "runs"), *extra]
     for name, host in HOSTS.items():
         cmd += ["--arm-host", f"{name}={host}"]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -91,7 +91,11 @@ def _check_commands(cfg, fakes):
 
 def test_hil_run_converges_and_every_command_is_within_limits(fakes, tmp_path):
     cfg, started = fakes
-    cmd, env = _run_cmd(tmp_path, 90)
+    # This CI VM stalls processes for up to ~130 ms now and then; the default 100 ms watchdog and
+    # worker bound then stop the arms (safely) mid-run. The convergence run widens them to 250 ms;
+    # the fault tests below and tests/test_ur5_driver.py keep the defaults.
+    cmd, env = _run_cmd(tmp_path, 90, ["--set", "robot.ur5.watchdog_hz=4", "--set", "robot.ur5.call_timeout_s=0.25",
+                                       "--set", "robot.ur5.stale_timeout_s=0.3"])
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env, cwd=tmp_path)
     tail = "\n".join(line for line in p.stderr.splitlines() if not line.startswith("RTDE"))[-3000:]
     assert p.returncode == 0, f"rodservo run exited {p.returncode}:\n{tail}"
