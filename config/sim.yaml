@@ -41,7 +41,7 @@ perception:
   n_points: 50
 
 features:
-  kind: pca                  # pca | dae
+  kind: dae                  # dae (the paper's deep autoencoder, packaged model) | pca (baseline)
   p: 6                       # >= the 6 command axes; the paper's p = 4 leaves 2 pose directions unseen
 
 estimator:

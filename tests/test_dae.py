@@ -110,3 +110,36 @@ def test_train_command_end_to_end(tmp_path):
     assert main(["train", "--data", str(data), "--features", "pca", "--k", "4", "--out", str(tmp_path / "p.pt")]) == 0
     assert load_feature_map(tmp_path / "p.pt").p == 4
     assert main(["train", "--data", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+
+
+def test_whitening_normalises_the_principal_axes_with_a_floor():
+    from rodservo.learning.train import whitening
+
+    x = _shapes(n=800).reshape(800, -1)
+    mean, P, P_inv = whitening(x, floor_px=5.0)
+    np.testing.assert_allclose(P @ P_inv, np.eye(x.shape[1]), atol=1e-8)
+    z = (x - mean) @ P
+    sd = z.std(axis=0, ddof=1)
+    spread = np.sqrt(np.clip(np.linalg.eigvalsh(np.cov((x - mean).T)), 0, None))
+    big = spread >= 5.0
+    assert big.sum() >= 2  # the two shape modes of _shapes
+    np.testing.assert_allclose(np.sort(sd[big]), 1.0, rtol=1e-6)  # whitened
+    assert np.all(sd[~big] < 1.0)  # small spreads are not amplified past the floor
+    with pytest.raises(InputError, match="floor"):
+        whitening(x, 0.0)
+
+
+@pytest.mark.parametrize("normalisation", ["scalar", "whiten"])
+def test_folded_model_reproduces_the_trained_networks_validation_error(normalisation):
+    """The numpy model (batch-norm and the normalisation folded into its first and last layers)
+    gives the validation RMS the torch network had in training: the folding is exact."""
+    from rodservo.learning.train import split_blocks
+
+    c = _shapes(n=1000)
+    st = TrainSettings(p=2, normalisation=normalisation, whiten_floor_px=5.0, **dict(SMALL, epochs=4))
+    fm = train_dae(c, st).model
+    _, va = split_blocks(len(c), st.val_fraction, st.seed)
+    rms = float(np.sqrt(np.mean((fm.decode_batch(fm.encode_batch(c[va])) - c[va]) ** 2)))
+    assert rms == pytest.approx(fm.meta["val_rms_px"], rel=1e-3)
+    assert rms < float(np.sqrt(np.mean((c[va] - c.mean(axis=0)) ** 2)))  # better than the mean shape
+    assert ("whitened" in fm.meta["normalisation"]) == (normalisation == "whiten")

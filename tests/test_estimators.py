@@ -57,6 +57,27 @@ def test_ill_conditioned_update_is_refused():
     assert est.skipped["ill-conditioned"] == 1
 
 
+@pytest.mark.parametrize("kind", ["dfp", "bfgs"])
+def test_disagreeing_step_is_skipped_for_dfp_and_bfgs(kind):
+    J = np.eye(3)
+    u = np.array([1.0, 0, 0])
+    est = JacobianEstimator(kind, J, min_agreement=0.5)
+    # measured change at 60° from the predicted J u (cos 0.5 - a hair): refused, J untouched
+    y = np.array([np.cos(np.radians(60.5)), np.sin(np.radians(60.5)), 0.0])
+    res = est.update(u, y)
+    assert not res.applied and res.reason == "disagreeing step"
+    np.testing.assert_array_equal(est.J, J)
+    # at 59.5° it is applied and satisfies the secant condition
+    y = np.array([np.cos(np.radians(59.5)), np.sin(np.radians(59.5)), 0.0])
+    assert est.update(u, y).applied
+    np.testing.assert_allclose(est.J @ u, y, atol=1e-12)
+    # the guard is off by default, and R1 never uses it (it can correct any J)
+    y80 = np.array([np.cos(np.radians(80)), np.sin(np.radians(80)), 0.0])
+    assert JacobianEstimator(kind, J).update(u, y80).applied
+    r1 = JacobianEstimator("r1", J, min_agreement=0.9)
+    assert r1.update(u, np.array([0.3, 1.0, 0.0])).applied
+
+
 def test_initial_jacobian_is_least_squares_fit():
     rng = np.random.default_rng(3)
     J = rng.normal(size=(4, 6))

@@ -50,8 +50,9 @@ def test_short_circle_writes_csv_json_png_and_names_the_best(short_run):
         t2 = np.array(doc["series"][kind]["T2"], dtype=float)
         assert t2.size == doc["steps"] and np.all(np.isfinite(t2))
         assert kind in stdout  # a row of the printed table
-    # the true-Jacobian reference predicts better than a J_0 that is never updated
-    assert summary["rows"]["true"]["T2"]["mean"] < summary["rows"]["j0"]["T2"]["mean"]
+    # the true-Jacobian reference predicts the motion better than a J_0 that is never updated
+    # (re-anchored T1w; over 4 s of an 8 mm circle the one-step T2 of both is at the noise floor)
+    assert summary["rows"]["true"]["T1w"]["mean"] < summary["rows"]["j0"]["T1w"]["mean"]
     with open(out / "jacobian_steps.csv") as fh:
         rows = list(csv.DictReader(fh))
     names = {r["estimator"] for r in rows}

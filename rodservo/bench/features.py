@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="epochs per DAE (cosine learning-rate schedule over them; default 40)")
     parser.add_argument("--patience", type=int, default=25, help="early-stopping patience (epochs)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--normalise", choices=["scalar", "whiten"], default="scalar",
+                        help="DAE input normalisation (as 'rodservo train --normalise'; default scalar, the paper's)")
+    parser.add_argument("--whiten-floor-px", type=float, default=10.0, help="with --normalise whiten (default 10)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch threads for training (default: torch's)")
     parser.add_argument("--timing-frames", type=int, default=3000, help="frames timed per encoder")
@@ -168,7 +171,8 @@ def run(args) -> int:
     print("-" * len(header))
     for p in ps:
         st = TrainSettings(p=p, batchnorm=args.batchnorm, epochs=args.epochs, patience=args.patience,
-                           lr_patience=max(3, args.patience // 3), seed=args.seed, threads=args.threads)
+                           lr_patience=max(3, args.patience // 3), seed=args.seed, threads=args.threads,
+                           normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px)
         res = train_dae(train, st)
         fm = res.model
         dae = errors_px(test, fm.decode_batch(fm.encode_batch(test)))

@@ -21,6 +21,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam initial learning rate (paper: 0.001)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
                         help="batch-norm after each hidden layer (paper's experiment; default on)")
+    parser.add_argument("--normalise", choices=["whiten", "scalar"], default="whiten",
+                        help="input normalisation: whiten (default): principal axes, each divided by its spread "
+                             "(at least --whiten-floor-px), so the encoder resolves every shape mode; or scalar: "
+                             "(c − mean)/std (better reconstruction for p below the shape's degrees of freedom)")
+    parser.add_argument("--whiten-floor-px", type=float, default=20.0,
+                        help="with --normalise whiten: spreads below this [px] are not amplified (default 20)")
     parser.add_argument("--val-fraction", type=float, default=0.1, help="held-out validation share (default 0.1)")
     parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -45,6 +51,8 @@ def run(args) -> int:
         raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
     if not 1 <= p <= 64:
         raise InputError(f"--p: {p} is not allowed; expected 1..64")
+    if not args.whiten_floor_px > 0:
+        raise InputError(f"--whiten-floor-px: {args.whiten_floor_px} is not allowed; expected > 0")
     if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or args.lr <= 0:
         raise InputError("--epochs >= 1, --batch-size >= 2, 0 <= --val-fraction < 0.9 and --lr > 0 are required")
     try:
@@ -78,6 +86,7 @@ def run(args) -> int:
                              lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
+                             normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
                              max_seconds=args.max_minutes * 60 if args.max_minutes else None)
     res = _train_with_bar(ds.centerlines, settings, meta, not args.no_progress)
     save_feature_map(res.model, args.out)

@@ -115,7 +115,7 @@ class RodConfig:
 class FeaturesConfig:
     """Shape features s = f(c̄) (paper Section III-A)."""
 
-    kind: Literal["dae", "pca"] = setting("pca", doc="feature extractor")
+    kind: Literal["dae", "pca"] = setting("dae", doc="feature extractor: the paper's deep autoencoder, or the PCA baseline")
     p: int = setting(6, min=1, max=64, doc="feature dimension (paper: 4; >= q so every pose direction is seen)")
     model: str | None = setting(None, doc="model file; null = the packaged model for kind/p "
                                           "(pca without a model is fitted on simulated shapes)")
@@ -138,10 +138,13 @@ class EstimatorConfig:
     """Online Jacobian estimator (paper eq. 9-13, see controller/estimators.py)."""
 
     kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("r1", doc="Broyden-type update (r1 tracks best: rodservo experiment jacobian)")
-    min_step: float = setting(0.2, gt=0.0,
+    min_step: float = setting(0.4, gt=0.0,
                               doc="accumulated motion (in saturation-seconds) needed before an update")
     eps: float = setting(1e-9, gt=0.0, doc="relative threshold under which an update's denominator counts as zero")
-    max_condition: float = setting(1e6, gt=1.0, doc="updates that would make cond(J) exceed this are refused")
+    max_condition: float = setting(300.0, gt=1.0, doc="updates that would make cond(J) exceed this are refused "
+                                                       "(the packaged models' true J: cond 3-30)")
+    min_agreement: float = setting(0.0, min=0.0, max=1.0,
+                                   doc="dfp/bfgs: skip an update when cos∠(measured y, predicted J u) is below this")
     exploration: ExplorationConfig = setting(default_factory=ExplorationConfig)
     divergence_factor: float = setting(3.0, gt=1.0,
                                        doc="stop when ‖e‖ stays above this × its best value so far (diverging estimate)")

@@ -6,8 +6,9 @@ each hidden linear layer (the paper's experiment; order Linear → BN → ReLU).
 layer and the output layer are linear.
 
 Inputs are normalised as x = (c̄ − μ) / σ with μ the per-coordinate mean of the training
-centerlines and σ one scalar (the overall standard deviation), so the training loss is the
-squared pixel error up to a constant and the features s are dimensionless.
+centerlines and σ one scalar (the overall standard deviation). A whitening normalisation
+x = (c̄ − μ) P (see `rodservo.learning.train`) is folded by the trainer into the first encoder
+layer and the last decoder layer, leaving σ = 1 here. The features s are dimensionless.
 
 In the loop only the encoder runs, on the CPU. `DAEFeatures` holds the trained network in
 *inference form*: every batch-norm is folded into the linear layer before it (exact in

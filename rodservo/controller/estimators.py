@@ -18,7 +18,10 @@ SR1, DFP and BFGS only change J inside the column space of J and y, so a J_0 of 
 
 Guards: an update is skipped when u is too small to carry information, when its
 denominator is near zero relative to the norms involved, when the result is not finite,
-or when it would make J's condition number exceed a bound. Each `update` returns an
+or when it would make J's condition number exceed a bound. DFP and BFGS divide by yᵀJu (the
+analogue of the quasi-Newton curvature condition sᵀy > 0): they are also skipped when the
+measured change y and the predicted one Ju disagree, cos∠(y, Ju) < `min_agreement` — near the
+target a step's y is mostly camera noise, and one such update can turn J the wrong way. Each `update` returns an
 `UpdateResult` saying what happened.
 """
 from __future__ import annotations
@@ -33,7 +36,7 @@ ESTIMATORS = ("r1", "sr1", "dfp", "bfgs")
 @dataclass(frozen=True)
 class UpdateResult:
     applied: bool
-    reason: str = ""  # why skipped: 'small step', 'degenerate denominator', 'non-finite', 'ill-conditioned'
+    reason: str = ""  # why skipped: 'small step', 'degenerate denominator', 'disagreeing step', 'non-finite', 'ill-conditioned'
 
 
 def r1_update(J, u, y, eps=1e-9):
@@ -111,7 +114,7 @@ class JacobianEstimator:
     """
 
     def __init__(self, kind: str, J0: np.ndarray, *, min_step: float = 0.0, eps: float = 1e-9,
-                 max_condition: float = 1e6):
+                 max_condition: float = 1e6, min_agreement: float = 0.0):
         if kind not in _UPDATES:
             raise ValueError(f"unknown estimator {kind!r}; allowed: {', '.join(ESTIMATORS)}")
         self.kind = kind
@@ -119,6 +122,7 @@ class JacobianEstimator:
         self.min_step = float(min_step)
         self.eps = float(eps)
         self.max_condition = float(max_condition)
+        self.min_agreement = float(min_agreement)
         self.updates = 0
         self.skipped: dict[str, int] = {}
 
@@ -134,6 +138,10 @@ class JacobianEstimator:
             return self._skip("non-finite")
         if np.linalg.norm(u) < self.min_step:
             return self._skip("small step")
+        if self.kind in ("dfp", "bfgs") and self.min_agreement > 0:
+            Ju = self.J @ u
+            if float(y @ Ju) < self.min_agreement * np.linalg.norm(y) * np.linalg.norm(Ju):
+                return self._skip("disagreeing step")
         Jn, reason = _UPDATES[self.kind](self.J, u, y, self.eps)
         if Jn is None:
             return self._skip(reason)

@@ -189,7 +189,7 @@ class ShapeServo:
                 J0 = initial_jacobian(U, Y)
                 ec = self.cfg.estimator
                 self.estimator = JacobianEstimator(self.kind, J0, min_step=ec.min_step, eps=ec.eps,
-                                                   max_condition=ec.max_condition)
+                                                   max_condition=ec.max_condition, min_agreement=ec.min_agreement)
                 self.phase = "servo"
                 self.servo_started_at = obs.t
                 self._anchor = (self.scaled(obs.r), obs.s.copy())

@@ -278,7 +278,7 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
 
         # -- the circle -----------------------------------------------------------
         ec = cfg.estimator
-        ests = {kind: JacobianEstimator(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition)
+        ests = {kind: JacobianEstimator(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition, min_agreement=ec.min_agreement)
                 for kind in kinds}
         while s is None:
             send(np.zeros(q), r)

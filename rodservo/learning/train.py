@@ -2,8 +2,18 @@
 
 DAE training (paper): Adam, initial learning rate 0.001 (then cosine-annealed to 1e-5 over the
 epochs, or halved when the validation loss stalls: `schedule`),
-batch 500, squared reconstruction loss on normalised inputs (see `rodservo.controller.dae`),
-optional batch-norm. A held-out validation split (whole blocks of consecutive samples, so
+batch 500, squared reconstruction loss on normalised inputs, optional batch-norm.
+
+Normalisation (`TrainSettings.normalisation`). 'scalar': x = (c̄ − μ)/σ, one σ for all coordinates,
+so the loss is the pixel error; the network then spends its capacity on the large shape modes
+and its encoder barely resolves the small ones (for the default rig: shape modes of 313 … 23 px
+spread, pose directions that move the centerline by only 7-12 px per saturation-second), which
+leaves the feature Jacobian J nearly singular in one pose direction (cond ≈ 10³) and the servo
+stalling 1.6-4.9 px short of the target. 'whiten' (default): x = (c̄ − μ) V diag(1/max(σ_k, floor))
+on the principal axes of the training centerlines, so every mode with at least `whiten_floor_px`
+spread weighs the same in the loss; the encoder resolves every pose direction (cond(J) ≈ 3) and
+reconstructs better too (1.17 px vs 1.67 px at p = 6). Either way the normalisation is folded
+into the first encoder layer and the last decoder layer of the stored model. A held-out validation split (whole blocks of consecutive samples, so
 neighbours along a random walk do not leak into it) drives early stopping; the weights of
 the best validation epoch are kept. A fixed seed gives the same model (same machine, same
 thread count).
@@ -39,6 +49,12 @@ class TrainSettings:
     threads: int | None = None
     storage_dtype: str = "float32"  # weights in the model file: float32 or float16
     max_seconds: float | None = None  # stop training after this long (best weights kept)
+    # input normalisation: 'whiten' x = (c − μ) V diag(1/max(σ_k, floor)) on the principal axes of the
+    # training centerlines (every shape mode with at least `whiten_floor_px` of spread weighs the same in
+    # the loss, so the encoder resolves the small modes too: a well-conditioned J for servoing), or
+    # 'scalar' x = (c − μ)/σ (better pixel reconstruction when p is below the number of shape modes)
+    normalisation: str = "whiten"
+    whiten_floor_px: float = 20.0
 
 
 @dataclass
@@ -70,6 +86,17 @@ def _normalisation(x: np.ndarray) -> tuple[np.ndarray, float]:
     return mean, max(scale, 1e-6)
 
 
+def whitening(x: np.ndarray, floor_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean μ, P, P⁻¹) with x_n = (x − μ) P: rotation onto the principal axes of x, each axis divided by
+    max(its standard deviation, floor_px). P⁻¹ maps normalised outputs back to pixels."""
+    if not floor_px > 0:
+        raise InputError(f"whiten floor: {floor_px} px is not allowed; expected > 0")
+    mean = x.mean(axis=0)
+    lam, V = np.linalg.eigh(np.cov((x - mean).T))
+    sd = np.maximum(np.sqrt(np.clip(lam, 0.0, None)), float(floor_px))
+    return mean, V / sd, (V * sd).T
+
+
 def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | None = None,
               progress=None) -> TrainResult:
     """Train a DAE on (M, N, 2) pixel centerlines. `progress(epoch, epochs, train_px, val_px, lr)`
@@ -81,7 +108,15 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
     m, n_points = len(c), c.shape[1]
     x_all = c.reshape(m, -1)
     tr, va = split_blocks(m, s.val_fraction, s.seed)
-    mean, scale = _normalisation(x_all[tr])
+    if s.normalisation == "scalar":
+        mean, scale = _normalisation(x_all[tr])
+        P = np.eye(x_all.shape[1]) / scale
+        P_inv = np.eye(x_all.shape[1]) * scale
+    elif s.normalisation == "whiten":
+        mean, P, P_inv = whitening(x_all[tr], s.whiten_floor_px)
+        scale = 1.0
+    else:
+        raise InputError(f"normalisation: {s.normalisation!r} is not allowed; expected 'scalar' or 'whiten'")
 
     if s.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"--device {s.device}: CUDA is not available (this torch build: {torch.__version__})")
@@ -93,7 +128,8 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         torch.manual_seed(s.seed)
         gen = torch.Generator().manual_seed(int(s.seed))
         model = build_autoencoder(n_points, s.p, s.hidden, s.batchnorm).to(device)
-        xn = torch.as_tensor((x_all - mean) / scale, dtype=torch.float32)
+        xn = torch.as_tensor((x_all - mean) @ P, dtype=torch.float32)
+        to_px = torch.as_tensor(P_inv, dtype=torch.float32).to(device)
         x_tr = xn[torch.as_tensor(tr)].to(device)
         x_va = xn[torch.as_tensor(va)].to(device) if len(va) else x_tr
         opt = torch.optim.Adam(model.parameters(), lr=s.lr)
@@ -117,17 +153,19 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
                 if len(idx) < 2 and s.batchnorm:
                     continue  # batch-norm needs two samples
                 xb = x_tr[idx]
-                loss = torch.mean((model(xb) - xb) ** 2)
+                diff = model(xb) - xb
+                loss = torch.mean(diff ** 2)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                total += loss.item() * len(idx)
+                with torch.no_grad():
+                    total += float(torch.mean((diff @ to_px) ** 2)) * len(idx)  # pixels²
                 count += len(idx)
             model.eval()
             with torch.inference_mode():
-                val = float(torch.mean((model(x_va) - x_va) ** 2))
-            train_px = float(np.sqrt(total / max(count, 1))) * scale
-            val_px = float(np.sqrt(val)) * scale
+                val = float(torch.mean(((model(x_va) - x_va) @ to_px) ** 2))  # in pixels²
+            train_px = float(np.sqrt(total / max(count, 1)))
+            val_px = float(np.sqrt(val))
             lr = opt.param_groups[0]["lr"]
             history.append((epoch, train_px, val_px, lr))
             if s.schedule == "plateau":
@@ -157,12 +195,14 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         "decoder": [int(s.p), *[int(h) for h in reversed(s.hidden)], 2 * n_points],
         "activation": "relu",
         "batchnorm": bool(s.batchnorm),
-        "normalisation": "x = (c - mean) / scale (per-coordinate mean, one scalar scale)",
+        "normalisation": ("x = (c - mean) / scale (per-coordinate mean, one scalar scale)" if s.normalisation == "scalar"
+                          else f"whitened on the principal axes, floor {s.whiten_floor_px:g} px (folded into the "
+                               "first encoder and last decoder layers)"),
         "optimizer": f"adam lr {s.lr:g} ({s.schedule}) batch {s.batch_size}",
         "seed": int(s.seed),
         "epochs_run": len(history),
         "best_epoch": int(best[1]),
-        "val_rms_px": float(np.sqrt(best[0]) * scale),
+        "val_rms_px": float(np.sqrt(best[0])),
         "train_samples": int(len(tr)),
         "val_samples": int(len(va)),
         "samples": int(m),
@@ -173,10 +213,22 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
     })
     meta.setdefault("data_hash", data_hash(x_all))
     fm = DAEFeatures.from_module(model, mean, scale, meta)
+    if s.normalisation == "whiten":
+        fm = _fold_whitening(fm, P, P_inv)
     if s.storage_dtype == "float16":
         fm = _round_trip_float16(fm)
     _val_stats(fm, c[va] if len(va) else c[tr])
     return TrainResult(fm, history, int(best[1]), seconds, stopped)
+
+
+def _fold_whitening(fm: DAEFeatures, P: np.ndarray, P_inv: np.ndarray) -> DAEFeatures:
+    """The same network with x = (c − μ) P folded into the first encoder layer and c = x̂ P⁻¹ + μ into
+    the last decoder layer, so the model file keeps the plain (mean, scale 1) form."""
+    enc = [(w.astype(np.float64), b.astype(np.float64)) for w, b in fm.enc]
+    dec = [(w.astype(np.float64), b.astype(np.float64)) for w, b in fm.dec]
+    enc[0] = (P @ enc[0][0], enc[0][1])
+    dec[-1] = (dec[-1][0] @ P_inv, dec[-1][1] @ P_inv)
+    return DAEFeatures(fm.mean, 1.0, enc, dec, fm.meta)
 
 
 def _round_trip_float16(fm: DAEFeatures) -> DAEFeatures:
