@@ -192,8 +192,9 @@ class ServoLoop:
         obs.c, obs.s = c, s
         decode = getattr(self.features, "decode", None)
         if decode is not None:  # far outside the training data? (reconstruction error, mean px)
+            ts = time.perf_counter()
             self.reconstruction_px = float(np.mean(np.linalg.norm(decode(s) - c, axis=1)))
-            stages["features"] = time.perf_counter() - ts
+            stages["reconstruction"] = time.perf_counter() - ts
             limit = self.reconstruction_limit
             if self.reconstruction_px > limit:
                 return obs, (f"shape outside the feature model's training data (reconstruction error "

@@ -55,6 +55,11 @@ def test_ill_conditioned_update_is_refused():
     res = est.update(u, np.array([1e-4, 0, 0]))
     assert not res.applied and res.reason == "ill-conditioned"
     assert est.skipped["ill-conditioned"] == 1
+    # a J_0 already above the bound is not frozen: updates that lower its condition are applied
+    est = JacobianEstimator("r1", np.diag([1.0, 1.0, 1e-3]), max_condition=100.0)
+    assert est.update(np.array([0, 0, 1.0]), np.array([0, 0, 0.1])).applied
+    assert est.condition == pytest.approx(10.0)
+    assert not est.update(np.array([0, 0, 1.0]), np.array([0, 0, 1e-4])).applied
 
 
 @pytest.mark.parametrize("kind", ["dfp", "bfgs"])

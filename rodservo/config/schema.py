@@ -141,7 +141,7 @@ class EstimatorConfig:
     min_step: float = setting(0.4, gt=0.0,
                               doc="accumulated motion (in saturation-seconds) needed before an update")
     eps: float = setting(1e-9, gt=0.0, doc="relative threshold under which an update's denominator counts as zero")
-    max_condition: float = setting(300.0, gt=1.0, doc="updates that would make cond(J) exceed this are refused "
+    max_condition: float = setting(300.0, gt=1.0, doc="updates that would raise cond(J) above this are refused "
                                                        "(the packaged models' true J: cond 3-30)")
     min_agreement: float = setting(0.0, min=0.0, max=1.0,
                                    doc="dfp/bfgs: skip an update when cos∠(measured y, predicted J u) is below this")

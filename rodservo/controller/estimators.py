@@ -148,8 +148,8 @@ class JacobianEstimator:
         if not np.all(np.isfinite(Jn)):
             return self._skip("non-finite")
         s = np.linalg.svd(Jn, compute_uv=False)
-        if s[-1] <= 0 or s[0] / s[-1] > self.max_condition:
-            return self._skip("ill-conditioned")
+        if s[-1] <= 0 or (s[0] / s[-1] > self.max_condition and s[0] / s[-1] > self.condition):
+            return self._skip("ill-conditioned")  # (an update that lowers an already high cond is let through)
         self.J = Jn
         self.updates += 1
         return UpdateResult(True)
