@@ -40,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--normalise", choices=["scalar", "whiten"], default="scalar",
                         help="DAE input normalisation (as 'rodservo train --normalise'; default scalar, the paper's)")
-    parser.add_argument("--whiten-floor-px", type=float, default=10.0, help="with --normalise whiten (default 10)")
+    from rodservo.learning import DEFAULT_WHITEN_FLOOR_PX
+
+    parser.add_argument("--whiten-floor-px", type=float, default=DEFAULT_WHITEN_FLOOR_PX,
+                        help=f"with --normalise whiten (default {DEFAULT_WHITEN_FLOOR_PX:g}, as 'rodservo train')")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch threads for training (default: torch's)")
     parser.add_argument("--timing-frames", type=int, default=3000, help="frames timed per encoder")

@@ -21,12 +21,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam initial learning rate (paper: 0.001)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
                         help="batch-norm after each hidden layer (paper's experiment; default on)")
-    parser.add_argument("--normalise", choices=["whiten", "scalar"], default="whiten",
+    from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
+
+    parser.add_argument("--normalise", choices=["whiten", "scalar"], default=DEFAULT_NORMALISATION,
                         help="input normalisation: whiten (default): principal axes, each divided by its spread "
                              "(at least --whiten-floor-px), so the encoder resolves every shape mode; or scalar: "
                              "(c − mean)/std (better reconstruction for p below the shape's degrees of freedom)")
-    parser.add_argument("--whiten-floor-px", type=float, default=20.0,
-                        help="with --normalise whiten: spreads below this [px] are not amplified (default 20)")
+    parser.add_argument("--whiten-floor-px", type=float, default=DEFAULT_WHITEN_FLOOR_PX,
+                        help="with --normalise whiten: spreads below this [px] are not amplified "
+                             f"(default {DEFAULT_WHITEN_FLOOR_PX:g})")
     parser.add_argument("--val-fraction", type=float, default=0.1, help="held-out validation share (default 0.1)")
     parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")

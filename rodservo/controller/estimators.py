@@ -21,8 +21,8 @@ denominator is near zero relative to the norms involved, when the result is not 
 or when it would make J's condition number exceed a bound. DFP and BFGS divide by yᵀJu (the
 analogue of the quasi-Newton curvature condition sᵀy > 0): they are also skipped when the
 measured change y and the predicted one Ju disagree, cos∠(y, Ju) < `min_agreement` — near the
-target a step's y is mostly camera noise, and one such update can turn J the wrong way. Each `update` returns an
-`UpdateResult` saying what happened.
+target a step's y is mostly camera noise, and one such update can turn J the wrong way.
+Each `update` returns an `UpdateResult` saying what happened.
 """
 from __future__ import annotations
 
@@ -60,11 +60,18 @@ def sr1_update(J, u, y, eps=1e-9):
     return J + np.outer(r, r @ J) / den, ""
 
 
-def dfp_update(J, u, y, eps=1e-9):
+def _disagrees(y, Ju, den, min_agreement):
+    """DFP/BFGS guard: cos∠(y, Ju) = den / (‖y‖‖Ju‖) below `min_agreement` (0 = off)."""
+    return min_agreement > 0 and den < min_agreement * np.linalg.norm(y) * np.linalg.norm(Ju)
+
+
+def dfp_update(J, u, y, eps=1e-9, min_agreement=0.0):
     """DFP form (eq. 12, consistent reading)."""
     r = y - J @ u
     Ju = J @ u
     den = float(y @ Ju)
+    if _disagrees(y, Ju, den, min_agreement):
+        return None, "disagreeing step"
     if abs(den) <= eps * (np.linalg.norm(y) * np.linalg.norm(Ju) + 1e-300) or abs(den) < 1e-300:
         return None, "degenerate denominator"
     yJ = y @ J
@@ -74,11 +81,13 @@ def dfp_update(J, u, y, eps=1e-9):
     return Jn, ""
 
 
-def bfgs_update(J, u, y, eps=1e-9):
+def bfgs_update(J, u, y, eps=1e-9, min_agreement=0.0):
     """BFGS form (eq. 13, consistent reading): J − (Ju)(Ju)ᵀJ/‖Ju‖² + y yᵀJ/(yᵀJu)."""
     Ju = J @ u
     nJu = float(Ju @ Ju)
     den = float(y @ Ju)
+    if _disagrees(y, Ju, den, min_agreement):
+        return None, "disagreeing step"
     if nJu <= 1e-300 or abs(den) <= eps * (np.linalg.norm(y) * np.sqrt(nJu) + 1e-300):
         return None, "degenerate denominator"
     Jn = J - np.outer(Ju, Ju @ J) / nJu + np.outer(y, y @ J) / den
@@ -86,6 +95,7 @@ def bfgs_update(J, u, y, eps=1e-9):
 
 
 _UPDATES = {"r1": r1_update, "sr1": sr1_update, "dfp": dfp_update, "bfgs": bfgs_update}
+_AGREEMENT_GUARDED = ("dfp", "bfgs")  # the updates that take `min_agreement`
 
 
 def initial_jacobian(U: np.ndarray, Y: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
@@ -126,6 +136,12 @@ class JacobianEstimator:
         self.updates = 0
         self.skipped: dict[str, int] = {}
 
+    @classmethod
+    def from_config(cls, kind: str, J0: np.ndarray, ec) -> "JacobianEstimator":
+        """An estimator with the guards of an `EstimatorConfig` (`cfg.estimator`)."""
+        return cls(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition,
+                   min_agreement=ec.min_agreement)
+
     @property
     def condition(self) -> float:
         s = np.linalg.svd(self.J, compute_uv=False)
@@ -138,11 +154,8 @@ class JacobianEstimator:
             return self._skip("non-finite")
         if np.linalg.norm(u) < self.min_step:
             return self._skip("small step")
-        if self.kind in ("dfp", "bfgs") and self.min_agreement > 0:
-            Ju = self.J @ u
-            if float(y @ Ju) < self.min_agreement * np.linalg.norm(y) * np.linalg.norm(Ju):
-                return self._skip("disagreeing step")
-        Jn, reason = _UPDATES[self.kind](self.J, u, y, self.eps)
+        guard = {"min_agreement": self.min_agreement} if self.kind in _AGREEMENT_GUARDED else {}
+        Jn, reason = _UPDATES[self.kind](self.J, u, y, self.eps, **guard)
         if Jn is None:
             return self._skip(reason)
         if not np.all(np.isfinite(Jn)):

@@ -187,9 +187,7 @@ class ShapeServo:
                 U = np.array([p[0] for p in self._explore_pairs])
                 Y = np.array([p[1] for p in self._explore_pairs])
                 J0 = initial_jacobian(U, Y)
-                ec = self.cfg.estimator
-                self.estimator = JacobianEstimator(self.kind, J0, min_step=ec.min_step, eps=ec.eps,
-                                                   max_condition=ec.max_condition, min_agreement=ec.min_agreement)
+                self.estimator = JacobianEstimator.from_config(self.kind, J0, self.cfg.estimator)
                 self.phase = "servo"
                 self.servo_started_at = obs.t
                 self._anchor = (self.scaled(obs.r), obs.s.copy())

@@ -277,9 +277,7 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
             raise Fault(f"J_0: {exc}", "experiment") from None
 
         # -- the circle -----------------------------------------------------------
-        ec = cfg.estimator
-        ests = {kind: JacobianEstimator(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition, min_agreement=ec.min_agreement)
-                for kind in kinds}
+        ests = {kind: JacobianEstimator.from_config(kind, J0, cfg.estimator) for kind in kinds}
         while s is None:
             send(np.zeros(q), r)
             tick()
@@ -315,7 +313,7 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
                 sample_c.append((tnow, c.copy(), np.asarray(features.decode(s), dtype=float)
                                  if hasattr(features, "decode") else None))
             u = r / sat - anchor_r
-            if np.linalg.norm(u) < ec.min_step:
+            if np.linalg.norm(u) < cfg.estimator.min_step:
                 continue
             y = s - anchor_s
             steps += 1

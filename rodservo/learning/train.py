@@ -13,9 +13,11 @@ stalling 1.6-4.9 px short of the target. 'whiten' (default): x = (c̄ − μ) V 
 on the principal axes of the training centerlines, so every mode with at least `whiten_floor_px`
 spread weighs the same in the loss; the encoder resolves every pose direction (cond(J) ≈ 3) and
 reconstructs better too (1.17 px vs 1.67 px at p = 6). Either way the normalisation is folded
-into the first encoder layer and the last decoder layer of the stored model. A held-out validation split (whole blocks of consecutive samples, so
-neighbours along a random walk do not leak into it) drives early stopping; the weights of
-the best validation epoch are kept. A fixed seed gives the same model (same machine, same
+into the first encoder layer and the last decoder layer of the stored model.
+
+A held-out validation split (whole blocks of consecutive samples, so neighbours along a
+random walk do not leak into it) drives early stopping; the weights of the best validation
+epoch are kept. A fixed seed gives the same model (same machine, same
 thread count).
 """
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 from rodservo.controller.dae import DEFAULT_HIDDEN, DAEFeatures, build_autoencoder
 from rodservo.controller.features import PCAFeatures, data_hash
 from rodservo.errors import InputError
+from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
 
 
 @dataclass
@@ -53,8 +56,8 @@ class TrainSettings:
     # training centerlines (every shape mode with at least `whiten_floor_px` of spread weighs the same in
     # the loss, so the encoder resolves the small modes too: a well-conditioned J for servoing), or
     # 'scalar' x = (c − μ)/σ (better pixel reconstruction when p is below the number of shape modes)
-    normalisation: str = "whiten"
-    whiten_floor_px: float = 20.0
+    normalisation: str = DEFAULT_NORMALISATION
+    whiten_floor_px: float = DEFAULT_WHITEN_FLOOR_PX
 
 
 @dataclass
