@@ -146,3 +146,11 @@ def test_model_that_does_not_fit_the_config_is_refused(tmp_path, n, size, match)
                       "--set", f"features.model={tmp_path / 'm.pt'}", "--set", "features.p=4"])
     _assert_one_clear_line(code, err)
     assert match in err
+
+
+@pytest.mark.parametrize("argv", [["bench", "control", "--estimators", "r1,newton"],
+                                  ["bench", "control", "--estimators", " , "]])
+def test_bench_control_refuses_unknown_estimators_before_running(argv):
+    code, err = _cli(argv)
+    _assert_one_clear_line(code, err)
+    assert "--estimators" in err and "r1, sr1, dfp, bfgs" in err

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
 
 
 def add_arguments(p):
@@ -60,6 +60,7 @@ def run(args) -> int:
     from rodservo.session import home_pose, load_features, simulated_target
     from rodservo.sim.sampling import random_reachable_pose
 
+    kinds = parse_estimators(args.estimators)
     cfg = load_with_overrides(args)
     console = Console(stderr=False, width=200)
     features = load_features(cfg)
@@ -68,7 +69,6 @@ def run(args) -> int:
     poses = [random_reachable_pose(cfg, rng) for _ in range(args.targets)]
     targets = [simulated_target(cfg, pose, features) for pose in poses]
     bounds = [saturation_bound(cfg, home, pose) for pose in poses]
-    kinds = [k.strip() for k in args.estimators.split(",") if k.strip()]
     console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed}), features "
                   f"{cfg.features.kind} p={features.p}, perception {cfg.perception.source}, "
                   f"T3 threshold {cfg.convergence.t3_px} px held {cfg.convergence.hold_s} s, "

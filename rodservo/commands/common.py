@@ -1,4 +1,4 @@
-"""Command-line pieces shared by several sub-commands: config loading with overrides."""
+"""Command-line pieces shared by several sub-commands: config loading with overrides, estimator lists."""
 from __future__ import annotations
 
 import argparse
@@ -19,6 +19,19 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                    help="override one arm's controller address (repeatable)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override any config key, e.g. --set estimator.kind=r1 --set mpc.horizon=5 (YAML value)")
+
+
+def parse_estimators(text: str) -> list[str]:
+    """'r1, bfgs' → ['r1', 'bfgs'] (`--estimators`); unknown names or none → InputError."""
+    from rodservo.controller.estimators import ESTIMATORS
+    from rodservo.errors import InputError
+
+    kinds = [k.strip() for k in text.split(",") if k.strip()]
+    bad = [k for k in kinds if k not in ESTIMATORS]
+    if bad or not kinds:
+        raise InputError(f"--estimators: {', '.join(bad) or 'none'} not allowed; expected some of "
+                         f"{', '.join(ESTIMATORS)}")
+    return kinds
 
 
 def _set_key(data: dict, dotted: str, value, source: str) -> None:

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
 from rodservo.errors import ConfigError, InputError
 
 
@@ -56,7 +56,6 @@ def _positive(name, value):
 
 
 def run_jacobian(args) -> int:
-    from rodservo.controller.estimators import ESTIMATORS
     from rodservo.experiments.jacobian import (CircleSpec, check_trajectory, format_table, run_jacobian_experiment,
                                                summarize, write_outputs)
     from rodservo.session import home_pose, load_features
@@ -67,18 +66,9 @@ def run_jacobian(args) -> int:
         raise InputError("--rot-amplitude and --detune must not be negative")
     if args.truth_every < 1:
         raise InputError(f"--truth-every: {args.truth_every} is not allowed; expected 1 or more")
-    kinds = [k.strip() for k in args.estimators.split(",") if k.strip()]
-    bad = [k for k in kinds if k not in ESTIMATORS]
-    if bad or not kinds:
-        raise InputError(f"--estimators: {', '.join(bad) or 'none'} not allowed; expected some of "
-                         f"{', '.join(ESTIMATORS)}")
+    kinds = parse_estimators(args.estimators)
     if args.driver not in (None, "sim") or args.camera not in (None, "sim"):
         raise ConfigError("experiment jacobian runs in the simulator only (--driver sim, --camera sim)")
-    if args.perception == "image":
-        import importlib.util
-
-        if importlib.util.find_spec("rodservo.controller.image_pipeline") is None:
-            raise ConfigError("--perception image: rodservo.controller.image_pipeline is not available")
     args.driver = "sim"  # with load_with_overrides this also makes the camera the simulated one
     args.overrides = list(args.overrides or []) + [f"perception.source={args.perception}"]
     cfg = load_with_overrides(args)
@@ -110,8 +100,7 @@ def run_jacobian(args) -> int:
             "phase_offset_deg": spec.phase_offset_deg, "ramp_s": ramp, "window_s": args.window,
             "features": f"{cfg.features.kind} p={features.p}", "perception": cfg.perception.source,
             "min_step": cfg.estimator.min_step, "eps": cfg.estimator.eps,
-            "max_condition": cfg.estimator.max_condition, "estimators": kinds, "config": cfg.source
-            if hasattr(cfg, "source") else None}
+            "max_condition": cfg.estimator.max_condition, "estimators": kinds, "config": args.config}
     try:
         files = write_outputs(res, summary, out, meta)
     except OSError as exc:
