@@ -118,7 +118,7 @@ class ServoLoop:
         self.dt = 1.0 / cfg.loop.rate_hz
         # compact float64 arrays: a 30-minute run stores 54 000 cycles in ~0.4 MB per series
         self.cycle_times: array.array = array.array("d")
-        self.stage_times: dict[str, array.array] = {}
+        self.stage_times: dict[str, array.array] = collections.defaultdict(lambda: array.array("d"))
         self.wake_lateness: array.array = array.array("d")
         self.overruns = 0
         self.cycles = 0
@@ -280,7 +280,7 @@ class ServoLoop:
                 self.cycles += 1
                 self.cycle_times.append(compute)
                 for name, val in rec["stages"].items():
-                    self.stage_times.setdefault(name, array.array("d")).append(val)
+                    self.stage_times[name].append(val)
                 self._starts.append(t0)
                 self._record(t0 - t_start, rec, compute)
                 if self.on_cycle is not None:

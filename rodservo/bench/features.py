@@ -174,7 +174,7 @@ def run(args) -> int:
     print("-" * len(header))
     for p in ps:
         st = TrainSettings(p=p, batchnorm=args.batchnorm, epochs=args.epochs, patience=args.patience,
-                           lr_patience=max(3, args.patience // 3), seed=args.seed, threads=args.threads,
+                           seed=args.seed, threads=args.threads,
                            normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px)
         res = train_dae(train, st)
         fm = res.model

@@ -157,11 +157,9 @@ def run(args) -> int:
                                 g["errs"].append(errors(res.points, rod, truth))
                             elif len(examples) < 8:
                                 examples.append(f"{phase} {level:.0%} {shape}/{place}/{kind}: {res.reason}")
-                        cold = ImagePipeline(cfg, 640, 480)
-                        cold.expected_length, cold.expected_half_width = pipe.expected_length, pipe.expected_half_width
-                        cold.expected_end_marker = pipe.expected_end_marker
+                        pipe.reset()  # a cold start that keeps the learned sizes
                         t0 = time.perf_counter()
-                        rc = cold.extract(img)
+                        rc = pipe.extract(img)
                         g = groups.setdefault(("cold", level), {"errs": [], "confs": [], "valid": [], "times": []})
                         g["valid"].append(bool(rc.valid))
                         g["times"].append(time.perf_counter() - t0)

@@ -122,11 +122,6 @@ def mask_points(mask: np.ndarray, offset=(0, 0)) -> np.ndarray:
     return pts
 
 
-def _subsample(pts: np.ndarray, max_samples: int) -> np.ndarray:
-    step = int(np.ceil(len(pts) / max(1, max_samples)))
-    return pts[::step] if step > 1 else pts
-
-
 def _pool(pts: np.ndarray, max_samples: int) -> tuple[np.ndarray, np.ndarray | None]:
     """Pool pixels into f×f blocks so that about `max_samples` remain: (block centroids,
     pixel counts). Exact first moments, no aliasing (a raster-order stride biases the
@@ -239,11 +234,8 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
     for sigma in sigmas:
         d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
         if hidden is not None:
-            d2w = d2.copy()
-            d2w[:, hidden] = np.inf
-            win = d2w.argmin(axis=1)
-        else:
-            win = d2.argmin(axis=1)
+            d2[:, hidden] = np.inf  # (d2 is recomputed for the final nodes below)
+        win = d2.argmin(axis=1)
         cnt = np.bincount(win, weights, minlength=n).astype(np.float64)
         sums = np.stack([np.bincount(win, px, minlength=n), np.bincount(win, py, minlength=n)], axis=1)
         if sigma > 0.05:
