@@ -173,16 +173,6 @@ def test_stale_or_missing_frames_hold_then_stop(name, fault):
     assert_held_during(rec, T_FAULT, rec["stop_t"], settle=age + 1.0 / 30)
 
 
-@pytest.mark.parametrize("name,fault", [("camera freezes", _frozen), ("frames dropped (None)", _dropped)])
-def test_stale_frames_that_clear_resume(name, fault):
-    cfg = image_config(hold_timeout_s=2.0)
-    loop, s, rec = make_loop(cfg, fault, t_clear=T_FAULT + 0.5)
-    res = loop.run(max_seconds=T_FAULT + 1.5)
-    assert res.exit_code in (EXIT_TIME_LIMIT, EXIT_CONVERGED), res.reason
-    assert_held_during(rec, T_FAULT, T_FAULT + 0.5, settle=cfg.camera.max_frame_age_s + 1.0 / 30)
-    assert_acting_after(rec, T_FAULT + 0.5)
-
-
 def _black(cam, last):
     f = cam.inner.read_latest()
     return dataclasses.replace(f, image=np.zeros_like(f.image))
@@ -264,22 +254,22 @@ def test_invalid_centerline_holds_then_stops(name, fault, reason):
     assert not any(v for t, v in zip(rec["t"], rec["valid"]) if t >= T_FAULT)
 
 
-def test_centerline_jump_holds_then_resumes_when_it_clears():
+@pytest.mark.parametrize("name,fault,lasts,stale", [
+    ("camera freezes", _frozen, 0.5, True),
+    ("frames dropped (None)", _dropped, 0.5, True),
+    ("centerline jump", _jumped, 0.3, False),
+    ("rod not found", _no_rod, 0.5, False),
+])
+def test_faults_that_clear_hold_then_resume(name, fault, lasts, stale):
+    """A fault shorter than the hold limit: hold while it lasts, act again once it clears (a stale
+    frame is noticed only once it is older than camera.max_frame_age_s)."""
     cfg = image_config(hold_timeout_s=2.0)
-    loop, s, rec = make_loop(cfg, _jumped, t_clear=T_FAULT + 0.3)
+    loop, s, rec = make_loop(cfg, fault, t_clear=T_FAULT + lasts)
     res = loop.run(max_seconds=T_FAULT + 1.5)
     assert res.exit_code in (EXIT_TIME_LIMIT, EXIT_CONVERGED), res.reason
-    assert_held_during(rec, T_FAULT, T_FAULT + 0.3)
-    assert_acting_after(rec, T_FAULT + 0.3)
-
-
-def test_rod_not_found_that_comes_back_resumes():
-    cfg = image_config(hold_timeout_s=2.0)
-    loop, s, rec = make_loop(cfg, _no_rod, t_clear=T_FAULT + 0.5)
-    res = loop.run(max_seconds=T_FAULT + 1.5)
-    assert res.exit_code in (EXIT_TIME_LIMIT, EXIT_CONVERGED), res.reason
-    assert_held_during(rec, T_FAULT, T_FAULT + 0.5)
-    assert_acting_after(rec, T_FAULT + 0.5)
+    settle = cfg.camera.max_frame_age_s + 1.0 / 30 if stale else 0.0
+    assert_held_during(rec, T_FAULT, T_FAULT + lasts, settle=settle)
+    assert_acting_after(rec, T_FAULT + lasts)
 
 
 # ------------------------------------------------------------------ occlusion by a hand
