@@ -77,13 +77,12 @@ def main() -> int:
         d.disconnect()
         for f in fakes:
             f.stop()
-    rows = [json.loads(line) for line in rec.read_text().splitlines() if line.strip()]
     out = {"n_per_arm": a.n, "rate_hz": a.rate, "connect_s": t_connect, "stop_s": t_stop, "stop_confirmed": stopped,
            "cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
-    for name, host in zip(names, hosts):
+    for name, fake in zip(names, fakes):
         first = {}
-        for r in rows:
-            if r["host"] == host and r["kind"] == "command" and r["name"] == "speedL":
+        for r in fake.records("command"):
+            if r["name"] == "speedL":
                 first.setdefault(r["xd"][0], r["mono"])
         lat = [first[vx] - ts for ts, vx in t_send if vx in first]
         out[name] = {"matched": len(lat), "median_ms": pct(lat, 50) * 1e3, "p99_ms": pct(lat, 99) * 1e3,

@@ -48,8 +48,8 @@ class _Report:
 
 
 def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
+    from rodservo.controller.safety import CommandLimiter
     from rodservo.drivers.factory import make_robot
-    from rodservo.geometry import base_to_world
 
     rc = cfg.robot
     robot = make_robot(cfg, clock)
@@ -94,14 +94,12 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
             status = "OK" if dist < 0.01 and abs(off[2]) < 0.05 else "WARN"
             rep.add(status, f"{label} distance from start_pose", f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad")
         if len(rc.arms) == 2 and all(np.all(np.isfinite(p)) for p in poses):
-            w = [base_to_world(a.base_pose, p)[:2] for a, p in zip(rc.arms, poses)]
-            d = float(np.linalg.norm(w[0] - w[1]))
+            d = CommandLimiter(cfg).gripper_distance(np.concatenate(poses))
             dmin, dmax = rc.gripper_distance
             rep.add("OK" if dmin <= d <= dmax else "FAIL", "gripper distance",
                     f"{d:.4f} m (allowed [{dmin:g}, {dmax:g}]; from base_pose, roughly measured)")
-        if hasattr(robot, "describe"):
-            facts = robot.describe()
-            rep.add("OK", "driver", ", ".join(f"{k}={v}" for k, v in facts.items() if k not in ("arms",)))
+        facts = robot.describe()
+        rep.add("OK", "driver", ", ".join(f"{k}={v}" for k, v in facts.items() if k not in ("arms",)))
         return np.concatenate(poses) if poses else None
     finally:
         robot.disconnect()

@@ -46,7 +46,7 @@ import numpy as np
 from rodservo.clock import Clock, RealClock
 from rodservo.drivers.base import AXES_PER_ARM, ArmState, RobotDriver, RobotState
 from rodservo.errors import DriverError
-from rodservo.geometry import base_to_world
+from rodservo.geometry import base_to_world, wrap_angle
 
 # --- shared memory layout --------------------------------------------------------------------
 # command block
@@ -272,9 +272,8 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
 # --- the driver --------------------------------------------------------------------------------
 
 class _Arm:
-    def __init__(self, cfg, index: int):
+    def __init__(self, cfg):
         self.cfg = cfg
-        self.index = index
         self.name = cfg.name
         self.host = cfg.host
         self.proc: mp.process.BaseProcess | None = None
@@ -297,7 +296,7 @@ class UR5Driver(RobotDriver):
         self.ucfg = robot_cfg.ur5
         self.clock = clock or RealClock()
         self.arm_names = tuple(a.name for a in robot_cfg.arms)
-        self._arms = [_Arm(a, i) for i, a in enumerate(robot_cfg.arms)]
+        self._arms = [_Arm(a) for a in robot_cfg.arms]
         self._connected = False
         self.last_refusal: str | None = None
         self.refusals = 0
@@ -420,12 +419,12 @@ class UR5Driver(RobotDriver):
                 vals.update({C_STOP_SEQ: float(arm.stop_seq), C_VX: 0.0, C_VY: 0.0, C_WZ: 0.0})
             _write_block(arm.cmd, vals)
 
-    def _arm_state(self, arm: _Arm, t: float) -> tuple[ArmState, list | None]:
+    def _arm_state(self, arm: _Arm, t: float) -> ArmState:
         u = self.ucfg
         where = f"(controller {arm.host})"
         if arm.proc is None or arm.st is None:
             return ArmState(arm.name, np.full(3, np.nan), math.nan, connected=False, healthy=False,
-                            reason=f"not connected {where}"), None
+                            reason=f"not connected {where}")
         s = _read_block(arm.st)
         if s is None:  # the worker was preempted in the middle of a write: use the last snapshot
             s = arm.last_state
@@ -473,16 +472,16 @@ class UR5Driver(RobotDriver):
             if arm.theta is None or not math.isfinite(arm.theta):
                 arm.theta = yaw
             else:
-                arm.theta = arm.theta + (yaw - arm.theta + math.pi) % (2 * math.pi) - math.pi
+                arm.theta = arm.theta + float(wrap_angle(yaw - arm.theta))  # unwrapped: no jump at ±pi
             pose = np.array([s[S_X], s[S_Y], arm.theta], dtype=float)
             ts = float(s[S_TS])
         else:
             pose, ts = np.full(3, np.nan), math.nan
-        return ArmState(arm.name, pose, ts, connected=connected, healthy=not reason, reason=reason), s
+        return ArmState(arm.name, pose, ts, connected=connected, healthy=not reason, reason=reason)
 
     def read(self) -> RobotState:
         t = time.monotonic()
-        arms = tuple(self._arm_state(a, t)[0] for a in self._arms)
+        arms = tuple(self._arm_state(a, t) for a in self._arms)
         return RobotState(arms=arms, t_read=self.clock.now())
 
     # --- commands ------------------------------------------------------------------------------
@@ -499,9 +498,7 @@ class UR5Driver(RobotDriver):
         world_now, world_next = [], []
         for i, (arm, a) in enumerate(zip(self._arms, state.arms)):
             v = cmd[AXES_PER_ARM * i: AXES_PER_ARM * (i + 1)]
-            if not np.any(v):
-                pass
-            elif not (a.connected and a.healthy):
+            if np.any(v) and not (a.connected and a.healthy):
                 return f"arm '{arm.name}' is not healthy ({a.reason})"
             sat = np.asarray(arm.cfg.saturation, float)
             for k, ax in enumerate(("vx", "vy", "wz")):
