@@ -96,34 +96,27 @@ class ShapeServo:
         self.kind = estimator or cfg.estimator.kind
         self.mpc = MPCController(cfg.mpc.horizon, cfg.mpc.alpha, cfg.mpc.rho, cfg.mpc.q, self.q,
                                  cfg.mpc.coefficients)
-        self.target = target
-        self.target_pose = None if target_pose is None else np.asarray(target_pose, dtype=float)
         self.estimator: JacobianEstimator | None = None
-        self.phase = "record_target" if target is None else "explore"
-        self._sub = None  # sub-step state within a phase
-        self._record: list[np.ndarray] = []
-        self._explore_plan: list[np.ndarray] = []
-        self._explore_pairs: list[tuple[np.ndarray, np.ndarray]] = []
         self._anchor: tuple[np.ndarray, np.ndarray] | None = None  # (r̃, s) at the last update
-        self._below_since: float | None = None
-        self.servo_started_at: float | None = None
-        self.converged_at: float | None = None
-        self.reached_at: float | None = None  # start of the final below-threshold stretch
         self.e_norm = float("nan")
         self.t3 = float("nan")
-        self._best_e = float("inf")
-        self._above_since: float | None = None
-        if self.phase == "explore":
-            self._start_explore()
+        self.retarget(target, target_pose)
 
     def retarget(self, target: Target | None = None, target_pose: np.ndarray | None = None) -> None:
         """Start over with a new target (recorded at `target_pose` when `target` is None)."""
         self.target = target
         self.target_pose = None if target_pose is None else np.asarray(target_pose, dtype=float)
         self.phase = "record_target" if target is None else "explore"
-        self._sub, self._record, self._explore_plan, self._explore_pairs = None, [], [], []
-        self._below_since = self.servo_started_at = self.converged_at = self.reached_at = None
-        self._best_e, self._above_since = float("inf"), None
+        self._sub = None  # sub-step state within a phase
+        self._record: list[np.ndarray] = []
+        self._explore_plan: list[np.ndarray] = []
+        self._explore_pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        self._below_since: float | None = None
+        self.servo_started_at: float | None = None
+        self.converged_at: float | None = None
+        self.reached_at: float | None = None  # start of the final below-threshold stretch
+        self._best_e = float("inf")
+        self._above_since: float | None = None
         if target is not None:
             self._start_explore()
 
