@@ -141,10 +141,11 @@ class ImagePipeline:
         hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
         return cv2.inRange(hsv, np.array(c.rod_hsv_low, np.uint8), np.array(c.rod_hsv_high, np.uint8))
 
-    def clean(self, mask: np.ndarray, corridor: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    def clean(self, mask: np.ndarray, corridor=None) -> tuple[np.ndarray, int]:
         """Opening, then keep the largest piece; returns (mask, number of large pieces).
 
-        `corridor` (ROI-sized uint8, the previous chain drawn thick): the large pieces lying
+        `corridor` (a function returning the ROI-sized uint8 mask of the previous chain drawn
+        thick; called only when there are two or more large pieces): the large pieces lying
         (≥ 80 % of their pixels) in it are all kept and count as one piece — a rod cut in two
         by an occluder; whether that gap is acceptable is for the checks to say."""
         if self._kernel is not None:
@@ -156,7 +157,8 @@ class ImagePipeline:
         best = int(np.argmax(areas))
         big = areas >= max(self.cfg.validity.min_component_fraction * areas[best], 1.0)
         keep = np.zeros_like(mask)
-        if corridor is not None:
+        if corridor is not None and big.sum() >= 2:
+            corridor = corridor()
             along = []
             for i in np.flatnonzero(big):
                 one = np.zeros_like(mask)
@@ -207,9 +209,7 @@ class ImagePipeline:
         if len(markers) < 2:
             tm["total"] = _perf() - t0
             result = self._result(f"markers: {len(markers)} of 2 red markers found", markers, None, None, tm, timestamp)
-            self._invalid_streak += 1
-            if self._invalid_streak >= v.jump_reset_frames:
-                self._prev = None
+            self._note_invalid()
             return result
         warm = self._prev is not None
         if warm and self._prev_markers is not None and len(self._prev_markers) == 2:
@@ -236,10 +236,14 @@ class ImagePipeline:
                 if self.expected_end_marker is None and self.cfg.orient == "right_marker":
                     self.expected_end_marker = self._end_marker(result.points, markers)
         else:
-            self._invalid_streak += 1
-            if self._invalid_streak >= v.jump_reset_frames:
-                self._prev = None
+            self._note_invalid()
         return result
+
+    def _note_invalid(self) -> None:
+        """One more invalid frame; after `jump_reset_frames` in a row the warm start is dropped."""
+        self._invalid_streak += 1
+        if self._invalid_streak >= self.cfg.validity.jump_reset_frames:
+            self._prev = None
 
     def _attempt(self, image, markers, warm, tm, t0, t1, timestamp) -> CenterlineResult:
         v = self.cfg.validity
@@ -248,13 +252,14 @@ class ImagePipeline:
         t2 = _perf()
         tm["segment"] = t2 - t1
         occl = warm and v.max_hidden_fraction > 0 and self._prev is not None
-        corridor = None
-        if occl:
-            corridor = np.zeros_like(raw)
+        def corridor():
+            out = np.zeros_like(raw)
             hw = self.expected_half_width or 0.5 * self.cfg.opening_px + 4.0
             poly = np.round((self._prev - np.asarray(roi[:2], float)) * 16).astype(np.int32).reshape(-1, 1, 2)
-            cv2.polylines(corridor, [poly], False, 255, int(2 * (hw + v.max_gap_px + 4)) | 1, cv2.LINE_8, 4)
-        mask, pieces = self.clean(raw, corridor)
+            cv2.polylines(out, [poly], False, 255, int(2 * (hw + v.max_gap_px + 4)) | 1, cv2.LINE_8, 4)
+            return out
+
+        mask, pieces = self.clean(raw, corridor if occl else None)
         t3 = _perf()
         tm["opening"] = t3 - t2
         pts = mask_points(mask, roi[:2])
