@@ -1,8 +1,9 @@
 """How well a feature model lets the servo see every pose direction (why the default DAE is whitened).
 
 For random reachable target poses of the default dual-arm simulation, the true Jacobians are
-taken by central differences in the simulator (each pose reached continuously from the start,
-as the rod would be; steps of ±`--h` saturation-seconds per axis):
+taken by central differences in the simulator (`rodservo.experiments.jacobian.centerline_pairs`;
+each pose reached continuously from the start, as the rod would be; steps of ±`--h`
+saturation-seconds per axis):
 
 * J_c = ∂c̄/∂r̃ (2N × 6, pixels per saturation-second): how far each pose direction moves the
   centerline; its singular values are the same for every model.
@@ -31,9 +32,9 @@ sys.path.insert(0, str(ROOT))
 
 from rodservo.config.schema import Config  # noqa: E402
 from rodservo.controller.features import load_feature_map, packaged_model_path  # noqa: E402
+from rodservo.experiments.jacobian import centerline_pairs  # noqa: E402
 from rodservo.session import sim_camera_model  # noqa: E402
-from rodservo.sim.camera import true_centerline_px  # noqa: E402
-from rodservo.sim.sampling import random_reachable_pose, rod_at_pose  # noqa: E402
+from rodservo.sim.sampling import path_poses, random_reachable_pose, rod_at_pose  # noqa: E402
 from rodservo.sim.world import SimWorld  # noqa: E402
 
 
@@ -69,25 +70,12 @@ def main() -> int:
         goal = random_reachable_pose(cfg, rng)
         world = SimWorld(cfg)
         rod_at_pose(cfg, goal, world)
-
-        def centerline(r):
-            return true_centerline_px(cam, world.rod_points(r), n)
-
-        def pairs(r0):
-            out = []
-            for j in range(6):
-                d = np.zeros(6)
-                d[j] = args.h * sat[j]
-                out.append((centerline(r0 + d), centerline(r0 - d)))
-                centerline(r0)
-            return out
-
-        p0 = pairs(goal)
+        p0 = centerline_pairs(world, cam, goal, sat, n, args.h)
         step = rng.normal(size=6)
         step = step / np.linalg.norm(step) * 0.1 * sat
-        for k in (0.25, 0.5, 0.75, 1.0):  # move there continuously
-            centerline(goal + k * step)
-        p1 = pairs(goal + step)
+        for r in path_poses(goal, goal + step, sat, step_s=0.025)[1:]:  # move there continuously
+            world.rod_points(r)
+        p1 = centerline_pairs(world, cam, goal + step, sat, n, args.h)
         Jc = np.stack([(a - b).ravel() / (2 * args.h) for a, b in p0], axis=1)
         svc_all.append(np.linalg.svd(Jc, compute_uv=False))
         _, R = np.linalg.qr(Jc)

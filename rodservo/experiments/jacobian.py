@@ -142,20 +142,28 @@ class JacobianResult:
     info: dict
 
 
-def true_jacobian(world, camera, features, r: np.ndarray, sat: np.ndarray, n_points: int,
-                  h: float = 0.01) -> np.ndarray:
-    """Central finite differences of r̃ ↦ f(c̄_true(r)), in saturation-scaled units (p × q)."""
+def centerline_pairs(world, camera, r: np.ndarray, sat: np.ndarray, n_points: int,
+                     h: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per pose axis i, the true centerlines (c̄(r + h·v_max,i e_i), c̄(r − h·v_max,i e_i)), solved
+    from the rod's current branch at r (the world is left at r)."""
     from rodservo.sim.camera import true_centerline_px
 
     world.rod_points(r)  # warm start on the current branch
-    cols = []
+    pairs = []
     for i in range(len(r)):
         d = np.zeros(len(r))
         d[i] = h * sat[i]
-        sp = features.encode(true_centerline_px(camera, world.rod_points(r + d), n_points))
-        sm = features.encode(true_centerline_px(camera, world.rod_points(r - d), n_points))
-        cols.append((np.asarray(sp, dtype=float) - np.asarray(sm, dtype=float)) / (2 * h))
+        pairs.append((true_centerline_px(camera, world.rod_points(r + d), n_points),
+                      true_centerline_px(camera, world.rod_points(r - d), n_points)))
     world.rod_points(r)
+    return pairs
+
+
+def true_jacobian(world, camera, features, r: np.ndarray, sat: np.ndarray, n_points: int,
+                  h: float = 0.01) -> np.ndarray:
+    """Central finite differences of r̃ ↦ f(c̄_true(r)), in saturation-scaled units (p × q)."""
+    cols = [(np.asarray(features.encode(cp), dtype=float) - np.asarray(features.encode(cm), dtype=float)) / (2 * h)
+            for cp, cm in centerline_pairs(world, camera, r, sat, n_points, h)]
     return np.array(cols).T
 
 
