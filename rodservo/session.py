@@ -121,8 +121,9 @@ def sim_rig(cfg: Config, clock: Clock | None = None):
 
 
 def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target: bool = False,
-                  features=None, estimator: str | None = None) -> Session:
-    """Everything a run needs; nothing is connected yet."""
+                  features=None, estimator: str | None = None, render: bool = False) -> Session:
+    """Everything a run needs; nothing is connected yet (`render`: the sim camera renders images
+    even for perception from the simulator's truth, e.g. for a video)."""
     from rodservo.drivers.factory import PoseTap, make_camera, make_robot
 
     clock = clock or RealClock()
@@ -135,7 +136,7 @@ def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target
     pose_tap = None
     if cfg.camera.driver == "sim" and not hasattr(robot, "true_pose_vector"):
         pose_tap = PoseTap(home_pose(cfg))  # HIL: render the rod between the measured poses
-    camera = make_camera(cfg, clock, world=world, pose_source=pose_tap, robot=robot)
+    camera = make_camera(cfg, clock, world=world, pose_source=pose_tap, robot=robot, render=render)
     features = features if features is not None else load_features(cfg)
     extractor = make_extractor(cfg)
     if extractor is None and cfg.camera.driver != "sim":

@@ -96,7 +96,7 @@ def run(args) -> int:
     log.write("header", config=to_mapping(cfg), argv=sys.argv[1:], version=__import__("rodservo").__version__)
     board = StatusBoard()
     stop = StopRequest()
-    session = build_session(cfg, clock)
+    session = build_session(cfg, clock, render=bool(args.record))
     for arm, fault, at in faults:
         session.robot.inject(arm, fault, at=at)
     recorder = None
@@ -104,8 +104,6 @@ def run(args) -> int:
         from rodservo.recorder import VideoRecorder
 
         recorder = VideoRecorder(args.record, cfg)
-        if hasattr(session.camera, "render"):
-            session.camera.render = True  # the video needs the rendered view even when perception uses truth
     status = NullStatus() if args.quiet else (PlainStatus(board) if args.no_status or not sys.stderr.isatty()
                                               else LiveStatus(board))
     loop = ServoLoop(cfg, session.robot, session.camera, session.features, session.servo, clock,

@@ -46,12 +46,13 @@ class PoseTap:
 
 
 def make_camera(cfg: Config, clock: Clock, world=None, pose_source: Callable[[], np.ndarray] | None = None,
-                robot: RobotDriver | None = None) -> Camera:
+                robot: RobotDriver | None = None, render: bool = False) -> Camera:
     """The camera named by `cfg.camera.driver`.
 
     For `sim`, the rod is rendered between the poses given by `pose_source`; when none is
     given it uses the robot driver's true poses (`sim`, `fake`) — for a real driver the
-    caller passes a `PoseTap` fed with each measured state.
+    caller passes a `PoseTap` fed with each measured state. The sim camera renders images
+    when the perception uses them, or when `render` asks for them (a video of a truth run).
     """
     kind = cfg.camera.driver
     if kind == "sim":
@@ -64,7 +65,7 @@ def make_camera(cfg: Config, clock: Clock, world=None, pose_source: Callable[[],
                 pose_source = robot.true_pose_vector
             else:
                 raise ConfigError("camera.driver: 'sim' needs the grippers' poses: a sim/fake robot or a pose source")
-        return SimCamera(cfg, world, pose_source, clock, render=cfg.perception.source == "image")
+        return SimCamera(cfg, world, pose_source, clock, render=render or cfg.perception.source == "image")
     if kind == "opencv":
         from rodservo.drivers.camera_opencv import OpenCVCamera
 
