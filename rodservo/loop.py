@@ -326,7 +326,7 @@ class ServoLoop:
             if self.log:
                 self.log.event("stop", t=t_stop - t_start, confirmed=self.stop_confirmed, outcome=outcome,
                                reason=reason, stop_call_s=self.clock.now() - t_stop)
-        gc.unfreeze()
+            gc.unfreeze()  # here, so an exception escaping the handlers above cannot skip it
         summary = self.summary(outcome, reason, self.clock.now() - t_start)
         if self.log:
             self.log.write("summary", **summary)
