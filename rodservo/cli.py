@@ -18,7 +18,7 @@ from rodservo.signals import early_signals
 
 COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
-    "bench": "benchmarks that print figures (sim, loop, control, centerline, features)",
+    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation)",
     "check": "pre-flight: connect to arms and camera, move nothing",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",
     "collect": "collect training centerlines from random motions",

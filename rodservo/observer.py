@@ -35,6 +35,9 @@ if TYPE_CHECKING:  # pragma: no cover
 _perf = time.perf_counter
 
 
+WRONG_PX = 3.0  # a valid centerline this far (mean, px) from the truth counts as confidently wrong
+
+
 class Observer:
     """Arms + camera → `Observation` (see module docstring)."""
 
@@ -51,10 +54,26 @@ class Observer:
         self.reconstruction_px = float("nan")
         self.frames = 0  # new frames processed
         self.frames_invalid = 0  # ... whose centerline was not valid (or not confident enough)
+        # Simulated cameras give each frame's true centerline (Frame.truth): every centerline the
+        # image pipeline judges valid and confident is checked against it — a confident, wrong
+        # centerline is the worst outcome there is (the servo would act on it).
+        self.frames_audited = 0  # valid, confident centerlines compared with the truth
+        self.frames_valid_wrong = 0  # ... whose mean point-wise error exceeds WRONG_PX
+        self.valid_error_max_px = 0.0  # the largest such mean error
         self._seen: tuple | None = None  # (frame index, timestamp) of the frame last processed
         self._cached: tuple | None = None  # (c, s, hold, kind) for that frame
         floor = cfg.features.max_reconstruction_px
         self.reconstruction_limit = features.reconstruction_limit(floor) if features is not None else floor
+
+    def audit(self, c: np.ndarray, truth) -> float:
+        """Count a valid centerline against the true one: the mean point-wise distance [px]
+        (the same order, first point at the right gripper, as the features see it)."""
+        t = np.asarray(truth, dtype=float)
+        err = float(np.mean(np.linalg.norm(c - t, axis=1))) if t.shape == c.shape else float("inf")
+        self.frames_audited += 1
+        self.frames_valid_wrong += err > WRONG_PX
+        self.valid_error_max_px = max(self.valid_error_max_px, err)
+        return err
 
     def pose_at(self, t: float) -> np.ndarray | None:
         """The measured poses at clock time `t`, interpolated between the two reads around it
@@ -115,6 +134,8 @@ class Observer:
                                     f"{self.cfg.perception.min_confidence:.2f} (rod partly hidden?)"), HOLD_PERCEPTION
             c = np.asarray(res.points, dtype=float)
         stages["centerline"] = _perf() - ts
+        if not self.truth and frame.truth is not None:
+            self.audit(c, frame.truth)
         if self.features is None:
             return c, None, "", ""
         ts = _perf()

@@ -11,13 +11,13 @@ from conftest import near_target_config
 from rodservo.clock import SimClock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter, Limits, command_verdict
-from rodservo.drivers.registry import limits_for, robot_driver_class
+from rodservo.drivers.registry import ROBOT_DRIVERS, limits_for, robot_driver_class
 from rodservo.loop import EXIT_FAULT
 from rodservo.runlog import RunLog, load_run
 from rodservo.session import build_session
 from rodservo.status import StatusBoard
 
-DRIVERS = ("sim", "fake", "ur5", "replay")
+DRIVERS = tuple(ROBOT_DRIVERS)  # every registered driver: a new one is held to the same contract
 
 
 def _driver(name: str, cfg: Config):

@@ -279,3 +279,24 @@ def test_j0_from_the_models_data_or_exploration_where_it_does_not_cover(initial,
     else:
         assert started > 4.0  # 12 exploration motions
         assert (res.summary["prior_support"] is None) == (initial == "explore")
+
+
+def test_every_valid_centerline_is_audited_against_the_simulators_truth():
+    """Through rendered webcam frames, each centerline the pipeline judges valid and confident is
+    compared with the frame's true centerline: none is confidently wrong; a chain moved 4 px, or
+    reversed, counts as wrong."""
+    from rodservo.observer import WRONG_PX
+
+    cfg = near_target_config()
+    cfg.perception.source = "image"
+    cfg.camera.sim.preset = "webcam"
+    cfg.camera.max_frame_age_s = 0.2
+    loop, _ = make_loop(cfg)
+    loop.run(max_seconds=4)
+    obs = loop.observer
+    assert obs.frames_audited >= 0.9 * obs.frames > 60
+    assert obs.frames_valid_wrong == 0 and 0 < obs.valid_error_max_px < 1.5
+    truth = np.asarray(loop.last_frame.truth, dtype=float)
+    assert obs.audit(truth + [WRONG_PX * 0.9, 0], truth) < WRONG_PX and obs.frames_valid_wrong == 0
+    assert obs.audit(truth + [0, 4.0], truth) > WRONG_PX and obs.frames_valid_wrong == 1
+    assert obs.audit(truth[::-1], truth) > WRONG_PX and obs.frames_valid_wrong == 2

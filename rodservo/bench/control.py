@@ -65,7 +65,8 @@ def run_one(cfg, features, target, estimator: str, max_seconds: float, true_targ
             "j0": servo.j0_source, "J0": servo.J0,
             "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None, "final_t3_px": res.summary["final_t3_px"],
             "final_true_t3_px": true_t3, "cycle_compute": loop.cycle_times, "overruns": loop.overruns,
-            "frames": obs.frames, "frames_invalid": obs.frames_invalid,
+            "frames": obs.frames, "frames_invalid": obs.frames_invalid, "frames_audited": obs.frames_audited,
+            "frames_valid_wrong": obs.frames_valid_wrong, "valid_error_max_px": obs.valid_error_max_px,
             "centerline_s": np.asarray(loop.stage_times.get("centerline", []), dtype=float)}
 
 

@@ -11,8 +11,10 @@ frames of the rig at the target pose, averaged), so a constant perception bias c
 would on the real rig. Reported per cell (the `bench control` criterion: T3 ≤ 1.5 px held 0.5 s
 within 3× the saturation bound): success per estimator, the median time ÷ bound, the median
 final T3 (the loop's, and the true one: the simulator's centerline against the true target),
-the perception validity rate (new frames with a valid, confident centerline) and the
-frame → centerline p99. Prints a table, writes a heat-map figure and JSON.
+the perception validity rate (new frames with a valid, confident centerline), how many of those
+valid centerlines lie more than 3 px (mean) from the simulator's true one (confidently wrong:
+the goal is none) and the largest such error, and the frame → centerline p99. Prints a table
+and the sweep's total of confidently wrong frames, writes a heat-map figure and JSON.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ import numpy as np
 
 from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
 
-WEBCAM_AGE = 0.2  # frames of the webcam preset are 60-95 ms old when read; the default limit is 0.1 s
+WEBCAM_AGE = 0.2  # frames of the webcam preset are 60-95 ms old when read; the ideal base allows 0.1 s (run())
 
 # (group, label, {dotted key: value}); every cell starts from the ideal image rig
 CELLS: list[tuple[str, str, dict]] = [
@@ -159,6 +161,7 @@ def run_cell(job) -> dict:
         if target is None:
             out["runs"][kind] = {"outcome": "no target", "reason": why, "success": False, "ratio": None,
                                  "final_t3_px": None, "final_true_t3_px": None, "frames": 0, "frames_invalid": 0,
+                                 "frames_audited": 0, "frames_valid_wrong": 0, "valid_error_max_px": 0.0,
                                  "centerline_p99_ms": None}
             continue
         r = run_one(cfg, features, target, kind, max_seconds=cfg.estimator.exploration.step_s * 12 * 2
@@ -184,6 +187,10 @@ def summarize(results: list[dict], kinds: list[str]) -> dict:
         frames = sum(run["frames"] for r in rows for run in r["runs"].values())
         invalid = sum(run["frames_invalid"] for r in rows for run in r["runs"].values())
         s["validity"] = None if not frames else 1.0 - invalid / frames
+        runs_all = [run for r in rows for run in r["runs"].values()]
+        s["frames_audited"] = sum(run["frames_audited"] for run in runs_all)
+        s["frames_valid_wrong"] = sum(run["frames_valid_wrong"] for run in runs_all)
+        s["valid_error_max_px"] = max((run["valid_error_max_px"] for run in runs_all), default=0.0)
         p99 = [run["centerline_p99_ms"] for r in rows for run in r["runs"].values() if run["centerline_p99_ms"]]
         s["centerline_p99_ms"] = float(np.max(p99)) if p99 else None
         for kind in kinds:
@@ -279,7 +286,7 @@ def run(args) -> int:
     groups = {label: group for group, label, _ in cells}
     t = Table(title="robustness (success = T3 ≤ 1.5 px held 0.5 s within 3× the saturation bound)")
     for col in ("cell", *[f"{k} success" for k in kinds], *[f"{k} med ratio" for k in kinds],
-                *[f"{k} med T3 / true [px]" for k in kinds], "validity", "centerline p99 [ms]", "misses"):
+                *[f"{k} med T3 / true [px]" for k in kinds], "validity", "valid > 3 px", "valid max err [px]", "centerline p99 [ms]", "misses"):
         t.add_column(col, justify="right" if col != "misses" else "left")
 
     def f(x, fmt="{:.2f}"):
@@ -289,9 +296,15 @@ def run(args) -> int:
         t.add_row(f"{groups[label]}: {label}", *[f"{s[k]['success']}/{s['n']}" for k in kinds],
                   *[f(s[k]["median_ratio"]) for k in kinds],
                   *[f"{f(s[k]['median_t3'])} / {f(s[k]['median_true_t3'])}" for k in kinds],
-                  f(s["validity"], "{:.1%}"), f(s["centerline_p99_ms"]),
+                  f(s["validity"], "{:.1%}"), str(s["frames_valid_wrong"]), f(s["valid_error_max_px"]),
+                  f(s["centerline_p99_ms"]),
                   "; ".join(m[:60] for k in kinds for m in s[k]["misses"])[:120])
     console.print(t)
+    audited = sum(s["frames_audited"] for s in table.values())
+    wrong = sum(s["frames_valid_wrong"] for s in table.values())
+    worst = max((s["valid_error_max_px"] for s in table.values()), default=0.0)
+    console.print(f"every frame of the sweep: {audited} centerlines judged valid and confident, {wrong} of them "
+                  f"with a mean error above 3 px against the simulator's truth (largest mean error {worst:.2f} px)")
     out = Path(args.out)
     fig = heat_map(out / "robustness.png", table, groups, kinds)
     from rodservo.runlog import to_plain

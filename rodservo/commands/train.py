@@ -8,7 +8,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="dataset folder written by 'rodservo collect'")
     parser.add_argument("--out", required=True, help="model file to write (.pt)")
     parser.add_argument("--features", choices=["dae", "pca"], default="dae", help="model kind (default dae)")
-    parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 4, the paper's)")
+    parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
     parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
     parser.add_argument("--epochs", type=int, default=300, help="most epochs (early stopping ends sooner; default 300)")
     parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
@@ -55,7 +55,7 @@ def run(args) -> int:
     from rodservo.learning.dataset import load_dataset
     from rodservo.learning.train import TrainSettings, fit_pca
 
-    p = args.p if args.p is not None else (args.k if args.k is not None else 4)
+    p = args.p if args.p is not None else (args.k if args.k is not None else 6)
     if args.p is not None and args.k is not None and args.p != args.k:
         raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
     if not 1 <= p <= 64:
