@@ -217,3 +217,39 @@ def test_bench_segmentation_runs_and_prints_a_table(capsys, tmp_path):
     assert "colour_model" in out and "dim" in out and "hard frames" in out
     with pytest.raises(ConfigError, match="--conditions"):
         bench.run(p.parse_args(["--conditions", "fog"]))
+
+
+def test_a_marker_on_a_gripper_housing_does_not_make_the_housing_look_like_rod():
+    """The simulated webcam's grippers: each red marker sits on a dark housing. A bright marker
+    once lifted the table-brightness estimate around it, so a ring of housing passed for rod and
+    the mask came out 'in 2 pieces' (invalid frames; a run stopped). With the marker's disc
+    painted from its surroundings the housing is no rod, in a ROI wide enough to hold both
+    housings (as a warm start's is)."""
+    from rodservo.clock import SimClock
+    from rodservo.config.schema import Config
+    from rodservo.drivers.camera_sim import SimCamera
+    from rodservo.sim.sampling import rod_at_pose
+    from rodservo.sim.world import SimWorld
+
+    cfg = Config()
+    cfg.camera.sim.preset = "ideal"
+    cfg.camera.sim.grippers = True
+    pose = np.array([0.332, -0.0176, 0.110, 0.332, -0.0005, 0.177])  # a pose where it happened
+    world = SimWorld(cfg)
+    rod_at_pose(cfg, pose, world)
+    clock = SimClock()
+    cam = SimCamera(cfg, world, lambda: pose, clock, render=True)
+    cam.connect()
+    clock.advance(0.1)
+    frame = cam.read_latest()
+    pipe = ImagePipeline(cfg.perception, cfg.camera.width, cfg.camera.height)
+    res = pipe.extract(frame.image)
+    assert res.valid, res.reason
+    (ru, rv), (lu, lv) = res.markers
+    roi = (int(max(lu - 40, 0)), int(max(min(lv, rv) - 170, 0)), int(min(ru + 40, 640)), int(min(max(lv, rv) + 150, 480)))
+    raw = pipe.segment(frame.image, roi, res.markers)
+    mask, pieces = pipe.clean(raw)
+    assert pieces == 1
+    rod = cv2.countNonZero(mask)
+    assert cv2.countNonZero(raw) - rod < 0.06 * rod  # little but the rod passes the threshold (the opening takes it)
+    assert np.mean(np.linalg.norm(np.asarray(res.points) - np.asarray(frame.truth), axis=1)) < 1.0

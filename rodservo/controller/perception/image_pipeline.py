@@ -147,7 +147,7 @@ class ImagePipeline:
         c = self.cfg
         self.background = None
         if c.rod_segmentation == "normalised":
-            ch = channel_image(crop, c.rod_channel)
+            ch = self.fill_markers(channel_image(crop, c.rod_channel), roi, markers)
             mask, self.background, _ = normalised_mask(ch, c.rod_contrast, c.background_kernel_px,
                                                        c.background_scale, otsu=c.rod_threshold == "otsu")
         elif c.rod_segmentation == "dark":
@@ -157,6 +157,30 @@ class ImagePipeline:
             hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
             mask = cv2.inRange(hsv, np.array(c.rod_hsv_low, np.uint8), np.array(c.rod_hsv_high, np.uint8))
         return self.erase_markers(mask, roi, markers)
+
+    def fill_markers(self, ch: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
+        """Channel `ch` of the ROI crop with each marker's disc (+ 3 px) painted in the median of
+        the ring just outside it. A marker is bright in the rod channels; on a gripper's dark
+        housing it would lift the table-brightness estimate (a closing) around it, and the dark
+        housing would then pass for rod in a ring about the marker."""
+        if markers is None or not len(markers) or len(self.marker_radii) != len(markers):
+            return ch
+        out = ch.copy()
+        h, w = ch.shape[:2]
+        for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii):
+            cu, cv_ = int(round(mu - roi[0])), int(round(mv - roi[1]))
+            r_in = int(np.ceil(r + 3))
+            r_out = r_in + 4
+            u0, u1 = max(cu - r_out, 0), min(cu + r_out + 1, w)
+            v0, v1 = max(cv_ - r_out, 0), min(cv_ + r_out + 1, h)
+            if u0 >= u1 or v0 >= v1:
+                continue
+            yy, xx = np.mgrid[v0:v1, u0:u1]
+            d2 = (xx - cu) ** 2 + (yy - cv_) ** 2
+            ring = ch[v0:v1, u0:u1][(d2 > r_in * r_in) & (d2 <= r_out * r_out)]
+            if ring.size:
+                cv2.circle(out, (cu, cv_), r_in, int(np.median(ring)), -1)
+        return out
 
     def erase_markers(self, mask: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
         """The ROI mask with the markers' discs (as `find_markers` found them, + 3 px) cleared."""
