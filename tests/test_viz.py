@@ -520,3 +520,36 @@ def test_jacobian_logger_takes_a_whole_result(tmp_path):
     assert len(rows(data["/jacobian/pose"], "Scalars:scalars")) == 25
     (t, strips), = rows(data["/jacobian/centerline/reconstructed"], "LineStrips2D:strips")
     assert t == pytest.approx(0.5) and np.allclose(np.asarray(strips[0]), c + 1.0, atol=1e-3)
+
+
+@needs_rerun
+def test_run_with_view_save_writes_what_the_run_log_records(rerun_home, tmp_path):
+    """The live path a user runs: `rodservo run --driver sim --view-save F.rrd` (headless) writes
+    the stream; read back, it has the entity paths, a camera image every third cycle (10 Hz of a
+    30 Hz loop) and, cycle by cycle, the centerline the run log recorded."""
+    import subprocess
+
+    out = tmp_path / "run.rrd"
+    env = dict(os.environ)
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    proc = subprocess.run([sys.executable, "-m", "rodservo.cli", "run", "--driver", "sim", "--sim-time",
+                           "--max-seconds", "4", "--log-dir", str(tmp_path / "runs"), "--no-status", "--quiet",
+                           "--view-save", str(out)], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 3, proc.stderr  # the time limit
+    assert "Traceback" not in proc.stderr
+    (log,) = list((tmp_path / "runs").glob("*/run.jsonl"))
+    run = load_run(log)
+    data = read_rrd(out)
+    paths = entity_paths(data)
+    for p in ["camera/image", "camera/mask", "camera/roi", "camera/markers", "camera/centerline", "metrics/t3",
+              "timing/compute", "status/phase", "run/summary"] + [f"commands/{a}" for a in AXES]:
+        assert p in paths, p
+    with_c = [c for c in run.cycles if c.c is not None]
+    logged = rows(data["/camera/centerline"], "LineStrips2D:strips")
+    assert len(logged) == len(with_c) > 60
+    for (t, strips), rec in zip(logged, with_c):
+        assert t == pytest.approx(rec.t, abs=1e-6)
+        np.testing.assert_allclose(np.asarray(strips[0]), rec.c, atol=1e-3)
+    images = rows(data["/camera/image"], "EncodedImage:blob")
+    assert abs(len(images) - len(run.cycles) / 3) <= 2
