@@ -234,7 +234,7 @@ def heat_map(path: Path, table: dict, groups: dict, kinds: list[str]) -> Path:
                        else f"{100 * v:.0f}%")
                 ax.text(j, i, txt, ha="center", va="center", fontsize=7)
     fig.colorbar(im, ax=ax, fraction=0.03)
-    ax.set_title("control success and perception validity per cell (simulated webcam, packaged DAE p = 6)",
+    ax.set_title("control success and perception validity per cell\n(simulated webcam, packaged DAE p = 6)",
                  fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -64,6 +64,7 @@ class ImagePipeline:
     def __init__(self, cfg: PerceptionConfig | None = None, width: int = 640, height: int = 480):
         self.cfg = cfg or PerceptionConfig()
         self.width, self.height = int(width), int(height)
+        self._rings: dict = {}  # ring masks about a marker, by (inner, outer) radius (fill_markers)
         k = int(self.cfg.opening_px)
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
         self.expected_length: float | None = self.cfg.expected_length_px
@@ -160,12 +161,12 @@ class ImagePipeline:
 
     def fill_markers(self, ch: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
         """Channel `ch` of the ROI crop with each marker's disc (+ 3 px) painted in the median of
-        the ring just outside it. A marker is bright in the rod channels; on a gripper's dark
-        housing it would lift the table-brightness estimate (a closing) around it, and the dark
-        housing would then pass for rod in a ring about the marker."""
+        the ring just outside it (in place: `segment` passes the channel image it has just made).
+        A marker is bright in the rod channels; on a gripper's dark housing it would lift the
+        table-brightness estimate (a closing) around it, and a ring of housing would then pass
+        for rod."""
         if markers is None or not len(markers) or len(self.marker_radii) != len(markers):
             return ch
-        out = ch.copy()
         h, w = ch.shape[:2]
         for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii):
             cu, cv_ = int(round(mu - roi[0])), int(round(mv - roi[1]))
@@ -175,12 +176,21 @@ class ImagePipeline:
             v0, v1 = max(cv_ - r_out, 0), min(cv_ + r_out + 1, h)
             if u0 >= u1 or v0 >= v1:
                 continue
-            yy, xx = np.mgrid[v0:v1, u0:u1]
-            d2 = (xx - cu) ** 2 + (yy - cv_) ** 2
-            ring = ch[v0:v1, u0:u1][(d2 > r_in * r_in) & (d2 <= r_out * r_out)]
-            if ring.size:
-                cv2.circle(out, (cu, cv_), r_in, int(np.median(ring)), -1)
-        return out
+            ring = self._ring(r_in, r_out)[v0 - cv_ + r_out:v1 - cv_ + r_out, u0 - cu + r_out:u1 - cu + r_out]
+            vals = ch[v0:v1, u0:u1][ring]
+            if vals.size:
+                cv2.circle(ch, (cu, cv_), r_in, int(np.partition(vals, vals.size // 2)[vals.size // 2]), -1)
+        return ch
+
+    def _ring(self, r_in: int, r_out: int) -> np.ndarray:
+        """Boolean (2 r_out + 1)² mask of the ring r_in < d ≤ r_out about its centre (cached)."""
+        key = (r_in, r_out)
+        ring = self._rings.get(key)
+        if ring is None:
+            yy, xx = np.mgrid[-r_out:r_out + 1, -r_out:r_out + 1]
+            d2 = xx * xx + yy * yy
+            ring = self._rings[key] = (d2 > r_in * r_in) & (d2 <= r_out * r_out)
+        return ring
 
     def erase_markers(self, mask: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
         """The ROI mask with the markers' discs (as `find_markers` found them, + 3 px) cleared."""
