@@ -553,3 +553,21 @@ def test_run_with_view_save_writes_what_the_run_log_records(rerun_home, tmp_path
         np.testing.assert_allclose(np.asarray(strips[0]), rec.c, atol=1e-3)
     images = rows(data["/camera/image"], "EncodedImage:blob")
     assert abs(len(images) - len(run.cycles) / 3) <= 2
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_the_viewer_thread_takes_the_lowest_priority_and_the_control_thread_keeps_its_own():
+    from rodservo.viz.sink import _lowest_priority
+
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    seen = []
+
+    def worker():
+        _lowest_priority()
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == [19]
+    assert os.getpriority(os.PRIO_PROCESS, 0) == before

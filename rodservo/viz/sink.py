@@ -6,8 +6,8 @@ system call: the worker is not woken by the control thread (waking a thread make
 switch to it, ~50 µs on a loaded machine) but looks at the deque every `poll_s` by itself. When `max_pending` views are
 waiting (the worker fell behind: a slow viewer, a loaded CPU) the new view is dropped and
 counted, so the loop is never blocked and memory stays bounded; events are never dropped.
-The worker runs `CycleLogger` (entity layout in `rodservo.viz.entities`) and gives the GIL
-back between log calls (``time.sleep(0)``), so the control thread waits at most one log call
+The worker runs at the lowest CPU priority (nice 19 for its thread), runs `CycleLogger`
+(entity layout in `rodservo.viz.entities`) and gives the GIL back between log calls (``time.sleep(0)``), so the control thread waits at most one log call
 for it. `close()` drains what is queued, notes any drops in the stream's event log, flushes
 and closes the stream (the .rrd file gets its footer).
 """
@@ -15,10 +15,21 @@ from __future__ import annotations
 
 import array
 import collections
+import os
 import threading
 import time
 
 from rodservo.sinks import CycleView, Sink
+
+
+def _lowest_priority() -> None:
+    """Give this thread the lowest CPU priority (Linux: nice 19 for this thread only; raising
+    one's own nice value needs no privilege), so on a busy machine the control thread — and
+    everything else — runs before the viewer. Elsewhere a no-op."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):
+        pass
 
 
 def _yield_gil() -> None:
@@ -66,6 +77,7 @@ class RerunSink(Sink):
 
     # -- the worker ------------------------------------------------------------------------
     def _run(self) -> None:
+        _lowest_priority()
         while True:
             closing = self._closing  # read before draining: what was queued before close() is logged
             while self._q:
