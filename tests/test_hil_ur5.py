@@ -52,7 +52,11 @@ def fakes(tmp_path):
 def _run_cmd(tmp_path, max_seconds: float, extra=()):
     cmd = [sys.executable, "-m", "rodservo.cli", "run", "--config", str(CONFIG), "--driver", "ur5",
            "--camera", "sim", "--no-status", "--max-seconds", str(max_seconds),
-           "--summary-json", str(tmp_path / "summary.json"), "--log-dir", str(tmp_path / "runs"), *extra]
+           "--summary-json", str(tmp_path / "summary.json"), "--log-dir", str(tmp_path / "runs"),
+           # the ideal camera's frames: these tests are about the ur5 driver and the loop's exits; the
+           # webcam preset's rendering (~16 ms a frame on a 2-vCPU VM, beside two fake controllers and
+           # two workers) is the dry run's, tested in test_cli_run.py
+           "--set", "camera.sim.preset=ideal", *extra]
     for name, host in HOSTS.items():
         cmd += ["--arm-host", f"{name}={host}"]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
