@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rodservo.controller.control.policy import HOLD_CAMERA, HOLD_FEATURES, HOLD_PERCEPTION, Observation
+from rodservo.controller.control.servo import shape_error_px
 from rodservo.errors import Fault
 from rodservo.geometry import PoseHistory
 
@@ -69,7 +70,7 @@ class Observer:
         """Count a valid centerline against the true one: the mean point-wise distance [px]
         (the same order, first point at the right gripper, as the features see it)."""
         t = np.asarray(truth, dtype=float)
-        err = float(np.mean(np.linalg.norm(c - t, axis=1))) if t.shape == c.shape else float("inf")
+        err = shape_error_px(c, t) if t.shape == c.shape else float("inf")
         self.frames_audited += 1
         self.frames_valid_wrong += err > WRONG_PX
         self.valid_error_max_px = max(self.valid_error_max_px, err)
@@ -144,7 +145,7 @@ class Observer:
         if not np.all(np.isfinite(s)):
             raise Fault("features are not finite (NaN/inf from the feature model)", "features")
         ts = _perf()  # far outside the training data? (reconstruction error, mean px)
-        self.reconstruction_px = float(np.mean(np.linalg.norm(self.features.decode(s) - c, axis=1)))
+        self.reconstruction_px = shape_error_px(self.features.decode(s), c)
         stages["reconstruction"] = _perf() - ts
         if self.reconstruction_px > self.reconstruction_limit:
             p = self.cfg.features.p

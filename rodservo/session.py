@@ -13,7 +13,7 @@ import numpy as np
 
 from rodservo.clock import Clock, RealClock
 from rodservo.config.schema import Config
-from rodservo.controller.control.servo import ShapeServo, Target
+from rodservo.controller.control.servo import ShapeServo, Target, shape_error_px
 from rodservo.errors import ConfigError, InputError
 
 
@@ -159,7 +159,7 @@ def target_check(cfg: Config, features, prior=None):
              "another target"
 
     def check(target: Target) -> str:
-        err = float(np.mean(np.linalg.norm(features.decode(target.s) - target.c, axis=1)))
+        err = shape_error_px(features.decode(target.s), target.c)
         if err > limit:
             return (f"target shape never seen in the feature model's data (reconstruction error {err:.1f} px > "
                     f"{limit:g} px): {advice}")

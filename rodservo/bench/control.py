@@ -42,7 +42,7 @@ def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
 def run_one(cfg, features, target, estimator: str, max_seconds: float, true_target_c=None, prior=None) -> dict:
     """One servo run to `target` in the simulated rig (simulated clock). With `true_target_c`,
     also the true shape error at the end (the simulator's centerline against the true target)."""
-    from rodservo.controller.control.servo import ShapeServo
+    from rodservo.controller.control.servo import ShapeServo, shape_error_px
     from rodservo.loop import Loop
     from rodservo.session import sim_rig
 
@@ -59,7 +59,7 @@ def run_one(cfg, features, target, estimator: str, max_seconds: float, true_targ
     true_t3 = None
     frame = loop.last_frame
     if true_target_c is not None and frame is not None and frame.truth is not None:
-        true_t3 = float(np.mean(np.linalg.norm(np.asarray(frame.truth) - true_target_c, axis=1)))
+        true_t3 = shape_error_px(frame.truth, true_target_c)
     obs = loop.observer
     return {"outcome": res.outcome, "reason": res.reason, "reach_s": reach, "work_s": work,
             "j0": servo.j0_source, "J0": servo.J0,

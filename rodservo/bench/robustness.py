@@ -188,14 +188,14 @@ def summarize(results: list[dict], kinds: list[str]) -> dict:
     table = {}
     for label, rows in by_cell.items():
         s = {"n": len(rows)}
-        frames = sum(run["frames"] for r in rows for run in r["runs"].values())
-        invalid = sum(run["frames_invalid"] for r in rows for run in r["runs"].values())
-        s["validity"] = None if not frames else 1.0 - invalid / frames
         runs_all = [run for r in rows for run in r["runs"].values()]
+        frames = sum(run["frames"] for run in runs_all)
+        invalid = sum(run["frames_invalid"] for run in runs_all)
+        s["validity"] = None if not frames else 1.0 - invalid / frames
         s["frames_audited"] = sum(run["frames_audited"] for run in runs_all)
         s["frames_valid_wrong"] = sum(run["frames_valid_wrong"] for run in runs_all)
         s["valid_error_max_px"] = max((run["valid_error_max_px"] for run in runs_all), default=0.0)
-        p99 = [run["centerline_p99_ms"] for r in rows for run in r["runs"].values() if run["centerline_p99_ms"]]
+        p99 = [run["centerline_p99_ms"] for run in runs_all if run["centerline_p99_ms"]]
         s["centerline_p99_ms"] = float(np.max(p99)) if p99 else None
         for kind in kinds:
             runs = [r["runs"][kind] for r in rows]

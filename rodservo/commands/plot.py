@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rodservo.controller.control.servo import shape_error_px
 from rodservo.errors import InputError
 from rodservo.runlog import RunData, load_run
 
@@ -55,7 +56,7 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
         t3_derived = np.full(len(cyc), np.nan)
         for i, rec in enumerate(cyc):
             if rec.c is not None and rec.c.shape == target.shape and not np.isfinite(t3[i]):
-                t3_derived[i] = float(np.mean(np.linalg.norm(rec.c - target, axis=1)))
+                t3_derived[i] = shape_error_px(rec.c, target)
         if not np.isfinite(t3_derived).any():
             t3_derived = None
     phases = run.phases()
