@@ -159,18 +159,21 @@ class ImagePipeline:
             mask = cv2.inRange(hsv, np.array(c.rod_hsv_low, np.uint8), np.array(c.rod_hsv_high, np.uint8))
         return self.erase_markers(mask, roi, markers)
 
+    def _marker_discs(self, roi, markers: np.ndarray | None):
+        """(u, v, r) in ROI pixels of each marker's disc as `find_markers` found it, + 3 px."""
+        if markers is None or not len(markers) or len(self.marker_radii) != len(markers):
+            return
+        for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii):
+            yield int(round(mu - roi[0])), int(round(mv - roi[1])), int(np.ceil(r + 3))
+
     def fill_markers(self, ch: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
         """Channel `ch` of the ROI crop with each marker's disc (+ 3 px) painted in the median of
-        the ring just outside it (in place: `segment` passes the channel image it has just made).
-        A marker is bright in the rod channels; on a gripper's dark housing it would lift the
-        table-brightness estimate (a closing) around it, and a ring of housing would then pass
-        for rod."""
-        if markers is None or not len(markers) or len(self.marker_radii) != len(markers):
-            return ch
+        the 4 px ring just outside it (in place: `segment` passes the channel image it has just
+        made). A marker is bright in the rod channels; on a gripper's dark housing it would lift
+        the table-brightness estimate (a closing) around it, and a ring of housing would then
+        pass for rod."""
         h, w = ch.shape[:2]
-        for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii):
-            cu, cv_ = int(round(mu - roi[0])), int(round(mv - roi[1]))
-            r_in = int(np.ceil(r + 3))
+        for cu, cv_, r_in in self._marker_discs(roi, markers):
             r_out = r_in + 4
             u0, u1 = max(cu - r_out, 0), min(cu + r_out + 1, w)
             v0, v1 = max(cv_ - r_out, 0), min(cv_ + r_out + 1, h)
@@ -194,9 +197,8 @@ class ImagePipeline:
 
     def erase_markers(self, mask: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
         """The ROI mask with the markers' discs (as `find_markers` found them, + 3 px) cleared."""
-        if markers is not None and len(markers) and len(self.marker_radii) == len(markers):
-            for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii):
-                cv2.circle(mask, (int(round(mu - roi[0])), int(round(mv - roi[1]))), int(np.ceil(r + 3)), 0, -1)
+        for cu, cv_, r in self._marker_discs(roi, markers):
+            cv2.circle(mask, (cu, cv_), r, 0, -1)
         return mask
 
     def clean(self, mask: np.ndarray, corridor=None) -> tuple[np.ndarray, int]:
