@@ -19,10 +19,22 @@ spin the last fraction of a millisecond):
 
 An overrun (a cycle that ends after the next deadline) is counted and the schedule skips
 ahead to the next free slot (no burst of late cycles); too many in a row stop the run. A hold
-longer than `loop.hold_timeout_s` stops the run.
+longer than `loop.hold_timeout_s` stops the run. A stall — a cycle that starts, or is about to
+send, more than `loop.max_stall_s` after its deadline (the process was stopped: SIGSTOP, a VM
+pause, a swap storm) — stops the run at once: its state is stale, and nothing computed from it
+is sent.
+
+Before the first cycle after the driver connected, arms that may be anywhere (real, HIL) must
+be inside the start envelope (`rodservo.drivers.base.start_envelope`: each arm inside its box,
+near `start_pose`, the gripper distance allowed); otherwise nothing is sent and the run is
+refused (`StartRefused`, exit 2).
 
 Every way out — the policy done, time limit, fault, exception, Ctrl-C, SIGTERM — goes through
-one ``finally`` that stops the robots within `robot.stop_timeout_s`.
+one ``finally`` that stops the robots within `robot.stop_timeout_s`, then verifies the stop on
+the arms' measured TCP speed where the driver measures it (`RobotDriver.arm_speeds`): the
+summary's ``stop`` record gives each arm's last measured speed and when it reached zero, and
+``stop_confirmed`` is true only when every arm acknowledged the stop and (where measured) was
+still within the bound.
 """
 from __future__ import annotations
 
@@ -42,7 +54,7 @@ from rodservo.clock import Clock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter
 from rodservo.controller.control.policy import Policy
-from rodservo.drivers.base import Camera, RobotDriver
+from rodservo.drivers.base import STILL_SPEED, Camera, RobotDriver, refuse_outside_envelope
 from rodservo.errors import Fault, RodservoError
 from rodservo.observer import Observer
 from rodservo.runlog import CycleRecord
@@ -164,6 +176,7 @@ class Loop:
         self.hold_reason = ""
         self.last_sent = np.zeros(robot.n_axes)
         self.stop_confirmed: bool | None = None
+        self.stop_record: dict | None = None  # what the stop measured (`_verify_stop`)
         self.stop_latency: float | None = None
         self.fault_at: float | None = None
         self.t_start: float | None = None  # clock time of the first cycle (CycleRecord.t counts from it)
@@ -251,6 +264,7 @@ class Loop:
             self._event("resume", t=t_rel, held_s=t0 - self.hold_since)
             self.hold_since, self.hold_reason = None, ""
         stages["control"] = time.perf_counter() - ts
+        self._check_stall(t0, "about to send a command computed from its state")
         ts = time.perf_counter()
         limited, linfo = self.limiter.limit(v, obs.r)
         sent = np.asarray(self.robot.send(limited), dtype=float)
@@ -269,6 +283,64 @@ class Loop:
                           frame_age=(t0 - obs.frame_t) if obs.frame_t is not None else float("nan"), refused=refused,
                           r_frame=obs.r_frame)
         return rec, obs
+
+    def _check_stall(self, deadline: float, doing: str) -> None:
+        """Fault when the clock is more than `loop.max_stall_s` past `deadline` (a stopped or
+        starved process: its state is stale)."""
+        late = self.clock.now() - deadline
+        if late > self.cfg.loop.max_stall_s:
+            self.fault_at = self.clock.now()
+            raise Fault(f"loop stalled: {late:.2f} s behind its schedule, {doing} (limit loop.max_stall_s = "
+                        f"{self.cfg.loop.max_stall_s:g} s; was the process stopped (SIGSTOP, a paused VM) or the PC "
+                        f"swapping?); its state is stale", "stall")
+
+    def _check_start(self) -> None:
+        """Before the first motion command after a connect: the arms inside the start envelope,
+        else `StartRefused` (nothing was sent). An unhealthy arm is left to the first cycle's fault."""
+        robot = self.robot
+        if not (robot.checks_start_envelope and robot.start_envelope_pending) or robot.limits is None:
+            return
+        state = robot.read()
+        if state.healthy:
+            refuse_outside_envelope(self.cfg, state, robot.limits)
+            robot.start_envelope_pending = False
+
+    def _verify_stop(self, t_stop: float, acknowledged: bool) -> dict:
+        """After the stop command: each arm's measured TCP speed (`RobotDriver.arm_speeds`) until
+        every arm is still (`STILL_SPEED`) or `robot.stop_timeout_s` after `t_stop` has passed."""
+        bound = self.cfg.robot.stop_timeout_s
+        record = {"bound_s": bound, "acknowledged": bool(acknowledged), "measured": False, "arms": {}}
+        try:
+            speeds = self.robot.arm_speeds()
+        except Exception:  # noqa: BLE001 - a driver that cannot measure: say so, never fail the stop
+            speeds = None
+        if speeds is None:
+            record["verified"] = None
+            return record
+        record["measured"] = True
+        arms = record["arms"]
+        while True:
+            now = self.clock.now()
+            for name, (lin, ang) in speeds.items():
+                a = arms.setdefault(name, {"speed_m_s": None, "angular_rad_s": None, "still_after_s": None})
+                a["speed_m_s"] = float(lin) if math.isfinite(lin) else None
+                a["angular_rad_s"] = float(ang) if math.isfinite(ang) else None
+                still = math.isfinite(lin) and math.isfinite(ang) and lin <= STILL_SPEED[0] and ang <= STILL_SPEED[1]
+                if not still:
+                    a["still_after_s"] = None
+                elif a["still_after_s"] is None:
+                    a["still_after_s"] = now - t_stop
+            done = all(a["still_after_s"] is not None for a in arms.values())
+            if done or now - t_stop >= bound:
+                break
+            self.clock.sleep(min(0.005, max(0.0, t_stop + bound - now)))
+            try:
+                speeds = self.robot.arm_speeds()
+            except Exception:  # noqa: BLE001
+                break
+        record["verified"] = all(a["still_after_s"] is not None and a["still_after_s"] <= bound
+                                 for a in arms.values())
+        return record
 
     def _check_following(self, t: float, r: np.ndarray) -> None:
         """Stop when motion is commanded but the arms do not move (a robot that does not follow
@@ -297,6 +369,7 @@ class Loop:
     # -- the run -----------------------------------------------------------
     def run(self, max_seconds: float | None = None) -> RunResult:
         outcome, reason, code = "fault", "", EXIT_FAULT
+        self._check_start()  # before anything is sent: StartRefused (exit 2) outside the start envelope
         # Everything built so far (torch, cv2, the models) is long-lived: a full collection walks
         # it in ~80 ms, more than two cycles. Freezing it keeps the collector's pauses short.
         gc.collect()
@@ -313,6 +386,7 @@ class Loop:
                     outcome, reason, code = "interrupted", self.stop.reason, EXIT_FAULT
                     self.fault_at = self.clock.now()
                     break
+                self._check_stall(deadline, "at the start of a cycle")
                 t0 = self.clock.now()
                 w0 = time.perf_counter()
                 rec, obs = self._cycle(t0, t0 - t_start)
@@ -338,6 +412,7 @@ class Loop:
                 k += 1
                 now = self.clock.now()
                 if now > t_start + k * self.dt:
+                    self._check_stall(t_start + k * self.dt, "at the end of a cycle")
                     self.overruns += 1
                     consecutive += 1
                     k = int(math.floor((now - t_start) / self.dt)) + 1  # skip ahead, no burst
@@ -361,13 +436,16 @@ class Loop:
         finally:
             t_stop = self.clock.now()
             try:
-                self.stop_confirmed = bool(self.robot.stop(timeout=self.cfg.robot.stop_timeout_s))
+                acknowledged = bool(self.robot.stop(timeout=self.cfg.robot.stop_timeout_s))
             except Exception as exc:  # noqa: BLE001
-                self.stop_confirmed = False
+                acknowledged = False
                 reason = reason or f"stop failed: {exc}"
+            stop_call_s = self.clock.now() - t_stop
+            self.stop_record = self._verify_stop(t_stop, acknowledged)
+            self.stop_confirmed = acknowledged and self.stop_record["verified"] is not False
             self.stop_latency = (t_stop - self.fault_at) if self.fault_at is not None else None
             self._final_event("stop", t=t_stop - t_start, confirmed=self.stop_confirmed, outcome=outcome,
-                              reason=reason, stop_call_s=self.clock.now() - t_stop)
+                              reason=reason, stop_call_s=stop_call_s, measured=self.stop_record)
             gc.unfreeze()  # here, so an exception escaping the handlers above cannot skip it
         summary = self.summary(outcome, reason, self.clock.now() - t_start)
         self._final_event("summary", **summary)
@@ -441,6 +519,7 @@ class Loop:
             "overruns": self.overruns, "hold_cycles": self.holds,
             "driver_refusals": self.robot.refusals,
             "stop_confirmed": self.stop_confirmed,
+            "stop": self.stop_record,
             "fault_to_stop_s": self.stop_latency,
         }
         out.update(pol.summary())

@@ -5,8 +5,12 @@ Checks, one line each (OK / FAIL / WARN), exit 0 when none failed, 1 otherwise (
 * each arm connects within ``robot.ur5.connect_timeout_s`` (the control script starts);
 * its state is healthy (connected, program running, no protective / emergency stop) and its
   controller time stamp advances;
-* its gripper pose lies inside the arm's workspace box; how far it is from ``start_pose``;
-* the distance between the two grippers is inside ``robot.gripper_distance``;
+* the start envelope, as a run checks it before its first motion (`rodservo.drivers.base.start_envelope`):
+  each gripper inside its workspace box and near ``start_pose``, the distance between the two
+  grippers inside ``robot.gripper_distance``;
+* nobody else holds the arms: connecting takes each arm's ownership lock
+  (`rodservo.drivers.ownership`), so a check while a run owns an arm is a FAIL naming that run's
+  process, and nothing of the check reaches the controller;
 * the camera opens and delivers a frame (unless ``--no-camera``).
 
 No motion command is ever sent; the arms are left idle and the control scripts are stopped
@@ -48,8 +52,7 @@ class _Report:
 
 
 def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
-    from rodservo.controller.control.limits import CommandLimiter
-    from rodservo.drivers.registry import make_robot
+    from rodservo.drivers.registry import limits_for, make_robot
 
     rc = cfg.robot
     robot = make_robot(cfg, clock)
@@ -76,28 +79,12 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
             else:
                 rep.add("OK", f"{label} state", f"healthy, time stamp advancing ({a2.timestamp - a1.timestamp:.3f} s "
                                                 f"in 0.2 s)")
-            pose = np.asarray(a2.pose, float)
-            poses.append(pose)
-            if not np.all(np.isfinite(pose)):
-                rep.add("FAIL", f"{label} pose", "unknown")
-                continue
-            lo, hi = np.asarray(arm.workspace_min), np.asarray(arm.workspace_max)
-            shown = f"x {pose[0]:.4f} m, y {pose[1]:.4f} m, theta {pose[2]:.4f} rad"
-            outside = [ax for k, ax in enumerate(("x", "y", "theta")) if not lo[k] <= pose[k] <= hi[k]]
-            if outside:
-                rep.add("FAIL", f"{label} pose inside its workspace", f"{shown}: {', '.join(outside)} outside "
-                        f"[{list(arm.workspace_min)}, {list(arm.workspace_max)}]")
-            else:
-                rep.add("OK", f"{label} pose inside its workspace", shown)
-            off = pose - np.asarray(arm.start_pose, float)
-            dist = float(np.hypot(off[0], off[1]))
-            status = "OK" if dist < 0.01 and abs(off[2]) < 0.05 else "WARN"
-            rep.add(status, f"{label} distance from start_pose", f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad")
-        if len(rc.arms) == 2 and all(np.all(np.isfinite(p)) for p in poses):
-            d = CommandLimiter(cfg).gripper_distance(np.concatenate(poses))
-            dmin, dmax = rc.gripper_distance
-            rep.add("OK" if dmin <= d <= dmax else "FAIL", "gripper distance",
-                    f"{d:.4f} m (allowed [{dmin:g}, {dmax:g}]; from base_pose, roughly measured)")
+            poses.append(np.asarray(a2.pose, float))
+        from rodservo.drivers.base import start_envelope
+
+        # the start envelope, by the one function the loop refuses a start with (drivers/base.py)
+        for c in start_envelope(cfg, s2, robot.limits if robot.limits is not None else limits_for(cfg)):
+            rep.add("OK" if c.ok else "FAIL", c.what, c.detail)
         facts = robot.describe()
         rep.add("OK", "driver", ", ".join(f"{k}={v}" for k, v in facts.items() if k not in ("arms",)))
         return np.concatenate(poses) if poses else None

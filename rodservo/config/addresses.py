@@ -9,7 +9,10 @@ spelling only and runs for every driver (a typo in the lab file is a typo in a d
 `check_arm_addresses` runs for the drivers that talk to a network (the config block's class sets
 ``connects_to_hosts``: the `ur5` driver): each name is resolved, bounded in time (a lookup may
 hang without a network; it runs in a daemon thread joined with a timeout), and two arms whose
-addresses overlap (the same controller would receive both arms' commands) are refused.
+addresses overlap (the same controller would receive both arms' commands) are refused. Addresses
+are compared as parsed IPs: an IPv4-mapped IPv6 address (``::ffff:127.0.0.2``) is the IPv4
+address it maps, and names are compared by what they resolve to. The same canonical addresses
+name the arms' locks (`rodservo.drivers.ownership`: one process per controller).
 """
 from __future__ import annotations
 
@@ -28,10 +31,18 @@ RTDE_PORT = 30004
 _LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 
+def canonical_ip(ip):
+    """One spelling per controller: an IPv4-mapped IPv6 address (``::ffff:127.0.0.2``,
+    ``::ffff:7f00:2``) is its IPv4 address; every other address is itself."""
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return mapped if mapped is not None else ip
+
+
 def parse_ip(host: str):
-    """The `ipaddress` object of an IP literal (IPv6 scope ids allowed), or None for a name."""
+    """The `ipaddress` object of an IP literal (IPv6 scope ids allowed; an IPv4-mapped IPv6
+    address as its IPv4 address, `canonical_ip`), or None for a name."""
     try:
-        return ipaddress.ip_address(host)
+        return canonical_ip(ipaddress.ip_address(host))
     except ValueError:
         return None
 
@@ -64,7 +75,7 @@ def host_problem(host: str) -> str | None:
 
 
 def resolve(host: str, timeout_s: float) -> set[str]:
-    """The addresses `host` resolves to (a literal: itself); ConfigError-free: raises
+    """The addresses `host` resolves to, canonical (`canonical_ip`; a literal: itself); raises
     TimeoutError when the lookup takes longer than `timeout_s`, OSError when it fails."""
     ip = parse_ip(host)
     if ip is not None:
@@ -84,7 +95,7 @@ def resolve(host: str, timeout_s: float) -> set[str]:
         raise TimeoutError(host)
     if "error" in result:
         raise result["error"]
-    return {str(ipaddress.ip_address(info[4][0].split("%", 1)[0])) for info in result["infos"]}
+    return {str(canonical_ip(ipaddress.ip_address(info[4][0].split("%", 1)[0]))) for info in result["infos"]}
 
 
 def check_arm_addresses(cfg: "Config", timeout_s: float | None = None) -> dict[str, set[str]]:

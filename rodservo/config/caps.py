@@ -22,6 +22,11 @@ frame_age_s            0.3 s       1.0 s        camera.max_frame_age_s
 run_time_s             1800 s      28800 s      loop.max_seconds (and ``run --max-seconds``)
 =====================  ==========  ===========  =====================================================
 
+Floors (`check_stop_bound`): every value that sets how fast an arm stops (robot.ur5.stop_deceleration,
+robot.ur5.acceleration; for the fake driver robot.arms[].acceleration) must bring an arm at its
+saturation speed to rest within robot.stop_timeout_s less 0.1 s (the stop command's own time to
+reach the arm): a deceleration of 1e-6 would "stop" an arm in days.
+
 Fixed bounds (no override): the gripper distance lies inside (0, rod.length); each workspace
 box lies within a UR5's reach (`UR5_REACH_M` of its base) and turns the gripper at most
 `MAX_TURN_RAD` either way; the ur5 driver's controller watchdog runs at 2 Hz or more (an arm
@@ -111,11 +116,55 @@ def cap_message(key: str, value: float, cap_name: str, cap: float, unit: str) ->
 
 
 def check_caps(cfg: "Config") -> None:
-    """Refuse (ConfigError, one line naming the cap) every safety value above its cap."""
+    """Refuse (ConfigError, one line naming the cap) every safety value above its cap, and every
+    deceleration too weak to stop the arms within ``robot.stop_timeout_s`` (`check_stop_bound`)."""
     for c in _capped_values(cfg):
         cap = getattr(cfg.caps, c.cap)
         if c.value is not None and c.value > cap:
             raise ConfigError(cap_message(c.key, c.value, c.cap, cap, c.unit))
+    check_stop_bound(cfg)
+
+
+STOP_COMMAND_RESERVE_S = 0.1  # of robot.stop_timeout_s, for the stop command to reach the arm (measured: 4-56 ms)
+
+
+def _decelerations(cfg: "Config") -> Iterator[tuple[str, str, float, float, str]]:
+    """(key, arm, deceleration, the arm's top speed it must stop from, unit) for every value that
+    sets how fast an arm stops: robot.ur5.stop_deceleration (the stop) and robot.ur5.acceleration
+    (every zero speedL: a hold, a command not renewed; speedL decelerates the rotation at the same
+    value, rad/s^2) for the ur5 driver's arms; robot.arms[].acceleration for the fake driver's."""
+    ur5 = cfg.robot.blocks.get("ur5")
+    for i, arm in enumerate(cfg.robot.arms):
+        sat = arm.saturation
+        if ur5 is not None:
+            top, unit = (max(sat[0], sat[1]), "m/s") if max(sat[0], sat[1]) >= sat[2] else (sat[2], "rad/s")
+            for key in ("stop_deceleration", "acceleration"):
+                yield f"robot.ur5.{key}", arm.name, getattr(ur5, key), top, unit
+        if cfg.robot.driver == "fake":
+            yield f"robot.arms[{i}].acceleration[0]", arm.name, arm.acceleration[0], max(sat[0], sat[1]), "m/s"
+            yield f"robot.arms[{i}].acceleration[1]", arm.name, arm.acceleration[1], sat[2], "rad/s"
+
+
+def check_stop_bound(cfg: "Config") -> None:
+    """Floors on every value that lengthens a stop: an arm at its saturation speed must come to
+    rest within ``robot.stop_timeout_s`` less `STOP_COMMAND_RESERVE_S` (ConfigError, one line
+    naming the key, the arm, the time it would take and the least value allowed)."""
+    bound = cfg.robot.stop_timeout_s
+    budget = bound - STOP_COMMAND_RESERVE_S
+    for key, arm, decel, top, unit in _decelerations(cfg):
+        if decel is None or top <= 0:
+            continue
+        t = top / decel
+        if budget <= 0 or t > budget * (1 + 1e-9):
+            if budget <= 0:
+                raise ConfigError(f"robot.stop_timeout_s: {bound:g} s leaves no time to decelerate (the stop command "
+                                  f"itself takes up to {STOP_COMMAND_RESERVE_S:g} s to reach the arm); allowed: more "
+                                  f"than {STOP_COMMAND_RESERVE_S:g} s")
+            acc_unit = unit + "^2" if unit == "m/s" else "rad/s^2"
+            raise ConfigError(f"{key}: {decel:g} stops arm '{arm}' from its saturation {top:g} {unit} in {t:.3g} s, "
+                              f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s for "
+                              f"the stop command; allowed: at least {top / budget:.3g} {acc_unit} (or lower the "
+                              f"saturation, or raise robot.stop_timeout_s)")
 
 
 def check_run_time(seconds: float, cfg: "Config", key: str = "--max-seconds") -> float:

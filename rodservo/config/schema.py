@@ -244,6 +244,10 @@ class LoopConfig:
                                                     "caps.run_time_s")
     hold_timeout_s: float = setting(2.0, gt=0.0, doc="a 'hold' fault that lasts longer stops the run [s] (capped by "
                                                      "caps.hold_timeout_s)")
+    max_stall_s: float = setting(0.5, gt=0.0, max=1.0,
+                                 doc="a cycle that starts (or sends) more than this after its deadline stops the run "
+                                     "[s]: the process was stopped or starved (SIGSTOP, a VM pause, swapping) and its "
+                                     "state is stale; at most 1 s")
     nice: int = setting(-10, min=-20, max=0,
                         doc="scheduling priority of the run's process and its driver workers (Unix nice value; "
                             "below 0 needs root or CAP_SYS_NICE: without it the run keeps the normal priority and the "

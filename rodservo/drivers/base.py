@@ -31,8 +31,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from rodservo.controller.control.limits import DRIVER_TOLERANCE, Limits, command_verdict
+from rodservo.errors import ConfigError
 
 AXES_PER_ARM = 3  # vx [m/s], vy [m/s], wz [rad/s]; pose is x [m], y [m], theta [rad]
+START_TOLERANCE = (0.01, 0.05)  # "near start_pose": within 10 mm (x, y) and 0.05 rad (theta)
+STILL_SPEED = (1e-4, 1e-3)  # an arm counts as stopped below 0.1 mm/s and 1 mrad/s (its measured TCP speed)
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,11 @@ class RobotDriver(ABC):
     refusals: int = 0
     last_refusal: str | None = None
     abort = None  # set by the caller: a callable; a connect that waits gives up when it returns True
+    # Drivers of arms that may be anywhere when they connect (real ones, the HIL stand-in) set
+    # `checks_start_envelope`; their connect() sets `start_envelope_pending`, and the loop checks the
+    # start envelope (`start_envelope`) before its first motion command after each connect.
+    checks_start_envelope: bool = False
+    start_envelope_pending: bool = False
 
     @classmethod
     def from_config(cls, cfg, clock) -> "RobotDriver":
@@ -152,9 +160,74 @@ class RobotDriver(ABC):
     def disconnect(self) -> None:
         """Release the connections (after `stop`). Safe to call more than once."""
 
+    def arm_speeds(self) -> dict[str, tuple[float, float]] | None:
+        """Each arm's measured TCP speed now: {arm: (linear [m/s], angular [rad/s])}, NaN where
+        unknown (no fresh state); None when this driver cannot measure it. The loop verifies
+        every stop with it (`STILL_SPEED`)."""
+        return None
+
     def describe(self) -> dict:
         """Short facts for the status display and `rodservo check`."""
         return {"driver": type(self).__name__, "arms": list(self.arm_names)}
+
+
+class StartRefused(ConfigError):
+    """An arm is not where a run may start (outside its box, away from start_pose, the grippers
+    too close or too far): refused before the first motion command. Exit code 2."""
+
+
+@dataclass(frozen=True)
+class EnvelopeCheck:
+    """One check of the start envelope, as `rodservo check` lists it."""
+
+    what: str
+    ok: bool
+    detail: str
+
+
+def start_envelope(cfg, state: RobotState, limits: Limits) -> list[EnvelopeCheck]:
+    """The start envelope of `state`, one check per line (the one function `rodservo check` and the
+    loop's start both use): each arm's TCP inside its workspace box, near its ``start_pose``
+    (`START_TOLERANCE`), and the distance between the two grippers inside
+    ``robot.gripper_distance``."""
+    out = []
+    poses = []
+    for arm, a in zip(cfg.robot.arms, state.arms):
+        label = f"arm '{arm.name}'"
+        pose = np.asarray(a.pose, dtype=float)
+        poses.append(pose)
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+            out.append(EnvelopeCheck(f"{label} pose", False, f"unknown (the controller reports {list(pose)})"))
+            continue
+        lo, hi = np.asarray(arm.workspace_min, float), np.asarray(arm.workspace_max, float)
+        shown = f"x {pose[0]:.4f} m, y {pose[1]:.4f} m, theta {pose[2]:.4f} rad"
+        outside = [ax for k, ax in enumerate(("x", "y", "theta")) if not lo[k] <= pose[k] <= hi[k]]
+        out.append(EnvelopeCheck(f"{label} pose inside its workspace", not outside,
+                                 f"{shown}: {', '.join(outside)} outside [{list(arm.workspace_min)}, "
+                                 f"{list(arm.workspace_max)}]" if outside else shown))
+        off = pose - np.asarray(arm.start_pose, float)
+        dist = float(np.hypot(off[0], off[1]))
+        near = dist <= START_TOLERANCE[0] and abs(off[2]) <= START_TOLERANCE[1]
+        out.append(EnvelopeCheck(f"{label} distance from start_pose", near,
+                                 f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad" + (
+                                     "" if near else f" (allowed {START_TOLERANCE[0] * 1000:g} mm, "
+                                                     f"{START_TOLERANCE[1]:g} rad; start_pose {list(arm.start_pose)})")))
+    d = limits.gripper_distance(np.concatenate(poses)) if all(np.all(np.isfinite(p)) for p in poses) else None
+    if d is not None:
+        dmin, dmax = cfg.robot.gripper_distance
+        out.append(EnvelopeCheck("gripper distance", dmin <= d <= dmax,
+                                 f"{d:.4f} m (allowed [{dmin:g}, {dmax:g}]; from base_pose, roughly measured)"))
+    return out
+
+
+def refuse_outside_envelope(cfg, state: RobotState, limits: Limits) -> None:
+    """StartRefused (one line: the first check that failed, and what to do) unless every arm is
+    inside the start envelope (`start_envelope`)."""
+    bad = [c for c in start_envelope(cfg, state, limits) if not c.ok]
+    if bad:
+        more = f" (and {len(bad) - 1} more: rodservo check lists them)" if len(bad) > 1 else ""
+        raise StartRefused(f"refusing to start: {bad[0].what}: {bad[0].detail}{more}; move the arms to their "
+                           f"start_pose with the pendant, then start again (nothing moved)")
 
 
 @runtime_checkable

@@ -62,6 +62,7 @@ class _FakeArmController:
         self.slow_s = 0.3
         self.received: list[tuple[float, np.ndarray]] = []
         self.published = (self.arm.pose.copy(), 0.0, 0)  # pose, controller time, acked seq
+        self.published_velocity = np.zeros(3)  # the arm's velocity at the published state (its measured speed)
         self.scheduled: list[tuple[float, str]] = []  # (host monotonic time, fault) applied by the thread
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"fake-arm-{name}", daemon=True)
@@ -98,6 +99,7 @@ class _FakeArmController:
                     self.arm.step(self.dt, self.active)
                     self.controller_time += self.dt
                     self.published = (self.arm.pose.copy(), self.controller_time, self.acked_seq)
+                    self.published_velocity = self.arm.velocity.copy()
             time.sleep(max(0.0, next_t - time.monotonic()))
 
 
@@ -107,6 +109,7 @@ class FakeRobotDriver(RobotDriver):
     name = "fake"
     config_cls = FakeRobotConfig
     real_time_only = True
+    checks_start_envelope = True
 
     @classmethod
     def from_config(cls, cfg: "Config", clock: Clock) -> "FakeRobotDriver":
@@ -177,6 +180,7 @@ class FakeRobotDriver(RobotDriver):
         self._t0_host = time.monotonic()
         self._health.reset()
         self.connected = True
+        self.start_envelope_pending = True
         for at, arm, fault in self._scheduled:
             self.inject(arm, fault, at=at)
         self._scheduled.clear()
@@ -258,6 +262,25 @@ class FakeRobotDriver(RobotDriver):
                 return True
             time.sleep(0.002)
         return False
+
+    def arm_speeds(self) -> dict[str, tuple[float, float]]:
+        """Each fake arm's speed at its published state (a frozen or dead controller's is NaN: unknown)."""
+        out = {}
+        host_now = time.monotonic()
+        for i, c in enumerate(self.controllers):
+            with c.lock:
+                v = c.published_velocity.copy()
+                ctime = c.published[1]
+                fresh = c.thread.is_alive() and "frozen" not in c.faults and "disconnect" not in c.faults
+            last_ctime, changed_at = self._last_ts[i]
+            if ctime != last_ctime:
+                self._last_ts[i] = (ctime, host_now)
+                changed_at = host_now
+            if not fresh or host_now - changed_at > self.stale_after:
+                out[c.name] = (float("nan"), float("nan"))
+            else:
+                out[c.name] = (float(np.hypot(v[0], v[1])), float(abs(v[2])))
+        return out
 
     def disconnect(self) -> None:
         if not self.connected:

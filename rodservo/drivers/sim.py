@@ -138,6 +138,12 @@ class SimRobotDriver(RobotDriver):
             self.sent.append((t, cmd.copy()))
         return cmd
 
+    def arm_speeds(self) -> dict[str, tuple[float, float]]:
+        """Each simulated arm's speed now (on the loop's clock)."""
+        self._advance(self.clock.now())
+        return {name: (float(np.hypot(a.velocity[0], a.velocity[1])), float(abs(a.velocity[2])))
+                for name, a in zip(self.arm_names, self.arms)}
+
     def stop(self, timeout: float = 0.5) -> bool:
         self._pending.clear()
         self._active = np.zeros(self.n_axes)

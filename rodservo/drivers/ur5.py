@@ -122,13 +122,21 @@ MODE_IDLE, MODE_RUN, MODE_STOP, MODE_SHUTDOWN = 0, 1, 2, 3
 # state block
 (S_SEQ, S_PHASE, S_HEARTBEAT, S_X, S_Y, S_Z, S_RX, S_RY, S_RZ, S_TS, S_CONNECTED, S_RUNTIME, S_SAFETY,
  S_STATUS, S_SENT_SEQ, S_SENT_T, S_SENT_OK, S_STOP_SEQ, S_STOP_OK, S_TS_ADVANCED, S_N_SENDS, S_ROBOT_MODE,
- S_SAFETY_MODE, S_MAX_CALL, S_HAVE_STATE) = range(25)
-S_LEN = 25
+ S_SAFETY_MODE, S_MAX_CALL, S_HAVE_STATE, S_V_LINEAR, S_V_ANGULAR) = range(27)
+S_LEN = 27
 PHASE_STARTING, PHASE_CONNECTING, PHASE_READY, PHASE_FAILED, PHASE_LOST, PHASE_EXITED = range(6)
 ERR_LEN = 600
 
 PLAYING = 2
 DASHBOARD_PORT = 29999
+RTDE_PORT = 30004
+SPEED_VARIABLE = "actual_TCP_speed"  # always subscribed: the stop is verified on the arm's measured speed
+# Controller software ur_rtde 1.6 drives through rodservo: a CB3 from PolyScope 3.5 (ur_rtde's control
+# script uses the lower range of the registers, "only available on PolyScope versions > 3.4"), an e-Series from
+# 5.5 (ur_rtde's tested range begins there). Others are refused before the library touches them (an
+# unsupported 5.0 crashed its worker with a segfault and dozens of "reconnecting" lines).
+SUPPORTED_VERSIONS = {3: 5, 5: 5}  # major: lowest minor
+IN_USE_TEXT = "already in use"
 RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 BIT_PROTECTIVE, BIT_SAFEGUARD, BIT_SYSTEM_ESTOP, BIT_ROBOT_ESTOP, BIT_ESTOP, BIT_VIOLATION, BIT_FAULT = 2, 4, 5, 6, 7, 8, 9
 
@@ -177,6 +185,59 @@ def rotvec_yaw(rv) -> float:
     return math.atan2(r10, r00)
 
 
+def controller_version(host: str, timeout: float, port: int = RTDE_PORT) -> tuple[int, int, int, int]:
+    """(major, minor, bugfix, build) of the controller's software, asked over RTDE on a connection of
+    its own (protocol version request 'V', then controller version 'v'), each step bounded by
+    `timeout`. Raises OSError (no RTDE server, no answer) or ValueError (not an RTDE reply)."""
+    import struct
+
+    def reply(sock, want: int) -> bytes:
+        head = b""
+        while len(head) < 3:
+            chunk = sock.recv(3 - len(head))
+            if not chunk:
+                raise OSError("the controller closed the RTDE connection")
+            head += chunk
+        size, mtype = struct.unpack(">HB", head)
+        body = b""
+        while len(body) < size - 3:
+            chunk = sock.recv(size - 3 - len(body))
+            if not chunk:
+                raise OSError("the controller closed the RTDE connection")
+            body += chunk
+        if mtype != want:
+            raise ValueError(f"unexpected RTDE reply type {mtype} (asked for {want})")
+        return body
+
+    with socket.create_connection((host, port), timeout=max(0.01, timeout)) as sock:
+        sock.settimeout(max(0.01, timeout))
+        sock.sendall(struct.pack(">HBH", 5, 86, 2))  # 'V': protocol version 2
+        reply(sock, 86)
+        sock.sendall(struct.pack(">HB", 3, 118))  # 'v': controller version
+        body = reply(sock, 118)
+        if len(body) < 16:
+            raise ValueError("short controller version reply")
+        return tuple(int(v) for v in struct.unpack_from(">IIII", body))
+
+
+def version_problem(version) -> str:
+    """Why rodservo does not drive a controller of this software version ('' when it does)."""
+    major, minor = int(version[0]), int(version[1])
+    if major in SUPPORTED_VERSIONS and minor >= SUPPORTED_VERSIONS[major]:
+        return ""
+    shown = ".".join(str(int(v)) for v in version)
+    return (f"controller software {shown} is not supported (rodservo drives a CB3 from PolyScope 3.5, an e-Series "
+            f"from 5.5, through ur_rtde's control script; PolyScope X is not); update the controller's software")
+
+
+def _library_failure(text: str) -> str:
+    """ur_rtde's failure text, or what it means for rodservo where the library's own words mislead."""
+    if IN_USE_TEXT in text:
+        return ("another RTDE client is connected to this arm and holds its input registers (another rodservo, "
+                "or another program on the network?); end it, then try again")
+    return text
+
+
 # --- the worker process ----------------------------------------------------------------------
 
 def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int) -> None:  # pragma: no cover - child
@@ -192,12 +253,30 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
         pass
     now = time.monotonic
     _write_block(st, {S_PHASE: PHASE_CONNECTING, S_HEARTBEAT: now()})
+
+    def fail(text: str) -> None:
+        _write_text(err, text)
+        _write_block(st, {S_PHASE: PHASE_FAILED, S_HEARTBEAT: now()})
+        os._exit(0)
+
+    try:  # the controller's software first, before the library touches it
+        problem = version_problem(controller_version(host, float(ucfg["connect_timeout_s"]) + 1.0))
+    except OSError as exc:
+        problem = f"no RTDE server answering at {host}:{RTDE_PORT} ({(exc.strerror or str(exc) or type(exc).__name__).lower()})"
+    except ValueError as exc:
+        problem = f"not an RTDE server at {host}:{RTDE_PORT} ({exc})"
+    if problem:
+        fail(problem)
+    ctrl = None
     try:
         import rtde_control
         import rtde_receive
 
         freq = float(ucfg["rtde_frequency"])
-        recv = rtde_receive.RTDEReceiveInterface(host, freq, list(ucfg["receive_variables"]))
+        variables = list(ucfg["receive_variables"])
+        if SPEED_VARIABLE not in variables:
+            variables.append(SPEED_VARIABLE)
+        recv = rtde_receive.RTDEReceiveInterface(host, freq, variables)
         if not recv.isConnected():
             raise RuntimeError("receive interface not connected")
         ctrl = rtde_control.RTDEControlInterface(host, freq)
@@ -206,9 +285,13 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
         if ucfg["watchdog_hz"] > 0 and not ctrl.setWatchdog(float(ucfg["watchdog_hz"])):
             raise RuntimeError("setWatchdog refused by the controller")
     except Exception as exc:  # noqa: BLE001 - every library failure ends the worker with its text
-        _write_text(err, f"{type(exc).__name__}: {exc}")
-        _write_block(st, {S_PHASE: PHASE_FAILED, S_HEARTBEAT: now()})
-        os._exit(0)
+        if ctrl is not None:  # the control script may be running: end it, do not leave it to the watchdog
+            try:
+                ctrl.speedStop(float(ucfg["stop_deceleration"]))
+                ctrl.stopScript()
+            except Exception:  # noqa: BLE001
+                pass
+        fail(_library_failure(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__))
 
     accel = float(ucfg["acceleration"])
     t_speedl = float(ucfg["speedl_time"])
@@ -309,6 +392,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
             status = int(recv.getRobotStatus())
             rmode = int(recv.getRobotMode())
             smode = int(recv.getSafetyMode())
+            speed = list(recv.getActualTCPSpeed())
         except Exception as exc:  # noqa: BLE001
             _write_text(err, f"reading state failed: {type(exc).__name__}: {exc}")
             _write_block(st, {S_PHASE: PHASE_LOST, S_CONNECTED: 0.0, S_HEARTBEAT: now()})
@@ -318,12 +402,17 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
             last_ts, ts_advanced = ts, now()
         if len(pose) != 6:
             pose = [math.nan] * 6
+        if len(speed) == 6:
+            v_lin = math.sqrt(speed[0] ** 2 + speed[1] ** 2 + speed[2] ** 2)
+            v_ang = math.sqrt(speed[3] ** 2 + speed[4] ** 2 + speed[5] ** 2)
+        else:
+            v_lin = v_ang = math.nan
         vals = {S_HEARTBEAT: now(), S_X: pose[0], S_Y: pose[1], S_Z: pose[2], S_RX: pose[3], S_RY: pose[4],
                 S_RZ: pose[5], S_TS: ts, S_CONNECTED: float(connected), S_RUNTIME: runtime, S_SAFETY: safety,
                 S_STATUS: status, S_SENT_SEQ: sent_seq, S_SENT_T: sent_t, S_SENT_OK: sent_ok,
                 S_STOP_SEQ: stop_seq_done, S_STOP_OK: stop_ok, S_TS_ADVANCED: ts_advanced, S_N_SENDS: n_sends,
                 S_ROBOT_MODE: rmode, S_SAFETY_MODE: smode, S_MAX_CALL: max_call, S_HAVE_STATE: 1.0,
-                S_PHASE: PHASE_READY}
+                S_PHASE: PHASE_READY, S_V_LINEAR: v_lin, S_V_ANGULAR: v_ang}
         if not connected:
             # Never let the library reconnect behind our back: latch, report and leave.
             _write_text(err, "RTDE connection to the controller lost")
@@ -375,6 +464,7 @@ class UR5Driver(RobotDriver):
     name = "ur5"
     config_cls = UR5Config
     real_time_only = True
+    checks_start_envelope = True
 
     @classmethod
     def from_config(cls, cfg: "Config", clock: Clock) -> "UR5Driver":
@@ -403,15 +493,41 @@ class UR5Driver(RobotDriver):
         self.hold_s = float(self.ucfg.command_hold_s or self.ucfg.speedl_time)
         self._ctx = mp.get_context("spawn")
         self._write_lock = threading.Lock()  # one writer per command block, even if stop() comes from a thread
+        self._locks: list = []  # the arms' ownership locks (rodservo.drivers.ownership), held while connected
+
+    def _take_locks(self) -> None:
+        """One owner per arm: lock every arm's controller address before anything connects
+        (rodservo.drivers.ownership; ArmInUse names the process that holds one)."""
+        from rodservo.config.addresses import resolve
+        from rodservo.drivers import ownership
+
+        if self._locks:
+            return
+        arms = {}
+        for arm in self._arms:
+            try:
+                addresses = resolve(arm.host, self.ucfg.resolve_timeout_s)
+            except (OSError, UnicodeError):  # bounded (TimeoutError included); the config check said so first
+                raise DriverError(f"arm '{arm.name}' ({arm.host}): cannot connect: the address does not resolve "
+                                  f"within {self.ucfg.resolve_timeout_s:g} s", source="ur5") from None
+            arms[arm.name] = (arm.host, addresses)
+        self._locks = ownership.acquire(arms)
+
+    def _release_locks(self) -> None:
+        from rodservo.drivers import ownership
+
+        ownership.release(self._locks)
+        self._locks = []
 
     # --- lifecycle -----------------------------------------------------------------------------
     def connect(self) -> None:
         if self._connected:
             return
         u = self.ucfg
+        self._take_locks()  # before any connection: a second process is refused here, the first undisturbed
         ucfg = {k: getattr(u, k) for k in ("rtde_frequency", "speedl_time", "acceleration", "watchdog_hz",
                                             "keepalive_s", "command_hold_s", "stop_deceleration", "poll_s",
-                                            "receive_variables")}
+                                            "receive_variables", "connect_timeout_s")}
         ucfg["receive_variables"] = list(ucfg["receive_variables"])
         for arm in self._arms:
             arm.cmd = self._ctx.RawArray("d", C_LEN)
@@ -445,13 +561,17 @@ class UR5Driver(RobotDriver):
                 else:
                     time.sleep(0.005)
         if failure is not None:
-            self._kill_all()
+            # the arms that did connect are stopped explicitly (speedStop, stopScript through their
+            # workers), not left to the controller's watchdog; then every worker ends
+            self._shutdown_workers()
+            self._release_locks()
             arm, msg = failure
             raise DriverError(f"arm '{arm.name}' ({arm.host}): cannot connect: {msg}", source="ur5")
         for arm in self._arms:
             arm.connected = True
         self._health.reset()
         self._connected = True
+        self.start_envelope_pending = True
 
     def reconnect(self) -> None:
         """New workers, new ur_rtde interfaces (the library's own reconnect is not used)."""
@@ -459,6 +579,12 @@ class UR5Driver(RobotDriver):
         self.connect()
 
     def disconnect(self) -> None:
+        self._shutdown_workers()
+        self._release_locks()
+
+    def _shutdown_workers(self) -> None:
+        """Every live worker stops its arm (if its program runs) and its control script, then leaves;
+        a worker that does not within the bound is killed."""
         if not any(a.proc is not None for a in self._arms):
             self._connected = False
             return
@@ -507,6 +633,7 @@ class UR5Driver(RobotDriver):
     def __del__(self):  # best effort: never leave workers behind
         try:
             self._kill_all()
+            self._release_locks()
         except Exception:  # noqa: BLE001
             pass
 
@@ -565,6 +692,9 @@ class UR5Driver(RobotDriver):
                 reason = f"control program not running (runtime state {rs}) {where}"
             elif t - s[S_TS_ADVANCED] > u.stale_timeout_s:
                 reason = f"controller state stale: time stamp not advancing for {t - s[S_TS_ADVANCED]:.2f} s {where}"
+            elif not all(math.isfinite(v) for v in s[S_X:S_RZ + 1]):
+                shown = ", ".join(f"{v:g}" for v in s[S_X:S_RZ + 1])
+                reason = f"controller fault: non-finite TCP pose [{shown}] {where}"
         connected, healthy, reason = self._health.judge(arm.name, reason, connected)
         if s is not None and s[S_HAVE_STATE]:
             yaw = rotvec_yaw(s[S_RX:S_RZ + 1])
@@ -651,6 +781,20 @@ class UR5Driver(RobotDriver):
             confirmed[name] = reply.startswith("Stopped")
         self.last_stop = confirmed
         return all(confirmed.values())
+
+    def arm_speeds(self) -> dict[str, tuple[float, float]]:
+        """Each arm's measured TCP speed (``actual_TCP_speed``: linear, angular) from its worker's
+        newest state; NaN for an arm whose worker is gone or not answering (no fresh state)."""
+        out = {}
+        now = time.monotonic()
+        for arm in self._arms:
+            s = _read_block(arm.st) if arm.st is not None else None
+            alive = arm.proc is not None and arm.proc.is_alive()
+            if s is None or not s[S_HAVE_STATE] or not alive or now - s[S_HEARTBEAT] > self.ucfg.call_timeout_s:
+                out[arm.name] = (math.nan, math.nan)
+            else:
+                out[arm.name] = (float(s[S_V_LINEAR]), float(s[S_V_ANGULAR]))
+        return out
 
     def describe(self) -> dict:
         u = self.ucfg

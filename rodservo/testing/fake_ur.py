@@ -12,7 +12,8 @@ the same process as its client would freeze both)::
 
 What it speaks (see docs/ur_rtde_notes.md):
 
-* RTDE on 30004: framing, protocol version, controller version (3.15: a CB3 at 125 Hz),
+* RTDE on 30004: framing, protocol version, controller version (3.15: a CB3 at 125 Hz;
+  ``--controller-version`` reports another, e.g. one ur_rtde does not support),
   output and input recipes (``NOT_FOUND`` / ``IN_USE`` like the real one), start/pause, and
   output packages streamed at each connection's requested frequency. State is shared between
   every connection to one robot.
@@ -256,6 +257,7 @@ class Options:
     parent_pid: int = 0
     record: str | None = None
     program_running: bool = False
+    controller_version: tuple = CONTROLLER_VERSION
 
 
 class Robot:
@@ -681,7 +683,7 @@ class RTDEConn(_Conn):
         if mtype == V_REQUEST:
             self.reply(_msg(V_REQUEST, b"\x01"))
         elif mtype == V_URCONTROL:
-            self.reply(_msg(V_URCONTROL, struct.pack(">IIII", *CONTROLLER_VERSION)))
+            self.reply(_msg(V_URCONTROL, struct.pack(">IIII", *r.o.controller_version)))
         elif mtype == T_SETUP_OUT:
             freq = struct.unpack_from(">d", p)[0] if len(p) >= 8 else 125.0
             names = [n for n in p[8:].decode("ascii", "replace").split(",") if n]
@@ -959,6 +961,9 @@ def parse_args(argv=None) -> Options:
     p.add_argument("--program-running", action="store_true", help="start with a control program running")
     p.add_argument("--speedl-time-stops", action="store_true",
                    help="a speedL stops after its `time` (URScript single call) instead of being held")
+    p.add_argument("--controller-version", default=".".join(map(str, CONTROLLER_VERSION)),
+                   help="the controller version the RTDE server reports: MAJOR.MINOR.BUGFIX.BUILD (e.g. 1.8.0.0 for "
+                        "a controller ur_rtde does not support)")
     p.add_argument("--rtde-port", type=int, default=RTDE_PORT)
     p.add_argument("--script-port", type=int, default=SCRIPT_PORT)
     p.add_argument("--dashboard-port", type=int, default=DASHBOARD_PORT)
@@ -971,6 +976,12 @@ def parse_args(argv=None) -> Options:
             raise ValueError
     except ValueError:
         raise SystemExit(f"fake_ur: --host {a.host!r} is not a loopback address (127.0.0.0/8)") from None
+    try:
+        version = tuple(int(v) for v in a.controller_version.split("."))
+        if len(version) != 4 or min(version) < 0 or max(version) >= 2 ** 32:
+            raise ValueError
+    except ValueError:
+        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD")
     if a.pose:
         pose = _floats(a.pose, 6, "--pose")
     elif a.planar_pose:
@@ -984,7 +995,7 @@ def parse_args(argv=None) -> Options:
                    speedl_time_stops=a.speedl_time_stops, rtde_port=a.rtde_port, script_port=a.script_port,
                    dashboard_port=a.dashboard_port, control_port=a.control_port, idle_exit=a.idle_exit,
                    max_lifetime=a.max_lifetime, parent_pid=a.parent_pid, record=a.record,
-                   program_running=a.program_running)
+                   program_running=a.program_running, controller_version=version)
 
 
 def main(argv=None) -> int:
