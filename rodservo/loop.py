@@ -80,6 +80,27 @@ def percentiles(x) -> dict:
             "max": float(a.max()), "mean": float(a.mean())}
 
 
+def stop_text(summary: dict) -> str:
+    """The summary's stop in words: ``True (left still 0.08 s after the stop, right ...)``, or what
+    was not verified (an arm still moving at the bound, or its speed unknown)."""
+    confirmed = summary.get("stop_confirmed")
+    rec = summary.get("stop") or {}
+    if not rec.get("measured"):
+        return f"{confirmed}" + ("" if confirmed is None else " (acknowledged; speed not measured by this driver)")
+    parts = []
+    for name, a in rec.get("arms", {}).items():
+        if a.get("still_after_s") is not None:
+            parts.append(f"{name} still {a['still_after_s']:.2f} s after the stop")
+        elif a.get("speed_m_s") is None or a.get("angular_rad_s") is None:
+            parts.append(f"{name} speed unknown (no fresh state): NOT verified")
+        else:
+            parts.append(f"{name} still moving {rec.get('bound_s', 0):g} s after the stop ({a['speed_m_s']:.3g} m/s, "
+                         f"{a['angular_rad_s']:.3g} rad/s): NOT verified")
+    if not rec.get("acknowledged"):
+        parts.append("the stop was not acknowledged by every arm")
+    return f"{confirmed} ({'; '.join(parts)})"
+
+
 class StopRequest:
     """Set from a signal handler or another thread; the loop checks it every cycle, and the code
     around the loop (building, connecting) at each step."""

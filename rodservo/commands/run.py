@@ -91,6 +91,8 @@ def _parse_faults(items, arm_names=None) -> list[FaultSpec]:
 
 
 def print_summary(summary: dict, stream=None) -> None:
+    from rodservo.loop import stop_text
+
     stream = stream or sys.stderr
     cc = summary.get("cycle_compute_s", {})
 
@@ -111,7 +113,7 @@ def print_summary(summary: dict, stream=None) -> None:
         f"overruns {summary['overruns']}",
         f"jacobian       updates {summary['jacobian_updates']}  skipped {summary['jacobian_skipped']}  "
         f"cond {_num(summary['jacobian_condition'])}",
-        f"robots stopped {summary['stop_confirmed']}",
+        f"robots stopped {stop_text(summary)}",
     ]
     print("\n".join(lines), file=stream, flush=True)
 

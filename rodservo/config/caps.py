@@ -23,7 +23,7 @@ run_time_s             1800 s      28800 s      loop.max_seconds (and ``run --ma
 =====================  ==========  ===========  =====================================================
 
 Floors (`check_stop_bound`): every value that sets how fast an arm stops (robot.ur5.stop_deceleration,
-robot.ur5.acceleration; for the fake driver robot.arms[].acceleration) must bring an arm at its
+robot.ur5.acceleration for the ur5 driver; robot.arms[].acceleration for the fake driver) must bring an arm at its
 saturation speed to rest within robot.stop_timeout_s less 0.1 s (the stop command's own time to
 reach the arm): a deceleration of 1e-6 would "stop" an arm in days.
 
@@ -132,8 +132,10 @@ def _decelerations(cfg: "Config") -> Iterator[tuple[str, str, float, float, str]
     """(key, arm, deceleration, the arm's top speed it must stop from, unit) for every value that
     sets how fast an arm stops: robot.ur5.stop_deceleration (the stop) and robot.ur5.acceleration
     (every zero speedL: a hold, a command not renewed; speedL decelerates the rotation at the same
-    value, rad/s^2) for the ur5 driver's arms; robot.arms[].acceleration for the fake driver's."""
-    ur5 = cfg.robot.blocks.get("ur5")
+    value, rad/s^2) for the ur5 driver's arms; robot.arms[].acceleration for the fake driver's (each
+driver's values where that driver runs: a dry run's sim arms stop as the config's real ones would
+not, so `rodservo run` on the arms refuses what `--driver sim` accepts)."""
+    ur5 = cfg.robot.blocks.get("ur5") if cfg.robot.driver == "ur5" else None
     for i, arm in enumerate(cfg.robot.arms):
         sat = arm.saturation
         if ur5 is not None:

@@ -156,18 +156,25 @@ def _take(address: str, where: str) -> ArmLock:
     import fcntl
 
     path = lock_dir() / lock_file_name(address)
+    flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC
+    created = False
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o444)
+        try:
+            fd = os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o444)
+            created = True
+        except FileExistsError:
+            fd = os.open(path, flags)
     except OSError as exc:
         hint = " (a symlink planted there?)" if exc.errno == errno.ELOOP else ""
         raise LockDirError(f"{where}: cannot open its lock file {path} ({_why(exc)}){hint}") from None
     try:
         st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise LockDirError(f"{where}: its lock file {path} is not a regular file; remove it")
-        if st.st_uid == os.geteuid() and stat.S_IMODE(st.st_mode) != 0o444:
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            raise LockDirError(f"{where}: its lock file {path} is not a plain file of its own (a link planted "
+                               f"there?); remove it")
+        if created:
             try:
-                os.fchmod(fd, 0o444)  # other users' runs must be able to open it, to be refused by it
+                os.fchmod(fd, 0o444)  # whatever the umask: other users' runs must open it, to be refused by it
             except OSError:
                 pass
         try:

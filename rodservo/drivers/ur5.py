@@ -784,13 +784,16 @@ class UR5Driver(RobotDriver):
 
     def arm_speeds(self) -> dict[str, tuple[float, float]]:
         """Each arm's measured TCP speed (``actual_TCP_speed``: linear, angular) from its worker's
-        newest state; NaN for an arm whose worker is gone or not answering (no fresh state)."""
+        newest state; NaN for an arm whose worker is gone or not answering, or whose controller
+        time stamp stopped advancing (no fresh state: the speed is unknown)."""
         out = {}
         now = time.monotonic()
         for arm in self._arms:
             s = _read_block(arm.st) if arm.st is not None else None
             alive = arm.proc is not None and arm.proc.is_alive()
-            if s is None or not s[S_HAVE_STATE] or not alive or now - s[S_HEARTBEAT] > self.ucfg.call_timeout_s:
+            stale = now - s[S_HEARTBEAT] > self.ucfg.call_timeout_s or now - s[S_TS_ADVANCED] > self.ucfg.stale_timeout_s \
+                if s is not None else True
+            if s is None or not s[S_HAVE_STATE] or not alive or stale or int(s[S_PHASE]) != PHASE_READY:
                 out[arm.name] = (math.nan, math.nan)
             else:
                 out[arm.name] = (float(s[S_V_LINEAR]), float(s[S_V_ANGULAR]))
