@@ -394,9 +394,11 @@ def test_a_non_finite_pose_is_a_controller_fault_in_one_line(make_pair, tmp_path
             p.kill()
             p.wait()
     res = subprocess.CompletedProcess(p.args, p.returncode, out, err)
-    _assert_one_line(res, 1, "arm 'left'", "controller fault: non-finite TCP pose")
+    line = _assert_one_line(res, 1, "arm 'left'", "controller fault: non-finite TCP pose")
     stops = pair.commands("right", "speedStop", since=t_fault)
     assert stops and stops[0]["mono"] - t_fault < BOUND_S
+    assert not _motion(pair, "right", since=stops[0]["mono"])
+    print(f"non-finite pose: right arm speedStop {(stops[0]['mono'] - t_fault) * 1000:.0f} ms after the fault; {line}")
 
 
 @needs_ur_rtde
@@ -404,7 +406,8 @@ def test_an_unsupported_controller_version_is_one_line_and_stops_the_other_arm(m
     pair = make_pair(extra={"left": ["--controller-version", "5.0.0.0"]})
     p = subprocess.run(_run_argv(pair, tmp_path, "run"), capture_output=True, text=True, timeout=150, env=_env(),
                        cwd=tmp_path)
-    _assert_one_line(p, 1, "arm 'left'", "controller software 5.0.0.0 is not supported")
+    line = _assert_one_line(p, 1, "arm 'left'", "controller software 5.0.0.0 is not supported")
+    print(line)
     assert "reconnecting" not in p.stderr.lower() and "segmentation" not in p.stderr.lower(), p.stderr[-2000:]
     assert not pair.commands("left"), "the library never reached the unsupported controller"
     right = [c["name"] for c in pair.commands("right")]

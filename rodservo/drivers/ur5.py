@@ -36,6 +36,14 @@ Layers that stop the arm when something goes wrong:
    not running, or that is protective- or emergency-stopped is reported unhealthy by
    ``read()`` with a one-line reason; the loop then stops both arms and exits 1.
 
+Before a worker starts, `connect()` takes each arm's ownership lock (`rodservo.drivers.ownership`:
+one process per controller, refused with the holder's pid and command line) and each worker asks
+the controller's software version over RTDE before ur_rtde touches it (`controller_version`;
+an unsupported one is one line, not a crashed worker). A connect that fails for one arm stops
+the arms that did connect (speedStop, stopScript through their workers). The worker also
+reads ``actual_TCP_speed``: `arm_speeds()` is what the loop verifies each stop with. A pose the
+controller reports non-finite makes the arm unhealthy ("controller fault").
+
 Health verdicts latch (`rodservo.drivers.health.HealthLatch`): once an arm was unhealthy it stays
 so until ``connect()`` again (``reconnect()`` builds new workers and new interfaces; the library's
 own reconnect is not used).
@@ -262,7 +270,9 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
     try:  # the controller's software first, before the library touches it
         problem = version_problem(controller_version(host, float(ucfg["connect_timeout_s"]) + 1.0))
     except OSError as exc:
-        problem = f"no RTDE server answering at {host}:{RTDE_PORT} ({(exc.strerror or str(exc) or type(exc).__name__).lower()})"
+        problem = (f"no RTDE server answering at {host}:{RTDE_PORT} "
+                   f"({(exc.strerror or str(exc) or type(exc).__name__).lower()}); verify the IP address and that "
+                   f"the controller is on")
     except ValueError as exc:
         problem = f"not an RTDE server at {host}:{RTDE_PORT} ({exc})"
     if problem:
@@ -574,8 +584,9 @@ class UR5Driver(RobotDriver):
         self.start_envelope_pending = True
 
     def reconnect(self) -> None:
-        """New workers, new ur_rtde interfaces (the library's own reconnect is not used)."""
-        self.disconnect()
+        """New workers, new ur_rtde interfaces (the library's own reconnect is not used); the arms'
+        locks stay held in between."""
+        self._shutdown_workers()
         self.connect()
 
     def disconnect(self) -> None:
