@@ -296,6 +296,13 @@ def test_a_start_outside_the_envelope_is_refused_before_any_motion(left, words, 
         names = [c["name"] for c in pair.commands(arm)]
         assert "stopScript" in names, names  # the control scripts were ended on the way out
     assert pair["left"].status()["pose"][0] == pytest.approx(left[0], abs=1e-9)
+    # `rodservo check` lists the same check, by the same function, as a FAIL
+    c = subprocess.run([sys.executable, "-m", "rodservo.cli", "check", "--config", str(CONFIG), "--no-camera", "--json",
+                        "--arm-host", f"left={pair.hosts['left']}", "--arm-host", f"right={pair.hosts['right']}"],
+                       capture_output=True, text=True, timeout=120, env=_env(), cwd=tmp_path)
+    assert c.returncode == 1, c.stderr[-2000:]
+    fails = [r["check"] for r in json.loads(c.stdout)["checks"] if r["status"] == "FAIL"]
+    assert words in fails, fails
 
 
 # --- 5: a stall stops the run -----------------------------------------------------------------------
