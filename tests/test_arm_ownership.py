@@ -178,6 +178,43 @@ def test_lock_files_are_never_written_and_planted_links_are_refused(tmp_path, mo
 
 
 @needs_ur_rtde
+def test_a_second_driver_is_refused_before_it_connects_and_the_first_keeps_commanding(make_pair):
+    from rodservo.drivers.ur5 import UR5Driver
+
+    pair = make_pair()
+    first = UR5Driver(robot_config(pair.hosts))
+    first.connect()
+    try:
+        scripts = len(pair["left"].records("script"))
+        second = UR5Driver(robot_config({"left": f"::ffff:{pair.hosts['left']}", "right": pair.hosts["right"]}))
+        t0 = time.monotonic()
+        with pytest.raises(ownership.ArmInUse, match=rf"arm 'left' \(controller ::ffff:{pair.hosts['left']}\): in use by "
+                                                     rf"this process"):
+            second.connect()
+        assert time.monotonic() - t0 < 1.0  # refused at once, before any worker started
+        second.disconnect()
+        assert len(pair["left"].records("script")) == scripts
+        cmd = np.array([0.005, 0.0, 0.0, 0.0, 0.005, 0.0])
+        for _ in range(10):
+            assert np.array_equal(first.send(cmd), cmd)
+            time.sleep(1 / 30)
+        state = first.read()
+        assert state.healthy, state.fault_reason
+        assert first.stop(0.5)
+    finally:
+        first.disconnect()
+    assert ownership.owner_of(pair.hosts["left"]) is None and ownership.owner_of(pair.hosts["right"]) is None
+
+
+def test_controller_versions():
+    from rodservo.drivers.ur5 import version_problem
+
+    assert version_problem((3, 15, 7, 106331)) == "" and version_problem((5, 17, 3, 0)) == ""
+    for v in ((3, 4, 0, 0), (5, 0, 0, 0), (10, 7, 0, 0), (1, 8, 0, 0)):
+        assert "is not supported" in version_problem(v), v
+
+
+@needs_ur_rtde
 def test_check_reports_the_owner_and_touches_nothing(make_pair, tmp_path):
     """`rodservo check` on arms another process holds: a FAIL naming it; the check opened no
     connection to the controllers (their records are empty)."""
