@@ -82,3 +82,53 @@ def test_pose_violation_messages(cfg):
     assert lim.pose_violation(r) == ""
     r[4] = 1.0
     assert "outside workspace" in lim.pose_violation(r)
+
+
+def _state(cfg, poses):
+    from rodservo.drivers.base import ArmState, RobotState
+
+    return RobotState(tuple(ArmState(a.name, np.asarray(p, float), 1.0) for a, p in zip(cfg.robot.arms, poses)), 0.0)
+
+
+def test_start_envelope_is_the_box_the_start_pose_and_the_gripper_distance(cfg):
+    """The one start-envelope function (`rodservo check` lists it, the loop refuses a start by it)."""
+    from rodservo.drivers.base import StartRefused, refuse_outside_envelope, start_envelope
+    from rodservo.drivers.registry import limits_for
+
+    limits = limits_for(cfg)
+    ok = start_envelope(cfg, _state(cfg, [a.start_pose for a in cfg.robot.arms]), limits)
+    assert [c.what for c in ok] == ["arm 'left' pose inside its workspace", "arm 'left' distance from start_pose",
+                                    "arm 'right' pose inside its workspace", "arm 'right' distance from start_pose",
+                                    "gripper distance"] and all(c.ok for c in ok)
+    cases = [([[0.80, 0, 0], [0.35, 0, 0]], "arm 'left' pose inside its workspace"),
+             ([[0.35, 0.02, 0], [0.35, 0, 0]], "arm 'left' distance from start_pose"),
+             ([[0.35, 0, 0], [0.35, 0, 0.2]], "arm 'right' distance from start_pose"),
+             ([[np.nan, 0, 0], [0.35, 0, 0]], "arm 'left' pose")]
+    for poses, what in cases:
+        bad = [c for c in start_envelope(cfg, _state(cfg, poses), limits) if not c.ok]
+        assert bad and bad[0].what == what, (poses, bad)
+        with pytest.raises(StartRefused, match=rf"refusing to start: {what}") as info:
+            refuse_outside_envelope(cfg, _state(cfg, poses), limits)
+        assert info.value.exit_code == 2
+    cfg.robot.gripper_distance = [0.41, 0.47]  # the start poses' 0.40 m is now too short
+    bad = [c.what for c in start_envelope(cfg, _state(cfg, [a.start_pose for a in cfg.robot.arms]), limits_for(cfg))
+           if not c.ok]
+    assert bad == ["gripper distance"]
+
+
+def test_stop_bound_floors_each_driver_s_decelerations():
+    from rodservo.config import config_from_mapping
+    from rodservo.errors import ConfigError
+
+    base = {"robot": {"driver": "ur5", "arms": [{"name": "left", "host": "10.0.0.1"},
+                                                {"name": "right", "host": "10.0.0.2", "base_pose": [0.55, 0, 3.14]}]}}
+    config_from_mapping(base)  # the defaults stop 0.1 rad/s at 0.25 rad/s^2 in 0.4 s: inside 0.5 s less 0.1 s
+    for ur5, word in (({"stop_deceleration": 1e-6}, "stop_deceleration"), ({"acceleration": 0.2}, "acceleration")):
+        with pytest.raises(ConfigError, match=rf"robot\.ur5\.{word}: .* allowed: at least 0\.25"):
+            config_from_mapping({"robot": {**base["robot"], "ur5": ur5}})
+    config_from_mapping({"robot": {**base["robot"], "ur5": {"acceleration": 0.2}, "stop_timeout_s": 0.6}})
+    fake = {"robot": {"driver": "fake", "arms": [{"name": "left", "acceleration": [0.1, 0.01]},
+                                                 {"name": "right", "base_pose": [0.55, 0, 3.14]}]}}
+    with pytest.raises(ConfigError, match=r"robot\.arms\[0\]\.acceleration\[1\]: 0\.01 stops arm 'left'"):
+        config_from_mapping(fake)
+    config_from_mapping({"robot": {**fake["robot"], "driver": "sim"}})  # the sim's arms: not a real stop
