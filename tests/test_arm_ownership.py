@@ -302,12 +302,15 @@ def test_a_stop_that_cannot_be_measured_is_not_confirmed():
         try:
             loop = Loop(cfg, rig.robot, rig.camera, Push(15), RealClock())
             if freeze:
-                loop.on_cycle = lambda lp, view: rig.robot.inject("left", "frozen") if lp.cycles == 14 else None
+                # from the first cycle on (whatever then ends the run on this busy machine, the left
+                # arm's state is frozen when the stop is verified)
+                loop.on_cycle = lambda lp, view: rig.robot.inject("left", "frozen") if lp.cycles == 1 else None
             res = loop.run()
         finally:
             rig.robot.disconnect()
             rig.camera.disconnect()
         stop = res.summary["stop"]
+        assert res.summary["cycles"] >= 1
         assert res.summary["stop_confirmed"] is confirmed, (res.summary["reason"], stop)
         if freeze:
             assert stop["arms"]["left"]["still_after_s"] is None and stop["arms"]["left"]["speed_m_s"] is None
