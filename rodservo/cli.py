@@ -18,7 +18,7 @@ from rodservo.signals import early_signals
 
 COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
-    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation)",
+    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation, photos)",
     "check": "pre-flight: connect to arms and camera, move nothing",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",
     "collect": "collect training centerlines from random motions",
@@ -40,6 +40,7 @@ BENCHES = {
     "occlusion": "centerline error with part of the rod hidden",
     "robustness": "control success per camera effect and rig/model mismatch (simulated webcam)",
     "segmentation": "centerline under lighting gradients, shadows, dimming, MJPG; hard frames",
+    "photos": "the first-day path (tune, cold, warm) on a folder of labelled real photographs",
 }
 
 

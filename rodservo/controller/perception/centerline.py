@@ -89,6 +89,9 @@ class CenterlineResult:
     mask: np.ndarray | None = None  # ROI-sized uint8 mask (image pipeline only)
     timings: dict = field(default_factory=dict)  # step → seconds
     timestamp: float | None = None
+    clutter: np.ndarray | None = None  # ROI-sized uint8 mask of the pieces off the rod's path (ignored)
+    clutter_pieces: int = 0  # how many pieces of clutter (not on the path between the markers)
+    junctions: list = field(default_factory=list)  # [(u, v, angle_deg, piece)] where clutter touches the rod
 
 
 @dataclass
@@ -475,7 +478,8 @@ def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_ha
                       max_gap_px: float = 4.0, max_turn: float = 100.0, max_jump_px: float = 25.0,
                       width_tolerance: float = 0.6, max_hidden_fraction: float = 0.0,
                       occluder_explains: bool | None = None,
-                      max_width_px: float | None = None) -> tuple[bool, str, float]:
+                      max_width_px: float | None = None,
+                      skip_local: np.ndarray | None = None) -> tuple[bool, str, float]:
     """(valid, reason, confidence) for a SOM fit. Checks, in order: area, width against
     `max_width_px` (a mask far wider than any rod: a shadow or the table taken for it), gaps,
     folds / self-crossing, length against `expected_length`, width against
@@ -494,7 +498,10 @@ def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_ha
     confidence = support × margin: support = fraction of the chain seen on rod pixels
     (`fit.support`: 1.0 unoccluded, ~0.8 with a fifth hidden); margin = the smallest score of
     the checks (gap, turn, length, width, jump), each 1 while the value is under half its bound,
-    falling to 0.5 at the bound (a valid but borderline frame is not trusted fully)."""
+    falling to 0.5 at the bound (a valid but borderline frame is not trusted fully).
+
+    `skip_local` (N bool, raw nodes): nodes left out of the local width check: where another
+    object crosses the rod (its pixels within the rod's band widen the mask there)."""
     pts = fit.points
     scores = []
     if fit.area < min_area:
@@ -550,6 +557,8 @@ def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_ha
         if fit.hidden is not None:
             near = np.convolve(fit.hidden.astype(float), np.ones(5), mode="same") > 0
             ok &= ~near
+        if skip_local is not None and len(skip_local) == n:
+            ok &= ~skip_local
         if ok.sum() >= 3:
             ref = 2.0 * expected_half_width if expected_half_width else float(np.median(w[ok]))
             what = "expected" if expected_half_width else "along the rest of the chain"

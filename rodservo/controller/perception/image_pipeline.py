@@ -52,8 +52,9 @@ import numpy as np
 from rodservo.config.perception_schema import PerceptionConfig
 from rodservo.controller.perception.centerline import (CenterlineResult, _margin, assess_centerline, chain_band,
                                                        mask_outside_chain, mask_points, orient_chain, som_fit)
+from rodservo.controller.perception.rodpath import marker_path, split
 from rodservo.controller.perception.segmentation import channel_image, marker_blobs, marker_mask, normalised_mask
-from rodservo.geometry import polyline_length
+from rodservo.geometry import polyline_length, resample_polyline
 
 _perf = time.perf_counter
 
@@ -210,6 +211,7 @@ class ImagePipeline:
         by an occluder; whether that gap is acceptable is for the checks to say."""
         if self._kernel is not None:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
+        self._opened = mask  # (the whole mask after the opening: `_attempt_path` picks the rod out of it)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         if len(contours) <= 1:
             return mask, len(contours)
@@ -344,10 +346,10 @@ class ImagePipeline:
             tm["total"] = _perf() - t0
             return self._result(f"no rod: mask area {len(pts)} px < {v.min_area_px}", markers, roi, mask, tm,
                                 timestamp, area=len(pts))
-        if pieces > v.max_components:
-            tm["total"] = _perf() - t0
-            return self._result(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
-                                timestamp, area=len(pts))
+        if pieces > v.max_components:  # the rod is the piece that joins the markers; the rest is clutter
+            simple = self._result(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
+                                  timestamp, area=len(pts))
+            return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp, simple)
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
         u0, v0, u1, v1 = roi
         bg = self.background
@@ -357,6 +359,8 @@ class ImagePipeline:
                                                     occlusion=occl, explain=explain)
         if ok:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
+        if ok:
+            ok, reason, conf = self._check_reach(fit.points, markers, reason, conf)
         if ok and self.expected_end_marker is not None and v.max_end_shift_px is not None:
             shift = np.abs(self._end_marker(fit.points, markers) - self.expected_end_marker)
             k = int(np.argmax(shift))
@@ -367,10 +371,114 @@ class ImagePipeline:
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
-        return CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf, support=float(fit.support),
-                                length_px=polyline_length(fit.points), area_px=fit.area,
-                                half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=mask,
-                                timings=tm, timestamp=timestamp)
+        result = CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf,
+                                  support=float(fit.support), length_px=polyline_length(fit.points), area_px=fit.area,
+                                  half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=mask,
+                                  timings=tm, timestamp=timestamp)
+        if ok or pieces > v.max_components or fit.hidden is not None:
+            return result
+        return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp, result)
+
+    def _reach(self) -> float:
+        """How far from its marker a rod end may lie [px] (learned distance + shift, else the bound)."""
+        v = self.cfg.validity
+        if self.expected_end_marker is not None and v.max_end_shift_px is not None:
+            return float(self.expected_end_marker.max() + v.max_end_shift_px + 4.0)
+        return float(v.max_end_distance_px)
+
+    def _check_reach(self, points, markers, reason, conf) -> tuple[bool, str, float]:
+        """The rod is what joins the markers: each chain end within `_reach` of its marker."""
+        d = self._end_marker(points, markers)
+        k = int(np.argmax(d))
+        reach = self._reach()
+        if d[k] > reach:
+            return False, (f"{'right' if k == 0 else 'left'} end of the chain at ({points[0 if k == 0 else -1][0]:.0f}, "
+                           f"{points[0 if k == 0 else -1][1]:.0f}) is {d[k]:.0f} px from its marker (max {reach:.0f}): "
+                           "not the rod that joins the markers"), 0.0
+        return True, reason, conf
+
+    def _attempt_path(self, image, markers, warm, roi, tm, t0, t3, timestamp, simple) -> CenterlineResult:
+        """The rod as the path through the mask that joins the markers (`rodpath`); the rest of
+        the mask is clutter. Used when the mask is in several pieces, or one piece that is not
+        the rod alone. `simple` = the plain attempt's (invalid) result."""
+        v, c = self.cfg.validity, self.cfg
+        mask = self._opened
+        off = roi[:2]
+        rp = marker_path(mask, off, markers, self._reach(), scale=2)
+        if rp.path is None:
+            tm["total"] = _perf() - t0
+            if simple.points is not None and "pieces" not in simple.reason:
+                return simple
+            return self._result(f"rod mask in pieces, and {rp.reason}", markers, roi, mask, tm, timestamp,
+                                area=cv2.countNonZero(mask))
+        path = rp.path
+        plen = polyline_length(path)
+        hw = self.expected_half_width
+        if hw is None:  # the rod's width from the mask along the path (clutter crossing it adds little)
+            near = cv2.countNonZero(cv2.bitwise_and(mask, chain_band(mask.shape, path, off, 12.0)))
+            hw = float(np.clip(0.5 * near / max(plen, 1.0), 1.0, 0.5 * v.max_width_px))
+        min_piece = max(int(c.opening_px) ** 2 * 3, 12)
+        sel = split(mask, path, off, 1.6 * hw + 3.0, min_piece)
+        pts = mask_points(sel.rod, off)
+        if len(pts) < v.min_area_px:
+            tm["total"] = _perf() - t0
+            return self._result(f"no rod: {len(pts)} px along the path between the markers < {v.min_area_px}",
+                                markers, roi, sel.rod, tm, timestamp, area=len(pts))
+        s = c.som
+        fit = som_fit(pts, c.n_points, resample_polyline(path, c.n_points), warm_iterations=4,
+                      max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
+                      end_correction=s.end_correction, end_inset=s.end_inset,
+                      expected_half_width=self.expected_half_width)
+        hw2 = self.expected_half_width or fit.half_width
+        sel = split(mask, fit.points, off, hw2 + 2.0, min_piece)
+        pts = mask_points(sel.rod, off)
+        if len(pts) < v.min_area_px:
+            tm["total"] = _perf() - t0
+            return self._result(f"no rod: {len(pts)} px along the path between the markers < {v.min_area_px}",
+                                markers, roi, sel.rod, tm, timestamp, area=len(pts))
+        prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
+        fit, ok, reason, conf = self._fit_and_check(pts, fit.points, markers[0], prev, iterations=2,
+                                                    junctions=sel.junctions)
+        if ok:
+            ok, reason, conf = self._check_junctions(sel)
+        if ok:
+            ok, reason, conf2 = self._check_mask(sel.rod, roi, fit, conf)
+            conf = min(conf, conf2)
+        if ok:
+            ok, reason, conf = self._check_reach(fit.points, markers, reason, conf)
+        if ok and self.expected_end_marker is not None and v.max_end_shift_px is not None:
+            shift = np.abs(self._end_marker(fit.points, markers) - self.expected_end_marker)
+            k = int(np.argmax(shift))
+            if shift[k] > v.max_end_shift_px:
+                ok, conf = False, 0.0
+                reason = (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
+                          f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped")
+        t4 = _perf()
+        tm["som"] = t4 - t3
+        tm["total"] = t4 - t0
+        return CenterlineResult(points=fit.points, valid=ok, reason=reason, confidence=conf,
+                                support=float(fit.support), length_px=polyline_length(fit.points), area_px=fit.area,
+                                half_width_px=fit.half_width, warm=warm, markers=markers, roi=roi, mask=sel.rod,
+                                timings=tm, timestamp=timestamp, clutter=sel.clutter,
+                                clutter_pieces=sel.clutter_pieces, junctions=sel.junctions)
+
+    def _check_junctions(self, sel) -> tuple[bool, str, float]:
+        """Clutter that touches the rod must leave its course clear: no object meeting it at a
+        shallow angle, no piece touching it in two places apart."""
+        v = self.cfg.validity
+        for u, vv, ang, _ in sel.junctions:
+            if ang < v.min_crossing_deg:
+                return False, (f"another object meets the rod at ({u:.0f}, {vv:.0f}) at {ang:.0f} deg (min "
+                               f"{v.min_crossing_deg:g}): cannot tell which of the two is the rod"), 0.0
+        by_piece: dict = {}
+        for u, vv, _, lab in sel.junctions:
+            by_piece.setdefault(lab, []).append((u, vv))
+        for places in by_piece.values():
+            if len(places) >= 2:
+                (u1, v1), (u2, v2) = places[0], places[-1]
+                return False, (f"one object touches the rod at ({u1:.0f}, {v1:.0f}) and at ({u2:.0f}, {v2:.0f}): "
+                               "the rod over itself, or another path between the markers"), 0.0
+        return True, "", 1.0
 
     __call__ = extract
 
@@ -408,9 +516,11 @@ class ImagePipeline:
         """(2,) distances: first chain point ↔ right marker, last ↔ left marker [px]."""
         return np.array([np.hypot(*(points[0] - markers[0])), np.hypot(*(points[-1] - markers[1]))])
 
-    def _fit_and_check(self, pts, init, right_marker, prev, occlusion=False, explain=None):
+    def _fit_and_check(self, pts, init, right_marker, prev, occlusion=False, explain=None, iterations=None,
+                       junctions=None):
         c, v, s = self.cfg, self.cfg.validity, self.cfg.som
-        fit = som_fit(pts, c.n_points, init, warm_iterations=s.warm_iterations, cold_iterations=s.cold_iterations,
+        fit = som_fit(pts, c.n_points, init, iterations=iterations, warm_iterations=s.warm_iterations,
+                      cold_iterations=s.cold_iterations,
                       max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
                       end_correction=s.end_correction, end_inset=s.end_inset, occlusion=occlusion,
                       support_radius=(self.expected_half_width + v.max_gap_px) if self.expected_half_width else None,
@@ -429,12 +539,18 @@ class ImagePipeline:
         explains = None
         if fit.hidden is not None and explain is not None and fit.point_support is not None:
             explains = explain(fit.points[~fit.point_support])
+        skip = None
+        if junctions:  # nodes where another object crosses: left out of the local width check
+            hw = self.expected_half_width or fit.half_width
+            j = np.array([[u, vv] for u, vv, _, _ in junctions], float)
+            d = np.sqrt(((fit.nodes[:, None, :] - j[None, :, :]) ** 2).sum(-1)).min(axis=1)
+            skip = d < 4.0 * hw + 6.0
         ok, reason, conf = assess_centerline(
             fit, expected_length=self.expected_length, expected_half_width=self.expected_half_width,
             previous=prev, min_area=v.min_area_px, length_tolerance=v.length_tolerance, max_gap_px=v.max_gap_px,
             max_turn=v.max_turn_deg, max_jump_px=v.max_jump_px,
             max_hidden_fraction=v.max_hidden_fraction if occlusion else 0.0, occluder_explains=explains,
-            width_tolerance=v.width_tolerance, max_width_px=v.max_width_px)
+            width_tolerance=v.width_tolerance, max_width_px=v.max_width_px, skip_local=skip)
         return fit, ok, reason, conf
 
     @staticmethod
@@ -454,6 +570,10 @@ class ImagePipeline:
                 sub = out[v0:v1, u0:u1]
                 on = result.mask > 0
                 sub[on] = (0.5 * sub[on] + 0.5 * np.array([0, 200, 0])).astype(np.uint8)
+            if result.clutter is not None and result.clutter.shape == (v1 - v0, u1 - u0):
+                sub = out[v0:v1, u0:u1]
+                on = result.clutter > 0  # ignored pieces: orange
+                sub[on] = (0.5 * sub[on] + 0.5 * np.array([0, 140, 255])).astype(np.uint8)
             cv2.rectangle(out, (u0, v0), (u1 - 1, v1 - 1), (255, 128, 0), 1)
         if result.markers is not None:
             for i, m in enumerate(np.asarray(result.markers).reshape(-1, 2)):
@@ -471,6 +591,8 @@ class ImagePipeline:
         text = "valid" if result.valid else f"INVALID: {result.reason}"
         if result.valid:
             text += f"  conf {result.confidence:.2f}  seen {result.support * 100:.0f}%  L {result.length_px:.0f}px"
+            if result.clutter_pieces:
+                text += f"  clutter {result.clutter_pieces} ignored"
         if "total" in result.timings:
             text += f"  {result.timings['total'] * 1e3:.1f} ms"
         text = text[:100]

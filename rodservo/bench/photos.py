@@ -1,0 +1,306 @@
+"""`rodservo bench photos DIR`: the first-day path on labelled real photographs.
+
+The folder holds photographs in the format of the public cables dataset (De Gregorio et al.,
+`github:m4nh/cables_dataset`), which a lab can also write for frames of its own rig:
+
+- ``NAME.jpg`` (or .png): the photograph, BGR, any size;
+- ``NAME.txt``: one line per cable, ``n x0 y0 x1 y1 … x(n-1) y(n-1)``: the cable's centerline as a
+  polyline of n points in pixels (u right, v down), from one end to the other;
+- ``NAME_mask_K.png`` (optional): the pixels of cable K (row K of the .txt, from 0), non-zero on
+  the cable. Without masks a cable's clutter class comes from the other polylines.
+
+For each cable whose ends lie in the frame and are at least half its length apart (as the rig
+holds a rod), two red marker discs (radius 9 px) are painted 30 px beyond its ends along the end
+tangents, where the rig's markers sit beside the grippers; cables whose markers would leave
+the frame are skipped. Then, as a new user would: `perception.tuning.tune` on the frame (what
+`rodservo snapshot --tune` does), a cold extraction with the proposed settings (a fresh
+pipeline) and a warm one (the same pipeline, the next frame). Each is scored against the label:
+*right* (mean symmetric distance between the chain and the labelled polyline ≤ 3 px), *refused*
+(tune failed or the centerline is invalid: safe) or *wrong* (valid and farther off: the outcome
+that must never happen). A case is right when tune, the cold and the warm extraction all are;
+wrong when either extraction is. Cables are *clean* when no other cable lies within 20 px of
+the path, *cluttered* otherwise.
+
+Printed: counts per class, tune's success on clean cables, the median error of the right ones,
+the refusal reasons, and frame → centerline p50 / p99 (cold and warm, the pipeline's own
+`timings['total']`).
+"""
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rodservo.errors import ConfigError
+
+MARKER_RADIUS = 9
+MARKER_OFFSET = 30.0
+CLEAN_PX = 20
+RIGHT_PX = 3.0
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("dir", metavar="DIR", help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
+    parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
+    parser.add_argument("--json", default=None, help="also write the figures and each case to this JSON file")
+    parser.add_argument("--verbose", action="store_true", help="print one line per case")
+
+
+def read_labels(path: Path) -> list[np.ndarray]:
+    """The polylines of a label file: [(n, 2) float array] per line; raises ConfigError on a bad line."""
+    out = []
+    for i, line in enumerate(path.read_text().splitlines()):
+        vals = line.split()
+        if not vals:
+            continue
+        try:
+            n = int(vals[0])
+            xy = np.array([float(x) for x in vals[1:]], float)
+        except ValueError:
+            raise ConfigError(f"{path}:{i + 1}: not numbers; expected 'n x0 y0 ... x(n-1) y(n-1)'") from None
+        if n < 2 or len(xy) != 2 * n:
+            raise ConfigError(f"{path}:{i + 1}: {len(xy)} coordinates for n = {n}; expected 2n, n >= 2")
+        out.append(xy.reshape(n, 2))
+    return out
+
+
+def photographs(folder: Path) -> list[tuple[Path, Path]]:
+    """[(image, labels)] of the folder, sorted by name."""
+    if not folder.is_dir():
+        raise ConfigError(f"bench photos: {folder} is not a folder")
+    pairs = []
+    for img in sorted(folder.iterdir()):
+        if img.suffix.lower() in (".jpg", ".jpeg", ".png") and "_mask" not in img.stem:
+            txt = img.with_suffix(".txt")
+            if txt.is_file():
+                pairs.append((img, txt))
+    if not pairs:
+        raise ConfigError(f"bench photos: no NAME.jpg / NAME.png with a NAME.txt label file in {folder}")
+    return pairs
+
+
+def polyline_length(p: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def end_tangent(p: np.ndarray, end: int, back_px: float = 15.0) -> np.ndarray:
+    """Unit vector pointing out of the polyline at `end` (0 or -1), from the point ~`back_px` inside."""
+    q = p if end == 0 else p[::-1]
+    acc, k = 0.0, 1
+    while k < len(q) - 1:
+        acc += float(np.linalg.norm(q[k] - q[k - 1]))
+        if acc >= back_px:
+            break
+        k += 1
+    d = q[0] - q[k]
+    n = float(np.hypot(*d))
+    return d / n if n > 1e-9 else np.array([1.0, 0.0])
+
+
+def marker_positions(p: np.ndarray) -> np.ndarray:
+    """(2, 2): the marker centres `MARKER_OFFSET` px beyond each end along its tangent."""
+    return np.array([p[0] + MARKER_OFFSET * end_tangent(p, 0), p[-1] + MARKER_OFFSET * end_tangent(p, -1)])
+
+
+def paint_markers(image: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """A copy of the image with red discs (radius `MARKER_RADIUS`, anti-aliased) at `markers`."""
+    out = image.copy()
+    for m in markers:
+        cv2.circle(out, (int(round(m[0] * 16)), int(round(m[1] * 16))), MARKER_RADIUS * 16, (30, 30, 215), -1,
+                   cv2.LINE_AA, 4)
+    return out
+
+
+def usable(p: np.ndarray, size) -> tuple[bool, str]:
+    """Whether the rig could hold this cable: ends in the frame, at least half the length apart,
+    both markers inside the frame."""
+    w, h = size
+    inside = lambda q, m=0.0: m <= q[0] < w - m and m <= q[1] < h - m  # noqa: E731
+    if not (inside(p[0]) and inside(p[-1])):
+        return False, "an end out of the frame"
+    if np.hypot(*(p[0] - p[-1])) < 0.5 * polyline_length(p):
+        return False, "ends closer than half the length"
+    if not all(inside(m, MARKER_RADIUS + 1) for m in marker_positions(p)):
+        return False, "a marker would leave the frame"
+    return True, ""
+
+
+def _dense(p: np.ndarray, step: float = 1.0) -> np.ndarray:
+    from rodservo.geometry import resample_polyline
+
+    n = max(2, int(np.ceil(polyline_length(p) / step)) + 1)
+    return resample_polyline(p, n)
+
+
+def _dist_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of each point of `a` to the polyline `b` (densely resampled)."""
+    bd = _dense(b, 0.5)
+    d2 = ((a[:, None, :] - bd[None, :, :]) ** 2).sum(-1)
+    return np.sqrt(d2.min(axis=1))
+
+
+def symmetric_error(chain: np.ndarray, label: np.ndarray) -> float:
+    """Mean symmetric distance [px]: the mean of (chain points → label) and (label points → chain)."""
+    c, lab = _dense(chain, 2.0), _dense(label, 2.0)
+    return 0.5 * (float(_dist_to(c, label).mean()) + float(_dist_to(lab, chain).mean()))
+
+
+def is_clean(k: int, labels: list[np.ndarray], masks: dict[int, np.ndarray], size) -> bool:
+    """No other cable within `CLEAN_PX` of cable k's path (its mask pixels, or its polyline)."""
+    w, h = size
+    path = np.zeros((h, w), np.uint8)
+    cv2.polylines(path, [np.round(labels[k]).astype(np.int32).reshape(-1, 1, 2)], False, 255, 1)
+    near = cv2.dilate(path, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * CLEAN_PX + 1,) * 2)) > 0
+    for j, other in enumerate(labels):
+        if j == k:
+            continue
+        if j in masks:
+            if np.any(near & (masks[j] > 0)):
+                return False
+        else:
+            q = np.round(other).astype(int)
+            ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+            if np.any(near[q[ok, 1], q[ok, 0]]):
+                return False
+    return True
+
+
+def score(result, label: np.ndarray) -> tuple[str, float | None, str]:
+    """(right / refused / wrong, error px or None, reason)."""
+    if not result.valid or result.points is None:
+        return "refused", None, result.reason
+    e = symmetric_error(result.points, label)
+    return ("right" if e <= RIGHT_PX else "wrong"), e, ""
+
+
+def run_case(image: np.ndarray, label: np.ndarray) -> dict:
+    """tune → cold → warm on the frame with the markers painted; the case's verdict and figures."""
+    from rodservo.controller.perception.image_pipeline import ImagePipeline
+    from rodservo.controller.perception.tuning import TuneError, tune
+
+    h, w = image.shape[:2]
+    frame = paint_markers(image, marker_positions(label))
+    case = {"tune": "ok", "verdict": None, "reason": "", "errors": {}, "times_ms": {}}
+    t0 = time.perf_counter()
+    try:
+        tr = tune(frame)
+    except TuneError as exc:
+        case.update(tune="failed", verdict="refused", reason=f"tune: {exc}")
+        return case
+    case["tune_s"] = time.perf_counter() - t0
+    case["settings"] = {k: tr.settings[k] for k in ("rod_channel", "rod_contrast", "expected_width_px",
+                                                   "expected_length_px")}
+    case["clutter_pieces"] = int(getattr(tr.result, "clutter_pieces", 0))
+    pipe = ImagePipeline(tr.config, w, h)
+    verdicts = []
+    for name in ("cold", "warm"):
+        res = pipe.extract(frame)
+        v, e, why = score(res, label)
+        verdicts.append((v, why, name))
+        case["errors"][name] = e
+        case["times_ms"][name] = 1e3 * res.timings.get("total", 0.0)
+    kinds = [v for v, _, _ in verdicts]
+    if "wrong" in kinds:
+        case["verdict"] = "wrong"
+        case["reason"] = ", ".join(f"{n} {case['errors'][n]:.1f} px" for v, _, n in verdicts if v == "wrong")
+    elif "refused" in kinds:
+        case["verdict"] = "refused"
+        case["reason"] = next(f"{n}: {why}" for v, why, n in verdicts if v == "refused")
+    else:
+        case["verdict"] = "right"
+    return case
+
+
+def _pct(x, q):
+    return float(np.percentile(x, q)) if len(x) else float("nan")
+
+
+def _reason_key(reason: str) -> str:
+    """A refusal reason without its numbers (to count them)."""
+    import re
+
+    r = re.sub(r"\([^)]*\)", "", reason)
+    r = re.sub(r"[-+]?\d+(\.\d+)?", "#", r)
+    return " ".join(r.split())[:110]
+
+
+def run(args) -> int:
+    folder = Path(args.dir)
+    pairs = photographs(folder)
+    if args.limit and args.limit > 0:
+        pairs = pairs[:args.limit]
+    cases, skipped = [], Counter()
+    for img_path, txt in pairs:
+        image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ConfigError(f"bench photos: cannot read {img_path} as an image")
+        h, w = image.shape[:2]
+        labels = read_labels(txt)
+        masks = {}
+        for k in range(len(labels)):
+            mp = img_path.with_name(f"{img_path.stem}_mask_{k}.png")
+            if mp.is_file():
+                m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
+                if m is not None and m.shape == (h, w):
+                    masks[k] = m
+        for k, label in enumerate(labels):
+            ok, why = usable(label, (w, h))
+            if not ok:
+                skipped[why] += 1
+                continue
+            case = run_case(image, label)
+            case.update(image=img_path.name, cable=k, clean=is_clean(k, labels, masks, (w, h)))
+            cases.append(case)
+            if args.verbose:
+                err = case["errors"].get("warm")
+                print(f"{img_path.name} cable {k} ({'clean' if case['clean'] else 'cluttered'}): {case['verdict']}"
+                      f"{f' {err:.2f} px' if err is not None else ''} {case['reason'][:150]}")
+    summary = summarise(cases)
+    summary["skipped"] = dict(skipped)
+    print_summary(summary, folder, len(pairs))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"summary": summary, "cases": cases}, indent=1, default=float))
+    return 0
+
+
+def summarise(cases: list[dict]) -> dict:
+    out = {}
+    for cls, sel in (("clean", [c for c in cases if c["clean"]]), ("cluttered", [c for c in cases if not c["clean"]]),
+                     ("all", cases)):
+        cnt = Counter(c["verdict"] for c in sel)
+        out[cls] = {"cases": len(sel), "right": cnt["right"], "refused": cnt["refused"], "wrong": cnt["wrong"],
+                    "tune_ok": sum(c["tune"] == "ok" for c in sel)}
+    right_err = [c["errors"]["warm"] for c in cases if c["verdict"] == "right"]
+    out["median_error_px"] = float(np.median(right_err)) if right_err else float("nan")
+    out["reasons"] = Counter(_reason_key(c["reason"]) for c in cases if c["verdict"] == "refused").most_common()
+    for name in ("cold", "warm"):
+        t = [c["times_ms"][name] for c in cases if name in c["times_ms"]]
+        out[f"{name}_ms"] = {"p50": _pct(t, 50), "p99": _pct(t, 99), "max": float(max(t)) if t else float("nan"),
+                             "n": len(t)}
+    return out
+
+
+def print_summary(s: dict, folder: Path, n_images: int) -> None:
+    print(f"bench photos: {folder} ({n_images} photographs); markers r {MARKER_RADIUS} px painted "
+          f"{MARKER_OFFSET:g} px beyond each end; right = mean symmetric error <= {RIGHT_PX:g} px")
+    if s.get("skipped"):
+        print("  skipped cables: " + ", ".join(f"{v} {k}" for k, v in s["skipped"].items()))
+    for cls in ("clean", "cluttered", "all"):
+        c = s[cls]
+        n = max(c["cases"], 1)
+        print(f"  {cls:9s}: {c['cases']:3d} cables  right {c['right']:3d} ({100 * c['right'] / n:5.1f} %)  "
+              f"refused {c['refused']:3d}  wrong {c['wrong']:3d}  tune ok {c['tune_ok']:3d} "
+              f"({100 * c['tune_ok'] / n:5.1f} %)")
+    print(f"  median error of the right ones: {s['median_error_px']:.2f} px")
+    for name in ("cold", "warm"):
+        t = s[f"{name}_ms"]
+        print(f"  frame -> centerline, {name}: p50 {t['p50']:.2f} ms, p99 {t['p99']:.2f} ms, max {t['max']:.2f} ms "
+              f"(n {t['n']})")
+    if s["reasons"]:
+        print("  refusals:")
+        for r, n in s["reasons"]:
+            print(f"    {n:3d}  {r}")

@@ -1,0 +1,236 @@
+"""The rod is what joins the markers: pick the rod out of a cluttered mask (beyond the paper).
+
+The paper (Section V-A) segments a bare table, where the mask holds the rod and nothing else.
+On a real table the mask also holds other cables, tape, the table's edge, knots in the wood.
+The largest piece is often not the rod (another cable), so "keep the largest piece" is
+confidently wrong. What tells the rod apart is that it runs from one gripper's marker to the
+other's: its ends lie within `reach_px` of the markers.
+
+`marker_path` finds that structure: the shortest path through the mask (its core: the mask
+shrunk by `scale` and eroded by one cell, so that two cables that merely touch are not joined
+and the path keeps to the middle of the rod) from the right marker's neighbourhood to the left
+marker's, by a breadth-first wave (a 3×3 dilation per step, restricted to the mask). The wave
+from every mask cell near the right marker finds the left tip (the reached cell nearest the left
+marker); a second wave from that tip finds the right tip (the reached cell nearest the right
+marker) and the path between them. At a crossing the shortest path runs straight through.
+
+`rod_selection` keeps the mask pixels within the rod's width of that path (the rod) and
+returns the rest as *clutter*: pieces that do not touch the path are counted and otherwise
+ignored; pieces that touch it (an object crossing or touching the rod) are examined at the
+place where they meet the rod (`junctions`). The image pipeline refuses, saying where, when a
+junction leaves the rod's course unclear: another object meeting the rod at a shallow angle
+(which of the two goes on?), or one piece touching the rod in two places (the rod lying over
+itself, or another path between the same points).
+
+Pure numpy / OpenCV, no I/O.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+_K3 = np.ones((3, 3), np.uint8)
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+@dataclass
+class RodPath:
+    """What `marker_path` found: the path (image px, right tip first), or why there is none."""
+
+    path: np.ndarray | None  # (K, 2) image pixels (u, v), right marker's end first
+    reason: str = ""
+    reached: np.ndarray | None = None  # (2,) image px: the reached cell nearest the left marker (refusals)
+
+
+@dataclass
+class Selection:
+    rod: np.ndarray  # ROI uint8 0/255: the rod's pixels
+    clutter: np.ndarray  # ROI uint8 0/255: everything else of the mask
+    clutter_pieces: int  # pieces of clutter (large enough to count)
+    junctions: list = field(default_factory=list)  # [(u, v, angle_deg, piece)] where clutter touches the rod
+
+
+def _wave(domain: np.ndarray, seeds: np.ndarray, stop: np.ndarray | None, extra: int, max_steps: int) -> np.ndarray:
+    """int32 steps from `seeds` through `domain` (8-connected), -1 where not reached; stops
+    `extra` steps after the wave first touches `stop` (or when it dies out)."""
+    dist = np.full(domain.shape, -1, np.int32)
+    front = cv2.bitwise_and(seeds, domain)
+    seen = front.copy()
+    dist[front > 0] = 0
+    left = -1
+    for i in range(1, max_steps):
+        grown = cv2.dilate(front, _K3)
+        new = cv2.bitwise_and(grown, cv2.bitwise_and(domain, cv2.bitwise_not(seen)))
+        nz = cv2.findNonZero(new)
+        if nz is None:
+            break
+        idx = nz.reshape(-1, 2)
+        dist[idx[:, 1], idx[:, 0]] = i
+        seen = cv2.bitwise_or(seen, new)
+        front = new
+        if left < 0 and stop is not None and cv2.countNonZero(cv2.bitwise_and(new, stop)):
+            left = extra
+        if left == 0:
+            break
+        if left > 0:
+            left -= 1
+    return dist
+
+
+def _disc(shape, centre, radius) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    cv2.circle(m, (int(round(centre[0])), int(round(centre[1]))), max(1, int(round(radius))), 255, -1)
+    return m
+
+
+def _nearest_reached(dist: np.ndarray, region: np.ndarray, target) -> tuple[int, int] | None:
+    ys, xs = np.nonzero((dist >= 0) & (region > 0))
+    if len(xs) == 0:
+        return None
+    k = int(np.argmin((xs - target[0]) ** 2 + (ys - target[1]) ** 2))
+    return int(xs[k]), int(ys[k])
+
+
+def _backtrack(dist: np.ndarray, start: tuple[int, int]) -> list[tuple[int, int]]:
+    """Cells from `start` down the wave's steps to a seed (step 0)."""
+    d = dist.tolist()
+    h, w = dist.shape
+    x, y = start
+    out = [(x, y)]
+    cur = d[y][x]
+    while cur > 0:
+        best = None
+        for dy in (-1, 0, 1):
+            yy = y + dy
+            if yy < 0 or yy >= h:
+                continue
+            row = d[yy]
+            for dx in (-1, 0, 1):
+                xx = x + dx
+                if 0 <= xx < w and row[xx] == cur - 1:
+                    # prefer the straight (4-neighbour) step: the path stays smoother
+                    if best is None or (dx == 0 or dy == 0):
+                        best = (xx, yy)
+        if best is None:
+            break
+        x, y = best
+        out.append(best)
+        cur -= 1
+    return out
+
+
+def marker_path(mask: np.ndarray, offset, markers: np.ndarray, reach_px: float, scale: int = 2) -> RodPath:
+    """The path through the ROI `mask` (top-left at image pixel `offset`) that joins the mask
+    near `markers[0]` (right) to the mask near `markers[1]` (left); see the module docstring.
+    `reach_px`: how far from its marker a rod end may lie."""
+    s = max(1, int(scale))
+    h, w = mask.shape
+    off = np.asarray(offset, float)
+    small = cv2.resize(mask, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA) if s > 1 else mask
+    _, small = cv2.threshold(small, 127, 255, cv2.THRESH_BINARY)
+    core = cv2.erode(small, _CROSS)
+    mk = (np.asarray(markers, float) - off - (s - 1) / 2.0) / s  # marker positions in cells
+    rr = reach_px / s
+    reg_r, reg_l = _disc(small.shape, mk[0], rr), _disc(small.shape, mk[1], rr)
+    max_steps = int(4 * (small.shape[0] + small.shape[1]))
+    for domain in (core, small):
+        if not cv2.countNonZero(cv2.bitwise_and(domain, reg_r)):
+            continue
+        d1 = _wave(domain, reg_r, reg_l, int(2 * rr) + 2, max_steps)
+        tip_l = _nearest_reached(d1, reg_l, mk[1])
+        if tip_l is None:
+            continue
+        seed = np.zeros_like(domain)
+        seed[tip_l[1], tip_l[0]] = 255
+        d2 = _wave(domain, seed, reg_r, int(2 * rr) + 2, max_steps)
+        tip_r = _nearest_reached(d2, reg_r, mk[0])
+        if tip_r is None:
+            continue
+        cells = np.array(_backtrack(d2, tip_r), float)
+        return RodPath(cells * s + (s - 1) / 2.0 + off)
+    # no path: say how far the mask from the right marker gets towards the left one
+    d1 = _wave(small, reg_r, None, 0, max_steps)
+    ys, xs = np.nonzero(d1 >= 0)
+    if len(xs) == 0:
+        if not cv2.countNonZero(cv2.bitwise_and(small, reg_l)):
+            return RodPath(None, f"no rod near either marker (none within {reach_px:.0f} px)")
+        return RodPath(None, f"no rod near the right marker (none within {reach_px:.0f} px of "
+                             f"({markers[0][0]:.0f}, {markers[0][1]:.0f}))")
+    k = int(np.argmin((xs - mk[1][0]) ** 2 + (ys - mk[1][1]) ** 2))
+    reached = np.array([xs[k], ys[k]], float) * s + (s - 1) / 2.0 + off
+    gap = float(np.hypot(*(reached - markers[1]))) - reach_px
+    return RodPath(None, f"no rod joins the markers: the mask from the right marker stops at ({reached[0]:.0f}, "
+                         f"{reached[1]:.0f}), {max(gap, 0):.0f} px short of the left marker's reach (rod cut, "
+                         "covered, or not segmented there)", reached)
+
+
+def band(shape, chain: np.ndarray, offset, radius: float) -> np.ndarray:
+    """uint8 0/255 ROI image of the pixels within ~`radius` of the polyline `chain` (image px)."""
+    out = np.zeros(shape, np.uint8)
+    poly = np.round((np.asarray(chain, float) - np.asarray(offset, float)) * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(out, [poly], False, 255, 2 * int(np.ceil(radius)) + 1, cv2.LINE_8, 4)
+    return out
+
+
+def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_px: int) -> Selection:
+    """The mask split into the rod (pixels within `radius` of `chain`) and clutter (the rest), with
+    the places where clutter touches the rod (`junctions`: the clutter pieces of at least
+    `min_piece_px` pixels adjacent to the rod, where they meet it and at what angle to the chain)."""
+    b = band(mask.shape, chain, offset, radius)
+    rod = cv2.bitwise_and(mask, b)
+    clutter = cv2.subtract(mask, b)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(clutter, connectivity=8)
+    big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_piece_px]
+    junctions = []
+    if big:
+        touch = cv2.bitwise_and(cv2.dilate(rod, _K3, iterations=2), clutter)
+        nz = cv2.findNonZero(touch)
+        if nz is not None:
+            pts = nz.reshape(-1, 2)
+            labs = lab[pts[:, 1], pts[:, 0]]
+            c = np.asarray(chain, float) - np.asarray(offset, float)
+            seg_t = np.diff(c, axis=0)
+            for i in big:
+                at = pts[labs == i]
+                if len(at) == 0:
+                    continue
+                junctions.extend(_junctions_of(at, lab == i, c, seg_t, i, offset))
+    return Selection(rod, clutter, len(big), junctions)
+
+
+def _junctions_of(at: np.ndarray, piece: np.ndarray, c: np.ndarray, seg_t: np.ndarray, label: int, offset):
+    """[(u, v, angle_deg, label)] for each separate place where one clutter piece touches the rod
+    (touch pixels grouped by their position along the chain)."""
+    # position along the chain of each touch pixel: its nearest chain vertex
+    d2 = ((at[:, None, :].astype(float) - c[None, :, :]) ** 2).sum(-1)
+    node = d2.argmin(axis=1)
+    order = np.sort(np.unique(node))
+    groups, cur = [], [order[0]]
+    for k in order[1:]:
+        if k - cur[-1] <= 3:
+            cur.append(k)
+        else:
+            groups.append(cur)
+            cur = [k]
+    groups.append(cur)
+    out = []
+    ys, xs = np.nonzero(piece)
+    pp = np.stack([xs, ys], axis=1).astype(float)
+    for g in groups:
+        sel = np.isin(node, g)
+        p0 = at[sel].mean(axis=0)
+        k = int(np.clip(np.median(g), 0, len(seg_t) - 1))
+        t = seg_t[k] / max(np.hypot(*seg_t[k]), 1e-9)
+        near = pp[((pp - p0) ** 2).sum(1) < 20.0 ** 2]
+        ang = 90.0
+        if len(near) >= 8:
+            q = near - near.mean(axis=0)
+            cov = q.T @ q
+            evals, evecs = np.linalg.eigh(cov)
+            if evals[1] > 2.0 * max(evals[0], 1e-9):  # elongated: a direction to compare
+                dvec = evecs[:, 1]
+                ang = float(np.degrees(np.arccos(min(1.0, abs(float(dvec @ t))))))
+        out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, int(label)))
+    return out
