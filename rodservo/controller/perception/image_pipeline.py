@@ -404,21 +404,25 @@ class ImagePipeline:
         v, c = self.cfg.validity, self.cfg
         mask = self._opened
         off = roi[:2]
-        rp = marker_path(mask, off, markers, self._reach(), scale=2)
-        if rp.path is None:
-            tm["total"] = _perf() - t0
-            if simple.points is not None and "pieces" not in simple.reason:
-                return simple
-            return self._result(f"rod mask in pieces, and {rp.reason}", markers, roi, mask, tm, timestamp,
-                                area=cv2.countNonZero(mask))
-        path = rp.path
+        if warm and self._prev is not None:  # the rod is near where it was: the band around the previous chain
+            path = self._prev
+        else:
+            rp = marker_path(mask, off, markers, self._reach(), scale=2, half_width=self.expected_half_width)
+            if rp.path is None:
+                tm["total"] = _perf() - t0
+                if simple.points is not None and "pieces" not in simple.reason:
+                    return simple
+                return self._result(f"rod mask in pieces, and {rp.reason}", markers, roi, mask, tm, timestamp,
+                                    area=cv2.countNonZero(mask))
+            path = rp.path
         plen = polyline_length(path)
         hw = self.expected_half_width
         if hw is None:  # the rod's width from the mask along the path (clutter crossing it adds little)
             near = cv2.countNonZero(cv2.bitwise_and(mask, chain_band(mask.shape, path, off, 12.0)))
             hw = float(np.clip(0.5 * near / max(plen, 1.0), 1.0, 0.5 * v.max_width_px))
         min_piece = max(int(c.opening_px) ** 2 * 3, 12)
-        sel = split(mask, path, off, 1.6 * hw + 3.0, min_piece)
+        reach = 1.6 * hw + 3.0 if not warm else hw + 8.0
+        sel = split(mask, path, off, reach, min_piece, junctions=False)
         pts = mask_points(sel.rod, off)
         if len(pts) < v.min_area_px:
             tm["total"] = _perf() - t0
@@ -430,7 +434,7 @@ class ImagePipeline:
                       end_correction=s.end_correction, end_inset=s.end_inset,
                       expected_half_width=self.expected_half_width)
         hw2 = self.expected_half_width or fit.half_width
-        sel = split(mask, fit.points, off, hw2 + 2.0, min_piece)
+        sel = split(mask, fit.points, off, hw2 + 2.0, min_piece, junctions=True)
         pts = mask_points(sel.rod, off)
         if len(pts) < v.min_area_px:
             tm["total"] = _perf() - t0

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from rodservo.geometry import resample_polyline
+
 _K3 = np.ones((3, 3), np.uint8)
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
@@ -54,28 +56,37 @@ class Selection:
 
 def _wave(domain: np.ndarray, seeds: np.ndarray, stop: np.ndarray | None, extra: int, max_steps: int) -> np.ndarray:
     """int32 steps from `seeds` through `domain` (8-connected), -1 where not reached; stops
-    `extra` steps after the wave first touches `stop` (or when it dies out)."""
-    dist = np.full(domain.shape, -1, np.int32)
+    `extra` steps after the wave first touches `stop` (or when it dies out). Each step works on
+    the bounding box of the wave's front only (a few OpenCV calls on a small window)."""
+    h, w = domain.shape
+    avail = cv2.bitwise_and(domain, cv2.bitwise_not(seeds))
     front = cv2.bitwise_and(seeds, domain)
-    seen = front.copy()
+    dist = np.full(domain.shape, -1, np.int32)
     dist[front > 0] = 0
+    bx, by, bw, bh = cv2.boundingRect(front)
+    if bw == 0:
+        return dist
+    fw = front[by:by + bh, bx:bx + bw]
     left = -1
     for i in range(1, max_steps):
-        grown = cv2.dilate(front, _K3)
-        new = cv2.bitwise_and(grown, cv2.bitwise_and(domain, cv2.bitwise_not(seen)))
-        nz = cv2.findNonZero(new)
-        if nz is None:
+        x0, y0, x1, y1 = max(0, bx - 1), max(0, by - 1), min(w, bx + bw + 1), min(h, by + bh + 1)
+        f = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        f[by - y0:by - y0 + bh, bx - x0:bx - x0 + bw] = fw
+        av = avail[y0:y1, x0:x1]
+        g = cv2.bitwise_and(cv2.dilate(f, _K3), av)
+        gx, gy, gw, gh = cv2.boundingRect(g)
+        if gw == 0:
             break
-        idx = nz.reshape(-1, 2)
-        dist[idx[:, 1], idx[:, 0]] = i
-        seen = cv2.bitwise_or(seen, new)
-        front = new
-        if left < 0 and stop is not None and cv2.countNonZero(cv2.bitwise_and(new, stop)):
+        np.subtract(av, g, out=av)
+        dist[y0:y1, x0:x1][g > 0] = i
+        if left < 0 and stop is not None and cv2.countNonZero(cv2.bitwise_and(g, stop[y0:y1, x0:x1])):
             left = extra
-        if left == 0:
+        elif left == 0:
             break
-        if left > 0:
+        elif left > 0:
             left -= 1
+        bx, by, bw, bh = x0 + gx, y0 + gy, gw, gh
+        fw = g[gy:gy + gh, gx:gx + gw]
     return dist
 
 
@@ -121,7 +132,8 @@ def _backtrack(dist: np.ndarray, start: tuple[int, int]) -> list[tuple[int, int]
     return out
 
 
-def marker_path(mask: np.ndarray, offset, markers: np.ndarray, reach_px: float, scale: int = 2) -> RodPath:
+def marker_path(mask: np.ndarray, offset, markers: np.ndarray, reach_px: float, scale: int = 2,
+                half_width: float | None = None) -> RodPath:
     """The path through the ROI `mask` (top-left at image pixel `offset`) that joins the mask
     near `markers[0]` (right) to the mask near `markers[1]` (left); see the module docstring.
     `reach_px`: how far from its marker a rod end may lie."""
@@ -129,13 +141,14 @@ def marker_path(mask: np.ndarray, offset, markers: np.ndarray, reach_px: float, 
     h, w = mask.shape
     off = np.asarray(offset, float)
     small = cv2.resize(mask, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA) if s > 1 else mask
-    _, small = cv2.threshold(small, 127, 255, cv2.THRESH_BINARY)
+    _, small = cv2.threshold(small, 100, 255, cv2.THRESH_BINARY)
     core = cv2.erode(small, _CROSS)
     mk = (np.asarray(markers, float) - off - (s - 1) / 2.0) / s  # marker positions in cells
     rr = reach_px / s
     reg_r, reg_l = _disc(small.shape, mk[0], rr), _disc(small.shape, mk[1], rr)
     max_steps = int(4 * (small.shape[0] + small.shape[1]))
-    for domain in (core, small):
+    domains = (core, small) if half_width is None or half_width >= 1.5 * s else (small,)
+    for domain in domains:
         if not cv2.countNonZero(cv2.bitwise_and(domain, reg_r)):
             continue
         d1 = _wave(domain, reg_r, reg_l, int(2 * rr) + 2, max_steps)
@@ -174,39 +187,46 @@ def band(shape, chain: np.ndarray, offset, radius: float) -> np.ndarray:
     return out
 
 
-def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_px: int) -> Selection:
+def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_px: int,
+          junctions: bool = True) -> Selection:
     """The mask split into the rod (pixels within `radius` of `chain`) and clutter (the rest), with
-    the places where clutter touches the rod (`junctions`: the clutter pieces of at least
-    `min_piece_px` pixels adjacent to the rod, where they meet it and at what angle to the chain)."""
+    (`junctions`) the places where clutter touches the rod: the clutter pieces of at least
+    `min_piece_px` pixels adjacent to the rod, where they meet it and at what angle to the chain."""
     b = band(mask.shape, chain, offset, radius)
     rod = cv2.bitwise_and(mask, b)
     clutter = cv2.subtract(mask, b)
+    if not junctions:
+        return Selection(rod, clutter, 0, [])
     n, lab, stats, _ = cv2.connectedComponentsWithStats(clutter, connectivity=8)
-    big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_piece_px]
-    junctions = []
-    if big:
+    big = stats[:, cv2.CC_STAT_AREA] >= min_piece_px
+    big[0] = False
+    found = []
+    if big.any():
         touch = cv2.bitwise_and(cv2.dilate(rod, _K3, iterations=2), clutter)
         nz = cv2.findNonZero(touch)
         if nz is not None:
             pts = nz.reshape(-1, 2)
             labs = lab[pts[:, 1], pts[:, 0]]
-            c = np.asarray(chain, float) - np.asarray(offset, float)
-            seg_t = np.diff(c, axis=0)
-            for i in big:
-                at = pts[labs == i]
-                if len(at) == 0:
-                    continue
-                junctions.extend(_junctions_of(at, lab == i, c, seg_t, i, offset))
-    return Selection(rod, clutter, len(big), junctions)
+            keep = big[labs]
+            pts, labs = pts[keep], labs[keep]
+            if len(pts):
+                c = resample_polyline(np.asarray(chain, float), 50) - np.asarray(offset, float)
+                d2 = ((pts[:, None, :].astype(np.float32) - c[None, :, :].astype(np.float32)) ** 2).sum(-1)
+                node = d2.argmin(axis=1)
+                for i in np.unique(labs):
+                    sel = labs == i
+                    found.extend(_junctions_of(pts[sel], node[sel], lab, int(i), c, offset, radius))
+    return Selection(rod, clutter, int(big.sum()), found)
 
 
-def _junctions_of(at: np.ndarray, piece: np.ndarray, c: np.ndarray, seg_t: np.ndarray, label: int, offset):
+def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int, c: np.ndarray, offset,
+                  radius: float):
     """[(u, v, angle_deg, label)] for each separate place where one clutter piece touches the rod
-    (touch pixels grouped by their position along the chain)."""
-    # position along the chain of each touch pixel: its nearest chain vertex
-    d2 = ((at[:, None, :].astype(float) - c[None, :, :]) ** 2).sum(-1)
-    node = d2.argmin(axis=1)
-    order = np.sort(np.unique(node))
+    (its touch pixels `at`, grouped by their nearest chain node `node`), the angle between the
+    direction in which the piece leaves the rod (its pixels within 25 px, beyond the band) and the
+    chain's; a stub or a fringe along the rod that gets no farther than twice the band's radius
+    from the chain is no branch (90)."""
+    order = np.unique(node)
     groups, cur = [], [order[0]]
     for k in order[1:]:
         if k - cur[-1] <= 3:
@@ -216,21 +236,24 @@ def _junctions_of(at: np.ndarray, piece: np.ndarray, c: np.ndarray, seg_t: np.nd
             cur = [k]
     groups.append(cur)
     out = []
-    ys, xs = np.nonzero(piece)
-    pp = np.stack([xs, ys], axis=1).astype(float)
+    h, w = lab.shape
     for g in groups:
-        sel = np.isin(node, g)
-        p0 = at[sel].mean(axis=0)
-        k = int(np.clip(np.median(g), 0, len(seg_t) - 1))
-        t = seg_t[k] / max(np.hypot(*seg_t[k]), 1e-9)
-        near = pp[((pp - p0) ** 2).sum(1) < 20.0 ** 2]
+        p0 = at[np.isin(node, g)].mean(axis=0)
+        k = int(np.clip(np.median(g), 0, len(c) - 2))
+        t = c[k + 1] - c[k]
+        t = t / max(float(np.hypot(*t)), 1e-9)
+        x0, y0 = max(0, int(p0[0]) - 25), max(0, int(p0[1]) - 25)
+        win = lab[y0:min(h, int(p0[1]) + 26), x0:min(w, int(p0[0]) + 26)] == label
+        ys, xs = np.nonzero(win)
         ang = 90.0
-        if len(near) >= 8:
-            q = near - near.mean(axis=0)
-            cov = q.T @ q
-            evals, evecs = np.linalg.eigh(cov)
-            if evals[1] > 2.0 * max(evals[0], 1e-9):  # elongated: a direction to compare
-                dvec = evecs[:, 1]
-                ang = float(np.degrees(np.arccos(min(1.0, abs(float(dvec @ t))))))
-        out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, int(label)))
+        if len(xs):
+            q = np.stack([xs + x0, ys + y0], axis=1).astype(np.float32)
+            d = q - p0
+            off_chain = np.sqrt(((q[:, None, :] - c[None, :, :].astype(np.float32)) ** 2).sum(-1).min(axis=1))
+            far = off_chain > radius + 3.0
+            if off_chain.max() >= 2.0 * radius + 4.0 and far.sum() >= 4:  # a branch leaving the rod, not a fringe
+                dv = d[far].mean(axis=0)
+                dv /= max(float(np.hypot(*dv)), 1e-9)
+                ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))
+        out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, label))
     return out

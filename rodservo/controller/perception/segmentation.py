@@ -178,7 +178,36 @@ def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tup
             continue
         _, rad = cv2.minEnclosingCircle(cnt)
         if a < min_fill * np.pi * (rad + 0.5) ** 2:
+            disc = _disc_in_blob(mask, cnt, x, y, w, h, min_area)
+            if disc is not None:
+                blobs.append(disc)
             continue
         blobs.append((a, (x + mo["m10"] / a, y + mo["m01"] / a), float(np.sqrt(a / np.pi))))
     blobs.sort(key=lambda b: -b[0])
     return blobs
+
+
+def _disc_in_blob(mask, cnt, x, y, w, h, min_area):
+    """(area, centre, radius) of a marker disc inside a blob that is not compact because
+    something thinner than the disc touches it (a red or orange cable, bare copper strands
+    reaching the marker), or None: the blob's largest inscribed disc (distance transform), kept
+    when it fills its circle and what touches it (the blob within 2.5 radii) is at most 0.6 × as thick."""
+    one = np.zeros((h + 2, w + 2), np.uint8)
+    cv2.drawContours(one, [cnt], 0, 255, -1, offset=(1 - x, 1 - y))
+    one = cv2.bitwise_and(one, cv2.copyMakeBorder(mask[y:y + h, x:x + w], 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0))
+    dt = cv2.distanceTransform(one, cv2.DIST_L2, 3)
+    _, r, _, (cu, cv_) = cv2.minMaxLoc(dt)
+    if r < 1.5:
+        return None
+    yy, xx = np.mgrid[0:h + 2, 0:w + 2]
+    inside = ((xx - cu) ** 2 + (yy - cv_) ** 2) <= (r + 1.0) ** 2
+    disc = (one > 0) & inside
+    a = float(disc.sum())
+    if a < min_area or a < 0.7 * np.pi * (r + 0.5) ** 2:
+        return None
+    d2 = (xx - cu) ** 2 + (yy - cv_) ** 2
+    rest = dt[(d2 > (r + 3.0) ** 2) & (d2 <= (2.5 * r + 3.0) ** 2)]  # what touches the disc, near it
+    if rest.size and float(rest.max()) > 0.6 * r:
+        return None
+    ys, xs = np.nonzero(disc)
+    return a, (x - 1 + float(xs.mean()), y - 1 + float(ys.mean())), float(np.sqrt(a / np.pi))
