@@ -223,9 +223,9 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
                   radius: float):
     """[(u, v, angle_deg, label)] for each separate place where one clutter piece touches the rod
     (its touch pixels `at`, grouped by their nearest chain node `node`), the angle between the
-    direction in which the piece leaves the rod (its pixels within 25 px, beyond the band) and the
-    chain's; a stub or a fringe along the rod that gets no farther than twice the band's radius
-    from the chain is no branch (90)."""
+    direction in which the piece leaves the rod (towards its pixels within 25 px of there and at
+    least twice the band's radius from the chain) and the chain's; a stub or a fringe along the
+    rod that gets no farther is no branch (90)."""
     order = np.unique(node)
     groups, cur = [], [order[0]]
     for k in order[1:]:
@@ -239,8 +239,8 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     h, w = lab.shape
     for g in groups:
         p0 = at[np.isin(node, g)].mean(axis=0)
-        k = int(np.clip(np.median(g), 0, len(c) - 2))
-        t = c[k + 1] - c[k]
+        k = int(np.median(g))
+        t = c[min(k + 3, len(c) - 1)] - c[max(k - 3, 0)]  # the rod's direction over ~6 nodes
         t = t / max(float(np.hypot(*t)), 1e-9)
         x0, y0 = max(0, int(p0[0]) - 25), max(0, int(p0[1]) - 25)
         win = lab[y0:min(h, int(p0[1]) + 26), x0:min(w, int(p0[0]) + 26)] == label
@@ -250,8 +250,8 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
             q = np.stack([xs + x0, ys + y0], axis=1).astype(np.float32)
             d = q - p0
             off_chain = np.sqrt(((q[:, None, :] - c[None, :, :].astype(np.float32)) ** 2).sum(-1).min(axis=1))
-            far = off_chain > radius + 3.0
-            if off_chain.max() >= 2.0 * radius + 4.0 and far.sum() >= 4:  # a branch leaving the rod, not a fringe
+            far = off_chain >= 2.0 * radius + 2.0
+            if far.sum() >= 4:  # a branch leaving the rod, not a fringe along it: its direction from here
                 dv = d[far].mean(axis=0)
                 dv /= max(float(np.hypot(*dv)), 1e-9)
                 ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))

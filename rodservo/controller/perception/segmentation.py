@@ -191,7 +191,7 @@ def _disc_in_blob(mask, cnt, x, y, w, h, min_area):
     """(area, centre, radius) of a marker disc inside a blob that is not compact because
     something thinner than the disc touches it (a red or orange cable, bare copper strands
     reaching the marker), or None: the blob's largest inscribed disc (distance transform), kept
-    when it fills its circle and what touches it (the blob within 2.5 radii) is at most 0.6 × as thick."""
+    when it fills its circle and what touches it (the blob within 2.5 radii) is at most 0.7 × as thick."""
     one = np.zeros((h + 2, w + 2), np.uint8)
     cv2.drawContours(one, [cnt], 0, 255, -1, offset=(1 - x, 1 - y))
     one = cv2.bitwise_and(one, cv2.copyMakeBorder(mask[y:y + h, x:x + w], 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0))
@@ -207,7 +207,7 @@ def _disc_in_blob(mask, cnt, x, y, w, h, min_area):
         return None
     d2 = (xx - cu) ** 2 + (yy - cv_) ** 2
     rest = dt[(d2 > (r + 3.0) ** 2) & (d2 <= (2.5 * r + 3.0) ** 2)]  # what touches the disc, near it
-    if rest.size and float(rest.max()) > 0.6 * r:
+    if rest.size and float(rest.max()) > 0.7 * r:
         return None
     ys, xs = np.nonzero(disc)
     return a, (x - 1 + float(xs.mean()), y - 1 + float(ys.mean())), float(np.sqrt(a / np.pi))
