@@ -9,15 +9,23 @@ saturation bound (0.6 × the markers' 20th percentile, and above the table's 95t
 floor (a tenth of the markers') and the value bound relative to the table (half the markers'
 20th percentile, so that a marker in a shadow at ~0.3× or a room at 0.5× is still found).
 
-Rod: for each channel (`segmentation.CHANNELS`) and each polarity (a rod darker or lighter
-than the table), the frame is background-normalised (`segmentation.table_background`) and
-split by Otsu's method; the largest piece away from the markers gives the rod's contrast (the
-median ratio of its core pixels) and a score, |log contrast| over the spread of the table's
-log ratio (separation in units of noise). The candidates are then run through the real image
-pipeline (a cold start that has learned nothing) with the proposed settings, best score first;
-the first valid one wins, its width and length measured, the closing's kernel set to about
-twice the width, and the pipeline run once more with everything proposed (that result is what
-the annotated image shows).
+Rod: the rod is what joins the markers. Only the region a rod held by the two grippers can
+occupy is looked at (the ellipse with the markers as foci and twice their distance as major
+axis: the rig holds the rod's ends at least half its length apart). For each channel
+(`segmentation.CHANNELS`) and each polarity (a rod darker or lighter than the table), that
+region is background-normalised (`segmentation.table_background`) and split by Otsu's method,
+and the path through the split from one marker to the other is sought (`rodpath.marker_path`).
+Where there is one, the rod's contrast is the median ratio of its core along it and the score its
+separation from the table around it, |log contrast| over the spread of the table's log ratio
+(in units of noise). The table's edge, the floor, knots in the wood, paper edges, end sleeves
+and other objects off that path play no part. The candidates are then run through the real
+image pipeline (a cold start that has learned nothing) with the proposed settings, best score
+first (then each again with its contrast 1.5× farther from the table's in log terms: a stricter
+threshold, where lighter clutter crossing the rod's path passes the first); the first valid one wins, its width and length measured (the config keeps them: later
+cold starts search the ellipse they allow), the closing's kernel set to about twice the width,
+and the pipeline run once more with everything proposed (that result is what the annotated image
+shows). `TuneResult.seen` says what it saw: the rod's and the table's colour, the contrast and
+the clutter that was ignored.
 
 Pure: arrays in, settings and masks out (no I/O).
 """
@@ -32,6 +40,7 @@ import numpy as np
 from rodservo.config.perception_schema import PerceptionConfig
 from rodservo.controller.perception.centerline import CenterlineResult
 from rodservo.controller.perception.image_pipeline import ImagePipeline
+from rodservo.controller.perception.rodpath import band, marker_path
 from rodservo.errors import InputError
 from rodservo.controller.perception.segmentation import (CHANNELS, channel_image, marker_blobs, marker_mask,
                                                          table_background)
@@ -49,6 +58,7 @@ class TuneResult:
     marker_mask: np.ndarray  # H×W uint8: the pixels the proposed marker bounds select
     candidates: list = field(default_factory=list)  # [(channel, contrast, score, verdict)], best first
     notes: list = field(default_factory=list)  # warnings worth printing
+    seen: dict = field(default_factory=dict)  # what it saw: rod / table colour, contrast, clutter ignored (`seen_in`)
 
 
 KEYS = ("marker_hsv_low", "marker_hsv_high", "marker_hue_wrap", "marker_value_min_rel", "rod_segmentation",
@@ -113,42 +123,119 @@ def tune_markers(image: np.ndarray, kernel_px: int = 17) -> tuple[dict, np.ndarr
     return settings, centres, notes
 
 
-def _rod_candidates(image: np.ndarray, markers: np.ndarray, radii, kernel_px: int) -> list[tuple[str, float, float]]:
-    """[(channel, contrast, score)] best score first (see module docstring)."""
-    h, w = image.shape[:2]
-    keep = np.full((h, w), 255, np.uint8)
+def _roi_between(markers: np.ndarray, shape, margin: float = 30.0) -> tuple[int, int, int, int]:
+    """(u0, v0, u1, v1): the ellipse with the markers as foci that holds a rod up to twice their
+    distance long (the rig holds the rod's ends at least half its length apart), + `margin`."""
+    h, w = shape[:2]
+    c = markers.mean(axis=0)
+    d = markers[0] - markers[1]
+    half_d = 0.5 * float(np.hypot(*d))
+    a = 2.0 * half_d + margin
+    b = np.sqrt(max(a * a - half_d * half_d, 0.0)) + margin
+    th = np.arctan2(d[1], d[0])
+    ex = np.sqrt((a * np.cos(th)) ** 2 + (b * np.sin(th)) ** 2)
+    ey = np.sqrt((a * np.sin(th)) ** 2 + (b * np.cos(th)) ** 2)
+    u0, v0 = max(0, int(c[0] - ex)), max(0, int(c[1] - ey))
+    u1, v1 = min(w, int(np.ceil(c[0] + ex)) + 1), min(h, int(np.ceil(c[1] + ey)) + 1)
+    return u0, v0, u1, v1
+
+
+def _rod_candidates(image: np.ndarray, markers: np.ndarray, radii, kernel_px: int,
+                    reach_px: float = 60.0) -> list[tuple[str, float, float]]:
+    """[(channel, contrast, score)] best score first (see module docstring): for each channel
+    and polarity, the Otsu split of the ratio image in the region the rod can occupy, and the
+    rod's own path through it from one marker to the other (`rodpath.marker_path`): the
+    contrast is the median ratio along that path, the score its separation from the table
+    around the path in units of the table's noise. Channels in which no path joins the markers
+    are not candidates (the table's edge, the floor, other objects play no part)."""
+    u0, v0, u1, v1 = _roi_between(markers, image.shape)
+    crop = image[v0:v1, u0:u1]
+    off = (u0, v0)
+    keep = np.full(crop.shape[:2], 255, np.uint8)
     for c, r in zip(markers, radii):
-        cv2.circle(keep, (int(round(c[0])), int(round(c[1]))), int(np.ceil(r * 1.6 + 4)), 0, -1)
-    keep[:3, :] = keep[-3:, :] = 0
-    keep[:, :3] = keep[:, -3:] = 0
+        cv2.circle(keep, (int(round(c[0] - u0)), int(round(c[1] - v0))), int(np.ceil(r * 1.6 + 4)), 0, -1)
+    opening = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     out = []
     for name in CHANNELS:
-        ch = cv2.blur(channel_image(image, name), (3, 3))
+        ch = cv2.blur(channel_image(crop, name), (3, 3))
         for dark in (True, False):
             bg = table_background(ch, kernel_px, dark, 1)
             num, den = (ch, bg) if dark else (bg, ch)
             r8 = cv2.divide(num, cv2.max(den, 1), scale=128.0)  # rod side low
             t, m = cv2.threshold(r8, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
-            m = cv2.bitwise_and(m, keep)
-            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
-            n, lab, stats, _ = cv2.connectedComponentsWithStats(m)
-            if n < 2:
+            m = cv2.morphologyEx(cv2.bitwise_and(m, keep), cv2.MORPH_OPEN, opening)
+            rp = marker_path(m, off, markers, reach_px, scale=2)
+            if rp.path is None:
                 continue
-            k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-            if stats[k, cv2.CC_STAT_AREA] < 100:
+            plen = float(np.linalg.norm(np.diff(rp.path, axis=0), axis=1).sum())
+            near_rod = cv2.bitwise_and(m, band(m.shape, rp.path, off, 12.0))
+            hw = float(np.clip(0.5 * cv2.countNonZero(near_rod) / max(plen, 1.0), 1.0, 15.0))
+            rod = cv2.bitwise_and(m, band(m.shape, rp.path, off, hw + 2.0))
+            core = cv2.erode(rod, np.ones((3, 3), np.uint8)) > 0  # the rod's core along its path
+            on_path = core if np.count_nonzero(core) >= 30 else rod > 0
+            if np.count_nonzero(on_path) < 30:
                 continue
-            rod = lab == k
-            core = cv2.erode(rod.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
             ratio = r8.astype(float) / 128.0
-            r_rod = float(np.median(ratio[core if core.any() else rod]))
-            table = (cv2.dilate(rod.astype(np.uint8), np.ones((9, 9), np.uint8)) == 0) & (keep > 0)
-            lt = np.log(np.maximum(ratio[table][::7], 1.0 / 128.0))
-            spread = max(1.4826 * float(np.median(np.abs(lt - np.median(lt)))), 0.01)
-            if r_rod <= 0 or r_rod >= 0.8:
+            r_rod = float(np.median(ratio[on_path]))
+            near = band(m.shape, rp.path, off, 25.0) > 0
+            table = near & (cv2.dilate(m, np.ones((7, 7), np.uint8)) == 0) & (keep > 0)
+            if np.count_nonzero(table) < 30 or r_rod <= 0 or r_rod >= 0.8:
                 continue
+            lt = np.log(np.maximum(ratio[table], 1.0 / 128.0))
+            spread = max(1.4826 * float(np.median(np.abs(lt - np.median(lt)))), 0.01)
             contrast = r_rod if dark else 1.0 / r_rod
             out.append((name, float(contrast), float(abs(np.log(r_rod)) / spread)))
     out.sort(key=lambda c: -c[2])
+    return out
+
+
+_COLOURS = {"black": (30, 30, 30), "grey": (128, 128, 128), "white": (235, 235, 235), "red": (40, 40, 200),
+            "orange": (30, 120, 230), "yellow": (40, 210, 220), "green": (60, 150, 50), "blue": (180, 90, 30),
+            "brown": (40, 70, 120), "purple": (140, 50, 120)}
+
+
+def colour_name(bgr) -> str:
+    """A plain name for a BGR colour (the nearest of a few, by hue, saturation and value)."""
+    px = np.uint8([[np.clip(np.asarray(bgr, float), 0, 255)]])
+    h, s_, v = (float(x) for x in cv2.cvtColor(px, cv2.COLOR_BGR2HSV)[0, 0])
+    if v < 60:
+        return "black"
+    if s_ < 45:
+        return "white" if v > 190 else "grey"
+    best, bd = "grey", 1e9
+    for name, ref in _COLOURS.items():
+        if name in ("black", "grey", "white"):
+            continue
+        rh, rs, rv = (float(x) for x in cv2.cvtColor(np.uint8([[ref]]), cv2.COLOR_BGR2HSV)[0, 0])
+        dh = min(abs(h - rh), 180 - abs(h - rh))
+        d = dh * 3 + abs(v - rv) * 0.3
+        if d < bd:
+            best, bd = name, d
+    return best
+
+
+def seen_in(image: np.ndarray, res: CenterlineResult, contrast: float, score: float) -> dict:
+    """What tuning saw: the rod's and the table's colour (median B, G, R and a name), the
+    contrast, and the clutter ignored (pieces of the mask off the rod's path)."""
+    out = {"rod_contrast": round(float(contrast), 3), "separation": round(float(score), 1),
+           "clutter_pieces": int(res.clutter_pieces), "clutter_px": 0}
+    if res.roi is None or res.mask is None:
+        return out
+    u0, v0, u1, v1 = res.roi
+    crop = image[v0:v1, u0:u1]
+    rod = res.mask > 0
+    if rod.any():
+        core = cv2.erode(res.mask, np.ones((3, 3), np.uint8)) > 0
+        px = crop[core if core.sum() >= 20 else rod]
+        out["rod_bgr"] = [int(x) for x in np.median(px, axis=0)]
+        out["rod_colour"] = colour_name(out["rod_bgr"])
+    other = cv2.dilate(res.mask, np.ones((9, 9), np.uint8)) == 0
+    if res.clutter is not None:
+        other &= res.clutter == 0
+        out["clutter_px"] = int(cv2.countNonZero(res.clutter))
+    if other.any():
+        out["table_bgr"] = [int(x) for x in np.median(crop[other][::5], axis=0)]
+        out["table_colour"] = colour_name(out["table_bgr"])
     return out
 
 
@@ -163,11 +250,17 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
     markers = probe.find_markers(image)
     if len(markers) < 2:
         raise TuneError(f"markers: the proposed bounds find {len(markers)} of 2 markers (check the annotated image)")
-    cands = _rod_candidates(image, markers, probe.marker_radii, base.background_kernel_px)
+    cands = _rod_candidates(image, markers, probe.marker_radii, base.background_kernel_px,
+                            base.validity.max_end_distance_px)
     if not cands:
-        raise TuneError("rod: no channel shows a rod between the markers (darker or lighter than the table)")
+        raise TuneError("rod: in no channel does a rod run from one marker to the other (darker or lighter than "
+                        f"the table, its ends within validity.max_end_distance_px "
+                        f"{base.validity.max_end_distance_px:g} px of the markers)")
+    # each candidate as measured, then (if none of those is valid) with a contrast 1.5x farther from
+    # the table's in log terms: a stricter threshold, for a rod whose path crosses lighter clutter
+    order = cands[:max_candidates] + [(n, float(c) ** 1.5, sc) for n, c, sc in cands[:max_candidates]]
     tried = []
-    for name, contrast, score in cands[:max_candidates]:
+    for name, contrast, score in order:
         rod_settings = {"rod_segmentation": "normalised", "rod_channel": name,
                         "rod_contrast": round(contrast, 3), "rod_threshold": "contrast"}
         cfg = dataclasses.replace(cfg_m, expected_length_px=None, expected_width_px=None, **rod_settings)
@@ -197,7 +290,7 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
         if score < 8.0:
             notes.append(f"rod: weak contrast ({name}: ratio {contrast:.2f}, {score:.1f}x the table's noise); "
                          "a rod that differs more from the table is safer")
-        return TuneResult(settings, final_cfg, final, msel, tried, notes)
+        return TuneResult(settings, final_cfg, final, msel, tried, notes, seen_in(image, final, contrast, score))
     lines = "; ".join(f"{n} {c:.2f}: {v}" for n, c, s, v in tried[:3])
     raise TuneError(f"rod: no candidate gives a valid centerline ({lines})")
 
