@@ -38,6 +38,20 @@ distance to the marker (`validity.max_end_shift_px`, learned at the first unoccl
 gives a valid, continuous, but low-confidence centerline (the loop holds below
 `perception.min_confidence`).
 
+Clutter (beyond the paper, which segments a bare table): when the mask is in several pieces, or
+one piece that is not the rod alone (the checks refuse it), the rod is the path through the
+mask that joins the markers (`rodpath.marker_path` on a cold start; the band around the previous
+chain on a warm one), the mask within the rod's width of it is the rod, and the rest is clutter:
+counted (`CenterlineResult.clutter_pieces`), returned (`clutter`, drawn orange) and ignored.
+Where clutter touches the rod (`junctions`) the rod is followed through when the other object
+crosses it at a clear angle; another object meeting it at less than `validity.min_crossing_deg`,
+or one object touching it in two places, is refused with the place named. Each chain end must lie
+within reach of its marker (`validity.max_end_distance_px`, then the learned end distances). This
+needs the rod's length: before it is known (configured, or learned from a clean frame) a mask in
+pieces is refused as before, since a path to a red object that is not a marker could be a
+confident, truncated centerline; `tuning.tune` (whose annotated image the user checks) sets
+`tuning` to pick the rod out of clutter on the first frame and propose the length.
+
 The expected rod length and width in pixels come from the config (`expected_length_px`,
 `expected_width_px`: `rodservo snapshot --tune` proposes them) or are learned at the first
 valid unoccluded frame (`reset(forget=True)` forgets them), as are the end-to-marker distances.
@@ -73,6 +87,7 @@ class ImagePipeline:
         self.marker_radii = np.zeros(0)  # (K,) px, of the markers `find_markers` returned last
         self.background: np.ndarray | None = None  # ROI-sized table brightness of the last `segment` ('normalised')
         self.expected_end_marker: np.ndarray | None = None  # (2,) px: right end ↔ right marker, left ↔ left
+        self.tuning = False  # `tuning.tune`: pick the rod out of clutter before its length is known
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -402,6 +417,8 @@ class ImagePipeline:
         the mask is clutter. Used when the mask is in several pieces, or one piece that is not
         the rod alone. `simple` = the plain attempt's (invalid) result."""
         v, c = self.cfg.validity, self.cfg
+        if self.expected_length is None and not self.tuning:
+            return simple  # clutter is ignored only once the rod's length is known (see the module docstring)
         mask = self._opened
         off = roi[:2]
         if warm and self._prev is not None:  # the rod is near where it was: the band around the previous chain

@@ -167,9 +167,12 @@ def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float,
 
 def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tuple[float, tuple[float, float], float]]:
     """[(area, (u, v) centroid, radius)] of the compact blobs of a marker mask, largest first:
-    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle."""
+    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle. When only
+    one is compact, a disc inside a blob that a thinner object touches (`_disc_in_blob`: a red
+    cable, copper strands reaching the marker) follows it, if its radius is within 0.6-1.6× the
+    compact one's."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    blobs = []
+    blobs, discs = [], []
     for cnt in contours:
         x, y, w, h = cv2.boundingRect(cnt)
         mo = cv2.moments(mask[y:y + h, x:x + w], binaryImage=True)
@@ -180,10 +183,15 @@ def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tup
         if a < min_fill * np.pi * (rad + 0.5) ** 2:
             disc = _disc_in_blob(mask, cnt, x, y, w, h, min_area)
             if disc is not None:
-                blobs.append(disc)
+                discs.append(disc)
             continue
         blobs.append((a, (x + mo["m10"] / a, y + mo["m01"] / a), float(np.sqrt(a / np.pi))))
     blobs.sort(key=lambda b: -b[0])
+    if discs and blobs and len(blobs) < 2:
+        # a marker that something thinner touches: only beside a compact marker of about its size
+        r0 = blobs[0][2]
+        discs = sorted((d for d in discs if 0.6 * r0 <= d[2] <= 1.6 * r0), key=lambda b: -b[0])
+        blobs += discs
     return blobs
 
 

@@ -239,6 +239,13 @@ def seen_in(image: np.ndarray, res: CenterlineResult, contrast: float, score: fl
     return out
 
 
+def _tuning_pipeline(cfg: PerceptionConfig, w: int, h: int) -> ImagePipeline:
+    """An image pipeline that picks the rod out of clutter before its length is known."""
+    pipe = ImagePipeline(cfg, w, h)
+    pipe.tuning = True
+    return pipe
+
+
 def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates: int = 6) -> TuneResult:
     """Proposed marker and rod settings for the scene in `image` (BGR uint8), checked by running
     the image pipeline with them; raises `TuneError` when the frame does not allow it."""
@@ -246,7 +253,7 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
     h, w = image.shape[:2]
     mk_settings, centres, notes = tune_markers(image)
     cfg_m = dataclasses.replace(base, source="image", **mk_settings)
-    probe = ImagePipeline(cfg_m, w, h)
+    probe = _tuning_pipeline(cfg_m, w, h)
     markers = probe.find_markers(image)
     if len(markers) < 2:
         raise TuneError(f"markers: the proposed bounds find {len(markers)} of 2 markers (check the annotated image)")
@@ -264,7 +271,7 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
         rod_settings = {"rod_segmentation": "normalised", "rod_channel": name,
                         "rod_contrast": round(contrast, 3), "rod_threshold": "contrast"}
         cfg = dataclasses.replace(cfg_m, expected_length_px=None, expected_width_px=None, **rod_settings)
-        res = ImagePipeline(cfg, w, h).extract(image)
+        res = _tuning_pipeline(cfg, w, h).extract(image)
         tried.append((name, contrast, score, "valid" if res.valid else res.reason))
         if not res.valid:
             continue
@@ -273,7 +280,7 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
         rod_settings.update(background_kernel_px=kernel, expected_width_px=round(width, 1),
                             expected_length_px=round(float(res.length_px), 1))
         final_cfg = dataclasses.replace(cfg_m, **rod_settings)
-        final = ImagePipeline(final_cfg, w, h).extract(image)
+        final = ImagePipeline(final_cfg, w, h).extract(image)  # (the length known now: as the loop will run)
         if not final.valid:
             tried[-1] = (name, contrast, score, f"valid, but not with kernel {kernel}: {final.reason}")
             continue
