@@ -111,7 +111,16 @@ class ImagePipeline:
 
     # ------------------------------------------------------------------ steps
     def find_markers(self, image: np.ndarray) -> np.ndarray:
-        """(K, 2) marker pixels, K ≤ 2, largest blobs first; with 2: row 0 right, row 1 left."""
+        """(K, 2) marker pixels, K ≤ 2, largest blobs first; with 2: row 0 right, row 1 left.
+
+        With two markers found last time, each is first sought in a window around where it was
+        (`validity.max_jump_px` + its diameter + the closing's kernel): the same pixels and the
+        same rules as the whole image, at a fraction of the cost. The whole image is searched
+        when a window holds no marker, two blobs of similar size, or one of a different size."""
+        near = self._markers_near_previous(image)
+        if near is not None:
+            self.marker_radii = near[1]
+            return near[0]
         c = self.cfg
         s = int(c.marker_search_scale)
         small = image if s == 1 else cv2.resize(image, (image.shape[1] // s, image.shape[0] // s),
@@ -133,6 +142,39 @@ class ImagePipeline:
                 pts, radii = pts[::-1], radii[::-1]
         self.marker_radii = radii
         return pts
+
+    def _markers_near_previous(self, image: np.ndarray):
+        """(points, radii) of the two markers found in windows around the previous ones, or None."""
+        prev, radii = self._prev_markers, self.marker_radii
+        if prev is None or len(prev) != 2 or len(radii) != 2:
+            return None
+        c = self.cfg
+        s = int(c.marker_search_scale)
+        h, w = image.shape[:2]
+        min_area = max(1.0, c.validity.min_marker_area_px / (s * s))
+        pts, rads = [], []
+        for (mu, mv), r in zip(prev, radii):
+            half = c.validity.max_jump_px + 2.0 * r + c.background_kernel_px + 2 * s
+            u0, v0 = max(0, int(mu - half)) // s * s, max(0, int(mv - half)) // s * s
+            u1, v1 = min(w, int(mu + half) + 1), min(h, int(mv + half) + 1)
+            if u1 - u0 < 4 * s or v1 - v0 < 4 * s:
+                return None
+            small = np.ascontiguousarray(image[v0:v1:s, u0:u1:s])  # (= the whole image's INTER_NEAREST shrink)
+            hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+            m = marker_mask(hsv, c.marker_hsv_low, c.marker_hsv_high, c.marker_hue_wrap, c.marker_value_min_rel,
+                            c.background_kernel_px / s, min_area)
+            blobs = marker_blobs(m, min_area, c.validity.min_marker_fill)
+            if not blobs or (len(blobs) > 1 and blobs[1][0] > 0.5 * blobs[0][0]):
+                return None
+            a, (bu, bv), br = blobs[0]
+            if not 0.5 <= (br * s) / max(r, 1e-9) <= 2.0:
+                return None
+            pts.append((bu * s + u0 + (s - 1) / 2.0, bv * s + v0 + (s - 1) / 2.0))
+            rads.append(br * s)
+        pts = np.array(pts, float)
+        if np.hypot(*(pts[0] - pts[1])) < 2.0 * max(rads):  # (both windows found the same blob)
+            return None
+        return pts, np.array(rads, float)
 
     def roi(self, markers: np.ndarray, use_previous: bool = True) -> tuple[int, int, int, int]:
         """(u0, v0, u1, v1) of the region that can hold the rod (see module docstring)."""
@@ -460,6 +502,13 @@ class ImagePipeline:
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
         fit, ok, reason, conf = self._fit_and_check(pts, fit.points, markers[0], prev, iterations=2,
                                                     junctions=sel.junctions)
+        if ok and fit.point_support is not None:  # the rod along the whole chain: no stretch bridged
+            run = np.convolve((~fit.point_support).astype(int), np.ones(2, int), mode="valid")
+            if run.size and run.max() >= 2:
+                k = int(np.argmax(run))
+                ok, conf = False, 0.0
+                reason = (f"gap in the rod at ({fit.points[k][0]:.0f}, {fit.points[k][1]:.0f}): the chain between the "
+                          "markers runs off the rod's pixels there (cut, covered, or not the rod)")
         if ok:
             ok, reason, conf = self._check_junctions(sel)
         if ok:
