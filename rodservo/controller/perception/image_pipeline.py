@@ -66,7 +66,7 @@ import numpy as np
 from rodservo.config.perception_schema import PerceptionConfig
 from rodservo.controller.perception.centerline import (CenterlineResult, _margin, assess_centerline, chain_band,
                                                        mask_outside_chain, mask_points, orient_chain, som_fit)
-from rodservo.controller.perception.rodpath import marker_path, split
+from rodservo.controller.perception.rodpath import marker_path, split, through_crossings
 from rodservo.controller.perception.segmentation import channel_image, marker_blobs, marker_mask, normalised_mask
 from rodservo.geometry import polyline_length, resample_polyline
 
@@ -480,7 +480,7 @@ class ImagePipeline:
             near = cv2.countNonZero(cv2.bitwise_and(mask, chain_band(mask.shape, path, off, 12.0)))
             hw = float(np.clip(0.5 * near / max(plen, 1.0), 1.0, 0.5 * v.max_width_px))
         min_piece = max(int(c.opening_px) ** 2 * 3, 12)
-        reach = 1.6 * hw + 3.0 if not warm else hw + 8.0
+        reach = 1.6 * hw + 3.0
         sel = split(mask, path, off, reach, min_piece, junctions=False)
         pts = mask_points(sel.rod, off)
         if len(pts) < v.min_area_px:
@@ -494,6 +494,7 @@ class ImagePipeline:
                       expected_half_width=self.expected_half_width)
         hw2 = self.expected_half_width or fit.half_width
         sel = split(mask, fit.points, off, hw2 + 2.0, min_piece, junctions=True)
+        sel.rod = through_crossings(sel.rod, fit.points, sel.junctions, off, hw2)
         pts = mask_points(sel.rod, off)
         if len(pts) < v.min_area_px:
             tm["total"] = _perf() - t0

@@ -257,3 +257,28 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
                 ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))
         out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, label))
     return out
+
+
+def through_crossings(rod: np.ndarray, chain: np.ndarray, junctions: list, offset, half_width: float) -> np.ndarray:
+    """The rod's pixels with the crossing objects taken out where they cross it: within
+    2 × half-width + 6 px of each junction only the pixels within half-width + 1.5 px of the
+    straight line through the crossing (from the chain's point before it to the one after) are
+    kept — there the rod runs straight on through; the other object's pixels would pull the
+    chain into a kink."""
+    if not junctions:
+        return rod
+    c = resample_polyline(np.asarray(chain, float), 50)
+    R = 2.0 * half_width + 6.0
+    out = rod.copy()
+    off = np.asarray(offset, float)
+    for u, v, _, _ in junctions:
+        d = np.hypot(c[:, 0] - u, c[:, 1] - v)
+        inside = np.flatnonzero(d < R)
+        if len(inside) == 0:
+            continue
+        a, b = max(int(inside[0]) - 1, 0), min(int(inside[-1]) + 1, len(c) - 1)
+        zone = np.zeros(rod.shape, np.uint8)
+        cv2.circle(zone, (int(round(u - off[0])), int(round(v - off[1]))), int(np.ceil(R)), 255, -1)
+        line = band(rod.shape, np.array([c[a], c[b]]), offset, half_width + 1.5)
+        out = cv2.subtract(out, cv2.subtract(zone, line))
+    return out
