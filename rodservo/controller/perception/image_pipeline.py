@@ -96,6 +96,7 @@ class ImagePipeline:
         self._prev: np.ndarray | None = None  # last valid chain
         self._prev_markers: np.ndarray | None = None
         self._invalid_streak = 0
+        self._via_path = False  # the last valid chain came from `_attempt_path` (clutter in view)
         if forget:
             self.expected_length = self.cfg.expected_length_px
             self.expected_half_width = self._configured_half_width()
@@ -366,6 +367,7 @@ class ImagePipeline:
         self._prev_markers = markers
         if result.valid:
             self._prev = result.points
+            self._via_path = result.clutter is not None
             self._invalid_streak = 0
             if result.support >= 1.0:  # learn sizes from an unoccluded frame only
                 if self.expected_length is None:
@@ -407,6 +409,10 @@ class ImagePipeline:
             simple = self._result(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
                                   timestamp, area=len(pts))
             return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp, simple)
+        if warm and self._via_path:
+            # the last valid chain came from the path between the markers (clutter in view): so does this one
+            return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp,
+                                      self._result("clutter in view", markers, roi, mask, tm, timestamp))
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
         u0, v0, u1, v1 = roi
         bg = self.background
@@ -480,28 +486,31 @@ class ImagePipeline:
             near = cv2.countNonZero(cv2.bitwise_and(mask, chain_band(mask.shape, path, off, 12.0)))
             hw = float(np.clip(0.5 * near / max(plen, 1.0), 1.0, 0.5 * v.max_width_px))
         min_piece = max(int(c.opening_px) ** 2 * 3, 12)
-        reach = 1.6 * hw + 3.0
-        sel = split(mask, path, off, reach, min_piece, junctions=False)
-        pts = mask_points(sel.rod, off)
-        if len(pts) < v.min_area_px:
-            tm["total"] = _perf() - t0
-            return self._result(f"no rod: {len(pts)} px along the path between the markers < {v.min_area_px}",
-                                markers, roi, sel.rod, tm, timestamp, area=len(pts))
         s = c.som
-        fit = som_fit(pts, c.n_points, resample_polyline(path, c.n_points), warm_iterations=4,
-                      max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
-                      end_correction=s.end_correction, end_inset=s.end_inset,
-                      expected_half_width=self.expected_half_width)
-        hw2 = self.expected_half_width or fit.half_width
-        sel = split(mask, fit.points, off, hw2 + 2.0, min_piece, junctions=True)
-        sel.rod = through_crossings(sel.rod, fit.points, sel.junctions, off, hw2)
+        if warm:  # the previous chain is a good start: the rod near it (it moves a few px per frame)
+            init = path
+        else:  # a first fit on the band around the path (which may cut corners through the rod's mask)
+            sel = split(mask, path, off, 1.6 * hw + 3.0, min_piece, junctions=False)
+            pts = mask_points(sel.rod, off)
+            if len(pts) < v.min_area_px:
+                tm["total"] = _perf() - t0
+                return self._result(f"no rod: {len(pts)} px along the path between the markers < {v.min_area_px}",
+                                    markers, roi, sel.rod, tm, timestamp, area=len(pts))
+            init = som_fit(pts, c.n_points, resample_polyline(path, c.n_points), warm_iterations=4,
+                           max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
+                           end_correction=s.end_correction, end_inset=s.end_inset,
+                           expected_half_width=self.expected_half_width).points
+            hw = self.expected_half_width or 0.5 * len(pts) / max(polyline_length(init), 1.0)
+        hw2 = self.expected_half_width or hw
+        sel = split(mask, init, off, hw2 + (4.0 if warm else 2.0), min_piece, junctions=True)
+        sel.rod = through_crossings(sel.rod, init, sel.junctions, off, hw2)
         pts = mask_points(sel.rod, off)
         if len(pts) < v.min_area_px:
             tm["total"] = _perf() - t0
             return self._result(f"no rod: {len(pts)} px along the path between the markers < {v.min_area_px}",
                                 markers, roi, sel.rod, tm, timestamp, area=len(pts))
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
-        fit, ok, reason, conf = self._fit_and_check(pts, fit.points, markers[0], prev, iterations=2,
+        fit, ok, reason, conf = self._fit_and_check(pts, init, markers[0], prev, iterations=2,
                                                     junctions=sel.junctions)
         if ok and fit.point_support is not None:  # the rod along the whole chain: no stretch bridged
             run = np.convolve((~fit.point_support).astype(int), np.ones(2, int), mode="valid")

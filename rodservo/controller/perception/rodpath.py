@@ -197,8 +197,10 @@ def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_
     clutter = cv2.subtract(mask, b)
     if not junctions:
         return Selection(rod, clutter, 0, [])
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(clutter, connectivity=8)
-    big = stats[:, cv2.CC_STAT_AREA] >= min_piece_px
+    # the pieces, labelled on the clutter shrunk 2x (4x fewer pixels; a piece thinner than 2 px is
+    # no piece), looked up at full resolution through the shrink
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(clutter[::2, ::2]), connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] * 4 >= min_piece_px
     big[0] = False
     found = []
     if big.any():
@@ -206,7 +208,7 @@ def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_
         nz = cv2.findNonZero(touch)
         if nz is not None:
             pts = nz.reshape(-1, 2)
-            labs = lab[pts[:, 1], pts[:, 0]]
+            labs = lab[pts[:, 1] // 2, pts[:, 0] // 2]
             keep = big[labs]
             pts, labs = pts[keep], labs[keep]
             if len(pts):
@@ -237,21 +239,26 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     groups.append(cur)
     out = []
     h, w = lab.shape
+    piece = None
     for g in groups:
         p0 = at[np.isin(node, g)].mean(axis=0)
         k = int(np.median(g))
         t = c[min(k + 3, len(c) - 1)] - c[max(k - 3, 0)]  # the rod's direction over ~6 nodes
         t = t / max(float(np.hypot(*t)), 1e-9)
-        x0, y0 = max(0, int(p0[0]) - 25), max(0, int(p0[1]) - 25)
-        win = lab[y0:min(h, int(p0[1]) + 26), x0:min(w, int(p0[0]) + 26)] == label
+        # (lab is the shrunk labelling: the window in its cells, the pixels at their cell centres)
+        x0, y0 = max(0, int(p0[0]) // 2 - 13), max(0, int(p0[1]) // 2 - 13)
+        win = lab[y0:min(h, int(p0[1]) // 2 + 14), x0:min(w, int(p0[0]) // 2 + 14)] == label
         ys, xs = np.nonzero(win)
         ang = 90.0
         if len(xs):
-            q = np.stack([xs + x0, ys + y0], axis=1).astype(np.float32)
+            q = np.stack([(xs + x0) * 2 + 0.5, (ys + y0) * 2 + 0.5], axis=1).astype(np.float32)
             d = q - p0
-            off_chain = np.sqrt(((q[:, None, :] - c[None, :, :].astype(np.float32)) ** 2).sum(-1).min(axis=1))
+            cn = c[np.hypot(c[:, 0] - p0[0], c[:, 1] - p0[1]) < 60.0].astype(np.float32)
+            if len(cn) == 0:
+                cn = c.astype(np.float32)
+            off_chain = np.sqrt(((q[:, None, :] - cn[None, :, :]) ** 2).sum(-1).min(axis=1))
             far = off_chain >= 2.0 * radius + 2.0
-            if far.sum() >= 4:  # a branch leaving the rod, not a fringe along it: its direction from here
+            if far.sum() >= 2:  # a branch leaving the rod, not a fringe along it: its direction from here
                 dv = d[far].mean(axis=0)
                 dv /= max(float(np.hypot(*dv)), 1e-9)
                 ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))
