@@ -215,8 +215,9 @@ def colour_name(bgr) -> str:
 
 
 def seen_in(image: np.ndarray, res: CenterlineResult, contrast: float, score: float) -> dict:
-    """What tuning saw: the rod's and the table's colour (median B, G, R and a name), the
-    contrast, and the clutter ignored (pieces of the mask off the rod's path)."""
+    """What tuning saw: the rod's and the table's colour (median B, G, R and a name; the table
+    within 25 px of the rod), the contrast, and the clutter ignored (pieces of the mask off the
+    rod's path)."""
     out = {"rod_contrast": round(float(contrast), 3), "separation": round(float(score), 1),
            "clutter_pieces": int(res.clutter_pieces), "clutter_px": 0}
     if res.roi is None or res.mask is None:
@@ -229,7 +230,9 @@ def seen_in(image: np.ndarray, res: CenterlineResult, contrast: float, score: fl
         px = crop[core if core.sum() >= 20 else rod]
         out["rod_bgr"] = [int(x) for x in np.median(px, axis=0)]
         out["rod_colour"] = colour_name(out["rod_bgr"])
-    other = cv2.dilate(res.mask, np.ones((9, 9), np.uint8)) == 0
+    other = cv2.dilate(res.mask, np.ones((9, 9), np.uint8)) == 0  # the table: beside the rod, not under it
+    if res.points is not None:
+        other &= band(res.mask.shape, res.points, (u0, v0), 25.0) > 0
     if res.clutter is not None:
         other &= res.clutter == 0
         out["clutter_px"] = int(cv2.countNonZero(res.clutter))
