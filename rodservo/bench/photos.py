@@ -48,6 +48,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
     parser.add_argument("--json", default=None, help="also write the figures and each case to this JSON file")
     parser.add_argument("--verbose", action="store_true", help="print one line per case")
+    parser.add_argument("--frames-out", metavar="DIR", default=None,
+                        help="also write each case's frame with the markers painted to DIR/NAME_cK/frame.png (a "
+                             "folder that `rodservo snapshot --tune --camera replay` can play); keep it outside "
+                             "any repository if the photographs' licence says so")
 
 
 def read_labels(path: Path) -> list[np.ndarray]:
@@ -252,6 +256,15 @@ def run(args) -> int:
             if not ok:
                 skipped[why] += 1
                 continue
+            if args.frames_out:
+                d = Path(args.frames_out) / f"{img_path.stem}_c{k}"
+                try:
+                    d.mkdir(parents=True, exist_ok=True)
+                    ok_w = cv2.imwrite(str(d / "frame.png"), paint_markers(image, marker_positions(label)))
+                except OSError:
+                    ok_w = False
+                if not ok_w:
+                    raise ConfigError(f"--frames-out: cannot write {d / 'frame.png'}")
             case = run_case(image, label)
             case.update(image=img_path.name, cable=k, clean=is_clean(k, labels, masks, (w, h)))
             cases.append(case)

@@ -8,10 +8,11 @@ verdict), 1 when the camera gave no frame, 2 on bad usage.
 
 `--tune`: from the (last) frame, propose the marker and rod settings
 (`controller.perception.tuning.tune`: the markers' colour bounds, the channel and contrast
-the rod differs from the table in, its width and length), checked by running the pipeline
-with them; print them as a `perception:` YAML block to paste into the config, and write the
-frame annotated with what they select (marker pixels magenta, rod mask green, the centerline)
-to `--out`. Exit 2 with one line when the frame does not allow it (markers or rod not found);
+the rod differs from the table in, measured on the rod's own path between the markers, its
+width and length), checked by running the pipeline with them; print what it saw (the rod's and
+the table's colour, the contrast, the clutter it ignored) and the settings as a `perception:`
+YAML block to paste into the config, and write the frame annotated with what they select
+(marker pixels magenta, rod mask green, ignored clutter orange, the centerline) to `--out`. Exit 2 with one line when the frame does not allow it (markers or rod not found);
 the frame with the current settings' overlay is still written.
 """
 from __future__ import annotations
@@ -131,7 +132,7 @@ def _tune(args, cfg, frame, current, out) -> int:
     import cv2
 
     from rodservo.controller.perception.image_pipeline import ImagePipeline
-    from rodservo.controller.perception.tuning import TuneError, draw_tuning, tune, yaml_text
+    from rodservo.controller.perception.tuning import TuneError, draw_tuning, seen_line, tune, yaml_text
 
     try:
         tr = tune(frame.image, cfg.perception)
@@ -143,6 +144,7 @@ def _tune(args, cfg, frame, current, out) -> int:
     r = tr.result
     print(f"# rodservo snapshot --tune: {out} shows what these settings select; centerline valid, length "
           f"{r.length_px:.0f} px, width {2 * r.half_width_px:.1f} px, {r.timings.get('total', 0) * 1e3:.1f} ms")
+    print(f"# saw: {seen_line(tr.seen)}")
     for note in tr.notes:
         print(f"# note: {note}")
     print("# paste into the config:")

@@ -322,9 +322,24 @@ def yaml_text(settings: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def seen_line(seen: dict) -> str:
+    """`TuneResult.seen` in one line: 'rod black (40, 40, 40) on a white table (229, 232, 235),
+    contrast 0.17 (176x the table's noise), 2 pieces of clutter ignored (1439 px)'."""
+    def bgr(k):
+        v = seen.get(k)
+        return f" ({v[0]}, {v[1]}, {v[2]} BGR)" if v else ""
+    text = (f"rod {seen.get('rod_colour', '?')}{bgr('rod_bgr')} on a {seen.get('table_colour', '?')} table"
+            f"{bgr('table_bgr')}, contrast {seen.get('rod_contrast', float('nan')):g} "
+            f"({seen.get('separation', float('nan')):g}x the table's noise)")
+    n = seen.get("clutter_pieces", 0)
+    return text + (f", {n} piece{'s' if n != 1 else ''} of clutter ignored ({seen.get('clutter_px', 0)} px)" if n
+                   else ", no clutter")
+
+
 def draw_tuning(image: np.ndarray, tr: TuneResult) -> np.ndarray:
-    """The frame with what the settings select: marker pixels magenta, rod mask green, the ROI,
-    the centerline and the verdict (`ImagePipeline.draw`), and the main settings written below."""
+    """The frame with what the settings select: marker pixels magenta, rod mask green, ignored
+    clutter orange, the ROI, the centerline and the verdict (`ImagePipeline.draw`), and the main
+    settings and what tuning saw written below."""
     out = ImagePipeline.draw(image, tr.result)
     on = tr.marker_mask > 0
     out[on] = (0.4 * out[on] + 0.6 * np.array([255, 0, 255])).astype(np.uint8)
@@ -334,7 +349,8 @@ def draw_tuning(image: np.ndarray, tr: TuneResult) -> np.ndarray:
              f"S >= {s['marker_hsv_low'][1]}, V >= {s['marker_hsv_low'][2]} and >= "
              f"{s['marker_value_min_rel']:g} x table",
              f"rod: {s['rod_channel']} / table = {s['rod_contrast']:g}, width {s['expected_width_px']:g} px, "
-             f"length {s['expected_length_px']:g} px, kernel {s['background_kernel_px']}"]
+             f"length {s['expected_length_px']:g} px, kernel {s['background_kernel_px']}",
+             "saw: " + seen_line(tr.seen)[:95]]
     y = out.shape[0] - 10 - 18 * (len(lines) - 1)
     for line in lines:
         (tw, th), _ = cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
