@@ -294,6 +294,9 @@ def test_the_bench_refuses_a_bad_label_line_in_one_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "rodservo.cli", "bench", "photos", str(tmp_path / "nope")],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "not a folder" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "rodservo.cli", "bench", "photos", str(tmp_path), "--limit", "-1"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--limit" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_symmetric_error_of_the_bench():

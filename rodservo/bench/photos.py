@@ -234,6 +234,8 @@ def _reason_key(reason: str) -> str:
 
 def run(args) -> int:
     folder = Path(args.dir)
+    if args.limit < 0:
+        raise ConfigError(f"--limit: {args.limit} must be >= 0 (0 = all photographs)")
     pairs = photographs(folder)
     if args.limit and args.limit > 0:
         pairs = pairs[:args.limit]
@@ -276,7 +278,10 @@ def run(args) -> int:
     summary["skipped"] = dict(skipped)
     print_summary(summary, folder, len(pairs))
     if args.json:
-        Path(args.json).write_text(json.dumps({"summary": summary, "cases": cases}, indent=1, default=float))
+        try:
+            Path(args.json).write_text(json.dumps({"summary": summary, "cases": cases}, indent=1, default=float))
+        except OSError as exc:
+            raise ConfigError(f"--json {args.json}: cannot write ({(exc.strerror or '').lower()})") from None
     return 0
 
 
