@@ -22,8 +22,9 @@ wrong when either extraction is. Cables are *clean* when no other cable lies wit
 the path, *cluttered* otherwise.
 
 Printed: counts per class, tune's success on clean cables, the median error of the right ones,
-the refusal reasons, and frame → centerline p50 / p99 (cold and warm, the pipeline's own
-`timings['total']`).
+the refusal reasons, and frame → centerline p50 / p99 (cold and warm: the pipeline's own
+`timings['total']`, wall clock, over `--repeat` warm frames per case, and the CPU time of the extracting thread, which a machine shared
+with other work does not inflate).
 """
 from __future__ import annotations
 
@@ -48,6 +49,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
     parser.add_argument("--json", default=None, help="also write the figures and each case to this JSON file")
     parser.add_argument("--verbose", action="store_true", help="print one line per case")
+    parser.add_argument("--repeat", type=int, default=10,
+                        help="warm extractions per case for the timing (the first is scored; default 10)")
     parser.add_argument("--frames-out", metavar="DIR", default=None,
                         help="also write each case's frame with the markers painted to DIR/NAME_cK/frame.png (a "
                              "folder that `rodservo snapshot --tune --camera replay` can play); keep it outside "
@@ -181,7 +184,7 @@ def score(result, label: np.ndarray) -> tuple[str, float | None, str]:
     return ("right" if e <= RIGHT_PX else "wrong"), e, ""
 
 
-def run_case(image: np.ndarray, label: np.ndarray) -> dict:
+def run_case(image: np.ndarray, label: np.ndarray, repeat: int = 1) -> dict:
     """tune → cold → warm on the frame with the markers painted; the case's verdict and figures."""
     from rodservo.controller.perception.image_pipeline import ImagePipeline
     from rodservo.controller.perception.tuning import TuneError, tune
@@ -202,11 +205,20 @@ def run_case(image: np.ndarray, label: np.ndarray) -> dict:
     pipe = ImagePipeline(tr.config, w, h)
     verdicts = []
     for name in ("cold", "warm"):
+        c0 = time.thread_time()
         res = pipe.extract(frame)
+        case.setdefault("cpu_ms", {})[name] = 1e3 * (time.thread_time() - c0)
         v, e, why = score(res, label)
         verdicts.append((v, why, name))
         case["errors"][name] = e
         case["times_ms"][name] = 1e3 * res.timings.get("total", 0.0)
+    times, cpus = [case["times_ms"]["warm"]], [case["cpu_ms"]["warm"]]
+    for _ in range(max(0, repeat - 1)):  # more warm frames, for the timing
+        c0 = time.thread_time()
+        res = pipe.extract(frame)
+        cpus.append(1e3 * (time.thread_time() - c0))
+        times.append(1e3 * res.timings.get("total", 0.0))
+    case["warm_times_ms"], case["warm_cpu_ms"] = times, cpus
     kinds = [v for v, _, _ in verdicts]
     if "wrong" in kinds:
         case["verdict"] = "wrong"
@@ -234,6 +246,8 @@ def _reason_key(reason: str) -> str:
 
 def run(args) -> int:
     folder = Path(args.dir)
+    if args.repeat < 1:
+        raise ConfigError(f"--repeat: {args.repeat} must be >= 1")
     if args.limit < 0:
         raise ConfigError(f"--limit: {args.limit} must be >= 0 (0 = all photographs)")
     pairs = photographs(folder)
@@ -267,7 +281,7 @@ def run(args) -> int:
                     ok_w = False
                 if not ok_w:
                     raise ConfigError(f"--frames-out: cannot write {d / 'frame.png'}")
-            case = run_case(image, label)
+            case = run_case(image, label, args.repeat)
             case.update(image=img_path.name, cable=k, clean=is_clean(k, labels, masks, (w, h)))
             cases.append(case)
             if args.verbose:
@@ -296,9 +310,14 @@ def summarise(cases: list[dict]) -> dict:
     out["median_error_px"] = float(np.median(right_err)) if right_err else float("nan")
     out["reasons"] = Counter(_reason_key(c["reason"]) for c in cases if c["verdict"] == "refused").most_common()
     for name in ("cold", "warm"):
-        t = [c["times_ms"][name] for c in cases if name in c["times_ms"]]
+        if name == "warm":
+            t = [x for c in cases for x in c.get("warm_times_ms", [])]
+            cpu = [x for c in cases for x in c.get("warm_cpu_ms", [])]
+        else:
+            t = [c["times_ms"][name] for c in cases if name in c["times_ms"]]
+            cpu = [c["cpu_ms"][name] for c in cases if name in c.get("cpu_ms", {})]
         out[f"{name}_ms"] = {"p50": _pct(t, 50), "p99": _pct(t, 99), "max": float(max(t)) if t else float("nan"),
-                             "n": len(t)}
+                             "n": len(t), "cpu_p50": _pct(cpu, 50), "cpu_p99": _pct(cpu, 99)}
     return out
 
 
@@ -317,7 +336,7 @@ def print_summary(s: dict, folder: Path, n_images: int) -> None:
     for name in ("cold", "warm"):
         t = s[f"{name}_ms"]
         print(f"  frame -> centerline, {name}: p50 {t['p50']:.2f} ms, p99 {t['p99']:.2f} ms, max {t['max']:.2f} ms "
-              f"(n {t['n']})")
+              f"wall; CPU p50 {t['cpu_p50']:.2f} ms, p99 {t['cpu_p99']:.2f} ms (n {t['n']})")
     if s["reasons"]:
         print("  refusals:")
         for r, n in s["reasons"]:
