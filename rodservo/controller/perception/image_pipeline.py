@@ -164,7 +164,7 @@ class ImagePipeline:
             hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
             m = marker_mask(hsv, c.marker_hsv_low, c.marker_hsv_high, c.marker_hue_wrap, c.marker_value_min_rel,
                             c.background_kernel_px / s, min_area)
-            blobs = marker_blobs(m, min_area, c.validity.min_marker_fill)
+            blobs = marker_blobs(m, min_area, c.validity.min_marker_fill, need=1)
             if not blobs or (len(blobs) > 1 and blobs[1][0] > 0.5 * blobs[0][0]):
                 return None
             a, (bu, bv), br = blobs[0]

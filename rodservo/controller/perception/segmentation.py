@@ -165,12 +165,14 @@ def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float,
     return out
 
 
-def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tuple[float, tuple[float, float], float]]:
+def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float,
+                 need: int = 2) -> list[tuple[float, tuple[float, float], float]]:
     """[(area, (u, v) centroid, radius)] of the compact blobs of a marker mask, largest first:
-    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle. When only
-    one is compact, a disc inside a blob that a thinner object touches (`_disc_in_blob`: a red
-    cable, copper strands reaching the marker) follows it, if its radius is within 0.6-1.6× the
-    compact one's."""
+    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle. When fewer
+    than `need` are compact, a disc inside a blob that a thinner object touches (`_disc_in_blob`:
+    a red cable, copper strands reaching the marker) follows them, if its radius is within
+    0.6-1.6× the compact one's (`need` 2: the whole image; 1: a window around one previous
+    marker, whose radius the caller compares)."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     blobs, discs = [], []
     for cnt in contours:
@@ -181,17 +183,16 @@ def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tup
             continue
         _, rad = cv2.minEnclosingCircle(cnt)
         if a < min_fill * np.pi * (rad + 0.5) ** 2:
-            disc = _disc_in_blob(mask, cnt, x, y, w, h, min_area)
-            if disc is not None:
-                discs.append(disc)
+            discs.append((cnt, x, y, w, h))  # (examined below, only when too few blobs are compact)
             continue
         blobs.append((a, (x + mo["m10"] / a, y + mo["m01"] / a), float(np.sqrt(a / np.pi))))
     blobs.sort(key=lambda b: -b[0])
-    if discs and blobs and len(blobs) < 2:
+    if discs and (blobs or need == 1) and len(blobs) < need:
         # a marker that something thinner touches: only beside a compact marker of about its size
-        r0 = blobs[0][2]
-        discs = sorted((d for d in discs if 0.6 * r0 <= d[2] <= 1.6 * r0), key=lambda b: -b[0])
-        blobs += discs
+        r0 = blobs[0][2] if need >= 2 else None
+        found = [d for d in (_disc_in_blob(mask, *c, min_area) for c in discs) if d is not None]
+        found = [d for d in found if r0 is None or 0.6 * r0 <= d[2] <= 1.6 * r0]
+        blobs += sorted(found, key=lambda b: -b[0])
     return blobs
 
 
