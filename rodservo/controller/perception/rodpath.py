@@ -187,6 +187,12 @@ def band(shape, chain: np.ndarray, offset, radius: float) -> np.ndarray:
     return out
 
 
+def _chain50(chain) -> np.ndarray:
+    """The chain as 50 points (as it is already with the default `n_points`)."""
+    c = np.asarray(chain, float)
+    return c if len(c) == 50 else resample_polyline(c, 50)
+
+
 def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_px: int,
           junctions: bool = True) -> Selection:
     """The mask split into the rod (pixels within `radius` of `chain`) and clutter (the rest), with
@@ -211,8 +217,11 @@ def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_
             labs = lab[pts[:, 1] // 2, pts[:, 0] // 2]
             keep = big[labs]
             pts, labs = pts[keep], labs[keep]
+            if len(pts) > 600:  # (where they touch is clear from a subsample)
+                k = int(np.ceil(len(pts) / 600))
+                pts, labs = pts[::k], labs[::k]
             if len(pts):
-                c = resample_polyline(np.asarray(chain, float), 50) - np.asarray(offset, float)
+                c = _chain50(chain) - np.asarray(offset, float)
                 d2 = ((pts[:, None, :].astype(np.float32) - c[None, :, :].astype(np.float32)) ** 2).sum(-1)
                 node = d2.argmin(axis=1)
                 for i in np.unique(labs):
@@ -274,7 +283,7 @@ def through_crossings(rod: np.ndarray, chain: np.ndarray, junctions: list, offse
     chain into a kink."""
     if not junctions:
         return rod
-    c = resample_polyline(np.asarray(chain, float), 50)
+    c = _chain50(chain)
     R = 2.0 * half_width + 6.0
     out = rod.copy()
     off = np.asarray(offset, float)
