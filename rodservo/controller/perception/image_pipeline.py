@@ -653,7 +653,7 @@ class ImagePipeline:
             if result.clutter is not None and result.clutter.shape == (v1 - v0, u1 - u0):
                 sub = out[v0:v1, u0:u1]
                 on = result.clutter > 0  # ignored pieces: orange
-                sub[on] = (0.5 * sub[on] + 0.5 * np.array([0, 140, 255])).astype(np.uint8)
+                sub[on] = (0.3 * sub[on] + 0.7 * np.array([0, 140, 255])).astype(np.uint8)
             cv2.rectangle(out, (u0, v0), (u1 - 1, v1 - 1), (255, 128, 0), 1)
         if result.markers is not None:
             for i, m in enumerate(np.asarray(result.markers).reshape(-1, 2)):
