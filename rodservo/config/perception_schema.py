@@ -97,12 +97,12 @@ class ValidityConfig:
         doc="a marker blob must fill at least this fraction of its enclosing circle (a disc ~0.8, a red "
             "stripe or cable far less)")
     max_end_distance_px: float = setting(
-        60.0, gt=0.0, max=1000.0,
+        60.0, gt=0.0, max=200.0,
         doc="the rod is what joins the markers: each end of the rod lies within this distance of its marker "
             "(before the end-to-marker distances are learned; then within those + max_end_shift_px). Mask "
             "pieces off the path between the markers are clutter, counted and ignored")
     min_crossing_deg: float = setting(
-        35.0, gt=0.0, max=90.0,
+        35.0, min=10.0, max=90.0,
         doc="another object meeting the rod at a smaller angle than this (touching it alongside, or a cable "
             "joining it at a shallow Y) leaves the rod's course unclear: invalid, the line says where")
     max_end_shift_px: float | None = setting(

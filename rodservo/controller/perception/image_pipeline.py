@@ -423,14 +423,7 @@ class ImagePipeline:
         if ok:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
         if ok:
-            ok, reason, conf = self._check_reach(fit.points, markers, reason, conf)
-        if ok and self.expected_end_marker is not None and v.max_end_shift_px is not None:
-            shift = np.abs(self._end_marker(fit.points, markers) - self.expected_end_marker)
-            k = int(np.argmax(shift))
-            if shift[k] > v.max_end_shift_px:
-                ok, conf = False, 0.0
-                reason = (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
-                          f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped")
+            ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
@@ -449,8 +442,10 @@ class ImagePipeline:
             return float(self.expected_end_marker.max() + v.max_end_shift_px + 4.0)
         return float(v.max_end_distance_px)
 
-    def _check_reach(self, points, markers, reason, conf) -> tuple[bool, str, float]:
-        """The rod is what joins the markers: each chain end within `_reach` of its marker."""
+    def _check_ends(self, points, markers, reason, conf) -> tuple[bool, str, float]:
+        """The rod is what joins the markers: each chain end within `_reach` of its marker, and
+        (once learned) at its usual distance to it within `validity.max_end_shift_px`."""
+        v = self.cfg.validity
         d = self._end_marker(points, markers)
         k = int(np.argmax(d))
         reach = self._reach()
@@ -458,6 +453,12 @@ class ImagePipeline:
             return False, (f"{'right' if k == 0 else 'left'} end of the chain at ({points[0 if k == 0 else -1][0]:.0f}, "
                            f"{points[0 if k == 0 else -1][1]:.0f}) is {d[k]:.0f} px from its marker (max {reach:.0f}): "
                            "not the rod that joins the markers"), 0.0
+        if self.expected_end_marker is not None and v.max_end_shift_px is not None:
+            shift = np.abs(d - self.expected_end_marker)
+            k = int(np.argmax(shift))
+            if shift[k] > v.max_end_shift_px:
+                return False, (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
+                               f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped"), 0.0
         return True, reason, conf
 
     def _attempt_path(self, image, markers, warm, roi, tm, t0, t3, timestamp, simple) -> CenterlineResult:
@@ -525,14 +526,7 @@ class ImagePipeline:
             ok, reason, conf2 = self._check_mask(sel.rod, roi, fit, conf)
             conf = min(conf, conf2)
         if ok:
-            ok, reason, conf = self._check_reach(fit.points, markers, reason, conf)
-        if ok and self.expected_end_marker is not None and v.max_end_shift_px is not None:
-            shift = np.abs(self._end_marker(fit.points, markers) - self.expected_end_marker)
-            k = int(np.argmax(shift))
-            if shift[k] > v.max_end_shift_px:
-                ok, conf = False, 0.0
-                reason = (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
-                          f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped")
+            ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
