@@ -309,3 +309,24 @@ def test_symmetric_error_of_the_bench():
 
 def test_the_default_config_still_has_no_rod_length():
     assert PerceptionConfig().expected_length_px is None
+
+
+def test_a_marker_touched_by_a_red_cable_or_copper_strands_is_still_found():
+    """A red cable or bare copper reaching a marker makes its red blob non-compact; the marker is
+    the disc inside it (the thinner thing touching it is not), found at its centre, also in the
+    window around the previous marker on the next frame."""
+    img = flat((235, 238, 240))
+    draw_cable(img, ROD, (40, 40, 40), 8)
+    mk = photos.marker_positions(ROD)
+    draw_cable(img, np.array([mk[0] + [4, 0], mk[0] + [120, -60]]), (40, 40, 200), 7)  # a red cable
+    draw_cable(img, np.array([mk[1], mk[1] + [8, 22]]), (60, 120, 200), 3)  # copper strands
+    frame = finish(img, ROD, np.random.default_rng(3))
+    tr = tune(frame)
+    pipe = ImagePipeline(tr.config, W, H)
+    for _ in range(2):  # the whole image, then the windows around the previous markers
+        found = pipe.find_markers(frame)
+        assert len(found) == 2
+        d = np.linalg.norm(found[:, None, :] - mk[None, :, :], axis=2).min(axis=1)
+        assert d.max() < 1.5, found
+        pipe._prev_markers = found
+    assert_right(pipe.extract(frame), ROD, "with the touched markers")
