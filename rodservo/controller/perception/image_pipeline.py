@@ -367,7 +367,7 @@ class ImagePipeline:
         self._prev_markers = markers
         if result.valid:
             self._prev = result.points
-            self._via_path = result.clutter is not None
+            self._via_path = result.clutter is not None and cv2.countNonZero(result.clutter) > 0
             self._invalid_streak = 0
             if result.support >= 1.0:  # learn sizes from an unoccluded frame only
                 if self.expected_length is None:
@@ -397,6 +397,14 @@ class ImagePipeline:
             hw = self.expected_half_width or 0.5 * self.cfg.opening_px + 4.0
             return chain_band(raw.shape, self._prev, roi[:2], hw + v.max_gap_px + 4)
 
+        if warm and self._via_path:
+            # the last valid chain came from the path between the markers (clutter in view): so does this
+            # one, from the band around it (the pieces of the mask are not needed)
+            self._opened = cv2.morphologyEx(raw, cv2.MORPH_OPEN, self._kernel) if self._kernel is not None else raw
+            t3 = _perf()
+            tm["opening"] = t3 - t2
+            return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp,
+                                      self._result("clutter in view", markers, roi, self._opened, tm, timestamp))
         mask, pieces = self.clean(raw, corridor if occl else None)
         t3 = _perf()
         tm["opening"] = t3 - t2
@@ -409,10 +417,6 @@ class ImagePipeline:
             simple = self._result(f"rod mask in {pieces} pieces (cut in two or occluded)", markers, roi, mask, tm,
                                   timestamp, area=len(pts))
             return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp, simple)
-        if warm and self._via_path:
-            # the last valid chain came from the path between the markers (clutter in view): so does this one
-            return self._attempt_path(image, markers, warm, roi, tm, t0, t3, timestamp,
-                                      self._result("clutter in view", markers, roi, mask, tm, timestamp))
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
         u0, v0, u1, v1 = roi
         bg = self.background
