@@ -165,11 +165,16 @@ def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float,
     return out
 
 
-def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tuple[float, tuple[float, float], float]]:
+def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float,
+                 need: int = 2) -> list[tuple[float, tuple[float, float], float]]:
     """[(area, (u, v) centroid, radius)] of the compact blobs of a marker mask, largest first:
-    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle."""
+    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle. When fewer
+    than `need` are compact, a disc inside a blob that a thinner object touches (`_disc_in_blob`:
+    a red cable, copper strands reaching the marker) follows them, if its radius is within
+    0.6-1.6× the compact one's (`need` 2: the whole image; 1: a window around one previous
+    marker, whose radius the caller compares)."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    blobs = []
+    blobs, discs = [], []
     for cnt in contours:
         x, y, w, h = cv2.boundingRect(cnt)
         mo = cv2.moments(mask[y:y + h, x:x + w], binaryImage=True)
@@ -178,7 +183,40 @@ def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float) -> list[tup
             continue
         _, rad = cv2.minEnclosingCircle(cnt)
         if a < min_fill * np.pi * (rad + 0.5) ** 2:
+            discs.append((cnt, x, y, w, h))  # (examined below, only when too few blobs are compact)
             continue
         blobs.append((a, (x + mo["m10"] / a, y + mo["m01"] / a), float(np.sqrt(a / np.pi))))
     blobs.sort(key=lambda b: -b[0])
+    if discs and (blobs or need == 1) and len(blobs) < need:
+        # a marker that something thinner touches: only beside a compact marker of about its size
+        r0 = blobs[0][2] if need >= 2 else None
+        found = [d for d in (_disc_in_blob(mask, *c, min_area) for c in discs) if d is not None]
+        found = [d for d in found if r0 is None or 0.6 * r0 <= d[2] <= 1.6 * r0]
+        blobs += sorted(found, key=lambda b: -b[0])
     return blobs
+
+
+def _disc_in_blob(mask, cnt, x, y, w, h, min_area):
+    """(area, centre, radius) of a marker disc inside a blob that is not compact because
+    something thinner than the disc touches it (a red or orange cable, bare copper strands
+    reaching the marker), or None: the blob's largest inscribed disc (distance transform), kept
+    when it fills its circle and what touches it (the blob within 2.5 radii) is at most 0.7 × as thick."""
+    one = np.zeros((h + 2, w + 2), np.uint8)
+    cv2.drawContours(one, [cnt], 0, 255, -1, offset=(1 - x, 1 - y))
+    one = cv2.bitwise_and(one, cv2.copyMakeBorder(mask[y:y + h, x:x + w], 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0))
+    dt = cv2.distanceTransform(one, cv2.DIST_L2, 3)
+    _, r, _, (cu, cv_) = cv2.minMaxLoc(dt)
+    if r < 1.5:
+        return None
+    yy, xx = np.mgrid[0:h + 2, 0:w + 2]
+    inside = ((xx - cu) ** 2 + (yy - cv_) ** 2) <= (r + 1.0) ** 2
+    disc = (one > 0) & inside
+    a = float(disc.sum())
+    if a < min_area or a < 0.7 * np.pi * (r + 0.5) ** 2:
+        return None
+    d2 = (xx - cu) ** 2 + (yy - cv_) ** 2
+    rest = dt[(d2 > (r + 3.0) ** 2) & (d2 <= (2.5 * r + 3.0) ** 2)]  # what touches the disc, near it
+    if rest.size and float(rest.max()) > 0.7 * r:
+        return None
+    ys, xs = np.nonzero(disc)
+    return a, (x - 1 + float(xs.mean()), y - 1 + float(ys.mean())), float(np.sqrt(a / np.pi))
