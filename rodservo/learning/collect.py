@@ -570,11 +570,57 @@ class CollectWalk(Policy):
         return ChunkResult(index, self.cs[:k], self.ps[:k], self.ts[:k], self.skipped, self.reasons, seconds)
 
 
+class ReturnToStart(Policy):
+    """The end of a collection on the arms: every arm back to its ``start_pose`` (`MoveTo`: P
+    control at `speed`·saturation, then settle), through the one loop and its limits like the
+    walk, so that the next command that moves the arms (`rodservo run`) starts inside the start
+    envelope (`rodservo.drivers.base.start_envelope`) instead of being refused."""
+
+    name = "return"
+    holds_on = frozenset({HOLD_CAMERA})
+    needs_features = False
+
+    def __init__(self, cfg: Config, speed: float = 1.0):
+        from rodservo.controller.control.servo import MoveTo
+
+        self.home = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+        self.sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+        self.mover = MoveTo(self.home, self.sat, speed)
+        self._done = False
+
+    @property
+    def phase(self) -> str:
+        return "return to start_pose"
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def outcome(self) -> tuple[str, str]:
+        return "completed", "the arms are back at their start_pose"
+
+    def time_limit_reason(self, seconds: float) -> str:
+        return f"the arms did not get back to their start_pose within {seconds:.0f} s"
+
+    def step(self, obs) -> tuple[np.ndarray, StepInfo]:
+        v, self._done = self.mover.command(obs.r)
+        return v, StepInfo("return", note="back to start_pose")
+
+    def seconds_from(self, cfg: Config, speed: float) -> float:
+        """A bound on the way back from anywhere in the boxes: twice the longest axis's travel at
+        `speed`·saturation, plus 10 s to settle."""
+        lo = np.concatenate([a.workspace_min for a in cfg.robot.arms]).astype(float)
+        hi = np.concatenate([a.workspace_max for a in cfg.robot.arms]).astype(float)
+        return float(2.0 * np.max((hi - lo) / (self.sat * speed)) + 10.0)
+
+
 def collect_on_arms(cfg: Config, todo: list[tuple[int, int]], *, seed: int, speed: float = 1.0,
                     record_every: int = 3, progress=None, stop=None, sinks=(), rig=None):
     """Yield a `ChunkResult` for each (index, n) of `todo`, collected on the arms through the one
     loop (`CollectWalk`; its safety net: health, frame age, holds, arms-following, overruns, the
-    stop). The devices connect once; each chunk is a run of its own, the arms stopped in between.
+    stop). The devices connect once; each chunk is a run of its own, the arms stopped in between;
+    after the last chunk the arms go back to their start_pose (`ReturnToStart`, one more run of
+    the loop), where the next command's start-envelope check expects them.
     A fault or an interruption stops the arms and raises `Fault` / `KeyboardInterrupt` (the
     chunks already yielded are kept). `rig`: devices built by the caller (default: from the config)."""
     from rodservo.clock import RealClock, SimClock
@@ -607,6 +653,15 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, int]], *, seed: int, spee
             if res.outcome != "completed":
                 raise Fault(f"collect: chunk {index} stopped after {policy.k} of {n} samples: {res.reason}", "collect")
             yield policy.result(index, time.perf_counter() - t0)
+        if todo:  # every chunk is on disk: the arms back to start_pose, so that `run` may start there
+            back = ReturnToStart(cfg, speed)
+            res = Loop(cfg, rig.robot, rig.camera, back, clock, extractor=extractor, pose_tap=rig.pose_tap,
+                       stop=stop, sinks=sinks).run(max_seconds=back.seconds_from(cfg, speed))
+            if res.outcome == "interrupted":
+                raise KeyboardInterrupt
+            if res.outcome != "completed":
+                raise Fault(f"collect: every sample is saved, but the arms did not get back to their start_pose: "
+                            f"{res.reason}; move them there with the pendant before `rodservo run`", "collect")
     finally:
         try:
             rig.robot.stop(cfg.robot.stop_timeout_s)

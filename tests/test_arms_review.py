@@ -1,0 +1,84 @@
+"""Review of the arms' second round (issue 19): what a lab hits between commands.
+
+Hardware in the loop: the CLI with the REAL ur_rtde wheel against the project's fake UR
+controllers (own processes, random loopback addresses; they keep the arms' poses between
+commands as real arms do, and record every command with its CLOCK_MONOTONIC time)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from ur_fixtures import make_pair, needs_ur_rtde  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config" / "dual_ur5.yaml"
+BOUND_S = 0.5  # robot.stop_timeout_s
+WIDE = ["--set", "robot.ur5.watchdog_hz=4", "--set", "robot.ur5.call_timeout_s=0.25",
+        "--set", "robot.ur5.stale_timeout_s=0.3",  # this shared VM stalls processes ~130 ms now and then
+        "--set", "loop.rate_hz=15", "--set", "loop.max_consecutive_overruns=100", "--set", "loop.max_stall_s=1.0"]
+
+
+def _env():
+    return dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def _hosts(pair):
+    return ["--arm-host", f"left={pair.hosts['left']}", "--arm-host", f"right={pair.hosts['right']}"]
+
+
+def _start_poses():
+    cfg = yaml.safe_load(CONFIG.read_text())
+    return {a["name"]: a["start_pose"] for a in cfg["robot"]["arms"]}
+
+
+def _planar(pair, arm):
+    """(x, y, yaw) of the fake arm's TCP now (its tool points down: yaw from the rotation vector)."""
+    from rodservo.drivers.ur5 import rotvec_yaw
+
+    pose = pair[arm].status()["pose"]
+    return np.array([pose[0], pose[1], rotvec_yaw(pose[3:6])])
+
+
+@needs_ur_rtde
+def test_collect_on_the_arms_ends_at_start_pose_so_run_may_start(make_pair, tmp_path):
+    """The README's first day: `collect` on the arms, then `run`. Collect's walk ends with the
+    arms back at their start_pose, through the one loop and under its limits, so the next
+    command's start-envelope check passes (before: the arms were left at the last random
+    waypoint and `run` was refused, 'move the arms to their start_pose with the pendant')."""
+    start = _start_poses()
+    pair = make_pair(poses={k: tuple(v) for k, v in start.items()})
+    p = subprocess.run([sys.executable, "-m", "rodservo.cli", "collect", "--config", str(CONFIG), "--camera", "sim",
+                        "--set", "camera.sim.preset=ideal", "--samples", "60", "--chunk-size", "30",
+                        "--record-every", "3", "--no-progress", "--out", str(tmp_path / "data"), *_hosts(pair), *WIDE],
+                       capture_output=True, text=True, timeout=300, env=_env(), cwd=tmp_path)
+    assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-3000:]
+    far = max(math.hypot(r["xd"][0], r["xd"][1]) for r in pair.commands("left", "speedL"))
+    assert far > 0, "collect did not move the arms"
+    for arm in ("left", "right"):
+        at = _planar(pair, arm)
+        off = at - np.asarray(start[arm])
+        assert math.hypot(off[0], off[1]) <= 0.005 and abs(off[2]) <= 0.025, (arm, at, start[arm])
+        assert pair[arm].status()["velocity"] == [0.0] * 6, arm
+        # the way home was limited like every motion: no command above the arm's saturation
+        for r in pair.commands(arm, "speedL"):
+            assert max(abs(r["xd"][0]), abs(r["xd"][1])) <= 0.01 * 1.001 and abs(r["xd"][5]) <= 0.1 * 1.001, r
+    t_run = time.monotonic()
+    c = subprocess.run([sys.executable, "-m", "rodservo.cli", "check", "--config", str(CONFIG), "--no-camera", "--json",
+                        *_hosts(pair)], capture_output=True, text=True, timeout=120, env=_env(), cwd=tmp_path)
+    fails = [(r["check"], r.get("detail")) for r in json.loads(c.stdout)["checks"] if r["status"] == "FAIL"]
+    assert c.returncode == 0 and not fails, (fails, c.stderr[-2000:])
+    r = subprocess.run([sys.executable, "-m", "rodservo.cli", "run", "--config", str(CONFIG), "--camera", "sim",
+                        "--set", "camera.sim.preset=ideal", "--no-status", "--max-seconds", "2",
+                        "--log-dir", str(tmp_path / "runs"), *_hosts(pair), *WIDE],
+                       capture_output=True, text=True, timeout=180, env=_env(), cwd=tmp_path)
+    assert "refusing to start" not in r.stderr and r.returncode in (0, 3), r.stderr[-3000:]
+    assert any(any(x["xd"]) for x in pair.commands("left", "speedL", since=t_run)), "the run did not move the arms"
