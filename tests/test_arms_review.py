@@ -82,3 +82,28 @@ def test_collect_on_the_arms_ends_at_start_pose_so_run_may_start(make_pair, tmp_
                        capture_output=True, text=True, timeout=180, env=_env(), cwd=tmp_path)
     assert "refusing to start" not in r.stderr and r.returncode in (0, 3), r.stderr[-3000:]
     assert any(any(x["xd"]) for x in pair.commands("left", "speedL", since=t_run)), "the run did not move the arms"
+
+
+def test_the_stop_floor_counts_the_diagonal_speed_the_limits_allow():
+    """The limits saturate vx and vy each on its own, so an arm moves at up to hypot(vx, vy):
+    saturation (0.05, 0.05) m/s is 0.0707 m/s along the diagonal, which 0.15 m/s^2 stops in 0.47 s,
+    more than robot.stop_timeout_s 0.5 s less 0.1 s (before: the floor used max(vx, vy) = 0.05 m/s,
+    0.33 s, and accepted it)."""
+    from rodservo.config import config_from_mapping
+    from rodservo.controller.control.limits import CommandLimiter
+    from rodservo.errors import ConfigError
+
+    sat = [0.05, 0.05, 0.01]
+    arms = [{"name": "left", "host": "10.0.0.1", "saturation": sat},
+            {"name": "right", "host": "10.0.0.2", "base_pose": [0.55, 0, 3.14], "saturation": sat}]
+    ok = config_from_mapping({"robot": {"driver": "ur5", "arms": arms, "ur5": {"stop_deceleration": 0.18}}})
+    # what the limits let through on the diagonal: the speed the floor must stop
+    out, _ = CommandLimiter(ok).limit(np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0]), np.concatenate(
+        [a.start_pose for a in ok.robot.arms]))
+    assert math.hypot(out[0], out[1]) == pytest.approx(math.hypot(0.05, 0.05))
+    with pytest.raises(ConfigError, match=r"robot\.ur5\.stop_deceleration: 0\.15 stops arm 'left' from its "
+                                          r"saturation 0\.0707 m/s in 0\.471 s"):
+        config_from_mapping({"robot": {"driver": "ur5", "arms": arms, "ur5": {"stop_deceleration": 0.15}}})
+    fake = [dict(a, acceleration=[0.15, 1.0]) for a in arms]
+    with pytest.raises(ConfigError, match=r"robot\.arms\[0\]\.acceleration\[0\]: 0\.15 stops arm 'left'"):
+        config_from_mapping({"robot": {"driver": "fake", "arms": fake}})

@@ -24,7 +24,7 @@ run_time_s             1800 s      28800 s      loop.max_seconds (and ``run --ma
 
 Floors (`check_stop_bound`): every value that sets how fast an arm stops (robot.ur5.stop_deceleration,
 robot.ur5.acceleration for the ur5 driver; robot.arms[].acceleration for the fake driver) must bring an arm at its
-saturation speed to rest within robot.stop_timeout_s less 0.1 s (the stop command's own time to
+saturation speed (linear: hypot(vx, vy), the limits saturate each axis) to rest within robot.stop_timeout_s less 0.1 s (the stop command's own time to
 reach the arm): a deceleration of 1e-6 would "stop" an arm in days.
 
 Fixed bounds (no override): the gripper distance lies inside (0, rod.length); each workspace
@@ -138,12 +138,14 @@ not, so `rodservo run` on the arms refuses what `--driver sim` accepts)."""
     ur5 = cfg.robot.blocks.get("ur5") if cfg.robot.driver == "ur5" else None
     for i, arm in enumerate(cfg.robot.arms):
         sat = arm.saturation
+        # the limits saturate each axis on its own: the TCP moves at up to hypot(vx, vy), not max(vx, vy)
+        linear = math.hypot(sat[0], sat[1])
         if ur5 is not None:
-            top, unit = (max(sat[0], sat[1]), "m/s") if max(sat[0], sat[1]) >= sat[2] else (sat[2], "rad/s")
+            top, unit = (linear, "m/s") if linear >= sat[2] else (sat[2], "rad/s")
             for key in ("stop_deceleration", "acceleration"):
                 yield f"robot.ur5.{key}", arm.name, getattr(ur5, key), top, unit
         if cfg.robot.driver == "fake":
-            yield f"robot.arms[{i}].acceleration[0]", arm.name, arm.acceleration[0], max(sat[0], sat[1]), "m/s"
+            yield f"robot.arms[{i}].acceleration[0]", arm.name, arm.acceleration[0], linear, "m/s"
             yield f"robot.arms[{i}].acceleration[1]", arm.name, arm.acceleration[1], sat[2], "rad/s"
 
 
@@ -163,7 +165,7 @@ def check_stop_bound(cfg: "Config") -> None:
                                   f"itself takes up to {STOP_COMMAND_RESERVE_S:g} s to reach the arm); allowed: more "
                                   f"than {STOP_COMMAND_RESERVE_S:g} s")
             acc_unit = unit + "^2" if unit == "m/s" else "rad/s^2"
-            raise ConfigError(f"{key}: {decel:g} stops arm '{arm}' from its saturation {top:g} {unit} in {t:.3g} s, "
+            raise ConfigError(f"{key}: {decel:g} stops arm '{arm}' from its saturation {top:.3g} {unit} in {t:.3g} s, "
                               f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s for "
                               f"the stop command; allowed: at least {top / budget:.3g} {acc_unit} (or lower the "
                               f"saturation, or raise robot.stop_timeout_s)")
