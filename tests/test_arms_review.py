@@ -107,3 +107,20 @@ def test_the_stop_floor_counts_the_diagonal_speed_the_limits_allow():
     fake = [dict(a, acceleration=[0.15, 1.0]) for a in arms]
     with pytest.raises(ConfigError, match=r"robot\.arms\[0\]\.acceleration\[0\]: 0\.15 stops arm 'left'"):
         config_from_mapping({"robot": {"driver": "fake", "arms": fake}})
+
+
+@needs_ur_rtde
+def test_collect_from_outside_the_start_envelope_is_refused_before_any_motion(make_pair, tmp_path):
+    """`collect` goes through the same start-envelope check as `run` (its first chunk's loop):
+    an arm 30 mm from start_pose is exit 2, one line, and no motion command reaches the fakes."""
+    pair = make_pair(poses={"left": (0.38, 0.0, 0.0), "right": (0.35, 0.0, 0.0)})
+    p = subprocess.run([sys.executable, "-m", "rodservo.cli", "collect", "--config", str(CONFIG), "--camera", "sim",
+                        "--samples", "20", "--chunk-size", "10", "--no-progress", "--out", str(tmp_path / "data"),
+                        *_hosts(pair), *WIDE], capture_output=True, text=True, timeout=180, env=_env(), cwd=tmp_path)
+    assert "Traceback" not in p.stderr and "internal error" not in p.stderr, p.stderr[-3000:]
+    assert p.returncode == 2, p.stderr[-3000:]
+    last = [x for x in p.stderr.splitlines() if x.strip()][-1]
+    assert "refusing to start: arm 'left' distance from start_pose" in last and "nothing moved" in last, last
+    for arm in ("left", "right"):
+        assert not [r for r in pair.commands(arm, "speedL") if any(r["xd"])], f"arm '{arm}' received a motion command"
+        assert "stopScript" in [c["name"] for c in pair.commands(arm)], arm
