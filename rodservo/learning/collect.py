@@ -582,10 +582,13 @@ class ReturnToStart(Policy):
 
     def __init__(self, cfg: Config, speed: float = 1.0):
         from rodservo.controller.control.servo import MoveTo
+        from rodservo.drivers.base import START_TOLERANCE
 
         self.home = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
         self.sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
-        self.mover = MoveTo(self.home, self.sat, speed)
+        # arrived: a tenth of the start envelope's "near start_pose" on each axis (a real arm's pose is noisy)
+        tol = np.tile([START_TOLERANCE[0] / 10, START_TOLERANCE[0] / 10, START_TOLERANCE[1] / 10], len(cfg.robot.arms))
+        self.mover = MoveTo(self.home, self.sat, speed, tol=tol)
         self._done = False
 
     @property
