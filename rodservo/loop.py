@@ -319,11 +319,11 @@ class Loop:
         """Before the first motion command after a connect: the arms inside the start envelope,
         else `StartRefused` (nothing was sent). An unhealthy arm is left to the first cycle's fault."""
         robot = self.robot
-        if not (robot.checks_start_envelope and robot.start_envelope_pending) or robot.limits is None:
+        if not (robot.checks_start_envelope and robot.start_envelope_pending):
             return
         state = robot.read()
-        if state.healthy:
-            refuse_outside_envelope(self.cfg, state, robot.limits)
+        if state.healthy:  # with the limits the loop limits every command by (the driver's, else the config's)
+            refuse_outside_envelope(self.cfg, state, self.limiter.limits)
             robot.start_envelope_pending = False
 
     def _verify_stop(self, t_stop: float, acknowledged: bool) -> dict:

@@ -124,3 +124,34 @@ def test_collect_from_outside_the_start_envelope_is_refused_before_any_motion(ma
     for arm in ("left", "right"):
         assert not [r for r in pair.commands(arm, "speedL") if any(r["xd"])], f"arm '{arm}' received a motion command"
         assert "stopScript" in [c["name"] for c in pair.commands(arm)], arm
+
+
+def test_the_start_envelope_is_checked_for_a_driver_without_its_own_limits():
+    """A driver of real arms that leaves `limits` unset (the loop then limits by the config's) is
+    still checked before its first motion (before: the check was skipped and the arms moved)."""
+    import dataclasses
+
+    from rodservo.clock import RealClock
+    from rodservo.config.schema import Config
+    from rodservo.drivers.base import StartRefused
+    from rodservo.drivers.registry import build_rig
+    from rodservo.loop import Loop
+    from rodservo.learning.collect import ReturnToStart
+
+    cfg = Config()
+    cfg.robot.driver = "fake"
+    cfg.perception.source = "truth"
+    rig = build_rig(cfg, RealClock())  # the fake arms start at start_pose
+    rig.robot.limits = None
+    left = dataclasses.replace(cfg.robot.arms[0], start_pose=[cfg.robot.arms[0].start_pose[0] - 0.03,
+                                                              *cfg.robot.arms[0].start_pose[1:]])
+    moved = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, arms=[left, *cfg.robot.arms[1:]]))
+    rig.robot.connect()
+    rig.camera.connect()
+    try:
+        with pytest.raises(StartRefused, match="arm 'left' distance from start_pose: 30.0 mm"):
+            Loop(moved, rig.robot, rig.camera, ReturnToStart(moved), RealClock()).run(max_seconds=5)
+        assert not any(np.any(c != 0) for _, c in rig.robot.received("left")), "a motion command was sent"
+    finally:
+        rig.robot.disconnect()
+        rig.camera.disconnect()
