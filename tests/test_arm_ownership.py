@@ -296,6 +296,9 @@ def test_a_stop_that_cannot_be_measured_is_not_confirmed():
         cfg = Config()
         cfg.robot.driver = "fake"
         cfg.perception.source = "truth"
+        # the fake arms at 25 Hz: their state is stale after 0.2 s, not 0.05 s (this shared machine starves
+        # their thread for 50 ms now and then, which ended the healthy run before its first cycle)
+        cfg.robot.fake.rate_hz = 25.0
         rig = build_rig(cfg, RealClock())
         rig.robot.connect()
         rig.camera.connect()
