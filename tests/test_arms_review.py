@@ -67,6 +67,7 @@ def test_collect_on_the_arms_ends_at_start_pose_so_run_may_start(make_pair, tmp_
         at = _planar(pair, arm)
         off = at - np.asarray(start[arm])
         assert math.hypot(off[0], off[1]) <= 0.005 and abs(off[2]) <= 0.025, (arm, at, start[arm])
+        print(f"after collect, arm '{arm}': {math.hypot(off[0], off[1]) * 1000:.2f} mm, {off[2]:+.4f} rad from start_pose")
         assert pair[arm].status()["velocity"] == [0.0] * 6, arm
         # the way home was limited like every motion: no command above the arm's saturation
         for r in pair.commands(arm, "speedL"):
