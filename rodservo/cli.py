@@ -68,8 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    with early_signals() as early:
-        return _main(argv, early)
+    """The one guarded entry of every command and bench: guarded output streams (rodservo.streams),
+    the stop signals handled from the first instruction (rodservo.signals), every argument checked
+    before any work (`guard_args`), and one line + an exit code for whatever happens."""
+    from rodservo.streams import guarded_streams
+
+    with guarded_streams() as streams, early_signals() as early:
+        return streams.finish(_main(argv, early))
 
 
 def _main(argv: list[str] | None, early) -> int:
@@ -79,6 +84,7 @@ def _main(argv: list[str] | None, early) -> int:
         if not getattr(args, "_module", None):
             parser.print_help(sys.stderr)
             return 2
+        guard_args(parser, args)
         module = importlib.import_module(args._module)
         if not getattr(module, "HANDLES_SIGNALS", False):  # `run` takes the signals over itself
             early.start()  # from here a stop signal interrupts the command
@@ -89,13 +95,60 @@ def _main(argv: list[str] | None, early) -> int:
     except KeyboardInterrupt:
         print("rodservo: interrupted", file=sys.stderr)
         return 1
-    except BrokenPipeError:  # output piped into `head` and the like
-        sys.stderr.close()
-        return 0
+    except RecursionError as exc:  # a pathological input nested too deep for whatever read it
+        print(f"rodservo: input nested too deeply to read ({exc})", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("rodservo: out of memory (an input or a size option too large?)", file=sys.stderr)
+        return 1
     except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in a file
         print(f"rodservo: internal error: {exc.__class__.__name__}: {exc} (traceback: {_crash_report()})",
               file=sys.stderr)
         return 1
+
+
+INT_MAX = 2 ** 31 - 1  # every count, size and index option: what a C int holds
+OUTPUT_FILE_DESTS = ("json", "summary_json", "record", "raw", "save", "save_target", "view_save")
+
+
+def _chosen_parsers(parser: argparse.ArgumentParser, args) -> list[argparse.ArgumentParser]:
+    """The parser and the sub-command parsers the command line went through (rodservo, bench, loop)."""
+    chain = [parser]
+    while True:
+        subs = [a for a in chain[-1]._actions if isinstance(a, argparse._SubParsersAction)]
+        name = getattr(args, subs[0].dest, None) if subs else None
+        if not subs or name not in subs[0].choices:
+            return chain
+        chain.append(subs[0].choices[name])
+
+
+def guard_args(parser: argparse.ArgumentParser, args) -> None:
+    """The checks every command and bench gets before any work, whatever its own `add_arguments`
+    says: every number option finite (a plain ``type=float`` takes nan and inf), every plain
+    ``type=int`` option a count from 0 to INT_MAX, every seed >= 0, and every output file
+    (--json, --summary-json, --record, --raw, --save, --save-target, --view-save) writable, not
+    a folder, a device or a pipe. A bad one is the parser's one line, exit 2."""
+    import math
+
+    from rodservo.commands.common import check_output_file
+
+    for p in _chosen_parsers(parser, args):
+        for action in p._actions:
+            value = getattr(args, action.dest, None)
+            if value is None or not action.option_strings:
+                continue
+            flag = action.option_strings[-1] if action.option_strings[-1].startswith("--") else action.option_strings[0]
+            values = value if isinstance(value, list) else [value]
+            for v in values:
+                if action.type is float and isinstance(v, float) and not math.isfinite(v):
+                    p.error(f"argument {flag}: {v!r} is not allowed; expected a finite number")
+                if action.type is int and isinstance(v, int) and not 0 <= v <= INT_MAX:
+                    p.error(f"argument {flag}: {v} is not allowed; expected a whole number from 0 to {INT_MAX}")
+                if action.dest in OUTPUT_FILE_DESTS and isinstance(v, str):
+                    try:
+                        check_output_file(v)
+                    except ValueError as exc:
+                        p.error(f"argument {flag}: {exc}")
 
 
 def _crash_report() -> str:

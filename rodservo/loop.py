@@ -91,11 +91,12 @@ class StopRequest:
             raise Interrupted(self.reason)
 
 
-STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT") if hasattr(signal, n))
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2")
+                     if hasattr(signal, n))  # the same as rodservo.signals.NAMES
 
 
 class install_signal_handlers:
-    """Context manager: SIGINT, SIGTERM, SIGHUP and SIGQUIT request a stop instead of killing the
+    """Context manager: SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1 and SIGUSR2 request a stop instead of killing the
     process. The handler only records the request (an exception raised at an arbitrary point —
     inside an import, inside a driver's connect — would leave things half done); the loop and
     the code around it act on it at the next safe point, within one cycle or one poll."""

@@ -316,7 +316,7 @@ def load_run(path: str | os.PathLike) -> RunData:
     mid-write) and unknown records. A missing file or one that is not a run log is an
     `InputError` (one line)."""
     p = _resolve(path)
-    header, summary, cycles, events, bad = None, None, [], [], 0
+    header, summary, cycles, events, bad, notes = None, None, [], [], 0, []
     try:
         with open(p, encoding="utf-8", errors="replace") as f:
             for line in f:
@@ -324,7 +324,7 @@ def load_run(path: str | os.PathLike) -> RunData:
                     continue
                 try:
                     rec = json.loads(line)
-                except json.JSONDecodeError:
+                except (json.JSONDecodeError, RecursionError):  # RecursionError: nested too deep to parse
                     bad += 1
                     continue
                 if not isinstance(rec, dict):
@@ -332,17 +332,110 @@ def load_run(path: str | os.PathLike) -> RunData:
                     continue
                 kind = rec.get("type")
                 if kind == "header" and header is None:
-                    header = rec
-                elif kind == "cycle" and isinstance(rec.get("t"), (int, float)):
+                    header = _sane_header(rec, notes)
+                elif kind == "cycle" and isinstance(rec.get("t"), (int, float)) and math.isfinite(rec["t"]):
                     cycles.append(CycleRecord.from_json(rec))
                 elif kind == "event":
-                    events.append(rec)
+                    events.append(_sane_event(rec))
                 elif kind == "summary":
-                    summary = rec
+                    summary = _sane_flat(rec)
     except OSError as exc:
         raise InputError(f"{p}: cannot read the run log ({exc.strerror or exc.__class__.__name__})") from None
     if header is None and not cycles:
         raise InputError(f"{p}: not a run log (no header or cycle records; expected the JSONL of 'rodservo run')")
     if not cycles:
         raise InputError(f"{p}: run log without cycle records (the run ended before its first cycle)")
-    return RunData(p, header, cycles, events, summary, bad)
+    return RunData(p, header, cycles, events, summary, bad, notes)
+
+
+# A run log is a file anyone can edit or damage: what the readers (plot, view, the status) take
+# from its header, events and summary is put back into the shape the writer gives it. A part of
+# the wrong type is replaced by its default (or dropped), with a note; nesting deeper than the
+# config's own is cut, so no reader recurses without bound.
+
+_MAX_DEPTH = 6  # the config's deepest value: robot.arms[i].workspace_min[k] is 4 levels down
+
+
+def _shaped_like(value, default, depth: int = 0):
+    """`value` in the shape of `default` (a config mapping): sections stay mappings, lists stay
+    lists (of mappings where the default's are), scalars stay scalars; None where it does not fit."""
+    if depth > _MAX_DEPTH:
+        return None
+    if isinstance(default, dict):
+        if not isinstance(value, dict):
+            return None
+        out = {}
+        for k, v in value.items():
+            if k in default:
+                fit = _shaped_like(v, default[k], depth + 1)
+                out[k] = fit if fit is not None or v is None else default[k]
+            else:
+                kept = _shallow(v, depth + 1)
+                if kept is not None:
+                    out[k] = kept
+        return out
+    if isinstance(default, list):
+        if not isinstance(value, list):
+            return None
+        if default and isinstance(default[0], dict):
+            return [x for x in (_shaped_like(v, default[0], depth + 1) for v in value) if x is not None]
+        return _shallow(value, depth)
+    if isinstance(default, bool):
+        return value if isinstance(value, bool) else None
+    if isinstance(default, (int, float)):
+        return value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+    if isinstance(default, str):
+        return value if isinstance(value, str) else None
+    return _shallow(value, depth)
+
+
+def _shallow(value, depth: int):
+    """A scalar, or a list / mapping of them nested no deeper than _MAX_DEPTH; None otherwise."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if depth > _MAX_DEPTH:
+        return None
+    if isinstance(value, list):
+        kept = [_shallow(v, depth + 1) for v in value]
+        return None if any(k is None and v is not None for k, v in zip(kept, value)) else kept
+    if isinstance(value, dict):
+        kept = {str(k): _shallow(v, depth + 1) for k, v in value.items()}
+        return None if any(kept[str(k)] is None and v is not None for k, v in value.items()) else kept
+    return None
+
+
+def _sane_header(rec: dict, notes: list) -> dict:
+    from rodservo.config import to_mapping
+    from rodservo.config.schema import Config
+
+    out = _sane_flat(rec)
+    config = rec.get("config")
+    if config is not None:
+        fit = _shaped_like(config, to_mapping(Config()))
+        if fit is None:
+            notes.append("the header's config is not a mapping: defaults used")
+            fit = {}
+        elif fit != config:
+            notes.append("parts of the header's config are malformed: defaults used for them")
+        out["config"] = fit
+    argv = rec.get("argv")
+    out["argv"] = [a for a in argv if isinstance(a, str)] if isinstance(argv, list) else []
+    return out
+
+
+def _sane_flat(rec: dict) -> dict:
+    """A record's fields, each kept only when shallow (scalars, short nestings)."""
+    return {str(k): v for k, v in ((k, _shallow(v, 1)) for k, v in rec.items()) if v is not None or rec[k] is None}
+
+
+def _sane_event(rec: dict) -> dict:
+    out = _sane_flat(rec)
+    if out.get("name") == "target":  # readers take arrays from it
+        out["c"] = _centerline(out.get("c"))
+        s = _array(out.get("s"), 1)
+        out["s"] = s if s is not None and np.all(np.isfinite(s)) else None
+        if out["c"] is not None:
+            out["c"] = out["c"].tolist()
+        if out["s"] is not None:
+            out["s"] = out["s"].tolist()
+    return out

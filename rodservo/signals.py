@@ -1,7 +1,9 @@
 """Stop signals before a command takes them over.
 
-`rodservo.cli.main` installs these handlers first thing, so SIGINT, SIGTERM, SIGHUP and SIGQUIT
-never kill the process or print a traceback. While the command line is still starting
+`rodservo.cli.main` installs these handlers first thing, so SIGINT, SIGTERM, SIGHUP, SIGQUIT,
+SIGUSR1 and SIGUSR2 never kill the process or print a traceback (each is a stop, like SIGTERM).
+SIGXFSZ is ignored: past a file-size limit (``ulimit -f``) a write fails with EFBIG, and the
+writer reports it in one line, instead of the process dying without a word. While the command line is still starting
 (imports, parsing) a signal is only recorded: raising from a handler in the middle of an
 import would leave a module half imported. When the command starts (`start()`), a recorded
 signal — and any later one — raises `Interrupted` (one line, exit 1), except in a command that
@@ -14,11 +16,11 @@ import signal
 
 from rodservo.errors import RodservoError
 
-NAMES = ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
+NAMES = ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2")
 
 
 class Interrupted(RodservoError):
-    """A stop signal (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT) outside the loop: start-up, connect."""
+    """A stop signal (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1/2) outside the loop: start-up, connect."""
 
     exit_code = 1
 
@@ -46,11 +48,11 @@ class early_signals:
         _pending.clear()
         _started[0] = False
         self._old = {}
-        for name in NAMES:
+        for name in NAMES + ("SIGXFSZ",):
             sig = getattr(signal, name, None)
             if sig is not None:
                 try:
-                    self._old[sig] = signal.signal(sig, _handler)
+                    self._old[sig] = signal.signal(sig, signal.SIG_IGN if name == "SIGXFSZ" else _handler)
                 except (ValueError, OSError):  # not the main thread
                     pass
         return self
@@ -72,7 +74,7 @@ def worker_defaults() -> None:
     """In a pool worker process: the parent handles Ctrl-C and ends its workers (SIGTERM, the
     default action); nothing of the parent's handlers is inherited."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for name in ("SIGTERM", "SIGHUP", "SIGQUIT"):
+    for name in NAMES[1:]:
         sig = getattr(signal, name, None)
         if sig is not None:
             signal.signal(sig, signal.SIG_DFL)

@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, positive_seconds
-from rodservo.errors import InputError
+from rodservo.commands.common import (add_config_arguments, load_with_overrides, positive_seconds,
+                                      refuse_devices)
 
 
 def add_arguments(p, seconds: float = 300.0, interval: float = 30.0):
@@ -41,25 +41,6 @@ def _pc(a):
     if a.size == 0:
         return (float("nan"),) * 3
     return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())
-
-
-def refuse_devices(args, bench: str) -> None:
-    """The bench runs the simulated arms and camera, whatever the config says: an option that asks
-    for other devices would not act, so it is refused (InputError, one line) instead of ignored."""
-    asked = []
-    if getattr(args, "driver", None) not in (None, "sim"):
-        asked.append(f"--driver {args.driver}")
-    if getattr(args, "camera", None) not in (None, "sim"):
-        asked.append(f"--camera {args.camera}")
-    if getattr(args, "arm_host", None):
-        asked.append("--arm-host")
-    for item in getattr(args, "overrides", None) or []:
-        key = item.partition("=")[0].strip()
-        if key in ("robot.driver", "camera.driver") or key.endswith(".host"):
-            asked.append(f"--set {key}")
-    if asked:
-        raise InputError(f"{', '.join(asked)}: not allowed with bench {bench}, which runs the simulated arms and "
-                         f"camera only (real or fake arms: rodservo run)")
 
 
 def rss_of(pid: int) -> float:
@@ -115,7 +96,7 @@ def run(args) -> int:
     from rodservo.session import build_session
     from rodservo.viz import sink_from_args
 
-    refuse_devices(args, getattr(args, "bench", None) or "loop")
+    refuse_devices(args, f"bench {getattr(args, 'bench', None) or 'loop'}")
     cfg = load_with_overrides(args, resolve_hosts=False)  # the config's own hosts are never used here
     cfg.perception.source = args.perception
     cfg.robot.driver = "sim"

@@ -20,14 +20,14 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.commands.common import add_config_arguments, load_with_overrides, number
 from rodservo.errors import RodservoError
 
 
 def add_arguments(p):
     add_config_arguments(p)
     p.add_argument("--no-camera", action="store_true", help="check the arms only")
-    p.add_argument("--camera-timeout", type=float, default=3.0, metavar="S",
+    p.add_argument("--camera-timeout", type=number(0, 600, low_open=True), default=3.0, metavar="S",
                    help="wait this long for the first camera frame [s]")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
 

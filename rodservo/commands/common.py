@@ -91,6 +91,192 @@ def positive_seconds(text: str) -> float:
     return v
 
 
+# --- argparse types: every number and path of every command is checked here, before any work -----
+# (a bad one is one line and exit 2 through the parser; rodservo.cli.guard_args checks what a
+# command left as a plain float or seed)
+
+def number(lo: float | None = None, hi: float | None = None, *, low_open: bool = False, what: str = "a number"):
+    """argparse type: a finite float within [lo, hi] (`low_open`: > lo); nan and inf are refused."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        ok = math.isfinite(v) and (lo is None or (v > lo if low_open else v >= lo)) and (hi is None or v <= hi)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"{shown(text)} is not allowed; expected {_range(what, lo, hi, low_open)}")
+        return v
+
+    parse.__name__ = "number"  # argparse names the type in its own messages
+    return parse
+
+
+def integer(lo: int | None = None, hi: int | None = None, *, what: str = "a whole number"):
+    """argparse type: an int within [lo, hi]."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = None
+        if v is None or (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{shown(text)} is not allowed; expected {_range(what, lo, hi, False)}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _range(what: str, lo, hi, low_open: bool) -> str:
+    if lo is not None and hi is not None and not low_open:
+        return f"{what} from {lo:g} to {hi:g}"
+    parts = [f"{'>' if low_open else '>='} {lo:g}" if lo is not None else "", f"<= {hi:g}" if hi is not None else ""]
+    return f"finite {what} " + " and ".join(x for x in parts if x) if any(parts) else f"finite {what}"
+
+
+SEED_MAX = 2 ** 32 - 1  # numpy's SeedSequence takes any int >= 0; torch's manual_seed up to 2**64-1
+seed = integer(0, SEED_MAX, what="a seed")
+seed.__name__ = "seed"
+positive_number = number(0, low_open=True)
+
+
+def device(text: str) -> str:
+    """argparse type: a torch device this machine has: cpu, or cuda / cuda:N when CUDA is there."""
+    m = re.fullmatch(r"cpu|cuda(?::([0-9]{1,2}))?", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"{shown(text)} is not allowed; expected cpu, cuda or cuda:N")
+    if text.startswith("cuda"):
+        import torch
+
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0 or int(m.group(1) or 0) >= n:
+            raise argparse.ArgumentTypeError(f"{shown(text)}: this machine has "
+                                             f"{f'{n} CUDA device(s) (cuda:0..cuda:{n - 1})' if n else 'no CUDA device'};"
+                                             f" use cpu")
+    return text
+
+
+def _why(exc: OSError) -> str:
+    return (exc.strerror or exc.__class__.__name__).lower()
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    return p
+
+
+def _probe_folder(folder: Path) -> None:
+    """OSError unless something can be created in `folder` (or, when it is missing, the missing
+    folders can be made under their nearest existing ancestor); leaves nothing behind."""
+    import os
+    import tempfile
+
+    base = _nearest_existing(folder)
+    if not base.is_dir():
+        raise NotADirectoryError(20, f"{base} is not a folder")
+    if base == folder.absolute():
+        fd, name = tempfile.mkstemp(prefix=".rodservo-probe-", dir=base)
+        os.close(fd)
+        os.unlink(name)
+    else:
+        os.rmdir(tempfile.mkdtemp(prefix=".rodservo-probe-", dir=base))
+
+
+def check_output_file(text: str, suffixes: tuple[str, ...] = ()) -> Path:
+    """An output file path, checked before any work: not empty, not a folder, not a device or
+    pipe (/dev/full, a FIFO), a suffix from `suffixes` when given, and its folder writable (or
+    makeable). ValueError with the reason (one line) otherwise."""
+    import stat
+
+    if not text or not text.strip():
+        raise ValueError("an empty path is not allowed; give a file name")
+    path = Path(text)
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise ValueError(f"{shown(text)} must end in {', '.join(suffixes)}")
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise ValueError(f"{shown(text)}: cannot write there ({_why(exc)})") from None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise ValueError(f"{shown(text)}: is a folder; give a file name")
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{shown(text)}: is a device or pipe, not a file; give a file name")
+    try:
+        _probe_folder(path.parent)
+    except OSError as exc:
+        raise ValueError(f"{shown(text)}: cannot write there ({_why(exc)})") from None
+    return path
+
+
+def check_output_folder(text: str) -> Path:
+    """An output folder, checked before any work: not empty, a folder if it exists, and writable
+    (or makeable). ValueError with the reason otherwise."""
+    if not text or not text.strip():
+        raise ValueError("an empty path is not allowed; give a folder")
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{shown(text)}: exists and is not a folder")
+    try:
+        _probe_folder(path)
+    except OSError as exc:
+        raise ValueError(f"{shown(text)}: cannot write there ({_why(exc)})") from None
+    return path
+
+
+def output_file(*suffixes: str):
+    """argparse type: `check_output_file` (the value stays a str)."""
+    def parse(text: str) -> str:
+        try:
+            check_output_file(text, tuple(s.lower() for s in suffixes))
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+        return text
+
+    parse.__name__ = "output file"
+    return parse
+
+
+def output_folder(text: str) -> str:
+    """argparse type: `check_output_folder` (the value stays a str)."""
+    try:
+        check_output_folder(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def input_path(text: str) -> str:
+    """argparse type: a path to read, not empty (whether it exists is the command's check)."""
+    if not text or not text.strip():
+        raise argparse.ArgumentTypeError("an empty path is not allowed")
+    return text
+
+
+def refuse_devices(args, command: str) -> None:
+    """A command that runs the simulated arms and camera whatever the config says: an option that
+    asks for other devices would not act, so it is refused (InputError, one line) instead of ignored."""
+    from rodservo.errors import InputError
+
+    asked = []
+    if getattr(args, "driver", None) not in (None, "sim"):
+        asked.append(f"--driver {args.driver}")
+    if getattr(args, "camera", None) not in (None, "sim"):
+        asked.append(f"--camera {args.camera}")
+    if getattr(args, "arm_host", None):
+        asked.append("--arm-host")
+    for item in getattr(args, "overrides", None) or []:
+        key = item.partition("=")[0].strip()
+        if key in ("robot.driver", "camera.driver") or key.endswith(".host"):
+            asked.append(f"--set {key}")
+    if asked:
+        raise InputError(f"{', '.join(asked)}: not allowed with {command}, which runs in the simulator only "
+                         f"(simulated arms and camera; real or fake arms: rodservo run)")
+
+
 def _arm_names_used(args) -> list[tuple[str, str]]:
     """(option, arm name) for every option that names an arm (--inject-fault ARM:...)."""
     out = []

@@ -15,8 +15,9 @@ import sys
 import time
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
-from rodservo.errors import ConfigError, InputError
+from rodservo.commands.common import (add_config_arguments, integer, load_with_overrides, number, output_folder,
+                                      parse_estimators, refuse_devices)
+from rodservo.errors import InputError
 
 
 def add_arguments(p):
@@ -25,9 +26,9 @@ def add_arguments(p):
     sub = p.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=type(p))
     j = sub.add_parser("jacobian", help=EXPERIMENTS["jacobian"], description=EXPERIMENTS["jacobian"])
     add_config_arguments(j)
-    j.add_argument("--seconds", type=float, default=30.0,
+    j.add_argument("--seconds", type=number(0, 3600, low_open=True), default=30.0,
                    help="simulated seconds of circle motion after the J_0 exploration (default 30)")
-    j.add_argument("--out", metavar="DIR", help="output folder (default: runs/jacobian-<time>)")
+    j.add_argument("--out", metavar="DIR", type=output_folder, help="output folder (default: runs/jacobian-<time>)")
     j.add_argument("--radius", type=float, default=0.02, help="circle radius [m] (default 0.02)")
     j.add_argument("--period", type=float, default=20.0, help="circle period of the first arm [s] (default 20)")
     j.add_argument("--rot-amplitude", type=float, default=0.15,
@@ -45,7 +46,7 @@ def add_arguments(p):
     j.add_argument("--perception", choices=["truth", "image"], default="truth",
                    help="centerline from the simulator's truth (default) or from rendered images")
     j.add_argument("--estimators", default="r1,sr1,dfp,bfgs", help="comma-separated estimators (default all four)")
-    j.add_argument("--truth-every", type=int, default=1,
+    j.add_argument("--truth-every", type=integer(1, 1_000_000), default=1,
                    help="compute the simulator's Jacobian every N steps (default 1)")
     from rodservo.viz import add_view_arguments
 
@@ -70,8 +71,7 @@ def run_jacobian(args) -> int:
     if args.truth_every < 1:
         raise InputError(f"--truth-every: {args.truth_every} is not allowed; expected 1 or more")
     kinds = parse_estimators(args.estimators)
-    if args.driver not in (None, "sim") or args.camera not in (None, "sim"):
-        raise ConfigError("experiment jacobian runs in the simulator only (--driver sim, --camera sim)")
+    refuse_devices(args, "experiment jacobian")  # it runs in the simulator only, whatever the config says
     args.driver = "sim"  # with load_with_overrides this also makes the camera the simulated one
     args.overrides = list(args.overrides or []) + [f"perception.source={args.perception}"]
     cfg = load_with_overrides(args)

@@ -23,10 +23,15 @@ from rodservo.errors import InputError
 from rodservo.runlog import RunData, load_run
 
 
+MAX_TRANSITIONS = 100  # transitional centerlines a figure can show apart
+
+
 def add_arguments(p):
-    p.add_argument("runlog", metavar="RUNLOG", help="a run log (run.jsonl) or the run's folder")
-    p.add_argument("--out", metavar="DIR", help="folder for the PNG files (default: RUNLOG's folder/plots)")
-    p.add_argument("--transitions", type=int, default=6,
+    from rodservo.commands.common import input_path, integer, output_folder
+
+    p.add_argument("runlog", metavar="RUNLOG", type=input_path, help="a run log (run.jsonl) or the run's folder")
+    p.add_argument("--out", metavar="DIR", type=output_folder, help="folder for the PNG files (default: RUNLOG's folder/plots)")
+    p.add_argument("--transitions", type=integer(0, MAX_TRANSITIONS), default=6,
                    help="transitional centerlines drawn between the initial and the final one (default 6)")
 
 

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, positive_seconds
+from rodservo.commands.common import add_config_arguments, load_with_overrides, output_folder, positive_seconds
 from rodservo.config.fields import shown
 from rodservo.errors import ConfigError, RodservoError
 
@@ -26,7 +26,7 @@ def add_arguments(p):
     p.add_argument("--max-seconds", type=positive_seconds,
                    help="time limit of the run [s] (overrides loop.max_seconds; finite, within caps.run_time_s)")
     p.add_argument("--summary-json", metavar="PATH", help="write the run summary here")
-    p.add_argument("--log-dir", metavar="DIR", default="runs", help="run logs go to DIR/<time>/run.jsonl")
+    p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to DIR/<time>/run.jsonl")
     p.add_argument("--estimator", choices=["r1", "sr1", "dfp", "bfgs"], help="override estimator.kind")
     p.add_argument("--sim-time", action="store_true",
                    help="run on a simulated clock, as fast as the CPU allows (sim driver only)")

@@ -21,18 +21,22 @@ import sys
 import time
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.commands.common import add_config_arguments, integer, load_with_overrides, number, output_file
 from rodservo.errors import ConfigError, DriverError
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
 def add_arguments(p) -> None:
     add_config_arguments(p)
-    p.add_argument("--out", required=True, metavar="PNG", help="annotated image to write")
-    p.add_argument("--raw", metavar="PNG", help="also write the unannotated frame here")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a frame")
-    p.add_argument("--frames", type=int, default=1,
+    p.add_argument("--out", required=True, metavar="PNG", type=output_file(*IMAGE_SUFFIXES), help="annotated image to write")
+    p.add_argument("--raw", metavar="PNG", type=output_file(*IMAGE_SUFFIXES), help="also write the unannotated frame here")
+    p.add_argument("--timeout", type=number(0, 600, low_open=True), default=5.0,
+                   help="seconds to wait for a frame (at most 600)")
+    p.add_argument("--frames", type=integer(1, 10_000), default=1,
                    help="run the pipeline on this many frames (warm start) and save the last")
-    p.add_argument("--save-target", metavar="FILE",
+    p.add_argument("--save-target", metavar="FILE", type=output_file(".json", ".npy"),
                    help="save the shape in view (the mean of the valid centerlines of the --frames frames) as a "
                         "target file (.json or .npy) for target.mode file or a target.sequence waypoint")
     p.add_argument("--tune", action="store_true",
@@ -87,11 +91,11 @@ def run(args, camera_factory=None) -> int:
     finally:
         camera.disconnect()
     out.parent.mkdir(parents=True, exist_ok=True)
-    if args.raw:
-        cv2.imwrite(str(args.raw), frame.image)
+    if args.raw and not _imwrite(args.raw, frame.image):
+        raise ConfigError(f"--raw: cannot write {args.raw}")
     if args.tune:
         return _tune(args, cfg, frame, result, out)
-    if not cv2.imwrite(str(out), ImagePipeline.draw(frame.image, result)):
+    if not _imwrite(out, ImagePipeline.draw(frame.image, result)):
         raise ConfigError(f"--out: cannot write {out}")
     verdict = "valid" if result.valid else f"INVALID ({result.reason})"
     extra = f", length {result.length_px:.0f} px, confidence {result.confidence:.2f}" if result.points is not None else ""
@@ -103,6 +107,16 @@ def run(args, camera_factory=None) -> int:
         print(f"next: rodservo run{conf} --set target.mode=file --set target.file={target_path}   (or list it in "
               f"target.sequence)", file=sys.stderr)
     return 0
+
+
+def _imwrite(path, image) -> bool:
+    """cv2.imwrite that says False (instead of raising) when the file cannot be written."""
+    import cv2
+
+    try:
+        return bool(cv2.imwrite(str(path), image))
+    except cv2.error:
+        return False
 
 
 def save_target(path: Path, shapes: list, cfg) -> None:
@@ -136,9 +150,9 @@ def _tune(args, cfg, frame, current, out) -> int:
     try:
         tr = tune(frame.image, cfg.perception)
     except TuneError as exc:
-        cv2.imwrite(str(out), ImagePipeline.draw(frame.image, current))
+        _imwrite(out, ImagePipeline.draw(frame.image, current))
         raise TuneError(f"snapshot --tune: {exc} (the frame with the current settings: {out})") from None
-    if not cv2.imwrite(str(out), draw_tuning(frame.image, tr)):
+    if not _imwrite(out, draw_tuning(frame.image, tr)):
         raise ConfigError(f"--out: cannot write {out}")
     r = tr.result
     print(f"# rodservo snapshot --tune: {out} shows what these settings select; centerline valid, length "

@@ -3,22 +3,25 @@ from __future__ import annotations
 
 import argparse
 
+from rodservo.commands.common import device, input_path, integer, number, output_file, seed
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset folder written by 'rodservo collect'")
-    parser.add_argument("--out", required=True, help="model file to write (.pt)")
+    parser.add_argument("--data", required=True, type=input_path, help="dataset folder written by 'rodservo collect'")
+    parser.add_argument("--out", required=True, type=output_file(), help="model file to write (.pt); checked before training")
     parser.add_argument("--features", choices=["dae", "pca"], default="dae", help="model kind (default dae)")
-    parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
-    parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
-    parser.add_argument("--epochs", type=int, default=300, help="most epochs (early stopping ends sooner; default 300)")
+    parser.add_argument("--p", type=integer(1, 64), default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
+    parser.add_argument("--k", type=integer(1, 64), default=None, help="PCA components (same as --p for --features pca)")
+    parser.add_argument("--epochs", type=integer(1, 100_000), default=300, help="most epochs (early stopping ends sooner; default 300)")
     parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
                         help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
                              "or halved when validation stalls")
-    parser.add_argument("--patience", type=int, default=25, help="epochs without validation gain before stopping")
+    parser.add_argument("--patience", type=integer(1, 100_000), default=25, help="epochs without validation gain before stopping")
     parser.add_argument("--hidden", default="1200,160,128,64",
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
-    parser.add_argument("--batch-size", type=int, default=500, help="mini-batch (paper: 500)")
-    parser.add_argument("--lr", type=float, default=1e-3, help="Adam initial learning rate (paper: 0.001)")
+    parser.add_argument("--batch-size", type=integer(2, 1_000_000), default=500, help="mini-batch (paper: 500)")
+    parser.add_argument("--lr", type=number(0, 1, low_open=True), default=1e-3,
+                        help="Adam initial learning rate, in (0, 1] (paper: 0.001)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
                         help="batch-norm after each hidden layer (paper's experiment; default on)")
     from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
@@ -27,22 +30,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="input normalisation: whiten (default): principal axes, each divided by its spread "
                              "(at least --whiten-floor-px), so the encoder resolves every shape mode; or scalar: "
                              "(c − mean)/std (better reconstruction for p below the shape's degrees of freedom)")
-    parser.add_argument("--whiten-floor-px", type=float, default=DEFAULT_WHITEN_FLOOR_PX,
+    parser.add_argument("--whiten-floor-px", type=number(0, 1e6, low_open=True), default=DEFAULT_WHITEN_FLOOR_PX,
                         help="with --normalise whiten: spreads below this [px] are not amplified "
                              f"(default {DEFAULT_WHITEN_FLOOR_PX:g})")
-    parser.add_argument("--val-fraction", type=float, default=0.1, help="held-out validation share (default 0.1)")
-    parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--seed", type=int, default=0, help="seed: same data + seed → same model")
-    parser.add_argument("--samples", type=int, default=None, help="use only the first this many samples")
+    parser.add_argument("--val-fraction", type=number(0, 0.9), default=0.1, help="held-out validation share (default 0.1)")
+    parser.add_argument("--device", type=device, default="cpu", help="cpu (default), or cuda / cuda:N where CUDA is there")
+    parser.add_argument("--threads", type=integer(1, 1024), default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--seed", type=seed, default=0, help="seed: same data + seed → same model")
+    parser.add_argument("--samples", type=integer(1, 2 ** 31 - 1), default=None, help="use only the first this many samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
-    parser.add_argument("--config", help="check the data against this config (N, image size) before training")
+    parser.add_argument("--max-minutes", type=number(0, 10_080, low_open=True), default=None,
+                        help="stop training after this long (at most a week)")
+    parser.add_argument("--config", type=input_path, help="check the data against this config (N, image size) before training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
                         help="store the Jacobian prior (J_0 from this data, so the servo need not explore) "
                              "in the model file (default on)")
-    parser.add_argument("--prior-only", metavar="MODEL",
+    parser.add_argument("--prior-only", metavar="MODEL", type=input_path,
                         help="train nothing: fit the Jacobian prior on --data for the model file MODEL and write "
                              "MODEL with it to --out (the weights stay bit-identical)")
 
@@ -68,10 +72,12 @@ def run(args) -> int:
         hidden = tuple(int(h) for h in args.hidden.split(","))
     except ValueError:
         hidden = ()
-    if not hidden or min(hidden) < 1:
-        raise InputError(f"--hidden: {args.hidden!r} is not allowed; expected sizes like 1200,160,128,64")
+    if not hidden or min(hidden) < 1 or max(hidden) > MAX_HIDDEN or len(hidden) > MAX_LAYERS:
+        raise InputError(f"--hidden: {args.hidden[:60]!r} is not allowed; expected 1 to {MAX_LAYERS} sizes from 1 to "
+                         f"{MAX_HIDDEN}, like 1200,160,128,64")
     t0 = time.perf_counter()
     ds = load_dataset(args.data, limit=args.samples)
+    _check_finite_data(ds, args.data)
     cfg = None
     if args.config:
         from rodservo.config import load_config
@@ -106,6 +112,23 @@ def run(args) -> int:
     print(f"DAE p = {p}: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); best epoch {res.best_epoch}, "
           f"validation RMS {m['val_rms_px']:.3f} px, mean per-point error {m['val_mean_px']:.3f} px → {args.out}")
     return 0
+
+
+MAX_HIDDEN = 16384  # units per hidden layer (the paper's widest: 1200)
+MAX_LAYERS = 16
+
+
+def _check_finite_data(ds, where) -> None:
+    """Refuse a dataset with NaN or inf centerlines or poses (InputError, before training)."""
+    import numpy as np
+
+    from rodservo.errors import InputError
+
+    for name, a in (("centerlines", ds.centerlines), ("poses", ds.poses)):
+        bad = ~np.isfinite(np.asarray(a, dtype=float).reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            raise InputError(f"{where}: {int(bad.sum())} of {len(a)} samples have non-finite {name} (NaN or inf; "
+                             f"the first is sample {int(np.argmax(bad))}); collect again or remove them")
 
 
 def _fit_prior(args, ds, fm, cfg):

@@ -187,6 +187,9 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
                 stopped = f"time limit {s.max_seconds:g} s"
                 break
         seconds = time.perf_counter() - t0
+        if best[2] is None:  # no epoch had a finite validation loss: nothing worth keeping
+            raise InputError(f"training diverged: the validation loss was not finite in any of {len(history)} "
+                             f"epoch(s) (learning rate {s.lr:g}); try a smaller --lr")
         model.load_state_dict(best[2])
         model.eval()
         model = model.to("cpu")

@@ -145,7 +145,31 @@ def load_feature_map(path: str | Path) -> FeatureMap:
         raise InputError(f"{p}: damaged feature model ({exc.__class__.__name__}: {exc})") from None
     if fm.p != payload.get("p") or fm.n_points != payload.get("n_points"):
         raise InputError(f"{p}: damaged feature model (p/N do not match its parameters)")
+    _check_finite(fm, state, p)
     return fm
+
+
+def _check_finite(fm: FeatureMap, state: dict, p: Path) -> None:
+    """Refuse (InputError, before anything connects) a model whose parameters are not all finite
+    (NaN or inf weights: a diverged training, a damaged file), or that encodes a plain straight
+    centerline to non-finite features, or decodes those to non-finite points."""
+    bad = sorted(k for k, v in state.items()
+                 if np.asarray(v).dtype.kind in "fc" and not np.all(np.isfinite(np.asarray(v, dtype=np.complex128))))
+    if bad:
+        raise InputError(f"{p}: damaged feature model: non-finite parameters in {', '.join(bad[:4])}"
+                         f"{' ...' if len(bad) > 4 else ''}; train it again")
+    w, h = (fm.meta.get("image_size") or [640, 480])[:2]
+    try:
+        u = np.linspace(0.3 * float(w), 0.7 * float(w), fm.n_points)
+        probe = np.stack([u, np.full(fm.n_points, 0.5 * float(h))], axis=1)
+        with np.errstate(all="ignore"):
+            s = fm.encode(probe)
+            ok = bool(np.all(np.isfinite(s))) and bool(np.all(np.isfinite(fm.decode(s))))
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise InputError(f"{p}: damaged feature model: a straight centerline gives non-finite features or "
+                         f"reconstruction (weights too large?); train it again")
 
 
 def packaged_model_path(kind: str, p: int) -> Path:

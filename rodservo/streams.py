@@ -1,0 +1,108 @@
+"""stdout and stderr that can neither crash a command nor change its exit code.
+
+`rodservo.cli.main` wraps both streams in `GuardedStream` for the whole command:
+
+* a character the terminal's encoding cannot show (a non-ASCII arm name under ``LC_ALL=C
+  PYTHONUTF8=0``) is written as a backslash escape instead of raising UnicodeEncodeError;
+* a stream whose reader went away (``2>&1 | head -2``: EPIPE) or whose device is full
+  (``>/dev/full``: ENOSPC) stops taking output; the command carries on and keeps its own exit
+  code: a fault stays a fault (exit 1) even when nobody reads its line. The file descriptor is
+  pointed at /dev/null so that the interpreter's last flush cannot fail either;
+* at the end (`finish`), output lost on stdout — a command's product: `config`'s YAML, `check
+  --json` — turns a success into exit 1 with one line on stderr (as coreutils do); lost
+  diagnostics on stderr, or a reader that stopped reading (EPIPE), change nothing.
+"""
+from __future__ import annotations
+
+import errno
+import os
+import sys
+
+
+class GuardedStream:
+    """A text stream wrapper: writes never raise (see module docstring)."""
+
+    def __init__(self, stream, name: str):
+        self._stream = stream
+        self.name = name
+        self.lost: str | None = None  # why output was lost ('' for a closed reader, EPIPE)
+        try:
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError, OSError):  # not a TextIOWrapper (a test's capture)
+            pass
+
+    @property
+    def wrapped(self):
+        return self._stream
+
+    def write(self, text: str) -> int:
+        if self.lost is not None:
+            return len(text)
+        try:
+            return self._stream.write(text)
+        except UnicodeEncodeError:
+            enc = getattr(self._stream, "encoding", None) or "ascii"
+            try:
+                return self._stream.write(text.encode(enc, "backslashreplace").decode(enc, "replace"))
+            except (OSError, ValueError) as exc:
+                self._lose(exc)
+        except (OSError, ValueError) as exc:  # ValueError: the stream was closed
+            self._lose(exc)
+        return len(text)
+
+    def flush(self) -> None:
+        if self.lost is not None:
+            return
+        try:
+            self._stream.flush()
+        except (OSError, ValueError) as exc:
+            self._lose(exc)
+
+    def _lose(self, exc: Exception) -> None:
+        if isinstance(exc, OSError) and exc.errno == errno.EPIPE:
+            self.lost = ""
+        elif isinstance(exc, OSError):
+            self.lost = (exc.strerror or exc.__class__.__name__).lower()
+        else:
+            self.lost = "closed"
+        try:  # what is still buffered goes nowhere, and the interpreter's last flush succeeds
+            fd = self._stream.fileno()
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def isatty(self) -> bool:
+        try:
+            return self.lost is None and self._stream.isatty()
+        except (OSError, ValueError):
+            return False
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+class guarded_streams:
+    """Context manager: sys.stdout and sys.stderr guarded, restored on exit; `finish(code)` →
+    the exit code, made 1 when stdout's output was lost (one line on stderr)."""
+
+    def __enter__(self):
+        self._old = (sys.stdout, sys.stderr)
+        self.out = sys.stdout if isinstance(sys.stdout, GuardedStream) else GuardedStream(sys.stdout, "stdout")
+        self.err = sys.stderr if isinstance(sys.stderr, GuardedStream) else GuardedStream(sys.stderr, "stderr")
+        sys.stdout, sys.stderr = self.out, self.err
+        return self
+
+    def finish(self, code: int) -> int:
+        self.out.flush()
+        self.err.flush()
+        if self.out.lost and code == 0:
+            print(f"rodservo: cannot write the output to stdout ({self.out.lost}); it is lost", file=self.err)
+            self.err.flush()
+            return 1
+        return code
+
+    def __exit__(self, *exc):
+        sys.stdout, sys.stderr = self._old
+        return False
