@@ -352,6 +352,9 @@ class Loop:
             outcome, reason, code = "fault", exc.reason, EXIT_FAULT
             if self.fault_at is None:
                 self.fault_at = self.clock.now()
+        except Interrupted as exc:  # a stop signal outside `run` (a bench): the command ends on it
+            outcome, reason, code = "interrupted", str(exc), EXIT_FAULT
+            self.fault_at = self.clock.now()
         except RodservoError as exc:
             outcome, reason, code = "fault", str(exc), EXIT_FAULT
             self.fault_at = self.clock.now()

@@ -300,12 +300,18 @@ class RunData:
 
 
 def _resolve(path: str | os.PathLike) -> Path:
+    """The run log file of `path` (the file or its folder); a FIFO or device is refused, since
+    opening one would block until a writer comes."""
     p = Path(path)
     if p.is_dir():
         cand = p / "run.jsonl"
+        if cand.exists() and not cand.is_file():
+            raise InputError(f"{cand}: a pipe or device, not a run log file")
         if not cand.is_file():
             raise InputError(f"{p}: a folder without run.jsonl; give the run log file")
         return cand
+    if p.exists() and not p.is_file():
+        raise InputError(f"{p}: a pipe or device, not a run log file")
     if not p.is_file():
         raise InputError(f"{p}: run log not found")
     return p

@@ -111,6 +111,8 @@ def load_target_file(path: str, n_points: int) -> np.ndarray:
             c = np.asarray(c, dtype=float)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is bad input
         raise InputError(f"{p}: not a target centerline file ({exc.__class__.__name__})") from None
+    if c is not None and np.asarray(c).dtype.kind not in "biuf":  # complex, strings, records: not pixels
+        raise InputError(f"{p}: target centerline of {np.asarray(c).dtype} values; expected real numbers (pixels)")
     c = np.asarray(c, dtype=float) if c is not None else np.zeros((0,))
     if c.shape != (n_points, 2) or not np.all(np.isfinite(c)):
         raise InputError(f"{p}: target centerline has shape {c.shape}; expected ({n_points}, 2) finite pixels")

@@ -41,6 +41,14 @@ def _handler(signum, frame):
         raise Interrupted(reason)
 
 
+def check_stop() -> None:
+    """Raise `Interrupted` if a stop signal came since the command started: for a command that
+    runs one loop after another (bench control, bench soak), whose loop ends on the signal and
+    reports it as its outcome — the command ends there too, on the first signal."""
+    if _started[0] and _pending:
+        raise Interrupted(_pending[0])
+
+
 class early_signals:
     """Context manager: the early handlers, restored on exit (see module docstring)."""
 

@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
+from rodservo.signals import check_stop
 
 
 def add_arguments(p):
@@ -101,6 +102,7 @@ def run(args) -> int:
         rows = []
         for i, (target, bound) in enumerate(zip(targets, bounds)):
             r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior)
+            check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
             r["bound_s"] = bound
             r["ratio"] = None if r["reach_s"] is None else r["reach_s"] / bound
             r["work_ratio"] = None if r["work_s"] is None else r["work_s"] / bound

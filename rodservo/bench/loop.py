@@ -9,12 +9,14 @@ the whole run's figures per stage. `rodservo bench soak` is the same with 30 min
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import numpy as np
 
 from rodservo.commands.common import (add_config_arguments, load_with_overrides, positive_seconds,
                                       refuse_devices)
+from rodservo.signals import check_stop
 
 
 def add_arguments(p, seconds: float = 300.0, interval: float = 30.0):
@@ -108,7 +110,12 @@ def run(args) -> int:
     finally:
         if viewer is not None:
             viewer.close()
-    return 0 if res.outcome in ("time_limit", "converged") else 1
+    check_stop()  # a stop signal ended the run: its figures are printed, then the reason line, exit 1
+    if res.outcome not in ("time_limit", "converged"):
+        print(f"rodservo: bench {getattr(args, 'bench', None) or 'loop'} stopped: {res.outcome}: {res.reason}",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes=None):

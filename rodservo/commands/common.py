@@ -127,10 +127,14 @@ def integer(lo: int | None = None, hi: int | None = None, *, what: str = "a whol
 
 
 def _range(what: str, lo, hi, low_open: bool) -> str:
+    def n(x) -> str:
+        return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
     if lo is not None and hi is not None and not low_open:
-        return f"{what} from {lo:g} to {hi:g}"
-    parts = [f"{'>' if low_open else '>='} {lo:g}" if lo is not None else "", f"<= {hi:g}" if hi is not None else ""]
-    return f"finite {what} " + " and ".join(x for x in parts if x) if any(parts) else f"finite {what}"
+        return f"{what} from {n(lo)} to {n(hi)}"
+    parts = [f"{'>' if low_open else '>='} {n(lo)}" if lo is not None else "", f"<= {n(hi)}" if hi is not None else ""]
+    what = what.replace("a ", "a finite ", 1) if what.startswith("a ") else what
+    return f"{what} " + " and ".join(x for x in parts if x) if any(parts) else what
 
 
 SEED_MAX = 2 ** 32 - 1  # numpy's SeedSequence takes any int >= 0; torch's manual_seed up to 2**64-1

@@ -47,6 +47,12 @@ def pick_progress(run: RunData, n_trans: int) -> tuple[list[np.ndarray], list[fl
     return [rec.c for rec in chosen], [rec.t for rec in chosen], [rec.phase for rec in chosen]
 
 
+def _drawable(text: str) -> str:
+    """Text a figure can draw: a file name undecodable in the locale (its bytes kept as surrogates)
+    is decoded as UTF-8, whatever is left over replaced."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+
+
 def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
     from rodservo import plots
 
@@ -67,7 +73,7 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
     phases = run.phases()
     conv = (run.config.get("convergence") or {}).get("t3_px")
     est = (run.summary or {}).get("estimator") or (run.config.get("estimator") or {}).get("kind", "")
-    title_tail = f"{run.path.parent.name}/{run.path.name} — estimator {est} — {run.outcome}"
+    title_tail = _drawable(f"{run.path.parent.name}/{run.path.name} — estimator {est} — {run.outcome}")
     if run.skipped_lines:
         title_tail += f" ({run.skipped_lines} unreadable line(s) skipped)"
     out.mkdir(parents=True, exist_ok=True)

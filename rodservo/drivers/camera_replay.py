@@ -11,9 +11,15 @@ Frame size: a frame of another size than ``camera.width x camera.height`` is res
 `connect()` (InputError, one line: decoding and shrinking a 12000x12000 image would stall a
 cycle for seconds). Image files are measured from their headers (nothing decoded), videos by
 their stream size.
+
+The path must be a regular video file or a folder of regular image files: a FIFO, a device or
+a socket (or a folder holding one under an image name) is refused at once (InputError), since
+opening one blocks until a writer comes, where no signal reaches; opening a video is bounded
+by `OPEN_TIMEOUT_S` (DriverError), waited for in a way a stop signal interrupts.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -31,6 +37,48 @@ if TYPE_CHECKING:  # pragma: no cover
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
 MAX_SCALE = 2  # frames up to this many times camera.width / camera.height are resized; larger: refused
+OPEN_TIMEOUT_S = 10.0  # opening a video (a slow network mount) takes at most this long
+
+
+def check_replay_path(path: Path) -> None:
+    """Refuse (InputError) a replay path that is not a regular file or folder, or a folder whose
+    image names include a FIFO, device or socket: opening one would block without bound."""
+    import stat
+
+    def kind(p: Path) -> str:
+        try:
+            mode = p.stat().st_mode
+        except OSError:
+            return ""  # missing or unreadable: connect says so
+        if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+            return ""
+        return "a pipe (FIFO)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+
+    what = kind(path)
+    if what:
+        raise InputError(f"camera.replay.path: {path} is {what}, not a video file or a folder of images")
+    if path.is_dir():
+        for p in sorted(path.iterdir()):
+            if p.suffix.lower() in IMAGE_SUFFIXES and kind(p):
+                raise InputError(f"camera.replay.path: {path} holds {p.name}, {kind(p)}, not an image file")
+
+
+def open_video(path: Path, timeout: float = OPEN_TIMEOUT_S):
+    """cv2.VideoCapture(path), waited for at most `timeout` s in short steps, so that a stop
+    signal (its handler runs between the steps) interrupts the wait; DriverError on time-out."""
+    import threading
+
+    box: list = []
+    worker = threading.Thread(target=lambda: box.append(cv2.VideoCapture(str(path))), daemon=True,
+                              name="replay-open")
+    worker.start()
+    deadline = time.monotonic() + timeout
+    while worker.is_alive() and time.monotonic() < deadline:
+        worker.join(0.05)
+    if not box:
+        raise DriverError(f"replay: opening {path} took over {timeout:g} s (a stalled disk or network mount?)",
+                          "camera")
+    return box[0]
 
 
 def image_size(path: Path) -> tuple[int, int] | None:
@@ -87,10 +135,12 @@ class ReplayCamera(Camera):
         self._img: np.ndarray | None = None
         self._connected = False
         self._base = 0  # frames played in earlier loops
+        check_replay_path(self.path)
         if self.path.exists():  # a recording too large is refused before anything connects (again at connect)
             self.check_frame_sizes()
 
     def _image_files(self) -> list[Path]:
+        check_replay_path(self.path)
         return sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
     def check_frame_sizes(self, files: list[Path] | None = None, cap=None) -> None:
@@ -103,7 +153,7 @@ class ReplayCamera(Camera):
                     self._check_size(size, str(f))
             return
         own = cap is None
-        cap = cv2.VideoCapture(str(self.path)) if own else cap
+        cap = open_video(self.path) if own else cap
         try:
             size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
         finally:
@@ -115,6 +165,7 @@ class ReplayCamera(Camera):
     def connect(self) -> None:
         if not self.path.exists():
             raise DriverError(f"replay: {self.path} not found", "camera")
+        check_replay_path(self.path)
         if self.path.is_dir():
             self._files = self._image_files()
             self._n = len(self._files)
@@ -144,7 +195,7 @@ class ReplayCamera(Camera):
     def _open_video(self) -> None:
         if self._cap is not None:
             self._cap.release()
-        self._cap = cv2.VideoCapture(str(self.path))
+        self._cap = open_video(self.path)
         if not self._cap.isOpened():
             raise DriverError(f"replay: cannot open video {self.path}", "camera")
 
