@@ -80,11 +80,15 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None, early) -> int:
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        try:
+            args = parser.parse_args(argv)
+            if getattr(args, "_module", None):
+                guard_args(parser, args)
+        except SystemExit as exc:  # the parser's one line (or --help): its exit code, returned
+            return exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 2
         if not getattr(args, "_module", None):
             parser.print_help(sys.stderr)
             return 2
-        guard_args(parser, args)
         module = importlib.import_module(args._module)
         if not getattr(module, "HANDLES_SIGNALS", False):  # `run` takes the signals over itself
             early.start()  # from here a stop signal interrupts the command

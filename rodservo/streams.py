@@ -65,6 +65,8 @@ class GuardedStream:
             self.lost = (exc.strerror or exc.__class__.__name__).lower()
         else:
             self.lost = "closed"
+        if self._stream not in (sys.__stdout__, sys.__stderr__):
+            return  # not the process's own stream (a test's capture): its descriptor is not ours to redirect
         try:  # what is still buffered goes nowhere, and the interpreter's last flush succeeds
             fd = self._stream.fileno()
             null = os.open(os.devnull, os.O_WRONLY)
