@@ -382,6 +382,103 @@ def test_the_matrix_covers_every_command_finding():
     assert {c.finding for c in CASES} >= set(range(8, 18))
 
 
+# --- the pieces of the guarded entry, at their own level ---------------------------------------------
+
+class _Failing:
+    """A text stream whose writes fail with `errno` (EPIPE: the reader left; ENOSPC: /dev/full)."""
+
+    def __init__(self, err: int):
+        self.err, self.encoding = err, "ascii"
+
+    def write(self, text):
+        raise OSError(self.err, os.strerror(self.err))
+
+    def flush(self):
+        pass
+
+
+def test_a_guarded_stream_escapes_what_the_encoding_cannot_show():
+    import io
+
+    from rodservo.streams import GuardedStream
+
+    raw = io.BytesIO()
+    s = GuardedStream(io.TextIOWrapper(raw, encoding="ascii"), "stderr")
+    s.write("arm 'linké' and 'link\udcc3'\n")
+    s.flush()
+    assert raw.getvalue() == b"arm 'link\\xe9' and 'link\\udcc3'\n" and s.lost is None
+
+
+@pytest.mark.parametrize("err,code,want", [(32, 0, 0), (32, 1, 1), (28, 0, 1), (28, 3, 3)])
+def test_lost_output_never_turns_a_failure_into_success(err, code, want, monkeypatch):
+    """EPIPE (the reader left) keeps the command's code; ENOSPC on stdout turns 0 into 1, never 1 into 0."""
+    import io
+
+    from rodservo.streams import guarded_streams
+
+    err_buf = io.StringIO()
+    monkeypatch.setattr(sys, "stdout", _Failing(err))
+    monkeypatch.setattr(sys, "stderr", err_buf)
+    with guarded_streams() as g:
+        print("the product")  # never raises
+        assert g.finish(code) == want
+    assert ("cannot write the output to stdout" in err_buf.getvalue()) == (err == 28 and code == 0)
+
+
+def test_output_paths_are_checked_without_leaving_anything_behind(tmp_path):
+    from rodservo.commands.common import check_output_file, check_output_folder
+
+    (tmp_path / "f").write_text("x")
+    assert check_output_file(str(tmp_path / "new" / "deeper" / "m.pt")) == tmp_path / "new" / "deeper" / "m.pt"
+    assert check_output_folder(str(tmp_path / "out" / "x")) == tmp_path / "out" / "x"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]  # the probes left nothing, made no folder
+    for bad, why in [("", "empty"), (str(tmp_path), "is a folder"), ("/dev/full", "device or pipe"),
+                     ("/proc/nope/a.png", "cannot write"), (str(tmp_path / "f" / "x.png"), "cannot write")]:
+        with pytest.raises(ValueError, match=why):
+            check_output_file(bad)
+    with pytest.raises(ValueError, match="must end in .png"):
+        check_output_file(str(tmp_path / "a.txt"), (".png",))
+    for bad, why in [("", "empty"), (str(tmp_path / "f"), "not a folder"), ("/proc/nope", "cannot write")]:
+        with pytest.raises(ValueError, match=why):
+            check_output_folder(bad)
+
+
+def test_a_damaged_run_log_is_read_in_the_writers_shape(tmp_path):
+    from rodservo.runlog import load_run
+
+    cycle = {"type": "cycle", "t": 0.0, "phase": "servo", "c": [[1, 2], [3, 4]]}
+    rows = [{"type": "header", "config": {"robot": [1, 2], "camera": "x", "convergence": {"t3_px": {"a": 1}},
+                                          "estimator": {"kind": "r1"}}, "argv": ["--record", 5]},
+            {"type": "event", "name": "target", "c": [[1, "x"]], "s": [[1]]}, cycle, dict(cycle, t=float("inf"))]
+    text = "\n".join(json.dumps(r) for r in rows) + "\n" + "[" * 100_000 + "]" * 100_000 + "\n"
+    (tmp_path / "run.jsonl").write_text(text)
+    run = load_run(tmp_path)
+    assert run.skipped_lines == 1 and len(run.cycles) == 1
+    from rodservo.config import to_mapping
+    from rodservo.config.schema import Config
+
+    default = to_mapping(Config())  # a part of the wrong shape: its default; the rest as written
+    assert run.config["estimator"] == {"kind": "r1"}
+    assert run.config["robot"] == default["robot"] and run.config["camera"] == default["camera"]
+    assert run.config["convergence"]["t3_px"] == default["convergence"]["t3_px"]
+    assert run.header["argv"] == ["--record"] and run.target is None and run.events[0]["s"] is None
+    assert any("malformed" in n for n in run.notes)
+
+
+def test_a_fifo_replay_path_is_refused_without_opening_it(tmp_path):
+    from rodservo.drivers.camera_replay import check_replay_path
+    from rodservo.errors import InputError
+
+    os.mkfifo(tmp_path / "v.mp4")
+    (tmp_path / "d").mkdir()
+    os.mkfifo(tmp_path / "d" / "0001.png")
+    with pytest.raises(InputError, match="pipe"):
+        check_replay_path(tmp_path / "v.mp4")
+    with pytest.raises(InputError, match="holds 0001.png"):
+        check_replay_path(tmp_path / "d")
+    check_replay_path(tmp_path / "missing.mp4")  # missing: connect names it
+
+
 def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="rodservo-matrix-"))
     files = make_files(tmp)
