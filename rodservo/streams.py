@@ -8,6 +8,7 @@
   (``>/dev/full``: ENOSPC) stops taking output; the command carries on and keeps its own exit
   code: a fault stays a fault (exit 1) even when nobody reads its line. The file descriptor is
   pointed at /dev/null so that the interpreter's last flush cannot fail either;
+* a stream closed from the start (``>&-``) takes output into /dev/null and counts as lost;
 * at the end (`finish`), output lost on stdout — a command's product: `config`'s YAML, `check
   --json` — turns a success into exit 1 with one line on stderr (as coreutils do); lost
   diagnostics on stderr, or a reader that stopped reading (EPIPE), change nothing.
@@ -23,9 +24,12 @@ class GuardedStream:
     """A text stream wrapper: writes never raise (see module docstring)."""
 
     def __init__(self, stream, name: str):
-        self._stream = stream
         self.name = name
         self.lost: str | None = None  # why output was lost ('' for a closed reader, EPIPE)
+        if stream is None:  # started with the descriptor closed (`>&-`): nothing can be written
+            _occupy(1 if name == "stdout" else 2)
+            stream, self.lost = open(os.devnull, "w", encoding="utf-8"), "closed"
+        self._stream = stream
         try:
             stream.reconfigure(errors="backslashreplace")
         except (AttributeError, ValueError, OSError):  # not a TextIOWrapper (a test's capture)
@@ -83,6 +87,18 @@ class GuardedStream:
 
     def __getattr__(self, name):
         return getattr(self._stream, name)
+
+
+def _occupy(fd: int) -> None:
+    """Put /dev/null on a closed descriptor 1 or 2, so that no file opened later (a run log)
+    gets that number and receives what a C library prints."""
+    try:
+        os.fstat(fd)
+    except OSError:
+        null = os.open(os.devnull, os.O_WRONLY)
+        if null != fd:
+            os.dup2(null, fd)
+            os.close(null)
 
 
 class guarded_streams:

@@ -44,6 +44,7 @@ class Case:
     stdout: str = ""  # "full": stdout is /dev/full
     env: dict = field(default_factory=dict)
     fsize: int | None = None  # RLIMIT_FSIZE (ulimit -f), SIGXFSZ left at its default
+    close_fd: int | None = None  # started with this descriptor closed (`>&-`)
     max_s: float | None = None  # the case must end within this long (after the signal, if any)
     check: object = None  # f(tmp, result) for what else must hold
 
@@ -73,11 +74,13 @@ def run_case(case: Case, tmp: Path, files: dict) -> Result:
     def pre():
         if case.fsize is not None:
             resource.setrlimit(resource.RLIMIT_FSIZE, (case.fsize, case.fsize))
+        if case.close_fd is not None:
+            os.close(case.close_fd)
 
     env = _env(dict(case.env, PYTHONUNBUFFERED="1") if case.signal else case.env)  # the ready text comes at once
     proc = subprocess.Popen(cmd, stdout=stdout, stderr=subprocess.STDOUT if case.head else subprocess.PIPE,
                             text=True, errors="replace", env=env, cwd=tmp,
-                            preexec_fn=pre if case.fsize is not None else None)
+                            preexec_fn=pre if case.fsize is not None or case.close_fd is not None else None)
     out, err = [], []
 
     def reader(stream, sink, limit=None):
@@ -315,6 +318,10 @@ CASES = [
     Case("13-check-json-dev-full", 13, ["check", "--driver", "sim", "--no-camera", "--json"], 1,
          ("cannot write the output to stdout", "no space"), stdout="full"),
     Case("13-config-dev-full", 13, ["config"], 1, ("cannot write the output to stdout",), stdout="full"),
+    Case("13-config-stdout-closed", 13, ["config"], 1, ("cannot write the output to stdout", "closed"), close_fd=1),
+    Case("13-fault-stderr-closed", 13, ["run", "--driver", "fake", "--no-status", "--inject-fault",
+                                        "right:protective_stop@1", "--log-dir", "{tmp}/closed"], 1, one_line=False,
+         close_fd=2, check=_summary_outcome("closed", "fault")),
     Case("13-soak-json-proc", 13, ["bench", "soak", "--json", "/proc/nope/x.json"], 2, ("--json", "cannot write"),
          max_s=30),
     Case("13-control-json-dev-full", 13, ["bench", "control", "--json", "/dev/full"], 2, ("--json", "device"),

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
+from rodservo.commands.common import add_config_arguments, load_with_overrides, output_folder, parse_estimators
 
 WEBCAM_AGE = 0.2  # frames of the webcam preset are 60-95 ms old when read; the ideal base allows 0.1 s (run())
 
@@ -94,7 +94,7 @@ def add_arguments(p):
     p.add_argument("--cells", default="", help="only the cells whose label contains one of these (comma-separated)")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: the CPU count)")
     p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
-    p.add_argument("--out", metavar="DIR", default="bench_out/robustness", help="heat map and JSON go here")
+    p.add_argument("--out", metavar="DIR", default="bench_out/robustness", type=output_folder, help="heat map and JSON go here")
 
 
 def cell_config(base, changes: dict):
