@@ -27,6 +27,7 @@ class Interrupted(RodservoError):
 
 _pending: list[str] = []
 _started = [False]
+_deferred = [False]
 
 
 def pending() -> str:
@@ -37,7 +38,7 @@ def pending() -> str:
 def _handler(signum, frame):
     reason = f"interrupted by {signal.Signals(signum).name}"
     _pending.append(reason)
-    if _started[0]:
+    if _started[0] and not _deferred[0]:
         raise Interrupted(reason)
 
 
@@ -49,12 +50,27 @@ def check_stop() -> None:
         raise Interrupted(_pending[0])
 
 
+class deferred:
+    """Context manager: inside it a stop signal is only recorded, and `check_stop` raises it; for
+    calls into a library that catches and logs every exception (Rerun's logging calls would
+    print a warning and carry on)."""
+
+    def __enter__(self):
+        self._was = _deferred[0]
+        _deferred[0] = True
+        return self
+
+    def __exit__(self, *exc):
+        _deferred[0] = self._was
+        return False
+
+
 class early_signals:
     """Context manager: the early handlers, restored on exit (see module docstring)."""
 
     def __enter__(self):
         _pending.clear()
-        _started[0] = False
+        _started[0] = _deferred[0] = False
         self._old = {}
         for name in NAMES + ("SIGXFSZ",):
             sig = getattr(signal, name, None)

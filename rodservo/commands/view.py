@@ -49,10 +49,12 @@ def run(args) -> int:
     stream = open_stream(target, name=f"{data.path.parent.name}/{data.path.name}")
     for note in stream.notes:
         print(f"viewer: {note}")
-    from rodservo.signals import check_stop
+    from rodservo.signals import check_stop, deferred
 
-    try:  # Rerun's calls log and swallow an exception raised inside them (a stop signal's too): check between
-        rep = replay_run(data, stream.rec, video=video, image_hz=target.image_hz, progress=lambda _n: check_stop())
+    try:  # Rerun's calls log and swallow an exception raised inside them: a stop signal is checked between them
+        with deferred():
+            rep = replay_run(data, stream.rec, video=video, image_hz=target.image_hz,
+                             progress=lambda _n: check_stop())
     finally:
         closing = stream.close()
     check_stop()  # a signal during the last cycles or the close: non-zero, the .rrd cut short
