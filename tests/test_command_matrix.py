@@ -353,7 +353,8 @@ CASES = [
     Case("16-nonascii-run-log-c-locale", 16, ["plot", "{nonascii_log}", "--out", "{tmp}/p3"], 0,
          out_words=("wrote",), env=C_LOCALE),
     # 17: models
-    Case("17-model-nan-weights", 17, [*SIM_RUN, "--set", "features.model={nanmodel}", "--log-dir", "{tmp}/runs"], 2,
+    Case("17-model-nan-weights", 17, [*SIM_RUN, "--set", "features.kind=pca", "--set", "features.model={nanmodel}",
+                                      "--log-dir", "{tmp}/runs"], 2,
          ("non-finite parameters",)),
     Case("17-model-inf-weights", 17, [*SIM_RUN, "--set", "features.model={infmodel}", "--log-dir", "{tmp}/runs"], 2,
          ("non-finite parameters",)),
