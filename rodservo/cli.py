@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from rodservo.errors import RodservoError
@@ -113,6 +114,21 @@ def _main(argv: list[str] | None, early) -> int:
 
 INT_MAX = 2 ** 31 - 1  # every count, size and index option: what a C int holds
 OUTPUT_FILE_DESTS = ("json", "summary_json", "record", "raw", "save", "save_target", "view_save")
+INPUT_PATH_DESTS = ("config", "data", "runlog", "video", "prior_only")  # read: a file or folder, never a FIFO
+
+
+def _not_readable_kind(text: str) -> str:
+    """'a pipe (FIFO)' / 'a device' / 'a socket' for an existing path that is not a regular file or
+    folder (opening one blocks until a writer comes, where no signal reaches); '' otherwise."""
+    import stat
+
+    try:
+        mode = os.stat(text).st_mode
+    except (OSError, ValueError):
+        return ""  # missing: the command says so, naming what it wanted
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return ""
+    return "a pipe (FIFO)" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
 
 
 def _chosen_parsers(parser: argparse.ArgumentParser, args) -> list[argparse.ArgumentParser]:
@@ -131,7 +147,8 @@ def guard_args(parser: argparse.ArgumentParser, args) -> None:
     says: every number option finite (a plain ``type=float`` takes nan and inf), every plain
     ``type=int`` option a count from 0 to INT_MAX, every seed >= 0, and every output file
     (--json, --summary-json, --record, --raw, --save, --save-target, --view-save) writable, not
-    a folder, a device or a pipe. A bad one is the parser's one line, exit 2."""
+    a folder, a device or a pipe; every input path (--config, --data, RUNLOG, --video,
+    --prior-only) not a FIFO, device or socket. A bad one is the parser's one line, exit 2."""
     import math
 
     from rodservo.commands.common import check_output_file
@@ -148,6 +165,8 @@ def guard_args(parser: argparse.ArgumentParser, args) -> None:
                     p.error(f"argument {flag}: {v!r} is not allowed; expected a finite number")
                 if action.type is int and isinstance(v, int) and not 0 <= v <= INT_MAX:
                     p.error(f"argument {flag}: {v} is not allowed; expected a whole number from 0 to {INT_MAX}")
+                if action.dest in INPUT_PATH_DESTS and isinstance(v, str) and _not_readable_kind(v):
+                    p.error(f"argument {flag}: {v!r} is {_not_readable_kind(v)}, not a file or folder")
                 if action.dest in OUTPUT_FILE_DESTS and isinstance(v, str):
                     try:
                         check_output_file(v)

@@ -273,6 +273,10 @@ CASES = [
          ("interrupted by SIGINT",), signal=(signal.SIGINT, "bench control", 2.0), max_s=10),
     Case("8-bench-control-first-sigterm", 8, ["bench", "control", "--targets", "4", "--estimators", "r1,bfgs"], 1,
          ("interrupted by SIGTERM",), signal=(signal.SIGTERM, "bench control", 2.0), max_s=10),
+    Case("8-config-fifo", 8, ["run", "--config", "{fifo}", "--log-dir", "{tmp}/runs"], 2, ("--config", "pipe (FIFO)"),
+         max_s=60),
+    Case("8-train-config-fifo", 8, ["train", "--data", "{data}", "--out", "{tmp}/m.pt", "--config", "{fifo}"], 2,
+         ("--config", "pipe (FIFO)"), max_s=60),
     Case("8-collect-step-inf", 8, ["collect", "--out", "{tmp}/c", "--step-s", "inf"], 2, ("--step-s",)),
     # 9: a closed stderr never turns a fault into 0
     Case("9-fault-into-head", 9, ["run", "--driver", "fake", "--no-status", "--inject-fault", "right:protective_stop@3",
