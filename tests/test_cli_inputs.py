@@ -52,6 +52,7 @@ def files(tmp_path_factory):
     (d / "names.yaml").write_text(Path(LAB).read_text().replace("192.168.1.101", "left-ur5.invalid")
                                   .replace("192.168.1.102", "right-ur5.invalid"))
     (d / "conf_dir").mkdir()
+    (d / "big.yaml").write_bytes(b"# " + b"x" * (1100 * 1024) + b"\n")  # a regular file past the size bound
     rng = np.random.default_rng(0)
     fm = PCAFeatures.fit(rng.normal(size=(40, 50, 2)), 6, meta={"image_size": [640, 480]})
     save_feature_map(fm, d / "pca_ok.pt")
@@ -92,7 +93,8 @@ OK_HOSTS = ["--arm-host", "right=127.0.0.3"]
 # (id, argv, text the one line must contain, run folder allowed (the refusal comes after the log opened))
 CASES = [
     # -- the config file: size, encoding, depth, aliases, repeated keys, numbers
-    ("config_dev_zero", ["config", "--config", "/dev/zero"], "larger than 1024 KiB", False),
+    ("config_dev_zero", ["config", "--config", "/dev/zero"], "is a device, not a file", False),
+    ("config_too_large", ["config", "--config", "{d}/big.yaml"], "larger than 1024 KiB", False),
     ("config_is_a_folder", ["config", "--config", "{d}/conf_dir"], "cannot read config file", False),
     ("config_not_utf8", ["config", "--config", "{d}/latin1.yaml"], "not UTF-8", False),
     ("yaml_depth_40", ["config", "--config", "{d}/deep40.yaml"], "nested more than 32 levels deep", False),
@@ -220,7 +222,7 @@ def test_refused_in_one_line_with_exit_2_and_nothing_connected(case, files, tmp_
 
 # Where the process matters (unbounded reads, recursion, CPU time): a real subprocess, timed.
 SUBPROCESS_CASES = [
-    ("dev_zero", ["config", "--config", "/dev/zero"], "larger than 1024 KiB"),
+    ("dev_zero", ["config", "--config", "/dev/zero"], "is a device, not a file"),
     ("yaml_20000_deep", ["run", "--config", "{d}/deep.yaml", "--no-status", "--log-dir", "{runs}"], "nest"),
     ("alias_bomb", ["run", "--config", "{d}/bomb.yaml", "--no-status", "--log-dir", "{runs}"],
      "more than 20000 values"),
