@@ -23,10 +23,15 @@ from rodservo.errors import InputError
 from rodservo.runlog import RunData, load_run
 
 
+MAX_TRANSITIONS = 100  # transitional centerlines a figure can show apart
+
+
 def add_arguments(p):
-    p.add_argument("runlog", metavar="RUNLOG", help="a run log (run.jsonl) or the run's folder")
-    p.add_argument("--out", metavar="DIR", help="folder for the PNG files (default: RUNLOG's folder/plots)")
-    p.add_argument("--transitions", type=int, default=6,
+    from rodservo.commands.common import input_path, integer, output_folder
+
+    p.add_argument("runlog", metavar="RUNLOG", type=input_path, help="a run log (run.jsonl) or the run's folder")
+    p.add_argument("--out", metavar="DIR", type=output_folder, help="folder for the PNG files (default: RUNLOG's folder/plots)")
+    p.add_argument("--transitions", type=integer(0, MAX_TRANSITIONS), default=6,
                    help="transitional centerlines drawn between the initial and the final one (default 6)")
 
 
@@ -40,6 +45,12 @@ def pick_progress(run: RunData, n_trans: int) -> tuple[list[np.ndarray], list[fl
     idx = np.unique(np.round(np.linspace(0, len(pool) - 1, n_trans + 2)).astype(int))
     chosen = [pool[i] for i in idx]
     return [rec.c for rec in chosen], [rec.t for rec in chosen], [rec.phase for rec in chosen]
+
+
+def _drawable(text: str) -> str:
+    """Text a figure can draw: a file name undecodable in the locale (its bytes kept as surrogates)
+    is decoded as UTF-8, whatever is left over replaced."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
 
 
 def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
@@ -62,7 +73,7 @@ def make_figures(run: RunData, out: Path, n_trans: int = 6) -> list[Path]:
     phases = run.phases()
     conv = (run.config.get("convergence") or {}).get("t3_px")
     est = (run.summary or {}).get("estimator") or (run.config.get("estimator") or {}).get("kind", "")
-    title_tail = f"{run.path.parent.name}/{run.path.name} — estimator {est} — {run.outcome}"
+    title_tail = _drawable(f"{run.path.parent.name}/{run.path.name} — estimator {est} — {run.outcome}")
     if run.skipped_lines:
         title_tail += f" ({run.skipped_lines} unreadable line(s) skipped)"
     out.mkdir(parents=True, exist_ok=True)
