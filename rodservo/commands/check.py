@@ -53,7 +53,10 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
 
     rc = cfg.robot
     robot = make_robot(cfg, clock)
-    hosts = ", ".join(f"{a.name}={a.host}" for a in rc.arms)
+    if getattr(type(rc.blocks.get(rc.driver)), "connects_to_hosts", False):  # only the addresses it uses
+        hosts = ", ".join(f"{a.name}={a.host}" for a in rc.arms)
+    else:
+        hosts = ", ".join(a.name for a in rc.arms)
     t0 = time.monotonic()
     try:
         robot.connect()

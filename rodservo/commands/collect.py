@@ -53,6 +53,9 @@ def run(args) -> int:
         raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
     from rodservo.viz import collect_logger_from_args
 
+    from rodservo.commands.common import overrun_advice
+    from rodservo.errors import Fault
+
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:
         rep = collect_to_folder(cfg, args.out, args.samples, seed=args.seed, source=cfg.perception.source,
@@ -60,6 +63,13 @@ def run(args) -> int:
                                 resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
                                 record_every=args.record_every, show_progress=not args.no_progress,
                                 on_chunk=viewer.samples if viewer else None)
+    except Fault as exc:  # the arms are stopped; what was measured before the stop is on disk
+        print(f"rodservo: {exc}", file=sys.stderr)
+        advice = overrun_advice(str(exc), cfg, sim_time_option=False)
+        if advice:
+            print(f"rodservo: {advice}", file=sys.stderr)
+        print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
+        return exc.exit_code
     finally:
         if viewer is not None:
             viewer.close()
@@ -69,9 +79,18 @@ def run(args) -> int:
           f"skipped {rep.skipped} invalid frames (this run: {reasons}) → {args.out}")
     if not rep.complete:
         print("collection incomplete: run again with --resume", file=sys.stderr)
+        print(f"next: {_resume_command()}", file=sys.stderr)
         return 1
     model = f"models/{Path(args.out).name}_dae_p{cfg.features.p}.pt"
     conf = f" --config {args.config}" if args.config else ""
     print(f"next: rodservo train --data {args.out} --p {cfg.features.p}{conf} --out {model}   "
           f"(the DAE, CPU, a few minutes)", file=sys.stderr)
     return 0
+
+
+def _resume_command() -> str:
+    """This very command line with --resume (what continues the collection)."""
+    import shlex
+
+    argv = [a for a in sys.argv[1:] if a != "--resume"]
+    return "rodservo " + " ".join(shlex.quote(a) for a in argv) + " --resume"

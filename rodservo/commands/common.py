@@ -149,4 +149,26 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
             raise ConfigError(f"{option}: no arm named {shown(arm)}; arms: {', '.join(names)}")
     if resolve_hosts:
         check_arm_addresses(cfg)
+    from rodservo.models import adopt_model_features
+
+    note = adopt_model_features(cfg)  # a model file records its kind and p
+    if note:
+        import sys
+
+        print(f"rodservo: {note}", file=sys.stderr)
     return cfg
+
+
+def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
+    """What to do after a stop on loop overruns (a busy PC starved the fixed-rate loop), in one line;
+    '' for other stops. `sim_time_option`: the command has --sim-time (run)."""
+    if "loop overruns in a row" not in (reason or ""):
+        return ""
+    tips = ["close other jobs (builds, browsers, other runs, test suites)",
+            f"give loop.nice ({cfg.loop.nice}) its right: run as root, or once 'sudo setcap cap_sys_nice+ep "
+            f"$(readlink -f $(which python3))'"]
+    if cfg.robot.driver == "sim" and sim_time_option:
+        tips.append("for a dry run add --sim-time (a simulated clock: no deadline to miss)")
+    if cfg.camera.driver == "sim":
+        tips.append("--set camera.sim.preset=ideal renders cheaper frames")
+    return "the PC did not keep up with the loop: " + "; ".join(tips)

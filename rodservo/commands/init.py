@@ -37,9 +37,14 @@ def run(args) -> int:
         out.write_text(src.read_text(encoding="utf-8"), encoding="utf-8")
     except OSError as exc:
         raise InputError(f"{out}: cannot write ({(exc.strerror or exc.__class__.__name__).lower()})") from None
-    load_config(out)  # what was written loads
     shown = out.name if out.parent.resolve() == Path.cwd().resolve() else str(out)
-    print(f"wrote {out} (from the packaged {src.name}); edit the arms' host, base_pose and workspace, and the camera",
-          file=sys.stderr)
-    print(f"next: rodservo check --config {shown}   (connects, moves nothing)", file=sys.stderr)
+    cfg = load_config(out)  # what was written loads
+    if cfg.robot.driver == "sim":  # simulated arms and camera: no hosts to set, nothing to connect to
+        print(f"wrote {out} (from the packaged {src.name}); edit the rod, the simulated camera and the target",
+              file=sys.stderr)
+        print(f"next: rodservo run --config {shown}   (a dry run: simulated arms, camera and rod)", file=sys.stderr)
+    else:
+        print(f"wrote {out} (from the packaged {src.name}); edit the arms' host, base_pose and workspace, and the "
+              f"camera", file=sys.stderr)
+        print(f"next: rodservo check --config {shown}   (connects, moves nothing)", file=sys.stderr)
     return 0

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, positive_seconds
+from rodservo.commands.common import add_config_arguments, load_with_overrides, overrun_advice, positive_seconds
 from rodservo.config.fields import shown
 from rodservo.errors import ConfigError, RodservoError
 
@@ -25,7 +25,9 @@ def add_arguments(p):
     p.add_argument("--no-status", action="store_true", help="plain log lines instead of the live display")
     p.add_argument("--max-seconds", type=positive_seconds,
                    help="time limit of the run [s] (overrides loop.max_seconds; finite, within caps.run_time_s)")
-    p.add_argument("--summary-json", metavar="PATH", help="write the run summary here")
+    p.add_argument("--summary-json", metavar="PATH", help="write the run summary here (an existing file is refused "
+                                                          "unless --overwrite-summary)")
+    p.add_argument("--overwrite-summary", action="store_true", help="let --summary-json replace an existing file")
     p.add_argument("--log-dir", metavar="DIR", default="runs", help="run logs go to DIR/<time>/run.jsonl")
     p.add_argument("--estimator", choices=["r1", "sr1", "dfp", "bfgs"], help="override estimator.kind")
     p.add_argument("--sim-time", action="store_true",
@@ -124,15 +126,6 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
     def why(exc: OSError) -> str:
         return (exc.strerror or exc.__class__.__name__).lower()
 
-    base = Path(args.log_dir)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir, n = base / stamp, 1
-    try:
-        while run_dir.exists():
-            run_dir, n = base / f"{stamp}-{n}", n + 1
-        run_dir.mkdir(parents=True)
-    except OSError as exc:
-        raise InputError(f"--log-dir {base}: cannot make a run folder there ({why(exc)})") from None
     found = []
     for flag, value in (("--summary-json", args.summary_json), ("--record", args.record)):
         if not value:
@@ -141,6 +134,9 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
         path = Path(value)
         if path.is_dir():
             raise InputError(f"{flag} {path}: is a folder; give a file name")
+        if flag == "--summary-json" and path.exists() and not getattr(args, "overwrite_summary", False):
+            raise InputError(f"{flag} {path}: already exists (another run's summary?); give another name, remove "
+                             f"it, or add --overwrite-summary")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             probe = path.parent / f".rodservo-probe-{os.getpid()}"
@@ -149,6 +145,15 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
         except OSError as exc:
             raise InputError(f"{flag} {path}: cannot write there ({why(exc)})") from None
         found.append(path)
+    base = Path(args.log_dir)  # the run folder last: a refused path leaves no empty run folder behind
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run_dir, n = base / stamp, 1
+    try:
+        while run_dir.exists():
+            run_dir, n = base / f"{stamp}-{n}", n + 1
+        run_dir.mkdir(parents=True)
+    except OSError as exc:
+        raise InputError(f"--log-dir {base}: cannot make a run folder there ({why(exc)})") from None
     return run_dir / "run.jsonl", found[0], found[1]
 
 
@@ -175,6 +180,7 @@ def run(args) -> int:
     from rodservo.loop import StopRequest, install_signal_handlers
 
     cfg = load_with_overrides(args)
+    cfg.check_files()  # a model or target file that is not there: its key and the path tried
     if args.estimator:
         cfg.estimator.kind = args.estimator
     faults = _parse_faults(args.inject_fault, [a.name for a in cfg.robot.arms])
@@ -281,7 +287,8 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             except RodservoError:
                 pass
         log.close()
-    if usage_error is not None:
+    if usage_error is not None:  # refused before anything moved: no run folder left behind
+        _remove_refused_run(log_path)
         raise usage_error
     summary = dict(result.summary, run_log=str(log_path))
     if cleanup.failures:
@@ -299,4 +306,31 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     if result.exit_code == 1:
         extra = f" (clean-up: {'; '.join(cleanup.failures)})" if cleanup.failures else ""
         print(f"rodservo: stopped: {result.reason}{extra}", file=sys.stderr)
+        advice = overrun_advice(result.reason, cfg)
+        if advice:
+            print(f"rodservo: {advice}", file=sys.stderr)
+    if not args.quiet:
+        print(next_after_run(args, cfg, result, log_path), file=sys.stderr)
     return result.exit_code
+
+
+def _remove_refused_run(log_path: Path) -> None:
+    """A run refused as bad input (exit 2) recorded nothing: its run log and folder go."""
+    try:
+        log_path.unlink(missing_ok=True)
+        log_path.parent.rmdir()
+    except OSError:
+        pass
+
+
+def next_after_run(args, cfg, result, log_path: Path) -> str:
+    """The next command to run after this run (README: each command prints it)."""
+    conf = f" --config {args.config}" if args.config else ""
+    plot = f"rodservo plot {log_path} --out {log_path.parent / 'plots'}"
+    if result.exit_code == 0:
+        return f"next: {plot}   (figures of this run; 'rodservo view {log_path}' replays it in the viewer)"
+    if result.exit_code == 3:
+        return f"next: {plot}   (where it stalled), or run again with a longer --max-seconds"
+    if cfg.robot.driver in ("ur5", "fake"):
+        return f"next: rodservo check{conf}   (the arms' health and poses, moves nothing), then run again"
+    return f"next: {plot}   (what happened before the stop), then run again"

@@ -93,7 +93,7 @@ def run(args) -> int:
         fm = fit_pca(ds.centerlines, p, meta, seed=args.seed, val_fraction=args.val_fraction)
         save_feature_map(fm, args.out, jacobian_prior=_fit_prior(args, ds, fm, cfg))
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
-        return 0
+        return _verdict(args, fm, len(ds), cfg)
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
                              lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
@@ -105,7 +105,19 @@ def run(args) -> int:
     m = res.model.meta
     print(f"DAE p = {p}: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); best epoch {res.best_epoch}, "
           f"validation RMS {m['val_rms_px']:.3f} px, mean per-point error {m['val_mean_px']:.3f} px → {args.out}")
-    return 0
+    return _verdict(args, res.model, len(ds), cfg)
+
+
+def _verdict(args, fm, n_samples: int, cfg) -> int:
+    """Whether `run` will take the model just written (rodservo.learning.verdict), and the next command."""
+    import sys
+
+    from rodservo.learning.verdict import next_command, model_verdict
+
+    v = model_verdict(fm.meta, n_samples, cfg.features.max_reconstruction_px if cfg else None)
+    print(v.line, file=sys.stderr)
+    print(f"next: {next_command(v, args, n_samples, fm.meta)}", file=sys.stderr)
+    return 0 if v.usable else 1
 
 
 def _fit_prior(args, ds, fm, cfg):

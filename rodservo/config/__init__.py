@@ -7,7 +7,7 @@ from pathlib import Path
 import yaml
 
 from rodservo.config.bounded_yaml import parse_yaml, read_text
-from rodservo.config.fields import describe, from_mapping, setting, to_mapping
+from rodservo.config.fields import describe, from_mapping, resolve_paths, setting, to_mapping
 from rodservo.config.schema import Config
 from rodservo.errors import ConfigError
 
@@ -25,7 +25,14 @@ def resolve_config_path(name: str | os.PathLike) -> Path:
     """The config file `name` names: a path that exists, else — for a bare name like
     ``dual_ur5.yaml`` or ``dual_ur5`` — the packaged config of that name, from any folder."""
     p = Path(name)
-    if p.exists() or p.parent != Path("."):
+    if p.exists():
+        return p
+    if p.parent != Path("."):
+        packaged = [c.name for c in (PACKAGED_CONFIGS / p.name, PACKAGED_CONFIGS / f"{p.name}.yaml") if c.is_file()]
+        if packaged:  # e.g. config/dual_ur5.yaml from a folder without the repository's config/ link
+            raise ConfigError(f"{p}: config file not found; {packaged[0]} is a packaged config: give the bare name "
+                              f"'--config {packaged[0]}' (a file of that name here, else the packaged one), or "
+                              f"'rodservo init --config {packaged[0]}' writes an editable copy here")
         return p
     for cand in (PACKAGED_CONFIGS / p.name, PACKAGED_CONFIGS / f"{p.name}.yaml"):
         if cand.is_file():
@@ -48,7 +55,9 @@ def load_config(path: str | os.PathLike | None = None) -> Config:
     data = parse_yaml(read_text(p), str(p))
     if data is not None and not isinstance(data, dict):
         raise ConfigError(f"{p}: <top>: {type(data).__name__} is not allowed; expected a mapping of sections")
-    return config_from_mapping(data, source=str(p))
+    cfg = config_from_mapping(data, source=str(p))
+    resolve_paths(cfg, p.parent)  # relative paths in a file: relative to the file's folder
+    return cfg
 
 
 def dump_config(cfg: Config) -> str:

@@ -30,9 +30,10 @@ from rodservo.errors import ConfigError
 def setting(default: Any = dataclasses.MISSING, *, min: float | None = None,
             max: float | None = None, length: int | None = None, doc: str = "",
             default_factory: Any = dataclasses.MISSING, gt: float | None = None,
-            choices: tuple | None = None):
-    """A config field with bounds (`min`/`max` inclusive, `gt` exclusive) and a doc line."""
-    meta = {"min": min, "max": max, "gt": gt, "length": length, "doc": doc, "choices": choices}
+            choices: tuple | None = None, path: bool = False):
+    """A config field with bounds (`min`/`max` inclusive, `gt` exclusive) and a doc line; `path`: the
+    string is a file or folder path (relative in a file: to that file's folder, `resolve_paths`)."""
+    meta = {"min": min, "max": max, "gt": gt, "length": length, "doc": doc, "choices": choices, "path": path}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     if isinstance(default, (list, dict)):
@@ -315,3 +316,35 @@ def describe(cls, prefix: str = "") -> list[tuple[str, str, str, str]]:
             kind = "one of " + ", ".join(repr(c) for c in _choices(f.metadata))
         rows.append((key, kind + (f" ({rng})" if rng else ""), repr(to_mapping(default)), doc))
     return rows
+
+
+def resolve_paths(obj, base, prefix: str = "") -> list[tuple[str, str, str]]:
+    """Make every relative path setting (`setting(path=True)`) of config object `obj` relative to the
+    folder `base` (a config file's folder) in place; (key, as written, as resolved) for each one changed.
+    Absolute paths, empty strings and None are left alone; ``~`` is the user's home."""
+    import os
+    from pathlib import Path
+
+    changed = []
+    if not dataclasses.is_dataclass(obj):
+        return changed
+    for f in dataclasses.fields(obj):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        value = getattr(obj, f.name)
+        if _is_blocks(f):
+            for name, block in value.items():
+                changed += resolve_paths(block, base, f"{prefix}.{name}" if prefix else name)
+        elif f.metadata.get("path"):
+            if isinstance(value, str) and value:
+                p = Path(os.path.expanduser(value))
+                if not p.is_absolute() and Path(base) != Path("."):
+                    p = Path(os.path.normpath(Path(base) / p))
+                if str(p) != value:
+                    setattr(obj, f.name, str(p))
+                    changed.append((key, value, str(p)))
+        elif dataclasses.is_dataclass(value):
+            changed += resolve_paths(value, base, key)
+        elif isinstance(value, list):
+            for i, item in enumerate(value):
+                changed += resolve_paths(item, base, f"{key}[{i}]")
+    return changed

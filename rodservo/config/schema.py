@@ -137,8 +137,10 @@ class FeaturesConfig:
 
     kind: Literal["dae", "pca"] = setting("dae", doc="feature extractor: the paper's deep autoencoder, or the PCA baseline")
     p: int = setting(6, min=1, max=64, doc="feature dimension (paper: 4; >= q so every pose direction is seen)")
-    model: str | None = setting(None, doc="model file; null = the packaged model for kind/p "
-                                          "(pca without a model is fitted on simulated shapes)")
+    model: str | None = setting(None, path=True,
+                                doc="model file (a relative path in a config file is relative to that file's folder); "
+                                    "null = the packaged model for kind/p (pca without a model is fitted on simulated "
+                                    "shapes); a model file records its kind and p, which then replace kind and p here")
     max_reconstruction_px: float = setting(8.0, gt=0.0, max=MAX_RECONSTRUCTION_PX, doc="mean reconstruction error [px] above which a shape counts as outside "
                                                            "the model's training data: flagged and held (no motion); "
                                                            "raised to 2× the model's validation p99 / 3× its mean where larger")
@@ -210,7 +212,8 @@ class WaypointConfig:
 
     pose: list[float] | None = setting(None, min=-10.0, max=10.0,
                                        doc="gripper poses (3 per arm, base frames) to record the shape at")
-    file: str | None = setting(None, doc="centerline file (.npy or .json, N×2 pixels; `rodservo snapshot --save-target`)")
+    file: str | None = setting(None, path=True,
+                               doc="centerline file (.npy or .json, N×2 pixels; `rodservo snapshot --save-target`)")
 
     def validate(self) -> None:
         if (self.pose is None) == (self.file is None):
@@ -224,7 +227,7 @@ class TargetConfig:
 
     mode: Literal["pose", "file", "random", "sequence"] = setting("random", doc="how the target is obtained")
     pose: list[float] | None = setting(None, min=-10.0, max=10.0, doc="target gripper poses (3 per arm, base frames) for mode 'pose'")
-    file: str | None = setting(None, doc="centerline file (.npy or .json, N×2 pixels) for mode 'file'")
+    file: str | None = setting(None, path=True, doc="centerline file (.npy or .json, N×2 pixels) for mode 'file'")
     seed: int = setting(1, min=0, max=2**32 - 1, doc="seed of mode 'random'")
     record_speed: float = setting(1.0, gt=0.0, max=1.0, doc="fraction of saturation used to move to / from the target pose")
     sequence: list[WaypointConfig] = setting(
@@ -294,3 +297,26 @@ class Config:
     @property
     def n_axes(self) -> int:
         return 3 * len(self.robot.arms)
+
+    def files_in_use(self) -> list[tuple[str, str]]:
+        """(key, path) of every file this config's run reads: the feature model, the target file or the
+        sequence's files, the replay drivers' recordings."""
+        out = [("features.model", self.features.model)] if self.features.model else []
+        if self.target.mode == "file" and self.target.file:
+            out.append(("target.file", self.target.file))
+        if self.target.mode == "sequence":
+            out += [(f"target.sequence[{i}].file", w.file) for i, w in enumerate(self.target.sequence) if w.file]
+        for section, name in ((self.robot, "robot"), (self.camera, "camera")):
+            if section.driver == "replay":
+                out.append((f"{name}.replay.path", section.replay.path))
+        return out
+
+    def check_files(self) -> None:
+        """A file the run reads that is not there: ConfigError naming the key and the path tried."""
+        import os
+
+        for key, path in self.files_in_use():
+            if path and not os.path.exists(path):
+                raise ConfigError(f"{key}: {os.path.abspath(path)}: file not found (a relative path in a config "
+                                  f"file is relative to that file's folder; on the command line, to the current "
+                                  f"folder)")

@@ -1,7 +1,9 @@
 # rodservo — the lab: two UR5 arms over RTDE holding an elastic rod, a USB webcam above it.
-#   rodservo check --config config/dual_ur5.yaml              # pre-flight, moves nothing
-#   rodservo run   --config config/dual_ur5.yaml --driver sim  # dry run: same limits and controller, simulated arms + camera
-#   rodservo run   --config config/dual_ur5.yaml              # the real arms
+#   rodservo check --config dual_ur5.yaml              # pre-flight, moves nothing
+#   rodservo run   --config dual_ur5.yaml --driver sim  # dry run: same limits and controller, simulated arms + camera
+#   rodservo run   --config dual_ur5.yaml              # the real arms
+# (a bare name is this file in the current folder, else the packaged copy; `rodservo init` writes one here)
+# Relative paths in this file (features.model, target.file, ...) are relative to this file's folder.
 # Units: metres, radians, seconds, pixels. Gripper poses (x, y, theta) are in each arm's base frame
 # (what the teach pendant shows; theta = rotation of the 6th joint about the base z axis).
 
@@ -55,8 +57,9 @@ perception:
   n_points: 50
 
 features:
-  kind: pca                                   # dae once `rodservo train` has made a model of this rod
+  kind: pca                                   # without a model: PCA fitted at start-up (simulated camera only)
   p: 6
+  model: null                                 # the model `rodservo train` writes; its own kind and p then apply
 
 estimator:
   kind: r1                                    # r1 tracks the Jacobian best (rodservo experiment jacobian); bfgs = the paper

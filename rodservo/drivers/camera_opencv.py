@@ -70,6 +70,22 @@ def _signature(img: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(img[::7, ::5]).tobytes())
 
 
+def quiet_opencv() -> None:
+    """Silence OpenCV's own log lines (its backends print WARN/ERROR lines to stderr while probing a
+    device that is not there); the driver reports what went wrong in one line of its own. A log
+    level the user set in OPENCV_LOG_LEVEL is left as it is."""
+    import os
+
+    if "OPENCV_LOG_LEVEL" in os.environ:
+        return
+    try:
+        from cv2.utils import logging as cv_logging
+
+        cv_logging.setLogLevel(cv_logging.LOG_LEVEL_SILENT)
+    except Exception:  # noqa: BLE001 - an OpenCV build without the logging API: its lines stay
+        pass
+
+
 class OpenCVCamera(Camera):
     """cv2.VideoCapture camera (see module docstring)."""
 
@@ -108,6 +124,7 @@ class OpenCVCamera(Camera):
             return
         dev = self._device()
         api = _BACKENDS[self.ocfg.backend]
+        quiet_opencv()  # a missing device is our one line, not OpenCV's dozen WARN/ERROR lines
         try:
             cap = self.capture_factory(dev, api) if api != cv2.CAP_ANY else self.capture_factory(dev)
         except Exception as exc:  # noqa: BLE001 - any backend failure is a driver error

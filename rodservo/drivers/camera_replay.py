@@ -56,7 +56,7 @@ def image_size(path: Path) -> tuple[int, int] | None:
 class ReplayConfig:
     """Recorded frames played back as a camera (driver `replay`)."""
 
-    path: str = setting("", doc="a video file or a folder of images (played in name order)")
+    path: str = setting("", path=True, doc="a video file or a folder of images (played in name order)")
     rate: float | None = setting(None, gt=0.0, max=1000.0,
                                  doc="playback rate [Hz]; null = the video's recorded rate (folders: camera.fps)")
     at_end: Literal["error", "loop", "hold"] = setting(

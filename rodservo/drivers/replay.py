@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # pragma: no cover
 class ReplayRobotConfig:
     """Replay of a recorded run's measured poses (driver `replay`)."""
 
-    path: str = setting("", doc="run log (run.jsonl, or its folder) whose measured poses are played back")
+    path: str = setting("", path=True, doc="run log (run.jsonl, or its folder) whose measured poses are played back")
     speed: float = setting(1.0, gt=0.0, max=10.0, doc="playback speed (1 = the recorded timing)")
     at_end: Literal["hold", "error"] = setting(
         "hold", doc="after the last recorded cycle: keep the last pose, or report the arms unhealthy")

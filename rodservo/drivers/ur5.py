@@ -179,6 +179,27 @@ def rotvec_yaw(rv) -> float:
 
 # --- the worker process ----------------------------------------------------------------------
 
+def _mute_stderr() -> int | None:  # pragma: no cover - child
+    """Point this process's fd 2 at /dev/null; the saved fd (None when that failed)."""
+    try:
+        saved = os.dup(2)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        os.close(null)
+        return saved
+    except OSError:
+        return None
+
+
+def _restore_stderr(saved: int | None) -> None:  # pragma: no cover - child
+    if saved is not None:
+        try:
+            os.dup2(saved, 2)
+            os.close(saved)
+        except OSError:
+            pass
+
+
 def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int) -> None:  # pragma: no cover - child
     """One arm: own the ur_rtde interfaces, forward commands, publish state. Runs in a child process."""
     try:
@@ -192,6 +213,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
         pass
     now = time.monotonic
     _write_block(st, {S_PHASE: PHASE_CONNECTING, S_HEARTBEAT: now()})
+    quiet = _mute_stderr()  # ur_rtde prints "connect: Connection refused" itself; the failure is our one line
     try:
         import rtde_control
         import rtde_receive
@@ -209,6 +231,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
         _write_text(err, f"{type(exc).__name__}: {exc}")
         _write_block(st, {S_PHASE: PHASE_FAILED, S_HEARTBEAT: now()})
         os._exit(0)
+    _restore_stderr(quiet)
 
     accel = float(ucfg["acceleration"])
     t_speedl = float(ucfg["speedl_time"])
@@ -424,30 +447,40 @@ class UR5Driver(RobotDriver):
                                          args=(arm.name, arm.host, ucfg, arm.cmd, arm.st, arm.err, os.getpid()))
             arm.proc.start()
         deadline = time.monotonic() + u.connect_timeout_s
-        failure = None
+        failures: list[tuple] = []
+        grace_until = None  # after a first failure, a moment for the other arms' own verdicts (all named)
         pending = list(self._arms)
-        while pending and failure is None:
+        while pending and (grace_until is None or time.monotonic() < grace_until):
             for arm in list(pending):
                 s = _read_block(arm.st)
                 phase = int(s[S_PHASE]) if s else PHASE_STARTING
                 if phase == PHASE_READY and s[S_HAVE_STATE]:
                     pending.remove(arm)
                 elif phase in (PHASE_FAILED, PHASE_LOST, PHASE_EXITED):
-                    failure = (arm, _read_text(arm.err) or "worker failed")
+                    failures.append((arm, _read_text(arm.err) or "worker failed"))
+                    pending.remove(arm)
                 elif not arm.proc.is_alive():
-                    failure = (arm, f"driver worker died during connect (exit code {arm.proc.exitcode})")
-            if pending and failure is None and self.abort is not None and self.abort():
-                failure = (pending[0], "connect interrupted")
-            if pending and failure is None:
-                if time.monotonic() > deadline:
-                    arm = pending[0]
-                    failure = (arm, f"no answer from the controller within {u.connect_timeout_s:g} s")
-                else:
-                    time.sleep(0.005)
-        if failure is not None:
+                    failures.append((arm, f"driver worker died during connect (exit code {arm.proc.exitcode})"))
+                    pending.remove(arm)
+            if failures and grace_until is None:
+                grace_until = min(deadline, time.monotonic() + 1.0)
+            if pending and not failures and self.abort is not None and self.abort():
+                failures.append((pending[0], "connect interrupted"))
+                break
+            if pending and time.monotonic() > deadline:
+                failures += [(arm, f"no answer from the controller within {u.connect_timeout_s:g} s")
+                             for arm in pending]
+                break
+            if pending:
+                time.sleep(0.005)
+        if failures:
+            failures += [(arm, "no answer yet when the other arm failed") for arm in pending
+                         if all(arm is not f[0] for f in failures)]
             self._kill_all()
-            arm, msg = failure
-            raise DriverError(f"arm '{arm.name}' ({arm.host}): cannot connect: {msg}", source="ur5")
+            order = {id(a): i for i, a in enumerate(self._arms)}
+            failures.sort(key=lambda f: order[id(f[0])])
+            raise DriverError("; ".join(f"arm '{arm.name}' ({arm.host}): cannot connect: {msg}"
+                                        for arm, msg in failures), source="ur5")
         for arm in self._arms:
             arm.connected = True
         self._health.reset()

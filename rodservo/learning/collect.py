@@ -29,10 +29,14 @@ Two paths:
   holds, arms-following, overruns, one stop), the arms moving at the configured saturation
   speed (times `speed`) through the central limits; a new frame's centerline is recorded
   every `record_every` cycles with the poses measured at the frame's capture time. A fault
-  stops the arms and ends the collection (exit 1); the chunks finished before are kept.
+  stops the arms and ends the collection (exit 1); the chunks finished before are kept, and so
+  are the samples of the stopped chunk taken before the stop (measured under the same safety
+  net): written as that chunk, short, they are continued by ``--resume`` from the last kept
+  sample (the walk goes on from where the arms are, its waypoints seeded by (seed, i, kept)).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sys
@@ -179,6 +183,7 @@ class ChunkResult:
     skipped: int = 0
     reasons: dict = field(default_factory=dict)
     seconds: float = 0.0
+    stopped: str = ""  # the robot path: why the chunk ended before its last sample ('' = it is whole)
 
 
 def sim_chunk(cfg: Config, index: int, n_samples: int, *, seed: int, source: str = "truth",
@@ -365,13 +370,16 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                         "skipped": int(h.get("skipped", 0))}
     todo = [(i, n) for i, n in plan if not (i in entries and entries[i]["samples"] == n)]
     resumed = len(plan) - len(todo)
+    # the robot path continues a stopped chunk from its last kept sample (the sim path remakes it: same numbers)
+    partial = {i: entries[i]["samples"] for i, n in todo if path_kind == "robot" and i in entries
+               and entries[i]["samples"] < n}
     planned = {i for i, _ in plan}
     kept = [e for i, e in entries.items() if i in planned and i not in {j for j, _ in todo}]
     reasons: dict[str, int] = {}
     stats = {"seconds": 0.0}
     if manifest is not None:
         stats["seconds"] = float((manifest.get("stats") or {}).get("seconds", 0.0))
-    done_samples = sum(e["samples"] for e in kept)
+    done_samples = sum(e["samples"] for e in kept) + sum(partial.values())
     dsio.write_manifest(out, meta, kept, complete=not todo, stats=stats)
 
     header = dict(meta)
@@ -405,11 +413,14 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
 
                 cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source=source))
                 stop = StopRequest()
+                jobs = [(i, n - partial.get(i, 0), partial.get(i, 0)) for i, n in todo]
                 with install_signal_handlers(stop):  # Ctrl-C / SIGTERM end the loop, which stops the arms
-                    for res in collect_on_arms(cfg, todo, seed=seed, speed=speed, record_every=record_every,
+                    for res in collect_on_arms(cfg, jobs, seed=seed, speed=speed, record_every=record_every,
                                                progress=progress.advance, stop=stop, sinks=sinks, rig=rig):
+                        res, skipped = _after_kept(out, res, partial.get(res.index, 0))
                         chunk_done(dsio.write_chunk(out, res.index, res.centerlines, res.poses, res.t,
-                                                    dict(header, skipped=res.skipped, reasons=res.reasons)))
+                                                    dict(header, skipped=skipped, reasons=res.reasons,
+                                                         **({"stopped": res.stopped} if res.stopped else {}))))
                         _merge(reasons, res.reasons)
             elif workers <= 1 or len(todo) <= 1:
                 for index, n in todo:
@@ -441,6 +452,20 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                          skipped=sum(e["skipped"] for e in final.values()),
                          chunks_done=len(final), chunks_total=len(plan), seconds=time.perf_counter() - t0,
                          resumed_chunks=resumed, complete=complete, reasons=reasons)
+
+
+def _after_kept(out: Path, res: "ChunkResult", kept: int) -> tuple["ChunkResult", int]:
+    """`res` continuing the `kept` samples of its chunk already on disk (a stopped chunk resumed):
+    (the whole chunk, its skipped count). With nothing kept, `res` as it is."""
+    if not kept:
+        return res, res.skipped
+    from rodservo.learning import dataset as dsio
+
+    arrays, header = dsio.read_chunk(out / dsio.chunk_name(res.index))
+    whole = ChunkResult(res.index, np.concatenate([arrays["centerlines"][:kept], res.centerlines]),
+                        np.concatenate([arrays["poses"][:kept], res.poses]), np.concatenate([arrays["t"][:kept], res.t]),
+                        res.skipped, res.reasons, res.seconds, res.stopped)
+    return whole, int(header.get("skipped", 0)) + res.skipped
 
 
 def _merge(total: dict, part: dict) -> None:
@@ -570,13 +595,15 @@ class CollectWalk(Policy):
         return ChunkResult(index, self.cs[:k], self.ps[:k], self.ts[:k], self.skipped, self.reasons, seconds)
 
 
-def collect_on_arms(cfg: Config, todo: list[tuple[int, int]], *, seed: int, speed: float = 1.0,
+def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, speed: float = 1.0,
                     record_every: int = 3, progress=None, stop=None, sinks=(), rig=None):
-    """Yield a `ChunkResult` for each (index, n) of `todo`, collected on the arms through the one
+    """Yield a `ChunkResult` for each (index, n) or (index, n, kept) of `todo` (`kept`: samples of the
+    chunk already on disk, which these n continue), collected on the arms through the one
     loop (`CollectWalk`; its safety net: health, frame age, holds, arms-following, overruns, the
     stop). The devices connect once; each chunk is a run of its own, the arms stopped in between.
-    A fault or an interruption stops the arms and raises `Fault` / `KeyboardInterrupt` (the
-    chunks already yielded are kept). `rig`: devices built by the caller (default: from the config)."""
+    A fault stops the arms, yields the samples taken before it (a `ChunkResult` with `stopped` set,
+    when there are any) and raises `Fault`; an interruption raises `KeyboardInterrupt` (the chunks
+    already yielded are kept). `rig`: devices built by the caller (default: from the config)."""
     from rodservo.clock import RealClock, SimClock
     from rodservo.drivers.registry import build_rig
     from rodservo.errors import Fault
@@ -595,17 +622,26 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, int]], *, seed: int, spee
     rig.robot.connect()
     try:
         rig.camera.connect()
-        for index, n in todo:
+        for index, n, *rest in todo:
+            kept = int(rest[0]) if rest else 0
             t0 = time.perf_counter()
-            policy = CollectWalk(cfg, n, np.random.default_rng([int(seed), int(index)]), speed=speed,
-                                 record_every=record_every, progress=progress)
+            policy = CollectWalk(cfg, n, np.random.default_rng([int(seed), int(index)] + ([kept] if kept else [])),
+                                 speed=speed, record_every=record_every, progress=progress)
             loop = Loop(cfg, rig.robot, rig.camera, policy, clock, extractor=extractor, pose_tap=rig.pose_tap,
                         stop=stop, sinks=sinks)
             res = loop.run()
             if res.outcome == "interrupted":
                 raise KeyboardInterrupt
             if res.outcome != "completed":
-                raise Fault(f"collect: chunk {index} stopped after {policy.k} of {n} samples: {res.reason}", "collect")
+                from rodservo.learning.dataset import chunk_name
+
+                got, total = kept + policy.k, kept + n
+                if policy.k:  # measured under the same safety net before the stop: kept
+                    yield dataclasses.replace(policy.result(index, time.perf_counter() - t0), stopped=res.reason)
+                what = (f"the {got} samples taken before the stop are kept in {chunk_name(index)}; --resume "
+                        f"continues from sample {got + 1}") if got else "no sample of it to keep"
+                raise Fault(f"collect: chunk {index} stopped after {got} of {total} samples: {res.reason} ({what})",
+                            "collect")
             yield policy.result(index, time.perf_counter() - t0)
     finally:
         try:

@@ -148,6 +148,22 @@ def load_feature_map(path: str | Path) -> FeatureMap:
     return fm
 
 
+def adopt_model_features(cfg: "Config") -> str:
+    """A model file records its kind and p: with ``features.model`` set (and the file there), they
+    replace ``features.kind`` / ``features.p`` in `cfg` (which only choose the packaged model when no
+    model is given). '' when they already agreed, else one line saying what the model changed."""
+    fc = cfg.features
+    if not fc.model or not Path(fc.model).is_file():
+        return ""  # none, or missing: the run's file check names the key and the path tried
+    fm = load_feature_map(fc.model)
+    was = (fc.kind, fc.p)
+    fc.kind, fc.p = fm.kind, int(fm.p)
+    if was == (fc.kind, fc.p):
+        return ""
+    return (f"features: {fm.kind} p = {fm.p} from {fc.model} (the model file's own; the config's features.kind "
+            f"{was[0]!r} / features.p {was[1]} choose the packaged model only when features.model is null)")
+
+
 def packaged_model_path(kind: str, p: int) -> Path:
     """Path of the shipped default model for `kind` ('dae' or 'pca') and dimension `p`
     (``rodservo/models/{kind}_p{p}.pt``; it may not exist for every p — check `.is_file()`)."""

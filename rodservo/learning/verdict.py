@@ -1,0 +1,76 @@
+"""Is a trained feature model usable by `rodservo run`? The verdict `rodservo train` prints at its end.
+
+`run` loads a model through `rodservo.models.load_for_config`, which refuses a model whose own
+validation figures widen the loop's out-of-training-data limit, max(features.max_reconstruction_px,
+2 x val_p99, 3 x val_mean), beyond `MAX_RECONSTRUCTION_PX` (30 px: a model that coarse cannot
+tell trained shapes from unseen ones). `model_verdict` applies the very same check
+(`rodservo.config.caps.check_model_validation_figures`) to the model just trained, and says
+why and how many samples it needs when it fails.
+
+How many samples: `MIN_SAMPLES` is the smallest simulated collection (fast path, the lab's
+config) from which the default training gave a usable model, measured as validation error against
+sample count (README, "The lab's first day"). A random walk on the arms covers its workspace
+the same way, at 10 samples a second.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# measured: rodservo collect --config dual_ur5.yaml --driver sim --samples 20000, then
+# rodservo train --samples N (README "How many samples"); the smallest N that passed run's check
+MIN_SAMPLES = 5000
+
+
+@dataclass
+class Verdict:
+    usable: bool
+    line: str  # one line: "model usable by 'rodservo run': ..." or "model NOT usable by 'rodservo run': ..."
+    limit_px: float  # the out-of-training-data limit this model's figures ask for [px]
+
+
+def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = None) -> Verdict:
+    """The verdict on a model with metadata `meta` (its ``val_mean_px`` / ``val_p99_px``) trained on
+    `n_samples` samples: the check `run` applies when it loads the model, in one line, with the
+    reason and the samples needed when it fails. `default_limit_px`: the config's
+    ``features.max_reconstruction_px`` (default: the schema's)."""
+    from rodservo.config.caps import MAX_RECONSTRUCTION_PX, check_model_validation_figures
+    from rodservo.errors import InputError
+
+    if default_limit_px is None:
+        from rodservo.config.schema import FeaturesConfig
+
+        default_limit_px = FeaturesConfig().max_reconstruction_px
+    mean, p99 = float(meta.get("val_mean_px", 0.0)), float(meta.get("val_p99_px", 0.0))
+    limit = max(default_limit_px, 3.0 * mean, 2.0 * p99)
+    figures = f"validation mean {mean:.2f} px, p99 {p99:.2f} px"
+    try:
+        check_model_validation_figures(meta, "model")
+    except InputError:
+        more = (f"collect at least {MIN_SAMPLES} samples (measured minimum; this one had {n_samples}) and train "
+                f"again" if n_samples < MIN_SAMPLES else
+                "more samples, or more epochs (--epochs, --patience), or a larger --p")
+        return Verdict(False, f"model NOT usable by 'rodservo run': {figures} widen the out-of-training-data limit "
+                              f"to {limit:.1f} px, at most {MAX_RECONSTRUCTION_PX:g} px allowed; {more}", limit)
+    note = "" if limit <= default_limit_px else \
+        f" (coarse: it widens the out-of-training-data limit from {default_limit_px:g} to {limit:.1f} px)"
+    if n_samples < MIN_SAMPLES:
+        note += f"; fewer samples than the measured minimum ({n_samples} < {MIN_SAMPLES}): check it in a dry run"
+    return Verdict(True, f"model usable by 'rodservo run': {figures}, out-of-training-data limit {limit:.1f} px "
+                         f"(at most {MAX_RECONSTRUCTION_PX:g}){note}", limit)
+
+
+def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None) -> str:
+    """The command to run after `rodservo train` (args: its --data, --out, --config): the run with this
+    model when it is usable, else a longer collection into the same folder (``--resume`` keeps what
+    is there) and the training again."""
+    import shlex
+
+    conf = args.config or "dual_ur5.yaml"
+    sim = " --driver sim" if (meta or {}).get("driver") == "sim" else ""
+    if verdict.usable:
+        return (f"rodservo run --config {shlex.quote(conf)}{sim} --set features.model={shlex.quote(str(args.out))}   "
+                f"(records the target, then servos" + ("; without --driver sim: the arms)" if sim else
+                                                        "; moves the arms: add --driver sim for a dry run first)"))
+    want = max(MIN_SAMPLES, 2 * n_samples)
+    return (f"rodservo collect --config {shlex.quote(conf)}{sim} --samples {want} --out {shlex.quote(str(args.data))} "
+            f"--resume   (keeps the {n_samples} samples there; then this train command again)")
