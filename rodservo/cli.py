@@ -50,6 +50,9 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rodservo", description="Visual shape servoing of elastic rods.")
+    from rodservo import __version__
+
+    parser.add_argument("--version", action="version", version=f"rodservo {__version__}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     for name, help_text in COMMANDS.items():
         modname = f"rodservo.commands.{name}"

@@ -64,11 +64,11 @@ def run(args) -> int:
                                 record_every=args.record_every, show_progress=not args.no_progress,
                                 on_chunk=viewer.samples if viewer else None)
     except Fault as exc:  # the arms are stopped; what was measured before the stop is on disk
-        print(f"rodservo: {exc}", file=sys.stderr)
+        print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
         advice = overrun_advice(str(exc), cfg, sim_time_option=False)
         if advice:
             print(f"rodservo: {advice}", file=sys.stderr)
-        print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
+        print(f"rodservo: {exc}", file=sys.stderr)  # the reason: the last line
         return exc.exit_code
     finally:
         if viewer is not None:

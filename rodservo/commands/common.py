@@ -151,11 +151,7 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
         check_arm_addresses(cfg)
     from rodservo.models import adopt_model_features
 
-    note = adopt_model_features(cfg)  # a model file records its kind and p
-    if note:
-        import sys
-
-        print(f"rodservo: {note}", file=sys.stderr)
+    args.features_note = adopt_model_features(cfg)  # a model file records its kind and p (run prints the note)
     return cfg
 
 

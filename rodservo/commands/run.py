@@ -217,6 +217,9 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     log = RunLog(log_path)
     cleanup = _Cleanup()
     result, usage_error, session, connected = None, None, None, False
+    board = StatusBoard(notes=[f"CAP RAISED: {o}" for o in overrides])
+    status = NullStatus() if args.quiet else (PlainStatus(board) if args.no_status or not sys.stderr.isatty()
+                                              else LiveStatus(board))
     try:
         try:
             log.write("header", config=to_mapping(cfg), argv=sys.argv[1:],
@@ -225,7 +228,12 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
         except RunLogError as exc:  # a full or read-only disk before anything moves: bad input
             raise InputError(f"--log-dir: {exc}") from None
         stop.check()
+        board.starting(f"loading the feature model and the image pipeline ({cfg.features.kind} p = {cfg.features.p})")
+        status.start()  # the start-up steps on screen from here, not a blank one
         session = build_session(cfg, clock, render=bool(video_path))
+        if getattr(args, "features_note", ""):  # the model file's kind / p replaced the config's
+            print(f"rodservo: {args.features_note}", file=sys.stderr)
+            log.event("features", reason=args.features_note)
         stop.check()
         for arm, fault, at in faults:
             session.robot.inject(arm, fault, at=at)
@@ -239,12 +247,10 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
         priority = raise_priority(cfg.loop.nice)  # before the driver starts its workers: they inherit it
         if priority:
             log.event("priority", reason=priority)
-        board = StatusBoard(notes=[f"CAP RAISED: {o}" for o in overrides] + ([priority] if priority else []))
+        board.notes += [priority] if priority else []
         from rodservo.viz import sink_from_args
 
         viewer = sink_from_args(args, cfg, name=log_path.parent.name)  # --view / --view-save (off the control thread)
-        status = NullStatus() if args.quiet else (PlainStatus(board) if args.no_status or not sys.stderr.isatty()
-                                                  else LiveStatus(board))
         loop = session.loop(sinks=[log, board] + [x for x in (recorder, viewer) if x is not None], stop=stop)
         robot, camera = session.robot, session.camera
         cleanup.add("stop the arms", lambda: robot.stop(timeout=cfg.robot.stop_timeout_s) if connected else None)
@@ -257,11 +263,13 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             cleanup.add("viewer", viewer.close)
         connected = True  # from the first connect attempt on, the arms are stopped on the way out
         robot.abort = lambda: stop.requested  # a connect that waits for a controller gives up on a signal
+        board.starting(f"connecting the arms ({cfg.robot.driver}: {', '.join(a.name for a in cfg.robot.arms)})")
         robot.connect()
         stop.check()
+        board.starting(f"opening the camera ({cfg.camera.driver})")
         camera.connect()
         stop.check()
-        status.start()
+        board.starting("first cycle")
         result = loop.run(max_seconds)
     except Interrupted as exc:
         result = RunResult("interrupted", str(exc), EXIT_FAULT)
@@ -279,6 +287,7 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             pass
     finally:
         cleanup.run()
+        status.stop()  # (also when the run ended before its clean-up steps were listed; safe twice)
         if result is not None and not result.summary:  # the loop never ran: a summary of what happened
             result.summary = {"outcome": result.outcome, "reason": result.reason, "converged": False, "cycles": 0,
                               "stop_confirmed": None if not connected else not cleanup.failures}
@@ -303,14 +312,14 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     if not args.quiet and "cycle_compute_s" in summary:
         print_summary(summary)
         print(f"run log        {log_path}", file=sys.stderr)
+    if not args.quiet:  # the next command; a stop's reason stays the last line
+        print(next_after_run(args, cfg, result, log_path), file=sys.stderr)
     if result.exit_code == 1:
-        extra = f" (clean-up: {'; '.join(cleanup.failures)})" if cleanup.failures else ""
-        print(f"rodservo: stopped: {result.reason}{extra}", file=sys.stderr)
         advice = overrun_advice(result.reason, cfg)
         if advice:
             print(f"rodservo: {advice}", file=sys.stderr)
-    if not args.quiet:
-        print(next_after_run(args, cfg, result, log_path), file=sys.stderr)
+        extra = f" (clean-up: {'; '.join(cleanup.failures)})" if cleanup.failures else ""
+        print(f"rodservo: stopped: {result.reason}{extra}", file=sys.stderr)
     return result.exit_code
 
 

@@ -29,7 +29,7 @@ def run(args) -> int:
     from rodservo.viz import require_rerun
     from rodservo.viz.stream import ViewTarget, open_stream
 
-    require_rerun("rodservo view")
+    require_rerun("view")
     data = load_run(args.runlog)
     video = None
     if args.video:

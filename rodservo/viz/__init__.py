@@ -25,7 +25,18 @@ from pathlib import Path
 from rodservo.errors import InputError
 
 RERUN_VERSION = "0.46.1"  # pinned in pyproject.toml's `viz` extra; the entity layout is written against it
-INSTALL_HINT = "pip install -e '.[viz]'"
+
+
+def install_hint() -> str:
+    """How to add the viz extra to this install: from the source tree (an editable install: the
+    repository's pyproject.toml beside the package), else (a wheel) the extra's one package."""
+    root = Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / "rodservo" / "__init__.py").is_file():
+        return f"pip install -e '{root}[viz]'" if root != Path.cwd().resolve() else "pip install -e '.[viz]'"
+    return f"pip install rerun-sdk=={RERUN_VERSION}"  # what the extra adds, whatever index the wheel came from
+
+
+INSTALL_HINT = install_hint()
 
 
 def require_rerun(what: str = "--view"):
