@@ -53,11 +53,18 @@ class FreezingCamera(Camera):
 
 
 def _intact(out, n_chunk):
-    """Every chunk file on disk reads back whole, with `n_chunk` samples and finite data."""
+    """Every chunk file on disk reads back whole, with `n_chunk` samples and finite data — but the
+    last, the one the stop interrupted, which keeps the samples taken before the stop (fewer, and
+    its header says why it stopped)."""
     chunks = dsio.scan_chunks(out)
-    for path in chunks.values():
+    last = max(chunks) if chunks else None
+    for idx, path in chunks.items():
         arrays, header = dsio.read_chunk(path)
-        assert header["samples"] == n_chunk == len(arrays["centerlines"]) == len(arrays["poses"])
+        assert header["samples"] == len(arrays["centerlines"]) == len(arrays["poses"]) == len(arrays["t"])
+        if header.get("stopped"):
+            assert idx == last and 0 < header["samples"] < n_chunk
+        else:
+            assert header["samples"] == n_chunk
         assert np.all(np.isfinite(arrays["centerlines"])) and np.all(np.isfinite(arrays["poses"]))
     return chunks
 
@@ -80,7 +87,7 @@ def test_a_frozen_camera_during_a_collection_holds_then_stops_and_keeps_finished
     assert "hold for more than 0.5 s: camera frame too old" in str(err.value)
     assert "stopped after" in str(err.value)
     chunks = _intact(out, 15)
-    assert 1 <= len(chunks) < 6
+    assert 1 <= len(chunks) < 7
     manifest = dsio.read_manifest(out)
     assert manifest["complete"] is False and len(manifest["chunks"]) == len(chunks)
     _last_commands_zero(rig.robot)
@@ -103,7 +110,7 @@ def test_a_protective_stop_during_a_collection_stops_both_arms_within_the_bound(
         collect_to_folder(cfg, out, 80, chunk_size=15, via_drivers=True, record_every=1, show_progress=False, rig=rig)
     assert "arm 'left': protective stop" in str(err.value)
     chunks = _intact(out, 15)
-    assert 1 <= len(chunks) < 6
+    assert 1 <= len(chunks) < 7
     # the fault came at connect + t_fault; the loop's stop call (both arms at once) within the bound
     fault_at = rig.robot._t0 + t_fault
     stops = [t for t in rig.robot.stop_calls if t >= fault_at]
@@ -114,3 +121,37 @@ def test_a_protective_stop_during_a_collection_stops_both_arms_within_the_bound(
     assert time.monotonic() - t0 < 30
     print(f"protective stop during collect: both arms commanded to stop {latency * 1000:.0f} ms after the fault, "
           f"{len(chunks)} finished chunks kept")
+
+
+def test_a_stopped_chunk_keeps_its_samples_and_resume_continues_from_the_last_kept_one(tmp_path):
+    """A protective stop in the middle of a chunk: the samples measured before it are kept (and the
+    message says so); --resume collects only the rest of that chunk and then the next ones."""
+    cfg = _cfg()
+    out = tmp_path / "d"
+    rig = build_rig(cfg, RealClock())
+    rig.robot.inject("left", "protective_stop", at=1.6)  # ~1.6 s at 30 Hz, a sample a cycle: inside chunk 0
+    with pytest.raises(Fault) as err:
+        collect_to_folder(cfg, out, 80, chunk_size=60, via_drivers=True, record_every=1, show_progress=False, rig=rig)
+    msg = str(err.value)
+    chunks = _intact(out, 60)
+    assert list(chunks) == [0], msg
+    before, header = dsio.read_chunk(chunks[0])
+    k = header["samples"]
+    assert "protective stop" in header["stopped"]
+    assert f"stopped after {k} of 60 samples" in msg
+    assert f"the {k} samples taken before the stop are kept in chunk_00000.npz" in msg
+    assert f"--resume continues from sample {k + 1}" in msg
+    manifest = dsio.read_manifest(out)
+    assert manifest["complete"] is False and manifest["samples"] == k
+
+    rep = collect_to_folder(cfg, out, 80, chunk_size=60, via_drivers=True, record_every=1, show_progress=False,
+                            resume=True)
+    assert rep.complete and rep.samples == 80
+    chunks = dsio.scan_chunks(out)
+    after, header = dsio.read_chunk(chunks[0])
+    assert header["samples"] == 60 and "stopped" not in header
+    for key in ("centerlines", "poses", "t"):  # the kept samples are the chunk's first ones, unchanged
+        np.testing.assert_array_equal(after[key][:k], before[key])
+    assert np.all(np.diff(after["t"]) > 0)  # and the continuation comes after them
+    assert dsio.read_chunk(chunks[1])[1]["samples"] == 20
+    assert dsio.read_manifest(out)["complete"] is True

@@ -146,3 +146,80 @@ def test_same_host_for_both_arms_is_refused_only_for_the_network_driver():
     assert config_from_mapping({"robot": {"driver": "sim", "arms": arms}}).robot.driver == "sim"
     with pytest.raises(ConfigError, match="both name the controller '10.0.0.1'"):
         config_from_mapping({"robot": {"driver": "ur5", "arms": arms}})
+
+
+# ---------------------------------------------------------------------------- paths in a config file
+
+def _lab_folder(tmp_path):
+    """A lab folder with a config that names a model, a target and a replay recording by relative paths."""
+    lab = tmp_path / "lab"
+    (lab / "models").mkdir(parents=True)
+    (lab / "models" / "m.pt").write_bytes(b"x")
+    (lab / "shapes").mkdir()
+    (lab / "shapes" / "t.json").write_text("[]")
+    (lab / "trained.yaml").write_text("features: {model: models/m.pt}\n"
+                                      "target: {mode: file, file: shapes/t.json}\n"
+                                      "camera: {replay: {path: video/run.mp4}}\n")
+    return lab
+
+
+def test_relative_paths_in_a_config_file_resolve_against_its_folder(tmp_path, monkeypatch):
+    lab = _lab_folder(tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    cfg = load_config(lab / "trained.yaml")
+    assert cfg.features.model == str(lab / "models" / "m.pt")
+    assert cfg.target.file == str(lab / "shapes" / "t.json")
+    assert cfg.camera.replay.path == str(lab / "video" / "run.mp4")  # driver blocks too
+    cfg.check_files()  # both files it reads are there (the replay video is not in use: camera.driver sim)
+    monkeypatch.chdir(lab)  # from the config's own folder, the paths stay as written
+    cfg = load_config("trained.yaml")
+    assert cfg.features.model == "models/m.pt" and cfg.target.file == "shapes/t.json"
+    absolute = tmp_path / "abs.pt"
+    (lab / "abs.yaml").write_text(f"features: {{model: {absolute}}}\n")
+    assert load_config(lab / "abs.yaml").features.model == str(absolute)  # absolute: left alone
+
+
+def test_a_missing_file_names_the_key_and_the_path_tried(tmp_path, monkeypatch):
+    lab = _lab_folder(tmp_path)
+    (lab / "models" / "m.pt").unlink()
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(lab / "trained.yaml")
+    with pytest.raises(ConfigError) as exc:
+        cfg.check_files()
+    msg = str(exc.value)
+    assert msg.startswith(f"features.model: {lab / 'models' / 'm.pt'}: file not found")
+    assert "relative to that file's folder" in msg
+    cfg.features.model = None
+    (lab / "shapes" / "t.json").unlink()
+    with pytest.raises(ConfigError, match=r"^target\.file: .*shapes/t\.json: file not found"):
+        cfg.check_files()
+
+
+def test_run_from_another_folder_finds_the_configs_model_and_a_missing_one_is_one_line(tmp_path):
+    """Through the CLI: a config in another folder; the model next to it is found, and a missing one
+    is refused in one line naming the key and the path tried, before anything runs (no run folder)."""
+    lab = tmp_path / "lab"
+    (lab / "models").mkdir(parents=True)
+    (lab / "trained.yaml").write_text("features: {kind: pca, model: models/m.pt}\n")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    p = subprocess.run([sys.executable, "-m", "rodservo.cli", "run", "--config", str(lab / "trained.yaml"),
+                        "--driver", "sim", "--no-status"], capture_output=True, text=True, timeout=120, cwd=elsewhere)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip() == (f"rodservo: features.model: {lab / 'models' / 'm.pt'}: file not found (a relative "
+                                f"path in a config file is relative to that file's folder; on the command line, to "
+                                f"the current folder)")
+    assert not (elsewhere / "runs").exists()
+
+
+def test_a_config_path_with_a_folder_that_is_not_there_gets_the_packaged_hint(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as exc:
+        load_config("config/dual_ur5.yaml")
+    msg = str(exc.value)
+    assert msg.startswith("config/dual_ur5.yaml: config file not found; dual_ur5.yaml is a packaged config")
+    assert "'--config dual_ur5.yaml'" in msg and "rodservo init" in msg
+    with pytest.raises(ConfigError, match="not found"):
+        load_config("config/nothing.yaml")  # no packaged config of that name: the plain line
