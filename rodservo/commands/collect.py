@@ -81,9 +81,10 @@ def run(args) -> int:
         print("collection incomplete: run again with --resume", file=sys.stderr)
         print(f"next: {_resume_command()}", file=sys.stderr)
         return 1
-    model = f"models/{Path(args.out).name}_dae_p{cfg.features.p}.pt"
+    model = f"models/{Path(args.out).name}.pt"  # the model file records its kind and p
     conf = f" --config {args.config}" if args.config else ""
-    print(f"next: rodservo train --data {args.out} --p {cfg.features.p}{conf} --out {model}   "
+    p = f" --p {cfg.features.p}" if cfg.features.p != 6 else ""
+    print(f"next: rodservo train --data {args.out}{conf}{p} --out {model}   "
           f"(the DAE, CPU, a few minutes)", file=sys.stderr)
     return 0
 

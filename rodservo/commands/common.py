@@ -165,6 +165,6 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
             f"$(readlink -f $(which python3))'"]
     if cfg.robot.driver == "sim" and sim_time_option:
         tips.append("for a dry run add --sim-time (a simulated clock: no deadline to miss)")
-    if cfg.camera.driver == "sim":
-        tips.append("--set camera.sim.preset=ideal renders cheaper frames")
+    if cfg.camera.driver == "sim" and sim_time_option:  # (not for a collection: it is another camera)
+        tips.append("--set camera.sim.preset=ideal renders cheaper frames (the exact rod, no webcam effects)")
     return "the PC did not keep up with the loop: " + "; ".join(tips)

@@ -96,6 +96,8 @@ def run(args, camera_factory=None) -> int:
     verdict = "valid" if result.valid else f"INVALID ({result.reason})"
     extra = f", length {result.length_px:.0f} px, confidence {result.confidence:.2f}" if result.points is not None else ""
     print(f"snapshot: {out} — centerline {verdict}{extra}, {result.timings.get('total', 0) * 1e3:.1f} ms")
+    if target_path is None:
+        print(f"next: {_collect_next(args)}   (or --tune first: the marker and rod settings)", file=sys.stderr)
     if target_path is not None:
         save_target(target_path, shapes, cfg)
         conf = f" --config {args.config}" if args.config else ""
@@ -147,7 +149,13 @@ def _tune(args, cfg, frame, current, out) -> int:
         print(f"# note: {note}")
     print("# paste into the config:")
     print(yaml_text(tr.settings), end="")
-    conf = f" --config {args.config}" if args.config else ""
-    print(f"next: paste the settings, then rodservo collect{conf} --driver ur5 --samples 40000 --out data/rod1   "
-          f"(random safe motions of the arms, ~70 min)", file=sys.stderr)
+    print(f"next: paste the settings, then {_collect_next(args)}   (random safe motions of the arms, ~70 min)",
+          file=sys.stderr)
     return 0
+
+
+def _collect_next(args) -> str:
+    """The README's step after the snapshot: the collection (with this command's --config and --driver)."""
+    conf = f" --config {args.config}" if args.config else ""
+    driver = f" --driver {args.driver}" if getattr(args, "driver", None) else ""
+    return f"rodservo collect{conf}{driver} --samples 40000 --out data/rod1"

@@ -114,9 +114,9 @@ def _verdict(args, fm, n_samples: int, cfg) -> int:
 
     from rodservo.learning.verdict import next_command, model_verdict
 
-    v = model_verdict(fm.meta, n_samples, cfg.features.max_reconstruction_px if cfg else None)
+    v = model_verdict(fm.meta, n_samples, cfg.features.max_reconstruction_px if cfg else None, fm.kind)
     print(v.line, file=sys.stderr)
-    print(f"next: {next_command(v, args, n_samples, fm.meta)}", file=sys.stderr)
+    print(f"next: {next_command(v, args, n_samples, fm.meta, fm.kind)}", file=sys.stderr)
     return 0 if v.usable else 1
 
 

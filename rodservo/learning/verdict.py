@@ -17,8 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 # measured: rodservo collect --config dual_ur5.yaml --driver sim --samples 20000, then
-# rodservo train --samples N (README "How many samples"); the smallest N that passed run's check
-MIN_SAMPLES = 5000
+# rodservo train --samples N (README "How many samples"): 2000 samples were refused (limit 54 px),
+# 3000 passed (20.9 px); 5000 passed at 28.6 px with one seed, 20.8 px with another: the margin
+MIN_SAMPLES = 3000
+RECOMMENDED_SAMPLES = 5000
 
 
 @dataclass
@@ -28,11 +30,11 @@ class Verdict:
     limit_px: float  # the out-of-training-data limit this model's figures ask for [px]
 
 
-def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = None) -> Verdict:
-    """The verdict on a model with metadata `meta` (its ``val_mean_px`` / ``val_p99_px``) trained on
-    `n_samples` samples: the check `run` applies when it loads the model, in one line, with the
-    reason and the samples needed when it fails. `default_limit_px`: the config's
-    ``features.max_reconstruction_px`` (default: the schema's)."""
+def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = None, kind: str = "dae") -> Verdict:
+    """The verdict on a model (`kind` 'dae' or 'pca') with metadata `meta` (its ``val_mean_px`` /
+    ``val_p99_px``) trained on `n_samples` samples: the check `run` applies when it loads the model,
+    in one line, with the reason and the samples needed when it fails. `default_limit_px`: the
+    config's ``features.max_reconstruction_px`` (default: the schema's)."""
     from rodservo.config.caps import MAX_RECONSTRUCTION_PX, check_model_validation_figures
     from rodservo.errors import InputError
 
@@ -43,34 +45,41 @@ def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = N
     mean, p99 = float(meta.get("val_mean_px", 0.0)), float(meta.get("val_p99_px", 0.0))
     limit = max(default_limit_px, 3.0 * mean, 2.0 * p99)
     figures = f"validation mean {mean:.2f} px, p99 {p99:.2f} px"
+    few = kind == "dae" and n_samples < MIN_SAMPLES
     try:
         check_model_validation_figures(meta, "model")
     except InputError:
-        more = (f"collect at least {MIN_SAMPLES} samples (measured minimum; this one had {n_samples}) and train "
-                f"again" if n_samples < MIN_SAMPLES else
+        more = (f"collect at least {MIN_SAMPLES} samples (the measured minimum for the DAE, {RECOMMENDED_SAMPLES} "
+                f"leave a margin; this one had {n_samples}) and train again, or train a PCA model now "
+                f"(--features pca)" if few else
                 "more samples, or more epochs (--epochs, --patience), or a larger --p")
         return Verdict(False, f"model NOT usable by 'rodservo run': {figures} widen the out-of-training-data limit "
                               f"to {limit:.1f} px, at most {MAX_RECONSTRUCTION_PX:g} px allowed; {more}", limit)
     note = "" if limit <= default_limit_px else \
         f" (coarse: it widens the out-of-training-data limit from {default_limit_px:g} to {limit:.1f} px)"
-    if n_samples < MIN_SAMPLES:
+    if few:
         note += f"; fewer samples than the measured minimum ({n_samples} < {MIN_SAMPLES}): check it in a dry run"
     return Verdict(True, f"model usable by 'rodservo run': {figures}, out-of-training-data limit {limit:.1f} px "
                          f"(at most {MAX_RECONSTRUCTION_PX:g}){note}", limit)
 
 
-def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None) -> str:
+def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None, kind: str = "dae") -> str:
     """The command to run after `rodservo train` (args: its --data, --out, --config): the run with this
     model when it is usable, else a longer collection into the same folder (``--resume`` keeps what
-    is there) and the training again."""
+    is there) and the training again — and, for a DAE from a small collection, a PCA model now."""
     import shlex
 
     conf = args.config or "dual_ur5.yaml"
     sim = " --driver sim" if (meta or {}).get("driver") == "sim" else ""
+    out, data = shlex.quote(str(args.out)), shlex.quote(str(args.data))
     if verdict.usable:
-        return (f"rodservo run --config {shlex.quote(conf)}{sim} --set features.model={shlex.quote(str(args.out))}   "
+        return (f"rodservo run --config {shlex.quote(conf)}{sim} --set features.model={out}   "
                 f"(records the target, then servos" + ("; without --driver sim: the arms)" if sim else
                                                         "; moves the arms: add --driver sim for a dry run first)"))
-    want = max(MIN_SAMPLES, 2 * n_samples)
-    return (f"rodservo collect --config {shlex.quote(conf)}{sim} --samples {want} --out {shlex.quote(str(args.data))} "
-            f"--resume   (keeps the {n_samples} samples there; then this train command again)")
+    want = max(RECOMMENDED_SAMPLES, 2 * n_samples)
+    line = (f"rodservo collect --config {shlex.quote(conf)}{sim} --samples {want} --out {data} --resume   (keeps the "
+            f"{n_samples} samples there; then this train command again)")
+    if kind == "dae" and n_samples < MIN_SAMPLES:
+        line += (f"; or now: rodservo train --data {data} --config {shlex.quote(conf)} --out {out} --features pca   "
+                 f"(seconds)")
+    return line
