@@ -177,3 +177,119 @@ def test_step_6_with_a_dae_model_takes_its_kind_from_the_file(tmp_path):
         "rodservo: --summary-json s.json: already exists (another run's summary?); give another name, remove it, or "
         "add --overwrite-summary")  # item 11: not overwritten silently
     assert len(list((tmp_path / "runs").iterdir())) == 1  # and the refused run left no folder behind
+
+
+# ---------------------------------------------------------------------------- the small ones (items 3, 6, 8, 9, 11)
+
+def test_version_and_the_packaged_config_header(tmp_path):
+    p = _cli("--version", cwd=tmp_path, timeout=60)
+    assert p.returncode == 0 and p.stdout.strip() == f"rodservo {__import__('rodservo').__version__}"
+    assert _cli("init", cwd=tmp_path, timeout=60).returncode == 0
+    head = "\n".join((tmp_path / "dual_ur5.yaml").read_text().splitlines()[:6])
+    assert "config/dual_ur5.yaml" not in head and "rodservo check --config dual_ur5.yaml" in head
+    p = _cli("check", "--config", "config/dual_ur5.yaml", cwd=tmp_path, timeout=60)  # the old header's command
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "dual_ur5.yaml is a packaged config: give the bare name '--config dual_ur5.yaml'" in p.stderr
+
+
+def test_init_of_the_simulated_config_does_not_ask_for_hosts(tmp_path):
+    p = _cli("init", "--config", "sim.yaml", cwd=tmp_path, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "host" not in p.stderr
+    assert _next(p) == "next: rodservo run --config sim.yaml   (a dry run: simulated arms, camera and rod)"
+
+
+def test_check_with_the_sim_driver_lists_no_hosts_and_a_missing_webcam_is_one_line(tmp_path):
+    assert _cli("init", cwd=tmp_path, timeout=60).returncode == 0
+    p = _cli("check", "--config", "dual_ur5.yaml", "--driver", "sim", "--camera", "opencv", "--set",
+             "camera.device=/dev/video-none", cwd=tmp_path, timeout=120)
+    assert p.returncode == 1
+    assert "192.168.1.10" not in p.stderr and "connect sim arms (left, right)" in p.stderr
+    assert "WARN" not in p.stderr and "ERROR" not in p.stderr and "OpenCV" not in p.stderr  # OpenCV's own lines
+    assert "FAIL camera (opencv): camera '/dev/video-none': cannot open device (not present or busy)" in p.stderr
+    p = _cli("snapshot", "--config", "dual_ur5.yaml", "--driver", "sim", "--camera", "opencv", "--set",
+             "camera.device=/dev/video-none", "--out", "x.png", cwd=tmp_path, timeout=120)
+    assert p.returncode == 1 and p.stderr.strip().splitlines() == [
+        "rodservo: camera '/dev/video-none': cannot open device (not present or busy)"]
+
+
+@needs_ur_rtde
+def test_run_with_no_robot_names_both_arms_and_prints_no_library_noise(tmp_path):
+    from ur_fixtures import free_loopback_hosts
+
+    left, right = free_loopback_hosts(2)  # nothing listens there: connection refused
+    assert _cli("init", cwd=tmp_path, timeout=60).returncode == 0
+    p = _cli("run", "--config", "dual_ur5.yaml", "--camera", "sim", "--arm-host", f"left={left}", "--arm-host",
+             f"right={right}", "--no-status", cwd=tmp_path, timeout=120)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert "Connection refused" not in p.stderr  # ur_rtde's own perror line
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("rodservo: stopped: ")
+    assert f"arm 'left' ({left}): cannot connect" in last and f"arm 'right' ({right}): cannot connect" in last
+    assert _next(p) == "next: rodservo check --config dual_ur5.yaml   (the arms' health and poses, moves nothing), " \
+                       "then run again"
+
+
+def test_an_overrun_stop_says_what_to_do(tmp_path):
+    """500 Hz leaves 2 ms a cycle: the simulated webcam's frames alone take longer, so the loop
+    overruns and stops; the line before the reason says what to do about it."""
+    p = _cli("run", "--driver", "sim", "--set", "loop.rate_hz=500", "--set", "loop.nice=0", "--no-status",
+             "--max-seconds", "20", cwd=tmp_path, timeout=120)
+    assert p.returncode == 1, p.stderr[-2000:]
+    lines = p.stderr.strip().splitlines()
+    assert "loop overruns in a row" in lines[-1] and lines[-1].startswith("rodservo: stopped: ")
+    advice = lines[-2]
+    assert advice.startswith("rodservo: the PC did not keep up with the loop: close other jobs")
+    assert "--sim-time" in advice and "camera.sim.preset=ideal" in advice
+
+
+def test_the_overrun_advice_names_the_priority_right_only_when_it_was_missing():
+    from rodservo.commands.common import overrun_advice
+    from rodservo.config import load_config
+
+    cfg = load_config("dual_ur5.yaml")
+    assert overrun_advice("arm 'left': protective stop", cfg) == ""
+    line = overrun_advice("30 loop overruns in a row (cycle 45.7 ms > 33.3 ms)", cfg)
+    import os
+
+    if os.getpriority(os.PRIO_PROCESS, 0) > cfg.loop.nice:  # this test process runs at the normal priority
+        assert "give loop.nice (-10) its right" in line and "cap_sys_nice" in line
+    assert "--sim-time" not in line  # the real arms: no simulated clock
+    cfg.robot.driver = cfg.camera.driver = "sim"
+    assert "--sim-time" in overrun_advice("30 loop overruns in a row", cfg)
+    assert "camera.sim.preset" not in overrun_advice("30 loop overruns in a row", cfg, sim_time_option=False)
+
+
+def test_the_viewer_hint_fits_the_install_and_is_not_doubled(tmp_path, monkeypatch):
+    import rodservo.viz as viz
+
+    assert viz.install_hint().startswith("pip install -e ")  # this checkout: an editable install
+    monkeypatch.setattr(viz, "__file__", str(tmp_path / "site-packages" / "rodservo" / "viz" / "__init__.py"))
+    assert viz.install_hint() == f"pip install rerun-sdk=={viz.RERUN_VERSION}"  # a wheel: the extra's package
+    fake = tmp_path / "no_rerun" / "rerun"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('rerun is not installed here')\n")
+    log = tmp_path / "run.jsonl"
+    log.write_text("")
+    env = dict(__import__("os").environ, PYTHONPATH=str(fake.parent))
+    p = subprocess.run([sys.executable, "-m", "rodservo.cli", "view", str(log)], capture_output=True, text=True,
+                       timeout=60, cwd=tmp_path, env=env)
+    assert p.returncode == 2
+    assert p.stderr.startswith("rodservo: view: the Rerun viewer is not installed; install the viz extra: pip install")
+    assert "rodservo: rodservo" not in p.stderr
+
+
+def test_train_says_whether_run_will_take_the_model():
+    from rodservo.learning.verdict import MIN_SAMPLES, model_verdict
+
+    weak = model_verdict({"val_mean_px": 8.48, "val_p99_px": 27.02}, 2000)  # measured: 2000 simulated samples
+    assert not weak.usable and weak.limit_px == 2 * 27.02
+    assert weak.line.startswith("model NOT usable by 'rodservo run': validation mean 8.48 px, p99 27.02 px widen "
+                                "the out-of-training-data limit to 54.0 px, at most 30 px allowed")
+    assert f"collect at least {MIN_SAMPLES} samples" in weak.line and "--features pca" in weak.line
+    ok = model_verdict({"val_mean_px": 4.37, "val_p99_px": 10.47}, 3000)
+    assert ok.usable and ok.line.startswith("model usable by 'rodservo run'") and "20.9 px" in ok.line
+    big = model_verdict({"val_mean_px": 12.0, "val_p99_px": 20.0}, 40000)
+    assert not big.usable and "collect at least" not in big.line and "more epochs" in big.line
+    pca = model_verdict({"val_mean_px": 3.2, "val_p99_px": 4.8}, 300, kind="pca")
+    assert pca.usable and "fewer samples" not in pca.line

@@ -160,9 +160,16 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
     '' for other stops. `sim_time_option`: the command has --sim-time (run)."""
     if "loop overruns in a row" not in (reason or ""):
         return ""
-    tips = ["close other jobs (builds, browsers, other runs, test suites)",
-            f"give loop.nice ({cfg.loop.nice}) its right: run as root, or once 'sudo setcap cap_sys_nice+ep "
-            f"$(readlink -f $(which python3))'"]
+    import os
+
+    tips = ["close other jobs (builds, browsers, other runs, test suites)"]
+    try:
+        raised = os.getpriority(os.PRIO_PROCESS, 0) <= cfg.loop.nice
+    except (AttributeError, OSError):
+        raised = False
+    if not raised:  # the loop ran at the normal priority: it needs the right to raise it
+        tips.append(f"give loop.nice ({cfg.loop.nice}) its right: run as root, or once 'sudo setcap cap_sys_nice+ep "
+                    f"$(readlink -f $(which python3))'")
     if cfg.robot.driver == "sim" and sim_time_option:
         tips.append("for a dry run add --sim-time (a simulated clock: no deadline to miss)")
     if cfg.camera.driver == "sim" and sim_time_option:  # (not for a collection: it is another camera)

@@ -78,6 +78,7 @@ def quiet_opencv() -> None:
 
     if "OPENCV_LOG_LEVEL" in os.environ:
         return
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # FFmpeg's own lines (AV_LOG_QUIET), read at its first use
     try:
         from cv2.utils import logging as cv_logging
 
