@@ -30,9 +30,10 @@ RERUN_VERSION = "0.46.1"  # pinned in pyproject.toml's `viz` extra; the entity l
 def install_hint() -> str:
     """How to add the viz extra to this install: from the source tree (an editable install: the
     repository's pyproject.toml beside the package), else (a wheel) the extra's one package."""
-    root = Path(__file__).resolve().parents[2]
-    if (root / "pyproject.toml").is_file() and (root / "rodservo" / "__init__.py").is_file():
-        return f"pip install -e '{root}[viz]'" if root != Path.cwd().resolve() else "pip install -e '.[viz]'"
+    package = Path(__file__).resolve().parents[1]
+    for root in (package.parent, package.parent.parent):  # flat layout, or src/rodservo
+        if (root / "pyproject.toml").is_file() and 'name = "rodservo"' in (root / "pyproject.toml").read_text():
+            return f"pip install -e '{root}[viz]'" if root != Path.cwd().resolve() else "pip install -e '.[viz]'"
     return f"pip install rerun-sdk=={RERUN_VERSION}"  # what the extra adds, whatever index the wheel came from
 
 
