@@ -218,7 +218,7 @@ class PlainStatus(_StatusThread):
         shown = 0  # start-up steps already printed
         while not self._stop.wait(self.period):
             s = self.board.snapshot()
-            steps = [st for st in s.get("startup", []) if st[2]]
+            steps = [st for st in self.board.steps() if st[2]]  # every finished one, also once the cycles run
             for what, secs, _ in steps[shown:]:
                 print(f"[start] {what}: {secs:.1f} s", file=self.stream, flush=True)
             shown = max(shown, len(steps))

@@ -299,16 +299,13 @@ class Config:
         return 3 * len(self.robot.arms)
 
     def files_in_use(self) -> list[tuple[str, str]]:
-        """(key, path) of every file this config's run reads: the feature model, the target file or the
-        sequence's files, the replay drivers' recordings."""
+        """(key, path) of every file this config's run reads before it moves anything: the feature model,
+        the target file or the sequence's files (the replay drivers report their own recordings)."""
         out = [("features.model", self.features.model)] if self.features.model else []
         if self.target.mode == "file" and self.target.file:
             out.append(("target.file", self.target.file))
         if self.target.mode == "sequence":
             out += [(f"target.sequence[{i}].file", w.file) for i, w in enumerate(self.target.sequence) if w.file]
-        for section, name in ((self.robot, "robot"), (self.camera, "camera")):
-            if section.driver == "replay":
-                out.append((f"{name}.replay.path", section.replay.path))
         return out
 
     def check_files(self) -> None:
