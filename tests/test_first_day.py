@@ -232,9 +232,9 @@ def test_run_with_no_robot_names_both_arms_and_prints_no_library_noise(tmp_path)
 
 def test_an_overrun_stop_says_what_to_do(tmp_path):
     """500 Hz leaves 2 ms a cycle: the simulated webcam's frames alone take longer, so the loop
-    overruns and stops; the line before the reason says what to do about it."""
-    p = _cli("run", "--driver", "sim", "--set", "loop.rate_hz=500", "--set", "loop.nice=0", "--no-status",
-             "--max-seconds", "20", cwd=tmp_path, timeout=120)
+    overruns and (one overrun allowed) stops; the line before the reason says what to do about it."""
+    p = _cli("run", "--driver", "sim", "--set", "loop.rate_hz=500", "--set", "loop.max_consecutive_overruns=1",
+             "--set", "loop.nice=0", "--no-status", "--max-seconds", "20", cwd=tmp_path, timeout=120)
     assert p.returncode == 1, p.stderr[-2000:]
     lines = p.stderr.strip().splitlines()
     assert "loop overruns in a row" in lines[-1] and lines[-1].startswith("rodservo: stopped: ")

@@ -296,8 +296,9 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             except RodservoError:
                 pass
         log.close()
-    if usage_error is not None:  # refused before anything moved: no run folder left behind
-        _remove_refused_run(log_path)
+    if usage_error is not None:
+        if not connected:  # refused before the arms were even connected: no run folder left behind
+            _remove_refused_run(log_path)
         raise usage_error
     summary = dict(result.summary, run_log=str(log_path))
     if cleanup.failures:
@@ -340,6 +341,10 @@ def next_after_run(args, cfg, result, log_path: Path) -> str:
         return f"next: {plot}   (figures of this run; 'rodservo view {log_path}' replays it in the viewer)"
     if result.exit_code == 3:
         return f"next: {plot}   (where it stalled), or run again with a longer --max-seconds"
+    reason = result.reason or ""
+    if "never seen" in reason or "training data" in reason:  # the model does not cover it
+        return (f"next: rodservo collect{conf} --samples N --out DATA --resume   (more data around this shape, into "
+                f"the model's data folder), then 'rodservo train' again; or choose another target")
     if cfg.robot.driver in ("ur5", "fake"):
         return f"next: rodservo check{conf}   (the arms' health and poses, moves nothing), then run again"
     return f"next: {plot}   (what happened before the stop), then run again"
