@@ -75,7 +75,8 @@ def run(args) -> int:
             viewer.close()
     reasons = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons.items())) or "none"
     print(f"collected {rep.samples} samples in {rep.chunks_done}/{rep.chunks_total} chunks "
-          f"({rep.resumed_chunks} kept from before) in {rep.seconds:.1f} s; "
+          f"({rep.resumed_chunks} kept from before" + (f", and {rep.continued} samples of a stopped one, continued"
+                                                        if rep.continued else "") + f") in {rep.seconds:.1f} s; "
           f"skipped {rep.skipped} invalid frames (this run: {reasons}) → {args.out}")
     if not rep.complete:
         print("collection incomplete: run again with --resume", file=sys.stderr)

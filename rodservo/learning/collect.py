@@ -321,6 +321,7 @@ class CollectReport:
     resumed_chunks: int
     complete: bool
     reasons: dict
+    continued: int = 0  # samples of a stopped chunk kept from before and continued (the robot path)
 
 
 def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int = 0, source: str | None = None,
@@ -451,7 +452,7 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
     return CollectReport(samples=sum(e["samples"] for e in final.values()),
                          skipped=sum(e["skipped"] for e in final.values()),
                          chunks_done=len(final), chunks_total=len(plan), seconds=time.perf_counter() - t0,
-                         resumed_chunks=resumed, complete=complete, reasons=reasons)
+                         resumed_chunks=resumed, complete=complete, reasons=reasons, continued=sum(partial.values()))
 
 
 def _after_kept(out: Path, res: "ChunkResult", kept: int) -> tuple["ChunkResult", int]:
