@@ -56,7 +56,10 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
 
     rc = cfg.robot
     robot = make_robot(cfg, clock)
-    hosts = ", ".join(f"{a.name}={a.host}" for a in rc.arms)
+    if getattr(type(rc.blocks.get(rc.driver)), "connects_to_hosts", False):  # only the addresses it uses
+        hosts = ", ".join(f"{a.name}={a.host}" for a in rc.arms)
+    else:
+        hosts = ", ".join(a.name for a in rc.arms)
     t0 = time.monotonic()
     try:
         robot.connect()
@@ -151,6 +154,6 @@ def run(args) -> int:
               file=sys.stderr)
         if not rep.failed:
             conf = f" --config {args.config}" if args.config else ""
-            print(f"next: rodservo snapshot{conf} --tune --out snapshot.png   (proposes the marker and rod "
+            print(f"next: rodservo snapshot{conf} --tune --out tune.png   (proposes the marker and rod "
                   f"settings from one frame; moves nothing)", file=sys.stderr)
     return 1 if rep.failed else 0

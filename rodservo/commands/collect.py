@@ -53,6 +53,9 @@ def run(args) -> int:
         raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
     from rodservo.viz import collect_logger_from_args
 
+    from rodservo.commands.common import overrun_advice
+    from rodservo.errors import Fault
+
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:
         rep = collect_to_folder(cfg, args.out, args.samples, seed=args.seed, source=cfg.perception.source,
@@ -60,18 +63,36 @@ def run(args) -> int:
                                 resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
                                 record_every=args.record_every, show_progress=not args.no_progress,
                                 on_chunk=viewer.samples if viewer else None)
+    except Fault as exc:  # the arms are stopped; what was measured before the stop is on disk
+        print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
+        advice = overrun_advice(str(exc), cfg, sim_time_option=False)
+        if advice:
+            print(f"rodservo: {advice}", file=sys.stderr)
+        print(f"rodservo: {exc}", file=sys.stderr)  # the reason: the last line
+        return exc.exit_code
     finally:
         if viewer is not None:
             viewer.close()
     reasons = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons.items())) or "none"
     print(f"collected {rep.samples} samples in {rep.chunks_done}/{rep.chunks_total} chunks "
-          f"({rep.resumed_chunks} kept from before) in {rep.seconds:.1f} s; "
+          f"({rep.resumed_chunks} kept from before" + (f", and {rep.continued} samples of a stopped one, continued"
+                                                        if rep.continued else "") + f") in {rep.seconds:.1f} s; "
           f"skipped {rep.skipped} invalid frames (this run: {reasons}) → {args.out}")
     if not rep.complete:
         print("collection incomplete: run again with --resume", file=sys.stderr)
+        print(f"next: {_resume_command()}", file=sys.stderr)
         return 1
-    model = f"models/{Path(args.out).name}_dae_p{cfg.features.p}.pt"
+    model = f"models/{Path(args.out).name}.pt"  # the model file records its kind and p
     conf = f" --config {args.config}" if args.config else ""
-    print(f"next: rodservo train --data {args.out} --p {cfg.features.p}{conf} --out {model}   "
+    p = f" --p {cfg.features.p}" if cfg.features.p != 6 else ""
+    print(f"next: rodservo train --data {args.out}{conf}{p} --out {model}   "
           f"(the DAE, CPU, a few minutes)", file=sys.stderr)
     return 0
+
+
+def _resume_command() -> str:
+    """This very command line with --resume (what continues the collection)."""
+    import shlex
+
+    argv = [a for a in sys.argv[1:] if a != "--resume"]
+    return "rodservo " + " ".join(shlex.quote(a) for a in argv) + " --resume"

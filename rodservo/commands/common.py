@@ -339,4 +339,29 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
             raise ConfigError(f"{option}: no arm named {shown(arm)}; arms: {', '.join(names)}")
     if resolve_hosts:
         check_arm_addresses(cfg)
+    from rodservo.models import adopt_model_features
+
+    args.features_note = adopt_model_features(cfg)  # a model file records its kind and p (run prints the note)
     return cfg
+
+
+def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
+    """What to do after a stop on loop overruns (a busy PC starved the fixed-rate loop), in one line;
+    '' for other stops. `sim_time_option`: the command has --sim-time (run)."""
+    if "loop overruns in a row" not in (reason or ""):
+        return ""
+    import os
+
+    tips = ["close other jobs (builds, browsers, other runs, test suites)"]
+    try:
+        raised = os.getpriority(os.PRIO_PROCESS, 0) <= cfg.loop.nice
+    except (AttributeError, OSError):
+        raised = False
+    if not raised:  # the loop ran at the normal priority: it needs the right to raise it
+        tips.append(f"give loop.nice ({cfg.loop.nice}) its right: run as root, or once 'sudo setcap cap_sys_nice+ep "
+                    f"$(readlink -f $(which python3))'")
+    if cfg.robot.driver == "sim" and sim_time_option:
+        tips.append("for a dry run add --sim-time (a simulated clock: no deadline to miss)")
+    if cfg.camera.driver == "sim" and sim_time_option:  # (not for a collection: it is another camera)
+        tips.append("--set camera.sim.preset=ideal renders cheaper frames (the exact rod, no webcam effects)")
+    return "the PC did not keep up with the loop: " + "; ".join(tips)

@@ -13,7 +13,8 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, output_folder, positive_seconds
+from rodservo.commands.common import (add_config_arguments, load_with_overrides, output_folder, overrun_advice,
+                                     positive_seconds)
 from rodservo.config.fields import shown
 from rodservo.errors import ConfigError, RodservoError
 
@@ -25,7 +26,9 @@ def add_arguments(p):
     p.add_argument("--no-status", action="store_true", help="plain log lines instead of the live display")
     p.add_argument("--max-seconds", type=positive_seconds,
                    help="time limit of the run [s] (overrides loop.max_seconds; finite, within caps.run_time_s)")
-    p.add_argument("--summary-json", metavar="PATH", help="write the run summary here")
+    p.add_argument("--summary-json", metavar="PATH", help="write the run summary here (an existing file is refused "
+                                                          "unless --overwrite-summary)")
+    p.add_argument("--overwrite-summary", action="store_true", help="let --summary-json replace an existing file")
     p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to DIR/<time>/run.jsonl")
     p.add_argument("--estimator", choices=["r1", "sr1", "dfp", "bfgs"], help="override estimator.kind")
     p.add_argument("--sim-time", action="store_true",
@@ -126,15 +129,6 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
     def why(exc: OSError) -> str:
         return (exc.strerror or exc.__class__.__name__).lower()
 
-    base = Path(args.log_dir)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir, n = base / stamp, 1
-    try:
-        while run_dir.exists():
-            run_dir, n = base / f"{stamp}-{n}", n + 1
-        run_dir.mkdir(parents=True)
-    except OSError as exc:
-        raise InputError(f"--log-dir {base}: cannot make a run folder there ({why(exc)})") from None
     found = []
     for flag, value in (("--summary-json", args.summary_json), ("--record", args.record)):
         if not value:
@@ -143,6 +137,9 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
         path = Path(value)
         if path.is_dir():
             raise InputError(f"{flag} {path}: is a folder; give a file name")
+        if flag == "--summary-json" and path.exists() and not getattr(args, "overwrite_summary", False):
+            raise InputError(f"{flag} {path}: already exists (another run's summary?); give another name, remove "
+                             f"it, or add --overwrite-summary")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             probe = path.parent / f".rodservo-probe-{os.getpid()}"
@@ -151,6 +148,15 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
         except OSError as exc:
             raise InputError(f"{flag} {path}: cannot write there ({why(exc)})") from None
         found.append(path)
+    base = Path(args.log_dir)  # the run folder last: a refused path leaves no empty run folder behind
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    run_dir, n = base / stamp, 1
+    try:
+        while run_dir.exists():
+            run_dir, n = base / f"{stamp}-{n}", n + 1
+        run_dir.mkdir(parents=True)
+    except OSError as exc:
+        raise InputError(f"--log-dir {base}: cannot make a run folder there ({why(exc)})") from None
     return run_dir / "run.jsonl", found[0], found[1]
 
 
@@ -177,6 +183,7 @@ def run(args) -> int:
     from rodservo.loop import StopRequest, install_signal_handlers
 
     cfg = load_with_overrides(args)
+    cfg.check_files()  # a model or target file that is not there: its key and the path tried
     if args.estimator:
         cfg.estimator.kind = args.estimator
     faults = _parse_faults(args.inject_fault, [a.name for a in cfg.robot.arms])
@@ -213,6 +220,9 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     log = RunLog(log_path)
     cleanup = _Cleanup()
     result, usage_error, session, connected = None, None, None, False
+    board = StatusBoard(notes=[f"CAP RAISED: {o}" for o in overrides])
+    status = NullStatus() if args.quiet else (PlainStatus(board) if args.no_status or not sys.stderr.isatty()
+                                              else LiveStatus(board))
     try:
         try:
             log.write("header", config=to_mapping(cfg), argv=sys.argv[1:],
@@ -221,7 +231,12 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
         except RunLogError as exc:  # a full or read-only disk before anything moves: bad input
             raise InputError(f"--log-dir: {exc}") from None
         stop.check()
+        board.starting(f"loading the feature model and the image pipeline ({cfg.features.kind} p = {cfg.features.p})")
+        status.start()  # the start-up steps on screen from here, not a blank one
         session = build_session(cfg, clock, render=bool(video_path))
+        if getattr(args, "features_note", ""):  # the model file's kind / p replaced the config's
+            print(f"rodservo: {args.features_note}", file=sys.stderr)
+            log.event("features", reason=args.features_note)
         stop.check()
         for arm, fault, at in faults:
             session.robot.inject(arm, fault, at=at)
@@ -235,12 +250,10 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
         priority = raise_priority(cfg.loop.nice)  # before the driver starts its workers: they inherit it
         if priority:
             log.event("priority", reason=priority)
-        board = StatusBoard(notes=[f"CAP RAISED: {o}" for o in overrides] + ([priority] if priority else []))
+        board.notes += [priority] if priority else []
         from rodservo.viz import sink_from_args
 
         viewer = sink_from_args(args, cfg, name=log_path.parent.name)  # --view / --view-save (off the control thread)
-        status = NullStatus() if args.quiet else (PlainStatus(board) if args.no_status or not sys.stderr.isatty()
-                                                  else LiveStatus(board))
         loop = session.loop(sinks=[log, board] + [x for x in (recorder, viewer) if x is not None], stop=stop)
         robot, camera = session.robot, session.camera
         cleanup.add("stop the arms", lambda: robot.stop(timeout=cfg.robot.stop_timeout_s) if connected else None)
@@ -253,11 +266,13 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             cleanup.add("viewer", viewer.close)
         connected = True  # from the first connect attempt on, the arms are stopped on the way out
         robot.abort = lambda: stop.requested  # a connect that waits for a controller gives up on a signal
+        board.starting(f"connecting the arms ({cfg.robot.driver}: {', '.join(a.name for a in cfg.robot.arms)})")
         robot.connect()
         stop.check()
+        board.starting(f"opening the camera ({cfg.camera.driver})")
         camera.connect()
         stop.check()
-        status.start()
+        board.starting("first cycle")
         result = loop.run(max_seconds)
     except Interrupted as exc:
         result = RunResult("interrupted", str(exc), EXIT_FAULT)
@@ -275,6 +290,7 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             pass
     finally:
         cleanup.run()
+        status.stop()  # (also when the run ended before its clean-up steps were listed; safe twice)
         if result is not None and not result.summary:  # the loop never ran: a summary of what happened
             result.summary = {"outcome": result.outcome, "reason": result.reason, "converged": False, "cycles": 0,
                               "stop_confirmed": None if not connected else not cleanup.failures}
@@ -284,6 +300,8 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
                 pass
         log.close()
     if usage_error is not None:
+        if not connected:  # refused before the arms were even connected: no run folder left behind
+            _remove_refused_run(log_path)
         raise usage_error
     summary = dict(result.summary, run_log=str(log_path))
     if cleanup.failures:
@@ -298,7 +316,38 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     if not args.quiet and "cycle_compute_s" in summary:
         print_summary(summary)
         print(f"run log        {log_path}", file=sys.stderr)
+    if not args.quiet:  # the next command; a stop's reason stays the last line
+        print(next_after_run(args, cfg, result, log_path), file=sys.stderr)
     if result.exit_code == 1:
+        advice = overrun_advice(result.reason, cfg)
+        if advice:
+            print(f"rodservo: {advice}", file=sys.stderr)
         extra = f" (clean-up: {'; '.join(cleanup.failures)})" if cleanup.failures else ""
         print(f"rodservo: stopped: {result.reason}{extra}", file=sys.stderr)
     return result.exit_code
+
+
+def _remove_refused_run(log_path: Path) -> None:
+    """A run refused as bad input (exit 2) recorded nothing: its run log and folder go."""
+    try:
+        log_path.unlink(missing_ok=True)
+        log_path.parent.rmdir()
+    except OSError:
+        pass
+
+
+def next_after_run(args, cfg, result, log_path: Path) -> str:
+    """The next command to run after this run (README: each command prints it)."""
+    conf = f" --config {args.config}" if args.config else ""
+    plot = f"rodservo plot {log_path} --out {log_path.parent / 'plots'}"
+    if result.exit_code == 0:
+        return f"next: {plot}   (figures of this run; 'rodservo view {log_path}' replays it in the viewer)"
+    if result.exit_code == 3:
+        return f"next: {plot}   (where it stalled), or run again with a longer --max-seconds"
+    reason = result.reason or ""
+    if "never seen" in reason or "training data" in reason:  # the model does not cover it
+        return (f"next: rodservo collect{conf} --samples N --out DATA --resume   (more data around this shape, into "
+                f"the model's data folder), then 'rodservo train' again; or choose another target")
+    if cfg.robot.driver in ("ur5", "fake"):
+        return f"next: rodservo check{conf}   (the arms' health and poses, moves nothing), then run again"
+    return f"next: {plot}   (what happened before the stop), then run again"

@@ -248,6 +248,27 @@ def _library_failure(text: str) -> str:
 
 # --- the worker process ----------------------------------------------------------------------
 
+def _mute_stderr() -> int | None:  # pragma: no cover - child
+    """Point this process's fd 2 at /dev/null; the saved fd (None when that failed)."""
+    try:
+        saved = os.dup(2)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        os.close(null)
+        return saved
+    except OSError:
+        return None
+
+
+def _restore_stderr(saved: int | None) -> None:  # pragma: no cover - child
+    if saved is not None:
+        try:
+            os.dup2(saved, 2)
+            os.close(saved)
+        except OSError:
+            pass
+
+
 def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int) -> None:  # pragma: no cover - child
     """One arm: own the ur_rtde interfaces, forward commands, publish state. Runs in a child process."""
     try:
@@ -278,6 +299,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
     if problem:
         fail(problem)
     ctrl = None
+    quiet = _mute_stderr()  # ur_rtde prints "connect: Connection refused" itself; the failure is our one line
     try:
         import rtde_control
         import rtde_receive
@@ -302,6 +324,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
             except Exception:  # noqa: BLE001
                 pass
         fail(_library_failure(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__))
+    _restore_stderr(quiet)
 
     accel = float(ucfg["acceleration"])
     t_speedl = float(ucfg["speedl_time"])
@@ -550,33 +573,43 @@ class UR5Driver(RobotDriver):
                                          args=(arm.name, arm.host, ucfg, arm.cmd, arm.st, arm.err, os.getpid()))
             arm.proc.start()
         deadline = time.monotonic() + u.connect_timeout_s
-        failure = None
+        failures: list[tuple] = []
+        grace_until = None  # after a first failure, a moment for the other arms' own verdicts (all named)
         pending = list(self._arms)
-        while pending and failure is None:
+        while pending and (grace_until is None or time.monotonic() < grace_until):
             for arm in list(pending):
                 s = _read_block(arm.st)
                 phase = int(s[S_PHASE]) if s else PHASE_STARTING
                 if phase == PHASE_READY and s[S_HAVE_STATE]:
                     pending.remove(arm)
                 elif phase in (PHASE_FAILED, PHASE_LOST, PHASE_EXITED):
-                    failure = (arm, _read_text(arm.err) or "worker failed")
+                    failures.append((arm, _read_text(arm.err) or "worker failed"))
+                    pending.remove(arm)
                 elif not arm.proc.is_alive():
-                    failure = (arm, f"driver worker died during connect (exit code {arm.proc.exitcode})")
-            if pending and failure is None and self.abort is not None and self.abort():
-                failure = (pending[0], "connect interrupted")
-            if pending and failure is None:
-                if time.monotonic() > deadline:
-                    arm = pending[0]
-                    failure = (arm, f"no answer from the controller within {u.connect_timeout_s:g} s")
-                else:
-                    time.sleep(0.005)
-        if failure is not None:
+                    failures.append((arm, f"driver worker died during connect (exit code {arm.proc.exitcode})"))
+                    pending.remove(arm)
+            if failures and grace_until is None:
+                grace_until = min(deadline, time.monotonic() + 1.0)
+            if pending and not failures and self.abort is not None and self.abort():
+                failures.append((pending[0], "connect interrupted"))
+                break
+            if pending and time.monotonic() > deadline:
+                failures += [(arm, f"no answer from the controller within {u.connect_timeout_s:g} s")
+                             for arm in pending]
+                break
+            if pending:
+                time.sleep(0.005)
+        if failures:
+            failures += [(arm, "no answer yet when the other arm failed") for arm in pending
+                         if all(arm is not f[0] for f in failures)]
             # the arms that did connect are stopped explicitly (speedStop, stopScript through their
             # workers), not left to the controller's watchdog; then every worker ends
             self._shutdown_workers()
             self._release_locks()
-            arm, msg = failure
-            raise DriverError(f"arm '{arm.name}' ({arm.host}): cannot connect: {msg}", source="ur5")
+            order = {id(a): i for i, a in enumerate(self._arms)}
+            failures.sort(key=lambda f: order[id(f[0])])
+            raise DriverError("; ".join(f"arm '{arm.name}' ({arm.host}): cannot connect: {msg}"
+                                        for arm, msg in failures), source="ur5")
         for arm in self._arms:
             arm.connected = True
         self._health.reset()
