@@ -20,6 +20,7 @@ COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
     "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation)",
     "check": "pre-flight: connect to arms and camera, move nothing",
+    "home": "drive the arms back to their start_pose (where run and collect start)",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",
     "collect": "collect training centerlines from random motions",
     "train": "train the DAE (or PCA) feature model",

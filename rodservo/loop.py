@@ -26,8 +26,9 @@ is sent.
 
 Before the first cycle after the driver connected, arms that may be anywhere (real, HIL) must
 be inside the start envelope (`rodservo.drivers.base.start_envelope`: each arm inside its box,
-near `start_pose`, the gripper distance allowed); otherwise nothing is sent and the run is
-refused (`StartRefused`, exit 2).
+near `start_pose`, the gripper distance allowed; the way back to `start_pose`, `ReturnToStart`,
+needs only the box and the gripper distance); otherwise nothing is sent and the run is refused
+(`StartRefused`, exit 2).
 
 Every way out — the policy done, time limit, fault, exception, Ctrl-C, SIGTERM — goes through
 one ``finally`` that stops the robots within `robot.stop_timeout_s`, then verifies the stop on
@@ -323,7 +324,8 @@ class Loop:
             return
         state = robot.read()
         if state.healthy:  # with the limits the loop limits every command by (the driver's, else the config's)
-            refuse_outside_envelope(self.cfg, state, self.limiter.limits)
+            refuse_outside_envelope(self.cfg, state, self.limiter.limits,
+                                    near_start=getattr(self.policy, "needs_start_pose", True))
             robot.start_envelope_pending = False
 
     def _verify_stop(self, t_stop: float, acknowledged: bool) -> dict:

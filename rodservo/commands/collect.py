@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.commands.common import add_config_arguments, load_with_overrides, same_config_command
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +53,8 @@ def run(args) -> int:
         raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
     from rodservo.viz import collect_logger_from_args
 
+    from rodservo.drivers.base import StartRefused
+
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:
         rep = collect_to_folder(cfg, args.out, args.samples, seed=args.seed, source=cfg.perception.source,
@@ -60,6 +62,8 @@ def run(args) -> int:
                                 resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
                                 record_every=args.record_every, show_progress=not args.no_progress,
                                 on_chunk=viewer.samples if viewer else None)
+    except StartRefused as exc:  # the line ends with the exact command that brings the arms back
+        raise exc.with_home_command(same_config_command("home", args)) from None
     finally:
         if viewer is not None:
             viewer.close()

@@ -150,3 +150,22 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
     if resolve_hosts:
         check_arm_addresses(cfg)
     return cfg
+
+
+def same_config_command(command: str, args) -> str:
+    """The command line of `rodservo <command>` with the same config and overrides as `args`
+    (--config, --driver, --camera, --arm-host, --set), quoted for a shell: the exact next command a
+    line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``)."""
+    import shlex
+
+    words = ["rodservo", command]
+    if getattr(args, "config", None):
+        words += ["--config", str(args.config)]
+    for flag, key in (("--driver", "driver"), ("--camera", "camera")):
+        if getattr(args, key, None):
+            words += [flag, str(getattr(args, key))]
+    for item in getattr(args, "arm_host", None) or []:
+        words += ["--arm-host", item]
+    for item in getattr(args, "overrides", None) or []:
+        words += ["--set", item]
+    return " ".join(shlex.quote(w) for w in words)

@@ -284,6 +284,12 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
                 pass
         log.close()
     if usage_error is not None:
+        from rodservo.drivers.base import StartRefused
+
+        if isinstance(usage_error, StartRefused):  # the line ends with the exact command that brings the arms back
+            from rodservo.commands.common import same_config_command
+
+            raise usage_error.with_home_command(same_config_command("home", args)) from None
         raise usage_error
     summary = dict(result.summary, run_log=str(log_path))
     if cleanup.failures:

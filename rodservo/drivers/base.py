@@ -173,7 +173,25 @@ class RobotDriver(ABC):
 
 class StartRefused(ConfigError):
     """An arm is not where a run may start (outside its box, away from start_pose, the grippers
-    too close or too far): refused before the first motion command. Exit code 2."""
+    too close or too far): refused before the first motion command. Exit code 2.
+
+    The line ends with what to do: `rodservo home` brings arms that are only away from
+    ``start_pose`` back there; arms outside a box, or grippers too close or too far, need the
+    pendant first (`needs_pendant`). A command names its own `rodservo home` line
+    (`with_home_command`: the config and overrides it was given)."""
+
+    def __init__(self, problem: str, needs_pendant: bool = False, home_command: str = "rodservo home"):
+        self.problem, self.needs_pendant, self.home_command = problem, bool(needs_pendant), home_command
+        if self.needs_pendant:
+            fix = (f"move the arms inside their workspace boxes, the gripper distance allowed, with the pendant, "
+                   f"then: {home_command}")
+        else:
+            fix = f"bring the arms back to their start_pose with: {home_command}"
+        super().__init__(f"{problem} (nothing moved); {fix}")
+
+    def with_home_command(self, home_command: str) -> "StartRefused":
+        """The same refusal, ending with `home_command` (the exact command line to run)."""
+        return StartRefused(self.problem, self.needs_pendant, home_command)
 
 
 @dataclass(frozen=True)
@@ -185,11 +203,11 @@ class EnvelopeCheck:
     detail: str
 
 
-def start_envelope(cfg, state: RobotState, limits: Limits) -> list[EnvelopeCheck]:
+def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = True) -> list[EnvelopeCheck]:
     """The start envelope of `state`, one check per line (the one function `rodservo check` and the
     loop's start both use): each arm's TCP inside its workspace box, near its ``start_pose``
-    (`START_TOLERANCE`), and the distance between the two grippers inside
-    ``robot.gripper_distance``."""
+    (`START_TOLERANCE`; not with `near_start` False: the way back there, `rodservo home`), and the
+    distance between the two grippers inside ``robot.gripper_distance``."""
     out = []
     poses = []
     for arm, a in zip(cfg.robot.arms, state.arms):
@@ -205,6 +223,8 @@ def start_envelope(cfg, state: RobotState, limits: Limits) -> list[EnvelopeCheck
         out.append(EnvelopeCheck(f"{label} pose inside its workspace", not outside,
                                  f"{shown}: {', '.join(outside)} outside [{list(arm.workspace_min)}, "
                                  f"{list(arm.workspace_max)}]" if outside else shown))
+        if not near_start:
+            continue
         off = pose - np.asarray(arm.start_pose, float)
         dist = float(np.hypot(off[0], off[1]))
         near = dist <= START_TOLERANCE[0] and abs(off[2]) <= START_TOLERANCE[1]
@@ -220,14 +240,15 @@ def start_envelope(cfg, state: RobotState, limits: Limits) -> list[EnvelopeCheck
     return out
 
 
-def refuse_outside_envelope(cfg, state: RobotState, limits: Limits) -> None:
+def refuse_outside_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = True) -> None:
     """StartRefused (one line: the first check that failed, and what to do) unless every arm is
-    inside the start envelope (`start_envelope`)."""
-    bad = [c for c in start_envelope(cfg, state, limits) if not c.ok]
+    inside the start envelope (`start_envelope`; `near_start` False: the box and the gripper
+    distance only)."""
+    bad = [c for c in start_envelope(cfg, state, limits, near_start) if not c.ok]
     if bad:
         more = f" (and {len(bad) - 1} more: rodservo check lists them)" if len(bad) > 1 else ""
-        raise StartRefused(f"refusing to start: {bad[0].what}: {bad[0].detail}{more}; move the arms to their "
-                           f"start_pose with the pendant, then start again (nothing moved)")
+        pendant = any("distance from start_pose" not in c.what for c in bad)
+        raise StartRefused(f"refusing to start: {bad[0].what}: {bad[0].detail}{more}", needs_pendant=pendant)
 
 
 @runtime_checkable

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from rodservo.config.schema import Config
+from rodservo.controller.control.homing import ReturnToStart  # noqa: F401 - the way back, shared with `rodservo home`
 from rodservo.controller.control.policy import HOLD_CAMERA, Policy, StepInfo
 from rodservo.errors import InputError, RodUnreachable
 from rodservo.sim.rod import RodSolveError as _RodSolveError
@@ -568,53 +569,6 @@ class CollectWalk(Policy):
     def result(self, index: int, seconds: float) -> ChunkResult:
         k = self.k
         return ChunkResult(index, self.cs[:k], self.ps[:k], self.ts[:k], self.skipped, self.reasons, seconds)
-
-
-class ReturnToStart(Policy):
-    """The end of a collection on the arms: every arm back to its ``start_pose`` (`MoveTo`: P
-    control at `speed`·saturation, then settle), through the one loop and its limits like the
-    walk, so that the next command that moves the arms (`rodservo run`) starts inside the start
-    envelope (`rodservo.drivers.base.start_envelope`) instead of being refused."""
-
-    name = "return"
-    holds_on = frozenset({HOLD_CAMERA})
-    needs_features = False
-
-    def __init__(self, cfg: Config, speed: float = 1.0):
-        from rodservo.controller.control.servo import MoveTo
-        from rodservo.drivers.base import START_TOLERANCE
-
-        self.home = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
-        self.sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
-        # arrived: a tenth of the start envelope's "near start_pose" on each axis (a real arm's pose is noisy)
-        tol = np.tile([START_TOLERANCE[0] / 10, START_TOLERANCE[0] / 10, START_TOLERANCE[1] / 10], len(cfg.robot.arms))
-        self.mover = MoveTo(self.home, self.sat, speed, tol=tol)
-        self._done = False
-
-    @property
-    def phase(self) -> str:
-        return "return to start_pose"
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    def outcome(self) -> tuple[str, str]:
-        return "completed", "the arms are back at their start_pose"
-
-    def time_limit_reason(self, seconds: float) -> str:
-        return f"the arms did not get back to their start_pose within {seconds:.0f} s"
-
-    def step(self, obs) -> tuple[np.ndarray, StepInfo]:
-        v, self._done = self.mover.command(obs.r)
-        return v, StepInfo("return", note="back to start_pose")
-
-    def seconds_from(self, cfg: Config, speed: float) -> float:
-        """A bound on the way back from anywhere in the boxes: twice the longest axis's travel at
-        `speed`·saturation, plus 10 s to settle."""
-        lo = np.concatenate([a.workspace_min for a in cfg.robot.arms]).astype(float)
-        hi = np.concatenate([a.workspace_max for a in cfg.robot.arms]).astype(float)
-        return float(2.0 * np.max((hi - lo) / (self.sat * speed)) + 10.0)
 
 
 def collect_on_arms(cfg: Config, todo: list[tuple[int, int]], *, seed: int, speed: float = 1.0,

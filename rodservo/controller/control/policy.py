@@ -68,6 +68,9 @@ class Policy:
     name: str = "policy"
     holds_on: frozenset = frozenset(HOLD_KINDS)
     needs_features: bool = True  # False: the observer stops at the centerline (no feature model)
+    # the loop's start check (rodservo.drivers.base.start_envelope) asks for the arms near start_pose;
+    # False only for the way back there (`rodservo.controller.control.homing.ReturnToStart`)
+    needs_start_pose: bool = True
     target = None  # the target shape (a `Target`: c̄*, s*) where the policy has one
     estimator = None  # the Jacobian estimator where the policy has one
     t3: float = float("nan")  # the shape error now, where the policy measures one
