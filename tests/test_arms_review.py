@@ -137,7 +137,7 @@ def test_the_start_envelope_is_checked_for_a_driver_without_its_own_limits():
     from rodservo.drivers.base import StartRefused
     from rodservo.drivers.registry import build_rig
     from rodservo.loop import Loop
-    from rodservo.learning.collect import ReturnToStart
+    from rodservo.learning.collect import CollectWalk
 
     cfg = Config()
     cfg.robot.driver = "fake"
@@ -151,7 +151,8 @@ def test_the_start_envelope_is_checked_for_a_driver_without_its_own_limits():
     rig.camera.connect()
     try:
         with pytest.raises(StartRefused, match="arm 'left' distance from start_pose: 30.0 mm"):
-            Loop(moved, rig.robot, rig.camera, ReturnToStart(moved), RealClock()).run(max_seconds=5)
+            Loop(moved, rig.robot, rig.camera, CollectWalk(moved, 5, np.random.default_rng(0)),
+                 RealClock()).run(max_seconds=5)
         assert not any(np.any(c != 0) for _, c in rig.robot.received("left")), "a motion command was sent"
     finally:
         rig.robot.disconnect()

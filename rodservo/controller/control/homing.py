@@ -36,9 +36,9 @@ class ReturnToStart(Policy):
         self.lo = np.concatenate([a.workspace_min for a in arms]).astype(float)
         self.hi = np.concatenate([a.workspace_max for a in arms]).astype(float)
         self.speed = float(speed)
-        # per axis: x and y each within arrive/sqrt(2), so that their distance is within `arrive`
-        xy = float(arrive[0]) / np.sqrt(2.0)
-        tol = np.tile([xy, xy, float(arrive[1])], len(arms))
+        # per axis half of `arrive` (x and y together then within 0.71 of it): a margin for the arm's
+        # last motion after the zero command, and for its pose noise
+        tol = np.tile([arrive[0] / 2, arrive[0] / 2, arrive[1] / 2], len(arms)).astype(float)
         self.mover = MoveTo(self.home, self.sat, self.speed, tol=tol)
         self._done = False
 
