@@ -618,7 +618,8 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, int]], *, seed: int, spee
                 raise KeyboardInterrupt
             if res.outcome != "completed":
                 raise Fault(f"collect: every sample is saved, but the arms did not get back to their start_pose: "
-                            f"{res.reason}; move them there with the pendant before `rodservo run`", "collect")
+                            f"{res.reason}; bring them back with `rodservo home` (the same --config) before "
+                            f"`rodservo run`", "collect")
     finally:
         try:
             rig.robot.stop(cfg.robot.stop_timeout_s)
