@@ -157,3 +157,39 @@ def test_home_on_the_simulator_and_the_fake_arms(tmp_path):
         p = _cli("home", "--driver", driver, cwd=tmp_path, timeout=120)
         assert p.returncode == 0, p.stderr[-2000:]
         assert "home: completed" in p.stderr and _last(p) == f"next: rodservo run --driver {driver}", p.stderr
+
+
+@needs_ur_rtde
+def test_a_signal_during_home_stops_the_arms_within_the_bound(make_pair, tmp_path):
+    """Ctrl-C (SIGINT) while `home` drives the arms: the loop stops them (no motion command
+    reaches a fake later than robot.stop_timeout_s after the signal), exit 1, one line; the arms
+    stay where they stopped, still."""
+    import signal
+
+    from test_arms_review import BOUND_S
+
+    start = _start_poses()
+    pair = make_pair(poses={"left": (0.37, 0.03, 0.2), "right": (0.33, -0.02, -0.15)})
+    p = subprocess.Popen([sys.executable, "-m", "rodservo.cli", "home", "--config", str(CONFIG), *IDEAL,
+                          *_hosts(pair), *WIDE], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=_env(), cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        while not _motion(pair, "left") and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.05)
+        assert _motion(pair, "left"), "home never moved the arms"
+        time.sleep(0.5)
+        t_sig = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert p.returncode == 1 and "Traceback" not in err, err[-3000:]
+    assert "home: interrupted: interrupted by SIGINT" in lines[-1], lines[-1]
+    for arm in ("left", "right"):
+        late = [r for r in _motion(pair, arm) if r["mono"] > t_sig + BOUND_S]
+        assert not late, (arm, late[:2])
+        assert pair[arm].status()["velocity"] == [0.0] * 6, arm
+    assert _off(pair, "left", start)[0] > 0.005  # stopped on the way, not at start_pose
