@@ -122,6 +122,7 @@ def test_collect_from_outside_the_start_envelope_is_refused_before_any_motion(ma
     assert p.returncode == 2, p.stderr[-3000:]
     last = [x for x in p.stderr.splitlines() if x.strip()][-1]
     assert "refusing to start: arm 'left' distance from start_pose" in last and "nothing moved" in last, last
+    assert f"start_pose with: rodservo home --config {CONFIG} --camera sim --arm-host" in last, last  # the exact command
     for arm in ("left", "right"):
         assert not [r for r in pair.commands(arm, "speedL") if any(r["xd"])], f"arm '{arm}' received a motion command"
         assert "stopScript" in [c["name"] for c in pair.commands(arm)], arm

@@ -6,6 +6,7 @@ commands as real arms do, and record every command with its CLOCK_MONOTONIC time
 from __future__ import annotations
 
 import math
+import os
 import shlex
 import subprocess
 import sys
@@ -193,3 +194,22 @@ def test_a_signal_during_home_stops_the_arms_within_the_bound(make_pair, tmp_pat
         assert not late, (arm, late[:2])
         assert pair[arm].status()["velocity"] == [0.0] * 6, arm
     assert _off(pair, "left", start)[0] > 0.005  # stopped on the way, not at start_pose
+
+
+@needs_ur_rtde
+def test_home_on_arms_another_process_holds_is_refused(make_pair, tmp_path):
+    """`home` takes each arm's ownership lock like `run` (the driver's connect): held arms are
+    exit 2, one line naming the holder; nothing reaches either controller."""
+    from rodservo.drivers import ownership
+
+    pair = make_pair(poses={"left": (0.37, 0.03, 0.2), "right": (0.33, -0.02, -0.15)})
+    held = ownership.acquire({"left": (pair.hosts["left"], {pair.hosts["left"]})})
+    try:
+        p = _cli("home", "--config", str(CONFIG), *IDEAL, *_hosts(pair), *WIDE, cwd=tmp_path, timeout=120)
+    finally:
+        ownership.release(held)
+    last = _last(p)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr[-3000:]
+    assert f"arm 'left' (controller {pair.hosts['left']}): in use by process {os.getpid()}" in last, last
+    for arm in ("left", "right"):
+        assert not pair[arm].records("script") and not pair.commands(arm), arm

@@ -57,7 +57,7 @@ def run(args) -> int:
 def _home(args, cfg, clock, stop) -> int:
     """Connect, return to start_pose, stop, disconnect: one guarded exit (every way out stops the
     arms once they were connected, then disconnects, each step guarded)."""
-    from rodservo.commands.run import _Cleanup
+    from rodservo.commands.run import _Cleanup, connect_devices
     from rodservo.controller.control.homing import ReturnToStart
     from rodservo.drivers.base import StartRefused
     from rodservo.drivers.registry import build_rig
@@ -83,11 +83,7 @@ def _home(args, cfg, clock, stop) -> int:
         cleanup.add("disconnect the arms", robot.disconnect)
         cleanup.add("close the camera", camera.disconnect)
         connected = True  # from the first connect attempt on, the arms are stopped on the way out
-        robot.abort = lambda: stop.requested  # a connect that waits for a controller gives up on a signal
-        robot.connect()
-        stop.check()
-        camera.connect()
-        stop.check()
+        connect_devices(robot, camera, stop)
         loop = Loop(cfg, robot, camera, policy, clock, extractor=extractor, pose_tap=rig.pose_tap, stop=stop)
         result = loop.run(max_seconds=bound)  # StartRefused (exit 2) outside a box, before any motion
         r = _where(robot)

@@ -172,6 +172,16 @@ class _Cleanup:
                 self.failures.append(f"{name}: {exc.__class__.__name__}: {exc}")
 
 
+def connect_devices(robot, camera, stop) -> None:
+    """The arms, then the camera, a stop request checked after each (`Interrupted`); a connect that
+    waits for a controller gives up on a signal."""
+    robot.abort = lambda: stop.requested
+    robot.connect()
+    stop.check()
+    camera.connect()
+    stop.check()
+
+
 def run(args) -> int:
     from rodservo.clock import RealClock, SimClock
     from rodservo.loop import StopRequest, install_signal_handlers
@@ -252,11 +262,7 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
         if viewer is not None:
             cleanup.add("viewer", viewer.close)
         connected = True  # from the first connect attempt on, the arms are stopped on the way out
-        robot.abort = lambda: stop.requested  # a connect that waits for a controller gives up on a signal
-        robot.connect()
-        stop.check()
-        camera.connect()
-        stop.check()
+        connect_devices(robot, camera, stop)
         status.start()
         result = loop.run(max_seconds)
     except Interrupted as exc:
