@@ -78,6 +78,7 @@ def test_after_a_converged_run_home_brings_the_arms_back_and_run_starts_again(ma
     assert _last(p) == "next: " + _expected("run", pair), p.stderr[-2000:]
     assert "home: completed: the arms are back at their start_pose" in p.stderr, p.stderr[-2000:]
     assert "robots stopped True" in p.stderr, p.stderr[-2000:]
+    print([x for x in p.stderr.splitlines() if x.startswith("home: ")][-1])
     for arm in ("left", "right"):
         sent = pair.commands(arm, "speedL", since=t_home)
         assert _motion(pair, arm, t_home), f"home did not move arm '{arm}'"
