@@ -122,6 +122,7 @@ def test_collect_from_outside_the_start_envelope_is_refused_before_any_motion(ma
     assert p.returncode == 2, p.stderr[-3000:]
     last = [x for x in p.stderr.splitlines() if x.strip()][-1]
     assert "refusing to start: arm 'left' distance from start_pose" in last and "nothing moved" in last, last
+    assert f"start_pose with: rodservo home --config {CONFIG} --camera sim --arm-host" in last, last  # the exact command
     for arm in ("left", "right"):
         assert not [r for r in pair.commands(arm, "speedL") if any(r["xd"])], f"arm '{arm}' received a motion command"
         assert "stopScript" in [c["name"] for c in pair.commands(arm)], arm
@@ -137,7 +138,7 @@ def test_the_start_envelope_is_checked_for_a_driver_without_its_own_limits():
     from rodservo.drivers.base import StartRefused
     from rodservo.drivers.registry import build_rig
     from rodservo.loop import Loop
-    from rodservo.learning.collect import ReturnToStart
+    from rodservo.learning.collect import CollectWalk
 
     cfg = Config()
     cfg.robot.driver = "fake"
@@ -151,7 +152,8 @@ def test_the_start_envelope_is_checked_for_a_driver_without_its_own_limits():
     rig.camera.connect()
     try:
         with pytest.raises(StartRefused, match="arm 'left' distance from start_pose: 30.0 mm"):
-            Loop(moved, rig.robot, rig.camera, ReturnToStart(moved), RealClock()).run(max_seconds=5)
+            Loop(moved, rig.robot, rig.camera, CollectWalk(moved, 5, np.random.default_rng(0)),
+                 RealClock()).run(max_seconds=5)
         assert not any(np.any(c != 0) for _, c in rig.robot.received("left")), "a motion command was sent"
     finally:
         rig.robot.disconnect()

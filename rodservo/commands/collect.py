@@ -5,7 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, integer, load_with_overrides, number, output_folder, seed
+from rodservo.commands.common import (add_config_arguments, integer, load_with_overrides, number, output_folder,
+                                     same_config_command, seed)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +56,7 @@ def run(args) -> int:
 
     from rodservo.commands.common import overrun_advice
     from rodservo.errors import Fault
+    from rodservo.drivers.base import StartRefused
 
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:
@@ -63,6 +65,8 @@ def run(args) -> int:
                                 resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
                                 record_every=args.record_every, show_progress=not args.no_progress,
                                 on_chunk=viewer.samples if viewer else None)
+    except StartRefused as exc:  # the line ends with the exact command that brings the arms back
+        raise exc.with_home_command(same_config_command("home", args)) from None
     except Fault as exc:  # the arms are stopped; what was measured before the stop is on disk
         print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
         advice = overrun_advice(str(exc), cfg, sim_time_option=False)

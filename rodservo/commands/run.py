@@ -178,6 +178,19 @@ class _Cleanup:
                 self.failures.append(f"{name}: {exc.__class__.__name__}: {exc}")
 
 
+def connect_devices(robot, camera, stop, *, starting=None, arms: str = "", camera_name: str = "") -> None:
+    """The arms, then the camera, a stop request checked after each (`Interrupted`); a connect that
+    waits for a controller gives up on a signal. `starting(text)`: told each step (the status display)."""
+    say = starting or (lambda text: None)
+    robot.abort = lambda: stop.requested
+    say(f"connecting the arms ({arms})" if arms else "connecting the arms")
+    robot.connect()
+    stop.check()
+    say(f"opening the camera ({camera_name})" if camera_name else "opening the camera")
+    camera.connect()
+    stop.check()
+
+
 def run(args) -> int:
     from rodservo.clock import RealClock, SimClock
     from rodservo.loop import StopRequest, install_signal_handlers
@@ -265,13 +278,8 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
         if viewer is not None:
             cleanup.add("viewer", viewer.close)
         connected = True  # from the first connect attempt on, the arms are stopped on the way out
-        robot.abort = lambda: stop.requested  # a connect that waits for a controller gives up on a signal
-        board.starting(f"connecting the arms ({cfg.robot.driver}: {', '.join(a.name for a in cfg.robot.arms)})")
-        robot.connect()
-        stop.check()
-        board.starting(f"opening the camera ({cfg.camera.driver})")
-        camera.connect()
-        stop.check()
+        connect_devices(robot, camera, stop, starting=board.starting,
+                        arms=f"{cfg.robot.driver}: {', '.join(a.name for a in cfg.robot.arms)}", camera_name=cfg.camera.driver)
         board.starting("first cycle")
         result = loop.run(max_seconds)
     except Interrupted as exc:
@@ -302,6 +310,12 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     if usage_error is not None:
         if not connected:  # refused before the arms were even connected: no run folder left behind
             _remove_refused_run(log_path)
+        from rodservo.drivers.base import StartRefused
+
+        if isinstance(usage_error, StartRefused):  # the line ends with the exact command that brings the arms back
+            from rodservo.commands.common import same_config_command
+
+            raise usage_error.with_home_command(same_config_command("home", args)) from None
         raise usage_error
     summary = dict(result.summary, run_log=str(log_path))
     if cleanup.failures:
