@@ -345,7 +345,6 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
     return cfg
 
 
-<<<<<<< HEAD
 def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
     """What to do after a stop on loop overruns (a busy PC starved the fixed-rate loop), in one line;
     '' for other stops. `sim_time_option`: the command has --sim-time (run)."""
@@ -366,7 +365,8 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
     if cfg.camera.driver == "sim" and sim_time_option:  # (not for a collection: it is another camera)
         tips.append("--set camera.sim.preset=ideal renders cheaper frames (the exact rod, no webcam effects)")
     return "the PC did not keep up with the loop: " + "; ".join(tips)
-=======
+
+
 def same_config_command(command: str, args) -> str:
     """The command line of `rodservo <command>` with the same config and overrides as `args`
     (--config, --driver, --camera, --arm-host, --set), quoted for a shell: the exact next command a
@@ -384,4 +384,3 @@ def same_config_command(command: str, args) -> str:
     for item in getattr(args, "overrides", None) or []:
         words += ["--set", item]
     return " ".join(shlex.quote(w) for w in words)
->>>>>>> home
