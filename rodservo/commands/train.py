@@ -5,12 +5,13 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset folder written by 'rodservo collect'")
+    parser.add_argument("--data", help="dataset folder written by 'rodservo collect' (not with --from-sim)")
     parser.add_argument("--out", required=True, help="model file to write (.pt)")
     parser.add_argument("--features", choices=["dae", "pca"], default="dae", help="model kind (default dae)")
     parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
     parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
-    parser.add_argument("--epochs", type=int, default=300, help="most epochs (early stopping ends sooner; default 300)")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help="most epochs (early stopping ends sooner; default 300, 40 with --from-sim, 60 with --init)")
     parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
                         help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
                              "or halved when validation stalls")
@@ -18,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", default="1200,160,128,64",
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
     parser.add_argument("--batch-size", type=int, default=500, help="mini-batch (paper: 500)")
-    parser.add_argument("--lr", type=float, default=1e-3, help="Adam initial learning rate (paper: 0.001)")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="Adam initial learning rate (paper and default: 0.001; 3e-4 with --init)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
                         help="batch-norm after each hidden layer (paper's experiment; default on)")
     from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
@@ -36,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed: same data + seed → same model")
     parser.add_argument("--samples", type=int, default=None, help="use only the first this many samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help="stop training after this long (best weights kept; default none, 2.4 with --from-sim)")
     parser.add_argument("--config", help="check the data against this config (N, image size) before training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
@@ -45,6 +48,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-only", metavar="MODEL",
                         help="train nothing: fit the Jacobian prior on --data for the model file MODEL and write "
                              "MODEL with it to --out (the weights stay bit-identical)")
+    parser.add_argument("--from-sim", action="store_true",
+                        help="no data, no arm motion: train the DAE on simulated shapes of the rod measured in the "
+                             "frame (--rod-length-px, else perception.expected_length_px, else one frame of the "
+                             "config's camera), the camera's placement, tilt and lens randomised; --config gives the "
+                             "rod's length in metres, the workspace and the gripper-distance limits")
+    parser.add_argument("--rod-length-px", type=float, default=None,
+                        help="with --from-sim: the rod's length in the image [px] (rodservo snapshot --tune prints it)")
+    parser.add_argument("--init", metavar="MODEL",
+                        help="with --data: fine-tune this DAE model file (e.g. one made --from-sim) on the data "
+                             "instead of training from scratch (lr default 3e-4); the data also gives the prior")
 
 
 def run(args) -> int:
@@ -55,6 +68,10 @@ def run(args) -> int:
     from rodservo.learning.dataset import load_dataset
     from rodservo.learning.train import TrainSettings, fit_pca
 
+    if args.from_sim == bool(args.data):
+        raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
+    if args.epochs is None:
+        args.epochs = 40 if args.from_sim else (60 if args.init else 300)
     p = args.p if args.p is not None else (args.k if args.k is not None else 6)
     if args.p is not None and args.k is not None and args.p != args.k:
         raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
@@ -62,7 +79,7 @@ def run(args) -> int:
         raise InputError(f"--p: {p} is not allowed; expected 1..64")
     if not args.whiten_floor_px > 0:
         raise InputError(f"--whiten-floor-px: {args.whiten_floor_px} is not allowed; expected > 0")
-    if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or args.lr <= 0:
+    if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or (args.lr is not None and args.lr <= 0):
         raise InputError("--epochs >= 1, --batch-size >= 2, 0 <= --val-fraction < 0.9 and --lr > 0 are required")
     try:
         hidden = tuple(int(h) for h in args.hidden.split(","))
@@ -70,6 +87,8 @@ def run(args) -> int:
         hidden = ()
     if not hidden or min(hidden) < 1:
         raise InputError(f"--hidden: {args.hidden!r} is not allowed; expected sizes like 1200,160,128,64")
+    if args.from_sim:
+        return _from_sim(args, p, hidden)
     t0 = time.perf_counter()
     ds = load_dataset(args.data, limit=args.samples)
     cfg = None
@@ -95,11 +114,13 @@ def run(args) -> int:
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
         return 0
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
-                             lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
+                             lr=args.lr or 1e-3, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
                              normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
                              max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    if args.init:
+        return _fine_tune(args, ds, settings, meta, cfg)
     res = _train_with_bar(ds.centerlines, settings, meta, not args.no_progress)
     save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
     m = res.model.meta
@@ -167,3 +188,84 @@ def _train_with_bar(c, settings, meta, show):
             bar.update(task, completed=epoch, tr=f"{tr:.3f}", va=f"{va:.3f}", lr=f"{lr:.0e}")
 
         return train_dae(c, settings, meta, progress)
+
+
+def _from_sim(args, p, hidden) -> int:
+    """--from-sim: simulate the measured rod's shapes and train the DAE on them (no arm motion)."""
+    import sys
+    import time
+
+    from rodservo.config import load_config
+    from rodservo.errors import InputError
+    from rodservo.learning import from_sim
+    from rodservo.learning.train import TrainSettings
+    from rodservo.models import save_feature_map
+
+    if args.features != "dae" or args.init or args.prior_only:
+        raise InputError("--from-sim trains a DAE from scratch; --features pca, --init and --prior-only need --data")
+    t_start = time.perf_counter()
+    cfg = load_config(args.config or "sim.yaml")
+    length, where = from_sim.rod_length_px_for(cfg, args.rod_length_px)
+    width = cfg.perception.expected_width_px
+    if length is None:
+        length, width = from_sim.measure_rod(cfg)
+        where = f"measured in the first frames of camera '{cfg.camera.driver}'"
+    from_sim.check_length(cfg, length)
+    samples = args.samples or from_sim.DEFAULT_SAMPLES
+    print(f"from-sim: rod {length:.1f} px long in the image ({where}), {cfg.rod.length:g} m (rod.length): "
+          f"{length / cfg.rod.length:.0f} px/m; {samples} simulated shapes in the workspace and gripper-distance "
+          f"limits of {args.config or 'sim.yaml'}", flush=True)
+    t0 = time.perf_counter()
+    done = [0]
+
+    def sim_line(k):
+        done[0] += k
+        if not args.no_progress and done[0] % 5000 == 0:
+            print(f"simulate: {done[0]}/{samples} shapes ({time.perf_counter() - t0:.1f} s)", flush=True)
+
+    c, _, meta = from_sim.training_set(cfg, length, samples=samples, seed=args.seed, length_from=where,
+                                       rod_width_px=width, progress=sim_line)
+    print(f"simulate: {len(c)} shapes, camera and pipeline randomised, in {time.perf_counter() - t0:.1f} s",
+          flush=True)
+    settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs,
+                             batch_size=args.batch_size, lr=args.lr or 1e-3, val_fraction=args.val_fraction,
+                             patience=args.patience, schedule=args.schedule, seed=args.seed, device=args.device,
+                             threads=args.threads, storage_dtype="float16" if args.float16 else "float32",
+                             normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
+                             max_seconds=(args.max_minutes if args.max_minutes else 2.4) * 60)
+    meta["data"] = "simulation"
+    res = _train_with_bar(c, settings, meta, not args.no_progress)
+    save_feature_map(res.model, args.out)
+    m = res.model.meta
+    print(f"DAE p = {p} from simulation: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); "
+          f"validation mean per-point error {m['val_mean_px']:.3f} px (p95 {m['val_p95_px']:.3f}, "
+          f"p99 {m['val_p99_px']:.3f}); total {time.perf_counter() - t_start:.1f} s → {args.out}")
+    conf = f" --config {args.config}" if args.config else ""
+    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 by exploration: no arm data yet; "
+          f"later a short 'rodservo collect' and 'rodservo train --data DIR --init {args.out}' refine it)",
+          file=sys.stderr)
+    return 0
+
+
+def _fine_tune(args, ds, settings, meta, cfg) -> int:
+    """--init MODEL: refine MODEL on the data (and fit the data's Jacobian prior)."""
+    import dataclasses
+
+    from rodservo.errors import InputError
+    from rodservo.learning.train import fine_tune_dae
+    from rodservo.models import load_feature_map, save_feature_map
+
+    fm = load_feature_map(args.init)
+    if fm.kind != "dae":
+        raise InputError(f"--init {args.init}: a {fm.kind!r} model; only a DAE can be fine-tuned")
+    if args.p is not None and args.p != fm.p:
+        raise InputError(f"--init {args.init}: the model has p = {fm.p}, --p asks for {args.p}")
+    settings = dataclasses.replace(settings, lr=args.lr or 3e-4)
+    res = fine_tune_dae(fm, ds.centerlines, settings, meta)
+    save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
+    m = res.model.meta
+    ft = m["fine_tuned"]
+    print(f"fine-tuned {args.init} on {len(ds)} samples: {ft['epochs_run']} epochs in {res.seconds:.1f} s "
+          f"({res.stopped}); validation RMS {ft['val_rms_px_before']:.3f} → {m['val_rms_px']:.3f} px, mean per-point "
+          f"error {m['val_mean_px']:.3f} px (p99 {m['val_p99_px']:.3f}) → {args.out}")
+    return 0

@@ -265,3 +265,106 @@ def _val_stats(fm, c_val: np.ndarray) -> None:
     e = fm.reconstruction_error(c_val)
     fm.meta.update({"val_mean_px": float(e.mean()), "val_p95_px": float(np.percentile(e, 95)),
                     "val_p99_px": float(np.percentile(e, 99)), "val_max_px": float(e.max())})
+
+
+def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSettings, meta: dict | None = None,
+                  progress=None) -> TrainResult:
+    """Refine a trained DAE (e.g. one made in simulation, `rodservo.learning.from_sim`) on (M, N, 2)
+    centerlines of the rig: the model's own layers (batch-norm already folded) as a plain MLP, trained
+    from its weights with Adam (`settings.lr`, cosine to `min_lr`) on the same block split, the loss
+    whitened on the new data's principal axes (floor `whiten_floor_px`) as `train_dae` does, the best
+    validation epoch kept. The architecture, p and normalisation of `fm` stay; its meta is carried
+    over with ``fine_tuned`` added."""
+    import torch
+    import torch.nn as nn
+
+    s = settings
+    c = np.asarray(centerlines, dtype=np.float64)
+    m, n_points = len(c), c.shape[1]
+    if n_points != fm.n_points:
+        raise InputError(f"fine-tune: data has N = {n_points} points, the model N = {fm.n_points}")
+    x_all = c.reshape(m, -1)
+    tr, va = split_blocks(m, s.val_fraction, s.seed)
+    _, P, _ = whitening(x_all[tr], s.whiten_floor_px)
+    old_threads = torch.get_num_threads()
+    if s.threads:
+        torch.set_num_threads(int(s.threads))
+    try:
+        torch.manual_seed(s.seed)
+        gen = torch.Generator().manual_seed(int(s.seed))
+
+        def mlp(layers):
+            mods = []
+            for i, (w, b) in enumerate(layers):
+                lin = nn.Linear(w.shape[0], w.shape[1])
+                with torch.no_grad():
+                    lin.weight.copy_(torch.as_tensor(np.asarray(w, np.float32).T))
+                    lin.bias.copy_(torch.as_tensor(np.asarray(b, np.float32)))
+                mods.append(lin)
+                if i < len(layers) - 1:
+                    mods.append(nn.ReLU())
+            return nn.Sequential(*mods)
+
+        enc, dec = mlp(fm.enc), mlp(fm.dec)
+        model = nn.Sequential(enc, dec)
+        xn = torch.as_tensor((x_all - fm.mean) / fm.scale, dtype=torch.float32)
+        Pt = torch.as_tensor(P * fm.scale, dtype=torch.float32)  # normalised error → whitened error
+        to_px = float(fm.scale)
+        x_tr, x_va = xn[torch.as_tensor(tr)], (xn[torch.as_tensor(va)] if len(va) else xn[torch.as_tensor(tr)])
+        opt = torch.optim.Adam(model.parameters(), lr=s.lr)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs), eta_min=s.min_lr)
+
+        def val_px() -> float:
+            with torch.inference_mode():
+                return float(torch.sqrt(torch.mean((model(x_va) - x_va) ** 2))) * to_px
+
+        before = val_px()
+        best = (before, 0, copy.deepcopy(model.state_dict()))
+        history, t0, stopped = [], time.perf_counter(), "epochs"
+        for epoch in range(1, s.epochs + 1):
+            perm = torch.randperm(len(x_tr), generator=gen)
+            total = 0.0
+            for i in range(0, len(perm), s.batch_size):
+                xb = x_tr[perm[i:i + s.batch_size]]
+                diff = model(xb) - xb
+                loss = torch.mean((diff @ Pt) ** 2)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += float(torch.sum(diff.detach() ** 2))
+            sched.step()
+            train_px = float(np.sqrt(total / max(len(x_tr) * x_tr.shape[1], 1))) * to_px
+            v = val_px()
+            history.append((epoch, train_px, v, opt.param_groups[0]["lr"]))
+            if v < best[0] * (1 - 1e-4):
+                best = (v, epoch, copy.deepcopy(model.state_dict()))
+            if progress is not None:
+                progress(epoch, s.epochs, train_px, v, opt.param_groups[0]["lr"])
+            if epoch - best[1] >= s.patience:
+                stopped = f"early stop (no validation gain for {s.patience} epochs)"
+                break
+            if s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds:
+                stopped = f"time limit {s.max_seconds:g} s"
+                break
+        seconds = time.perf_counter() - t0
+        model.load_state_dict(best[2])
+    finally:
+        torch.set_num_threads(old_threads)
+
+    def layers(seq):
+        return [(mod.weight.detach().double().numpy().T.copy(), mod.bias.detach().double().numpy().copy())
+                for mod in seq if isinstance(mod, nn.Linear)]
+
+    out_meta = dict(fm.meta)
+    out_meta.update(dict(meta or {}))
+    out_meta["fine_tuned"] = {"from_data_hash": fm.meta.get("data_hash"), "from_source": fm.meta.get("source"),
+                              "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va)),
+                              "epochs_run": len(history), "best_epoch": int(best[1]), "lr": float(s.lr),
+                              "seconds": round(seconds, 2), "stopped": stopped,
+                              "val_rms_px_before": float(before)}
+    out_meta.update({"data_hash": data_hash(x_all), "val_rms_px": float(best[0]), "storage_dtype": "float32",
+                     "train_seconds": round(seconds, 2), "epochs_run": len(history), "best_epoch": int(best[1]),
+                     "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va))})
+    out = DAEFeatures(fm.mean, fm.scale, layers(enc), layers(dec), out_meta)
+    _val_stats(out, c[va] if len(va) else c[tr])
+    return TrainResult(out, history, int(best[1]), seconds, stopped)
