@@ -31,6 +31,9 @@ def add_arguments(p):
     p.add_argument("--estimators", default="r1,sr1,dfp,bfgs", help="comma-separated estimators")
     p.add_argument("--max-seconds", type=float, default=60.0, help="time limit per target (simulated seconds)")
     p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
+    p.add_argument("--success-from", choices=["servo", "work"], default="servo",
+                   help="success counts the time from the start of servoing (the paper's, default) or from the start "
+                        "of work on the target (exploration included)")
     p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
 
 
@@ -94,7 +97,10 @@ def run(args) -> int:
     console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed}), features "
                   f"{cfg.features.kind} p={features.p}, perception {cfg.perception.source}, "
                   f"T3 threshold {cfg.convergence.t3_px} px held {cfg.convergence.hold_s} s, "
-                  f"success = converged within {args.ratio_limit:g}× the saturation bound")
+                  f"success = converged within {args.ratio_limit:g}× the saturation bound (counted from the start of "
+                  f"{'work' if args.success_from == 'work' else 'servoing'}); model {cfg.features.model or 'packaged'}"
+                  f"{' (from simulation)' if features.meta.get('source') == 'simulation' else ''}, J0 "
+                  f"{'from its prior' if prior is not None else 'by exploration'}")
     results = {}
     t_wall = time.perf_counter()
     for kind in kinds:
@@ -106,7 +112,8 @@ def run(args) -> int:
             r["work_ratio"] = None if r["work_s"] is None else r["work_s"] / bound
             J0 = r.pop("J0")
             r["j0_error"] = None if J0 is None else float(np.linalg.norm(J0 - J_home) / np.linalg.norm(J_home))
-            r["success"] = r["outcome"] == "converged" and r["ratio"] is not None and r["ratio"] <= args.ratio_limit
+            counted = r["work_ratio"] if args.success_from == "work" else r["ratio"]
+            r["success"] = r["outcome"] == "converged" and counted is not None and counted <= args.ratio_limit
             rows.append(r)
         results[kind] = rows
     table = Table(title="Table II (simulation, dual arm, 30 Hz)")

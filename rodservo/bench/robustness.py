@@ -95,6 +95,13 @@ def add_arguments(p):
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: the CPU count)")
     p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
     p.add_argument("--out", metavar="DIR", default="bench_out/robustness", help="heat map and JSON go here")
+    p.add_argument("--from-sim", action="store_true",
+                   help="every cell with a DAE made in simulation for the rod measured in that cell's first frame "
+                        "(rodservo train --from-sim: its length and placement from the frame, rod.length from the "
+                        "cell's config), J0 by exploration; the models are kept in DIR/from_sim/ and reused")
+    p.add_argument("--from-sim-samples", type=int, default=20000, help="--from-sim: simulated shapes per model")
+    p.add_argument("--from-sim-epochs", type=int, default=40, help="--from-sim: most epochs per model")
+    p.add_argument("--from-sim-minutes", type=float, default=2.4, help="--from-sim: training time limit per model")
 
 
 def cell_config(base, changes: dict):
@@ -141,6 +148,67 @@ def perceived_target(cfg, pose: np.ndarray, features, frames: int = 5):
         return None, truth
     c = np.mean(cs, axis=0)
     return Target(c, np.asarray(features.encode(c), float), np.asarray(pose, float)), np.asarray(truth, float)
+
+
+def first_frame(cfg, frames: int = 5) -> np.ndarray | None:
+    """The mean valid centerline of the rig's first frames at the arms' start poses (what
+    `rodservo train --from-sim` measures the rod in), or None."""
+    from rodservo.clock import SimClock
+    from rodservo.drivers.camera_sim import SimCamera
+    from rodservo.session import home_pose, make_extractor
+    from rodservo.sim.world import SimWorld
+
+    world = SimWorld(cfg)
+    world.reset()
+    home = home_pose(cfg)
+    world.rod_points(home)
+    clock = SimClock()
+    cam = SimCamera(cfg, world, lambda: home, clock, render=True)
+    pipe = make_extractor(cfg)
+    cam.connect()
+    cs, last = [], None
+    for _ in range(int(3 * cfg.camera.fps)):
+        clock.advance(1.0 / cfg.camera.fps)
+        f = cam.read_latest()
+        if f is None or f.index == last:
+            continue
+        last = f.index
+        res = pipe.extract(f.image)
+        if res.valid:
+            cs.append(np.asarray(res.points, float))
+        if len(cs) >= frames:
+            break
+    return np.mean(cs, axis=0) if cs else None
+
+
+def from_sim_model(cfg, label: str, out: Path, args):
+    """The from-sim DAE for the cell's rig (made once, kept in out/from_sim/)."""
+    import hashlib
+
+    from rodservo.errors import InputError
+    from rodservo.learning import from_sim
+    from rodservo.learning.train import TrainSettings, train_dae
+    from rodservo.models import load_for_config, save_feature_map
+    from rodservo.sim.shapes_from_sim import arc_length_px
+
+    first = first_frame(dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source="image")))
+    if first is None:
+        raise InputError(f"bench robustness --from-sim: cell {label!r}: no valid centerline in the first frames")
+    length = arc_length_px(first)
+    key = hashlib.sha256(f"{label}|{length:.3f}|{args.from_sim_samples}|{args.from_sim_epochs}|"
+                         f"{args.from_sim_minutes}|{cfg.rod.length}".encode()).hexdigest()[:10]
+    path = out / "from_sim" / f"{key}.pt"
+    if not path.is_file():
+        t0 = time.perf_counter()
+        c, _, meta = from_sim.training_set(cfg, length, samples=args.from_sim_samples, length_from="first frame",
+                                           placement=from_sim.placement_from_frame(cfg, first))
+        res = train_dae(c, TrainSettings(p=cfg.features.p, epochs=args.from_sim_epochs,
+                                         max_seconds=args.from_sim_minutes * 60), meta)
+        save_feature_map(res.model, path)
+        print(f"from-sim model for {label!r}: rod {length:.1f} px in the first frame, rod.length {cfg.rod.length:g} m; "
+              f"{res.model.meta['epochs_run']} epochs, validation mean {res.model.meta['val_mean_px']:.2f} px, "
+              f"{time.perf_counter() - t0:.0f} s → {path}", flush=True)
+    return load_for_config(path, cfg)
 
 
 def run_cell(job) -> dict:
@@ -270,7 +338,8 @@ def run(args) -> int:
     for _, label, changes in cells:  # the same seeded targets in every cell (drawn within the cell's limits)
         rng = np.random.default_rng(args.seed)
         cfg = cell_config(base, changes)
-        jobs += [(base, features, label, changes, random_reachable_pose(cfg, rng), kinds, args.ratio_limit)
+        fm = from_sim_model(cfg, label, Path(args.out), args) if args.from_sim else features
+        jobs += [(base, fm, label, changes, random_reachable_pose(cfg, rng), kinds, args.ratio_limit)
                  for _ in range(args.targets)]
     workers = max(1, args.workers or os.cpu_count() or 1)
     console = Console(width=200)

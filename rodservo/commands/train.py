@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+DEFAULT_HIDDEN_ARG = "1200,160,128,64"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", help="dataset folder written by 'rodservo collect' (not with --from-sim)")
@@ -16,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
                              "or halved when validation stalls")
     parser.add_argument("--patience", type=int, default=25, help="epochs without validation gain before stopping")
-    parser.add_argument("--hidden", default="1200,160,128,64",
+    parser.add_argument("--hidden", default=DEFAULT_HIDDEN_ARG,
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
     parser.add_argument("--batch-size", type=int, default=500, help="mini-batch (paper: 500)")
     parser.add_argument("--lr", type=float, default=None,
@@ -71,7 +73,7 @@ def run(args) -> int:
     if args.from_sim == bool(args.data):
         raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
     if args.epochs is None:
-        args.epochs = 40 if args.from_sim else (60 if args.init else 300)
+        args.epochs = 30 if args.from_sim else (60 if args.init else 300)
     p = args.p if args.p is not None else (args.k if args.k is not None else 6)
     if args.p is not None and args.k is not None and args.p != args.k:
         raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
@@ -164,11 +166,13 @@ def _prior_only(args, ds, cfg) -> int:
     return 0
 
 
-def _train_with_bar(c, settings, meta, show):
-    from rodservo.learning.train import train_dae
-
+def _train_with_bar(c, settings, meta, show, init=None):
+    import functools
     import sys
 
+    from rodservo.learning.from_sim import train_on
+
+    train_dae = functools.partial(train_on, init=init)  # from scratch, or from init's weights
     if not show:
         return train_dae(c, settings, meta)
     if not sys.stdout.isatty():  # a log file: a line every 10 epochs
@@ -176,7 +180,7 @@ def _train_with_bar(c, settings, meta, show):
             if epoch % 10 == 0 or epoch == 1:
                 print(f"epoch {epoch}/{epochs}: train {tr:.3f} px, val {va:.3f} px (RMS), lr {lr:.0e}", flush=True)
 
-        return train_dae(c, settings, meta, line)
+        return train_dae(c, settings, meta, progress=line)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     with Progress(TextColumn("[bold]train DAE"), BarColumn(), MofNCompleteColumn(), TextColumn("epochs"),
@@ -187,7 +191,7 @@ def _train_with_bar(c, settings, meta, show):
         def progress(epoch, epochs, tr, va, lr):
             bar.update(task, completed=epoch, tr=f"{tr:.3f}", va=f"{va:.3f}", lr=f"{lr:.0e}")
 
-        return train_dae(c, settings, meta, progress)
+        return train_dae(c, settings, meta, progress=progress)
 
 
 def _from_sim(args, p, hidden) -> int:
@@ -201,14 +205,15 @@ def _from_sim(args, p, hidden) -> int:
     from rodservo.learning.train import TrainSettings
     from rodservo.models import save_feature_map
 
-    if args.features != "dae" or args.init or args.prior_only:
-        raise InputError("--from-sim trains a DAE from scratch; --features pca, --init and --prior-only need --data")
+    if args.features != "dae" or args.prior_only:
+        raise InputError("--from-sim trains a DAE; --features pca and --prior-only need --data")
     t_start = time.perf_counter()
     cfg = load_config(args.config or "sim.yaml")
     length, where = from_sim.rod_length_px_for(cfg, args.rod_length_px)
-    width = cfg.perception.expected_width_px
+    width, placement = cfg.perception.expected_width_px, None
     if length is None:
-        length, width = from_sim.measure_rod(cfg)
+        length, width, first = from_sim.measure_rod(cfg)
+        placement = from_sim.placement_from_frame(cfg, first)
         where = f"measured in the first frames of camera '{cfg.camera.driver}'"
     from_sim.check_length(cfg, length)
     samples = args.samples or from_sim.DEFAULT_SAMPLES
@@ -224,17 +229,28 @@ def _from_sim(args, p, hidden) -> int:
             print(f"simulate: {done[0]}/{samples} shapes ({time.perf_counter() - t0:.1f} s)", flush=True)
 
     c, _, meta = from_sim.training_set(cfg, length, samples=samples, seed=args.seed, length_from=where,
-                                       rod_width_px=width, progress=sim_line)
-    print(f"simulate: {len(c)} shapes, camera and pipeline randomised, in {time.perf_counter() - t0:.1f} s",
-          flush=True)
+                                       rod_width_px=width, progress=sim_line, placement=placement)
+    fs = meta["from_sim"]
+    print(f"simulate: {len(c)} shapes, camera and pipeline randomised, in {time.perf_counter() - t0:.1f} s; "
+          f"placement: {fs['placement']} (table point ({fs['center'][0]:.3f}, {fs['center'][1]:.3f}) m at the "
+          f"image centre, yaw {fs['yaw']:.3f} rad)", flush=True)
+    from rodservo.models import load_feature_map
+
+    scratch = args.hidden != DEFAULT_HIDDEN_ARG  # another architecture: from scratch
+    init = load_feature_map(args.init) if args.init else (None if scratch else from_sim.warm_start_model(p))
+    if init is not None and init.kind != "dae":
+        raise InputError(f"--init {args.init}: a {init.kind!r} model; only a DAE can be trained on further")
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs,
-                             batch_size=args.batch_size, lr=args.lr or 1e-3, val_fraction=args.val_fraction,
-                             patience=args.patience, schedule=args.schedule, seed=args.seed, device=args.device,
-                             threads=args.threads, storage_dtype="float16" if args.float16 else "float32",
-                             normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
+                             batch_size=args.batch_size, lr=args.lr or (from_sim.DEFAULT_LR if init else 1e-3),
+                             val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule,
+                             seed=args.seed, device=args.device, threads=args.threads or 1,
+                             storage_dtype="float16" if args.float16 else "float32", normalisation=args.normalise,
+                             whiten_floor_px=args.whiten_floor_px,
                              max_seconds=(args.max_minutes if args.max_minutes else 2.4) * 60)
     meta["data"] = "simulation"
-    res = _train_with_bar(c, settings, meta, not args.no_progress)
+    print(f"train: from the weights of {args.init or 'the packaged DAE'} (it knows the rod's shapes, not this rod or "
+          f"camera)" if init is not None else "train: from scratch", flush=True)
+    res = _train_with_bar(c, settings, meta, not args.no_progress, init)
     save_feature_map(res.model, args.out)
     m = res.model.meta
     print(f"DAE p = {p} from simulation: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); "

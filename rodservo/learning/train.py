@@ -152,7 +152,11 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
             model.train()
             perm = torch.randperm(len(x_tr), generator=gen).to(device)
             total, count = 0.0, 0
+            out_of_time = False
             for i in range(0, len(perm), s.batch_size):
+                if s.max_seconds is not None and i and time.perf_counter() - t0 > s.max_seconds:
+                    out_of_time = True  # end this epoch here (a busy machine: epochs take long)
+                    break
                 idx = perm[i:i + s.batch_size]
                 if len(idx) < 2 and s.batchnorm:
                     continue  # batch-norm needs two samples
@@ -183,7 +187,7 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
             if epoch - best[1] >= s.patience:
                 stopped = f"early stop (no validation gain for {s.patience} epochs)"
                 break
-            if s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds:
+            if out_of_time or (s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds):
                 stopped = f"time limit {s.max_seconds:g} s"
                 break
         seconds = time.perf_counter() - t0
@@ -268,13 +272,13 @@ def _val_stats(fm, c_val: np.ndarray) -> None:
 
 
 def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSettings, meta: dict | None = None,
-                  progress=None) -> TrainResult:
+                  progress=None, record: str = "fine_tuned") -> TrainResult:
     """Refine a trained DAE (e.g. one made in simulation, `rodservo.learning.from_sim`) on (M, N, 2)
     centerlines of the rig: the model's own layers (batch-norm already folded) as a plain MLP, trained
     from its weights with Adam (`settings.lr`, cosine to `min_lr`) on the same block split, the loss
     whitened on the new data's principal axes (floor `whiten_floor_px`) as `train_dae` does, the best
     validation epoch kept. The architecture, p and normalisation of `fm` stay; its meta is carried
-    over with ``fine_tuned`` added."""
+    over, updated with `meta`, with `record` (``fine_tuned``) saying what it started from."""
     import torch
     import torch.nn as nn
 
@@ -325,6 +329,8 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
             perm = torch.randperm(len(x_tr), generator=gen)
             total = 0.0
             for i in range(0, len(perm), s.batch_size):
+                if s.max_seconds is not None and i and time.perf_counter() - t0 > s.max_seconds:
+                    break  # the epoch ends here; the check below stops
                 xb = x_tr[perm[i:i + s.batch_size]]
                 diff = model(xb) - xb
                 loss = torch.mean((diff @ Pt) ** 2)
@@ -357,7 +363,7 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
 
     out_meta = dict(fm.meta)
     out_meta.update(dict(meta or {}))
-    out_meta["fine_tuned"] = {"from_data_hash": fm.meta.get("data_hash"), "from_source": fm.meta.get("source"),
+    out_meta[record] = {"from_data_hash": fm.meta.get("data_hash"), "from_source": fm.meta.get("source"),
                               "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va)),
                               "epochs_run": len(history), "best_epoch": int(best[1]), "lr": float(s.lr),
                               "seconds": round(seconds, 2), "stopped": stopped,

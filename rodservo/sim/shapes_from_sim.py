@@ -46,7 +46,7 @@ from rodservo.sim.world import SimWorld
 class Randomisation:
     """The bands the sampler draws each sample's camera and pipeline error from (module docstring)."""
 
-    scale_band: float = 0.04  # ± fraction of the measured px per metre
+    scale_band: float = 0.015  # ± fraction of the measured px per metre (the length measurement: < 0.5 %)
     rotation_deg: float = 4.0
     offset_px: float = 25.0
     tilt_deg: float = 2.5
@@ -82,15 +82,45 @@ class NominalView:
     height: int
 
 
-def nominal_view(cfg: Config, rod_length_px: float) -> NominalView:
+DEFAULT_CENTER = (0.0, 0.05)  # the packaged camera's optical-axis point (SimCameraConfig.center)
+
+
+def nominal_view(cfg: Config, rod_length_px: float, placement: tuple[tuple[float, float], float] | None = None
+                 ) -> NominalView:
     """The nominal view of the rig for a rod measured `rod_length_px` long in the image: px per metre
-    = rod_length_px / rod.length, placed where the config's camera looks (camera.sim.center, yaw:
-    the optical axis over the workspace)."""
+    = rod_length_px / rod.length; placed as `placement` (center, yaw) says (`fit_placement` on the first
+    frame), else as the packaged camera is (the table point (0, 0.05) m at the image centre, yaw 0; not
+    the config's camera.sim block, which describes a simulated camera, not the rig's)."""
     if not (np.isfinite(rod_length_px) and rod_length_px > 0):
         raise InputError(f"rod length: {rod_length_px!r} px is not allowed; expected a positive length in pixels")
     px_per_m = float(rod_length_px) / float(cfg.rod.length)
-    return NominalView(px_per_m, (float(cfg.camera.sim.center[0]), float(cfg.camera.sim.center[1])),
-                       float(cfg.camera.sim.yaw), int(cfg.camera.width), int(cfg.camera.height))
+    center, yaw = placement if placement is not None else (DEFAULT_CENTER, 0.0)
+    return NominalView(px_per_m, (float(center[0]), float(center[1])), float(yaw), int(cfg.camera.width),
+                       int(cfg.camera.height))
+
+
+def start_shape(cfg: Config) -> np.ndarray:
+    """The rod's points (K, 2) [m, table frame] at the arms' start poses (where the first frame sees it)."""
+    world = SimWorld(cfg)
+    world.reset()
+    return world.rod_points(np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float))
+
+
+def fit_placement(rod_points_xy: np.ndarray, centerline_px: np.ndarray, width: int, height: int
+                  ) -> tuple[tuple[float, float], float, float]:
+    """(center [m], yaw [rad], px per metre) of the similarity that maps the simulated rod `rod_points_xy`
+    (table frame, left → right) best onto the observed `centerline_px` (right → left, the pipeline's
+    order): least squares in complex form, w = a z + b with w = (u − u0) − i (v − v0), z = x + i y,
+    a = scale·e^{−i yaw} (the projection of `rodservo.sim.camera.PinholeCamera` straight down)."""
+    n = len(centerline_px)
+    z = resample_polyline(np.asarray(rod_points_xy, float)[::-1], n)
+    c = np.asarray(centerline_px, float)
+    w = (c[:, 0] - (width - 1) / 2.0) - 1j * (c[:, 1] - (height - 1) / 2.0)
+    zc = z[:, 0] + 1j * z[:, 1]
+    A = np.stack([zc, np.ones(n)], axis=1)
+    (a, b), *_ = np.linalg.lstsq(A, w, rcond=None)
+    center = -b / a
+    return (float(center.real), float(center.imag)), float(-np.angle(a)), float(abs(a))
 
 
 def walk_shapes(cfg: Config, n: int, rng: np.random.Generator, step_s: float = 0.3, progress=None):

@@ -1,0 +1,162 @@
+"""A feature model made in simulation for the rod measured in the frame (`rodservo train --from-sim`).
+
+* the nominal view is the project's camera exactly (no randomisation), and the placement fitted to
+  a first frame recovers the camera's;
+* a model made for a rod of another length (0.45 m, measured in its own first frame) servos a
+  simulated rig of that rod to a target, J_0 by exploration;
+* the out-of-training-data check still fires: a rod 25 % longer than the model's holds the loop
+  ("outside the feature model's training data"), and so does a shape no elastica takes (a kink);
+* the command line: the model records that it came from simulation and for which rod; bad input is
+  one line, exit 2; `--init` fine-tunes a model on a collection.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from test_bad_input import _assert_one_clear_line, _cli
+
+from rodservo.config.schema import Config
+from rodservo.controller.control.servo import ShapeServo, shape_error_px
+from rodservo.learning import from_sim
+from rodservo.learning.train import TrainSettings, train_dae
+from rodservo.loop import Loop
+from rodservo.models import load_feature_map
+from rodservo.session import home_pose, load_prior, make_extractor, simulated_target, sim_rig
+from rodservo.sim.camera import PinholeCamera, true_centerline_px
+from rodservo.sim.shapes_from_sim import (Randomisation, arc_length_px, fit_placement, nominal_view, start_shape,
+                                          view_centerlines, walk_shapes)
+
+SMALL = dict(hidden=(256, 128, 64), epochs=40, batch_size=250, patience=40)
+
+
+def rod_config(length: float) -> Config:
+    """The simulated rig with a rod of `length` metres (limits scaled as bench robustness does), the
+    simulator's true centerline, ideal camera."""
+    cfg = Config()
+    cfg.perception.source = "truth"
+    cfg.camera.sim.preset = "ideal"
+    cfg.rod.length = length
+    if length < 0.5:
+        cfg.robot.gripper_distance = [0.24, 0.43]
+        for arm in cfg.robot.arms:
+            arm.start_pose = [0.365, 0.0, 0.0]
+    cfg.loop.max_seconds = 40.0
+    cfg.loop.hold_timeout_s = 1.0
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def short_rod_model():
+    """A DAE made in simulation for a rod of 0.45 m, measured (length and placement) in its rig's first frame."""
+    cfg = rod_config(0.45)
+    first = true_centerline_px(PinholeCamera(cfg.camera.sim, 640, 480), start_shape(cfg), 50)
+    c, _, meta = from_sim.training_set(cfg, arc_length_px(first), samples=6000, seed=1,
+                                       placement=from_sim.placement_from_frame(cfg, first))
+    res = train_dae(c, TrainSettings(p=6, seed=0, threads=2, **SMALL), meta)
+    return cfg, res.model
+
+
+def test_the_nominal_view_is_the_project_camera_and_the_placement_is_recovered(rng):
+    cfg = Config()
+    cfg.camera.sim.preset = "ideal"
+    _, shapes = walk_shapes(cfg, 30, rng)
+    cam = PinholeCamera(cfg.camera.sim, 640, 480)
+    ref = np.array([true_centerline_px(cam, s, 50) for s in shapes])
+    view = nominal_view(cfg, 500.0)  # 500 px for the 0.5 m rod: 1000 px/m, the packaged camera's scale
+    assert np.abs(view_centerlines(shapes, view, 50, None, None) - ref).max() < 1e-9
+    cfg.camera.sim.center, cfg.camera.sim.yaw = [0.012, 0.04], 0.035  # a camera moved and turned
+    cam = PinholeCamera(cfg.camera.sim, 640, 480)
+    (cx, cy), yaw, scale = fit_placement(shapes[0], true_centerline_px(cam, shapes[0], 50), 640, 480)
+    assert abs(cx - 0.012) < 1e-6 and abs(cy - 0.04) < 1e-6 and abs(yaw - 0.035) < 1e-6 and abs(scale - 1000) < 1e-3
+    noisy = view_centerlines(shapes, view, 50, rng, Randomisation())
+    dev = np.linalg.norm(noisy - ref, axis=2).mean(axis=1)
+    assert 1.0 < np.median(dev) < 40.0  # randomised within the bands, not a copy
+
+
+def test_a_model_for_a_rod_of_another_length_servos_in_simulation(short_rod_model):
+    cfg, fm = short_rod_model
+    assert fm.meta["source"] == "simulation" and abs(fm.meta["from_sim"]["rod_length_m"] - 0.45) < 1e-12
+    assert 440 < fm.meta["from_sim"]["rod_length_px"] < 460
+    assert load_prior(cfg, fm) is None  # no arm data: no prior, the servo explores
+    home = home_pose(cfg)
+    goal = home + np.array([0.015, 0.01, 0.08, -0.01, -0.008, -0.06])
+    target = simulated_target(cfg, goal, fm)
+    clock, rig, extractor = sim_rig(cfg)
+    servo = ShapeServo(cfg, fm.encode, target=target)
+    rig.robot.connect()
+    rig.camera.connect()
+    loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap)
+    res = loop.run(max_seconds=40.0)
+    assert res.outcome == "converged", res.reason
+    assert servo.j0_source == "explore"
+    assert shape_error_px(loop.last_frame.truth, target.c) <= cfg.convergence.t3_px
+
+
+def test_the_out_of_training_data_check_fires_for_a_rod_the_model_does_not_cover(short_rod_model):
+    _, fm = short_rod_model
+    cfg = rod_config(0.5625)  # 25 % longer than the model's rod
+    cfg.target.mode = "pose"
+    clock, rig, extractor = sim_rig(cfg)
+    target = simulated_target(cfg, home_pose(cfg) + np.array([0.01, 0.0, 0.05, 0.0, 0.0, -0.05]), fm)
+    servo = ShapeServo(cfg, fm.encode, target=target)
+    rig.robot.connect()
+    rig.camera.connect()
+    loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap)
+    res = loop.run(max_seconds=20.0)
+    assert res.outcome != "converged"
+    assert "outside the feature model's training data" in res.reason, res.reason
+    assert servo.phase == "explore" and servo.j0_source is None  # nothing moved toward it on features
+
+
+def test_the_out_of_training_data_check_fires_for_a_shape_no_elastica_takes(short_rod_model):
+    cfg, fm = short_rod_model
+    limit = fm.reconstruction_limit(cfg.features.max_reconstruction_px)
+    first = true_centerline_px(PinholeCamera(cfg.camera.sim, 640, 480), start_shape(cfg), 50)
+    assert fm.reconstruction_error(first[None])[0] < limit / 2  # the rod in view is well inside
+    # a rope folded over at one third (a kink: no clamped elastica takes it), as long as the rod
+    a, b = first[0], first[-1]
+    mid = a + (b - a) / 3 + np.array([0.0, 80.0])
+    kink = np.concatenate([np.linspace(a, mid, 17, endpoint=False), np.linspace(mid, b, 33)])
+    assert fm.reconstruction_error(kink[None])[0] > limit
+
+
+def test_train_from_sim_at_the_command_line(tmp_path):
+    out = tmp_path / "sim.pt"
+    code, err = _cli(["train", "--from-sim", "--rod-length-px", "452", "--samples", "600", "--epochs", "2",
+                      "--hidden", "64,32", "--no-progress", "--out", str(out)])
+    assert code == 0, err
+    fm = load_feature_map(out)
+    assert fm.meta["source"] == "simulation"
+    fs = fm.meta["from_sim"]
+    assert fs["rod_length_px"] == 452.0 and fs["length_from"] == "--rod-length-px" and fs["samples"] == 600
+    assert fs["placement"].startswith("default")
+    for argv in (["train", "--from-sim", "--rod-length-px", "-3", "--out", str(out)],
+                 ["train", "--from-sim", "--rod-length-px", "5000", "--out", str(out)],
+                 ["train", "--from-sim", "--data", str(tmp_path), "--out", str(out)],
+                 ["train", "--out", str(out)],
+                 ["train", "--from-sim", "--features", "pca", "--rod-length-px", "500", "--out", str(out)]):
+        _assert_one_clear_line(*_cli(argv))
+
+
+def test_fine_tune_on_a_short_collection_lowers_the_error_and_gives_the_prior(tmp_path, short_rod_model):
+    from rodservo.learning.collect import collect_to_folder
+    from rodservo.models import load_jacobian_prior, save_feature_map
+
+    cfg, fm = short_rod_model
+    rig = dataclasses.replace(cfg)
+    rig.camera.sim.yaw = 0.03  # the rig differs from the model's nominal view
+    rig.camera.sim.center = [0.008, 0.045]
+    collect_to_folder(rig, tmp_path / "data", 1000, seed=3, step_s=0.1, show_progress=False)
+    save_feature_map(fm, tmp_path / "sim.pt")
+    out = tmp_path / "ft.pt"
+    code, err = _cli(["train", "--data", str(tmp_path / "data"), "--init", str(tmp_path / "sim.pt"),
+                      "--epochs", "15", "--no-progress", "--out", str(out)])
+    assert code == 0, err
+    ft = load_feature_map(out)
+    info = ft.meta["fine_tuned"]
+    assert ft.meta["val_rms_px"] < info["val_rms_px_before"]
+    assert ft.meta["from_sim"]["rod_length_m"] == 0.45  # it still says where it came from
+    assert load_jacobian_prior(out, ft) is not None
