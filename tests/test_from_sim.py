@@ -21,15 +21,14 @@ from test_bad_input import _assert_one_clear_line, _cli
 from rodservo.config.schema import Config
 from rodservo.controller.control.servo import ShapeServo, shape_error_px
 from rodservo.learning import from_sim
-from rodservo.learning.train import TrainSettings, train_dae
+from rodservo.learning.train import TrainSettings
 from rodservo.loop import Loop
 from rodservo.models import load_feature_map
-from rodservo.session import home_pose, load_prior, make_extractor, simulated_target, sim_rig
+from rodservo.session import home_pose, load_prior, simulated_target, sim_rig
 from rodservo.sim.camera import PinholeCamera, true_centerline_px
 from rodservo.sim.shapes_from_sim import (Randomisation, arc_length_px, fit_placement, nominal_view, start_shape,
                                           view_centerlines, walk_shapes)
 
-SMALL = dict(hidden=(256, 128, 64), epochs=40, batch_size=250, patience=40)
 
 
 def rod_config(length: float) -> Config:
@@ -53,9 +52,9 @@ def short_rod_model():
     """A DAE made in simulation for a rod of 0.45 m, measured (length and placement) in its rig's first frame."""
     cfg = rod_config(0.45)
     first = true_centerline_px(PinholeCamera(cfg.camera.sim, 640, 480), start_shape(cfg), 50)
-    c, _, meta = from_sim.training_set(cfg, arc_length_px(first), samples=6000, seed=1,
-                                       placement=from_sim.placement_from_frame(cfg, first))
-    res = train_dae(c, TrainSettings(p=6, seed=0, threads=2, **SMALL), meta)
+    res = from_sim.train_from_sim(cfg, arc_length_px(first), TrainSettings(p=6, epochs=12, lr=from_sim.DEFAULT_LR,
+                                                                           threads=1), samples=5000, seed=1,
+                                  placement=from_sim.placement_from_frame(cfg, first))  # from the packaged DAE
     return cfg, res.model
 
 
@@ -126,13 +125,13 @@ def test_the_out_of_training_data_check_fires_for_a_shape_no_elastica_takes(shor
 def test_train_from_sim_at_the_command_line(tmp_path):
     out = tmp_path / "sim.pt"
     code, err = _cli(["train", "--from-sim", "--rod-length-px", "452", "--samples", "600", "--epochs", "2",
-                      "--hidden", "64,32", "--no-progress", "--out", str(out)])
+                      "--no-progress", "--out", str(out)])
     assert code == 0, err
     fm = load_feature_map(out)
     assert fm.meta["source"] == "simulation"
     fs = fm.meta["from_sim"]
     assert fs["rod_length_px"] == 452.0 and fs["length_from"] == "--rod-length-px" and fs["samples"] == 600
-    assert fs["placement"].startswith("default")
+    assert fs["placement"].startswith("default") and fm.meta["warm_start"]["samples"] == 600
     for argv in (["train", "--from-sim", "--rod-length-px", "-3", "--out", str(out)],
                  ["train", "--from-sim", "--rod-length-px", "5000", "--out", str(out)],
                  ["train", "--from-sim", "--data", str(tmp_path), "--out", str(out)],

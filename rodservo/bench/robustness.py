@@ -99,8 +99,8 @@ def add_arguments(p):
                    help="every cell with a DAE made in simulation for the rod measured in that cell's first frame "
                         "(rodservo train --from-sim: its length and placement from the frame, rod.length from the "
                         "cell's config), J0 by exploration; the models are kept in DIR/from_sim/ and reused")
-    p.add_argument("--from-sim-samples", type=int, default=20000, help="--from-sim: simulated shapes per model")
-    p.add_argument("--from-sim-epochs", type=int, default=40, help="--from-sim: most epochs per model")
+    p.add_argument("--from-sim-samples", type=int, default=16000, help="--from-sim: simulated shapes per model")
+    p.add_argument("--from-sim-epochs", type=int, default=30, help="--from-sim: most epochs per model")
     p.add_argument("--from-sim-minutes", type=float, default=2.4, help="--from-sim: training time limit per model")
 
 
@@ -187,7 +187,7 @@ def from_sim_model(cfg, label: str, out: Path, args):
 
     from rodservo.errors import InputError
     from rodservo.learning import from_sim
-    from rodservo.learning.train import TrainSettings, train_dae
+    from rodservo.learning.train import TrainSettings
     from rodservo.models import load_for_config, save_feature_map
     from rodservo.sim.shapes_from_sim import arc_length_px
 
@@ -202,8 +202,10 @@ def from_sim_model(cfg, label: str, out: Path, args):
         t0 = time.perf_counter()
         c, _, meta = from_sim.training_set(cfg, length, samples=args.from_sim_samples, length_from="first frame",
                                            placement=from_sim.placement_from_frame(cfg, first))
-        res = train_dae(c, TrainSettings(p=cfg.features.p, epochs=args.from_sim_epochs,
-                                         max_seconds=args.from_sim_minutes * 60), meta)
+        init = from_sim.warm_start_model(cfg.features.p)  # as rodservo train --from-sim does
+        res = from_sim.train_on(c, TrainSettings(p=cfg.features.p, epochs=args.from_sim_epochs, threads=1,
+                                                 lr=from_sim.DEFAULT_LR if init is not None else 1e-3,
+                                                 max_seconds=args.from_sim_minutes * 60), meta, init)
         save_feature_map(res.model, path)
         print(f"from-sim model for {label!r}: rod {length:.1f} px in the first frame, rod.length {cfg.rod.length:g} m; "
               f"{res.model.meta['epochs_run']} epochs, validation mean {res.model.meta['val_mean_px']:.2f} px, "

@@ -276,7 +276,7 @@ def _fine_tune(args, ds, settings, meta, cfg) -> int:
         raise InputError(f"--init {args.init}: a {fm.kind!r} model; only a DAE can be fine-tuned")
     if args.p is not None and args.p != fm.p:
         raise InputError(f"--init {args.init}: the model has p = {fm.p}, --p asks for {args.p}")
-    settings = dataclasses.replace(settings, lr=args.lr or 3e-4)
+    settings = dataclasses.replace(settings, lr=args.lr or 3e-4, threads=args.threads or 1)
     res = fine_tune_dae(fm, ds.centerlines, settings, meta)
     save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
     m = res.model.meta

@@ -274,11 +274,12 @@ def _val_stats(fm, c_val: np.ndarray) -> None:
 def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSettings, meta: dict | None = None,
                   progress=None, record: str = "fine_tuned") -> TrainResult:
     """Refine a trained DAE (e.g. one made in simulation, `rodservo.learning.from_sim`) on (M, N, 2)
-    centerlines of the rig: the model's own layers (batch-norm already folded) as a plain MLP, trained
-    from its weights with Adam (`settings.lr`, cosine to `min_lr`) on the same block split, the loss
-    whitened on the new data's principal axes (floor `whiten_floor_px`) as `train_dae` does, the best
-    validation epoch kept. The architecture, p and normalisation of `fm` stay; its meta is carried
-    over, updated with `meta`, with `record` (``fine_tuned``) saying what it started from."""
+    centerlines: the model's own layers (batch-norm already folded) as a plain MLP, re-expressed in the
+    new data's whitened coordinates (x_n = (c − μ) P, as `train_dae` trains: the first layer takes x_n,
+    the last gives x̂_n, so Adam's steps have the scale they had in training), trained from its weights
+    (`settings.lr`, cosine to `min_lr`) on the same block split with the same loss, the best validation
+    epoch kept, then folded back (`_fold_whitening`). The architecture and p of `fm` stay; its meta is
+    carried over, updated with `meta`, with `record` (``fine_tuned``) saying what it started from."""
     import torch
     import torch.nn as nn
 
@@ -289,7 +290,13 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
         raise InputError(f"fine-tune: data has N = {n_points} points, the model N = {fm.n_points}")
     x_all = c.reshape(m, -1)
     tr, va = split_blocks(m, s.val_fraction, s.seed)
-    _, P, _ = whitening(x_all[tr], s.whiten_floor_px)
+    mu, P, P_inv = whitening(x_all[tr], s.whiten_floor_px)
+    enc = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in fm.enc]
+    dec = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in fm.dec]
+    w0, b0 = enc[0]  # h = ((c − m)/σ) W0 + b0 with c − m = x_n P⁻¹ + μ − m
+    enc[0] = (P_inv @ w0 / fm.scale, b0 + ((mu - fm.mean) / fm.scale) @ w0)
+    wl, bl = dec[-1]  # x̂_n = (ĉ − μ) P with ĉ = (h WL + bL) σ + m
+    dec[-1] = (wl * fm.scale @ P, (bl * fm.scale + fm.mean - mu) @ P)
     old_threads = torch.get_num_threads()
     if s.threads:
         torch.set_num_threads(int(s.threads))
@@ -309,37 +316,38 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
                     mods.append(nn.ReLU())
             return nn.Sequential(*mods)
 
-        enc, dec = mlp(fm.enc), mlp(fm.dec)
-        model = nn.Sequential(enc, dec)
-        xn = torch.as_tensor((x_all - fm.mean) / fm.scale, dtype=torch.float32)
-        Pt = torch.as_tensor(P * fm.scale, dtype=torch.float32)  # normalised error → whitened error
-        to_px = float(fm.scale)
+        enc_m, dec_m = mlp(enc), mlp(dec)
+        model = nn.Sequential(enc_m, dec_m)
+        xn = torch.as_tensor((x_all - mu) @ P, dtype=torch.float32)
+        to_px = torch.as_tensor(P_inv, dtype=torch.float32)
         x_tr, x_va = xn[torch.as_tensor(tr)], (xn[torch.as_tensor(va)] if len(va) else xn[torch.as_tensor(tr)])
         opt = torch.optim.Adam(model.parameters(), lr=s.lr)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs), eta_min=s.min_lr)
 
         def val_px() -> float:
             with torch.inference_mode():
-                return float(torch.sqrt(torch.mean((model(x_va) - x_va) ** 2))) * to_px
+                return float(torch.sqrt(torch.mean(((model(x_va) - x_va) @ to_px) ** 2)))
 
         before = val_px()
         best = (before, 0, copy.deepcopy(model.state_dict()))
         history, t0, stopped = [], time.perf_counter(), "epochs"
         for epoch in range(1, s.epochs + 1):
             perm = torch.randperm(len(x_tr), generator=gen)
-            total = 0.0
+            total, count = 0.0, 0
             for i in range(0, len(perm), s.batch_size):
                 if s.max_seconds is not None and i and time.perf_counter() - t0 > s.max_seconds:
                     break  # the epoch ends here; the check below stops
                 xb = x_tr[perm[i:i + s.batch_size]]
                 diff = model(xb) - xb
-                loss = torch.mean((diff @ Pt) ** 2)
+                loss = torch.mean(diff ** 2)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                total += float(torch.sum(diff.detach() ** 2))
+                with torch.no_grad():
+                    total += float(torch.mean((diff @ to_px) ** 2)) * len(xb)
+                count += len(xb)
             sched.step()
-            train_px = float(np.sqrt(total / max(len(x_tr) * x_tr.shape[1], 1))) * to_px
+            train_px = float(np.sqrt(total / max(count, 1)))
             v = val_px()
             history.append((epoch, train_px, v, opt.param_groups[0]["lr"]))
             if v < best[0] * (1 - 1e-4):
@@ -364,13 +372,12 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
     out_meta = dict(fm.meta)
     out_meta.update(dict(meta or {}))
     out_meta[record] = {"from_data_hash": fm.meta.get("data_hash"), "from_source": fm.meta.get("source"),
-                              "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va)),
-                              "epochs_run": len(history), "best_epoch": int(best[1]), "lr": float(s.lr),
-                              "seconds": round(seconds, 2), "stopped": stopped,
-                              "val_rms_px_before": float(before)}
+                        "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va)),
+                        "epochs_run": len(history), "best_epoch": int(best[1]), "lr": float(s.lr),
+                        "seconds": round(seconds, 2), "stopped": stopped, "val_rms_px_before": float(before)}
     out_meta.update({"data_hash": data_hash(x_all), "val_rms_px": float(best[0]), "storage_dtype": "float32",
                      "train_seconds": round(seconds, 2), "epochs_run": len(history), "best_epoch": int(best[1]),
                      "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va))})
-    out = DAEFeatures(fm.mean, fm.scale, layers(enc), layers(dec), out_meta)
+    out = _fold_whitening(DAEFeatures(mu, 1.0, layers(enc_m), layers(dec_m), out_meta), P, P_inv)
     _val_stats(out, c[va] if len(va) else c[tr])
     return TrainResult(out, history, int(best[1]), seconds, stopped)
