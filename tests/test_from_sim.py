@@ -11,7 +11,7 @@
 """
 from __future__ import annotations
 
-import dataclasses
+import copy
 
 import numpy as np
 import pytest
@@ -23,7 +23,7 @@ from rodservo.controller.control.servo import ShapeServo, shape_error_px
 from rodservo.learning import from_sim
 from rodservo.learning.train import TrainSettings
 from rodservo.loop import Loop
-from rodservo.models import load_feature_map
+from rodservo.models import load_feature_map, load_for_config, save_feature_map
 from rodservo.session import home_pose, load_prior, simulated_target, sim_rig
 from rodservo.sim.camera import PinholeCamera, true_centerline_px
 from rodservo.sim.shapes_from_sim import (Randomisation, arc_length_px, fit_placement, nominal_view, start_shape,
@@ -48,14 +48,17 @@ def rod_config(length: float) -> Config:
 
 
 @pytest.fixture(scope="module")
-def short_rod_model():
+def short_rod_model(tmp_path_factory):
     """A DAE made in simulation for a rod of 0.45 m, measured (length and placement) in its rig's first frame."""
     cfg = rod_config(0.45)
     first = true_centerline_px(PinholeCamera(cfg.camera.sim, 640, 480), start_shape(cfg), 50)
     res = from_sim.train_from_sim(cfg, arc_length_px(first), TrainSettings(p=6, epochs=12, lr=from_sim.DEFAULT_LR,
                                                                            threads=1), samples=5000, seed=1,
                                   placement=from_sim.placement_from_frame(cfg, first))  # from the packaged DAE
-    return cfg, res.model
+    path = tmp_path_factory.mktemp("from_sim") / "rod45.pt"
+    save_feature_map(res.model, path)
+    cfg.features.model = str(path)
+    return cfg, load_for_config(path, cfg)
 
 
 def test_the_nominal_view_is_the_project_camera_and_the_placement_is_recovered(rng):
@@ -115,10 +118,12 @@ def test_the_out_of_training_data_check_fires_for_a_shape_no_elastica_takes(shor
     limit = fm.reconstruction_limit(cfg.features.max_reconstruction_px)
     first = true_centerline_px(PinholeCamera(cfg.camera.sim, 640, 480), start_shape(cfg), 50)
     assert fm.reconstruction_error(first[None])[0] < limit / 2  # the rod in view is well inside
-    # a rope folded over at one third (a kink: no clamped elastica takes it), as long as the rod
+    # a chain of stiff links with loose joints (a zigzag of four corners: no clamped elastica takes it), end to
+    # end as the rod lies
     a, b = first[0], first[-1]
-    mid = a + (b - a) / 3 + np.array([0.0, 80.0])
-    kink = np.concatenate([np.linspace(a, mid, 17, endpoint=False), np.linspace(mid, b, 33)])
+    t = np.linspace(0.0, 1.0, 50)[:, None]
+    side = np.array([-(b - a)[1], (b - a)[0]]) / np.linalg.norm(b - a)
+    kink = a + t * (b - a) + 45.0 * (2 * np.abs((4 * t) % 2 - 1) - 1) * side
     assert fm.reconstruction_error(kink[None])[0] > limit
 
 
@@ -140,22 +145,36 @@ def test_train_from_sim_at_the_command_line(tmp_path):
         _assert_one_clear_line(*_cli(argv))
 
 
-def test_fine_tune_on_a_short_collection_lowers_the_error_and_gives_the_prior(tmp_path, short_rod_model):
+def test_fine_tune_on_a_short_collection_keeps_the_best_weights_and_gives_the_prior(tmp_path, short_rod_model):
+    """5 minutes of arm motion (3000 samples 0.1 saturation-seconds apart): the fine-tune keeps the weights that
+    reconstruct its held-out blocks best (on so little data later epochs overfit the walk), and the data's
+    Jacobian prior lets the servo start at once instead of exploring."""
     from rodservo.learning.collect import collect_to_folder
-    from rodservo.models import load_jacobian_prior, save_feature_map
+    from rodservo.models import load_jacobian_prior
 
     cfg, fm = short_rod_model
-    rig = dataclasses.replace(cfg)
-    rig.camera.sim.yaw = 0.03  # the rig differs from the model's nominal view
-    rig.camera.sim.center = [0.008, 0.045]
-    collect_to_folder(rig, tmp_path / "data", 1000, seed=3, step_s=0.1, show_progress=False)
+    rig = copy.deepcopy(cfg)
+    rig.camera.sim.yaw, rig.camera.sim.center = 0.03, [0.008, 0.045]  # the rig differs from the model's view
+    collect_to_folder(rig, tmp_path / "data", 3000, seed=3, step_s=0.1, show_progress=False)
     save_feature_map(fm, tmp_path / "sim.pt")
     out = tmp_path / "ft.pt"
     code, err = _cli(["train", "--data", str(tmp_path / "data"), "--init", str(tmp_path / "sim.pt"),
-                      "--epochs", "15", "--no-progress", "--out", str(out)])
+                      "--epochs", "4", "--no-progress", "--out", str(out)])
     assert code == 0, err
     ft = load_feature_map(out)
     info = ft.meta["fine_tuned"]
-    assert ft.meta["val_rms_px"] < info["val_rms_px_before"]
+    assert ft.meta["val_rms_px"] <= info["val_rms_px_before"] and info["epochs_run"] >= 1
     assert ft.meta["from_sim"]["rod_length_m"] == 0.45  # it still says where it came from
-    assert load_jacobian_prior(out, ft) is not None
+    rig.features.model = str(out)
+    prior = load_jacobian_prior(out, ft)
+    assert prior is not None and prior.meta["samples"] == 3000
+    target = simulated_target(rig, home_pose(rig) + np.array([0.01, 0.006, 0.05, -0.006, -0.005, -0.04]), ft)
+    clock, devices, extractor = sim_rig(rig)
+    servo = ShapeServo(rig, ft.encode, target=target, prior=prior)
+    devices.robot.connect()
+    devices.camera.connect()
+    loop = Loop(rig, devices.robot, devices.camera, servo, clock, features=ft, extractor=extractor,
+                pose_tap=devices.pose_tap)
+    res = loop.run(max_seconds=30.0)
+    assert res.outcome == "converged", res.reason
+    assert servo.j0_source == "prior" and servo.servo_started_at - loop.t_start < 0.5  # no exploration

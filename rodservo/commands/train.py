@@ -20,9 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--patience", type=int, default=25, help="epochs without validation gain before stopping")
     parser.add_argument("--hidden", default=DEFAULT_HIDDEN_ARG,
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
-    parser.add_argument("--batch-size", type=int, default=500, help="mini-batch (paper: 500)")
+    parser.add_argument("--batch-size", type=int, default=None, help="mini-batch (paper and default: 500; 100 with --init)")
     parser.add_argument("--lr", type=float, default=None,
-                        help="Adam initial learning rate (paper and default: 0.001; 3e-4 with --init)")
+                        help="Adam initial learning rate (paper and default: 0.001; 3e-5 with --init)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
                         help="batch-norm after each hidden layer (paper's experiment; default on)")
     from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
@@ -59,7 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --from-sim: the rod's length in the image [px] (rodservo snapshot --tune prints it)")
     parser.add_argument("--init", metavar="MODEL",
                         help="with --data: fine-tune this DAE model file (e.g. one made --from-sim) on the data "
-                             "instead of training from scratch (lr default 3e-4); the data also gives the prior")
+                             "instead of training from scratch (lr 3e-5, batch 100, 20 epochs by default); the data also "
+                        "gives the prior")
 
 
 def run(args) -> int:
@@ -73,7 +74,9 @@ def run(args) -> int:
     if args.from_sim == bool(args.data):
         raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
     if args.epochs is None:
-        args.epochs = 30 if args.from_sim else (60 if args.init else 300)
+        args.epochs = 30 if args.from_sim else (20 if args.init else 300)
+    if args.batch_size is None:
+        args.batch_size = 100 if (args.init and not args.from_sim) else 500
     p = args.p if args.p is not None else (args.k if args.k is not None else 6)
     if args.p is not None and args.k is not None and args.p != args.k:
         raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
@@ -276,7 +279,10 @@ def _fine_tune(args, ds, settings, meta, cfg) -> int:
         raise InputError(f"--init {args.init}: a {fm.kind!r} model; only a DAE can be fine-tuned")
     if args.p is not None and args.p != fm.p:
         raise InputError(f"--init {args.init}: the model has p = {fm.p}, --p asks for {args.p}")
-    settings = dataclasses.replace(settings, lr=args.lr or 3e-4, threads=args.threads or 1)
+    # a short collection on a trained model: small steps (3e-5: 1e-4 and more only lose what the model knew), small
+    # batches; one torch thread (two fight over a busy machine's cores: 10x slower measured)
+    settings = dataclasses.replace(settings, lr=args.lr or 3e-5, min_lr=(args.lr or 3e-5) / 10,
+                                   threads=args.threads or 1)
     res = fine_tune_dae(fm, ds.centerlines, settings, meta)
     save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
     m = res.model.meta
