@@ -347,7 +347,8 @@ def run(args) -> int:
     console = Console(width=200)
     console.print(f"[bold]bench robustness[/]: {len(cells)} cells × {args.targets} targets (seed {args.seed}) × "
                   f"{', '.join(kinds)}, rendered images + SOM + features {base.features.kind} p={features.p} "
-                  f"(trained on the ideal rig), {workers} processes")
+                  f"({'made in simulation for the rod in each cell' if args.from_sim else 'trained on the ideal rig'}), "
+                  f"{workers} processes")
     t0 = time.perf_counter()
     if workers == 1:
         results = [run_cell(j) for j in jobs]
