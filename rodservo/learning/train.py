@@ -22,7 +22,9 @@ thread count).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -125,77 +127,17 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
     if s.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"--device {s.device}: CUDA is not available (this torch build: {torch.__version__})")
     device = torch.device(s.device)
-    old_threads = torch.get_num_threads()
-    if s.threads:
-        torch.set_num_threads(int(s.threads))
-    try:
+    with _torch_threads(s.threads):
         torch.manual_seed(s.seed)
-        gen = torch.Generator().manual_seed(int(s.seed))
         model = build_autoencoder(n_points, s.p, s.hidden, s.batchnorm).to(device)
         xn = torch.as_tensor((x_all - mean) @ P, dtype=torch.float32)
         to_px = torch.as_tensor(P_inv, dtype=torch.float32).to(device)
         x_tr = xn[torch.as_tensor(tr)].to(device)
         x_va = xn[torch.as_tensor(va)].to(device) if len(va) else x_tr
-        opt = torch.optim.Adam(model.parameters(), lr=s.lr)
-        if s.schedule == "plateau":
-            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
-                                                               patience=s.lr_patience, min_lr=s.min_lr)
-        elif s.schedule == "cosine":
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs), eta_min=s.min_lr)
-        else:
-            raise InputError(f"schedule: {s.schedule!r} is not allowed; expected 'cosine' or 'plateau'")
-        best = (float("inf"), 0, None)
-        history = []
-        t0 = time.perf_counter()
-        stopped = "epochs"
-        for epoch in range(1, s.epochs + 1):
-            model.train()
-            perm = torch.randperm(len(x_tr), generator=gen).to(device)
-            total, count = 0.0, 0
-            out_of_time = False
-            for i in range(0, len(perm), s.batch_size):
-                if s.max_seconds is not None and i and time.perf_counter() - t0 > s.max_seconds:
-                    out_of_time = True  # end this epoch here (a busy machine: epochs take long)
-                    break
-                idx = perm[i:i + s.batch_size]
-                if len(idx) < 2 and s.batchnorm:
-                    continue  # batch-norm needs two samples
-                xb = x_tr[idx]
-                diff = model(xb) - xb
-                loss = torch.mean(diff ** 2)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                with torch.no_grad():
-                    total += float(torch.mean((diff @ to_px) ** 2)) * len(idx)  # pixels²
-                count += len(idx)
-            model.eval()
-            with torch.inference_mode():
-                val = float(torch.mean(((model(x_va) - x_va) @ to_px) ** 2))  # in pixels²
-            train_px = float(np.sqrt(total / max(count, 1)))
-            val_px = float(np.sqrt(val))
-            lr = opt.param_groups[0]["lr"]
-            history.append((epoch, train_px, val_px, lr))
-            if s.schedule == "plateau":
-                sched.step(val)
-            else:
-                sched.step()
-            if val < best[0] * (1 - 1e-4):
-                best = (val, epoch, copy.deepcopy(model.state_dict()))
-            if progress is not None:
-                progress(epoch, s.epochs, train_px, val_px, lr)
-            if epoch - best[1] >= s.patience:
-                stopped = f"early stop (no validation gain for {s.patience} epochs)"
-                break
-            if out_of_time or (s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds):
-                stopped = f"time limit {s.max_seconds:g} s"
-                break
-        seconds = time.perf_counter() - t0
+        best, history, stopped, seconds = _run_epochs(model, x_tr, x_va, to_px, s, device, progress)
         model.load_state_dict(best[2])
         model.eval()
         model = model.to("cpu")
-    finally:
-        torch.set_num_threads(old_threads)
 
     meta = dict(meta or {})
     meta.update({
@@ -227,6 +169,91 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         fm = _round_trip_float16(fm)
     _val_stats(fm, c[va] if len(va) else c[tr])
     return TrainResult(fm, history, int(best[1]), seconds, stopped)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """torch's CPU threads set to `n` (None: unchanged) for the block."""
+    import torch
+
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _run_epochs(model, x_tr, x_va, to_px, s: TrainSettings, device, progress=None, keep_start: bool = False):
+    """The training loop shared by `train_dae` and `fine_tune_dae`: Adam at `s.lr` with the cosine or
+    plateau schedule, mini-batches of the (normalised) inputs, the squared reconstruction loss, validation
+    in pixels (`to_px` maps normalised errors to pixels) after each epoch, the best epoch's weights kept
+    (`keep_start`: the starting weights count as epoch 0), early stopping after `s.patience` epochs without
+    gain, and `s.max_seconds` checked between batches. Returns ((val px², epoch, state, start val px²),
+    history, why it stopped, seconds)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(int(s.seed))
+    opt = torch.optim.Adam(model.parameters(), lr=s.lr)
+    if s.schedule == "plateau":
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
+                                                           patience=s.lr_patience, min_lr=s.min_lr)
+    elif s.schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs), eta_min=s.min_lr)
+    else:
+        raise InputError(f"schedule: {s.schedule!r} is not allowed; expected 'cosine' or 'plateau'")
+
+    def validation() -> float:
+        model.eval()
+        with torch.inference_mode():
+            return float(torch.mean(((model(x_va) - x_va) @ to_px) ** 2))  # in pixels²
+
+    start = validation() if keep_start else float("inf")
+    best = (start, 0, copy.deepcopy(model.state_dict()) if keep_start else None)
+    history = []
+    t0 = time.perf_counter()
+    stopped = "epochs"
+    for epoch in range(1, s.epochs + 1):
+        model.train()
+        perm = torch.randperm(len(x_tr), generator=gen).to(device)
+        total, count = 0.0, 0
+        out_of_time = False
+        for i in range(0, len(perm), s.batch_size):
+            if s.max_seconds is not None and i and time.perf_counter() - t0 > s.max_seconds:
+                out_of_time = True  # end this epoch here (a busy machine: epochs take long)
+                break
+            idx = perm[i:i + s.batch_size]
+            if len(idx) < 2 and s.batchnorm:
+                continue  # batch-norm needs two samples
+            xb = x_tr[idx]
+            diff = model(xb) - xb
+            loss = torch.mean(diff ** 2)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                total += float(torch.mean((diff @ to_px) ** 2)) * len(idx)  # pixels²
+            count += len(idx)
+        val = validation()
+        train_px = float(np.sqrt(total / max(count, 1)))
+        lr = opt.param_groups[0]["lr"]
+        history.append((epoch, train_px, float(np.sqrt(val)), lr))
+        if s.schedule == "plateau":
+            sched.step(val)
+        else:
+            sched.step()
+        if val < best[0] * (1 - 1e-4):
+            best = (val, epoch, copy.deepcopy(model.state_dict()))
+        if progress is not None:
+            progress(epoch, s.epochs, train_px, float(np.sqrt(val)), lr)
+        if epoch - best[1] >= s.patience:
+            stopped = f"early stop (no validation gain for {s.patience} epochs)"
+            break
+        if out_of_time or (s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds):
+            stopped = f"time limit {s.max_seconds:g} s"
+            break
+    return (*best, start), history, stopped, time.perf_counter() - t0
 
 
 def _fold_whitening(fm: DAEFeatures, P: np.ndarray, P_inv: np.ndarray) -> DAEFeatures:
@@ -297,12 +324,8 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
     enc[0] = (P_inv @ w0 / fm.scale, b0 + ((mu - fm.mean) / fm.scale) @ w0)
     wl, bl = dec[-1]  # x̂_n = (ĉ − μ) P with ĉ = (h WL + bL) σ + m
     dec[-1] = (wl * fm.scale @ P, (bl * fm.scale + fm.mean - mu) @ P)
-    old_threads = torch.get_num_threads()
-    if s.threads:
-        torch.set_num_threads(int(s.threads))
-    try:
+    with _torch_threads(s.threads):
         torch.manual_seed(s.seed)
-        gen = torch.Generator().manual_seed(int(s.seed))
 
         def mlp(layers):
             mods = []
@@ -321,49 +344,11 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
         xn = torch.as_tensor((x_all - mu) @ P, dtype=torch.float32)
         to_px = torch.as_tensor(P_inv, dtype=torch.float32)
         x_tr, x_va = xn[torch.as_tensor(tr)], (xn[torch.as_tensor(va)] if len(va) else xn[torch.as_tensor(tr)])
-        opt = torch.optim.Adam(model.parameters(), lr=s.lr)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, s.epochs), eta_min=s.min_lr)
-
-        def val_px() -> float:
-            with torch.inference_mode():
-                return float(torch.sqrt(torch.mean(((model(x_va) - x_va) @ to_px) ** 2)))
-
-        before = val_px()
-        best = (before, 0, copy.deepcopy(model.state_dict()))
-        history, t0, stopped = [], time.perf_counter(), "epochs"
-        for epoch in range(1, s.epochs + 1):
-            perm = torch.randperm(len(x_tr), generator=gen)
-            total, count = 0.0, 0
-            for i in range(0, len(perm), s.batch_size):
-                if s.max_seconds is not None and i and time.perf_counter() - t0 > s.max_seconds:
-                    break  # the epoch ends here; the check below stops
-                xb = x_tr[perm[i:i + s.batch_size]]
-                diff = model(xb) - xb
-                loss = torch.mean(diff ** 2)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                with torch.no_grad():
-                    total += float(torch.mean((diff @ to_px) ** 2)) * len(xb)
-                count += len(xb)
-            sched.step()
-            train_px = float(np.sqrt(total / max(count, 1)))
-            v = val_px()
-            history.append((epoch, train_px, v, opt.param_groups[0]["lr"]))
-            if v < best[0] * (1 - 1e-4):
-                best = (v, epoch, copy.deepcopy(model.state_dict()))
-            if progress is not None:
-                progress(epoch, s.epochs, train_px, v, opt.param_groups[0]["lr"])
-            if epoch - best[1] >= s.patience:
-                stopped = f"early stop (no validation gain for {s.patience} epochs)"
-                break
-            if s.max_seconds is not None and time.perf_counter() - t0 > s.max_seconds:
-                stopped = f"time limit {s.max_seconds:g} s"
-                break
-        seconds = time.perf_counter() - t0
+        settings_ft = dataclasses.replace(s, batchnorm=False, schedule="cosine")
+        best, history, stopped, seconds = _run_epochs(model, x_tr, x_va, to_px, settings_ft, torch.device("cpu"),
+                                                      progress, keep_start=True)
+        before = float(np.sqrt(best[3]))
         model.load_state_dict(best[2])
-    finally:
-        torch.set_num_threads(old_threads)
 
     def layers(seq):
         return [(mod.weight.detach().double().numpy().T.copy(), mod.bias.detach().double().numpy().copy())
@@ -374,8 +359,8 @@ def fine_tune_dae(fm: DAEFeatures, centerlines: np.ndarray, settings: TrainSetti
     out_meta[record] = {"from_data_hash": fm.meta.get("data_hash"), "from_source": fm.meta.get("source"),
                         "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va)),
                         "epochs_run": len(history), "best_epoch": int(best[1]), "lr": float(s.lr),
-                        "seconds": round(seconds, 2), "stopped": stopped, "val_rms_px_before": float(before)}
-    out_meta.update({"data_hash": data_hash(x_all), "val_rms_px": float(best[0]), "storage_dtype": "float32",
+                        "seconds": round(seconds, 2), "stopped": stopped, "val_rms_px_before": before}
+    out_meta.update({"data_hash": data_hash(x_all), "val_rms_px": float(np.sqrt(best[0])), "storage_dtype": "float32",
                      "train_seconds": round(seconds, 2), "epochs_run": len(history), "best_epoch": int(best[1]),
                      "samples": int(m), "train_samples": int(len(tr)), "val_samples": int(len(va))})
     out = _fold_whitening(DAEFeatures(mu, 1.0, layers(enc_m), layers(dec_m), out_meta), P, P_inv)
