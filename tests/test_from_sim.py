@@ -141,7 +141,9 @@ def test_train_from_sim_at_the_command_line(tmp_path):
                  ["train", "--from-sim", "--rod-length-px", "5000", "--out", str(out)],
                  ["train", "--from-sim", "--data", str(tmp_path), "--out", str(out)],
                  ["train", "--out", str(out)],
-                 ["train", "--from-sim", "--features", "pca", "--rod-length-px", "500", "--out", str(out)]):
+                 ["train", "--from-sim", "--features", "pca", "--rod-length-px", "500", "--out", str(out)],
+                 ["train", "--data", str(tmp_path), "--init", str(out), "--features", "pca", "--out", str(out)],
+                 ["train", "--data", str(tmp_path), "--init", str(tmp_path / "none.pt"), "--out", str(out)]):
         _assert_one_clear_line(*_cli(argv))
 
 

@@ -13,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--p", type=int, default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
     parser.add_argument("--k", type=int, default=None, help="PCA components (same as --p for --features pca)")
     parser.add_argument("--epochs", type=int, default=None,
-                        help="most epochs (early stopping ends sooner; default 300, 40 with --from-sim, 60 with --init)")
+                        help="most epochs (early stopping ends sooner; default 300, 30 with --from-sim, 20 with --init)")
     parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
                         help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
                              "or halved when validation stalls")
@@ -59,8 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --from-sim: the rod's length in the image [px] (rodservo snapshot --tune prints it)")
     parser.add_argument("--init", metavar="MODEL",
                         help="with --data: fine-tune this DAE model file (e.g. one made --from-sim) on the data "
-                             "instead of training from scratch (lr 3e-5, batch 100, 20 epochs by default); the data also "
-                        "gives the prior")
+                             "instead of training from scratch (lr 3e-5, batch 100, 20 epochs by default); the data "
+                             "also gives the prior")
 
 
 def run(args) -> int:
@@ -73,6 +73,8 @@ def run(args) -> int:
 
     if args.from_sim == bool(args.data):
         raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
+    if args.init and (args.features == "pca" or args.prior_only):
+        raise InputError("--init fine-tunes a DAE; --features pca and --prior-only train none")
     if args.epochs is None:
         args.epochs = 30 if args.from_sim else (20 if args.init else 300)
     if args.batch_size is None:
