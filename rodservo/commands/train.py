@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=None, help="use only the first this many samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
     parser.add_argument("--max-minutes", type=float, default=None,
-                        help="stop training after this long (best weights kept; default none, 2.4 with --from-sim)")
+                        help="stop training after this long (best weights kept; default none; with --from-sim what is left "
+                             "of 170 s after the simulation, so the whole command stays under 3 minutes)")
     parser.add_argument("--config", help="check the data against this config (N, image size) before training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
@@ -251,7 +252,8 @@ def _from_sim(args, p, hidden) -> int:
                              seed=args.seed, device=args.device, threads=args.threads or 1,
                              storage_dtype="float16" if args.float16 else "float32", normalisation=args.normalise,
                              whiten_floor_px=args.whiten_floor_px,
-                             max_seconds=(args.max_minutes if args.max_minutes else 2.4) * 60)
+                             max_seconds=args.max_minutes * 60 if args.max_minutes else
+                             max(20.0, from_sim.TOTAL_SECONDS - (time.perf_counter() - t_start)))
     meta["data"] = "simulation"
     print(f"train: from the weights of {args.init or 'the packaged DAE'} (it knows the rod's shapes, not this rod or "
           f"camera)" if init is not None else "train: from scratch", flush=True)
