@@ -5,23 +5,27 @@ import argparse
 
 from rodservo.commands.common import device, input_path, integer, number, output_file, seed
 
+DEFAULT_HIDDEN_ARG = "1200,160,128,64"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, type=input_path, help="dataset folder written by 'rodservo collect'")
+    parser.add_argument("--data", type=input_path, help="dataset folder written by 'rodservo collect' (not with --from-sim)")
     parser.add_argument("--out", required=True, type=output_file(), help="model file to write (.pt); checked before training")
     parser.add_argument("--features", choices=["dae", "pca"], default="dae", help="model kind (default dae)")
     parser.add_argument("--p", type=integer(1, 64), default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
     parser.add_argument("--k", type=integer(1, 64), default=None, help="PCA components (same as --p for --features pca)")
-    parser.add_argument("--epochs", type=integer(1, 100_000), default=300, help="most epochs (early stopping ends sooner; default 300)")
+    parser.add_argument("--epochs", type=integer(1, 100_000), default=None,
+                        help="most epochs (early stopping ends sooner; default 300, 30 with --from-sim, 20 with --init)")
     parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
                         help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
                              "or halved when validation stalls")
     parser.add_argument("--patience", type=integer(1, 100_000), default=25, help="epochs without validation gain before stopping")
-    parser.add_argument("--hidden", default="1200,160,128,64",
+    parser.add_argument("--hidden", default=DEFAULT_HIDDEN_ARG,
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
-    parser.add_argument("--batch-size", type=integer(2, 1_000_000), default=500, help="mini-batch (paper: 500)")
-    parser.add_argument("--lr", type=number(0, 1, low_open=True), default=1e-3,
-                        help="Adam initial learning rate, in (0, 1] (paper: 0.001)")
+    parser.add_argument("--batch-size", type=integer(2, 1_000_000), default=None,
+                        help="mini-batch (paper and default: 500; 100 with --init)")
+    parser.add_argument("--lr", type=number(0, 1, low_open=True), default=None,
+                        help="Adam initial learning rate, in (0, 1] (paper and default: 0.001; 3e-5 with --init)")
     parser.add_argument("--batchnorm", action=argparse.BooleanOptionalAction, default=True,
                         help="batch-norm after each hidden layer (paper's experiment; default on)")
     from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
@@ -40,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=integer(1, 2 ** 31 - 1), default=None, help="use only the first this many samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
     parser.add_argument("--max-minutes", type=number(0, 10_080, low_open=True), default=None,
-                        help="stop training after this long (at most a week)")
+                        help="stop training after this long (at most a week; best weights kept; default none; with "
+                             "--from-sim what is left of 170 s after the simulation, so the whole command stays under 3 minutes)")
     parser.add_argument("--config", type=input_path, help="check the data against this config (N, image size) before training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
@@ -49,6 +54,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-only", metavar="MODEL", type=input_path,
                         help="train nothing: fit the Jacobian prior on --data for the model file MODEL and write "
                              "MODEL with it to --out (the weights stay bit-identical)")
+    parser.add_argument("--from-sim", action="store_true",
+                        help="no data, no arm motion: train the DAE on simulated shapes of the rod measured in the "
+                             "frame (--rod-length-px, else perception.expected_length_px, else one frame of the "
+                             "config's camera), the camera's placement, tilt and lens randomised; --config gives the "
+                             "rod's length in metres, the workspace and the gripper-distance limits")
+    parser.add_argument("--rod-length-px", type=float, default=None,
+                        help="with --from-sim: the rod's length in the image [px] (rodservo snapshot --tune prints it)")
+    parser.add_argument("--init", metavar="MODEL",
+                        help="with --data: fine-tune this DAE model file (e.g. one made --from-sim) on the data "
+                             "instead of training from scratch (lr 3e-5, batch 100, 20 epochs by default); the data "
+                             "also gives the prior")
 
 
 def run(args) -> int:
@@ -59,6 +75,14 @@ def run(args) -> int:
     from rodservo.learning.dataset import load_dataset
     from rodservo.learning.train import TrainSettings, fit_pca
 
+    if args.from_sim == bool(args.data):
+        raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
+    if args.init and (args.features == "pca" or args.prior_only):
+        raise InputError("--init fine-tunes a DAE; --features pca and --prior-only train none")
+    if args.epochs is None:
+        args.epochs = 30 if args.from_sim else (20 if args.init else 300)
+    if args.batch_size is None:
+        args.batch_size = 100 if (args.init and not args.from_sim) else 500
     p = args.p if args.p is not None else (args.k if args.k is not None else 6)
     if args.p is not None and args.k is not None and args.p != args.k:
         raise InputError(f"--p {args.p} and --k {args.k} disagree; give one")
@@ -66,7 +90,7 @@ def run(args) -> int:
         raise InputError(f"--p: {p} is not allowed; expected 1..64")
     if not args.whiten_floor_px > 0:
         raise InputError(f"--whiten-floor-px: {args.whiten_floor_px} is not allowed; expected > 0")
-    if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or args.lr <= 0:
+    if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or (args.lr is not None and args.lr <= 0):
         raise InputError("--epochs >= 1, --batch-size >= 2, 0 <= --val-fraction < 0.9 and --lr > 0 are required")
     try:
         hidden = tuple(int(h) for h in args.hidden.split(","))
@@ -75,6 +99,8 @@ def run(args) -> int:
     if not hidden or min(hidden) < 1 or max(hidden) > MAX_HIDDEN or len(hidden) > MAX_LAYERS:
         raise InputError(f"--hidden: {args.hidden[:60]!r} is not allowed; expected 1 to {MAX_LAYERS} sizes from 1 to "
                          f"{MAX_HIDDEN}, like 1200,160,128,64")
+    if args.from_sim:
+        return _from_sim(args, p, hidden)
     t0 = time.perf_counter()
     ds = load_dataset(args.data, limit=args.samples)
     _check_finite_data(ds, args.data)
@@ -101,11 +127,13 @@ def run(args) -> int:
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
         return _verdict(args, fm, len(ds), cfg)
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
-                             lr=args.lr, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
+                             lr=args.lr or 1e-3, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
                              normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
                              max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    if args.init:
+        return _fine_tune(args, ds, settings, meta, cfg)
     res = _train_with_bar(ds.centerlines, settings, meta, not args.no_progress)
     save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
     m = res.model.meta
@@ -178,11 +206,13 @@ def _prior_only(args, ds, cfg) -> int:
     return 0
 
 
-def _train_with_bar(c, settings, meta, show):
-    from rodservo.learning.train import train_dae
-
+def _train_with_bar(c, settings, meta, show, init=None):
+    import functools
     import sys
 
+    from rodservo.learning.from_sim import train_on
+
+    train_dae = functools.partial(train_on, init=init)  # from scratch, or from init's weights
     if not show:
         return train_dae(c, settings, meta)
     if not sys.stdout.isatty():  # a log file: a line every 10 epochs
@@ -190,7 +220,7 @@ def _train_with_bar(c, settings, meta, show):
             if epoch % 10 == 0 or epoch == 1:
                 print(f"epoch {epoch}/{epochs}: train {tr:.3f} px, val {va:.3f} px (RMS), lr {lr:.0e}", flush=True)
 
-        return train_dae(c, settings, meta, line)
+        return train_dae(c, settings, meta, progress=line)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     with Progress(TextColumn("[bold]train DAE"), BarColumn(), MofNCompleteColumn(), TextColumn("epochs"),
@@ -201,4 +231,101 @@ def _train_with_bar(c, settings, meta, show):
         def progress(epoch, epochs, tr, va, lr):
             bar.update(task, completed=epoch, tr=f"{tr:.3f}", va=f"{va:.3f}", lr=f"{lr:.0e}")
 
-        return train_dae(c, settings, meta, progress)
+        return train_dae(c, settings, meta, progress=progress)
+
+
+def _from_sim(args, p, hidden) -> int:
+    """--from-sim: simulate the measured rod's shapes and train the DAE on them (no arm motion)."""
+    import sys
+    import time
+
+    from rodservo.config import load_config
+    from rodservo.errors import InputError
+    from rodservo.learning import from_sim
+    from rodservo.learning.train import TrainSettings
+    from rodservo.models import save_feature_map
+
+    if args.features != "dae" or args.prior_only:
+        raise InputError("--from-sim trains a DAE; --features pca and --prior-only need --data")
+    t_start = time.perf_counter()
+    cfg = load_config(args.config or "sim.yaml")
+    length, where = from_sim.rod_length_px_for(cfg, args.rod_length_px)
+    width, placement = cfg.perception.expected_width_px, None
+    if length is None:
+        length, width, first = from_sim.measure_rod(cfg)
+        placement = from_sim.placement_from_frame(cfg, first)
+        where = f"measured in the first frames of camera '{cfg.camera.driver}'"
+    from_sim.check_length(cfg, length)
+    samples = args.samples or from_sim.DEFAULT_SAMPLES
+    print(f"from-sim: rod {length:.1f} px long in the image ({where}), {cfg.rod.length:g} m (rod.length): "
+          f"{length / cfg.rod.length:.0f} px/m; {samples} simulated shapes in the workspace and gripper-distance "
+          f"limits of {args.config or 'sim.yaml'}", flush=True)
+    t0 = time.perf_counter()
+    done = [0]
+
+    def sim_line(k):
+        done[0] += k
+        if not args.no_progress and done[0] % 5000 == 0:
+            print(f"simulate: {done[0]}/{samples} shapes ({time.perf_counter() - t0:.1f} s)", flush=True)
+
+    c, _, meta = from_sim.training_set(cfg, length, samples=samples, seed=args.seed, length_from=where,
+                                       rod_width_px=width, progress=sim_line, placement=placement)
+    fs = meta["from_sim"]
+    print(f"simulate: {len(c)} shapes, camera and pipeline randomised, in {time.perf_counter() - t0:.1f} s; "
+          f"placement: {fs['placement']} (table point ({fs['center'][0]:.3f}, {fs['center'][1]:.3f}) m at the "
+          f"image centre, yaw {fs['yaw']:.3f} rad)", flush=True)
+    from rodservo.models import load_feature_map
+
+    scratch = args.hidden != DEFAULT_HIDDEN_ARG  # another architecture: from scratch
+    init = load_feature_map(args.init) if args.init else (None if scratch else from_sim.warm_start_model(p))
+    if init is not None and init.kind != "dae":
+        raise InputError(f"--init {args.init}: a {init.kind!r} model; only a DAE can be trained on further")
+    settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs,
+                             batch_size=args.batch_size, lr=args.lr or (from_sim.DEFAULT_LR if init else 1e-3),
+                             val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule,
+                             seed=args.seed, device=args.device, threads=args.threads or 1,
+                             storage_dtype="float16" if args.float16 else "float32", normalisation=args.normalise,
+                             whiten_floor_px=args.whiten_floor_px,
+                             max_seconds=args.max_minutes * 60 if args.max_minutes else
+                             max(20.0, from_sim.TOTAL_SECONDS - (time.perf_counter() - t_start)))
+    meta["data"] = "simulation"
+    print(f"train: from the weights of {args.init or 'the packaged DAE'} (it knows the rod's shapes, not this rod or "
+          f"camera)" if init is not None else "train: from scratch", flush=True)
+    res = _train_with_bar(c, settings, meta, not args.no_progress, init)
+    save_feature_map(res.model, args.out)
+    m = res.model.meta
+    print(f"DAE p = {p} from simulation: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); "
+          f"validation mean per-point error {m['val_mean_px']:.3f} px (p95 {m['val_p95_px']:.3f}, "
+          f"p99 {m['val_p99_px']:.3f}); total {time.perf_counter() - t_start:.1f} s → {args.out}")
+    conf = f" --config {args.config}" if args.config else ""
+    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 by exploration: no arm data yet; "
+          f"later a short 'rodservo collect' and 'rodservo train --data DIR --init {args.out}' refine it)",
+          file=sys.stderr)
+    return 0
+
+
+def _fine_tune(args, ds, settings, meta, cfg) -> int:
+    """--init MODEL: refine MODEL on the data (and fit the data's Jacobian prior)."""
+    import dataclasses
+
+    from rodservo.errors import InputError
+    from rodservo.learning.train import fine_tune_dae
+    from rodservo.models import load_feature_map, save_feature_map
+
+    fm = load_feature_map(args.init)
+    if fm.kind != "dae":
+        raise InputError(f"--init {args.init}: a {fm.kind!r} model; only a DAE can be fine-tuned")
+    if args.p is not None and args.p != fm.p:
+        raise InputError(f"--init {args.init}: the model has p = {fm.p}, --p asks for {args.p}")
+    # a short collection on a trained model: small steps (3e-5: 1e-4 and more only lose what the model knew), small
+    # batches; one torch thread (two fight over a busy machine's cores: 10x slower measured)
+    settings = dataclasses.replace(settings, lr=args.lr or 3e-5, min_lr=(args.lr or 3e-5) / 10,
+                                   threads=args.threads or 1)
+    res = fine_tune_dae(fm, ds.centerlines, settings, meta)
+    save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
+    m = res.model.meta
+    ft = m["fine_tuned"]
+    print(f"fine-tuned {args.init} on {len(ds)} samples: {ft['epochs_run']} epochs in {res.seconds:.1f} s "
+          f"({res.stopped}); validation RMS {ft['val_rms_px_before']:.3f} → {m['val_rms_px']:.3f} px, mean per-point "
+          f"error {m['val_mean_px']:.3f} px (p99 {m['val_p99_px']:.3f}) → {args.out}")
+    return 0
