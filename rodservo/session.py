@@ -88,7 +88,7 @@ def load_features(cfg: Config, fit_samples: int = 2000):
     if path.is_file():
         return load_for_config(path, cfg)
     if fc.kind == "pca":
-        from rodservo.learning.collect import collect_arrays
+        from rodservo.sim.shapes import collect_arrays
 
         c, _, _ = collect_arrays(cfg, fit_samples, seed=0)
         return PCAFeatures.fit(c, fc.p, meta={"image_size": [cfg.camera.width, cfg.camera.height],

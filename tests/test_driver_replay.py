@@ -114,4 +114,4 @@ def test_a_new_driver_touches_its_file_its_test_and_one_registry_line():
     mentions = {str(p.relative_to(ROOT)) for p in names
                 if any('"replay"' in line and "robot" in line.lower() or "ReplayRobot" in line
                        for line in p.read_text().splitlines())}
-    assert mentions == {"rodservo/drivers/registry.py"}, mentions
+    assert mentions == {"rodservo/config/driver_table.py"}, mentions  # the driver table (the registry reads it)

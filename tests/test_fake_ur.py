@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -211,6 +212,10 @@ def test_exits_by_itself_when_its_parent_dies(tmp_path):
         ok, _ = wait_until(lambda: pidfile.exists() and pidfile.read_text(), 15)
         assert ok
         pid = int(pidfile.read_text())
+        # it watches its starter's pid, given on its command line: read by the fake itself only
+        # after "ready", a parent killed in between (a loaded machine) left it watching init
+        argv = open(f"/proc/{pid}/cmdline").read().split("\0")
+        assert argv[argv.index("--parent-pid") + 1] == str(parent.pid)
         parent.kill()
         parent.wait()
 
@@ -230,6 +235,34 @@ def test_exits_by_itself_when_its_parent_dies(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_exits_by_itself_when_its_parent_dies_before_it_is_ready(tmp_path):
+    """The window a loaded machine opens: the parent dies while the fake is still starting (here:
+    at once, before the fake has even imported its modules). The fake watches the pid it was
+    given (`FakeURProcess` gives its own), so it still exits by itself."""
+    host = free_loopback_hosts(1)[0]
+    code = textwrap.dedent(f"""
+        import os, subprocess, sys
+        p = subprocess.Popen([sys.executable, "-m", "rodservo.testing.fake_ur", "--host", {host!r},
+                              "--control-port", "0", "--parent-pid", str(os.getpid())],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        print(p.pid, flush=True)
+        os._exit(0)
+    """)
+    parent = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    pid = int(parent.stdout.split()[0])
+
+    def gone():
+        try:
+            return open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+        except OSError:
+            return True
+
+    ok, _ = wait_until(gone, 15)  # its imports and servers first (seconds on a loaded machine), then 0.5 s
+    if not ok:
+        os.kill(pid, signal.SIGKILL)
+    assert ok, "fake controller outlived a parent that died while it started"
 
 
 def test_exits_by_itself_when_idle_and_parses_negative_planar_poses(tmp_path):

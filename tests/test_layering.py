@@ -7,8 +7,10 @@ Parsed from the source (ast), so it holds whatever a test happens to import firs
   control) — imports nothing from learning/, commands/, drivers/, bench/, testing/, the loop and
   its I/O (session, observer, runlog, sinks, status, recorder, models, cli), nor the standard
   library's I/O and concurrency modules, anywhere in a module (function-level imports included);
-* no cycle among module-level imports (imports under ``if TYPE_CHECKING:`` do not run and are not
-  counted; a function-level import runs when the function does, after every module is loaded).
+* no import cycle at all: every import counts, at module level, inside a function (a lazy
+  import that hides a cycle is still a cycle) and under ``if TYPE_CHECKING:`` (a cycle among
+  the types is one among the modules). Drivers named by a "module:Class" string in
+  `rodservo.config.driver_table` are loaded by `importlib` (the plug-in table), not imported.
 """
 from __future__ import annotations
 
@@ -104,12 +106,12 @@ def test_the_numerical_core_imports_no_edge_and_no_io():
     assert sum(_in(n, CORE) for n in mods) >= 15  # the scan saw the core (sim, perception, features, control)
 
 
-def test_no_import_cycles():
-    mods = _modules()
+def import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
+    """{module: the package modules it imports}, every import counted (module docstring)."""
     graph = {}
     for name, path in mods.items():
-        _, top = imports(path)
-        deps = {m for m in top if m in mods and m != name}
+        every, _ = imports(path)
+        deps = {m for m in every if m in mods and m != name}
         # importing a.b.c runs the packages a and a.b first (except the importer's own packages,
         # which are already being imported when it runs)
         own = {".".join(name.split(".")[:i]) for i in range(1, len(name.split(".")) + 1)}
@@ -117,36 +119,70 @@ def test_no_import_cycles():
             parts = m.split(".")
             deps.update(p for p in (".".join(parts[:i]) for i in range(2, len(parts))) if p in mods and p not in own)
         graph[name] = deps - own
-    # Tarjan's strongly connected components
-    index, low, on, stack, sccs, counter = {}, {}, set(), [], [], [0]
+    return graph
 
-    def strong(v):
-        index[v] = low[v] = counter[0]
-        counter[0] += 1
-        stack.append(v)
-        on.add(v)
-        for w in graph[v]:
-            if w not in index:
-                strong(w)
-                low[v] = min(low[v], low[w])
-            elif w in on:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            comp = []
-            while True:
-                w = stack.pop()
-                on.discard(w)
-                comp.append(w)
-                if w == v:
-                    break
-            sccs.append(comp)
 
-    for v in sorted(graph):
-        if v not in index:
-            strong(v)
-    cycles = [sorted(c) for c in sccs if len(c) > 1]
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative)."""
+    index, low, on, stack, sccs = {}, {}, set(), [], []
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    sccs.append(sorted(comp))
+    return sccs
+
+
+def test_no_import_cycles():
+    graph = import_graph(_modules())
+    cycles = import_cycles(graph)
     assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
     assert len(graph) > 50
+
+
+def test_the_cycle_check_counts_lazy_and_type_checking_imports(tmp_path, monkeypatch):
+    """The checker itself can fail: a cycle closed only by a function-level import, or only by
+    an import under TYPE_CHECKING, is reported."""
+    pkg = tmp_path / "rodservo"
+    (pkg / "sub").mkdir(parents=True)
+    for f in ("__init__.py", "sub/__init__.py"):
+        (pkg / f).write_text("")
+    (pkg / "a.py").write_text("from rodservo.sub import b\n")
+    (pkg / "sub" / "b.py").write_text("def f():\n    from rodservo import a\n    return a\n")
+    (pkg / "c.py").write_text("from typing import TYPE_CHECKING\nfrom rodservo import d\n"
+                              "if TYPE_CHECKING:\n    from rodservo.e import E\n")
+    (pkg / "d.py").write_text("")
+    (pkg / "e.py").write_text("import rodservo.c\n")
+    monkeypatch.setattr(__import__(__name__), "PKG", pkg)
+    cycles = import_cycles(import_graph(_modules()))
+    assert sorted(cycles) == [["rodservo.a", "rodservo.sub.b"], ["rodservo.c", "rodservo.e"]]
 
 
 def test_the_scan_catches_a_forbidden_import(tmp_path, monkeypatch):

@@ -268,10 +268,10 @@ def test_mjpg_round_trip_through_opencv_at_the_set_quality():
     cam = PinholeCamera(st)
     rod = straight_rod()
     g = [[-0.2, 0.05, 0.0], [0.2, 0.05, np.pi]]
-    raw = WebcamRenderer(cam, st).render([rod], [g])
+    raw = WebcamRenderer(cam, st).render([rod], [g], full_frame=True)
     out = {}
-    for q in (30, 60, 80, 95):
-        out[q] = WebcamRenderer(cam, dataclasses.replace(st, jpeg_quality=q)).render([rod], [g])
+    for q in (30, 60, 80, 95):  # the whole frame through the codec (the default: the region where the rod is)
+        out[q] = WebcamRenderer(cam, dataclasses.replace(st, jpeg_quality=q)).render([rod], [g], full_frame=True)
         ok, buf = cv2.imencode(".jpg", raw, [cv2.IMWRITE_JPEG_QUALITY, q, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
                                              cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422])
         assert np.array_equal(out[q], cv2.imdecode(buf, cv2.IMREAD_COLOR))  # OpenCV's own codec
@@ -448,15 +448,74 @@ def test_webcam_frame_in_budget_shape_and_plausible():
 
 
 def test_runs_on_the_real_clock():
+    """A real clock: a thread of the camera's own renders the frames as they fall due; the loop's
+    reads (30 Hz) only take the newest delivered one: the same frame ages and newest-frame
+    behaviour as on a simulated clock, and the read costs next to nothing."""
     import time
 
     from rodservo.clock import RealClock
 
     cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
-    cam, clock, _ = camera_on(cfg, render=False, clock=RealClock())
+    cfg.camera.sim.preset = "webcam"
+    clock = RealClock()
+    cam, _, _ = camera_on(cfg, render=True, clock=clock)
+    assert cam.threaded
     cam.connect()
-    assert cam.read_latest() is None
-    time.sleep(0.2)
-    f = cam.read_latest()
-    age = clock.now() - f.timestamp
-    assert f.index >= 3 and 0.06 - 1e-3 <= age < 0.06 + 1 / 30.0 + 0.05
+    try:
+        assert cam.read_latest() is None
+        t0, frames, reads = clock.now(), [], []
+        for k in range(1, 31):  # one second of the loop's reads
+            clock.sleep_until(t0 + k / 30.0)
+            w = time.perf_counter()
+            f = cam.read_latest()
+            reads.append(time.perf_counter() - w)
+            if f is not None:
+                frames.append((clock.now(), f))
+                assert f.meta["delivered"] <= clock.now() + 1e-6  # never before its delivery time
+                assert cam.read_latest() is f or cam.read_latest().index > f.index  # the newest, the same object
+        assert len(frames) >= 10  # (30 on an idle machine; a loaded one renders some late: the older frame meanwhile)
+        ages = [now - f.timestamp for now, f in frames]
+        assert min(ages) >= 0.06 - 1e-6  # exposure/2 + latency at least
+        idx = [f.index for _, f in frames]
+        assert idx == sorted(idx) and len(set(idx)) >= 8
+        assert len(cam.render_s) >= 8 and frames[-1][1].image.shape == (480, 640, 3)
+        assert thread_alive(cam)
+    finally:
+        cam.disconnect()
+    assert not thread_alive(cam)
+
+
+def thread_alive(cam) -> bool:
+    import threading
+
+    return any(t.name == "rodservo-sim-camera" and t.is_alive() for t in threading.enumerate())
+
+
+def test_the_rendering_thread_reports_an_unreachable_rod_at_the_next_read():
+    import time
+
+    from rodservo.clock import RealClock
+    from rodservo.errors import DriverError
+
+    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
+    clock = RealClock()
+    far = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+    far[0] -= 2.0  # the grippers 2 m further apart than the rod is long
+    cam = SimCamera(cfg, SimWorld(cfg), lambda: far, clock, render=True)
+    cam.connect()
+    try:
+        with pytest.raises(DriverError, match="sim camera"):
+            for _ in range(60):
+                cam.read_latest()
+                time.sleep(1 / 30.0)
+    finally:
+        cam.disconnect()
+
+
+def test_a_simulated_clock_renders_lazily_on_the_loops_thread():
+    cfg = sim_cfg()
+    cam, clock, _ = camera_on(cfg, render=True)
+    assert not cam.threaded
+    cam.connect()
+    clock.advance(0.05)
+    assert cam.read_latest() is not None and not thread_alive(cam) and len(cam.render_s) == 0

@@ -17,12 +17,10 @@ import ipaddress
 import re
 import socket
 import threading
-from typing import TYPE_CHECKING
-
 from rodservo.errors import ConfigError
 
-if TYPE_CHECKING:  # pragma: no cover
-    from rodservo.config.schema import Config
+# `Config` (rodservo.config.schema) is named in annotations only, as a string: the schema imports
+# this module, so importing it back, even under TYPE_CHECKING, would close an import cycle.
 
 RTDE_PORT = 30004
 _LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")

@@ -34,13 +34,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterator
+from typing import Iterator
 
 from rodservo.config.fields import setting
 from rodservo.errors import ConfigError
 
-if TYPE_CHECKING:  # pragma: no cover
-    from rodservo.config.schema import Config
+# `Config` (rodservo.config.schema) is named in annotations only, as a string: the schema imports
+# this module, so importing it back, even under TYPE_CHECKING, would close an import cycle.
 
 UR5_REACH_M = 0.85  # UR5 reach: 850 mm from the base axis
 MAX_TURN_RAD = math.pi  # a gripper turned further than half a turn either way twists the rod

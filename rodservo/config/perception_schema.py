@@ -9,7 +9,7 @@ from rodservo.errors import ConfigError
 
 
 def _camera_driver_names():
-    from rodservo.drivers.registry import camera_driver_names
+    from rodservo.config.driver_table import camera_driver_names
 
     return camera_driver_names()
 
@@ -31,7 +31,7 @@ class CameraConfig(BlockSection):
 
     @classmethod
     def block_classes(cls) -> dict[str, type]:
-        from rodservo.drivers.registry import camera_config_blocks
+        from rodservo.config.driver_table import camera_config_blocks
 
         return camera_config_blocks()
 

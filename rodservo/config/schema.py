@@ -75,7 +75,7 @@ def _default_arms() -> list[ArmConfig]:
 
 
 def _robot_driver_names():
-    from rodservo.drivers.registry import robot_driver_names
+    from rodservo.config.driver_table import robot_driver_names
 
     return robot_driver_names()
 
@@ -95,7 +95,7 @@ class RobotConfig(BlockSection):
 
     @classmethod
     def block_classes(cls) -> dict[str, type]:
-        from rodservo.drivers.registry import robot_config_blocks
+        from rodservo.config.driver_table import robot_config_blocks
 
         return robot_config_blocks()
 

@@ -9,8 +9,9 @@ It runs on its own clock, as a USB webcam does. Frame k is exposed over
 [t_k, t_k + exposure] with t_k = t_0 + k / f, f = ``camera.fps`` × (1 + clock_error_ppm·1e-6),
 t_0 = the time of `connect` + ``phase_s``, and delivered at t_k + exposure + ``latency_s``.
 `read_latest` returns the newest *delivered* frame (None before the first), the same object
-again until a newer one is delivered (or `occluders`, a test hook, changes), so the loop's newest-frame and frame-age logic sees what
-it would see from a real camera:
+again until a newer one is delivered (or, on a simulated clock, `occluders`, a test hook,
+changes), so the loop's newest-frame and frame-age logic sees what it would see from a real
+camera:
 
 * ``Frame.timestamp`` = the capture time, **mid-exposure** t_k + exposure / 2 (the instant the
   image shows on average; the truth is taken there);
@@ -25,16 +26,39 @@ The pose source only says where the grippers are *now*, so every pose it gives (
 and at `connect`) is kept with its clock time for a short while, and a frame is rendered at the
 poses interpolated (linearly) at its capture time; with motion blur at instants spread over
 its exposure (the rod solved at the exposure's start, middle and end, its points interpolated
-between them). Rendering happens in `read_latest`, on the loop's thread, lazily: only frames
-that are read are drawn, which costs the loop the render time (reported as its camera stage)
-but keeps every run deterministic on a `SimClock` (the same seed gives the same frames) and
-needs no thread to start and stop. The ideal preset (no exposure, latency or phase) renders
-exactly today's frames at the loop's 30 Hz read instants.
+between them). The pose source is asked on the loop's thread only (in `read_latest` and
+`connect`), so a simulated robot is never advanced from two threads.
+
+Where frames are rendered depends on the clock:
+
+* **a real clock** (`rodservo run`, `bench loop`): a thread of the camera's own renders each
+  frame as it falls due — as soon as the poses the loop has seen reach the end of its exposure
+  — and keeps the newest few; `read_latest` only picks the newest one whose delivery time has
+  come, so the loop's camera stage is the cost of taking a frame, as with a real camera's
+  grabber thread. A frame whose rendering ends after its delivery time is delivered when it
+  ends (never early); when the renderer falls behind it skips to the newest frame the poses
+  cover, as a camera drops frames. `render_s` / `render_cpu_s` hold each frame's rendering
+  wall and CPU time. A rendering error (the rod unreachable) is raised by the next
+  `read_latest`. `occluders` apply to the frames rendered after they change.
+* **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
+  `read_latest` on the loop's thread, only the frames that are read; every run is
+  deterministic (the same seed gives the same frames) and the camera stage is the render
+  time. The ideal preset (no exposure, latency or phase) renders exactly today's frames at
+  the loop's 30 Hz read instants.
+
+The thread, not a process: the renderer spends most of its time in OpenCV and numpy calls that
+release the GIL, and the loop's own stages likewise, so the two share the interpreter with
+little waiting (`python bench/render_cost.py --threaded` measures how much a rendering thread
+slows a loop-like workload beside it); a process would need the poses sent to it and every
+frame (0.9 MB) copied back.
 """
 from __future__ import annotations
 
+import array
 import collections
 import math
+import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Literal
 
@@ -82,7 +106,7 @@ class SimCamera(Camera):
         return cls(cfg, SimWorld(cfg), pose_source, clock, render=render or cfg.perception.source == "image")
 
     def __init__(self, cfg: "Config", world: SimWorld, pose_source: Callable[[], np.ndarray], clock: Clock,
-                 render: bool = True, rng: np.random.Generator | None = None):
+                 render: bool = True, rng: np.random.Generator | None = None, threaded: bool | None = None):
         from rodservo.sim.camera import PinholeCamera
 
         self.cfg = cfg
@@ -105,6 +129,17 @@ class SimCamera(Camera):
         self._frame: Frame | None = None
         self._drawn: tuple = ()
         self.connected = False
+        self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
+        self._lock = threading.Lock()  # the history, the rendered frames and the error (threaded)
+        # rendered frames kept: those still in flight (delivered `latency` after their exposure) and the newest one
+        self._ready: collections.deque = collections.deque(maxlen=int(math.ceil(self.latency / self.period)) + 3)
+        self._error: Exception | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._wake = threading.Event()  # set by the loop's read once the poses reach `_want_t`
+        self._want_t = math.inf
+        self.render_s = array.array("d")  # per rendered frame (threaded): wall time [s]
+        self.render_cpu_s = array.array("d")  # ... and the rendering thread's CPU time [s]
 
     # -- the camera's clock ------------------------------------------------------------
     def capture_interval(self, k: int) -> tuple[float, float]:
@@ -121,17 +156,39 @@ class SimCamera(Camera):
 
     # -- Camera ------------------------------------------------------------------------------
     def connect(self) -> None:
+        self.disconnect()
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
         self._frame = None
-        self.history.add(now, self.pose_source())
+        with self._lock:
+            self.history.add(now, self.pose_source())
+            self._ready.clear()
+            self._error = None
+        if self.threaded:
+            self._stop = threading.Event()
+            self._want_t = math.inf
+            self._thread = threading.Thread(target=self._render_loop, name="rodservo-sim-camera", daemon=True)
+            self._thread.start()
 
     def read_latest(self) -> Frame | None:
         if not self.connected:
             raise DriverError("sim camera: read before connect", "camera")
         now = self.clock.now()
-        self.history.add(now, self.pose_source())
+        pose = self.pose_source()
+        if self._thread is not None:
+            with self._lock:
+                self.history.add(now, pose)
+                error = self._error
+                ready = tuple(self._ready)
+            if now >= self._want_t:  # the rendering thread waits for poses up to then: wake it (once)
+                self._want_t = math.inf
+                self._wake.set()
+            if error is not None:
+                raise error
+            k = self.newest_delivered(now)
+            return next((f for f in reversed(ready) if f.index <= k), None)
+        self.history.add(now, pose)
         k = self.newest_delivered(now)
         if k < 0:
             return None
@@ -142,6 +199,49 @@ class SimCamera(Camera):
 
     def disconnect(self) -> None:
         self.connected = False
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stop.set()
+            self._wake.set()
+            thread.join(2.0)  # at most one frame's rendering; a daemon thread in any case
+
+    # -- the rendering thread (a real clock) -----------------------------------------------
+    def _render_loop(self) -> None:
+        """Render each frame once the poses the loop has seen reach the end of its exposure (the
+        loop's next read wakes this thread: one wake-up per frame, no polling)."""
+        k, stop = 0, self._stop
+        try:
+            while not stop.is_set():
+                t_end = self.capture_interval(k)[1]
+                with self._lock:
+                    seen = self.history.t[-1]
+                if seen < t_end:
+                    self._wake.clear()
+                    self._want_t = t_end
+                    with self._lock:  # (a read between the check and the request: seen again)
+                        seen = self.history.t[-1]
+                    if seen < t_end:
+                        self._wake.wait(0.25)
+                    continue
+                # behind (a slow frame, a loaded CPU): the newest frame the poses cover, as a camera drops frames
+                k = max(k, math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES))
+                w0, c0 = time.perf_counter(), time.thread_time()
+                frame = self._make_frame(k)
+                self.render_s.append(time.perf_counter() - w0)
+                self.render_cpu_s.append(time.thread_time() - c0)
+                with self._lock:
+                    self._ready.append(frame)
+                k += 1
+        except DriverError as exc:
+            with self._lock:
+                self._error = exc
+        except Exception as exc:  # noqa: BLE001 - the loop sees it as a camera fault, one line
+            with self._lock:
+                self._error = DriverError(f"sim camera: rendering failed ({exc.__class__.__name__}: {exc})", "camera")
+
+    def _pose_at(self, t: float) -> np.ndarray:
+        with self._lock:
+            return self.history.at(t)
 
     # -- one frame ------------------------------------------------------------------------
     def _rod(self, r: np.ndarray) -> np.ndarray:
@@ -155,10 +255,10 @@ class SimCamera(Camera):
 
         t_start, t_end = self.capture_interval(k)
         t_mid = t_start + 0.5 * self.exposure
-        r_mid = self.history.at(t_mid)
+        r_mid = self._pose_at(t_mid)
         blur = self.render and self.effects.blurs_motion
-        r_start = self.history.at(t_start) if blur else None
-        r_end = self.history.at(t_end) if blur else None
+        r_start = self._pose_at(t_start) if blur else None
+        r_end = self._pose_at(t_end) if blur else None
         moving = blur and self._gripper_motion_px(r_start, r_end) >= self.min_motion_px
         points_start = self._rod(r_start) if moving else None  # solved in time order (warm starts)
         points = self._rod(r_mid)

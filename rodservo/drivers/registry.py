@@ -9,100 +9,30 @@ of its own, with
 * ``from_config(cfg, clock, **context)`` — the one constructor the factories call;
 * ``real_time_only`` — True when it runs threads of its own in real time (no `SimClock`).
 
-A new driver is its file, its test and one line below (or `register_robot_driver` /
-`register_camera_driver` from a test or a plug-in). The modules are imported lazily, when a
-config section asks for its blocks or a driver is built, so hardware SDKs (ur_rtde, a camera
-backend) are imported only by the driver that needs them, only when it runs.
+A new driver is its file, its test and one line in the driver table,
+`rodservo.config.driver_table` (or `register_robot_driver` / `register_camera_driver` from a
+test or a plug-in); the config schema reads that table without importing this module or any
+driver. The modules are imported lazily, when a config section asks for its blocks or a driver
+is built, so hardware SDKs (ur_rtde, a camera backend) are imported only by the driver that
+needs them, only when it runs.
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from rodservo.config.driver_table import (CAMERA_DRIVERS, ROBOT_DRIVERS, camera_config_blocks,  # noqa: F401
+                                          camera_driver_class, camera_driver_names, register_camera_driver,
+                                          register_robot_driver, robot_config_blocks, robot_driver_class,
+                                          robot_driver_names)
 from rodservo.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.clock import Clock
     from rodservo.config.schema import Config
     from rodservo.drivers.base import Camera, RobotDriver
-
-ROBOT_DRIVERS: dict[str, str] = {
-    "sim": "rodservo.drivers.sim:SimRobotDriver",
-    "fake": "rodservo.drivers.fake:FakeRobotDriver",
-    "ur5": "rodservo.drivers.ur5:UR5Driver",
-    "replay": "rodservo.drivers.replay:ReplayRobotDriver",
-}
-
-CAMERA_DRIVERS: dict[str, str] = {
-    "sim": "rodservo.drivers.camera_sim:SimCamera",
-    "opencv": "rodservo.drivers.camera_opencv:OpenCVCamera",
-    "replay": "rodservo.drivers.camera_replay:ReplayCamera",
-}
-
-_loaded: dict[str, type] = {}
-
-
-def _load(spec) -> type:
-    if not isinstance(spec, str):
-        return spec
-    if spec not in _loaded:
-        module, _, name = spec.partition(":")
-        _loaded[spec] = getattr(importlib.import_module(module), name)
-    return _loaded[spec]
-
-
-def register_robot_driver(name: str, spec) -> None:
-    """Add a robot driver: `spec` is a class or "module:Class"."""
-    ROBOT_DRIVERS[name] = spec
-
-
-def register_camera_driver(name: str, spec) -> None:
-    """Add a camera driver: `spec` is a class or "module:Class"."""
-    CAMERA_DRIVERS[name] = spec
-
-
-def robot_driver_names() -> tuple[str, ...]:
-    return tuple(ROBOT_DRIVERS)
-
-
-def camera_driver_names() -> tuple[str, ...]:
-    return tuple(CAMERA_DRIVERS)
-
-
-def robot_driver_class(name: str) -> type:
-    if name not in ROBOT_DRIVERS:
-        raise ConfigError(f"robot.driver: {name!r} is not allowed; expected one of "
-                          + ", ".join(repr(n) for n in ROBOT_DRIVERS))
-    return _load(ROBOT_DRIVERS[name])
-
-
-def camera_driver_class(name: str) -> type:
-    if name not in CAMERA_DRIVERS:
-        raise ConfigError(f"camera.driver: {name!r} is not allowed; expected one of "
-                          + ", ".join(repr(n) for n in CAMERA_DRIVERS))
-    return _load(CAMERA_DRIVERS[name])
-
-
-def _config_blocks(table: dict) -> dict[str, type]:
-    blocks = {}
-    for name, spec in table.items():
-        cls = _load(spec).config_cls
-        if cls is not None:
-            blocks[name] = cls
-    return blocks
-
-
-def robot_config_blocks() -> dict[str, type]:
-    """{driver name: its config dataclass} for the `robot` section."""
-    return _config_blocks(ROBOT_DRIVERS)
-
-
-def camera_config_blocks() -> dict[str, type]:
-    """{driver name: its config dataclass} for the `camera` section."""
-    return _config_blocks(CAMERA_DRIVERS)
 
 
 def make_robot(cfg: "Config", clock: "Clock") -> "RobotDriver":

@@ -27,16 +27,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from rodservo.config.fields import setting
 from rodservo.errors import ConfigError
 from rodservo.geometry import resample_polyline
-
-_SHIFT = 4  # fixed-point bits for sub-pixel drawing
-_SCALE = float(1 << _SHIFT)
-
+from rodservo.sim.draw import Shadow, draw_disc_px, draw_overlays, draw_rod_px, marker_points_xy  # noqa: F401
+from rodservo.sim.webcam import renderer_for, resolve_effects
 
 DEFAULT_FOCAL_LENGTH_PX = 715.0  # a Logitech C270 at 640×480 (see rodservo/sim/webcam.py)
 
@@ -161,8 +158,6 @@ class SimCameraConfig:
 
     def effects(self):
         """Every effect key resolved against the preset (`rodservo.sim.webcam.Effects`)."""
-        from rodservo.sim.webcam import resolve_effects
-
         return resolve_effects(self)
 
 
@@ -297,135 +292,6 @@ class PinholeCamera:
                 "tilt": [float(v) for v in self.tilt], "distortion": [self.k1, self.k2]}
 
 
-def marker_points_xy(grippers, offset: float) -> np.ndarray:
-    """(2, 2) table positions of the markers behind each gripper pose (x, y, phi)."""
-    g = np.asarray(grippers, dtype=float).reshape(-1, 3)
-    return g[:, :2] - offset * np.stack([np.cos(g[:, 2]), np.sin(g[:, 2])], axis=1)
-
-
-@dataclass
-class Shadow:
-    """A soft-edged shadow: image pixels inside `polygon_px` are multiplied by `factor`."""
-
-    polygon_px: np.ndarray  # (K, 2) pixels
-    factor: float = 0.7
-    blur_px: float = 6.0
-
-
-def _fix(uv: np.ndarray) -> np.ndarray:
-    return np.round(np.asarray(uv, dtype=float) * _SCALE).astype(np.int32).reshape(-1, 1, 2)
-
-
-def _densify(poly: np.ndarray, max_len: float) -> np.ndarray:
-    """Split segments longer than `max_len` (same geometry)."""
-    p = np.asarray(poly, float)
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    k = np.maximum(1, np.ceil(seg / max_len).astype(int))
-    i = np.repeat(np.arange(len(seg)), k)
-    f = (np.arange(len(i)) - np.repeat(np.cumsum(k) - k, k)) / np.repeat(k, k)
-    return np.concatenate([p[i] + (p[i + 1] - p[i]) * f[:, None], p[-1:]], axis=0)
-
-
-def polyline_distance_px(width: int, height: int, poly_px: np.ndarray, radius: float,
-                         box: tuple[int, int, int, int] | None = None) -> np.ndarray:
-    """Exact distance [px] of pixel centres to a polyline, where it is below `radius` (+1);
-    elsewhere +inf. float32 array over `box` = (u0, v0, u1, v1) (default: the whole image)."""
-    u0, v0, u1, v1 = box if box is not None else (0, 0, width, height)
-    bw, bh = u1 - u0, v1 - v0
-    dist = np.full(bh * bw, np.inf, np.float32)
-    p = np.asarray(poly_px, float).reshape(-1, 2)
-    if len(p) == 1:
-        p = np.concatenate([p, p])
-    p = _densify(p, 3.0)
-    a, b = p[:-1], p[1:]
-    r = float(radius) + 1.0
-    K = int(np.ceil(3.0 + 2 * r)) + 2
-    corner = np.floor(np.minimum(a, b) - r).astype(np.int32)  # (S, 2)
-    off = np.arange(K, dtype=np.int32)
-    gu = corner[:, 0, None, None] + off[None, None, :]  # (S, 1, K)
-    gv = corner[:, 1, None, None] + off[None, :, None]  # (S, K, 1)
-    d = (b - a).astype(np.float32)
-    l2 = np.maximum((d ** 2).sum(1), 1e-12)[:, None, None]
-    ax, ay = a[:, 0, None, None].astype(np.float32), a[:, 1, None, None].astype(np.float32)
-    dx, dy = d[:, 0, None, None], d[:, 1, None, None]
-    ru, rv = gu - ax, gv - ay
-    t = np.clip((ru * dx + rv * dy) / l2, 0.0, 1.0)
-    du, dv = ru - t * dx, rv - t * dy
-    dd = np.sqrt(du * du + dv * dv)
-    gu, gv = np.broadcast_arrays(gu, gv)
-    ok = (gu >= u0) & (gu < u1) & (gv >= v0) & (gv < v1) & (dd <= r)
-    idx = ((gv[ok] - v0) * bw + (gu[ok] - u0)).astype(np.intp)  # intp: the fast path of ufunc.at
-    np.minimum.at(dist, idx, dd[ok].astype(np.float32))
-    return dist.reshape(bh, bw)
-
-
-def _blend(img: np.ndarray, coverage: np.ndarray, color) -> None:
-    ys, xs = np.nonzero(coverage > 0)
-    if len(ys) == 0:
-        return
-    a = coverage[ys, xs][:, None]
-    img[ys, xs] = np.round(img[ys, xs] * (1.0 - a) + np.asarray(color, float) * a).astype(np.uint8)
-
-
-def rod_coverage_px(width: int, height: int, rods_px, width_px: float):
-    """(coverage, box) of a rod of `width_px` drawn along each polyline of `rods_px` (round ends,
-    exact anti-aliasing: coverage = clip(width/2 + 0.5 − distance, 0, 1)), averaged over the
-    polylines (one = a still rod; several = its motion during an exposure); box = (u0, v0, u1, v1)
-    of the float32 coverage array. None when the rod is outside the image."""
-    half = 0.5 * float(width_px)
-    rods = [np.asarray(p, float).reshape(-1, 2) for p in rods_px]
-    allp = np.concatenate(rods)
-    lo = np.floor(allp.min(axis=0) - half - 2).astype(int)
-    hi = np.ceil(allp.max(axis=0) + half + 3).astype(int)
-    box = (max(0, lo[0]), max(0, lo[1]), min(width, hi[0]), min(height, hi[1]))
-    if box[0] >= box[2] or box[1] >= box[3]:
-        return None
-    cov = None
-    for p in rods:
-        c = np.clip(half + 0.5 - polyline_distance_px(width, height, p, half + 1.0, box), 0.0, 1.0)
-        cov = c if cov is None else cov + c
-    if len(rods) > 1:
-        cov /= np.float32(len(rods))
-    return cov, box
-
-
-def draw_rod_px(image: np.ndarray, rod_px: np.ndarray, width_px: float, color) -> None:
-    """Draw the rod in place: pixels within width/2 of the polyline (round ends), exact
-    anti-aliasing (coverage = clip(width/2 + 0.5 − distance, 0, 1))."""
-    h, w = image.shape[:2]
-    drawn = rod_coverage_px(w, h, [rod_px], width_px)
-    if drawn is not None:
-        cov, box = drawn
-        _blend(image[box[1]:box[3], box[0]:box[2]], cov, color)
-
-
-def disc_coverage_px(width: int, height: int, centers_px, radius_px: float):
-    """(coverage, (u0, v0, u1, v1)) of an anti-aliased disc, averaged over its `centers_px`
-    (one = still; several = moving during an exposure); None outside the image."""
-    cs = np.atleast_2d(np.asarray(centers_px, float))
-    r = float(radius_px)
-    u0, v0 = max(0, int(np.floor(cs[:, 0].min() - r - 2))), max(0, int(np.floor(cs[:, 1].min() - r - 2)))
-    u1, v1 = min(width, int(np.ceil(cs[:, 0].max() + r + 3))), min(height, int(np.ceil(cs[:, 1].max() + r + 3)))
-    if u0 >= u1 or v0 >= v1:
-        return None
-    vv, uu = np.mgrid[v0:v1, u0:u1]
-    cov = np.clip(r + 0.5 - np.hypot(uu - cs[0, 0], vv - cs[0, 1]), 0.0, 1.0)
-    for c in cs[1:]:
-        cov = cov + np.clip(r + 0.5 - np.hypot(uu - c[0], vv - c[1]), 0.0, 1.0)
-    if len(cs) > 1:
-        cov = cov / len(cs)
-    return cov, (u0, v0, u1, v1)
-
-
-def draw_disc_px(image: np.ndarray, center_px, radius_px: float, color) -> None:
-    """A filled anti-aliased disc, in place."""
-    h, w = image.shape[:2]
-    drawn = disc_coverage_px(w, h, [center_px], radius_px)
-    if drawn is not None:
-        cov, (u0, v0, u1, v1) = drawn
-        _blend(image[v0:v1, u0:u1], cov, color)
-
-
 def render_px(width: int, height: int, style: SimCameraConfig, rod_px: np.ndarray, markers_px: np.ndarray,
               rng: np.random.Generator | None = None, occluders=None, shadows=None) -> np.ndarray:
     """Render a scene given in pixels: background, rod, marker discs, occluders, shadows, noise, blur."""
@@ -442,44 +308,6 @@ def render_px(width: int, height: int, style: SimCameraConfig, rod_px: np.ndarra
     return img
 
 
-def draw_overlays(img: np.ndarray, style: SimCameraConfig, occluders=None, shadows=None) -> np.ndarray:
-    """Occluders drawn on top (in place), then `Shadow` regions and the defocus blur (`blur_px`);
-    returns the image (a new array when shadows or blur apply)."""
-    for occ in occluders or ():
-        _draw_occluder(img, occ, style.occluder_color)
-    if shadows:
-        img = apply_shadows(img, shadows)
-    if style.blur_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), style.blur_px)
-    return img
-
-
-def apply_shadows(img: np.ndarray, shadows) -> np.ndarray:
-    """The image darkened by `Shadow` regions (a new array)."""
-    height, width = img.shape[:2]
-    gain = np.ones((height, width), np.float32)
-    for sh in shadows:
-        layer = np.zeros((height, width), np.float32)
-        cv2.fillPoly(layer, [_fix(sh.polygon_px)], 1.0, cv2.LINE_AA, _SHIFT)
-        if sh.blur_px > 0:
-            layer = cv2.GaussianBlur(layer, (0, 0), sh.blur_px)
-        gain *= 1.0 - (1.0 - sh.factor) * layer
-    return np.clip(img.astype(np.float32) * gain[..., None], 0, 255).astype(np.uint8)
-
-
-def _draw_occluder(img: np.ndarray, occ, default_color) -> None:
-    """An occluder: a (K, 2) pixel polygon, or a dict {'center': (u, v), 'radius': r[, 'color']}
-    or {'polygon': (K, 2)[, 'color']}."""
-    if isinstance(occ, dict):
-        color = occ.get("color", default_color)
-        if "polygon" in occ:
-            cv2.fillPoly(img, [_fix(occ["polygon"])], tuple(int(c) for c in color), cv2.LINE_AA, _SHIFT)
-        else:
-            draw_disc_px(img, occ["center"], float(occ["radius"]), color)
-    else:
-        cv2.fillPoly(img, [_fix(occ)], tuple(int(c) for c in default_color), cv2.LINE_AA, _SHIFT)
-
-
 def render_scene(camera: PinholeCamera, style: SimCameraConfig, rod_points_xy, grippers,
                  rng: np.random.Generator | None = None, occluders=None, shadows=None) -> np.ndarray:
     """H×W×3 BGR uint8 image of the rod (table points, left → right) and the grippers' markers.
@@ -491,8 +319,6 @@ def render_scene(camera: PinholeCamera, style: SimCameraConfig, rod_points_xy, g
     the camera's `rodservo.sim.webcam.WebcamRenderer` (one instant: no motion blur, frame 0).
     """
     if style.effects().image_effects:
-        from rodservo.sim.webcam import renderer_for
-
         return renderer_for(camera, style).render([np.asarray(rod_points_xy, float)],
                                                   None if grippers is None else [grippers], rng=rng,
                                                   occluders=occluders, shadows=shadows)

@@ -51,8 +51,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rodservo.sim.camera import (_SHIFT, PinholeCamera, SimCameraConfig, _blend, _fix, disc_coverage_px,
-                                 draw_overlays, marker_points_xy, rod_coverage_px)
+from rodservo.sim.draw import (_SHIFT, _blend, _fix, disc_coverage_px, draw_overlays, marker_points_xy,
+                               rod_fill_coverage_px)
+
+# `PinholeCamera` and `SimCameraConfig` (rodservo.sim.camera) are named in annotations only, as strings:
+# the camera module imports this one, so importing it back, even under TYPE_CHECKING, would close a cycle.
 
 
 @dataclass(frozen=True)
@@ -184,9 +187,10 @@ class NoiseBank:
         self.size, self.spare = int(size), int(spare)
         self.bank = np.random.default_rng([int(seed), 3]).standard_normal(self.size + self.spare, dtype=np.float32)
 
-    def window(self, rng: np.random.Generator) -> np.ndarray:
+    def window(self, rng: np.random.Generator, size: int | None = None) -> np.ndarray:
+        """`size` (default: a whole frame's) values from an offset drawn from `rng`."""
         o = int(rng.integers(0, self.spare))
-        return self.bank[o:o + self.size]
+        return self.bank[o:o + (self.size if size is None else int(size))]
 
 
 def add_sensor_noise(img: np.ndarray, read_noise: float, shot_noise: float, extra_std: float,
@@ -268,10 +272,21 @@ def gripper_parts(pose) -> dict:
 
 class WebcamRenderer:
     """Renders frames with the effects of `style` (resolved against its preset) through
-    `camera`. Build once per camera (it precomputes the table, the light and the noise bank);
-    `render` is then ≈ 6-10 ms per 640×480 frame (bench/render_cost.py)."""
+    `camera`. Build once per camera; it caches everything that does not move: the table and
+    its texture, the light (gradient × vignetting), the sensor noise bank, and a bank of
+    finished background frames (the lit table with its own noise, through the MJPG round
+    trip). Each frame then draws, lights, noises and compresses only the region where
+    something is (`dynamic_box`: the rod over its exposure, the grippers, arms, markers and
+    their shadows, padded and aligned to the JPEG blocks), pasted into one of those
+    background frames; `render(..., full_frame=True)` (and any frame with occluders, `Shadow`
+    regions or a defocus blur) processes the whole image the same way, with fresh noise
+    everywhere. ≈ 3-5 ms per 640×480 frame (bench/render_cost.py, which compares the two)."""
 
-    def __init__(self, camera: PinholeCamera, style: SimCameraConfig, rod_height: float | None = None):
+    background_frames = 16  # the finished background frames kept (~15 MB); frame k shows number k mod 16
+    block = 16  # the dynamic region is aligned to 16 px: JPEG's 4:2:2 MCU is 16×8, so its blocks stay the frame's
+    full_frame_above = 0.85  # a region larger than this fraction of the frame: the whole frame (no gain)
+
+    def __init__(self, camera: "PinholeCamera", style: "SimCameraConfig", rod_height: float | None = None):
         self.camera, self.style = camera, style
         self.fx = style.effects()
         self.rod_height = float(style.rod_height if rod_height is None else rod_height)
@@ -289,7 +304,8 @@ class WebcamRenderer:
         az, el = self.fx.light_direction
         self.shadow_shift = -np.array([np.cos(az), np.sin(az)]) / np.tan(max(el, 0.05))  # per metre of height
         self._light_img = None
-        self._buffers: dict[str, np.ndarray] = {}
+        self._backgrounds: list[np.ndarray] | None = None
+        self._lut = (None, None)  # (exposure gain, its 8-bit look-up table)
 
     # -- geometry ------------------------------------------------------------------------
     def _px(self, pts_xy: np.ndarray, z: float) -> np.ndarray:
@@ -307,12 +323,68 @@ class WebcamRenderer:
         uv = self.camera.project(pts)
         return np.split(uv, np.cumsum([len(o) for o, _ in items])[:-1])
 
-    # -- layers ------------------------------------------------------------------------------
-    def _shadows(self, img: np.ndarray, rod_xy: np.ndarray, parts: list[dict]) -> None:
-        """Darken the table where the rod, housings and arms block the light (soft edges)."""
-        h, w = img.shape[:2]
-        s = 2  # drawn at half resolution: shadows are soft
-        layer = np.zeros((h // s + 1, w // s + 1), np.uint8)
+    def _scene(self, rods_xy, grippers_seq) -> dict:
+        """Everything a frame draws, projected to pixels (the image's frame)."""
+        fx, style = self.fx, self.style
+        mid = len(rods_xy) // 2
+        grippers = grippers_seq[mid] if grippers_seq is not None else None
+        parts = [gripper_parts(g) for g in grippers] if grippers is not None and fx.grippers else []
+        arms, housings = [], []
+        for pt in parts:
+            arms.append((pt["arm"], style.arm_color))
+            housings.append((pt["housing"], style.gripper_color))
+            housings += [(f, style.finger_color) for f in pt["fingers"]]
+        uv = self._px_many([o for o, _ in arms + housings])
+        scene = {"rods": [self.camera.project(r) for r in rods_xy],
+                 "arms": [(u, c) for u, (_, c) in zip(uv[:len(arms)], arms)],
+                 "housings": [(u, c) for u, (_, c) in zip(uv[len(arms):], housings)],
+                 "shadows": self._shadow_outlines(rods_xy[mid], parts) if fx.shadow_strength > 0 else None,
+                 "markers": None, "marker_r": 0.0}
+        if grippers_seq is not None:
+            marker_z = HOUSING[2] if parts else 0.0  # the marker is a sticker on the housing's top
+            scene["markers"] = [self._px(marker_points_xy(gs, style.marker_offset), marker_z) for gs in grippers_seq]
+            scene["marker_r"] = style.marker_radius_px * self.camera.scale_at(marker_z) / self.camera.focal_px
+        return scene
+
+    def dynamic_box(self, scene: dict) -> tuple[int, int, int, int] | None:
+        """(u0, v0, u1, v1) around everything the frame draws (shadows' penumbra, the rod's
+        width and a JPEG block of margin included), aligned to `block`; None: nothing in view."""
+        w, h = self.camera.width, self.camera.height
+        boxes = []
+
+        def add(pts, margin):
+            p = np.asarray(pts, float).reshape(-1, 2)
+            if len(p):
+                boxes.append(np.concatenate([p.min(0) - margin, p.max(0) + margin]))
+
+        half = 0.5 * float(self.style.rod_width_px) + 2.0
+        for r in scene["rods"]:
+            add(r, half)
+        for u, _ in scene["arms"] + scene["housings"]:
+            add(u, 2.0)
+        for m in scene["markers"] or ():
+            add(m, scene["marker_r"] + 2.0)
+        if scene["shadows"] is not None:
+            rod_uv, thick, hulls = scene["shadows"]
+            pen = 3.0 * float(self.fx.shadow_softness_px) + 4.0
+            add(rod_uv, thick + pen)
+            for u in hulls:
+                add(u, pen)
+        if not boxes:
+            return None
+        b = np.stack(boxes)
+        lo, hi = b[:, :2].min(0) - self.block, b[:, 2:].max(0) + self.block
+        g = self.block
+        u0, v0 = max(0, int(np.floor(lo[0] / g)) * g), max(0, int(np.floor(lo[1] / g)) * g)
+        u1, v1 = min(w, int(np.ceil(hi[0] / g)) * g), min(h, int(np.ceil(hi[1] / g)) * g)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return u0, v0, u1, v1
+
+    # -- layers (drawn into `img`, whose top-left pixel is `o` = (u, v) of the frame) -----------
+    def _shadow_outlines(self, rod_xy: np.ndarray, parts: list[dict]):
+        """Where the rod, housings and arms block the light on the table, in pixels: (the rod's
+        shadow polyline, its thickness [px], the housings' and arms' shadow outlines)."""
         table_z = -self.rod_height
         items = [(np.asarray(rod_xy, float) + (0.0 - table_z) * self.shadow_shift, table_z)]
         for pt in parts:  # where the housing's top and bottom and the arm fall on the table
@@ -321,12 +393,22 @@ class WebcamRenderer:
             items.append((pt["arm"][0] + (ARM[2] - table_z) * self.shadow_shift, table_z))
         uv = self._px_many(items)
         scale = self.camera.scale_at(table_z) / self.camera.focal_px
-        thick = max(1, int(round(self.style.rod_width_px * scale / s)))
-        cv2.polylines(layer, [_fix(uv[0] / s)], False, 255, thick, cv2.LINE_AA, _SHIFT)
+        hulls = []
         for k in range(len(parts)):
             top, bottom, arm = uv[1 + 3 * k:4 + 3 * k]
-            hull = cv2.convexHull(np.concatenate([top, bottom]).astype(np.float32))[:, 0]
-            cv2.fillPoly(layer, [_fix(hull / s), _fix(arm / s)], 255, cv2.LINE_AA, _SHIFT)
+            hulls += [cv2.convexHull(np.concatenate([top, bottom]).astype(np.float32))[:, 0].astype(float), arm]
+        return uv[0], float(self.style.rod_width_px) * scale, hulls
+
+    def _shadows(self, img: np.ndarray, shadows, o: np.ndarray) -> None:
+        """Darken the table where the rod, housings and arms block the light (soft edges)."""
+        rod_uv, thick_px, hulls = shadows
+        h, w = img.shape[:2]
+        s = 2  # drawn at half resolution: shadows are soft (`o` is even: the region is block-aligned)
+        layer = np.zeros((h // s + 1, w // s + 1), np.uint8)
+        thick = max(1, int(round(thick_px / s)))
+        cv2.polylines(layer, [_fix((rod_uv - o) / s)], False, 255, thick, cv2.LINE_AA, _SHIFT)
+        for hull, arm in zip(hulls[0::2], hulls[1::2]):
+            cv2.fillPoly(layer, [_fix((hull - o) / s), _fix((arm - o) / s)], 255, cv2.LINE_AA, _SHIFT)
         bx, by, bw, bh = cv2.boundingRect(layer)
         if bw == 0 or bh == 0:
             return
@@ -344,46 +426,40 @@ class WebcamRenderer:
         region = img[Y0:Y1, X0:X1]
         region[:] = cv2.multiply(region, cv2.cvtColor(light, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
 
-    def _draw_parts(self, img: np.ndarray, parts: list[dict], which: str) -> None:
-        """Draw the arm stubs ('arm') or the housings and fingers ('housing') of the grippers."""
-        style = self.style
-        items, colors = [], []
-        for pt in parts:
-            if which == "arm":
-                items.append(pt["arm"]); colors.append(style.arm_color)
-            else:
-                items.append(pt["housing"]); colors.append(style.gripper_color)
-                items += pt["fingers"]; colors += [style.finger_color] * len(pt["fingers"])
-        for uv, color in zip(self._px_many(items), colors):
-            cv2.fillPoly(img, [_fix(uv)], _color(color), cv2.LINE_AA, _SHIFT)
+    def _fill(self, img: np.ndarray, outlines, o: np.ndarray) -> None:
+        """Filled outlines (the arm stubs; the housings and fingers), each in its colour."""
+        for uv, color in outlines:
+            cv2.fillPoly(img, [_fix(uv - o)], _color(color), cv2.LINE_AA, _SHIFT)
 
     def _rod(self, img: np.ndarray, rods_px: list[np.ndarray]) -> None:
-        """The rod, its coverage averaged over the exposure's samples (motion blur), and its sheen."""
-        drawn = rod_coverage_px(img.shape[1], img.shape[0], rods_px, self.style.rod_width_px)
+        """The rod, its coverage averaged over the exposure's samples (motion blur), and its
+        sheen: a specular line along the rod, offset toward the light by a quarter of its width
+        (both blended at the rod's pixels only, rounded once)."""
+        style = self.style
+        drawn = rod_fill_coverage_px(img.shape[1], img.shape[0], rods_px, style.rod_width_px)
         if drawn is None:
             return
         cov, box = drawn
         sub = img[box[1]:box[3], box[0]:box[2]]
-        _blend(sub, cov, self.style.rod_color)
+        ys, xs = np.nonzero(cov > 0)
+        if len(ys) == 0:
+            return
+        a = cov[ys, xs][:, None]
+        px = sub[ys, xs].astype(np.float32)
+        px += a * (np.asarray(style.rod_color, np.float32) - px)
         if self.fx.rod_sheen > 0:
-            self._sheen(sub, cov, rods_px[len(rods_px) // 2], box)
-
-    def _sheen(self, sub: np.ndarray, cov: np.ndarray, rod_px: np.ndarray, box) -> None:
-        """A specular line along the rod, offset toward the light by a quarter of its width."""
-        if self._light_img is None:
-            self._light_img = self.camera.project_angle(self.fx.light_direction[0])
-        a = self._light_img
-        width = float(self.style.rod_width_px)
-        off = 0.25 * width * np.array([np.cos(a), np.sin(a)])
-        layer = np.zeros(sub.shape[:2], np.uint8)
-        thick = max(1, int(round(0.3 * width)))
-        cv2.polylines(layer, [_fix(rod_px + off - np.array(box[:2], float))], False, 255, thick, cv2.LINE_AA, _SHIFT)
-        m = cv2.GaussianBlur(layer, (0, 0), max(0.5, 0.12 * width)).astype(np.float32)
-        m *= cov * np.float32(self.fx.rod_sheen / 255.0)
-        ys, xs = np.nonzero(m > 1e-3)
-        if len(ys):
-            px = sub[ys, xs].astype(np.float32)
-            sub[ys, xs] = np.rint(px + m[ys, xs, None] * (255.0 - px)).astype(np.uint8)
+            if self._light_img is None:
+                self._light_img = self.camera.project_angle(self.fx.light_direction[0])
+            width = float(style.rod_width_px)
+            off = 0.25 * width * np.array([np.cos(self._light_img), np.sin(self._light_img)])
+            layer = np.zeros(sub.shape[:2], np.uint8)
+            thick = max(1, int(round(0.3 * width)))
+            mid = rods_px[len(rods_px) // 2]
+            cv2.polylines(layer, [_fix(mid + off - np.array(box[:2], float))], False, 255, thick, cv2.LINE_AA, _SHIFT)
+            m = cv2.GaussianBlur(layer, (0, 0), max(0.5, 0.12 * width))[ys, xs].astype(np.float32)
+            m *= np.float32(self.fx.rod_sheen / 255.0)
+            px += (m[:, None] * a) * (255.0 - px)
+        sub[ys, xs] = np.rint(px).astype(np.uint8)
 
     def _markers(self, img: np.ndarray, markers_px: list[np.ndarray], radius: float) -> None:
         """Marker discs, coverage averaged over the exposure's samples."""
@@ -393,55 +469,84 @@ class WebcamRenderer:
                 cov, (u0, v0, u1, v1) = drawn
                 _blend(img[v0:v1, u0:u1], cov, self.style.marker_color)
 
-    # -- one frame ------------------------------------------------------------------------
-    def render(self, rods_xy: list[np.ndarray], grippers_seq: list | None = None, *, frame_index: int = 0,
-               t: float = 0.0, occluders=None, shadows=None, rng: np.random.Generator | None = None) -> np.ndarray:
-        """H×W×3 BGR uint8 frame. `rods_xy`: the rod's table points (left → right) at equally
-        spaced instants over the exposure (one = no motion blur; the middle one is mid-exposure);
-        `grippers_seq`: the two gripper poses at the same instants (or None: no markers, no
-        grippers); `frame_index` and `t` [s since the camera started] seed the noise and set the
-        auto-exposure drift; `rng` (optional) picks the noise instead of (seed, frame_index)."""
+    # -- light, sensor, MJPG ---------------------------------------------------------------
+    def _expose(self, img: np.ndarray, box, ae: float, rng: np.random.Generator) -> np.ndarray:
+        """A drawn uint8 region (`box` of the frame) through the light (gradient × vignetting ×
+        auto-exposure gain `ae`), the sensor noise, 8 bits and the MJPG round trip."""
         fx, style = self.fx, self.style
-        mid = len(rods_xy) // 2
-        grippers = grippers_seq[mid] if grippers_seq is not None else None
-        img = self._buffer("img", self.table.shape, np.uint8)
-        np.copyto(img, self.table)
-        parts = [gripper_parts(g) for g in grippers] if grippers is not None and fx.grippers else []
-        if fx.shadow_strength > 0:
-            self._shadows(img, rods_xy[mid], parts)
-        self._draw_parts(img, parts, "arm")
-        self._rod(img, [self.camera.project(r) for r in rods_xy])
-        self._draw_parts(img, parts, "housing")
-        if grippers_seq is not None:
-            marker_z = HOUSING[2] if parts else 0.0  # the marker is a sticker on the housing's top
-            mk = [self._px(marker_points_xy(gs, style.marker_offset), marker_z) for gs in grippers_seq]
-            r = style.marker_radius_px * self.camera.scale_at(marker_z) / self.camera.focal_px
-            self._markers(img, mk, r)
-        img = draw_overlays(img, style, occluders, shadows)
-        ae = exposure_gain(t, fx.exposure_drift, fx.exposure_drift_period_s, style.seed)
+        u0, v0, u1, v1 = box
         if self.gain is not None or ae != 1.0 or self.noisy:
-            f = self._buffer("f", img.shape, np.float32)
-            np.copyto(f, img, casting="unsafe")
             if self.gain is not None:
-                cv2.multiply(f, self.gain, dst=f, scale=ae)
-            elif ae != 1.0:
-                cv2.addWeighted(f, ae, f, 0.0, 0.0, dst=f)
+                f = cv2.multiply(img, self.gain[v0:v1, u0:u1], scale=ae, dtype=cv2.CV_32F)
+            else:
+                f = img.astype(np.float32)
+                if ae != 1.0:
+                    cv2.addWeighted(f, ae, f, 0.0, 0.0, dst=f)
             if self.noisy:
-                rng = rng if rng is not None else np.random.default_rng([int(style.seed), int(frame_index)])
-                add_sensor_noise(f, fx.read_noise, fx.shot_noise, style.noise_std, self.noise.window(rng),
-                                 self._buffer("s", img.shape, np.float32))
+                add_sensor_noise(f, fx.read_noise, fx.shot_noise, style.noise_std, self.noise.window(rng, f.size))
             cv2.max(f, 0.0, dst=f)
             img = cv2.convertScaleAbs(f)  # rounds, saturates at 255
         if fx.jpeg_quality > 0:
             img = mjpg_roundtrip(img, fx.jpeg_quality)
-        return img.copy() if img is self._buffers.get("img") else img
+        return img
 
-    def _buffer(self, name: str, shape, dtype) -> np.ndarray:
-        """A work array reused from frame to frame (fresh multi-MB arrays cost page faults)."""
-        b = self._buffers.get(name)
-        if b is None or b.shape != tuple(shape) or b.dtype != dtype:
-            b = self._buffers[name] = np.empty(shape, dtype)
-        return b
+    def background(self, index: int) -> np.ndarray:
+        """Finished background frame `index` (mod `background_frames`): the lit table with its
+        own noise (from (seed, 5, index)), through the MJPG round trip, at exposure gain 1."""
+        if self._backgrounds is None:
+            w, h = self.camera.width, self.camera.height
+            n = self.background_frames if self.noisy else 1  # without noise every one is the same
+            self._backgrounds = [self._expose(self.table.copy(), (0, 0, w, h), 1.0,
+                                              np.random.default_rng([int(self.style.seed), 5, i])) for i in range(n)]
+        return self._backgrounds[index % len(self._backgrounds)]
+
+    def _lit_background(self, index: int, ae: float) -> np.ndarray:
+        """A copy of background frame `index` at exposure gain `ae` (an 8-bit look-up table)."""
+        bg = self.background(index)
+        if ae == 1.0:
+            return bg.copy()
+        if self._lut[0] != ae:
+            self._lut = (ae, np.clip(np.rint(np.arange(256) * ae), 0, 255).astype(np.uint8))
+        return cv2.LUT(bg, self._lut[1])
+
+    # -- one frame ------------------------------------------------------------------------
+    def render(self, rods_xy: list[np.ndarray], grippers_seq: list | None = None, *, frame_index: int = 0,
+               t: float = 0.0, occluders=None, shadows=None, rng: np.random.Generator | None = None,
+               full_frame: bool = False) -> np.ndarray:
+        """H×W×3 BGR uint8 frame. `rods_xy`: the rod's table points (left → right) at equally
+        spaced instants over the exposure (one = no motion blur; the middle one is mid-exposure);
+        `grippers_seq`: the two gripper poses at the same instants (or None: no markers, no
+        grippers); `frame_index` and `t` [s since the camera started] seed the noise and set the
+        auto-exposure drift; `rng` (optional) picks the noise instead of (seed, frame_index);
+        `full_frame`: fresh noise over the whole frame instead of a cached background outside
+        the region where something is (class docstring)."""
+        style = self.style
+        w, h = self.camera.width, self.camera.height
+        scene = self._scene(rods_xy, grippers_seq)
+        rng = rng if rng is not None else np.random.default_rng([int(style.seed), int(frame_index)])
+        ae = exposure_gain(t, self.fx.exposure_drift, self.fx.exposure_drift_period_s, style.seed)
+        full = full_frame or bool(occluders) or bool(shadows) or style.blur_px > 0
+        box = (0, 0, w, h) if full else self.dynamic_box(scene)
+        if box is not None and (box[2] - box[0]) * (box[3] - box[1]) > self.full_frame_above * w * h:
+            box = (0, 0, w, h)
+        if box is None:
+            return self._lit_background(frame_index, ae)
+        u0, v0, u1, v1 = box
+        o = np.array([u0, v0], float)
+        img = self.table[v0:v1, u0:u1].copy()
+        if scene["shadows"] is not None:
+            self._shadows(img, scene["shadows"], o)
+        self._fill(img, scene["arms"], o)
+        self._rod(img, [r - o for r in scene["rods"]])
+        self._fill(img, scene["housings"], o)
+        if scene["markers"] is not None:
+            self._markers(img, [m - o for m in scene["markers"]], scene["marker_r"])
+        if box == (0, 0, w, h):
+            img = draw_overlays(img, style, occluders, shadows)
+            return self._expose(img, box, ae, rng)
+        out = self._lit_background(frame_index, ae)
+        out[v0:v1, u0:u1] = self._expose(img, box, ae, rng)
+        return out
 
 
 def _color(c) -> tuple:

@@ -54,7 +54,10 @@ dashboard line) and every event (script start, faults, watchdog) is appended to 
 Linux host) and ``wall`` time stamps, and flushed at once.
 
 Only loopback addresses are accepted. The process exits by itself when its parent dies,
-after ``--idle-exit`` seconds without any client, or after ``--max-lifetime`` seconds.
+after ``--idle-exit`` seconds without any client, or after ``--max-lifetime`` seconds. The
+parent is the ``--parent-pid`` (`FakeURProcess` passes its own pid) or the process that
+started it, read once when the module starts, before any work: read later, a parent that died
+in between (a loaded machine) would leave the fake with init as its parent and nothing to watch.
 """
 from __future__ import annotations
 
@@ -72,6 +75,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+_START_PPID = os.getppid()  # the parent at start (module docstring)
 
 RTDE_PORT = 30004
 SCRIPT_PORT = 30003
@@ -898,7 +903,7 @@ async def serve(opts: Options) -> int:
             loop.add_signal_handler(sig, loop.stop)
         except (NotImplementedError, RuntimeError):
             pass
-    ppid = os.getppid()
+    ppid = _START_PPID
     parent = opts.parent_pid or ppid
     start = time.monotonic()
     period = 1.0 / opts.rate
@@ -1011,7 +1016,7 @@ class FakeURProcess:
         self.host = host
         self.record = str(record) if record else None
         args = [sys.executable, "-m", "rodservo.testing.fake_ur", "--host", host, "--control-port", "0",
-                "--idle-exit", "120", "--max-lifetime", str(float(max_lifetime))]
+                "--idle-exit", "120", "--max-lifetime", str(float(max_lifetime)), "--parent-pid", str(os.getpid())]
         if pose is not None:
             args += ["--pose=" + ",".join(repr(float(v)) for v in pose)]
         elif planar_pose is not None:
