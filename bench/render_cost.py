@@ -10,8 +10,22 @@ times are taken per frame on the wall clock:
   `render_scene`), for the same frames.
 
     python bench/render_cost.py [--frames 600] [--presets ideal,webcam] [--set KEY=VALUE ...]
+                                [--reference /path/to/an/older/checkout]
 
-`render_cost(preset, frames)` returns the figures as a dict (for other benchmarks).
+`render_cost(preset, frames)` returns the figures as a dict (for other benchmarks). The times
+are wall clock (what a loaded machine makes of them) and, for ``render``, the rendering
+thread's CPU time.
+
+**Same look** (``--reference``, default the checkout the bench lives in): the webcam renderer
+draws the same 24 scenes (the packaged config's start poses and a sweep about them, frame
+indices 0-23) here and in the reference checkout (a subprocess with that checkout first on
+``sys.path``: e.g. a clone of an older commit), and the bench prints for both: the mean grey
+level of the frame, the background's level and noise (std of the high-passed pixels in the
+image's top band, where nothing is drawn) and its frame-to-frame noise (std over the frames),
+and the mean edge profile across the rod (grey levels sampled along the true centerline's
+normals, −8..8 px, middle 60 % of the rod): its dark width and the largest difference between
+the two profiles. With no other checkout, the comparison is this renderer's own full-frame
+mode (`render(..., full_frame=True)`: fresh noise and the codec over the whole frame).
 """
 from __future__ import annotations
 
@@ -99,6 +113,97 @@ def render_cost(preset: str = "webcam", frames: int = 600, overrides: dict | Non
     return {"frames": len(reads), "read_latest": _stats(reads[5:]), "render": _stats(rendered[5:])}
 
 
+_LOOK_SCRIPT = r"""
+import sys, time, json
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from rodservo.config import load_config
+from rodservo.sim.camera import PinholeCamera, true_centerline_px
+from rodservo.sim.world import SimWorld
+from rodservo.sim.webcam import WebcamRenderer
+full = sys.argv[3] == "full"
+cfg = load_config(None); cfg.camera.sim.preset = "webcam"
+world = SimWorld(cfg); cam = PinholeCamera(cfg.camera.sim, cfg.camera.width, cfg.camera.height)
+r = WebcamRenderer(cam, cfg.camera.sim)
+r0 = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+imgs, truths = [], []
+kw = {"full_frame": True} if full else {}
+for k in range(24):
+    pose = r0 + 0.8 * sat * np.sin(0.7 * k + np.arange(len(r0)))
+    pts = world.rod_points(pose); g = world.marker_grippers(pose)
+    imgs.append(r.render([pts], [g], frame_index=k, t=k / 30.0, **kw))
+    truths.append(true_centerline_px(cam, pts, cfg.perception.n_points))
+wall, cpu = [], []
+for k in range(int(sys.argv[4])):
+    w, c = time.perf_counter(), time.thread_time()
+    r.render([pts], [g], frame_index=k, t=k / 30.0, **kw)
+    wall.append(time.perf_counter() - w); cpu.append(time.thread_time() - c)
+np.savez(sys.argv[2], images=np.stack(imgs), truths=np.stack(truths), wall=np.array(wall), cpu=np.array(cpu))
+"""
+
+
+def _look_frames(root: Path, out: Path, full: bool = False, timed: int = 200) -> dict:
+    """The 24 look scenes (and `timed` renders of the last one) from the checkout at `root`."""
+    import subprocess
+
+    subprocess.run([sys.executable, "-c", _LOOK_SCRIPT, str(root), str(out), "full" if full else "region",
+                    str(timed)], check=True)
+    with np.load(out) as z:
+        return {k: z[k] for k in z.files}
+
+
+def look_stats(images: np.ndarray, truths: np.ndarray) -> dict:
+    """Mean grey, background level / noise / frame-to-frame noise, and the mean edge profile
+    across the rod (module docstring) of frames `images` with true centerlines `truths`."""
+    import cv2
+
+    grey = images.astype(np.float32).mean(axis=3)  # (F, H, W)
+    band = grey[:, 8:72, 16:-16]  # the top band: table only in every scene
+    hp = band - np.stack([cv2.blur(b, (5, 5)) for b in band])
+    offs = np.arange(-8.0, 8.5, 1.0)
+    prof = []
+    for g, c in zip(grey, truths):
+        n = len(c)
+        c = c[int(0.2 * n):int(0.8 * n)]
+        d = np.gradient(c, axis=0)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
+        pts = c[:, None, :] + offs[None, :, None] * nrm[:, None, :]
+        m = cv2.remap(g, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+        prof.append(m.mean(axis=0))
+    prof = np.mean(prof, axis=0)
+    bg = float(band.mean())
+    width = float(np.sum(np.clip((bg - prof) / max(bg - prof.min(), 1e-6), 0, 1)))
+    return {"mean": float(grey.mean()), "bg_mean": bg, "noise_std": float(hp.std() * np.sqrt(25 / 24)),
+            "temporal_std": float(band.std(axis=0).mean()), "profile": prof, "dark_width_px": width}
+
+
+def compare_look(reference: Path | None, timed: int = 200) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        now = _look_frames(ROOT, Path(tmp) / "now.npz", timed=timed)
+        if reference is None:
+            ref, what = _look_frames(ROOT, Path(tmp) / "ref.npz", full=True, timed=timed), "full-frame mode"
+        else:
+            ref, what = _look_frames(reference, Path(tmp) / "ref.npz", timed=timed), str(reference)
+    a, b = look_stats(now["images"], now["truths"]), look_stats(ref["images"], ref["truths"])
+    print(f"\nsame look: this renderer vs {what} (24 webcam scenes; grey levels)")
+    print(f"{'':12} {'mean':>7} {'bg mean':>8} {'noise std':>9} {'frame-to-frame':>14} {'rod dark width':>14}")
+    for name, st in (("this", a), ("reference", b)):
+        print(f"{name:12} {st['mean']:7.2f} {st['bg_mean']:8.2f} {st['noise_std']:9.3f} {st['temporal_std']:14.3f} "
+              f"{st['dark_width_px']:12.2f}px")
+    print(f"edge profile across the rod (-8..8 px), this:      {np.array2string(a['profile'], precision=0)}")
+    print(f"                                        reference: {np.array2string(b['profile'], precision=0)}")
+    print(f"largest profile difference {np.abs(a['profile'] - b['profile']).max():.2f} grey levels; "
+          f"whole frames: mean |difference| {np.abs(now['images'].astype(float) - ref['images']).mean():.2f}")
+    for name, r in (("this", now), ("reference", ref)):
+        w, c = r["wall"] * 1e3, r["cpu"] * 1e3
+        print(f"render, {name:9}: wall p50 {np.median(w):.2f} p99 {np.percentile(w, 99):.2f} ms, "
+              f"CPU p50 {np.median(c):.2f} p99 {np.percentile(c, 99):.2f} ms ({len(w)} frames of one scene)")
+
+
 def _parse_set(items) -> dict:
     import yaml
 
@@ -114,6 +219,10 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--presets", default="ideal,webcam")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="a camera.sim key for every preset")
+    p.add_argument("--reference", type=Path, metavar="CHECKOUT",
+                   help="a rodservo checkout whose webcam renderer to compare the look and cost with (default: this "
+                        "renderer's full-frame mode)")
+    p.add_argument("--no-look", action="store_true", help="skip the look comparison")
     args = p.parse_args(argv)
     over = _parse_set(args.set)
     print(f"{'preset':8} {'frames':>6}  {'read_latest p50':>15} {'p99':>7} {'max':>7}   {'render p50':>10} {'p99':>7} "
@@ -123,6 +232,8 @@ def main(argv=None) -> int:
         a, b = r["read_latest"], r["render"]
         print(f"{preset:8} {r['frames']:6d}  {a['median_ms']:15.2f} {a['p99_ms']:7.2f} {a['max_ms']:7.2f}   "
               f"{b['median_ms']:10.2f} {b['p99_ms']:7.2f} {b['max_ms']:7.2f}")
+    if not args.no_look:
+        compare_look(args.reference, timed=args.frames)
     return 0
 
 

@@ -283,7 +283,7 @@ class WebcamRenderer:
     everywhere. ≈ 3-5 ms per 640×480 frame (bench/render_cost.py, which compares the two)."""
 
     background_frames = 16  # the finished background frames kept (~15 MB); frame k shows number k mod 16
-    block = 16  # the dynamic region is aligned to 16 px: JPEG's 4:2:2 MCU is 16×8, so its blocks stay the frame's
+    block = (16, 8)  # the dynamic region is aligned to JPEG's 4:2:2 MCU (16×8 px), so its blocks stay the frame's
     full_frame_above = 0.85  # a region larger than this fraction of the frame: the whole frame (no gain)
 
     def __init__(self, camera: "PinholeCamera", style: "SimCameraConfig", rod_height: float | None = None):
@@ -373,10 +373,10 @@ class WebcamRenderer:
         if not boxes:
             return None
         b = np.stack(boxes)
-        lo, hi = b[:, :2].min(0) - self.block, b[:, 2:].max(0) + self.block
-        g = self.block
-        u0, v0 = max(0, int(np.floor(lo[0] / g)) * g), max(0, int(np.floor(lo[1] / g)) * g)
-        u1, v1 = min(w, int(np.ceil(hi[0] / g)) * g), min(h, int(np.ceil(hi[1] / g)) * g)
+        gu, gv = self.block
+        lo, hi = b[:, :2].min(0) - (gu, gv), b[:, 2:].max(0) + (gu, gv)  # one MCU of margin (the codec's upsampling)
+        u0, v0 = max(0, int(np.floor(lo[0] / gu)) * gu), max(0, int(np.floor(lo[1] / gv)) * gv)
+        u1, v1 = min(w, int(np.ceil(hi[0] / gu)) * gu), min(h, int(np.ceil(hi[1] / gv)) * gv)
         if u0 >= u1 or v0 >= v1:
             return None
         return u0, v0, u1, v1
@@ -403,7 +403,8 @@ class WebcamRenderer:
         """Darken the table where the rod, housings and arms block the light (soft edges)."""
         rod_uv, thick_px, hulls = shadows
         h, w = img.shape[:2]
-        s = 2  # drawn at half resolution: shadows are soft (`o` is even: the region is block-aligned)
+        # drawn at a quarter (half) of the resolution: shadows are soft (`o` is a multiple of 8: block-aligned)
+        s = 4 if self.fx.shadow_softness_px >= 4.0 else 2
         layer = np.zeros((h // s + 1, w // s + 1), np.uint8)
         thick = max(1, int(round(thick_px / s)))
         cv2.polylines(layer, [_fix((rod_uv - o) / s)], False, 255, thick, cv2.LINE_AA, _SHIFT)
@@ -500,14 +501,26 @@ class WebcamRenderer:
                                               np.random.default_rng([int(self.style.seed), 5, i])) for i in range(n)]
         return self._backgrounds[index % len(self._backgrounds)]
 
-    def _lit_background(self, index: int, ae: float) -> np.ndarray:
-        """A copy of background frame `index` at exposure gain `ae` (an 8-bit look-up table)."""
+    def _lit_background(self, index: int, ae: float, box=None) -> np.ndarray:
+        """A copy of background frame `index` at exposure gain `ae` (an 8-bit look-up table);
+        the rows of `box` (u0, v0, u1, v1), which the caller fills, only outside its columns."""
         bg = self.background(index)
         if ae == 1.0:
             return bg.copy()
         if self._lut[0] != ae:
             self._lut = (ae, np.clip(np.rint(np.arange(256) * ae), 0, 255).astype(np.uint8))
-        return cv2.LUT(bg, self._lut[1])
+        lut = self._lut[1]
+        if box is None:
+            return cv2.LUT(bg, lut)
+        u0, v0, u1, v1 = box
+        out = np.empty_like(bg)
+        for a, b in ((0, v0), (v1, bg.shape[0])):  # whole rows: contiguous
+            if b > a:
+                cv2.LUT(bg[a:b], lut, dst=out[a:b])
+        for a, b in ((0, u0), (u1, bg.shape[1])):
+            if b > a:
+                out[v0:v1, a:b] = lut[bg[v0:v1, a:b]]
+        return out
 
     # -- one frame ------------------------------------------------------------------------
     def render(self, rods_xy: list[np.ndarray], grippers_seq: list | None = None, *, frame_index: int = 0,
@@ -544,7 +557,7 @@ class WebcamRenderer:
         if box == (0, 0, w, h):
             img = draw_overlays(img, style, occluders, shadows)
             return self._expose(img, box, ae, rng)
-        out = self._lit_background(frame_index, ae)
+        out = self._lit_background(frame_index, ae, box)
         out[v0:v1, u0:u1] = self._expose(img, box, ae, rng)
         return out
 
