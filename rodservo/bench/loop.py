@@ -24,6 +24,10 @@ def add_arguments(p, seconds: float = 300.0, interval: float = 30.0):
     p.add_argument("--perception", choices=["image", "truth"], default="image",
                    help="centerline from rendered images (the full pipeline) or the simulator's truth")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    p.add_argument("--camera-thread", choices=["on", "off"], default="on",
+                   help="the simulated camera renders on a thread of its own as frames fall due (on, as a real "
+                        "camera's grabber) or on the loop's thread when read (off: to measure what the thread saves "
+                        "and what sharing the interpreter with it costs)")
     from rodservo.viz import add_view_arguments
 
     add_view_arguments(p)
@@ -122,8 +126,10 @@ def run(args) -> int:
     cfg.camera.driver = "sim"
     viewer = sink_from_args(args, cfg, name="bench loop")
     try:
-        res = soak(build_session(cfg, RealClock()), args.seconds, args.interval, args.json,
-                   sinks=[viewer] if viewer else [])
+        s = build_session(cfg, RealClock())
+        if hasattr(s.camera, "threaded"):
+            s.camera.threaded = args.camera_thread == "on"
+        res = soak(s, args.seconds, args.interval, args.json, sinks=[viewer] if viewer else [])
     finally:
         if viewer is not None:
             viewer.close()
@@ -194,6 +200,12 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     for name, vals in loop.stage_times.items():
         a, b, c = _pc(vals)
         print(f"  {name:<14} p50 {a:6.3f} ms  p99 {b:6.3f} ms  max {c:7.3f} ms")
+    render_s = getattr(s.camera, "render_s", None)
+    if render_s:  # the simulated camera's own thread (a real clock): not in the loop's compute
+        a, b, c = _pc(render_s)
+        ca, cb, cc = _pc(s.camera.render_cpu_s)
+        print(f"  rendering thread: {len(render_s)} frames, wall p50 {a:.2f} ms  p99 {b:.2f} ms  max {c:.2f} ms; "
+              f"CPU p50 {ca:.2f} ms  p99 {cb:.2f} ms (off the loop's thread)")
     stages = {k: np.asarray(v) for k, v in loop.stage_times.items()}
     if "camera" in stages and len(stages["camera"]) == len(loop.cycle_times):
         rest = np.asarray(loop.cycle_times) - stages["camera"]
@@ -213,5 +225,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
             json.dump({"reports": reports, "cycles": loop.cycles, "overruns": loop.overruns,
                        "outcome": res.outcome, "reason": res.reason,
                        "wake_lateness_ms": _pc(loop.wake_lateness), "p50_ms": p50, "p99_ms": p99, "max_ms": mx,
-                       "stages": {k: _pc(v) for k, v in loop.stage_times.items()}}, fh, indent=1)
+                       "stages": {k: _pc(v) for k, v in loop.stage_times.items()},
+                       "render_thread_ms": _pc(render_s) if render_s else None,
+                       "render_thread_cpu_ms": _pc(s.camera.render_cpu_s) if render_s else None}, fh, indent=1)
     return res
