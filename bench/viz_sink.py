@@ -77,10 +77,11 @@ def _config(perception: str = "image"):
 def _sink(path: Path, cfg):
     from rodservo.viz import logger_options
     from rodservo.viz.sink import RerunSink
-    from rodservo.viz.stream import ViewTarget, open_stream
+    from rodservo.viz.stream import ViewTarget, prepare_viewer
 
     target = ViewTarget.checked(save=str(path))
-    return RerunSink(open_stream(target, name=path.stem), **logger_options(cfg, target.image_hz))
+    prepare_viewer(target)
+    return RerunSink(target.save, name=path.stem, **logger_options(cfg, target.image_hz))
 
 
 def _loop(cfg, clock, *, sink=None, on_view=None, retarget: bool = False):

@@ -12,6 +12,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -253,9 +254,9 @@ def _views(n: int = 45):
 
 def _file_sink(path, **options):
     from rodservo.viz.sink import RerunSink
-    from rodservo.viz.stream import ViewTarget, open_stream
+    from rodservo.viz.stream import ViewTarget
 
-    return RerunSink(open_stream(ViewTarget.checked(save=str(path)), name="test"), **options)
+    return RerunSink(ViewTarget.checked(save=str(path)).save, name="test", **options)
 
 
 @needs_rerun
@@ -324,29 +325,88 @@ def test_sink_streams_frames_overlays_and_series(tmp_path):
 
 @needs_rerun
 def test_sink_never_blocks_the_caller_and_drops_when_full(tmp_path):
+    """A viewer process that falls behind (stopped: SIGSTOP): its pipe fills, the sender waits on
+    it, the queue fills and the loop's views are dropped and counted; on_cycle never blocks.
+    Resumed, it gets everything that was queued, and the events."""
     views = _views(8)
     out = tmp_path / "drops.rrd"
     sink = _file_sink(out, max_pending=4)
-    gate = threading.Event()
-    real_cycle = sink.logger.cycle
-
-    def slow_cycle(view):
-        gate.wait(10)
-        real_cycle(view)
-
-    sink.logger.cycle = slow_cycle  # a viewer that fell behind
-    total = 40
-    for i in range(total):
-        sink.on_cycle(views[i % len(views)])
-    sink.on_event("stop", {"t": 1.0, "outcome": "converged", "reason": "T3 0.2 px", "confirmed": True})
-    assert sink.dropped >= total - 4 - 1  # at most the queue's 4 and the one being logged got through
-    assert sink.enqueued + sink.dropped == total
-    gate.set()
+    os.kill(sink.proc.pid, signal.SIGSTOP)
+    try:
+        total = 200
+        t0 = time.perf_counter()
+        for i in range(total):
+            sink.on_cycle(views[i % len(views)])
+            time.sleep(0.001)
+        took = time.perf_counter() - t0
+        sink.on_event("stop", {"t": 1.0, "outcome": "converged", "reason": "T3 0.2 px", "confirmed": True})
+        assert sink.dropped > total / 2 and sink.enqueued + sink.dropped == total
+        assert took < 0.2 + total * 0.005  # 200 calls, each returning at once (no waiting on the viewer)
+    finally:
+        os.kill(sink.proc.pid, signal.SIGCONT)
     st = sink.close()
     assert st["logged"] == st["enqueued"] and st["errors"] == 0 and not st["worker_alive"]
     texts = [e[0] for _, e in rows(read_rrd(out)["/events"], "TextLog:text")]
     assert any(e.startswith("stop: converged") for e in texts)  # events are never dropped
     assert any(f"{st['dropped']} cycle(s) not shown" in e for e in texts)
+
+
+@needs_rerun
+def test_a_viewer_process_that_dies_costs_one_line_and_never_stops_the_caller(tmp_path, capfd):
+    views = _views(6)
+    sink = _file_sink(tmp_path / "dies.rrd")
+    assert os.getpriority(os.PRIO_PROCESS, sink.proc.pid) == 19  # off the loop's CPU: the lowest priority
+    for v in views:
+        sink.on_cycle(v)
+    os.kill(sink.proc.pid, signal.SIGKILL)
+    sink.proc.wait(10)
+    for _ in range(100):
+        for v in views:
+            sink.on_cycle(v)  # never raises, never blocks
+        time.sleep(0.005)
+    t0 = time.monotonic()
+    st = sink.close()
+    assert time.monotonic() - t0 < 3.0 and not st["worker_alive"]
+    err = [ln for ln in capfd.readouterr().err.splitlines() if "viewer" in ln]
+    assert len(err) == 1 and err[0].startswith("rodservo: viewer: the viewer process ended") and \
+        "the run goes on" in err[0], err
+
+
+@needs_rerun
+def test_close_is_bounded_when_the_viewer_process_does_not_answer(tmp_path):
+    """A viewer that takes the stream and never lets go (a --view-port peer that is not a Rerun
+    viewer; here the process stopped): close() gives up after its timeout and stops it."""
+    sink = _file_sink(tmp_path / "stuck.rrd")
+    for v in _views(3):
+        sink.on_cycle(v)
+    time.sleep(0.2)
+    os.kill(sink.proc.pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    st = sink.close(timeout_s=1.0)
+    assert time.monotonic() - t0 < 4.0
+    assert "did not close" in st["close_note"] and sink.proc.poll() is not None
+
+
+def test_the_viewers_log_is_a_new_private_file_never_a_planted_one(tmp_path, monkeypatch):
+    """#19 finding 19: the log in a folder of its own (0700), created O_EXCL | O_NOFOLLOW; a
+    symlink planted under the old fixed name in the temporary folder is left alone."""
+    import stat
+    import tempfile
+
+    from rodservo.viz.stream import private_log
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    victim = tmp_path / "victim"
+    victim.write_text("keep")
+    (tmp_path / "rodservo-rerun-web-9876.log").symlink_to(victim)
+    path, fd = private_log("rodservo-rerun-web-9876.log")
+    os.write(fd, b"viewer output")
+    os.close(fd)
+    assert victim.read_text() == "keep"
+    assert path.parent.parent == tmp_path and stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    assert not path.is_symlink() and path.read_text() == "viewer output"
+    with pytest.raises(FileExistsError):
+        os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW)
 
 
 # --------------------------------------------------------------------------------------------
@@ -392,14 +452,17 @@ def test_web_viewer_on_loopback_only_analytics_off_and_its_loss_harmless(rerun_h
     viewer goes away mid-run: the sink never raises and the .rrd file has every cycle."""
     import json
 
+    from types import SimpleNamespace
+
     from rodservo.viz.sink import RerunSink
-    from rodservo.viz.stream import ViewTarget, open_stream
+    from rodservo.viz.stream import ViewTarget, prepare_viewer
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     port = _free_port_pair()
     out = tmp_path / "web.rrd"
-    stream = open_stream(ViewTarget.checked(mode="auto", port=port, save=str(out)), name="loopback test")
+    url, page, pid, notes = prepare_viewer(ViewTarget.checked(mode="auto", port=port, save=str(out)))
+    stream = SimpleNamespace(viewer_pid=pid, page=page, notes=notes)
     try:
         assert stream.viewer_pid and stream.page.startswith(f"http://127.0.0.1:{port + 1}/")
         assert any("no display" in n for n in stream.notes) and any("analytics turned off" in n for n in stream.notes)
@@ -407,7 +470,7 @@ def test_web_viewer_on_loopback_only_analytics_off_and_its_loss_harmless(rerun_h
             assert _listening(p) == ["0100007F"], p  # 127.0.0.1 only, no 0.0.0.0 or ::
         cfg = json.loads((rerun_home / "xdg-config" / "rerun" / "analytics.json").read_text())
         assert cfg["analytics_enabled"] is False
-        sink = RerunSink(stream)
+        sink = RerunSink(out, url, name="loopback test")
         c0 = np.stack([np.linspace(100, 500, 50), np.full(50, 240.0)], axis=1)
         for k in range(30):
             if k == 15:  # the user closes the viewer
@@ -553,6 +616,68 @@ def test_run_with_view_save_writes_what_the_run_log_records(rerun_home, tmp_path
         np.testing.assert_allclose(np.asarray(strips[0]), rec.c, atol=1e-3)
     images = rows(data["/camera/image"], "EncodedImage:blob")
     assert abs(len(images) - len(run.cycles) / 3) <= 2
+
+
+@needs_rerun
+def test_view_save_on_a_full_disk_is_one_line_and_the_run_goes_on(tmp_path):
+    """#19 finding 18: the disk holding the .rrd fills (made "full" for the viewer process by its
+    free-space floor): one rodservo line, the run goes on to its own end (the time limit, exit 3)
+    with every cycle in its run log; the recording is not a safety function."""
+    import subprocess
+
+    env = dict(os.environ, RODSERVO_VIEWER_DISK_FLOOR_BYTES="1e30")
+    proc = subprocess.run([sys.executable, "-m", "rodservo.cli", "run", "--driver", "sim", "--max-seconds", "3",
+                           "--log-dir", str(tmp_path / "runs"), "--no-status", "--quiet",
+                           "--view-save", str(tmp_path / "full.rrd")], capture_output=True, text=True, timeout=300,
+                          env=env)
+    assert proc.returncode == 3, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if "viewer" in ln]
+    assert len(lines) == 1 and "is full" in lines[0] and "the run goes on" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and "ERROR" not in proc.stderr
+    (log,) = list((tmp_path / "runs").glob("*/run.jsonl"))
+    assert len(load_run(log).cycles) > 30
+
+
+@needs_rerun
+def test_a_view_port_peer_that_is_not_a_viewer_does_not_hold_the_exit(tmp_path, rerun_home):
+    """#19 finding 8: --view-port names a port where something else listens (it accepts and never
+    answers). The run ends on its time limit and its close of the viewer is bounded (the
+    viewer process is stopped after its timeout), not 60-100 s."""
+    import subprocess
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    port = srv.getsockname()[1]
+    held = []
+    stop = threading.Event()
+
+    def accept():
+        srv.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                held.append(srv.accept()[0])  # accepted, never answered
+            except OSError:
+                pass
+
+    t = threading.Thread(target=accept, daemon=True)
+    t.start()
+    try:
+        env = dict(os.environ)
+        env.pop("DISPLAY", None)
+        t0 = time.monotonic()
+        proc = subprocess.run([sys.executable, "-m", "rodservo.cli", "run", "--driver", "sim", "--max-seconds", "2",
+                               "--log-dir", str(tmp_path / "runs"), "--no-status", "--quiet", "--view", "web",
+                               "--view-port", str(port)], capture_output=True, text=True, timeout=120, env=env)
+        took = time.monotonic() - t0
+    finally:
+        stop.set()
+        t.join()
+        for c in held:
+            c.close()
+        srv.close()
+    assert proc.returncode == 3 and "Traceback" not in proc.stderr, proc.stderr
+    assert took < 45.0, took  # start-up (seconds on a loaded machine) + 2 s + the close's 8 s bound
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")

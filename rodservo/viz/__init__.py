@@ -14,7 +14,7 @@ rerun. The pieces:
 * `entities`: what is logged where (`CycleLogger`, `CollectLogger`, `JacobianLogger`, the
   blueprint) — plain functions of CycleViews and arrays, no threads.
 * `sink.RerunSink`: the loop's `Sink`; ``on_cycle`` only enqueues (bounded, drops when
-  full), the logging runs in a thread of its own.
+  full); the logging and encoding run in a process of its own (`worker`), fed through a pipe.
 * `replay.replay_run`: a run log (and its recorded video) into a stream (`rodservo view`).
 """
 from __future__ import annotations
@@ -115,14 +115,14 @@ def sink_from_args(args, cfg=None, name: str = "run", announce=print):
     target = view_target_from_args(args)
     if target is None:
         return None
-    require_rerun("--view" if target.mode else "--view-save")
     from rodservo.viz.sink import RerunSink
-    from rodservo.viz.stream import open_stream
+    from rodservo.viz.stream import prepare_viewer
 
-    stream = open_stream(target, name=name)
-    for line in stream.notes:
+    url, _, _, notes = prepare_viewer(target)
+    for line in notes:
         announce(f"viewer: {line}")
-    return RerunSink(stream, **logger_options(cfg, target.image_hz))
+    return RerunSink(target.save, url, name=name, lossless=bool(getattr(args, "sim_time", False)),
+                     **logger_options(cfg, target.image_hz))
 
 
 def logger_options(cfg, image_hz: float) -> dict:

@@ -182,21 +182,33 @@ def port_listening(port: int, host: str = LOOPBACK, timeout: float = 0.2) -> boo
         return False
 
 
+def private_log(name: str) -> tuple[Path, int]:
+    """A new log file `name` in a folder of its own (mode 0700, from `tempfile.mkdtemp`): (its
+    path, an fd open for writing). Created with O_EXCL | O_NOFOLLOW: never a file someone else
+    planted or a symlink to one (a fixed name in the shared temporary folder would be both)."""
+    folder = Path(tempfile.mkdtemp(prefix="rodservo-viewer-"))
+    path = folder / name
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    return path, fd
+
+
 def _spawn(args: list[str], ports: list[int], log_name: str) -> int:
     """Start the rerun binary detached (own session), wait until every port listens; its pid.
-    Its output goes to a log file in the temp folder (named in the error when it fails)."""
-    log_path = Path(tempfile.gettempdir()) / log_name
-    log = open(log_path, "wb")
+    Its output goes to a log file in a private temporary folder (`private_log`; named in the
+    error when it fails)."""
+    try:
+        log_path, log = private_log(log_name)
+    except OSError as exc:
+        raise InputError(f"--view: cannot create the viewer's log file ({exc.strerror or exc.__class__.__name__})") \
+            from None
     try:
         proc = subprocess.Popen(_rerun_cli() + args, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     except OSError as exc:
-        log.close()
         raise InputError(f"--view: cannot start the Rerun viewer ({exc.strerror or exc.__class__.__name__})") \
             from None
     finally:
-        if not log.closed:
-            log.close()
+        os.close(log)
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -247,11 +259,13 @@ def start_viewer(mode: str, port: int) -> tuple[str, str | None, int | None, lis
     return grpc_url(port), page, pid, notes
 
 
-def open_stream(target: ViewTarget, name: str = "run", application_id: str = "rodservo") -> ViewStream:
-    """A new recording (named ``name``, e.g. the run's folder) sent to the target's viewer and/or file."""
+def prepare_viewer(target: ViewTarget) -> tuple[str | None, str | None, int | None, list[str]]:
+    """Everything before the recording stream opens, in the caller's process: Rerun installed
+    (`require_rerun`), its analytics off, the viewer started or found (--view); (gRPC url, web
+    page, spawned pid, notes). Raises `InputError` (one line, exit 2) before any work."""
     from rodservo.viz import require_rerun
 
-    rr = require_rerun("--view" if target.mode else "--view-save")
+    require_rerun("--view" if target.mode else "--view-save")
     notes = []
     changed = analytics_off()
     if changed:
@@ -260,14 +274,33 @@ def open_stream(target: ViewTarget, name: str = "run", application_id: str = "ro
     if target.mode:
         url, page, pid, more = start_viewer(target.mode, target.port)
         notes += more
+    if target.save is not None:
+        notes.append(f"saving the stream to {target.save}")
+    return url, page, pid, notes
+
+
+def open_recording(save, url: str | None, name: str = "run", application_id: str = "rodservo") -> ViewStream:
+    """A new recording stream (named `name`) to the .rrd file `save` and/or the viewer at `url`."""
+    from rodservo.viz import require_rerun
+
+    rr = require_rerun("--view" if url else "--view-save")
     rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()), make_default=False,
                              make_thread_default=False)
     sinks = []
-    if target.save is not None:
-        sinks.append(rr.FileSink(str(target.save)))
-        notes.append(f"saving the stream to {target.save}")
+    if save is not None:
+        sinks.append(rr.FileSink(str(save)))
     if url is not None:
         sinks.append(rr.GrpcSink(url))
     rec.set_sinks(*sinks)
     rec.send_recording_name(name)
-    return ViewStream(rec, save=target.save, url=url, page=page, viewer_pid=pid, notes=notes)
+    return ViewStream(rec, save=None if save is None else Path(save), url=url)
+
+
+def open_stream(target: ViewTarget, name: str = "run", application_id: str = "rodservo") -> ViewStream:
+    """A new recording (named ``name``, e.g. the run's folder) sent to the target's viewer and/or
+    file, in this process (`rodservo collect`, `experiment jacobian`, `view`; the loop's
+    `RerunSink` opens its stream in a process of its own, `rodservo.viz.worker`)."""
+    url, page, pid, notes = prepare_viewer(target)
+    stream = open_recording(target.save, url, name, application_id)
+    stream.page, stream.viewer_pid, stream.notes = page, pid, notes
+    return stream
