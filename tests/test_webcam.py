@@ -478,7 +478,8 @@ def test_runs_on_the_real_clock():
         assert min(ages) >= 0.06 - 1e-6  # exposure/2 + latency at least
         idx = [f.index for _, f in frames]
         assert idx == sorted(idx) and len(set(idx)) >= 8
-        assert len(cam.render_s) >= 8 and frames[-1][1].image.shape == (480, 640, 3)
+        assert len(cam.render_s) >= 1 and len(cam.render_s) + cam.loop_rendered >= 8  # (the read renders a late one)
+        assert frames[-1][1].image.shape == (480, 640, 3)
         assert thread_alive(cam)
     finally:
         cam.disconnect()

@@ -205,7 +205,8 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
         a, b, c = _pc(render_s)
         ca, cb, cc = _pc(s.camera.render_cpu_s)
         print(f"  rendering thread: {len(render_s)} frames, wall p50 {a:.2f} ms  p99 {b:.2f} ms  max {c:.2f} ms; "
-              f"CPU p50 {ca:.2f} ms  p99 {cb:.2f} ms (off the loop's thread)")
+              f"CPU p50 {ca:.2f} ms  p99 {cb:.2f} ms (off the loop's thread); "
+              f"{getattr(s.camera, 'loop_rendered', 0)} frames rendered by the loop's read (the thread late)")
     stages = {k: np.asarray(v) for k, v in loop.stage_times.items()}
     if "camera" in stages and len(stages["camera"]) == len(loop.cycle_times):
         rest = np.asarray(loop.cycle_times) - stages["camera"]

@@ -37,8 +37,11 @@ Where frames are rendered depends on the clock:
   come, so the loop's camera stage is the cost of taking a frame, as with a real camera's
   grabber thread. A frame whose rendering ends after its delivery time is delivered when it
   ends (never early); when the renderer falls behind it skips to the newest frame the poses
-  cover, as a camera drops frames. `render_s` / `render_cpu_s` hold each frame's rendering
-  wall and CPU time. A rendering error (the rod unreachable) is raised by the next
+  cover, as a camera drops frames. A frame that is due but not rendered while the thread is
+  not at it (the thread starved of CPU, not yet woken) is rendered by the read itself
+  (`loop_rendered` counts them); one the thread is still rendering is not waited for (the
+  newest finished frame is returned meanwhile).
+  `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. A rendering error (the rod unreachable) is raised by the next
   `read_latest`. `occluders` apply to the frames rendered after they change.
 * **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
   `read_latest` on the loop's thread, only the frames that are read; every run is
@@ -131,6 +134,8 @@ class SimCamera(Camera):
         self.connected = False
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
         self._lock = threading.Lock()  # the history, the rendered frames and the error (threaded)
+        self._render_lock = threading.Lock()  # one frame rendered at a time (the rod solver's warm start, the renderer)
+        self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
         # rendered frames kept: those still in flight (delivered `latency` after their exposure) and the newest one
         self._ready: collections.deque = collections.deque(maxlen=int(math.ceil(self.latency / self.period)) + 3)
         self._error: Exception | None = None
@@ -187,7 +192,16 @@ class SimCamera(Camera):
             if error is not None:
                 raise error
             k = self.newest_delivered(now)
-            return next((f for f in reversed(ready) if f.index <= k), None)
+            frame = next((f for f in reversed(ready) if f.index <= k), None)
+            if k >= 0 and (frame is None or frame.index < k) and self._render_lock.acquire(blocking=False):
+                try:  # due, not rendered, and the thread is not at it (starved, not woken yet): render it here
+                    frame = self._make_frame(k)
+                    self.loop_rendered += 1
+                    with self._lock:
+                        self._ready.append(frame)
+                finally:
+                    self._render_lock.release()
+            return frame
         self.history.add(now, pose)
         k = self.newest_delivered(now)
         if k < 0:
@@ -225,12 +239,18 @@ class SimCamera(Camera):
                     continue
                 # behind (a slow frame, a loaded CPU): the newest frame the poses cover, as a camera drops frames
                 k = max(k, math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES))
-                w0, c0 = time.perf_counter(), time.thread_time()
-                frame = self._make_frame(k)
-                self.render_s.append(time.perf_counter() - w0)
-                self.render_cpu_s.append(time.thread_time() - c0)
-                with self._lock:
-                    self._ready.append(frame)
+                with self._render_lock:
+                    with self._lock:
+                        done = max((f.index for f in self._ready), default=-1)
+                    if done >= k:  # the loop rendered it (this thread was late)
+                        k = done + 1
+                        continue
+                    w0, c0 = time.perf_counter(), time.thread_time()
+                    frame = self._make_frame(k)
+                    self.render_s.append(time.perf_counter() - w0)
+                    self.render_cpu_s.append(time.thread_time() - c0)
+                    with self._lock:
+                        self._ready.append(frame)
                 k += 1
         except DriverError as exc:
             with self._lock:
