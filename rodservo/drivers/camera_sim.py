@@ -37,10 +37,10 @@ Where frames are rendered depends on the clock:
   come, so the loop's camera stage is the cost of taking a frame, as with a real camera's
   grabber thread. A frame whose rendering ends after its delivery time is delivered when it
   ends (never early); when the renderer falls behind it skips to the newest frame the poses
-  cover, as a camera drops frames. A frame that is due but not rendered while the thread is
-  not at it (the thread starved of CPU, not yet woken) is rendered by the read itself
-  (`loop_rendered` counts them); one the thread is still rendering is not waited for (the
-  newest finished frame is returned meanwhile).
+  cover, as a camera drops frames. A frame that is due but not rendered yet (the thread
+  starved of CPU on a loaded machine) is waited for while the thread renders it, or rendered
+  by the read itself (`loop_rendered` counts them): the loop never gets an older frame than it
+  would rendering every frame itself (at most `late_wait_s` of waiting; then the newest one).
   `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. A rendering error (the rod unreachable) is raised by the next
   `read_latest`. `occluders` apply to the frames rendered after they change.
 * **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
@@ -102,6 +102,7 @@ class SimCamera(Camera):
     max_blur_samples = 8  # sub-exposure instants at most (the rod moving fast)
     blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
     min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
+    late_wait_s = 0.015  # a read waits at most this long for the rendering thread's frame (module docstring)
 
     @classmethod
     def from_config(cls, cfg: "Config", clock: Clock, *, pose_source: Callable[[], np.ndarray],
@@ -162,6 +163,8 @@ class SimCamera(Camera):
     # -- Camera ------------------------------------------------------------------------------
     def connect(self) -> None:
         self.disconnect()
+        if self.threaded and self.render and self.effects.image_effects:
+            self._webcam().background(0)  # the renderer's caches built now, before the camera's clock starts
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
@@ -193,12 +196,15 @@ class SimCamera(Camera):
                 raise error
             k = self.newest_delivered(now)
             frame = next((f for f in reversed(ready) if f.index <= k), None)
-            if k >= 0 and (frame is None or frame.index < k) and self._render_lock.acquire(blocking=False):
-                try:  # due, not rendered, and the thread is not at it (starved, not woken yet): render it here
-                    frame = self._make_frame(k)
-                    self.loop_rendered += 1
+            if k >= 0 and (frame is None or frame.index < k) and self._render_lock.acquire(timeout=self.late_wait_s):
+                try:  # due and not rendered (the thread starved of CPU): the frame it is at, or this one here
                     with self._lock:
-                        self._ready.append(frame)
+                        frame = next((f for f in reversed(self._ready) if f.index <= k), None)
+                    if frame is None or frame.index < k:
+                        frame = self._make_frame(k)
+                        self.loop_rendered += 1
+                        with self._lock:
+                            self._ready.append(frame)
                 finally:
                     self._render_lock.release()
             return frame
