@@ -84,18 +84,24 @@ def _blend(img: np.ndarray, coverage: np.ndarray, color) -> None:
     img[ys, xs] = np.round(img[ys, xs] * (1.0 - a) + np.asarray(color, float) * a).astype(np.uint8)
 
 
+def _rod_box(width: int, height: int, rods_px, half: float):
+    """(the polylines as (K, 2) arrays, the (u0, v0, u1, v1) box around them and `half` px; None outside the image)."""
+    rods = [np.asarray(p, float).reshape(-1, 2) for p in rods_px]
+    allp = np.concatenate(rods)
+    lo = np.floor(allp.min(axis=0) - half - 2).astype(int)
+    hi = np.ceil(allp.max(axis=0) + half + 3).astype(int)
+    box = (max(0, lo[0]), max(0, lo[1]), min(width, hi[0]), min(height, hi[1]))
+    return rods, (box if box[0] < box[2] and box[1] < box[3] else None)
+
+
 def rod_coverage_px(width: int, height: int, rods_px, width_px: float):
     """(coverage, box) of a rod of `width_px` drawn along each polyline of `rods_px` (round ends,
     exact anti-aliasing: coverage = clip(width/2 + 0.5 − distance, 0, 1)), averaged over the
     polylines (one = a still rod; several = its motion during an exposure); box = (u0, v0, u1, v1)
     of the float32 coverage array. None when the rod is outside the image."""
     half = 0.5 * float(width_px)
-    rods = [np.asarray(p, float).reshape(-1, 2) for p in rods_px]
-    allp = np.concatenate(rods)
-    lo = np.floor(allp.min(axis=0) - half - 2).astype(int)
-    hi = np.ceil(allp.max(axis=0) + half + 3).astype(int)
-    box = (max(0, lo[0]), max(0, lo[1]), min(width, hi[0]), min(height, hi[1]))
-    if box[0] >= box[2] or box[1] >= box[3]:
+    rods, box = _rod_box(width, height, rods_px, half)
+    if box is None:
         return None
     cov = None
     for p in rods:
@@ -137,12 +143,8 @@ def rod_fill_coverage_px(width: int, height: int, rods_px, width_px: float):
     sweep's cost, for the webcam renderer (the ideal renderer keeps the exact sweep, bit for
     bit). Smooth rods only (a bend tighter than half the width would fold the outline)."""
     half = 0.5 * float(width_px)
-    rods = [np.asarray(p, float).reshape(-1, 2) for p in rods_px]
-    allp = np.concatenate(rods)
-    lo = np.floor(allp.min(axis=0) - half - 2).astype(int)
-    hi = np.ceil(allp.max(axis=0) + half + 3).astype(int)
-    box = (max(0, lo[0]), max(0, lo[1]), min(width, hi[0]), min(height, hi[1]))
-    if box[0] >= box[2] or box[1] >= box[3]:
+    rods, box = _rod_box(width, height, rods_px, half)
+    if box is None:
         return None
     k = FILL_SUPERSAMPLE
     bw, bh = box[2] - box[0], box[3] - box[1]
