@@ -38,9 +38,11 @@ Where frames are rendered depends on the clock:
   grabber thread. A frame whose rendering ends after its delivery time is delivered when it
   ends (never early); when the renderer falls behind it skips to the newest frame the poses
   cover, as a camera drops frames. A frame that is due but not rendered yet (the thread
-  starved of CPU on a loaded machine) is waited for while the thread renders it, or rendered
-  by the read itself (`loop_rendered` counts them): the loop never gets an older frame than it
-  would rendering every frame itself (at most `late_wait_s` of waiting; then the newest one).
+  starved of CPU on a loaded machine) is replaced by the thread's newest one while that is
+  at most half of ``camera.max_frame_age_s`` old (a late frame, as from a busy camera); older
+  than that, the read waits for the thread (at most `late_wait_s`) or renders the due frame
+  itself (`loop_rendered` counts them), so a starved thread never makes the loop hold on
+  stale frames: it costs the loop the rendering, as on a simulated clock.
   `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. A rendering error (the rod unreachable) is raised by the next
   `read_latest`. `occluders` apply to the frames rendered after they change.
 * **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
@@ -137,6 +139,9 @@ class SimCamera(Camera):
         self._lock = threading.Lock()  # the history, the rendered frames and the error (threaded)
         self._render_lock = threading.Lock()  # one frame rendered at a time (the rod solver's warm start, the renderer)
         self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
+        # a due frame not rendered yet: the thread's newest one is taken while it is at most this old (half the
+        # loop's frame-age limit), else the read renders the due one itself (module docstring)
+        self.take_late_within_s = 0.5 * float(cfg.camera.max_frame_age_s)
         # rendered frames kept: those still in flight (delivered `latency` after their exposure) and the newest one
         self._ready: collections.deque = collections.deque(maxlen=int(math.ceil(self.latency / self.period)) + 3)
         self._error: Exception | None = None
@@ -196,7 +201,10 @@ class SimCamera(Camera):
                 raise error
             k = self.newest_delivered(now)
             frame = next((f for f in reversed(ready) if f.index <= k), None)
-            if k >= 0 and (frame is None or frame.index < k) and self._render_lock.acquire(timeout=self.late_wait_s):
+            late = k >= 0 and (frame is None or frame.index < k)
+            if late and frame is not None and now - frame.timestamp <= self.take_late_within_s:
+                return frame  # the thread is a little behind (a busy CPU): its newest frame, still fresh enough
+            if late and self._render_lock.acquire(timeout=self.late_wait_s):
                 try:  # due and not rendered (the thread starved of CPU): the frame it is at, or this one here
                     with self._lock:
                         frame = next((f for f in reversed(self._ready) if f.index <= k), None)
