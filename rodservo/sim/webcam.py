@@ -403,8 +403,7 @@ class WebcamRenderer:
         """Darken the table where the rod, housings and arms block the light (soft edges)."""
         rod_uv, thick_px, hulls = shadows
         h, w = img.shape[:2]
-        # drawn at a quarter (half) of the resolution: shadows are soft (`o` is a multiple of 8: block-aligned)
-        s = 4 if self.fx.shadow_softness_px >= 4.0 else 2
+        s = 2  # drawn at half resolution: shadows are soft (`o` is even: the region is block-aligned)
         layer = np.zeros((h // s + 1, w // s + 1), np.uint8)
         thick = max(1, int(round(thick_px / s)))
         cv2.polylines(layer, [_fix((rod_uv - o) / s)], False, 255, thick, cv2.LINE_AA, _SHIFT)
