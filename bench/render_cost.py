@@ -26,6 +26,11 @@ and the mean edge profile across the rod (grey levels sampled along the true cen
 normals, −8..8 px, middle 60 % of the rod): its dark width and the largest difference between
 the two profiles. With no other checkout, the comparison is this renderer's own full-frame
 mode (`render(..., full_frame=True)`: fresh noise and the codec over the whole frame).
+
+**Thread or process** (``--beside SECONDS``): the image pipeline's centerline on a webcam
+frame at 30 Hz, alone, beside a rendering thread in the same interpreter (what the sim
+camera's thread costs through the GIL) and beside a rendering process (what it costs through
+the CPU alone).
 """
 from __future__ import annotations
 
@@ -204,6 +209,90 @@ def compare_look(reference: Path | None, timed: int = 200) -> None:
               f"CPU p50 {np.median(c):.2f} p99 {np.percentile(c, 99):.2f} ms ({len(w)} frames of one scene)")
 
 
+_BESIDE_SCRIPT = r"""
+import sys, time
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from rodservo.config import load_config
+from rodservo.sim.camera import PinholeCamera
+from rodservo.sim.world import SimWorld
+from rodservo.sim.webcam import WebcamRenderer
+cfg = load_config(None); cfg.camera.sim.preset = "webcam"
+world = SimWorld(cfg); cam = PinholeCamera(cfg.camera.sim, 640, 480)
+r = WebcamRenderer(cam, cfg.camera.sim)
+r0 = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+pts, g = world.rod_points(r0), world.marker_grippers(r0)
+end = time.monotonic() + float(sys.argv[2])
+k = 0
+while time.monotonic() < end:
+    r.render([pts], [g], frame_index=k, t=k / 30.0); k += 1
+    time.sleep(max(0.0, 1 / 30.0 - 0.0))
+"""
+
+
+def renderer_beside_the_loop(seconds: float = 20.0) -> None:
+    """What a rendering thread costs a loop-like workload in the same interpreter (the GIL)
+    against a rendering process beside it (CPU only): the image pipeline's centerline on a
+    webcam frame, repeated at 30 Hz, alone / with a renderer thread / with a renderer process
+    (each rendering a frame every 1/30 s)."""
+    import subprocess
+    import threading
+
+    from rodservo.controller.perception.image_pipeline import ImagePipeline
+    from rodservo.sim.camera import PinholeCamera
+    from rodservo.sim.webcam import WebcamRenderer
+
+    cfg = load_config(None)
+    cfg.camera.sim.preset = "webcam"
+    world = SimWorld(cfg)
+    cam = PinholeCamera(cfg.camera.sim, cfg.camera.width, cfg.camera.height)
+    rend = WebcamRenderer(cam, cfg.camera.sim)
+    r0 = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+    pts, grip = world.rod_points(r0), world.marker_grippers(r0)
+    frame = rend.render([pts], [grip])
+    pipe = ImagePipeline(cfg.perception, cfg.camera.width, cfg.camera.height)
+
+    def measure(n: int) -> np.ndarray:
+        out = []
+        for _ in range(n):
+            t = time.perf_counter()
+            pipe.extract(frame)
+            out.append((time.perf_counter() - t) * 1e3)
+            time.sleep(max(0.0, 1 / 30.0 - out[-1] / 1e3))
+        return np.asarray(out)
+
+    n = int(seconds * 30)
+    print(f"\nthe image pipeline's centerline on a webcam frame at 30 Hz, {n} times each [ms]:")
+    stop = threading.Event()
+
+    def thread_renderer():
+        k = 0
+        while not stop.is_set():
+            rend.render([pts], [grip], frame_index=k, t=k / 30.0)
+            k += 1
+            stop.wait(1 / 30.0)
+
+    for what in ("alone", "a rendering thread beside it", "a rendering process beside it"):
+        proc = th = None
+        if what.endswith("thread beside it"):
+            stop.clear()
+            th = threading.Thread(target=thread_renderer, daemon=True)
+            th.start()
+        elif what.endswith("process beside it"):
+            proc = subprocess.Popen([sys.executable, "-c", _BESIDE_SCRIPT, str(ROOT), str(seconds + 30)])
+            time.sleep(2.0)
+        try:
+            a = measure(n)
+        finally:
+            stop.set()
+            if th is not None:
+                th.join()
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+        print(f"  {what:32} p50 {np.median(a):6.2f}  p99 {np.percentile(a, 99):6.2f}  max {a.max():6.2f}")
+
+
 def _parse_set(items) -> dict:
     import yaml
 
@@ -223,6 +312,9 @@ def main(argv=None) -> int:
                    help="a rodservo checkout whose webcam renderer to compare the look and cost with (default: this "
                         "renderer's full-frame mode)")
     p.add_argument("--no-look", action="store_true", help="skip the look comparison")
+    p.add_argument("--beside", type=float, default=0.0, metavar="SECONDS",
+                   help="also measure the image pipeline beside a rendering thread and beside a rendering process "
+                        "(the GIL's share), SECONDS each")
     args = p.parse_args(argv)
     over = _parse_set(args.set)
     print(f"{'preset':8} {'frames':>6}  {'read_latest p50':>15} {'p99':>7} {'max':>7}   {'render p50':>10} {'p99':>7} "
@@ -234,6 +326,8 @@ def main(argv=None) -> int:
               f"{b['median_ms']:10.2f} {b['p99_ms']:7.2f} {b['max_ms']:7.2f}")
     if not args.no_look:
         compare_look(args.reference, timed=args.frames)
+    if args.beside > 0:
+        renderer_beside_the_loop(args.beside)
     return 0
 
 
