@@ -59,8 +59,8 @@ def main() -> int:
     try:
         for arm in cfg.robot.arms:
             x, y, th = arm.start_pose
-            fakes[arm.name] = FakeURProcess(hosts[arm.name], tool_down_pose(x, y, th, z=0.2), record=None,
-                                            max_lifetime=a.seconds + 600)
+            fakes[arm.name] = FakeURProcess(hosts[arm.name], tool_down_pose(x, y, th, z=0.2),
+                                            record=tmp / f"fake_{arm.name}.jsonl", max_lifetime=a.seconds + 600)
         s = build_session(cfg, RealClock())
         def processes():
             workers = worker_pids()
@@ -74,6 +74,7 @@ def main() -> int:
             f.stop()
     spurious = res.outcome not in ("time_limit", "converged")
     print(f"outcome {res.outcome}: {res.reason}" + (" (a stop before the end)" if spurious else "; no stop"))
+    print(f"the fake controllers' records (every command and event): {tmp}")
     return 1 if spurious else 0
 
 
