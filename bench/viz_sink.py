@@ -10,9 +10,10 @@ on the simulated clock, kept in memory) are handed to a `RerunSink` writing an .
 the loop's 30 Hz pace, in blocks of `--block` cycles alternating with blocks where the sink
 is idle; each cycle the calling thread also runs the image pipeline on the view's frame (the
 loop's heaviest stage). Prints the time of ``on_cycle`` on the calling thread (median, p99,
-max), that pipeline's time while the sink logs and while it is idle (the GIL the worker takes
-shows there, with the machine's other load on both alike), the worker thread's time per
-cycle, the images logged, drops, and the file's size.
+max), that pipeline's time while the sink logs and while it is idle (the GIL its sender thread
+takes shows there, and the CPU the viewer process takes, with the machine's other load on both
+alike), the sender thread's time per cycle (the logging and encoding run in the viewer's own
+process, `rodservo.viz.worker`), the images logged, drops, and the file's size.
 
 ``loop``: the real servo loop in real time (simulated arms and camera, rendered images),
 alternately without and with the sink, `--rounds` × `--seconds` each (going to a new random target each time the
@@ -170,7 +171,7 @@ def cost(args) -> None:
     ca, cb, cc = _pc(sink.worker_cpu_s)
     print(f"on_cycle on the calling thread, {len(calls)} calls at {cfg.loop.rate_hz:g} Hz: median {a:.1f} µs, "
           f"p99 {b:.1f} µs, max {c:.1f} µs")
-    print(f"worker thread per cycle (CycleLogger: overlays, scalars; JPEG + mask PNG at 10 Hz): wall median "
+    print(f"sender thread per cycle (the view to the viewer process's pipe; the image at 10 Hz): wall median "
           f"{wa:.2f} ms, p99 {wb:.2f} ms, max {wc:.2f} ms; CPU median {ca:.2f} ms, p99 {cb:.2f} ms, mean "
           f"{np.mean(sink.worker_cpu_s) * 1000:.2f} ms")
     fa, fb, _ = _pc(work[True])
