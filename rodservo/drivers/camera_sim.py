@@ -40,9 +40,10 @@ Where frames are rendered depends on the clock:
   cover, as a camera drops frames. A frame that is due but not rendered yet (the thread
   starved of CPU on a loaded machine) is replaced by the thread's newest one while that is
   at most half of ``camera.max_frame_age_s`` old (a late frame, as from a busy camera); older
-  than that, the read waits for the thread (at most `late_wait_s`) or renders the due frame
-  itself (`loop_rendered` counts them), so a starved thread never makes the loop hold on
-  stale frames: it costs the loop the rendering, as on a simulated clock.
+  than that, the read renders the due frame itself, with a rod solver of its own (the
+  renderer's caches are read-only once built; `loop_rendered` counts them), so a starved
+  thread never makes the loop hold on stale frames: it costs the loop the rendering, as on a
+  simulated clock.
   `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. A rendering error (the rod unreachable) is raised by the next
   `read_latest`. `occluders` apply to the frames rendered after they change.
 * **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
@@ -104,7 +105,6 @@ class SimCamera(Camera):
     max_blur_samples = 8  # sub-exposure instants at most (the rod moving fast)
     blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
     min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
-    late_wait_s = 0.015  # a read waits at most this long for the rendering thread's frame (module docstring)
 
     @classmethod
     def from_config(cls, cfg: "Config", clock: Clock, *, pose_source: Callable[[], np.ndarray],
@@ -137,7 +137,8 @@ class SimCamera(Camera):
         self.connected = False
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
         self._lock = threading.Lock()  # the history, the rendered frames and the error (threaded)
-        self._render_lock = threading.Lock()  # one frame rendered at a time (the rod solver's warm start, the renderer)
+        self._loop_world: SimWorld | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
+        self._loop_rng = np.random.default_rng(2)
         self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
         # a due frame not rendered yet: the thread's newest one is taken while it is at most this old (half the
         # loop's frame-age limit), else the read renders the due one itself (module docstring)
@@ -168,8 +169,11 @@ class SimCamera(Camera):
     # -- Camera ------------------------------------------------------------------------------
     def connect(self) -> None:
         self.disconnect()
-        if self.threaded and self.render and self.effects.image_effects:
-            self._webcam().background(0)  # the renderer's caches built now, before the camera's clock starts
+        if self.threaded:
+            if self.render and self.effects.image_effects:
+                self._webcam().background(0)  # the renderer's caches built now (then read-only, shared by both threads)
+            if self._loop_world is None:
+                self._loop_world = SimWorld(self.cfg)
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
@@ -204,17 +208,11 @@ class SimCamera(Camera):
             late = k >= 0 and (frame is None or frame.index < k)
             if late and frame is not None and now - frame.timestamp <= self.take_late_within_s:
                 return frame  # the thread is a little behind (a busy CPU): its newest frame, still fresh enough
-            if late and self._render_lock.acquire(timeout=self.late_wait_s):
-                try:  # due and not rendered (the thread starved of CPU): the frame it is at, or this one here
-                    with self._lock:
-                        frame = next((f for f in reversed(self._ready) if f.index <= k), None)
-                    if frame is None or frame.index < k:
-                        frame = self._make_frame(k)
-                        self.loop_rendered += 1
-                        with self._lock:
-                            self._ready.append(frame)
-                finally:
-                    self._render_lock.release()
+            if late:  # due, and the thread's newest is too old (it starved of CPU): rendered here, with the loop's own solver
+                frame = self._make_frame(k)
+                self.loop_rendered += 1
+                with self._lock:
+                    self._ready.append(frame)
             return frame
         self.history.add(now, pose)
         k = self.newest_delivered(now)
@@ -253,18 +251,17 @@ class SimCamera(Camera):
                     continue
                 # behind (a slow frame, a loaded CPU): the newest frame the poses cover, as a camera drops frames
                 k = max(k, math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES))
-                with self._render_lock:
-                    with self._lock:
-                        done = max((f.index for f in self._ready), default=-1)
-                    if done >= k:  # the loop rendered it (this thread was late)
-                        k = done + 1
-                        continue
-                    w0, c0 = time.perf_counter(), time.thread_time()
-                    frame = self._make_frame(k)
-                    self.render_s.append(time.perf_counter() - w0)
-                    self.render_cpu_s.append(time.thread_time() - c0)
-                    with self._lock:
-                        self._ready.append(frame)
+                with self._lock:
+                    done = max((f.index for f in self._ready), default=-1)
+                if done >= k:  # the loop's read rendered it (this thread was late)
+                    k = done + 1
+                    continue
+                w0, c0 = time.perf_counter(), time.thread_time()
+                frame = self._make_frame(k)
+                self.render_s.append(time.perf_counter() - w0)
+                self.render_cpu_s.append(time.thread_time() - c0)
+                with self._lock:
+                    self._ready.append(frame)
                 k += 1
         except DriverError as exc:
             with self._lock:
@@ -278,9 +275,16 @@ class SimCamera(Camera):
             return self.history.at(t)
 
     # -- one frame ------------------------------------------------------------------------
+    def _own(self):
+        """(rod solver, noise generator) of the calling thread: the loop's read has its own when the
+        rendering thread runs (no solver state shared between threads)."""
+        if self._thread is not None and threading.current_thread() is not self._thread and self._loop_world is not None:
+            return self._loop_world, self._loop_rng
+        return self.world, self.rng
+
     def _rod(self, r: np.ndarray) -> np.ndarray:
         try:
-            return self.world.rod_points(r)
+            return self._own()[0].rod_points(r)
         except RodUnreachable as exc:
             raise DriverError(f"sim camera: {exc}", "camera") from None
 
@@ -301,8 +305,9 @@ class SimCamera(Camera):
         image = None
         if self.render:
             if not self.effects.image_effects:
-                image = render_scene(self.camera, self.style, points, self.world.marker_grippers(r_mid),
-                                     rng=self.rng, occluders=self.occluders or None)
+                world, rng = self._own()
+                image = render_scene(self.camera, self.style, points, world.marker_grippers(r_mid),
+                                     rng=rng, occluders=self.occluders or None)
             else:
                 rods, poses = [points], [r_mid]
                 if moving:
