@@ -280,7 +280,8 @@ class WebcamRenderer:
     their shadows, padded and aligned to the JPEG blocks), pasted into one of those
     background frames; `render(..., full_frame=True)` (and any frame with occluders, `Shadow`
     regions or a defocus blur) processes the whole image the same way, with fresh noise
-    everywhere. ≈ 3-5 ms per 640×480 frame (bench/render_cost.py, which compares the two)."""
+    everywhere. ≈ 6.7 ms of CPU per 640×480 frame, p99 9.1 ms, against 10.1 / 15.0 ms before
+    (`bench/render_cost.py --reference`, which also compares the look)."""
 
     background_frames = 16  # the finished background frames kept (~15 MB); frame k shows number k mod 16
     block = (16, 8)  # the dynamic region is aligned to JPEG's 4:2:2 MCU (16×8 px), so its blocks stay the frame's
