@@ -39,7 +39,8 @@ Where frames are rendered depends on the clock:
   ends (never early); when the renderer falls behind it skips to the newest frame the poses
   cover, as a camera drops frames. A frame that is due but not rendered yet (the thread
   starved of CPU on a loaded machine) is replaced by the thread's newest one while that is
-  at most half of ``camera.max_frame_age_s`` old (a late frame, as from a busy camera); older
+  at most ``camera.max_frame_age_s`` less one frame period old (a late frame, as from a busy
+  camera: the loop still accepts it); older
   than that, the read renders the due frame itself, with a rod solver of its own (the
   renderer's caches are read-only once built; `loop_rendered` counts them), so a starved
   thread never makes the loop hold on stale frames: it costs the loop the rendering, as on a
@@ -140,9 +141,11 @@ class SimCamera(Camera):
         self._loop_world: SimWorld | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
         self._loop_rng = np.random.default_rng(2)
         self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
-        # a due frame not rendered yet: the thread's newest one is taken while it is at most this old (half the
-        # loop's frame-age limit), else the read renders the due one itself (module docstring)
-        self.take_late_within_s = 0.5 * float(cfg.camera.max_frame_age_s)
+        # a due frame not rendered yet: the thread's newest one is taken while it is at most this old (the loop's
+        # frame-age limit less one frame period: the next read still finds one it accepts), else the read renders
+        # the due one itself (module docstring)
+        self.take_late_within_s = max(0.5 * float(cfg.camera.max_frame_age_s),
+                                      float(cfg.camera.max_frame_age_s) - 1.0 / float(cfg.camera.fps))
         # rendered frames kept: those still in flight (delivered `latency` after their exposure) and the newest one
         self._ready: collections.deque = collections.deque(maxlen=int(math.ceil(self.latency / self.period)) + 3)
         self._error: Exception | None = None
