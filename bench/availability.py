@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from bench.ur5_soak import free_host  # noqa: E402
 from rodservo.bench.loop import worker_pids  # noqa: E402

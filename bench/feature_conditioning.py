@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from rodservo.config.schema import Config  # noqa: E402
 from rodservo.models import load_feature_map, packaged_model_path  # noqa: E402

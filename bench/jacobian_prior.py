@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from rodservo.config.schema import Config  # noqa: E402
 from rodservo.controller.control.estimators import initial_jacobian  # noqa: E402

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from rodservo.clock import SimClock  # noqa: E402
 from rodservo.config import load_config  # noqa: E402
@@ -119,8 +119,8 @@ def render_cost(preset: str = "webcam", frames: int = 600, overrides: dict | Non
 
 
 _LOOK_SCRIPT = r"""
-import sys, time, json
-sys.path.insert(0, sys.argv[1])
+import os, sys, time, json
+sys.path.insert(0, sys.argv[1] + "/src" if os.path.isdir(sys.argv[1] + "/src/rodservo") else sys.argv[1])
 import numpy as np
 from rodservo.config import load_config
 from rodservo.sim.camera import PinholeCamera, true_centerline_px
@@ -210,8 +210,8 @@ def compare_look(reference: Path | None, timed: int = 200) -> None:
 
 
 _BESIDE_SCRIPT = r"""
-import sys, time
-sys.path.insert(0, sys.argv[1])
+import os, sys, time
+sys.path.insert(0, sys.argv[1] + "/src" if os.path.isdir(sys.argv[1] + "/src/rodservo") else sys.argv[1])
 import numpy as np
 from rodservo.config import load_config
 from rodservo.sim.camera import PinholeCamera

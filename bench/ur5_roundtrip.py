@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from rodservo.config.schema import ArmConfig, Config, RobotConfig  # noqa: E402
 from rodservo.drivers.ur5 import UR5Driver  # noqa: E402

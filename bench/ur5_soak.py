@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from rodservo.bench.loop import soak, worker_pids  # noqa: E402
 from rodservo.clock import RealClock  # noqa: E402

@@ -22,12 +22,12 @@ from ur_fixtures import make_pair, needs_ur_rtde, wait_until  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
-PCA6 = ROOT / "rodservo" / "models" / "pca_p6.pt"
+PCA6 = ROOT / "src" / "rodservo" / "models" / "pca_p6.pt"
 NEAR = ["--set", "target.mode=pose", "--set", "target.pose=[0.36,0.012,0.08,0.34,-0.01,-0.06]"]
 
 
 def _env():
-    return dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
 def _run(args, timeout=120, preexec=None, **kw):

@@ -238,7 +238,7 @@ def test_refused_as_a_user_runs_it(case, files, tmp_path):
     runs = tmp_path / "runs"
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "rodservo.cli", *_argv(argv, files, runs)], capture_output=True,
-                          text=True, timeout=60, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                          text=True, timeout=60, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT / "src")))
     elapsed = time.perf_counter() - t0
     _assert_refused(proc.returncode, proc.stderr, match)
     assert not runs.exists()

@@ -69,7 +69,7 @@ def test_interrupted_collect_resumes_without_losing_chunks(tmp_path, sig):
     out = tmp_path / "d"
     cmd = [sys.executable, "-m", "rodservo.cli", "collect", "--samples", "2400", "--chunk-size", "80",
            "--out", str(out), "--no-progress", "--workers", "2", "--seed", "4"]
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 20
     while time.time() < deadline and len(dsio.scan_chunks(out)) < 3:

@@ -25,8 +25,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
-PCA6 = ROOT / "rodservo" / "models" / "pca_p6.pt"
-DAE6 = ROOT / "rodservo" / "models" / "dae_p6.pt"
+PCA6 = ROOT / "src" / "rodservo" / "models" / "pca_p6.pt"
+DAE6 = ROOT / "src" / "rodservo" / "models" / "dae_p6.pt"
 HANG_S = 150.0  # a case still running after this long is a hang (a busy 2-core machine: generous)
 
 
@@ -50,7 +50,7 @@ class Case:
 
 
 def _env(extra=None):
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.update(extra or {})
     return env
 

@@ -59,7 +59,7 @@ def _run_cmd(tmp_path, max_seconds: float, extra=()):
            "--set", "camera.sim.preset=ideal", *extra]
     for name, host in HOSTS.items():
         cmd += ["--arm-host", f"{name}={host}"]
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
     return cmd, env
 
 

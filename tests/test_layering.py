@@ -17,7 +17,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PKG = Path(__file__).resolve().parents[1] / "rodservo"
+PKG = Path(__file__).resolve().parents[1] / "src" / "rodservo"
 
 CORE = ("rodservo.sim", "rodservo.controller")
 EDGE = ("rodservo.learning", "rodservo.commands", "rodservo.drivers", "rodservo.bench", "rodservo.testing",

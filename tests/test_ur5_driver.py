@@ -363,7 +363,7 @@ def test_worker_stops_the_arm_when_the_driver_process_dies(fake_pair, tmp_path):
     """)
     script = tmp_path / "victim.py"
     script.write_text(code)
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60, cwd=root,
                        env=dict(os.environ, PYTHONPATH=root))
     t_kill = float([ln for ln in p.stdout.splitlines() if ln.startswith("KILL")][0].split()[1])
@@ -384,7 +384,7 @@ def _check_cmd(pair, *extra):
     cmd = [sys.executable, "-m", "rodservo.cli", "check", "--config", os.path.join(root, "config", "dual_ur5.yaml"),
            "--arm-host", f"left={pair.hosts['left']}", "--arm-host", f"right={pair.hosts['right']}", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root,
-                          env=dict(os.environ, PYTHONPATH=root))
+                          env=dict(os.environ, PYTHONPATH=os.path.join(root, "src")))
 
 
 def test_check_command_reports_and_moves_nothing(fake_pair):
