@@ -103,7 +103,7 @@ def test_train_command_end_to_end(tmp_path):
     collect_to_folder(Config(), data, 600, chunk_size=300, show_progress=False)
     out = tmp_path / "m.pt"
     assert main(["train", "--data", str(data), "--p", "3", "--hidden", "32,16", "--epochs", "2",
-                 "--threads", "1", "--no-progress", "--out", str(out)]) == 0
+                 "--threads", "1", "--no-progress", "--out", str(out)]) == 1  # written, but too coarse for run: exit 1
     fm = load_feature_map(out)
     assert fm.kind == "dae" and fm.p == 3 and fm.meta["image_size"] == [640, 480]
     assert fm.meta["camera"]["focal_px"] == 1000.0 and len(fm.meta["data_hash"]) == 16

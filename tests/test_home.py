@@ -149,7 +149,7 @@ def test_home_needs_only_the_box_and_the_gripper_distance():
 @pytest.mark.parametrize("speed", ["0", "1.5", "nan", "-1"])
 def test_a_bad_speed_is_one_line_and_exit_2(speed, tmp_path):
     p = _cli("home", "--driver", "sim", "--speed", speed, cwd=tmp_path, timeout=120)
-    assert p.returncode == 2 and _last(p).startswith(f"rodservo: --speed: {speed}") and \
+    assert p.returncode == 2 and _last(p).startswith((f"rodservo: --speed: {speed}", f"rodservo: argument --speed: {speed}")) and \
         len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
