@@ -363,9 +363,9 @@ def test_worker_stops_the_arm_when_the_driver_process_dies(fake_pair, tmp_path):
     """)
     script = tmp_path / "victim.py"
     script.write_text(code)
-    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60, cwd=root,
-                       env=dict(os.environ, PYTHONPATH=root))
+                       env=dict(os.environ, PYTHONPATH=os.path.join(root, "src") + os.pathsep + root))
     t_kill = float([ln for ln in p.stdout.splitlines() if ln.startswith("KILL")][0].split()[1])
     for arm in ("left", "right"):
         stops, _ = wait_until(lambda: [c for c in fake_pair.commands(arm, "speedStop") if c["mono"] > t_kill], 2.0)

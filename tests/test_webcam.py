@@ -489,7 +489,7 @@ def test_runs_on_the_real_clock():
 def thread_alive(cam) -> bool:
     import threading
 
-    return any(t.name == "rodservo-sim-camera" and t.is_alive() for t in threading.enumerate())
+    return any(t.name == f"rodservo-sim-camera-{id(cam):x}" and t.is_alive() for t in threading.enumerate())  # its own
 
 
 def test_the_rendering_thread_reports_an_unreachable_rod_at_the_next_read():

@@ -188,7 +188,8 @@ class SimCamera(Camera):
         if self.threaded:
             self._stop = threading.Event()
             self._want_t = math.inf
-            self._thread = threading.Thread(target=self._render_loop, name="rodservo-sim-camera", daemon=True)
+            self._thread = threading.Thread(target=self._render_loop, name=f"rodservo-sim-camera-{id(self):x}",
+                                            daemon=True)
             self._thread.start()
 
     def read_latest(self) -> Frame | None:

@@ -105,7 +105,7 @@ def _disk_full(path) -> bool:
 
 def main() -> int:
     try:
-        os.nice(19)  # the lowest CPU priority: the loop (and everything else) first
+        os.setpriority(os.PRIO_PROCESS, 0, 19)  # the lowest CPU priority (absolute: whatever the parent's): the loop first
     except OSError:
         pass
     stdin = sys.stdin.buffer
