@@ -141,13 +141,42 @@ def test_runlog_on_a_full_device_reports_no_space_and_keeps_whole_lines(tmp_path
 
 # --- signals at any moment ------------------------------------------------------------------------
 
+def _catches(pid: int, sig: int) -> bool:
+    """The kernel's word on whether process `pid` has a handler for `sig` (/proc/PID/status SigCgt)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:"):
+                return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    except OSError:
+        pass
+    return False
+
+
+def test_the_stop_handlers_come_before_any_heavy_import():
+    """`rodservo.cli.main` installs the stop handlers first thing; what runs before it (importing
+    rodservo.cli) is the interpreter's start-up and a few standard modules, no numpy, torch or
+    OpenCV — so the window in which a signal would kill the process silently is the
+    interpreter's own start-up, tens of milliseconds."""
+    code = ("import sys, rodservo.cli; heavy = [m for m in ('numpy', 'torch', 'cv2', 'yaml', 'rich') "
+            "if m in sys.modules]; print(','.join(heavy) or 'none')")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=60)
+    assert p.returncode == 0 and p.stdout.strip() == "none", p.stdout + p.stderr
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT])
-@pytest.mark.parametrize("after", [0.4, 2.5])
+@pytest.mark.parametrize("after", [0.0, 2.5])
 def test_signals_during_start_up_are_one_line_and_exit_1(sig, after, tmp_path):
-    """Early (imports, config) or while building the session and connecting the sim rig."""
+    """At the first moment the process handles the signal (the kernel's SigCgt: before the
+    imports and the config), or while building the session and connecting the sim rig. The
+    moment is the kernel's, not a fixed delay after spawning: on a loaded machine the
+    interpreter's own start-up can take longer than any delay a test picks."""
     proc = subprocess.Popen([sys.executable, "-m", "rodservo.cli", "run", "--driver", "sim", "--no-status",
                              "--log-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(), cwd=ROOT)
+    # SIGUSR2 is the last of the stop signals rodservo.signals installs (the interpreter itself
+    # catches SIGINT from its start, so SIGINT's own bit says nothing about rodservo's handler)
+    ok, _ = wait_until(lambda: _catches(proc.pid, signal.SIGUSR2), 60, step=0.001)
+    assert ok, "the process never installed its stop handlers"
     time.sleep(after)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)

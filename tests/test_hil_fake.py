@@ -93,7 +93,11 @@ def test_cli_fault_exits_1_with_one_line_reason_and_keeps_the_log(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signals_stop_the_robots_and_end_with_exit_1(tmp_path, sig):
     p = _cli("--driver", "fake", "--no-status", "--log-dir", str(tmp_path), *NEAR)
-    time.sleep(4.0)
+    # mid-run: once the loop has logged cycles (a fixed delay after spawning is start-up on a busy machine)
+    deadline = time.monotonic() + 60
+    while not any(f.read_text().count('"cycle"') >= 10 for f in tmp_path.glob("*/run.jsonl")):
+        assert time.monotonic() < deadline and p.poll() is None, "the run never reached its loop"
+        time.sleep(0.05)
     p.send_signal(sig)
     out, err = p.communicate(timeout=30)
     assert p.returncode == 1, err

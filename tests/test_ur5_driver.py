@@ -86,14 +86,19 @@ def test_theta_is_unwrapped_continuously(make_pair, driver_on):
 
 
 def test_worker_replaces_a_command_that_is_not_renewed_by_zero(fake_pair, driver_on):
+    """The worker checks the command's age at each keepalive tick: the zero reaches the controller
+    no earlier than `command_hold_s` after the command was posted and no later than one keepalive
+    period (and two polls) after that, measured at the fake controller's receive time."""
     d = driver_on()
+    t_before = time.monotonic()
     d.send(np.array([0.01, 0, 0, 0.01, 0, 0]))
-    t_send = time.monotonic()
+    t_after = time.monotonic()  # the command was posted between t_before and t_after
     time.sleep(0.4)  # the loop "hangs": no new command
     left = fake_pair.commands("left", "speedL")
     zeros = [c for c in left if c["xd"] == [0.0] * 6]
     assert zeros, "worker did not zero a stale command"
-    assert zeros[0]["mono"] - t_send == pytest.approx(d.hold_s, abs=0.03)
+    assert zeros[0]["mono"] - t_before >= d.hold_s - 0.002, "zeroed before the hold ran out"
+    assert zeros[0]["mono"] - t_after <= d.hold_s + d.ucfg.keepalive_s + 2 * d.ucfg.poll_s + 0.01
     assert fake_pair["left"].status()["velocity"] == [0.0] * 6
     st0 = d.read()
     assert st0.healthy, st0.fault_reason

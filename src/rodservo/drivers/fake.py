@@ -46,7 +46,18 @@ FAULTS = ("disconnect", "protective_stop", "emergency_stop", "program_stopped", 
 
 
 class _FakeArmController:
-    """One arm's controller thread (the 'hardware')."""
+    """One arm's controller (the 'hardware').
+
+    A real arm controller runs on its own computer: its state advances with time whatever the
+    host's scheduler does. So this one is integrated *by time*: `advance(now)` runs every
+    controller tick due up to host time `now`, at that tick's time (commands received, faults
+    applied, the arm integrated, the state published). A thread calls it at the controller's
+    rate, and the driver calls it before each look at the state, so a starved test process (its
+    threads not scheduled for 0.2 s) sees the hardware's true state, not a thread's backlog.
+    Only the injected faults make the state stale (``frozen``) or end the controller (``die``).
+    """
+
+    MAX_CATCH_UP_S = 2.0  # a longer gap (a suspended process) is skipped, not integrated tick by tick
 
     def __init__(self, name: str, pose, acceleration, rate_hz: float, latency_s: float):
         self.name = name
@@ -63,11 +74,16 @@ class _FakeArmController:
         self.received: list[tuple[float, np.ndarray]] = []
         self.published = (self.arm.pose.copy(), 0.0, 0)  # pose, controller time, acked seq
         self.published_velocity = np.zeros(3)  # the arm's velocity at the published state (its measured speed)
-        self.scheduled: list[tuple[float, str]] = []  # (host monotonic time, fault) applied by the thread
+        self.published_at = 0.0  # host time of the tick that published the state
+        self.scheduled: list[tuple[float, str]] = []  # (host monotonic time, fault) applied at that tick
+        self.dead = False  # the `die` fault ended the controller
+        self.tick_t: float | None = None  # host time of the last tick run
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"fake-arm-{name}", daemon=True)
 
     def start(self):
+        with self.lock:
+            self.tick_t = time.monotonic()
         self.thread.start()
 
     def shutdown(self):
@@ -75,31 +91,49 @@ class _FakeArmController:
         if self.thread.is_alive():
             self.thread.join(timeout=1.0)
 
+    @property
+    def alive(self) -> bool:
+        return not self.dead and self.thread.is_alive()
+
+    def advance(self, now: float) -> None:
+        """Run every controller tick due up to host time `now` (call with `lock` held)."""
+        if self.dead or self.tick_t is None:
+            return
+        if now - self.tick_t > self.MAX_CATCH_UP_S:
+            self.tick_t = now - self.dt
+        while self.tick_t + self.dt <= now:
+            t = self.tick_t + self.dt
+            self.tick_t = t
+            for item in [x for x in self.scheduled if x[0] <= t]:
+                self.scheduled.remove(item)
+                self.faults.add(item[1])
+            if "die" in self.faults:
+                self.dead = True
+                return
+            delay = self.latency + (self.slow_s if "slow" in self.faults else 0.0)
+            while self.inbox and self.inbox[0][0] + delay <= t:
+                _, seq, cmd = self.inbox.popleft()
+                if "disconnect" not in self.faults:
+                    self.received.append((t, cmd.copy()))
+                    self.active = cmd
+                    self.acked_seq = seq
+            stopped = self.faults & {"protective_stop", "emergency_stop", "program_stopped"}
+            self.arm.halted = bool(stopped)
+            if "frozen" not in self.faults:
+                self.arm.step(self.dt, self.active)
+                self.controller_time += self.dt
+                self.published = (self.arm.pose.copy(), self.controller_time, self.acked_seq)
+                self.published_velocity = self.arm.velocity.copy()
+                self.published_at = t
+
     def _run(self):
         next_t = time.monotonic()
         while not self._stop.is_set():
             next_t += self.dt
             with self.lock:
-                now = time.monotonic()
-                for item in [x for x in self.scheduled if x[0] <= now]:
-                    self.scheduled.remove(item)
-                    self.faults.add(item[1])
-                if "die" in self.faults:
+                self.advance(time.monotonic())
+                if self.dead:
                     return
-                delay = self.latency + (self.slow_s if "slow" in self.faults else 0.0)
-                while self.inbox and self.inbox[0][0] + delay <= now:
-                    _, seq, cmd = self.inbox.popleft()
-                    if "disconnect" not in self.faults:
-                        self.received.append((now, cmd.copy()))
-                        self.active = cmd
-                        self.acked_seq = seq
-                stopped = self.faults & {"protective_stop", "emergency_stop", "program_stopped"}
-                self.arm.halted = bool(stopped)
-                if "frozen" not in self.faults:
-                    self.arm.step(self.dt, self.active)
-                    self.controller_time += self.dt
-                    self.published = (self.arm.pose.copy(), self.controller_time, self.acked_seq)
-                    self.published_velocity = self.arm.velocity.copy()
             time.sleep(max(0.0, next_t - time.monotonic()))
 
 
@@ -173,7 +207,10 @@ class FakeRobotDriver(RobotDriver):
             c.start()
         deadline = time.monotonic() + 1.0
         while any(c.published[1] <= 0 for c in self.controllers):
-            if time.monotonic() > deadline:
+            for c in self.controllers:
+                with c.lock:
+                    c.advance(time.monotonic())
+            if any(c.published[1] <= 0 for c in self.controllers) and time.monotonic() > deadline:
                 raise DriverError("fake driver: controller did not start", "robot")
             time.sleep(0.002)
         self._t0 = self.clock.now()
@@ -190,6 +227,7 @@ class FakeRobotDriver(RobotDriver):
         poses = []
         for c in self.controllers:
             with c.lock:
+                c.advance(time.monotonic())
                 poses.append(c.arm.pose.copy())
         return np.concatenate(poses)
 
@@ -200,9 +238,10 @@ class FakeRobotDriver(RobotDriver):
         arms = []
         for i, c in enumerate(self.controllers):
             with c.lock:
+                c.advance(host_now)
                 pose, ctime, acked = c.published
                 faults = set(c.faults)
-                alive = c.thread.is_alive()
+                alive = c.alive
             last_ctime, changed_at = self._last_ts[i]
             if ctime != last_ctime:
                 self._last_ts[i] = (ctime, host_now)
@@ -258,7 +297,12 @@ class FakeRobotDriver(RobotDriver):
                 c.inbox.append((time.monotonic() - c.latency, seq, np.zeros(3)))
         self.commands_sent.append((self.clock.now(), np.zeros(self.n_axes)))
         while time.monotonic() < deadline:
-            if all(c.published[2] >= seq for c in self.controllers):
+            acked = []
+            for c in self.controllers:
+                with c.lock:
+                    c.advance(time.monotonic())
+                    acked.append(c.published[2] >= seq)
+            if all(acked):
                 return True
             time.sleep(0.002)
         return False
@@ -269,9 +313,10 @@ class FakeRobotDriver(RobotDriver):
         host_now = time.monotonic()
         for i, c in enumerate(self.controllers):
             with c.lock:
+                c.advance(host_now)
                 v = c.published_velocity.copy()
                 ctime = c.published[1]
-                fresh = c.thread.is_alive() and "frozen" not in c.faults and "disconnect" not in c.faults
+                fresh = c.alive and "frozen" not in c.faults and "disconnect" not in c.faults
             last_ctime, changed_at = self._last_ts[i]
             if ctime != last_ctime:
                 self._last_ts[i] = (ctime, host_now)
