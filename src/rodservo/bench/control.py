@@ -35,6 +35,10 @@ def add_arguments(p):
     p.add_argument("--success-from", choices=["servo", "work"], default="servo",
                    help="success counts the time from the start of servoing (the paper's, default) or from the start "
                         "of work on the target (exploration included)")
+    p.add_argument("--sim-prior-map", choices=["none", "turned90", "mirrored"], default="none",
+                   help="a model made in simulation: J_0 from the simulator through the map fitted to the first frame "
+                        "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse it "
+                        "and explore)")
     p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
 
 
@@ -43,7 +47,8 @@ def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
     return float(np.max(np.abs(goal - home) / sat))
 
 
-def run_one(cfg, features, target, estimator: str, max_seconds: float, true_target_c=None, prior=None) -> dict:
+def run_one(cfg, features, target, estimator: str, max_seconds: float, true_target_c=None, prior=None,
+            sim_prior=None) -> dict:
     """One servo run to `target` in the simulated rig (simulated clock). With `true_target_c`,
     also the true shape error at the end (the simulator's centerline against the true target)."""
     from rodservo.controller.control.servo import ShapeServo, shape_error_px
@@ -51,7 +56,7 @@ def run_one(cfg, features, target, estimator: str, max_seconds: float, true_targ
     from rodservo.session import sim_rig
 
     clock, rig, extractor = sim_rig(cfg)
-    servo = ShapeServo(cfg, features.encode, target=target, estimator=estimator, prior=prior)
+    servo = ShapeServo(cfg, features.encode, target=target, estimator=estimator, prior=prior, sim_prior=sim_prior)
     rig.robot.connect()
     rig.camera.connect()
     loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=features, extractor=extractor, pose_tap=rig.pose_tap)
@@ -66,7 +71,7 @@ def run_one(cfg, features, target, estimator: str, max_seconds: float, true_targ
         true_t3 = shape_error_px(frame.truth, true_target_c)
     obs = loop.observer
     return {"outcome": res.outcome, "reason": res.reason, "reach_s": reach, "work_s": work,
-            "j0": servo.j0_source, "J0": servo.J0,
+            "j0": servo.j0_source, "J0": servo.J0, "sim_prior_check": servo.summary()["sim_prior_check"],
             "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None, "final_t3_px": res.summary["final_t3_px"],
             "final_true_t3_px": true_t3, "cycle_compute": loop.cycle_times, "overruns": loop.overruns,
             "frames": obs.frames, "frames_invalid": obs.frames_invalid, "frames_audited": obs.frames_audited,
@@ -79,6 +84,7 @@ def run(args) -> int:
     from rich.table import Table
 
     from rodservo.experiments.jacobian import true_jacobian
+    from rodservo.learning.from_sim import sim_prior_for
     from rodservo.session import home_pose, load_features, load_prior, sim_camera_model, simulated_target
     from rodservo.sim.sampling import random_reachable_pose
     from rodservo.sim.world import SimWorld
@@ -88,6 +94,7 @@ def run(args) -> int:
     console = Console(stderr=False, width=200)
     features = load_features(cfg)
     prior = load_prior(cfg, features)
+    sim_prior = sim_prior_for(cfg, features, args.sim_prior_map) if prior is None else None
     home = home_pose(cfg)
     sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
     J_home = true_jacobian(SimWorld(cfg), sim_camera_model(cfg), features, home, sat, cfg.perception.n_points)
@@ -101,13 +108,14 @@ def run(args) -> int:
                   f"success = converged within {args.ratio_limit:g}× the saturation bound (counted from the start of "
                   f"{'work' if args.success_from == 'work' else 'servoing'}); model {cfg.features.model or 'packaged'}"
                   f"{' (from simulation)' if features.meta.get('source') == 'simulation' else ''}, J0 "
-                  f"{'from its prior' if prior is not None else 'by exploration'}")
+                  f"{'from its prior' if prior is not None else 'from the simulator where exploration confirms it' if sim_prior is not None else 'by exploration'}"
+                  f"{f' (map {args.sim_prior_map})' if sim_prior is not None and args.sim_prior_map != 'none' else ''}")
     results = {}
     t_wall = time.perf_counter()
     for kind in kinds:
         rows = []
         for i, (target, bound) in enumerate(zip(targets, bounds)):
-            r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior)
+            r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior, sim_prior=sim_prior)
             check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
             r["bound_s"] = bound
             r["ratio"] = None if r["reach_s"] is None else r["reach_s"] / bound
@@ -166,6 +174,11 @@ def run(args) -> int:
             console.print(f"  {kind} misses: " + "; ".join(
                 f"#{i} {o} ratio {'-' if q is None else f'{q:.2f}'} T3 {'-' if t is None else f'{t:.1f}'}"
                 for i, o, q, t in bad))
+    checks = [r["sim_prior_check"] for rows in results.values() for r in rows if r["sim_prior_check"]]
+    if checks:
+        ok = sum(c.startswith("confirmed") for c in checks)
+        console.print(f"J_sim (the simulator's J_0): confirmed by the exploration in {ok} of {len(checks)} runs; e.g. "
+                      f"{checks[0]}")
     if args.json:
         out = {k: [{kk: vv for kk, vv in r.items() if kk not in ("cycle_compute", "centerline_s")} for r in rows]
                for k, rows in results.items()}

@@ -234,3 +234,67 @@ def arc_length_px(centerline: np.ndarray) -> float:
     """Length of an ordered (N, 2) centerline [px] (what the first frame measures of the rod)."""
     c = np.asarray(centerline, dtype=float)
     return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+
+
+MAP_ERRORS = ("none", "turned90", "mirrored")
+
+
+def _wrong_map(c: np.ndarray, width: int, height: int, map_error: str) -> np.ndarray:
+    """The centerlines (..., N, 2) [px] as a camera turned 90° about the image centre, or mirrored
+    (u → width − 1 − u), would show them: a pose → pixel map that is wrong (what the check must refuse)."""
+    c0 = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    d = np.asarray(c, float) - c0
+    if map_error == "turned90":
+        d = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    elif map_error == "mirrored":
+        d = np.stack([-d[..., 0], d[..., 1]], axis=-1)
+    return d + c0
+
+
+def sim_jacobian(cfg: Config, r: np.ndarray, observed_c: np.ndarray, encode_batch, saturation: np.ndarray, *,
+                 rod_length_m: float | None = None, h: float = 0.01, map_error: str = "none"
+                 ) -> tuple[np.ndarray, dict]:
+    """The simulator's Jacobian in the features, J_sim = ∂f(c̄(r̃))/∂r̃ (p × q, features per
+    saturation-scaled pose unit as the servo's J of eq. 8), at the pose `r` where the camera shows
+    `observed_c` (N, 2) [px], and the pose → pixel map it assumed.
+
+    The map is calibration, so it is only estimated: the similarity (scale, rotation, offset) that puts
+    the simulated rod at `r` (``rod.length`` or `rod_length_m`, the length the model was made for) best
+    onto `observed_c` (`fit_placement`: from the first frame and the known start poses). Tilt and
+    distortion are not in it. J_sim is central differences (step `h` scaled units, as
+    `rodservo.experiments.jacobian.true_jacobian`) of the simulated shapes at r̃ ± h e_j through that map
+    and the feature model's `encode_batch`. `map_error` 'turned90' / 'mirrored' gives the J of a map that
+    is wrong (the camera turned or mirrored against the fitted one): what the check of
+    `rodservo.controller.control.sim_prior` must refuse. The simulator's rod starts from its start
+    buckle: `r` should be the start pose's branch (the first frame's)."""
+    if map_error not in MAP_ERRORS:
+        raise InputError(f"sim prior map: {map_error!r} is not allowed; expected one of {', '.join(MAP_ERRORS)}")
+    if rod_length_m is not None and rod_length_m != cfg.rod.length:
+        from dataclasses import replace
+
+        cfg = replace(cfg, rod=replace(cfg.rod, length=float(rod_length_m)))
+    r = np.asarray(r, dtype=float)
+    sat = np.asarray(saturation, dtype=float)
+    c_obs = np.asarray(observed_c, dtype=float)
+    n = len(c_obs)
+    w, hgt = int(cfg.camera.width), int(cfg.camera.height)
+    world = SimWorld(cfg)
+    world.reset()
+    base = world.rod_points(r)
+    center, yaw, scale = fit_placement(base, c_obs, w, hgt)
+    view = NominalView(scale, center, yaw, w, hgt)
+    shapes = []
+    for j in range(r.size):
+        for sign in (1.0, -1.0):
+            world.rod_points(r)  # back on the start branch before each step
+            d = np.zeros_like(r)
+            d[j] = sign * h * sat[j]
+            shapes.append(world.rod_points(r + d))
+    c = view_centerlines(np.asarray([base] + shapes), view, n, None, None)
+    fit_px = float(np.sqrt(np.mean(np.sum((c[0] - c_obs) ** 2, axis=1))))
+    if map_error != "none":
+        c = _wrong_map(c, w, hgt, map_error)
+    s = np.asarray(encode_batch(c[1:]), dtype=float)
+    J = ((s[0::2] - s[1::2]) / (2.0 * h)).T
+    return J, {"px_per_m": float(scale), "center": [float(center[0]), float(center[1])], "yaw": float(yaw),
+               "fit_px": fit_px, "map_error": map_error}

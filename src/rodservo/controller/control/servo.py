@@ -104,9 +104,14 @@ class RecordTarget:
 class Explore:
     """J_0 by least squares from 2q small non-collinear motions: ± one motion per axis of
     `step_s` saturation-seconds at full speed on that axis, `settle_cycles` still, then the pair
-    (Δr̃, Δs) is measured. `step` returns (v, note, J_0 or None)."""
+    (Δr̃, Δs) is measured. `step` returns (v, note, J_0 or None).
 
-    def __init__(self, sat: np.ndarray, dt: float, step_s: float, settle_cycles: int):
+    ``plus_first``: the q motions +e_i first, then the q motions −e_i (instead of ± per axis in
+    turn): the first q pairs then measure every column of J once, what the check of a simulator's
+    J₀ needs (`rodservo.controller.control.sim_prior`); where it is refused the −e_i motions follow
+    and bring the arms back, and J₀ is the same least-squares fit over all 2q."""
+
+    def __init__(self, sat: np.ndarray, dt: float, step_s: float, settle_cycles: int, plus_first: bool = False):
         self.sat, self.dt, self.settle_cycles = sat, dt, settle_cycles
         self.q = sat.size
         self.plan: list[np.ndarray] = []
@@ -114,6 +119,8 @@ class Explore:
             d = np.zeros(self.q)
             d[i] = step_s
             self.plan += [d, -d]
+        if plus_first:
+            self.plan = self.plan[0::2] + self.plan[1::2]
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
         self._sub: dict | None = None
 
@@ -207,13 +214,18 @@ class ShapeServo(Policy):
 
     J_0: with a `prior` (the feature model's `JacobianPrior`) and ``estimator.initial: prior``, the
     first valid observation asks it for the Jacobian at the current pose and shape; where the data
-    covers it, servoing starts at once, else (and with ``initial: explore``) the servo explores."""
+    covers it, servoing starts at once, else (and with ``initial: explore``) the servo explores.
+    With a `sim_prior` (callable (r, c̄) → J_sim, the simulator's Jacobian through an estimated
+    pose → pixel map: `rodservo.learning.from_sim.sim_prior_for`) and no data prior, J_sim is taken
+    at the first valid observation, the exploration makes its +e_i motions first, and after those q
+    J_sim is used where they confirm it (`sim_prior.check_sim_jacobian`), else the exploration goes on
+    (``j0``: 'sim' or 'explore'; ``sim_prior_check``: the verdict's line)."""
 
     name = "servo"
 
     def __init__(self, cfg: "Config", features_encode, target: Target | None = None,
                  target_pose: np.ndarray | None = None, estimator: str | None = None, *, sequence=None,
-                 target_check=None, prior=None):
+                 target_check=None, prior=None, sim_prior=None):
         self.cfg = cfg
         self.encode = features_encode
         self.dt = 1.0 / cfg.loop.rate_hz
@@ -226,6 +238,10 @@ class ShapeServo(Policy):
         self.j0_source: str | None = None  # 'prior' or 'explore', once J_0 is there
         self.J0: np.ndarray | None = None
         self.prior_support = ""  # the prior's verdict at the start pose (one line)
+        self.sim_prior = sim_prior if cfg.estimator.initial == "prior" else None
+        self.J_sim: np.ndarray | None = None
+        self.sim_check = None  # SimPriorCheck, once made
+        self.sim_prior_note = ""  # why there is no J_sim, when it failed
         self.mpc = MPCController(cfg.mpc.horizon, cfg.mpc.alpha, cfg.mpc.rho, cfg.mpc.q, self.q,
                                  cfg.mpc.coefficients)
         self.estimator: JacobianEstimator | None = None
@@ -266,7 +282,8 @@ class ShapeServo(Policy):
 
     def _start_explore(self) -> None:
         ex = self.cfg.estimator.exploration
-        self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles)
+        self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles,
+                                plus_first=self.sim_prior is not None and self.prior is None)
         self._phase = "explore"
 
     # -- what the loop and the status read ---------------------------------------------
@@ -311,6 +328,7 @@ class ShapeServo(Policy):
             servo_time = self.converged_at - self.servo_started_at
         out = {"estimator": self.kind, "servo_time_s": servo_time, "j0": self.j0_source,
                "prior_support": self.prior_support or None,
+               "sim_prior_check": (self.sim_check.line() if self.sim_check is not None else self.sim_prior_note or None),
                "jacobian_updates": est.updates if est else 0, "jacobian_fallbacks": est.fallbacks if est else 0,
                "jacobian_skipped": dict(est.skipped) if est else {},
                "jacobian_condition": est.condition if est else None}
@@ -344,6 +362,8 @@ class ShapeServo(Policy):
         if self._phase == "explore":
             J0, source = self._prior_j0(obs), "prior"
             if J0 is None:
+                J0, source = self._sim_j0(obs), "sim"
+            if J0 is None:
                 v, note, J0 = self._explore.step(obs)
                 if J0 is None:
                     return v, StepInfo("explore", note=note)
@@ -372,6 +392,29 @@ class ShapeServo(Policy):
         if J0 is None or support.score < self.cfg.estimator.prior_min_support:
             return None
         return J0
+
+    def _sim_j0(self, obs: Observation) -> np.ndarray | None:
+        """J_sim once the first q exploration motions confirm it; None until then, and for good when they
+        refuse it (the exploration then goes on). J_sim itself is taken at the first observation."""
+        if self.sim_prior is None or self.prior is not None or self.sim_check is not None or self.sim_prior_note:
+            return None
+        ex = self._explore
+        if self.J_sim is None:
+            if ex.pairs or ex._sub is not None:
+                return None
+            try:
+                self.J_sim = np.asarray(self.sim_prior(obs.r_seen, obs.c), dtype=float)
+            except Exception as e:  # noqa: BLE001 - a simulator that cannot say: explore, and say why
+                self.sim_prior_note = f"no J_sim ({type(e).__name__}: {e}): explored"
+            return None
+        if len(ex.pairs) < self.q or ex._sub is not None:
+            return None
+        from rodservo.controller.control.sim_prior import check_sim_jacobian
+
+        U = np.array([p[0] for p in ex.pairs[:self.q]])
+        Y = np.array([p[1] for p in ex.pairs[:self.q]])
+        self.sim_check = check_sim_jacobian(self.J_sim, U, Y)
+        return self.J_sim if self.sim_check.accepted else None
 
     def _untrusted_target(self) -> str:
         """Each shape's check, once, before it is servoed to ('' = fine)."""
