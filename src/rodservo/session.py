@@ -222,7 +222,7 @@ def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target
         else:
             sequence.append(simulated_target(cfg, item, features) if precomputed_target else item)
     prior = load_prior(cfg, features)
-    from rodservo.learning.from_sim import sim_prior_for  # a model made in simulation: J_0 from the simulator
+    from rodservo.learning.sim_prior import sim_prior_for  # a model made in simulation: J_0 from the simulator
 
     servo = ShapeServo(cfg, features.encode, estimator=estimator, sequence=sequence,
                        target_check=target_check(cfg, features, prior), prior=prior,

@@ -84,7 +84,7 @@ def run(args) -> int:
     from rich.table import Table
 
     from rodservo.experiments.jacobian import true_jacobian
-    from rodservo.learning.from_sim import sim_prior_for
+    from rodservo.learning.sim_prior import sim_prior_for
     from rodservo.session import home_pose, load_features, load_prior, sim_camera_model, simulated_target
     from rodservo.sim.sampling import random_reachable_pose
     from rodservo.sim.world import SimWorld

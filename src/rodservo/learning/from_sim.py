@@ -22,7 +22,7 @@ from rodservo.errors import InputError
 from rodservo.sim.shapes_from_sim import (NominalView, Randomisation, fit_placement, nominal_view, start_shape,
                                           view_centerlines, walk_shapes)
 
-SOURCE = "simulation"
+from rodservo.learning.sim_prior import SOURCE, sim_prior_for  # noqa: F401 - re-exported
 DEFAULT_SAMPLES = 16000
 DEFAULT_EPOCHS = 30
 DEFAULT_LR = 5e-4  # from the packaged DAE's weights (warm start)
@@ -172,24 +172,3 @@ def measure_rod(cfg, frames: int = 5, timeout: float = 5.0, camera=None) -> tupl
                           f"measures it)", "camera")
     return float(np.median(lengths)), float(np.median(widths)), np.mean(shapes, axis=0)
 
-
-def sim_prior_for(cfg, features, map_error: str = "none"):
-    """For a model made in simulation (``source: simulation``) and ``estimator.initial: prior``: the
-    servo's `sim_prior`, a callable (r, c̄) → J_sim (`rodservo.sim.shapes_from_sim.sim_jacobian` for the
-    rod length the model was made for, through the map fitted to that centerline), which the servo
-    uses only where its first exploration motions confirm it. None for any other model."""
-    from rodservo.sim.shapes_from_sim import MAP_ERRORS, sim_jacobian
-
-    if map_error not in MAP_ERRORS:
-        raise InputError(f"sim prior map: {map_error!r} is not allowed; expected one of {', '.join(MAP_ERRORS)}")
-    meta = getattr(features, "meta", None) or {}
-    if meta.get("source") != SOURCE or cfg.estimator.initial != "prior":
-        return None
-    length = (meta.get("from_sim") or {}).get("rod_length_m", cfg.rod.length)
-    sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
-
-    def prior(r, c):
-        J, _ = sim_jacobian(cfg, r, c, features.encode_batch, sat, rod_length_m=length, map_error=map_error)
-        return J
-
-    return prior

@@ -216,7 +216,7 @@ class ShapeServo(Policy):
     first valid observation asks it for the Jacobian at the current pose and shape; where the data
     covers it, servoing starts at once, else (and with ``initial: explore``) the servo explores.
     With a `sim_prior` (callable (r, c̄) → J_sim, the simulator's Jacobian through an estimated
-    pose → pixel map: `rodservo.learning.from_sim.sim_prior_for`) and no data prior, J_sim is taken
+    pose → pixel map: `rodservo.learning.sim_prior.sim_prior_for`) and no data prior, J_sim is taken
     at the first valid observation, the exploration makes its +e_i motions first, and after those q
     J_sim is used where they confirm it (`sim_prior.check_sim_jacobian`), else the exploration goes on
     (``j0``: 'sim' or 'explore'; ``sim_prior_check``: the verdict's line)."""
