@@ -7,7 +7,12 @@
 * the out-of-training-data check still fires: a rod 25 % longer than the model's holds the loop
   ("outside the feature model's training data"), and so does a shape no elastica takes (a kink);
 * the command line: the model records that it came from simulation and for which rod; bad input is
-  one line, exit 2; `--init` fine-tunes a model on a collection.
+  one line, exit 2; `--init` fine-tunes a model on a collection;
+* J_0 from the simulator (`sim_prior_for`): confirmed by the first exploration motions it is used (the servo
+  starts after q motions instead of 2q); through a mirrored map it is refused and the exploration goes on;
+  the run's summary says which;
+* the verdict: a from-sim model `run` would not take (1 epoch from scratch on 100 shapes) is written but
+  `train` exits 1 with one line saying why (in a subprocess, as the user runs it).
 """
 from __future__ import annotations
 
@@ -21,9 +26,10 @@ from test_bad_input import _assert_one_clear_line, _cli
 from rodservo.config.schema import Config
 from rodservo.controller.control.servo import ShapeServo, shape_error_px
 from rodservo.learning import from_sim
+from rodservo.learning.sim_prior import sim_prior_for
 from rodservo.learning.train import TrainSettings
 from rodservo.loop import Loop
-from rodservo.models import load_feature_map, load_for_config, save_feature_map
+from rodservo.models import load_feature_map, load_for_config, packaged_model_path, save_feature_map
 from rodservo.session import home_pose, load_prior, simulated_target, sim_rig
 from rodservo.sim.camera import PinholeCamera, true_centerline_px
 from rodservo.sim.shapes_from_sim import (Randomisation, arc_length_px, fit_placement, nominal_view, start_shape,
@@ -97,6 +103,32 @@ def test_a_model_for_a_rod_of_another_length_servos_in_simulation(short_rod_mode
     assert shape_error_px(loop.last_frame.truth, target.c) <= cfg.convergence.t3_px
 
 
+def _servo_with_sim_prior(cfg, fm, map_error):
+    home = home_pose(cfg)
+    target = simulated_target(cfg, home + np.array([0.012, 0.008, 0.06, -0.008, -0.006, -0.05]), fm)
+    clock, rig, extractor = sim_rig(cfg)
+    servo = ShapeServo(cfg, fm.encode, target=target, sim_prior=sim_prior_for(cfg, fm, map_error))
+    rig.robot.connect()
+    rig.camera.connect()
+    loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap)
+    res = loop.run(max_seconds=40.0)
+    assert res.outcome == "converged", res.reason
+    assert shape_error_px(loop.last_frame.truth, target.c) <= cfg.convergence.t3_px
+    return servo
+
+
+def test_the_simulators_jacobian_is_used_where_the_exploration_confirms_it(short_rod_model):
+    cfg, fm = short_rod_model
+    assert sim_prior_for(cfg, load_feature_map(packaged_model_path("dae", 6))) is None  # not from sim
+    servo = _servo_with_sim_prior(cfg, fm, "none")
+    assert servo.j0_source == "sim" and len(servo._explore.pairs) == servo.q  # q motions, not 2q
+    assert servo.summary()["j0"] == "sim" and servo.summary()["sim_prior_check"].startswith("confirmed")
+    mirrored = _servo_with_sim_prior(cfg, fm, "mirrored")
+    assert mirrored.j0_source == "explore" and len(mirrored._explore.pairs) == 2 * mirrored.q
+    assert mirrored.summary()["sim_prior_check"].startswith("refused (")
+    assert mirrored.servo_started_at > servo.servo_started_at
+
+
 def test_the_out_of_training_data_check_fires_for_a_rod_the_model_does_not_cover(short_rod_model):
     _, fm = short_rod_model
     cfg = rod_config(0.5625)  # 25 % longer than the model's rod
@@ -129,14 +161,15 @@ def test_the_out_of_training_data_check_fires_for_a_shape_no_elastica_takes(shor
 
 def test_train_from_sim_at_the_command_line(tmp_path):
     out = tmp_path / "sim.pt"
-    code, err = _cli(["train", "--from-sim", "--rod-length-px", "452", "--samples", "600", "--epochs", "2",
-                      "--no-progress", "--out", str(out)])
+    code, err = _cli(["train", "--from-sim", "--rod-length-px", "452", "--samples", "1000", "--epochs", "30",
+                      "--no-progress", "--out", str(out)])  # 600 shapes and 2 epochs: not usable (exit 1, below)
     assert code == 0, err
+    assert "model usable by 'rodservo run'" in err
     fm = load_feature_map(out)
     assert fm.meta["source"] == "simulation"
     fs = fm.meta["from_sim"]
-    assert fs["rod_length_px"] == 452.0 and fs["length_from"] == "--rod-length-px" and fs["samples"] == 600
-    assert fs["placement"].startswith("default") and fm.meta["warm_start"]["samples"] == 600
+    assert fs["rod_length_px"] == 452.0 and fs["length_from"] == "--rod-length-px" and fs["samples"] == 1000
+    assert fs["placement"].startswith("default") and fm.meta["warm_start"]["samples"] == 1000
     for argv in (["train", "--from-sim", "--rod-length-px", "-3", "--out", str(out)],
                  ["train", "--from-sim", "--rod-length-px", "5000", "--out", str(out)],
                  ["train", "--from-sim", "--data", str(tmp_path), "--out", str(out)],
@@ -145,6 +178,26 @@ def test_train_from_sim_at_the_command_line(tmp_path):
                  ["train", "--data", str(tmp_path), "--init", str(out), "--features", "pca", "--out", str(out)],
                  ["train", "--data", str(tmp_path), "--init", str(tmp_path / "none.pt"), "--out", str(out)]):
         _assert_one_clear_line(*_cli(argv))
+
+
+def test_an_unusable_from_sim_model_exits_1_with_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "coarse.pt"
+    p = subprocess.run([sys.executable, "-m", "rodservo.cli", "train", "--from-sim", "--rod-length-px", "452",
+                        "--samples", "100", "--epochs", "1", "--hidden", "32,16", "--no-progress", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=root,
+                       env={**os.environ, "PYTHONPATH": str(root / "src")})
+    assert p.returncode == 1, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    lines = [x for x in p.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("model NOT usable by 'rodservo run'"), p.stderr
+    assert "--samples" in lines[0] and "collect" not in lines[0]  # the advice for a simulated set
+    assert load_feature_map(out).meta["source"] == "simulation"  # written, as train writes a coarse model
 
 
 def test_fine_tune_on_a_short_collection_keeps_the_best_weights_and_gives_the_prior(tmp_path, short_rod_model):

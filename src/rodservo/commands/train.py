@@ -235,8 +235,11 @@ def _train_with_bar(c, settings, meta, show, init=None):
 
 
 def _from_sim(args, p, hidden) -> int:
-    """--from-sim: simulate the measured rod's shapes and train the DAE on them (no arm motion)."""
+    """--from-sim: simulate the measured rod's shapes and train the DAE on them (no arm motion); then the
+    verdict (`rodservo.learning.verdict.from_sim_verdict`): exit 1 when `run` would not take the model."""
     import sys
+
+    import numpy as np
     import time
 
     from rodservo.config import load_config
@@ -250,7 +253,7 @@ def _from_sim(args, p, hidden) -> int:
     t_start = time.perf_counter()
     cfg = load_config(args.config or "sim.yaml")
     length, where = from_sim.rod_length_px_for(cfg, args.rod_length_px)
-    width, placement = cfg.perception.expected_width_px, None
+    width, placement, first = cfg.perception.expected_width_px, None, None
     if length is None:
         length, width, first = from_sim.measure_rod(cfg)
         placement = from_sim.placement_from_frame(cfg, first)
@@ -297,10 +300,17 @@ def _from_sim(args, p, hidden) -> int:
     print(f"DAE p = {p} from simulation: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); "
           f"validation mean per-point error {m['val_mean_px']:.3f} px (p95 {m['val_p95_px']:.3f}, "
           f"p99 {m['val_p99_px']:.3f}); total {time.perf_counter() - t_start:.1f} s → {args.out}")
+    from rodservo.learning.verdict import from_sim_verdict
+
+    first_err = None if first is None else float(res.model.reconstruction_error(np.asarray(first)[None])[0])
+    v = from_sim_verdict(m, len(c), cfg.features.max_reconstruction_px, first_err)
+    print(v.line, file=sys.stderr)
     conf = f" --config {args.config}" if args.config else ""
-    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 by exploration: no arm data yet; "
-          f"later a short 'rodservo collect' and 'rodservo train --data DIR --init {args.out}' refine it)",
-          file=sys.stderr)
+    if not v.usable:
+        return 1
+    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 from the simulator where the first "
+          f"exploration motions confirm it, else by exploration: no arm data yet; later a short 'rodservo collect' "
+          f"and 'rodservo train --data DIR --init {args.out}' refine it)", file=sys.stderr)
     return 0
 
 

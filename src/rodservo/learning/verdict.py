@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 # measured: rodservo collect --config dual_ur5.yaml --driver sim --samples 20000, then
 # rodservo train --samples N (README "How many samples"): 2000 samples were refused (limit 54 px),
 # 3000 passed (20.9 px); 5000 passed at 28.6 px with one seed, 20.8 px with another: the margin
@@ -83,3 +85,29 @@ def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = Non
         line += (f"; or now: rodservo train --data {data} --config {shlex.quote(conf)} --out {out} --features pca   "
                  f"(seconds)")
     return line
+
+
+def from_sim_verdict(meta: dict, n_samples: int, default_limit_px: float | None = None,
+                     first_frame_error_px: float | None = None) -> Verdict:
+    """The verdict on a model made by `rodservo train --from-sim`: the same check as `model_verdict` on its
+    simulated validation set (what `run` applies when it loads the model), with the advice for a simulated
+    training set (more simulated shapes or epochs, no collection); and, when the rod was measured in the
+    camera's first frames, their centerline's reconstruction error against the model's
+    out-of-training-data limit (`first_frame_error_px`): above it, `run` would hold on the first frame."""
+    from rodservo.config.caps import MAX_RECONSTRUCTION_PX
+
+    v = model_verdict(meta, n_samples, default_limit_px, kind="dae-sim")
+    if not v.usable:
+        head = v.line.split("; more samples")[0]
+        return Verdict(False, f"{head}; simulate more shapes (--samples, default 16000) or train longer (--epochs, "
+                              f"--max-minutes)", v.limit_px)
+    if first_frame_error_px is not None:
+        if not (np.isfinite(first_frame_error_px) and first_frame_error_px <= v.limit_px):
+            return Verdict(False, f"model NOT usable by 'rodservo run': the rod in the camera's first frames is outside "
+                                  f"its training data (reconstruction error {first_frame_error_px:.1f} px > the limit "
+                                  f"{v.limit_px:.1f} px, at most {MAX_RECONSTRUCTION_PX:g}); check rod.length, the "
+                                  f"workspace and the gripper distance against the rig, or measure the rod again "
+                                  f"(--rod-length-px)", v.limit_px)
+        return Verdict(True, f"{v.line}; the first frames' rod {first_frame_error_px:.2f} px from the model",
+                       v.limit_px)
+    return v
