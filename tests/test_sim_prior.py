@@ -65,3 +65,29 @@ def test_sim_jacobian_through_the_fitted_map_matches_the_true_one_and_a_wrong_ma
         J_wrong, _ = sim_jacobian(rig, home, first, fm.encode_batch, sat, map_error=wrong)
         verdict = check_sim_jacobian(J_wrong, U, Y)
         assert not verdict.accepted, (wrong, verdict.line())
+
+
+@pytest.mark.parametrize("name", ["sim.yaml", "dual_ur5.yaml", "bench/rig_differs.yaml"])
+@pytest.mark.parametrize("plus_first", [False, True])
+def test_the_default_exploration_motions_stay_inside_the_limits(name, plus_first):
+    """Every pose the default exploration passes through, from the start pose, in either order (± per axis, or
+    the +e_i first as the simulator's check makes them), is inside the workspace boxes and the gripper distance."""
+    from pathlib import Path
+
+    from rodservo.config import load_config
+    from rodservo.controller.control.limits import CommandLimiter
+    from rodservo.controller.control.servo import Explore
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(str(root / name) if "/" in name else name)
+    sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+    ex = Explore(sat, 1.0 / cfg.loop.rate_hz, cfg.estimator.exploration.step_s, cfg.estimator.exploration.settle_cycles,
+                 plus_first=plus_first)
+    assert cfg.estimator.exploration.step_s == 0.2 and len(ex.plan) == 2 * sat.size
+    limiter = CommandLimiter(cfg)
+    r = home_pose(cfg)
+    for d in ex.plan:
+        for f in np.linspace(0.0, 1.0, 11)[1:]:
+            assert limiter.pose_violation(r + f * d * sat) == "", (name, d)
+        r = r + d * sat
+    assert np.allclose(r, home_pose(cfg))  # back at the start pose

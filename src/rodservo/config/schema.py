@@ -150,8 +150,10 @@ class FeaturesConfig:
 class ExplorationConfig:
     """Small non-collinear motions that give J_0 by least squares."""
 
-    step_s: float = setting(0.3, gt=0.0, max=5.0,
-                            doc="each motion lasts this long at saturation speed along one axis [s]")
+    step_s: float = setting(0.2, gt=0.0, max=5.0,
+                            doc="each motion lasts this long at saturation speed along one axis [s] (0.2: the 2q "
+                                "motions take about 4 s; 0.3 took 5.3 s, too long against the shortest targets' "
+                                "3x bound counted from the start of work: README, No collection)")
     settle_cycles: int = setting(2, min=0, max=100, doc="cycles waited after each motion before measuring")
 
 

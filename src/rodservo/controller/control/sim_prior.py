@@ -13,12 +13,14 @@ column of J) and the feature change y_k it made are compared with J_sim's predic
 * e_k = ‖y_k − ŷ_k‖ / ‖y_k‖, the relative prediction error (reported).
 
 J_sim is used where every motion has cos_k ≥ `min_cos` and ρ_k within [1/`max_ratio`, `max_ratio`].
-The thresholds (0.9 and 1.5): e_k ≤ √(1 + ρ² − 2ρ cos) ≈ 0.5 at the band's corner — a first
-estimate the Broyden updates (eq. 9-13) correct within the first few updates, as they do the
-explored J₀'s own 0.12-0.22 error (README, *Control*); a wrong map (the camera turned 90° or
-mirrored against the fitted one) gives cos ≈ 0 or < 0 on most columns, far outside the band
-(`tests/test_sim_prior.py`; measured on the rig of ``bench/rig_differs.yaml``: README, *No
-collection*). Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's
+The thresholds (0.85 and 1.5), measured on the rig of ``bench/rig_differs.yaml`` (webcam frames, a
+camera the map was not told; README, *No collection*): through the fitted map the worst of the six
+motions has cos 0.96 with 0.3 s motions and 0.90 with 0.2 s ones (the default: the feature noise
+grows as the motion shrinks, 1 − cos about ∝ 1/amplitude²), gains 0.76-1.27; through a map turned
+90° or mirrored the worst motion has cos −0.27 / −0.67 and gains 0.17-0.38. 0.85 and 1.5 sit between,
+with a margin on both sides; e_k stays ≤ 0.5 on the confirmed motions — a first estimate the Broyden
+updates (eq. 9-13) correct within the first updates, as they do the explored J₀'s own 0.12-0.24
+error. Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's
 procedure.
 """
 from __future__ import annotations
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-DEFAULT_MIN_COS = 0.9
+DEFAULT_MIN_COS = 0.85
 DEFAULT_MAX_RATIO = 1.5
 
 
