@@ -277,7 +277,8 @@ def test_j0_from_the_models_data_or_exploration_where_it_does_not_cover(initial,
     if source == "prior":
         assert started == 0.0 and "covered" in res.summary["prior_support"]
     else:
-        assert started > 4.0  # 12 exploration motions
+        assert started > 12 * cfg.estimator.exploration.step_s + 12 * cfg.estimator.exploration.settle_cycles / 30.0
+        # 12 exploration motions of step_s at saturation, each followed by its settle cycles
         assert (res.summary["prior_support"] is None) == (initial == "explore")
 
 
