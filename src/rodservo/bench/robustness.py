@@ -98,7 +98,8 @@ def add_arguments(p):
     p.add_argument("--from-sim", action="store_true",
                    help="every cell with a DAE made in simulation for the rod measured in that cell's first frame "
                         "(rodservo train --from-sim: its length and placement from the frame, rod.length from the "
-                        "cell's config), J0 by exploration; the models are kept in DIR/from_sim/ and reused")
+                        "cell's config), J0 from the simulator where the first exploration motions confirm it, else by "
+                        "exploration; the models are kept in DIR/from_sim/ and reused")
     p.add_argument("--from-sim-samples", type=int, default=16000, help="--from-sim: simulated shapes per model")
     p.add_argument("--from-sim-epochs", type=int, default=30, help="--from-sim: most epochs per model")
     p.add_argument("--from-sim-minutes", type=float, default=2.4, help="--from-sim: training time limit per model")
@@ -218,6 +219,7 @@ def run_cell(job) -> dict:
     from rodservo.bench.control import run_one, saturation_bound
     from rodservo.errors import RodservoError
     from rodservo.learning.collect import limit_blas_threads
+    from rodservo.learning.sim_prior import sim_prior_for
     from rodservo.session import home_pose
 
     limit_blas_threads(1)
@@ -239,7 +241,8 @@ def run_cell(job) -> dict:
                                  "centerline_p99_ms": None}
             continue
         r = run_one(cfg, features, target, kind, max_seconds=cfg.estimator.exploration.step_s * 12 * 2
-                    + ratio_limit * bound + 4.0, true_target_c=true_c)
+                    + ratio_limit * bound + 4.0, true_target_c=true_c,
+                    sim_prior=sim_prior_for(cfg, features))  # a from-sim model: J_0 from the simulator where confirmed
         ratio = None if r["reach_s"] is None else r["reach_s"] / bound
         cl = r.pop("centerline_s")
         r.pop("cycle_compute")
