@@ -19,9 +19,10 @@ motions has cos 0.96 with 0.3 s motions and 0.90 with 0.2 s ones (the default: t
 grows as the motion shrinks, 1 − cos about ∝ 1/amplitude²), gains 0.76-1.27; through a map turned
 90° the worst motion has cos −0.42 and gains 0.21-0.35 (20 runs, 0.2 s motions), mirrored −0.67 and
 0.20-0.29 (0.3 s). 0.85 and 1.5 sit between,
-with a margin on both sides; e_k stays ≤ 0.5 on the confirmed motions — a first estimate the Broyden
-updates (eq. 9-13) correct within the first updates, as they do the explored J₀'s own 0.12-0.24
-error. Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's
+with a margin on both sides (a thin one on the right map's side: the first-day dry run of a 0.45 m rod
+had cos min 0.86; a refusal there costs the six −e_i motions, not safety); the confirmed motions'
+prediction errors e_k were 0.25-0.35 (median) and ≤ 0.74 — a first estimate the Broyden updates
+(eq. 9-13) correct within the first updates, as they do the explored J₀'s own 0.12-0.24 error. Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's
 procedure.
 """
 from __future__ import annotations
