@@ -17,8 +17,8 @@ The thresholds (0.85 and 1.5), measured on the rig of ``bench/rig_differs.yaml``
 camera the map was not told; README, *No collection*): through the fitted map the worst of the six
 motions has cos 0.96 with 0.3 s motions and 0.90 with 0.2 s ones (the default: the feature noise
 grows as the motion shrinks, 1 − cos about ∝ 1/amplitude²), gains 0.76-1.27; through a map turned
-90° the worst motion has cos −0.42 and gains 0.21-0.35 (20 runs, 0.2 s motions), mirrored −0.67 and
-0.20-0.29 (0.3 s). 0.85 and 1.5 sit between,
+90° the worst motion has cos −0.42 and gains 0.21-0.35 (20 runs, 0.2 s motions), mirrored −0.61 and
+0.18-0.34 (2 runs). 0.85 and 1.5 sit between,
 with a margin on both sides (a thin one on the right map's side: the first-day dry run of a 0.45 m rod
 had cos min 0.86; a refusal there costs the six −e_i motions, not safety); the confirmed motions'
 prediction errors e_k were 0.25-0.35 (median) and ≤ 0.74 — a first estimate the Broyden updates
