@@ -8,9 +8,11 @@ the DAE is trained on those (`rodservo.learning.train.train_dae`, whitened input
 meta records that it came from simulation (``source: simulation``) and for which rod
 (``from_sim``: the measured length and width in pixels, the rod's length in metres, the bands).
 
-Such a model has no Jacobian prior from data (there is no arm data): the servo explores for J_0
-(the paper's procedure). `fine_tune` refines it later on a short collection on the arms, whose
-data then also gives the prior.
+Such a model has no Jacobian prior from data (there is no arm data): the servo takes the simulator's
+J_0 where its first exploration motions confirm it (`rodservo.learning.sim_prior`,
+`rodservo.controller.control.sim_prior`), else explores (the paper's procedure). `train` then gives
+the verdict `rodservo.learning.verdict.from_sim_verdict` (exit 1 when `run` would refuse the model).
+`fine_tune` refines it later on a short collection on the arms, whose data then also gives the prior.
 """
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ import numpy as np
 from rodservo.controller.control.estimators import JacobianEstimator, initial_jacobian
 from rodservo.controller.control.mpc import MPCController
 from rodservo.controller.control.policy import Observation, Policy, StepInfo
-from rodservo.errors import Fault
+from rodservo.errors import Fault, RodservoError
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
@@ -404,7 +404,8 @@ class ShapeServo(Policy):
                 return None
             try:
                 self.J_sim = np.asarray(self.sim_prior(obs.r_seen, obs.c), dtype=float)
-            except Exception as e:  # noqa: BLE001 - a simulator that cannot say: explore, and say why
+            except (RodservoError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+                # the simulator cannot hold the rod there, or the map does not fit: explore, and say why
                 self.sim_prior_note = f"no J_sim ({type(e).__name__}: {e}): explored"
             return None
         if len(ex.pairs) < self.q or ex._sub is not None:
