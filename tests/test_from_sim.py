@@ -107,7 +107,8 @@ def _servo_with_sim_prior(cfg, fm, map_error):
     home = home_pose(cfg)
     target = simulated_target(cfg, home + np.array([0.012, 0.008, 0.06, -0.008, -0.006, -0.05]), fm)
     clock, rig, extractor = sim_rig(cfg)
-    servo = ShapeServo(cfg, fm.encode, target=target, sim_prior=sim_prior_for(cfg, fm, map_error))
+    prior = map_error if callable(map_error) else sim_prior_for(cfg, fm, map_error)
+    servo = ShapeServo(cfg, fm.encode, target=target, sim_prior=prior)
     rig.robot.connect()
     rig.camera.connect()
     loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap)
@@ -127,6 +128,19 @@ def test_the_simulators_jacobian_is_used_where_the_exploration_confirms_it(short
     assert mirrored.j0_source == "explore" and len(mirrored._explore.pairs) == 2 * mirrored.q
     assert mirrored.summary()["sim_prior_check"].startswith("refused (")
     assert mirrored.servo_started_at > servo.servo_started_at
+
+
+def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_rod_model):
+    from rodservo.errors import RodUnreachable
+
+    cfg, fm = short_rod_model
+
+    def unreachable(r, c):
+        raise RodUnreachable("the gripper distance exceeds the rod's length")
+
+    servo = _servo_with_sim_prior(cfg, fm, unreachable)
+    assert servo.j0_source == "explore" and len(servo._explore.pairs) == 2 * servo.q
+    assert servo.summary()["sim_prior_check"].startswith("no J_sim (RodUnreachable: the gripper distance")
 
 
 def test_the_out_of_training_data_check_fires_for_a_rod_the_model_does_not_cover(short_rod_model):
