@@ -102,13 +102,15 @@ def run(args) -> int:
     poses = [random_reachable_pose(cfg, rng) for _ in range(args.targets)]
     targets = [simulated_target(cfg, pose, features) for pose in poses]
     bounds = [saturation_bound(cfg, home, pose) for pose in poses]
+    j0_how = ("from its prior" if prior is not None else
+              "from the simulator where exploration confirms it" if sim_prior is not None else "by exploration")
     console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed}), features "
                   f"{cfg.features.kind} p={features.p}, perception {cfg.perception.source}, "
                   f"T3 threshold {cfg.convergence.t3_px} px held {cfg.convergence.hold_s} s, "
                   f"success = converged within {args.ratio_limit:g}× the saturation bound (counted from the start of "
                   f"{'work' if args.success_from == 'work' else 'servoing'}); model {cfg.features.model or 'packaged'}"
                   f"{' (from simulation)' if features.meta.get('source') == 'simulation' else ''}, J0 "
-                  f"{'from its prior' if prior is not None else 'from the simulator where exploration confirms it' if sim_prior is not None else 'by exploration'}"
+                  f"{j0_how}"
                   f"{f' (map {args.sim_prior_map})' if sim_prior is not None and args.sim_prior_map != 'none' else ''}")
     results = {}
     t_wall = time.perf_counter()

@@ -328,7 +328,7 @@ class ShapeServo(Policy):
             servo_time = self.converged_at - self.servo_started_at
         out = {"estimator": self.kind, "servo_time_s": servo_time, "j0": self.j0_source,
                "prior_support": self.prior_support or None,
-               "sim_prior_check": (self.sim_check.line() if self.sim_check is not None else self.sim_prior_note or None),
+               "sim_prior_check": self.sim_check.line() if self.sim_check is not None else self.sim_prior_note or None,
                "jacobian_updates": est.updates if est else 0, "jacobian_fallbacks": est.fallbacks if est else 0,
                "jacobian_skipped": dict(est.skipped) if est else {},
                "jacobian_condition": est.condition if est else None}

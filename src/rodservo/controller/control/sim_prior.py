@@ -22,8 +22,8 @@ grows as the motion shrinks, 1 − cos about ∝ 1/amplitude²), gains 0.76-1.27
 with a margin on both sides (a thin one on the right map's side: the first-day dry run of a 0.45 m rod
 had cos min 0.86; a refusal there costs the six −e_i motions, not safety); the confirmed motions'
 prediction errors e_k were 0.25-0.35 (median) and ≤ 0.74 — a first estimate the Broyden updates
-(eq. 9-13) correct within the first updates, as they do the explored J₀'s own 0.12-0.24 error. Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's
-procedure.
+(eq. 9-13) correct within the first updates, as they do the explored J₀'s own 0.12-0.24 error.
+Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's procedure.
 """
 from __future__ import annotations
 
