@@ -527,7 +527,7 @@ class ImagePipeline:
         if ok:
             ok, reason, conf = self._check_junctions(sel)
         if ok:
-            ok, reason, conf2 = self._check_mask(sel.rod, roi, fit, conf)
+            ok, reason, conf2 = self._check_mask(sel.rod, roi, fit, conf, edge_radius=hw2 + 2.0)
             conf = min(conf, conf2)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
@@ -560,21 +560,28 @@ class ImagePipeline:
 
     __call__ = extract
 
-    def _check_mask(self, mask, roi, fit, conf) -> tuple[bool, str, float]:
+    def _check_mask(self, mask, roi, fit, conf, edge_radius: float | None = None) -> tuple[bool, str, float]:
         """The mask against the chain: it must be the band around the chain that a rod makes
         (`validity.max_outside_fraction` of it at most farther than half-width + max_gap_px), and
-        must not run off the image (a rod partly out of view has an unknown end)."""
+        must not run off the image (a rod partly out of view has an unknown end). `edge_radius`
+        (the rod picked out of clutter, `_attempt_path`): only the mask pixels within that radius
+        of the fitted chain count at the image's edge (the band that cut the rod out around the
+        previous chain is a few px wider, and can hold a piece of clutter that runs off the image
+        beside the rod)."""
         v = self.cfg.validity
         u0, v0, u1, v1 = roi
+        at_edge = mask
+        if edge_radius is not None and (u0 == 0 or v0 == 0 or u1 == self.width or v1 == self.height):
+            at_edge = cv2.bitwise_and(mask, chain_band(mask.shape, fit.points, roi[:2], edge_radius))
         edges = []
         if u0 == 0:
-            edges.append(("left", mask[:, 0]))
+            edges.append(("left", at_edge[:, 0]))
         if v0 == 0:
-            edges.append(("top", mask[0, :]))
+            edges.append(("top", at_edge[0, :]))
         if u1 == self.width:
-            edges.append(("right", mask[:, -1]))
+            edges.append(("right", at_edge[:, -1]))
         if v1 == self.height:
-            edges.append(("bottom", mask[-1, :]))
+            edges.append(("bottom", at_edge[-1, :]))
         for name, line in edges:
             if np.count_nonzero(line) >= 2:
                 return False, f"rod mask runs off the image at the {name} edge (rod partly out of view)", 0.0
