@@ -248,10 +248,13 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     groups.append(cur)
     out = []
     h, w = lab.shape
-    piece = None
+    in_group = np.zeros(len(c), bool)
     for g in groups:
-        p0 = at[np.isin(node, g)].mean(axis=0)
-        k = int(np.median(g))
+        in_group[:] = False
+        in_group[g] = True
+        p0 = at[in_group[node]].mean(axis=0)
+        m = len(g) // 2  # (g ascending: its median node, rounded down)
+        k = int(g[m]) if len(g) % 2 else (int(g[m - 1]) + int(g[m])) // 2
         t = c[min(k + 3, len(c) - 1)] - c[max(k - 3, 0)]  # the rod's direction over ~6 nodes
         t = t / max(float(np.hypot(*t)), 1e-9)
         # (lab is the shrunk labelling: the window in its cells, the pixels at their cell centres)
