@@ -11,6 +11,8 @@ A run (`CycleLogger`), image coordinates in pixels (u right, v down):
 ``camera/mask``                 the image pipeline's rod mask in its ROI, a translucent layer (1-bit PNG)
 ``camera/roi``                  the ROI box (u0, v0, u1, v1)
 ``camera/markers``              the two marker points (right, left)
+``camera/clutter``              the pieces of the mask off the rod's path that the pipeline ignored: orange boxes
+                                (the `MAX_CLUTTER_BOXES` largest), at ``image_hz``; cleared when there are none
 ``camera/centerline``           c̄, the measured centerline (N points), every cycle; cleared while there is none
 ``camera/target``               c̄*, the target centerline (when it is known / changes)
 ``camera/error``                the point-wise error: a segment from each c̄_i to c̄*_i, every cycle
@@ -18,6 +20,7 @@ A run (`CycleLogger`), image coordinates in pixels (u right, v down):
 ``metrics/e_norm``              ‖e‖ = ‖s* − s‖
 ``metrics/cond``                cond(Ĵ); ``metrics/jacobian_updates`` the number of Broyden updates so far
 ``metrics/reconstruction_px``   the feature model's reconstruction error (the out-of-training-data check)
+``perception/clutter_pieces``   how many pieces of clutter the image pipeline ignored (`CenterlineResult.clutter_pieces`)
 ``features/s{i}``               feature s_i and its target s*_i (one plot each)
 ``commands/{arm}.{axis}``       the policy's command, what was sent, ± the saturation band
 ``limits/sat_scale``            the saturation scale the limiter applied (1 = untouched)
@@ -48,6 +51,9 @@ TARGET = (0, 170, 0)
 ERROR = (255, 190, 0)
 MARKERS = (255, 0, 255)
 ROI = (60, 120, 255)
+CLUTTER = (255, 140, 0)  # orange, as in the annotated snapshot (`ImagePipeline.draw`)
+MAX_CLUTTER_BOXES = 32  # the largest pieces shown (what the viewer process is sent stays small)
+CLUTTER_MIN_AREA_PX = 12  # a piece smaller than this is no box (specks)
 MASK_RGB, MASK_ALPHA = (0, 255, 255), 110  # cyan, translucent
 SERIES = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
           (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
@@ -91,6 +97,28 @@ def mask_layer_png(mask: np.ndarray, roi, size: tuple[int, int]) -> bytes | None
             + _png_chunk(b"tRNS", bytes((0, MASK_ALPHA)))
             + _png_chunk(b"IDAT", zlib.compress(raw, 1))
             + _png_chunk(b"IEND", b""))
+
+
+def clutter_boxes(clutter: np.ndarray | None, roi, max_boxes: int = MAX_CLUTTER_BOXES,
+                  min_area: int = CLUTTER_MIN_AREA_PX) -> np.ndarray | None:
+    """(K, 5) float32 rows (u0, v0, width, height, area) in image pixels of the pieces of an ROI-sized
+    clutter mask (`CenterlineResult.clutter`), the `max_boxes` largest of at least `min_area` pixels,
+    largest first; None without a mask or an ROI. A few hundred bytes, whatever the mask."""
+    if clutter is None or roi is None:
+        return None
+    import cv2
+
+    m = np.ascontiguousarray(clutter, dtype=np.uint8)
+    if m.ndim != 2 or not m.size:
+        return None
+    n, _, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    st = stats[1:]
+    st = st[st[:, cv2.CC_STAT_AREA] >= int(min_area)]
+    st = st[np.argsort(-st[:, cv2.CC_STAT_AREA], kind="stable")][:int(max_boxes)]
+    out = st[:, :5].astype(np.float32)
+    out[:, 0] += float(roi[0])
+    out[:, 1] += float(roi[1])
+    return out
 
 
 class ScalarColumns:
@@ -140,7 +168,7 @@ def blueprint(rr, p: int, axis_names: list[str]):
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin="camera", name="camera: mask, ROI, markers, centerline (red), "
-                                                       "target (green), error (yellow)"),
+                                                       "target (green), error (yellow), clutter (orange)"),
                 rrb.StateTimelineView(origin="status", name="phase / hold / limits"),
                 rrb.TextLogView(origin="events", name="events"),
                 row_shares=[6, 1.6, 2]),
@@ -153,7 +181,8 @@ def blueprint(rr, p: int, axis_names: list[str]):
                 rrb.Tabs(rrb.TimeSeriesView(origin="timing", name="stage times [ms]"),
                          rrb.TimeSeriesView(origin="metrics/reconstruction_px", name="reconstruction [px]"),
                          rrb.TimeSeriesView(origin="limits", name="saturation scale"),
-                         rrb.TimeSeriesView(origin="metrics/jacobian_updates", name="Jacobian updates")),
+                         rrb.TimeSeriesView(origin="metrics/jacobian_updates", name="Jacobian updates"),
+                         rrb.TimeSeriesView(origin="perception", name="clutter pieces ignored")),
                 row_shares=[1.3, 2, 2, 1.2]),
             column_shares=[5, 6]),
         collapse_panels=True)
@@ -199,6 +228,7 @@ class CycleLogger:
             "camera/centerline": rr.LineStrips2D.from_fields(colors=[CENTERLINE], radii=[1.0], draw_order=30),
             "camera/markers": rr.Points2D.from_fields(colors=[MARKERS], radii=[4.0], labels=["right", "left"],
                                                       draw_order=40),
+            "camera/clutter": rr.Boxes2D.from_fields(colors=[CLUTTER], radii=[0.5], draw_order=15),
         }
         for entity, style in styles.items():
             rec.log(entity, style, static=True)
@@ -234,6 +264,7 @@ class CycleLogger:
         self.cols.style(rr, "metrics/jacobian_updates", ["updates"])
         self.cols.style(rr, "metrics/reconstruction_px", ["reconstruction px"])
         self.cols.style(rr, "limits/sat_scale", ["saturation scale"])
+        self.cols.style(rr, "perception/clutter_pieces", ["clutter pieces"], [CLUTTER])
         for i in range(p):
             self.cols.style(rr, f"features/s{i}", [f"s{i}", f"s*{i}"], [SERIES[0], TARGET])
         for ax in axes:
@@ -307,9 +338,20 @@ class CycleLogger:
                 self.images += 1
         res = view.centerline
         if res is None:
-            for e in ("camera/mask", "camera/roi", "camera/markers"):
+            for e in ("camera/mask", "camera/roi", "camera/markers", "camera/clutter"):
                 self._clear(e)
             return
+        boxes = getattr(res, "clutter_boxes", None)
+        if boxes is None and getattr(res, "clutter", None) is not None:  # a `CenterlineResult` itself
+            boxes = clutter_boxes(res.clutter, res.roi)
+        if boxes is not None and len(boxes):
+            b = np.asarray(boxes, dtype=float).reshape(-1, 5)
+            n = int(getattr(res, "clutter_pieces", 0) or 0)
+            label = f"clutter ignored ({n} piece{'s' if n != 1 else ''})"
+            self.rec.log("camera/clutter", rr.Boxes2D(mins=b[:, :2], sizes=b[:, 2:4], labels=[label] + [""] * (len(b) - 1)))
+            self._shown.add("camera/clutter")
+        else:
+            self._clear("camera/clutter")
         if res.roi is None:
             self._clear("camera/roi")
             self._clear("camera/mask")
@@ -340,6 +382,11 @@ class CycleLogger:
                           ("limits/sat_scale", r.sat_scale)):
             if _finite(v):
                 cols.add(entity, t, [v])
+        pieces = getattr(view, "clutter_pieces", None)  # (the viewer process's views carry it every cycle)
+        if pieces is None and view.centerline is not None:
+            pieces = getattr(view.centerline, "clutter_pieces", None)
+        if pieces is not None:
+            cols.add("perception/clutter_pieces", t, [float(pieces)])
         self._updates += int(bool(r.upd))
         cols.add("metrics/jacobian_updates", t, [self._updates])
         if not self._setup_done:

@@ -13,7 +13,8 @@ on the terminal does not cut its file short). Here only a sender thread (nice 19
 looks at the deque every `poll_s` (it is never woken by the control thread: waking a thread
 makes the kernel switch to it), keeps of each view what the logger reads (the record, the
 targets; the camera image and the image pipeline's layers only at the image cadence, as the
-logger's own `wants_image` would) and writes it to the pipe: a pickle of a few kB, and the
+logger's own `wants_image` would; the clutter the pipeline ignored as the boxes of its largest
+pieces, `entities.clutter_boxes`, and its piece count every cycle) and writes it to the pipe: a pickle of a few kB, and the
 image's 0.9 MB straight from its array (`worker.write_message`; the write itself releases the
 GIL). Measured: `rodservo bench loop --view-save` against the same run without it.
 
@@ -61,8 +62,11 @@ class RerunSink(Sink):
     def __init__(self, save=None, url: str | None = None, *, name: str = "run", max_pending: int = 90,
                  poll_s: float = 0.02, start_timeout_s: float = 30.0, close_timeout_s: float = 8.0,
                  flush_timeout_s: float = 3.0, lossless: bool = False, **logger_options):
+        from rodservo.viz.entities import clutter_boxes
         from rodservo.viz.stream import private_log
         from rodservo.viz.worker import write_message
+
+        self._clutter_boxes = clutter_boxes
 
         self._write = write_message
         self.max_pending = int(max_pending)
@@ -143,14 +147,18 @@ class RerunSink(Sink):
              "saturation": view.saturation, "axis_names": list(view.axis_names), "policy": view.policy,
              "status": view.status}
         t = float(view.record.t)
+        res = view.centerline
+        if res is not None:
+            d["clutter_pieces"] = int(getattr(res, "clutter_pieces", 0) or 0)
         if self.image_period is not None and t >= self._next_image_t - 1e-9 and \
                 (view.frame is not None or view.centerline is not None):
             self._next_image_t = t + self.image_period
             d["has_frame"] = view.frame is not None
             d["image"] = getattr(view.frame, "image", None)
-            res = view.centerline
             if res is not None:
-                d.update(has_centerline=True, roi=res.roi, mask=res.mask, markers=res.markers)
+                # the clutter as boxes (`clutter_boxes`: a few hundred bytes), not its mask
+                d.update(has_centerline=True, roi=res.roi, mask=res.mask, markers=res.markers,
+                         clutter_boxes=self._clutter_boxes(getattr(res, "clutter", None), res.roi))
         return d
 
     def _send(self, item) -> None:

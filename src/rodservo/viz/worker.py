@@ -76,11 +76,12 @@ def view_from_message(d: dict):
     frame = SimpleNamespace(image=d["image"]) if d.get("has_frame") else None
     res = None
     if d.get("has_centerline"):
-        res = SimpleNamespace(roi=d.get("roi"), mask=d.get("mask"), markers=d.get("markers"))
+        res = SimpleNamespace(roi=d.get("roi"), mask=d.get("mask"), markers=d.get("markers"),
+                              clutter_boxes=d.get("clutter_boxes"), clutter_pieces=d.get("clutter_pieces"))
     return SimpleNamespace(record=d["record"], frame=frame, centerline=res, target_c=d.get("target_c"),
                            target_s=d.get("target_s"), saturation=d.get("saturation"),
                            axis_names=d.get("axis_names") or [], policy=d.get("policy", ""),
-                           status=d.get("status") or {})
+                           status=d.get("status") or {}, clutter_pieces=d.get("clutter_pieces"))
 
 
 def _say(line: str) -> None:
