@@ -288,16 +288,30 @@ def through_crossings(rod: np.ndarray, chain: np.ndarray, junctions: list, offse
         return rod
     c = _chain50(chain)
     R = 2.0 * half_width + 6.0
+    r = int(np.ceil(R))
     out = rod.copy()
     off = np.asarray(offset, float)
+    h, w = rod.shape[:2]
     for u, v, _, _ in junctions:
         d = np.hypot(c[:, 0] - u, c[:, 1] - v)
         inside = np.flatnonzero(d < R)
         if len(inside) == 0:
             continue
         a, b = max(int(inside[0]) - 1, 0), min(int(inside[-1]) + 1, len(c) - 1)
-        zone = np.zeros(rod.shape, np.uint8)
-        cv2.circle(zone, (int(round(u - off[0])), int(round(v - off[1]))), int(np.ceil(R)), 255, -1)
-        line = band(rod.shape, np.array([c[a], c[b]]), offset, half_width + 1.5)
-        out = cv2.subtract(out, cv2.subtract(zone, line))
+        cu, cv_ = int(round(u - off[0])), int(round(v - off[1]))
+        # (only the zone's box changes: drawn in a window holding the zone and the whole line, which
+        # OpenCV would otherwise clip to the window, the pixels are the same as on the whole ROI)
+        ends = np.array([c[a], c[b]]) - off
+        m = int(np.ceil(half_width + 1.5)) + 3
+        x0 = max(min(cu - r, int(np.floor(ends[:, 0].min())) - m), 0)
+        y0 = max(min(cv_ - r, int(np.floor(ends[:, 1].min())) - m), 0)
+        x1 = min(max(cu + r + 1, int(np.ceil(ends[:, 0].max())) + m + 1), w)
+        y1 = min(max(cv_ + r + 1, int(np.ceil(ends[:, 1].max())) + m + 1), h)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        zone = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.circle(zone, (cu - x0, cv_ - y0), r, 255, -1)
+        line = band(zone.shape, np.array([c[a], c[b]]), off + (x0, y0), half_width + 1.5)
+        win = out[y0:y1, x0:x1]
+        win[...] = cv2.subtract(win, cv2.subtract(zone, line))
     return out

@@ -1,0 +1,42 @@
+"""`rodpath`'s faster forms give the very pixels and numbers of the plain ones they replaced
+(issue 23, frame → centerline ≤ 5 ms): the crossing zones drawn in a window, not on the whole ROI."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from rodservo.controller.perception import rodpath
+
+
+def _through_crossings_whole_roi(rod, chain, junctions, offset, half_width):
+    """The plain form: each crossing's zone and line drawn on an ROI-sized image."""
+    c = rodpath._chain50(chain)
+    R = 2.0 * half_width + 6.0
+    out = rod.copy()
+    off = np.asarray(offset, float)
+    for u, v, _, _ in junctions:
+        inside = np.flatnonzero(np.hypot(c[:, 0] - u, c[:, 1] - v) < R)
+        if len(inside) == 0:
+            continue
+        a, b = max(int(inside[0]) - 1, 0), min(int(inside[-1]) + 1, len(c) - 1)
+        zone = np.zeros(rod.shape, np.uint8)
+        cv2.circle(zone, (int(round(u - off[0])), int(round(v - off[1]))), int(np.ceil(R)), 255, -1)
+        line = rodpath.band(rod.shape, np.array([c[a], c[b]]), offset, half_width + 1.5)
+        out = cv2.subtract(out, cv2.subtract(zone, line))
+    return out
+
+
+def test_through_crossings_in_a_window_is_the_whole_roi_drawing():
+    """Random chains (also running out of the ROI, where OpenCV clips the lines), rods and crossings."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 1.0, 50)[:, None]
+    for _ in range(400):
+        h, w = rng.integers(40, 300, 2)
+        off = rng.integers(0, 200, 2).astype(float)
+        p0, p1, pc = (rng.uniform(-20, [w + 20, h + 20]) for _ in range(3))
+        chain = (1 - t) ** 2 * p0 + 2 * t * (1 - t) * pc + t ** 2 * p1 + off
+        rod = np.where(rng.random((h, w)) < 0.5, 255, 0).astype(np.uint8)
+        hw = rng.uniform(1.0, 8.0)
+        js = [(*(chain[rng.integers(0, 50)] + rng.normal(0, 3, 2)), 60.0, 1) for _ in range(rng.integers(1, 4))]
+        np.testing.assert_array_equal(rodpath.through_crossings(rod, chain, js, off, hw),
+                                      _through_crossings_whole_roi(rod, chain, js, off, hw))
