@@ -24,7 +24,8 @@ the path, *cluttered* otherwise.
 Printed: counts per class, tune's success on clean cables, the median error of the right ones,
 the refusal reasons, and frame → centerline p50 / p99 (cold and warm: the pipeline's own
 `timings['total']`, wall clock, over `--repeat` warm frames per case, and the CPU time of the extracting thread, which a machine shared
-with other work does not inflate).
+with other work does not inflate, and the process's CPU time, which also counts the work OpenCV hands to
+its own worker threads: the bench runs nothing else).
 """
 from __future__ import annotations
 
@@ -205,20 +206,22 @@ def run_case(image: np.ndarray, label: np.ndarray, repeat: int = 1) -> dict:
     pipe = ImagePipeline(tr.config, w, h)
     verdicts = []
     for name in ("cold", "warm"):
-        c0 = time.thread_time()
+        c0, p0 = time.thread_time(), time.process_time()
         res = pipe.extract(frame)
         case.setdefault("cpu_ms", {})[name] = 1e3 * (time.thread_time() - c0)
+        case.setdefault("process_cpu_ms", {})[name] = 1e3 * (time.process_time() - p0)
         v, e, why = score(res, label)
         verdicts.append((v, why, name))
         case["errors"][name] = e
         case["times_ms"][name] = 1e3 * res.timings.get("total", 0.0)
-    times, cpus = [case["times_ms"]["warm"]], [case["cpu_ms"]["warm"]]
+    times, cpus, procs = [case["times_ms"]["warm"]], [case["cpu_ms"]["warm"]], [case["process_cpu_ms"]["warm"]]
     for _ in range(max(0, repeat - 1)):  # more warm frames, for the timing
-        c0 = time.thread_time()
+        c0, p0 = time.thread_time(), time.process_time()
         res = pipe.extract(frame)
         cpus.append(1e3 * (time.thread_time() - c0))
+        procs.append(1e3 * (time.process_time() - p0))
         times.append(1e3 * res.timings.get("total", 0.0))
-    case["warm_times_ms"], case["warm_cpu_ms"] = times, cpus
+    case["warm_times_ms"], case["warm_cpu_ms"], case["warm_process_cpu_ms"] = times, cpus, procs
     kinds = [v for v, _, _ in verdicts]
     if "wrong" in kinds:
         case["verdict"] = "wrong"
@@ -313,11 +316,14 @@ def summarise(cases: list[dict]) -> dict:
         if name == "warm":
             t = [x for c in cases for x in c.get("warm_times_ms", [])]
             cpu = [x for c in cases for x in c.get("warm_cpu_ms", [])]
+            proc = [x for c in cases for x in c.get("warm_process_cpu_ms", [])]
         else:
             t = [c["times_ms"][name] for c in cases if name in c["times_ms"]]
             cpu = [c["cpu_ms"][name] for c in cases if name in c.get("cpu_ms", {})]
+            proc = [c["process_cpu_ms"][name] for c in cases if name in c.get("process_cpu_ms", {})]
         out[f"{name}_ms"] = {"p50": _pct(t, 50), "p99": _pct(t, 99), "max": float(max(t)) if t else float("nan"),
-                             "n": len(t), "cpu_p50": _pct(cpu, 50), "cpu_p99": _pct(cpu, 99)}
+                             "n": len(t), "cpu_p50": _pct(cpu, 50), "cpu_p99": _pct(cpu, 99),
+                             "process_cpu_p50": _pct(proc, 50), "process_cpu_p99": _pct(proc, 99)}
     return out
 
 
@@ -336,7 +342,8 @@ def print_summary(s: dict, folder: Path, n_images: int) -> None:
     for name in ("cold", "warm"):
         t = s[f"{name}_ms"]
         print(f"  frame -> centerline, {name}: p50 {t['p50']:.2f} ms, p99 {t['p99']:.2f} ms, max {t['max']:.2f} ms "
-              f"wall; CPU p50 {t['cpu_p50']:.2f} ms, p99 {t['cpu_p99']:.2f} ms (n {t['n']})")
+              f"wall; CPU p50 {t['cpu_p50']:.2f} ms, p99 {t['cpu_p99']:.2f} ms (this thread; with OpenCV's own "
+              f"threads p50 {t['process_cpu_p50']:.2f}, p99 {t['process_cpu_p99']:.2f} ms) (n {t['n']})")
     if s["reasons"]:
         print("  refusals:")
         for r, n in s["reasons"]:
