@@ -40,3 +40,11 @@ def test_through_crossings_in_a_window_is_the_whole_roi_drawing():
         js = [(*(chain[rng.integers(0, 50)] + rng.normal(0, 3, 2)), 60.0, 1) for _ in range(rng.integers(1, 4))]
         np.testing.assert_array_equal(rodpath.through_crossings(rod, chain, js, off, hw),
                                       _through_crossings_whole_roi(rod, chain, js, off, hw))
+
+
+def test_squared_distances_are_the_broadcast_ones():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        a = (rng.random((rng.integers(1, 700), 2)) * 600).astype(np.float32)
+        b = (rng.random((rng.integers(1, 50), 2)) * 600).astype(np.float32)
+        np.testing.assert_array_equal(rodpath._sq_dist(a, b), ((a[:, None, :] - b[None]) ** 2).sum(-1))

@@ -222,12 +222,22 @@ def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_
                 pts, labs = pts[::k], labs[::k]
             if len(pts):
                 c = _chain50(chain) - np.asarray(offset, float)
-                d2 = ((pts[:, None, :].astype(np.float32) - c[None, :, :].astype(np.float32)) ** 2).sum(-1)
-                node = d2.argmin(axis=1)
+                node = _sq_dist(pts.astype(np.float32), c.astype(np.float32)).argmin(axis=1)
                 for i in np.unique(labs):
                     sel = labs == i
                     found.extend(_junctions_of(pts[sel], node[sel], lab, int(i), c, offset, radius))
     return Selection(rod, clutter, int(big.sum()), found)
+
+
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) squared distances between two sets of 2-D points, in their dtype: the
+    same numbers as ((a[:, None] - b[None]) ** 2).sum(-1), without its (len(a), len(b), 2) arrays."""
+    du = a[:, 0:1] - b[None, :, 0]
+    dv = a[:, 1:2] - b[None, :, 1]
+    du *= du
+    dv *= dv
+    du += dv
+    return du
 
 
 def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int, c: np.ndarray, offset,
@@ -237,7 +247,7 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     direction in which the piece leaves the rod (towards its pixels within 25 px of there and at
     least twice the band's radius from the chain) and the chain's; a stub or a fringe along the
     rod that gets no farther is no branch (90)."""
-    order = np.unique(node)
+    order = np.flatnonzero(np.bincount(node, minlength=len(c)))  # (= np.unique(node))
     groups, cur = [], [order[0]]
     for k in order[1:]:
         if k - cur[-1] <= 3:
@@ -264,14 +274,13 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
         ang = 90.0
         if len(xs):
             q = np.stack([(xs + x0) * 2 + 0.5, (ys + y0) * 2 + 0.5], axis=1).astype(np.float32)
-            d = q - p0
             cn = c[np.hypot(c[:, 0] - p0[0], c[:, 1] - p0[1]) < 60.0].astype(np.float32)
             if len(cn) == 0:
                 cn = c.astype(np.float32)
-            off_chain = np.sqrt(((q[:, None, :] - cn[None, :, :]) ** 2).sum(-1).min(axis=1))
+            off_chain = np.sqrt(_sq_dist(q, cn).min(axis=1))
             far = off_chain >= 2.0 * radius + 2.0
             if far.sum() >= 2:  # a branch leaving the rod, not a fringe along it: its direction from here
-                dv = d[far].mean(axis=0)
+                dv = (q[far] - p0).mean(axis=0)
                 dv /= max(float(np.hypot(*dv)), 1e-9)
                 ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))
         out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, label))
