@@ -262,7 +262,8 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     for g in groups:
         in_group[:] = False
         in_group[g] = True
-        p0 = at[in_group[node]].mean(axis=0)
+        sel = at[in_group[node]]
+        p0 = sel.sum(axis=0) / float(len(sel))  # (integer sums: exactly the float mean)
         m = len(g) // 2  # (g ascending: its median node, rounded down)
         k = int(g[m]) if len(g) % 2 else (int(g[m - 1]) + int(g[m])) // 2
         t = c[min(k + 3, len(c) - 1)] - c[max(k - 3, 0)]  # the rod's direction over ~6 nodes
@@ -273,7 +274,12 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
         ys, xs = np.nonzero(win)
         ang = 90.0
         if len(xs):
-            q = np.stack([(xs + x0) * 2 + 0.5, (ys + y0) * 2 + 0.5], axis=1).astype(np.float32)
+            q = np.empty((len(xs), 2), np.float32)  # the cell centres, image px (small integers + 0.5: exact)
+            q[:, 0] = xs
+            q[:, 1] = ys
+            q += (x0, y0)
+            q *= 2.0
+            q += 0.5
             cn = c[np.hypot(c[:, 0] - p0[0], c[:, 1] - p0[1]) < 60.0].astype(np.float32)
             if len(cn) == 0:
                 cn = c.astype(np.float32)
