@@ -115,3 +115,42 @@ def test_bench_centerline_smoke(tmp_path, capsys):
     data = json.loads(out.read_text())
     assert data["methods"]["som_cold"]["mean_px"] < 1.0 and not data["invalid"]
     assert "som_warm" in capsys.readouterr().out
+
+
+def _self_intersects_all_pairs(points) -> bool:
+    """chain_self_intersects's test on every pair of non-adjacent segments (no box pre-filter)."""
+    p = np.asarray(points, float)
+    n = len(p) - 1
+    if n < 3:
+        return False
+    i, j = np.triu_indices(n, k=2)
+    a, d = p[:-1], np.diff(p, axis=0)
+    ai, di, aj, dj = a[i], d[i], a[j], d[j]
+    r = aj - ai
+    denom = di[:, 0] * dj[:, 1] - di[:, 1] * dj[:, 0]
+    tn = r[:, 0] * dj[:, 1] - r[:, 1] * dj[:, 0]
+    sn = r[:, 0] * di[:, 1] - r[:, 1] * di[:, 0]
+    sgn = np.sign(denom)
+    tn, sn, den = tn * sgn, sn * sgn, np.abs(denom)
+    return bool(((den > 1e-12) & (tn > 0) & (tn < den) & (sn > 0) & (sn < den)).any())
+
+
+def test_self_intersection_with_the_box_prefilter_is_the_all_pairs_test():
+    """Random walks, chains on an integer grid (segments touching, collinear) and wavy chains."""
+    from rodservo.controller.perception.centerline import chain_self_intersects
+
+    rng = np.random.default_rng(0)
+    hits = 0
+    for k in range(3000):
+        m = int(rng.integers(2, 60))
+        if k % 3 == 0:
+            p = np.cumsum(rng.normal(0, 5, (m, 2)), axis=0)
+        elif k % 3 == 1:
+            p = np.round(rng.random((m, 2)) * 20)
+        else:
+            t = np.linspace(0, 1, m)
+            p = np.stack([300 * t + rng.normal(0, 2, m), 80 * np.sin(rng.uniform(1, 12) * t)], axis=1)
+        want = _self_intersects_all_pairs(p)
+        hits += want
+        assert chain_self_intersects(p) == want, p
+    assert 500 < hits < 2500  # both outcomes well represented

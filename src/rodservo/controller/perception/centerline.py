@@ -419,18 +419,25 @@ def orient_chain(points: np.ndarray, right_marker=None) -> np.ndarray:
     return p[::-1].copy() if p[-1, 0] > p[0, 0] else p
 
 
-_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_PAIRS: dict[int, np.ndarray] = {}  # n segments → (n, n) bool: the pairs two or more apart
 
 
 def chain_self_intersects(points: np.ndarray) -> bool:
-    """True when two non-adjacent segments of the polyline cross."""
+    """True when two non-adjacent segments of the polyline cross. Only the pairs whose bounding
+    boxes meet (within 1e-6 px) are tested: two segments whose boxes lie apart cannot cross."""
     p = np.asarray(points, float)
     n = len(p) - 1
     if n < 3:
         return False
     if n not in _PAIRS:
-        _PAIRS[n] = np.triu_indices(n, k=2)
-    i, j = _PAIRS[n]
+        _PAIRS[n] = np.triu(np.ones((n, n), bool), k=2)
+    lo = np.minimum(p[:-1], p[1:]) - 1e-6
+    hi = np.maximum(p[:-1], p[1:]) + 1e-6
+    meet = _PAIRS[n] & (lo[:, None, 0] <= hi[None, :, 0]) & (lo[None, :, 0] <= hi[:, None, 0])
+    meet &= (lo[:, None, 1] <= hi[None, :, 1]) & (lo[None, :, 1] <= hi[:, None, 1])
+    i, j = np.nonzero(meet)
+    if not len(i):
+        return False
     a, d = p[:-1], np.diff(p, axis=0)
     ai, di, aj, dj = a[i], d[i], a[j], d[j]
     r = aj - ai
