@@ -286,7 +286,7 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
             off_chain = np.sqrt(_sq_dist(q, cn).min(axis=1))
             far = off_chain >= 2.0 * radius + 2.0
             if far.sum() >= 2:  # a branch leaving the rod, not a fringe along it: its direction from here
-                dv = (q[far] - p0).mean(axis=0)
+                dv = np.add.reduce(q[far] - p0, axis=0) / float(far.sum())  # (np.mean's own sum and division)
                 dv /= max(float(np.hypot(*dv)), 1e-9)
                 ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))
         out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, label))
