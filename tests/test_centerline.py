@@ -118,21 +118,13 @@ def test_bench_centerline_smoke(tmp_path, capsys):
 
 
 def _self_intersects_all_pairs(points) -> bool:
-    """chain_self_intersects's test on every pair of non-adjacent segments (no box pre-filter)."""
+    """chain_self_intersects's exact test on every pair of non-adjacent segments (no box pre-filter)."""
     p = np.asarray(points, float)
     n = len(p) - 1
     if n < 3:
         return False
     i, j = np.triu_indices(n, k=2)
-    a, d = p[:-1], np.diff(p, axis=0)
-    ai, di, aj, dj = a[i], d[i], a[j], d[j]
-    r = aj - ai
-    denom = di[:, 0] * dj[:, 1] - di[:, 1] * dj[:, 0]
-    tn = r[:, 0] * dj[:, 1] - r[:, 1] * dj[:, 0]
-    sn = r[:, 0] * di[:, 1] - r[:, 1] * di[:, 0]
-    sgn = np.sign(denom)
-    tn, sn, den = tn * sgn, sn * sgn, np.abs(denom)
-    return bool(((den > 1e-12) & (tn > 0) & (tn < den) & (sn > 0) & (sn < den)).any())
+    return cl._segments_cross(p, i, j)
 
 
 def test_self_intersection_with_the_box_prefilter_is_the_all_pairs_test():

@@ -436,8 +436,12 @@ def chain_self_intersects(points: np.ndarray) -> bool:
     meet = _PAIRS[n] & (lo[:, None, 0] <= hi[None, :, 0]) & (lo[None, :, 0] <= hi[:, None, 0])
     meet &= (lo[:, None, 1] <= hi[None, :, 1]) & (lo[None, :, 1] <= hi[:, None, 1])
     i, j = np.nonzero(meet)
-    if not len(i):
-        return False
+    return bool(len(i)) and _segments_cross(p, i, j)
+
+
+def _segments_cross(p: np.ndarray, i: np.ndarray, j: np.ndarray) -> bool:
+    """True when, for some k, segment i[k] of the polyline `p` crosses segment j[k] (strictly
+    inside both)."""
     a, d = p[:-1], np.diff(p, axis=0)
     ai, di, aj, dj = a[i], d[i], a[j], d[j]
     r = aj - ai
