@@ -48,3 +48,36 @@ def test_squared_distances_are_the_broadcast_ones():
         a = (rng.random((rng.integers(1, 700), 2)) * 600).astype(np.float32)
         b = (rng.random((rng.integers(1, 50), 2)) * 600).astype(np.float32)
         np.testing.assert_array_equal(rodpath._sq_dist(a, b), ((a[:, None, :] - b[None]) ** 2).sum(-1))
+
+
+def _straight_fit(u0, u1, v, hw):
+    """A SOM fit of a straight horizontal rod of half-width `hw` from u0 to u1 at row v."""
+    from rodservo.controller.perception.centerline import mask_points, som_fit
+
+    m = np.zeros((200, 300), np.uint8)
+    cv2.line(m, (u0, v), (u1, v), 255, 2 * hw + 1)
+    pts = mask_points(m)
+    init = np.stack([np.linspace(u1, u0, 50), np.full(50, float(v))], axis=1)
+    return m, som_fit(pts, 50, init, iterations=2, expected_half_width=float(hw))
+
+
+def test_the_edge_check_of_a_rod_picked_out_of_clutter_counts_only_the_rods_pixels():
+    """The band that cuts the rod out around the previous chain is a few px wider than the rod: a
+    piece of clutter beside the rod's end can run off the image inside it. Only the mask pixels
+    near the fitted chain count at the edge; a rod that itself runs off the image is still refused."""
+    from rodservo.controller.perception.image_pipeline import ImagePipeline
+
+    pipe = ImagePipeline(width=300, height=200)
+    roi = (0, 0, 300, 200)
+    # the rod ends 12 px from the left edge; a dark piece beside its end reaches the edge, 7 px off the chain
+    rod, fit = _straight_fit(12, 250, 100, 4)
+    mask = rod.copy()
+    mask[107:110, 0:20] = 255
+    ok, reason, _ = pipe._check_mask(mask, roi, fit, 1.0)
+    assert not ok and "left edge" in reason  # the whole band's pixels: the clutter counts
+    ok, reason, _ = pipe._check_mask(mask, roi, fit, 1.0, edge_radius=4 + 2.0)
+    assert ok, reason
+    # a rod running off the image at the left: refused either way
+    rod, fit = _straight_fit(0, 250, 100, 4)
+    ok, reason, _ = pipe._check_mask(rod, roi, fit, 1.0, edge_radius=4 + 2.0)
+    assert not ok and "runs off the image at the left edge" in reason
