@@ -222,12 +222,22 @@ def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_
                 pts, labs = pts[::k], labs[::k]
             if len(pts):
                 c = _chain50(chain) - np.asarray(offset, float)
-                d2 = ((pts[:, None, :].astype(np.float32) - c[None, :, :].astype(np.float32)) ** 2).sum(-1)
-                node = d2.argmin(axis=1)
+                node = _sq_dist(pts.astype(np.float32), c.astype(np.float32)).argmin(axis=1)
                 for i in np.unique(labs):
                     sel = labs == i
                     found.extend(_junctions_of(pts[sel], node[sel], lab, int(i), c, offset, radius))
     return Selection(rod, clutter, int(big.sum()), found)
+
+
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) squared distances between two sets of 2-D points, in their dtype: the
+    same numbers as ((a[:, None] - b[None]) ** 2).sum(-1), without its (len(a), len(b), 2) arrays."""
+    du = a[:, 0:1] - b[None, :, 0]
+    dv = a[:, 1:2] - b[None, :, 1]
+    du *= du
+    dv *= dv
+    du += dv
+    return du
 
 
 def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int, c: np.ndarray, offset,
@@ -237,7 +247,7 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     direction in which the piece leaves the rod (towards its pixels within 25 px of there and at
     least twice the band's radius from the chain) and the chain's; a stub or a fringe along the
     rod that gets no farther is no branch (90)."""
-    order = np.unique(node)
+    order = np.flatnonzero(np.bincount(node, minlength=len(c)))  # (= np.unique(node))
     groups, cur = [], [order[0]]
     for k in order[1:]:
         if k - cur[-1] <= 3:
@@ -248,10 +258,14 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
     groups.append(cur)
     out = []
     h, w = lab.shape
-    piece = None
+    in_group = np.zeros(len(c), bool)
     for g in groups:
-        p0 = at[np.isin(node, g)].mean(axis=0)
-        k = int(np.median(g))
+        in_group[:] = False
+        in_group[g] = True
+        sel = at[in_group[node]]
+        p0 = sel.sum(axis=0) / float(len(sel))  # (integer sums: exactly the float mean)
+        m = len(g) // 2  # (g ascending: its median node, rounded down)
+        k = int(g[m]) if len(g) % 2 else (int(g[m - 1]) + int(g[m])) // 2
         t = c[min(k + 3, len(c) - 1)] - c[max(k - 3, 0)]  # the rod's direction over ~6 nodes
         t = t / max(float(np.hypot(*t)), 1e-9)
         # (lab is the shrunk labelling: the window in its cells, the pixels at their cell centres)
@@ -260,15 +274,19 @@ def _junctions_of(at: np.ndarray, node: np.ndarray, lab: np.ndarray, label: int,
         ys, xs = np.nonzero(win)
         ang = 90.0
         if len(xs):
-            q = np.stack([(xs + x0) * 2 + 0.5, (ys + y0) * 2 + 0.5], axis=1).astype(np.float32)
-            d = q - p0
+            q = np.empty((len(xs), 2), np.float32)  # the cell centres, image px (small integers + 0.5: exact)
+            q[:, 0] = xs
+            q[:, 1] = ys
+            q += (x0, y0)
+            q *= 2.0
+            q += 0.5
             cn = c[np.hypot(c[:, 0] - p0[0], c[:, 1] - p0[1]) < 60.0].astype(np.float32)
             if len(cn) == 0:
                 cn = c.astype(np.float32)
-            off_chain = np.sqrt(((q[:, None, :] - cn[None, :, :]) ** 2).sum(-1).min(axis=1))
+            off_chain = np.sqrt(_sq_dist(q, cn).min(axis=1))
             far = off_chain >= 2.0 * radius + 2.0
             if far.sum() >= 2:  # a branch leaving the rod, not a fringe along it: its direction from here
-                dv = d[far].mean(axis=0)
+                dv = np.add.reduce(q[far] - p0, axis=0) / float(far.sum())  # (np.mean's own sum and division)
                 dv /= max(float(np.hypot(*dv)), 1e-9)
                 ang = float(np.degrees(np.arccos(min(1.0, abs(float(dv @ t))))))
         out.append((float(p0[0] + offset[0]), float(p0[1] + offset[1]), ang, label))
@@ -285,16 +303,30 @@ def through_crossings(rod: np.ndarray, chain: np.ndarray, junctions: list, offse
         return rod
     c = _chain50(chain)
     R = 2.0 * half_width + 6.0
+    r = int(np.ceil(R))
     out = rod.copy()
     off = np.asarray(offset, float)
+    h, w = rod.shape[:2]
     for u, v, _, _ in junctions:
         d = np.hypot(c[:, 0] - u, c[:, 1] - v)
         inside = np.flatnonzero(d < R)
         if len(inside) == 0:
             continue
         a, b = max(int(inside[0]) - 1, 0), min(int(inside[-1]) + 1, len(c) - 1)
-        zone = np.zeros(rod.shape, np.uint8)
-        cv2.circle(zone, (int(round(u - off[0])), int(round(v - off[1]))), int(np.ceil(R)), 255, -1)
-        line = band(rod.shape, np.array([c[a], c[b]]), offset, half_width + 1.5)
-        out = cv2.subtract(out, cv2.subtract(zone, line))
+        cu, cv_ = int(round(u - off[0])), int(round(v - off[1]))
+        # (only the zone's box changes: drawn in a window holding the zone and the whole line, which
+        # OpenCV would otherwise clip to the window, the pixels are the same as on the whole ROI)
+        ends = np.array([c[a], c[b]]) - off
+        m = int(np.ceil(half_width + 1.5)) + 3
+        x0 = max(min(cu - r, int(np.floor(ends[:, 0].min())) - m), 0)
+        y0 = max(min(cv_ - r, int(np.floor(ends[:, 1].min())) - m), 0)
+        x1 = min(max(cu + r + 1, int(np.ceil(ends[:, 0].max())) + m + 1), w)
+        y1 = min(max(cv_ + r + 1, int(np.ceil(ends[:, 1].max())) + m + 1), h)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        zone = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.circle(zone, (cu - x0, cv_ - y0), r, 255, -1)
+        line = band(zone.shape, np.array([c[a], c[b]]), off + (x0, y0), half_width + 1.5)
+        win = out[y0:y1, x0:x1]
+        win[...] = cv2.subtract(win, cv2.subtract(zone, line))
     return out
