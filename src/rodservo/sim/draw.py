@@ -113,6 +113,7 @@ def rod_coverage_px(width: int, height: int, rods_px, width_px: float):
 
 
 FILL_SUPERSAMPLE = 4  # the webcam rod's outline is filled at 4× resolution and area-averaged: 1/16 px² coverage steps
+FILL_LEVEL = 240  # a filled sub-pixel's value: 16 × 15, so the two exact 2× area steps give 15 per covered sub-pixel
 
 
 def rod_outline_px(poly_px: np.ndarray, half: float, cap_points: int = 9) -> np.ndarray:
@@ -136,12 +137,14 @@ def rod_outline_px(poly_px: np.ndarray, half: float, cap_points: int = 9) -> np.
     return np.concatenate([p + half * n, cap(p[-1], n[-1]), (p - half * n)[::-1], cap(p[0], -n[0])])
 
 
-def rod_fill_coverage_px(width: int, height: int, rods_px, width_px: float):
-    """(coverage, box) as `rod_coverage_px`, from each polyline's outline (`rod_outline_px`)
-    filled at `FILL_SUPERSAMPLE`× resolution and averaged down (the area of each pixel the rod
-    covers: the same width at every angle, the same edge position): a fraction of the exact
-    sweep's cost, for the webcam renderer (the ideal renderer keeps the exact sweep, bit for
-    bit). Smooth rods only (a bend tighter than half the width would fold the outline)."""
+def rod_fill_levels_px(width: int, height: int, rods_px, width_px: float):
+    """(levels, box): the rod's coverage as in `rod_fill_coverage_px`, as uint8 levels (coverage
+    × `FILL_LEVEL`, exact: 15 per covered sub-pixel) when one polyline is given, else float32
+    levels averaged over the polylines; box = (u0, v0, u1, v1). None outside the image.
+
+    Each outline is filled at `FILL_SUPERSAMPLE`× resolution with `FILL_LEVEL` and brought down
+    by two 2× area averages (exact: every step's sums divide evenly), ≈ 8× cheaper than one 4×
+    area resize and the same coverage to 1/510."""
     half = 0.5 * float(width_px)
     rods, box = _rod_box(width, height, rods_px, half)
     if box is None:
@@ -154,11 +157,27 @@ def rod_fill_coverage_px(width: int, height: int, rods_px, width_px: float):
     for p in rods:
         if cov is not None:
             layer[:] = 0
-        cv2.fillPoly(layer, [_fix((rod_outline_px(p, half - 0.5 / k) - o) * k)], 255, cv2.LINE_8, _SHIFT)  # (a fill takes the sub-pixels its edge touches: half of one more each side)
-        c = cv2.resize(layer, (bw, bh), interpolation=cv2.INTER_AREA)
+        cv2.fillPoly(layer, [_fix((rod_outline_px(p, half - 0.5 / k) - o) * k)], FILL_LEVEL, cv2.LINE_8, _SHIFT)  # (a fill takes the sub-pixels its edge touches: half of one more each side)
+        c = cv2.resize(cv2.resize(layer, (2 * bw, 2 * bh), interpolation=cv2.INTER_AREA), (bw, bh),
+                       interpolation=cv2.INTER_AREA)
+        if len(rods) == 1:
+            return c, box
         cov = c.astype(np.float32) if cov is None else cv2.add(cov, c, dtype=cv2.CV_32F)
-    cov *= np.float32(1.0 / (255.0 * len(rods)))
+    cov *= np.float32(1.0 / len(rods))
     return cov, box
+
+
+def rod_fill_coverage_px(width: int, height: int, rods_px, width_px: float):
+    """(coverage, box) as `rod_coverage_px`, from each polyline's outline (`rod_outline_px`)
+    filled at `FILL_SUPERSAMPLE`× resolution and averaged down (the area of each pixel the rod
+    covers: the same width at every angle, the same edge position): a fraction of the exact
+    sweep's cost, for the webcam renderer (the ideal renderer keeps the exact sweep, bit for
+    bit). Smooth rods only (a bend tighter than half the width would fold the outline)."""
+    drawn = rod_fill_levels_px(width, height, rods_px, width_px)
+    if drawn is None:
+        return None
+    levels, box = drawn
+    return levels.astype(np.float32) * np.float32(1.0 / FILL_LEVEL), box
 
 
 def draw_rod_px(image: np.ndarray, rod_px: np.ndarray, width_px: float, color) -> None:

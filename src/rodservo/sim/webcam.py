@@ -46,13 +46,15 @@ the arm 12 cm above the rod's plane), so the true centerline and every drawn edg
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from rodservo.sim.draw import (_SHIFT, _blend, _fix, disc_coverage_px, draw_overlays, marker_points_xy,
-                               rod_fill_coverage_px)
+from rodservo.sim.draw import (_SHIFT, FILL_LEVEL, _blend, _fix, disc_coverage_px, draw_overlays, marker_points_xy,
+                               rod_fill_levels_px)
 
 # `PinholeCamera` and `SimCameraConfig` (rodservo.sim.camera) are named in annotations only, as strings:
 # the camera module imports this one, so importing it back, even under TYPE_CHECKING, would close a cycle.
@@ -168,9 +170,15 @@ def exposure_gain(t: float, amount: float, period_s: float, seed: int) -> float:
     (0.7 sin(2πt/T + φ₁) + 0.3 sin(2πt/(0.37 T) + φ₂)), phases from `seed` (bounded by ±amount)."""
     if amount <= 0:
         return 1.0
-    ph = np.random.default_rng([int(seed), 11]).uniform(0, 2 * np.pi, 2)
-    w = 2 * np.pi * float(t) / period_s
-    return float(1.0 + amount * (0.7 * np.sin(w + ph[0]) + 0.3 * np.sin(w / 0.37 + ph[1])))
+    ph = _drift_phases(int(seed))
+    w = 2 * math.pi * float(t) / period_s
+    return float(1.0 + amount * (0.7 * math.sin(w + ph[0]) + 0.3 * math.sin(w / 0.37 + ph[1])))
+
+
+@functools.lru_cache(maxsize=64)
+def _drift_phases(seed: int) -> tuple[float, float]:
+    a, b = np.random.default_rng([seed, 11]).uniform(0, 2 * np.pi, 2)
+    return float(a), float(b)
 
 
 # ---------------------------------------------------------------------------------------
@@ -252,18 +260,23 @@ _PARTS = {"arm": (_outline(*ARM[:2], 0.01), ARM[2]),
           "fingers": [(_outline(xr, yr, 0.005), z) for xr, yr, z in FINGERS]}
 
 
+_ALL = np.concatenate([_PARTS["arm"][0], _PARTS["housing"][0]] + [o for o, _ in _PARTS["fingers"]])
+_CUTS = np.cumsum([len(_PARTS["arm"][0]), len(_PARTS["housing"][0])] + [len(o) for o, _ in _PARTS["fingers"]])[:-1]
+_PER_GRIPPER = 2 + len(FINGERS)  # outlines drawn per gripper: arm, housing, fingers
+
+
 def _to_table(pose, pts: np.ndarray) -> np.ndarray:
     x, y, phi = (float(v) for v in pose)
-    c, s = np.cos(phi), np.sin(phi)
+    c, s = math.cos(phi), math.sin(phi)
     return np.stack([x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]], axis=1)
 
 
 def gripper_parts(pose) -> dict:
     """Table-frame outlines (K, 2) and top heights [m] of one gripper's parts: 'arm', 'housing'
     (each (outline, z)) and 'fingers' (a list of two)."""
-    return {"arm": (_to_table(pose, _PARTS["arm"][0]), ARM[2]),
-            "housing": (_to_table(pose, _PARTS["housing"][0]), HOUSING[2]),
-            "fingers": [(_to_table(pose, o), z) for o, z in _PARTS["fingers"]]}
+    arm, housing, *fingers = np.split(_to_table(pose, _ALL), _CUTS)
+    return {"arm": (arm, ARM[2]), "housing": (housing, HOUSING[2]),
+            "fingers": [(f, z) for f, (_, z) in zip(fingers, _PARTS["fingers"])]}
 
 
 # ---------------------------------------------------------------------------------------
@@ -306,7 +319,7 @@ class WebcamRenderer:
         self.shadow_shift = -np.array([np.cos(az), np.sin(az)]) / np.tan(max(el, 0.05))  # per metre of height
         self._light_img = None
         self._backgrounds: list[np.ndarray] | None = None
-        self._lut = (None, None)  # (exposure gain, its 8-bit look-up table)
+        self._gain_tiles: np.ndarray | None = None  # `gain` as (rows, columns) of MCUs, each (8, 16, 3)
 
     # -- geometry ------------------------------------------------------------------------
     def _px(self, pts_xy: np.ndarray, z: float) -> np.ndarray:
@@ -325,25 +338,34 @@ class WebcamRenderer:
         return np.split(uv, np.cumsum([len(o) for o, _ in items])[:-1])
 
     def _scene(self, rods_xy, grippers_seq) -> dict:
-        """Everything a frame draws, projected to pixels (the image's frame)."""
+        """Everything a frame draws, projected to pixels (the image's frame): the rod's samples in
+        one projection, the grippers' parts, markers and shadows in another."""
         fx, style = self.fx, self.style
         mid = len(rods_xy) // 2
         grippers = grippers_seq[mid] if grippers_seq is not None else None
         parts = [gripper_parts(g) for g in grippers] if grippers is not None and fx.grippers else []
-        arms, housings = [], []
+        items, colors = [], []  # the parts (arm; housing and fingers), then the markers, then the shadows
         for pt in parts:
-            arms.append((pt["arm"], style.arm_color))
-            housings.append((pt["housing"], style.gripper_color))
-            housings += [(f, style.finger_color) for f in pt["fingers"]]
-        uv = self._px_many([o for o, _ in arms + housings])
-        scene = {"rods": [self.camera.project(r) for r in rods_xy],
-                 "arms": [(u, c) for u, (_, c) in zip(uv[:len(arms)], arms)],
-                 "housings": [(u, c) for u, (_, c) in zip(uv[len(arms):], housings)],
-                 "shadows": self._shadow_outlines(rods_xy[mid], parts) if fx.shadow_strength > 0 else None,
+            items += [pt["arm"], pt["housing"], *pt["fingers"]]
+            colors += [style.arm_color, style.gripper_color] + [style.finger_color] * len(pt["fingers"])
+        n_parts = len(items)
+        marker_z = HOUSING[2] if parts else 0.0  # the marker is a sticker on the housing's top
+        if grippers_seq is not None:
+            g = np.asarray(grippers_seq, float).reshape(len(grippers_seq), -1, 3)
+            m = marker_points_xy(g.reshape(-1, 3), style.marker_offset).reshape(len(g), -1, 2)
+            items += [(mk, marker_z) for mk in m]
+        n_drawn = len(items)
+        if fx.shadow_strength > 0:
+            items += self._shadow_items(rods_xy[mid], parts)
+        uv = self._px_many(items)
+        rods = np.split(self.camera.project(np.concatenate(rods_xy)), np.cumsum([len(r) for r in rods_xy])[:-1])
+        arms = [(uv[i], colors[i]) for i in range(0, n_parts, _PER_GRIPPER)]
+        housings = [(uv[i], colors[i]) for i in range(n_parts) if i % _PER_GRIPPER]
+        scene = {"rods": rods, "arms": arms, "housings": housings,
+                 "shadows": self._shadow_outlines(uv[n_drawn:], len(parts)) if fx.shadow_strength > 0 else None,
                  "markers": None, "marker_r": 0.0}
         if grippers_seq is not None:
-            marker_z = HOUSING[2] if parts else 0.0  # the marker is a sticker on the housing's top
-            scene["markers"] = [self._px(marker_points_xy(gs, style.marker_offset), marker_z) for gs in grippers_seq]
+            scene["markers"] = uv[n_parts:n_drawn]
             scene["marker_r"] = style.marker_radius_px * self.camera.scale_at(marker_z) / self.camera.focal_px
         return scene
 
@@ -383,19 +405,23 @@ class WebcamRenderer:
         return u0, v0, u1, v1
 
     # -- layers (drawn into `img`, whose top-left pixel is `o` = (u, v) of the frame) -----------
-    def _shadow_outlines(self, rod_xy: np.ndarray, parts: list[dict]):
-        """Where the rod, housings and arms block the light on the table, in pixels: (the rod's
-        shadow polyline, its thickness [px], the housings' and arms' shadow outlines)."""
+    def _shadow_items(self, rod_xy: np.ndarray, parts: list[dict]) -> list[tuple[np.ndarray, float]]:
+        """Where the rod, housings and arms block the light on the table: (table points, the
+        table's height) of the rod's shadow, then of each gripper's housing top and bottom and arm."""
         table_z = -self.rod_height
         items = [(np.asarray(rod_xy, float) + (0.0 - table_z) * self.shadow_shift, table_z)]
         for pt in parts:  # where the housing's top and bottom and the arm fall on the table
             outline = pt["housing"][0]
             items += [(outline + (z - table_z) * self.shadow_shift, table_z) for z in (HOUSING[2], HOUSING_BOTTOM)]
             items.append((pt["arm"][0] + (ARM[2] - table_z) * self.shadow_shift, table_z))
-        uv = self._px_many(items)
-        scale = self.camera.scale_at(table_z) / self.camera.focal_px
+        return items
+
+    def _shadow_outlines(self, uv: list[np.ndarray], n_grippers: int):
+        """The shadows in pixels (`_shadow_items` projected): (the rod's shadow polyline, its
+        thickness [px], the housings' and arms' shadow outlines)."""
+        scale = self.camera.scale_at(-self.rod_height) / self.camera.focal_px
         hulls = []
-        for k in range(len(parts)):
+        for k in range(n_grippers):
             top, bottom, arm = uv[1 + 3 * k:4 + 3 * k]
             hulls += [cv2.convexHull(np.concatenate([top, bottom]).astype(np.float32))[:, 0].astype(float), arm]
         return uv[0], float(self.style.rod_width_px) * scale, hulls
@@ -422,10 +448,10 @@ class WebcamRenderer:
             sub = cv2.GaussianBlur(sub, (0, 0), sig)
         Y0, X0 = y0 * s, x0 * s
         Y1, X1 = min(h, y1 * s), min(w, x1 * s)
-        up = cv2.resize(sub, ((x1 - x0) * s, (y1 - y0) * s), interpolation=cv2.INTER_LINEAR)[:Y1 - Y0, :X1 - X0]
-        light = cv2.addWeighted(up, -float(self.fx.shadow_strength), up, 0.0, 255.0)  # 255 where lit, 255 (1 - strength) in a shadow's core
+        light = cv2.addWeighted(sub, -float(self.fx.shadow_strength), sub, 0.0, 255.0)  # 255 where lit, 255 (1 - strength) in a shadow's core
+        up = cv2.resize(light, ((x1 - x0) * s, (y1 - y0) * s), interpolation=cv2.INTER_LINEAR)[:Y1 - Y0, :X1 - X0]
         region = img[Y0:Y1, X0:X1]
-        region[:] = cv2.multiply(region, cv2.cvtColor(light, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
+        region[:] = cv2.multiply(region, cv2.cvtColor(up, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
 
     def _fill(self, img: np.ndarray, outlines, o: np.ndarray) -> None:
         """Filled outlines (the arm stubs; the housings and fingers), each in its colour."""
@@ -435,32 +461,38 @@ class WebcamRenderer:
     def _rod(self, img: np.ndarray, rods_px: list[np.ndarray]) -> None:
         """The rod, its coverage averaged over the exposure's samples (motion blur), and its
         sheen: a specular line along the rod, offset toward the light by a quarter of its width
-        (both blended at the rod's pixels only, rounded once)."""
+        (both blended at the rod's pixels only, rounded once). `img` is C-contiguous."""
         style = self.style
-        drawn = rod_fill_coverage_px(img.shape[1], img.shape[0], rods_px, style.rod_width_px)
+        drawn = rod_fill_levels_px(img.shape[1], img.shape[0], rods_px, style.rod_width_px)
         if drawn is None:
             return
-        cov, box = drawn
-        sub = img[box[1]:box[3], box[0]:box[2]]
-        ys, xs = np.nonzero(cov > 0)
-        if len(ys) == 0:
+        levels, box = drawn
+        nz = cv2.findNonZero(levels if levels.dtype == np.uint8 else cv2.compare(levels, 0.0, cv2.CMP_GT))
+        if nz is None:
             return
-        a = cov[ys, xs][:, None]
-        px = sub[ys, xs].astype(np.float32)
+        bw = box[2] - box[0]
+        xy = nz.reshape(-1, 2)
+        local = xy[:, 1] * bw + xy[:, 0]  # the rod's pixels in its box, and in the image
+        at = (xy[:, 1] + box[1]) * img.shape[1] + (xy[:, 0] + box[0])
+        flat = img.reshape(-1, 3)  # a view: `img` is contiguous
+        a = np.take(levels.reshape(-1), local).astype(np.float32)
+        a *= np.float32(1.0 / FILL_LEVEL)
+        a = a[:, None]
+        px = np.take(flat, at, axis=0).astype(np.float32)
         px += a * (np.asarray(style.rod_color, np.float32) - px)
         if self.fx.rod_sheen > 0:
             if self._light_img is None:
                 self._light_img = self.camera.project_angle(self.fx.light_direction[0])
             width = float(style.rod_width_px)
             off = 0.25 * width * np.array([np.cos(self._light_img), np.sin(self._light_img)])
-            layer = np.zeros(sub.shape[:2], np.uint8)
+            layer = np.zeros(levels.shape, np.uint8)
             thick = max(1, int(round(0.3 * width)))
             mid = rods_px[len(rods_px) // 2]
             cv2.polylines(layer, [_fix(mid + off - np.array(box[:2], float))], False, 255, thick, cv2.LINE_AA, _SHIFT)
-            m = cv2.GaussianBlur(layer, (0, 0), max(0.5, 0.12 * width))[ys, xs].astype(np.float32)
+            m = np.take(cv2.GaussianBlur(layer, (0, 0), max(0.5, 0.12 * width)).reshape(-1), local).astype(np.float32)
             m *= np.float32(self.fx.rod_sheen / 255.0)
             px += (m[:, None] * a) * (255.0 - px)
-        sub[ys, xs] = np.rint(px).astype(np.uint8)
+        flat[at] = np.rint(px).astype(np.uint8)
 
     def _markers(self, img: np.ndarray, markers_px: list[np.ndarray], radius: float) -> None:
         """Marker discs, coverage averaged over the exposure's samples."""
@@ -474,22 +506,70 @@ class WebcamRenderer:
     def _expose(self, img: np.ndarray, box, ae: float, rng: np.random.Generator) -> np.ndarray:
         """A drawn uint8 region (`box` of the frame) through the light (gradient × vignetting ×
         auto-exposure gain `ae`), the sensor noise, 8 bits and the MJPG round trip."""
-        fx, style = self.fx, self.style
         u0, v0, u1, v1 = box
-        if self.gain is not None or ae != 1.0 or self.noisy:
-            if self.gain is not None:
-                f = cv2.multiply(img, self.gain[v0:v1, u0:u1], scale=ae, dtype=cv2.CV_32F)
-            else:
-                f = img.astype(np.float32)
-                if ae != 1.0:
-                    cv2.addWeighted(f, ae, f, 0.0, 0.0, dst=f)
-            if self.noisy:
-                add_sensor_noise(f, fx.read_noise, fx.shot_noise, style.noise_std, self.noise.window(rng, f.size))
-            cv2.max(f, 0.0, dst=f)
-            img = cv2.convertScaleAbs(f)  # rounds, saturates at 255
-        if fx.jpeg_quality > 0:
-            img = mjpg_roundtrip(img, fx.jpeg_quality)
+        img = self._sensor(img, None if self.gain is None else self.gain[v0:v1, u0:u1], ae, rng)
+        if self.fx.jpeg_quality > 0:
+            img = mjpg_roundtrip(img, self.fx.jpeg_quality)
         return img
+
+    def _sensor(self, img: np.ndarray, gain: np.ndarray | None, ae: float, rng: np.random.Generator) -> np.ndarray:
+        """uint8 pixels × the light `gain` (float32, the same shape; None: 1) × `ae`, plus the
+        sensor noise, back to 8 bits (rounded, saturated); `img` itself when nothing applies."""
+        fx, style = self.fx, self.style
+        if gain is None and ae == 1.0 and not self.noisy:
+            return img
+        if gain is not None:
+            f = cv2.multiply(img, gain, scale=ae, dtype=cv2.CV_32F)
+        else:
+            f = img.astype(np.float32)
+            if ae != 1.0:
+                cv2.addWeighted(f, ae, f, 0.0, 0.0, dst=f)
+        if self.noisy:
+            add_sensor_noise(f, fx.read_noise, fx.shot_noise, style.noise_std, self.noise.window(rng, f.size))
+        cv2.max(f, 0.0, dst=f)
+        return cv2.convertScaleAbs(f)  # rounds, saturates at 255
+
+    def _tiled(self) -> bool:
+        """The frame divides into JPEG MCUs (`block`): a frame's changed blocks can be coded alone."""
+        gu, gv = self.block
+        return self.camera.width % gu == 0 and self.camera.height % gv == 0
+
+    def _expose_changed(self, img: np.ndarray, box, ae: float, rng: np.random.Generator, out: np.ndarray) -> None:
+        """Only the MCUs (`block`) of the drawn region `img` (`box` of the frame) that differ from
+        the bare table, through the light, the sensor noise and the codec, written into `out` (a
+        background frame at gain `ae`). They are coded with their left and right neighbours
+        (4:2:2 chroma is upsampled across an MCU's side), as one strip one MCU row high: the
+        codec's blocks are independent (its DCT, quantisation and horizontal-only chroma
+        filters), so each changed MCU decodes as it would in the whole frame, but for its noise."""
+        gu, gv = self.block
+        u0, v0, u1, v1 = box
+        th, tw = (v1 - v0) // gv, (u1 - u0) // gu
+        d = cv2.absdiff(img, self.table[v0:v1, u0:u1]).reshape(th, gv, -1).max(axis=1)
+        changed = d.reshape(th, tw, -1).max(axis=2) > 0
+        if not changed.any():
+            return
+        coded = changed.copy()
+        coded[:, 1:] |= changed[:, :-1]
+        coded[:, :-1] |= changed[:, 1:]
+        jj, ii = np.nonzero(coded)
+        n = len(jj)
+        rows = img.reshape(th, gv, tw, gu, 3).transpose(0, 2, 1, 3, 4)[jj, ii].reshape(n * gv, gu * 3)
+        ty, tx = v0 // gv, u0 // gu
+        gain = None
+        if self.gain is not None:
+            if self._gain_tiles is None:
+                fh, fw = self.camera.height // gv, self.camera.width // gu
+                self._gain_tiles = np.ascontiguousarray(self.gain.reshape(fh, gv, fw, gu, 3).transpose(0, 2, 1, 3, 4))
+            gain = self._gain_tiles[jj + ty, ii + tx].reshape(n * gv, gu * 3)
+        lit = self._sensor(rows, gain, ae, rng)
+        if self.fx.jpeg_quality > 0:
+            strip = lit.reshape(n, gv, gu, 3).transpose(1, 0, 2, 3).reshape(gv, n * gu, 3)
+            tiles = mjpg_roundtrip(strip, self.fx.jpeg_quality).reshape(gv, n, gu, 3).transpose(1, 0, 2, 3)
+        else:
+            tiles = lit.reshape(n, gv, gu, 3)
+        keep = changed[jj, ii]
+        fh, fw = out.shape[0] // gv, out.shape[1] // gu
+        out.reshape(fh, gv, fw, gu, 3).transpose(0, 2, 1, 3, 4)[jj[keep] + ty, ii[keep] + tx] = tiles[keep]
 
     def background(self, index: int) -> np.ndarray:
         """Finished background frame `index` (mod `background_frames`): the lit table with its
@@ -501,26 +581,10 @@ class WebcamRenderer:
                                               np.random.default_rng([int(self.style.seed), 5, i])) for i in range(n)]
         return self._backgrounds[index % len(self._backgrounds)]
 
-    def _lit_background(self, index: int, ae: float, box=None) -> np.ndarray:
-        """A copy of background frame `index` at exposure gain `ae` (an 8-bit look-up table);
-        the rows of `box` (u0, v0, u1, v1), which the caller fills, only outside its columns."""
+    def _lit_background(self, index: int, ae: float) -> np.ndarray:
+        """A copy of background frame `index` at exposure gain `ae` (rounded, saturated)."""
         bg = self.background(index)
-        if ae == 1.0:
-            return bg.copy()
-        if self._lut[0] != ae:
-            self._lut = (ae, np.clip(np.rint(np.arange(256) * ae), 0, 255).astype(np.uint8))
-        lut = self._lut[1]
-        if box is None:
-            return cv2.LUT(bg, lut)
-        u0, v0, u1, v1 = box
-        out = np.empty_like(bg)
-        for a, b in ((0, v0), (v1, bg.shape[0])):  # whole rows: contiguous
-            if b > a:
-                cv2.LUT(bg[a:b], lut, dst=out[a:b])
-        for a, b in ((0, u0), (u1, bg.shape[1])):
-            if b > a:
-                out[v0:v1, a:b] = lut[bg[v0:v1, a:b]]
-        return out
+        return bg.copy() if ae == 1.0 else cv2.convertScaleAbs(bg, alpha=float(ae))
 
     # -- one frame ------------------------------------------------------------------------
     def render(self, rods_xy: list[np.ndarray], grippers_seq: list | None = None, *, frame_index: int = 0,
@@ -540,7 +604,8 @@ class WebcamRenderer:
         ae = exposure_gain(t, self.fx.exposure_drift, self.fx.exposure_drift_period_s, style.seed)
         full = full_frame or bool(occluders) or bool(shadows) or style.blur_px > 0
         box = (0, 0, w, h) if full else self.dynamic_box(scene)
-        if box is not None and (box[2] - box[0]) * (box[3] - box[1]) > self.full_frame_above * w * h:
+        tiled = not full and self._tiled()
+        if not tiled and box is not None and (box[2] - box[0]) * (box[3] - box[1]) > self.full_frame_above * w * h:
             box = (0, 0, w, h)
         if box is None:
             return self._lit_background(frame_index, ae)
@@ -554,10 +619,14 @@ class WebcamRenderer:
         self._fill(img, scene["housings"], o)
         if scene["markers"] is not None:
             self._markers(img, [m - o for m in scene["markers"]], scene["marker_r"])
+        if tiled:
+            out = self._lit_background(frame_index, ae)
+            self._expose_changed(img, box, ae, rng, out)
+            return out
         if box == (0, 0, w, h):
             img = draw_overlays(img, style, occluders, shadows)
             return self._expose(img, box, ae, rng)
-        out = self._lit_background(frame_index, ae, box)
+        out = self._lit_background(frame_index, ae)
         out[v0:v1, u0:u1] = self._expose(img, box, ae, rng)
         return out
 
