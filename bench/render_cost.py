@@ -70,53 +70,94 @@ def _stats(ms: list[float]) -> dict:
     return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
 
 
-def _timed(fn, sink: list):
-    """`fn`, appending each call's wall time [ms] to `sink`."""
-    def timed(*a, **kw):
-        t = time.perf_counter()
-        out = fn(*a, **kw)
-        sink.append((time.perf_counter() - t) * 1e3)
-        return out
+def _sweep_times(preset: str, frames: int, overrides: dict) -> dict:
+    """Per frame of the sweep [ms]: 'read_wall', 'read_cpu' (the driver's read_latest: the rod
+    solved, the truth, the image) and 'render_wall', 'render_cpu' (the calling thread's CPU),
+    'render_process_cpu' (the whole process's: OpenCV's worker threads included). Self-contained
+    (imports inside): `render_cost` runs its source in another checkout for ``--reference``."""
+    import time
 
-    return timed
+    import numpy as np
 
+    import rodservo.sim.camera as sc
+    from rodservo.clock import SimClock
+    from rodservo.config import load_config
+    from rodservo.drivers.camera_sim import SimCamera
+    from rodservo.sim.world import SimWorld
 
-def render_cost(preset: str = "webcam", frames: int = 600, overrides: dict | None = None) -> dict:
-    """Wall-clock cost per frame of the sim camera on `preset`: {'read_latest': stats,
-    'render': stats, 'frames': n}, stats = median / p99 / max in ms."""
     cfg = load_config(None)
     cfg.camera.sim.preset = preset
     cfg.perception.source = "image"
-    for key, value in (overrides or {}).items():
+    for key, value in overrides.items():
         setattr(cfg.camera.sim, key, value)
     clock = SimClock()
     cam = SimCamera(cfg, SimWorld(cfg), _Sweep(cfg, clock), clock, render=True)
     cam.connect()
-    rendered: list[float] = []  # the renderer's own time, by wrapping the call the driver makes
-    import rodservo.sim.camera as sc
+    out = {k: [] for k in ("read_wall", "read_cpu", "render_wall", "render_cpu", "render_process_cpu")}
+
+    def timed(fn):  # the renderer's own time, by wrapping the call the driver makes
+        def call(*a, **kw):
+            w, c, p = time.perf_counter_ns(), time.thread_time_ns(), time.process_time_ns()
+            res = fn(*a, **kw)
+            out["render_process_cpu"].append((time.process_time_ns() - p) / 1e6)
+            out["render_cpu"].append((time.thread_time_ns() - c) / 1e6)
+            out["render_wall"].append((time.perf_counter_ns() - w) / 1e6)
+            return res
+        return call
 
     inner_scene = sc.render_scene
     if cam.effects.image_effects:
         r = cam._webcam()
-        r.render = _timed(r.render, rendered)
+        r.render = timed(r.render)
     else:
-        sc.render_scene = _timed(inner_scene, rendered)
-    reads, last = [], None
+        sc.render_scene = timed(inner_scene)
+    last = None
     try:
         k = 0
-        while len(reads) < frames:
+        while len(out["read_wall"]) < frames:
             clock.sleep_until(k / cfg.loop.rate_hz)
             k += 1
-            t = time.perf_counter()
+            w, c = time.perf_counter_ns(), time.thread_time_ns()
             f = cam.read_latest()
-            dt = (time.perf_counter() - t) * 1e3
+            dw, dc = (time.perf_counter_ns() - w) / 1e6, (time.thread_time_ns() - c) / 1e6
             if f is not None and (last is None or f.index != last):
-                reads.append(dt)
+                out["read_wall"].append(dw)
+                out["read_cpu"].append(dc)
                 last = f.index
     finally:
         sc.render_scene = inner_scene
-    return {"frames": len(reads), "read_latest": _stats(reads[5:]), "render": _stats(rendered[5:])}
+    return out
 
+
+def render_cost(preset: str = "webcam", frames: int = 600, overrides: dict | None = None,
+                checkout: Path | None = None) -> dict:
+    """Cost per frame of the sim camera on `preset` (the checkout `checkout`'s, in a subprocess;
+    default this one): {'frames': n, 'read_latest', 'read_latest_cpu', 'render', 'render_cpu',
+    'render_process_cpu': stats}, stats = median / p99 / max in ms (the first 5 frames left out:
+    the caches being built)."""
+    if checkout is None:
+        t = _sweep_times(preset, frames, dict(overrides or {}))
+    else:
+        import inspect
+        import json
+        import subprocess
+        import tempfile
+
+        code = "\n".join([_PATH_LINE, "import numpy as np", inspect.getsource(_Sweep), inspect.getsource(_sweep_times),
+                          "import json; json.dump(_sweep_times(sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])), "
+                          "open(sys.argv[5], 'w'))"])
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([sys.executable, "-c", code, str(checkout), preset, str(frames), json.dumps(overrides or {}),
+                            f"{tmp}/t.json"], check=True)
+            with open(f"{tmp}/t.json") as fh:
+                t = json.load(fh)
+    names = {"read_wall": "read_latest", "read_cpu": "read_latest_cpu", "render_wall": "render",
+             "render_cpu": "render_cpu", "render_process_cpu": "render_process_cpu"}
+    return {"frames": len(t["read_wall"]), **{names[k]: _stats(v[5:]) for k, v in t.items()}}
+
+
+_PATH_LINE = ('import os, sys; sys.path.insert(0, sys.argv[1] + "/src" if os.path.isdir(sys.argv[1] + "/src/rodservo") '
+              'else sys.argv[1])')
 
 _LOOK_SCRIPT = r"""
 import os, sys, time, json
@@ -139,12 +180,13 @@ for k in range(24):
     pts = world.rod_points(pose); g = world.marker_grippers(pose)
     imgs.append(r.render([pts], [g], frame_index=k, t=k / 30.0, **kw))
     truths.append(true_centerline_px(cam, pts, cfg.perception.n_points))
-wall, cpu = [], []
+wall, cpu, pcpu = [], [], []
 for k in range(int(sys.argv[4])):
-    w, c = time.perf_counter(), time.thread_time()
+    w, c, p = time.perf_counter(), time.thread_time(), time.process_time()
     r.render([pts], [g], frame_index=k, t=k / 30.0, **kw)
-    wall.append(time.perf_counter() - w); cpu.append(time.thread_time() - c)
-np.savez(sys.argv[2], images=np.stack(imgs), truths=np.stack(truths), wall=np.array(wall), cpu=np.array(cpu))
+    pcpu.append(time.process_time() - p); cpu.append(time.thread_time() - c); wall.append(time.perf_counter() - w)
+np.savez(sys.argv[2], images=np.stack(imgs), truths=np.stack(truths), wall=np.array(wall), cpu=np.array(cpu),
+         pcpu=np.array(pcpu))
 """
 
 
@@ -205,8 +247,10 @@ def compare_look(reference: Path | None, timed: int = 200) -> None:
           f"whole frames: mean |difference| {np.abs(now['images'].astype(float) - ref['images']).mean():.2f}")
     for name, r in (("this", now), ("reference", ref)):
         w, c = r["wall"] * 1e3, r["cpu"] * 1e3
+        pc = r["pcpu"] * 1e3 if "pcpu" in r else c
         print(f"render, {name:9}: wall p50 {np.median(w):.2f} p99 {np.percentile(w, 99):.2f} ms, "
-              f"CPU p50 {np.median(c):.2f} p99 {np.percentile(c, 99):.2f} ms ({len(w)} frames of one scene)")
+              f"CPU p50 {np.median(c):.2f} p99 {np.percentile(c, 99):.2f} ms, process CPU p50 {np.median(pc):.2f} "
+              f"p99 {np.percentile(pc, 99):.2f} ms ({len(w)} frames of one scene, no motion blur)")
 
 
 _BESIDE_SCRIPT = r"""
@@ -293,6 +337,62 @@ def renderer_beside_the_loop(seconds: float = 20.0) -> None:
         print(f"  {what:32} p50 {np.median(a):6.2f}  p99 {np.percentile(a, 99):6.2f}  max {a.max():6.2f}")
 
 
+def loop_beside_the_renderer(seconds: float, nices: list[int], repeats: int = 1, loop_nice: int | None = None) -> None:
+    """`rodservo bench loop`'s run (the packaged config, the sim arms and webcam on the real
+    clock, the camera's rendering thread) for `seconds` with the rendering thread's nice value
+    `SimCamera.render_nice` set to each of `nices` in turn, `repeats` times round: the loop's
+    compute p50/p99, overruns, the age of the frame each cycle used (cycle start − capture time)
+    and the rendering thread's wall and CPU time per frame, one line per run. `loop_nice`: first
+    give the loop's thread this nice value (as `rodservo run` does with ``loop.nice``; a negative
+    one needs root or CAP_SYS_NICE)."""
+    import os
+
+    if loop_nice is not None:
+        os.setpriority(os.PRIO_PROCESS, 0, loop_nice)
+        print(f"the loop's thread at nice {os.getpriority(os.PRIO_PROCESS, 0)}", flush=True)
+    from rodservo.bench.loop import _pc, soak
+    from rodservo.clock import RealClock
+    from rodservo.session import build_session
+    from rodservo.sinks import Sink
+
+    class Ages(Sink):
+        def __init__(self):
+            self.ages, self.compute, self.overruns = [], [], 0
+
+        def on_cycle(self, view):
+            self.ages.append(view.record.frame_age)
+            self.compute.append(view.record.compute)
+            self.overruns = view.status.get("overruns", 0)
+
+    rows = []
+    for rep in range(repeats):
+        for nice in nices:
+            cfg = load_config(None)
+            cfg.perception.source = "image"
+            cfg.robot.driver = cfg.camera.driver = "sim"
+            s = build_session(cfg, RealClock())
+            s.camera.render_nice = nice
+            ages = Ages()
+            c0 = time.process_time()
+            soak(s, seconds, seconds, sinks=[ages])
+            cpu = time.process_time() - c0
+            a = np.asarray([x for x in ages.ages if np.isfinite(x)])
+            rows.append((rep, nice, s.camera.render_thread_nice, ages, a, cpu, s.camera))
+            print(f"\n== render_nice {nice} (thread at nice {s.camera.render_thread_nice}), round {rep + 1}: frame age "
+                  f"p50 {np.median(a) * 1e3:.1f} p99 {np.percentile(a, 99) * 1e3:.1f} max {a.max() * 1e3:.1f} ms; "
+                  f"process CPU {cpu:.1f} s\n", flush=True)
+    print(f"\n{'round':>5} {'nice':>4} {'cycles':>6} {'overruns':>8} {'compute p50':>11} {'p99':>6} "
+          f"{'age p50':>7} {'p99':>6} {'max':>6} {'render wall p50':>15} {'p99':>6} {'CPU p50':>7} {'p99':>6} "
+          f"{'loop-rendered':>13}  [ms]")
+    for rep, nice, got, res, a, cpu, cam in rows:
+        c50, c99, _ = _pc(res.compute)
+        w50, w99, _ = _pc(cam.render_s)
+        u50, u99, _ = _pc(cam.render_cpu_s)
+        print(f"{rep + 1:5d} {str(got):>4} {len(res.compute):6d} {res.overruns:8d} {c50:11.2f} {c99:6.2f} "
+              f"{np.median(a) * 1e3:7.1f} {np.percentile(a, 99) * 1e3:6.1f} {a.max() * 1e3:6.1f} {w50:15.2f} {w99:6.2f} "
+              f"{u50:7.2f} {u99:6.2f} {cam.loop_rendered:13d}")
+
+
 def _parse_set(items) -> dict:
     import yaml
 
@@ -315,15 +415,35 @@ def main(argv=None) -> int:
     p.add_argument("--beside", type=float, default=0.0, metavar="SECONDS",
                    help="also measure the image pipeline beside a rendering thread and beside a rendering process "
                         "(the GIL's share), SECONDS each")
+    p.add_argument("--loop-nice", type=float, default=0.0, metavar="SECONDS",
+                   help="only run the loop (as `rodservo bench loop`) for SECONDS with the rendering thread at each "
+                        "--nices value in turn, --rounds times round, and compare them")
+    p.add_argument("--nices", default="10,0", help="render_nice values for --loop-nice (default 10,0)")
+    p.add_argument("--rounds", type=int, default=1, help="rounds of --loop-nice (default 1)")
+    p.add_argument("--loop-priority", type=int, default=None, metavar="NICE",
+                   help="for --loop-nice: the loop's own nice value first (rodservo run sets loop.nice, -10; a "
+                        "negative value needs root or CAP_SYS_NICE)")
     args = p.parse_args(argv)
+    if args.loop_nice > 0:
+        loop_beside_the_renderer(args.loop_nice, [int(v) for v in args.nices.split(",")], args.rounds,
+                                 args.loop_priority)
+        return 0
     over = _parse_set(args.set)
-    print(f"{'preset':8} {'frames':>6}  {'read_latest p50':>15} {'p99':>7} {'max':>7}   {'render p50':>10} {'p99':>7} "
-          f"{'max':>7}  [ms per 640x480 frame]")
-    for preset in args.presets.split(","):
-        r = render_cost(preset, args.frames, over)
-        a, b = r["read_latest"], r["render"]
-        print(f"{preset:8} {r['frames']:6d}  {a['median_ms']:15.2f} {a['p99_ms']:7.2f} {a['max_ms']:7.2f}   "
-              f"{b['median_ms']:10.2f} {b['p99_ms']:7.2f} {b['max_ms']:7.2f}")
+    print("per 640x480 frame of the sweep [ms]: read_latest (the rod solved, the truth, the image) wall / CPU; "
+          "render (the image) wall / CPU of its thread / CPU of the process (OpenCV's workers included)")
+    print(f"{'preset':20} {'frames':>6}  {'read wall p50':>13} {'p99':>6}  {'CPU p50':>7} {'p99':>6}   "
+          f"{'render wall p50':>15} {'p99':>6}  {'CPU p50':>7} {'p99':>6}  {'process p50':>11} {'p99':>6}")
+    runs = [(preset, None) for preset in args.presets.split(",")]
+    if args.reference is not None and "webcam" in args.presets.split(","):
+        runs.append(("webcam", args.reference))
+    for preset, checkout in runs:
+        r = render_cost(preset, args.frames, over, checkout=checkout)
+        a, ac, b, bc, bp = (r[k] for k in ("read_latest", "read_latest_cpu", "render", "render_cpu",
+                                           "render_process_cpu"))
+        name = preset if checkout is None else f"{preset} (reference)"
+        print(f"{name:20} {r['frames']:6d}  {a['median_ms']:13.2f} {a['p99_ms']:6.2f}  {ac['median_ms']:7.2f} "
+              f"{ac['p99_ms']:6.2f}   {b['median_ms']:15.2f} {b['p99_ms']:6.2f}  {bc['median_ms']:7.2f} {bc['p99_ms']:6.2f}"
+              f"  {bp['median_ms']:11.2f} {bp['p99_ms']:6.2f}")
     if not args.no_look:
         compare_look(args.reference, timed=args.frames)
     if args.beside > 0:

@@ -1,6 +1,7 @@
 """The simulated webcam: each effect at its lowest layer (camera model, renderer, driver clock)."""
 import dataclasses
 import hashlib
+import sys
 
 import cv2
 import numpy as np
@@ -382,6 +383,33 @@ def _webcam_frames(seed, n=6):
     return out
 
 
+def test_only_the_changed_blocks_are_coded_and_decode_as_in_the_whole_frame():
+    """The webcam renderer lights, noises and codes only the JPEG MCUs (16x8 px at 4:2:2) that
+    differ from the bare table, with their side neighbours: without noise, a frame equals the
+    whole frame put through the light and the codec, but in the first and last column of some
+    MCUs (the codec's horizontal chroma upsampling sees the background beside them), by at most
+    2 grey levels; the MCUs where nothing is drawn are the cached background frame's."""
+    cfg = load_config(None)
+    cfg.camera.sim.preset = "webcam"
+    quiet = dataclasses.replace(cfg.camera.sim, read_noise=0.0, shot_noise=0.0, exposure_drift=0.0)
+    world = SimWorld(cfg)
+    r0 = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+    pts, g = world.rod_points(r0), world.marker_grippers(r0)
+    cam = PinholeCamera(quiet, 640, 480)
+    r = WebcamRenderer(cam, quiet)
+    assert r.block == (16, 8)
+    tiled, whole = r.render([pts], [g]), r.render([pts], [g], full_frame=True)
+    d = np.abs(tiled.astype(int) - whole).max(axis=2)
+    assert 0 < d.max() <= 2
+    side = (np.arange(640) % 16 == 0) | (np.arange(640) % 16 == 15)
+    assert d[:, ~side].max() == 0 and (d > 0).sum() < 500
+    noisy = WebcamRenderer(PinholeCamera(cfg.camera.sim, 640, 480), dataclasses.replace(cfg.camera.sim,
+                                                                                         exposure_drift=0.0))
+    f = noisy.render([pts], [g], frame_index=5)
+    assert np.array_equal(f[:64], noisy.background(5)[:64])  # nothing drawn in the top band: the background's
+    assert not np.array_equal(f, noisy.background(5))
+
+
 def test_same_seed_same_frames_other_seed_other_frames():
     a, b, c = _webcam_frames(3), _webcam_frames(3), _webcam_frames(4)
     assert len(a) == 6
@@ -484,6 +512,37 @@ def test_runs_on_the_real_clock():
     finally:
         cam.disconnect()
     assert not thread_alive(cam)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
+def test_the_rendering_thread_runs_at_a_lower_priority_than_the_loop():
+    """Linux: the camera's rendering thread sets its own nice value to the loop thread's +
+    `SimCamera.render_nice` (at most 19), as the OS reports it for that thread; the loop's
+    thread keeps its own."""
+    import os
+    import threading
+    import time
+
+    from rodservo.clock import RealClock
+
+    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
+    cfg.camera.sim.preset = "webcam"
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    cam, clock, _ = camera_on(cfg, render=True, clock=RealClock())
+    assert cam.render_nice == 10
+    cam.connect()
+    try:
+        tid = cam._thread.native_id
+        end = time.monotonic() + 5.0
+        while cam.render_thread_nice is None and time.monotonic() < end:
+            cam.read_latest()
+            time.sleep(0.01)
+        want = min(19, mine + cam.render_nice)
+        assert cam.render_thread_nice == want
+        assert os.getpriority(os.PRIO_PROCESS, tid) == want  # the OS's own figure for that thread
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
+    finally:
+        cam.disconnect()
 
 
 def thread_alive(cam) -> bool:

@@ -45,7 +45,11 @@ Where frames are rendered depends on the clock:
   renderer's caches are read-only once built; `loop_rendered` counts them), so a starved
   thread never makes the loop hold on stale frames: it costs the loop the rendering, as on a
   simulated clock.
-  `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. A rendering error (the rod unreachable) is raised by the next
+  `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. The
+  thread runs `render_nice` (10) nice levels below the loop's thread (Linux sets nice values per
+  thread; elsewhere it keeps the loop's priority; `render_thread_nice` says what it got), so on a
+  busy CPU the loop's cycle goes first and the frame is rendered in the cycle's idle rest (it is
+  due 50 ms after its exposure ends). A rendering error (the rod unreachable) is raised by the next
   `read_latest`. `occluders` apply to the frames rendered after they change.
 * **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
   `read_latest` on the loop's thread, only the frames that are read; every run is
@@ -55,7 +59,7 @@ Where frames are rendered depends on the clock:
 
 The thread, not a process: the renderer spends most of its time in OpenCV and numpy calls that
 release the GIL, and the loop's own stages likewise, so the two share the interpreter with
-little waiting (`python bench/render_cost.py --threaded` measures how much a rendering thread
+little waiting (`python bench/render_cost.py --beside SECONDS` measures how much a rendering thread
 slows a loop-like workload beside it); a process would need the poses sent to it and every
 frame (0.9 MB) copied back.
 """
@@ -64,6 +68,7 @@ from __future__ import annotations
 import array
 import collections
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -83,6 +88,20 @@ if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
 
 _DUE_FRAMES = 1e-6  # frames due within this fraction of a period count as due (float rounding)
+
+
+def _lower_priority(by: int) -> int | None:
+    """Raise the calling thread's nice value by `by` (at most to 19; Linux sets it per thread, and
+    lowering one's own priority needs no privilege); its nice value then, or None where the OS
+    does not allow it."""
+    try:
+        tid = threading.get_native_id()
+        now = os.getpriority(os.PRIO_PROCESS, tid)
+        if by > 0:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, now + int(by)))
+        return os.getpriority(os.PRIO_PROCESS, tid)
+    except (AttributeError, OSError):
+        return None
 
 
 @dataclass
@@ -106,6 +125,7 @@ class SimCamera(Camera):
     max_blur_samples = 8  # sub-exposure instants at most (the rod moving fast)
     blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
     min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
+    render_nice = 10  # the rendering thread's nice value above the loop's (Linux, per thread; at most 19): the loop first
 
     @classmethod
     def from_config(cls, cfg: "Config", clock: Clock, *, pose_source: Callable[[], np.ndarray],
@@ -155,6 +175,7 @@ class SimCamera(Camera):
         self._want_t = math.inf
         self.render_s = array.array("d")  # per rendered frame (threaded): wall time [s]
         self.render_cpu_s = array.array("d")  # ... and the rendering thread's CPU time [s]
+        self.render_thread_nice: int | None = None  # the rendering thread's nice value (None: not set here, module docstring)
 
     # -- the camera's clock ------------------------------------------------------------
     def capture_interval(self, k: int) -> tuple[float, float]:
@@ -240,6 +261,7 @@ class SimCamera(Camera):
         """Render each frame once the poses the loop has seen reach the end of its exposure (the
         loop's next read wakes this thread: one wake-up per frame, no polling)."""
         k, stop = 0, self._stop
+        self.render_thread_nice = _lower_priority(self.render_nice)
         try:
             while not stop.is_set():
                 t_end = self.capture_interval(k)[1]
