@@ -9,7 +9,7 @@ import pytest
 
 from rodservo.clock import SimClock
 from rodservo.config import config_from_mapping, load_config
-from rodservo.drivers.camera_sim import PoseHistory, SimCamera
+from rodservo.drivers.camera_sim import PoseHistory, SimCamera, render_priority
 from rodservo.errors import ConfigError
 from rodservo.sim.camera import PinholeCamera, SimCameraConfig, render_scene, true_centerline_px
 from rodservo.sim.webcam import (IDEAL, WEBCAM, NoiseBank, WebcamRenderer, add_sensor_noise, exposure_gain,
@@ -516,9 +516,8 @@ def test_runs_on_the_real_clock():
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
 def test_the_rendering_thread_runs_at_a_lower_priority_than_the_loop():
-    """Linux: the camera's rendering thread sets its own nice value to the loop thread's +
-    `SimCamera.render_nice` (at most 19), as the OS reports it for that thread; the loop's
-    thread keeps its own."""
+    """Linux: the camera's rendering thread sets its own nice value below the loop thread's
+    (`render_priority`), as the OS reports it for that thread; the loop's thread keeps its own."""
     import os
     import threading
     import time
@@ -537,12 +536,21 @@ def test_the_rendering_thread_runs_at_a_lower_priority_than_the_loop():
         while cam.render_thread_nice is None and time.monotonic() < end:
             cam.read_latest()
             time.sleep(0.01)
-        want = min(19, mine + cam.render_nice)
+        want = render_priority(mine, cam.render_nice)
+        assert want > mine or mine == 19
         assert cam.render_thread_nice == want
         assert os.getpriority(os.PRIO_PROCESS, tid) == want  # the OS's own figure for that thread
         assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
     finally:
         cam.disconnect()
+
+
+def test_render_priority_yields_to_the_loop_not_to_other_programs():
+    assert render_priority(-10, 10) == 0  # the loop at loop.nice -10: the thread at the default priority
+    assert render_priority(0, 10) == 1 and render_priority(5, 10) == 6  # never below the others unless the loop is
+    assert render_priority(-20, 10) == -10 and render_priority(-3, 2) == -1
+    assert render_priority(18, 10) == 19 and render_priority(19, 10) == 19
+    assert render_priority(-10, 0) == -10  # render_nice 0: the loop's own
 
 
 def thread_alive(cam) -> bool:

@@ -46,10 +46,14 @@ Where frames are rendered depends on the clock:
   thread never makes the loop hold on stale frames: it costs the loop the rendering, as on a
   simulated clock.
   `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. The
-  thread runs `render_nice` (10) nice levels below the loop's thread (Linux sets nice values per
-  thread; elsewhere it keeps the loop's priority; `render_thread_nice` says what it got), so on a
-  busy CPU the loop's cycle goes first and the frame is rendered in the cycle's idle rest (it is
-  due 50 ms after its exposure ends). A rendering error (the rod unreachable) is raised by the next
+  thread runs at a lower priority than the loop's thread (`render_priority`: `render_nice` = 10
+  nice levels lower, but not below nice 0 unless the loop is there: 0 beside a loop at
+  ``loop.nice`` -10, 1 beside one at 0; Linux sets nice values per thread; elsewhere it keeps the
+  loop's; `render_thread_nice` says what it got), so on a busy CPU the loop's cycle goes first and
+  the frame is rendered in the cycle's idle rest (it is due 50 ms after its exposure ends), while
+  other programs at the default priority do not starve it (a thread at nice 10 beside CPU hogs at
+  0 fell behind and the loop rendered its frames: `bench/render_cost.py --loop-nice`). A
+  rendering error (the rod unreachable) is raised by the next
   `read_latest`. `occluders` apply to the frames rendered after they change.
 * **a simulated clock** (`SimClock`: `--sim-time`, the tests, the benches): lazily, in
   `read_latest` on the loop's thread, only the frames that are read; every run is
@@ -90,15 +94,26 @@ if TYPE_CHECKING:  # pragma: no cover
 _DUE_FRAMES = 1e-6  # frames due within this fraction of a period count as due (float rounding)
 
 
+def render_priority(loop_nice: int, by: int) -> int:
+    """The rendering thread's nice value beside a loop thread at `loop_nice`: `by` levels lower,
+    but not below the other programs' default (0) unless the loop is already there, and at most
+    19 (a loop at nice -10, as ``loop.nice`` sets it: 0; a loop at 0: 1). The camera stands in for
+    hardware that other programs do not starve; it only yields to the loop."""
+    if by <= 0:
+        return loop_nice
+    return max(loop_nice, min(19, loop_nice + by, max(loop_nice + 1, 0)))
+
+
 def _lower_priority(by: int) -> int | None:
-    """Raise the calling thread's nice value by `by` (at most to 19; Linux sets it per thread, and
+    """Give the calling thread `render_priority` of its nice value (Linux sets it per thread, and
     lowering one's own priority needs no privilege); its nice value then, or None where the OS
     does not allow it."""
     try:
         tid = threading.get_native_id()
         now = os.getpriority(os.PRIO_PROCESS, tid)
-        if by > 0:
-            os.setpriority(os.PRIO_PROCESS, tid, min(19, now + int(by)))
+        want = render_priority(now, by)
+        if want != now:
+            os.setpriority(os.PRIO_PROCESS, tid, want)
         return os.getpriority(os.PRIO_PROCESS, tid)
     except (AttributeError, OSError):
         return None
@@ -125,7 +140,7 @@ class SimCamera(Camera):
     max_blur_samples = 8  # sub-exposure instants at most (the rod moving fast)
     blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
     min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
-    render_nice = 10  # the rendering thread's nice value above the loop's (Linux, per thread; at most 19): the loop first
+    render_nice = 10  # the rendering thread runs this many nice levels below the loop (`render_priority`): the loop first
 
     @classmethod
     def from_config(cls, cfg: "Config", clock: Clock, *, pose_source: Callable[[], np.ndarray],

@@ -537,10 +537,11 @@ class WebcamRenderer:
     def _expose_changed(self, img: np.ndarray, box, ae: float, rng: np.random.Generator, out: np.ndarray) -> None:
         """Only the MCUs (`block`) of the drawn region `img` (`box` of the frame) that differ from
         the bare table, through the light, the sensor noise and the codec, written into `out` (a
-        background frame at gain `ae`). They are coded with their left and right neighbours
-        (4:2:2 chroma is upsampled across an MCU's side), as one strip one MCU row high: the
-        codec's blocks are independent (its DCT, quantisation and horizontal-only chroma
-        filters), so each changed MCU decodes as it would in the whole frame, but for its noise."""
+        background frame at gain `ae`). They are coded with their left and right neighbours (4:2:2
+        chroma is upsampled across an MCU's side; the neighbours as `out` has them), as one strip
+        one MCU row high: the codec's blocks are independent (its DCT, quantisation and
+        horizontal-only chroma filters), so each changed MCU decodes as it would in the whole
+        frame, but for its noise."""
         gu, gv = self.block
         u0, v0, u1, v1 = box
         th, tw = (v1 - v0) // gv, (u1 - u0) // gu
@@ -551,7 +552,7 @@ class WebcamRenderer:
         coded = changed.copy()
         coded[:, 1:] |= changed[:, :-1]
         coded[:, :-1] |= changed[:, 1:]
-        jj, ii = np.nonzero(coded)
+        jj, ii = np.nonzero(changed)
         n = len(jj)
         rows = img.reshape(th, gv, tw, gu, 3).transpose(0, 2, 1, 3, 4)[jj, ii].reshape(n * gv, gu * 3)
         ty, tx = v0 // gv, u0 // gu
@@ -561,15 +562,18 @@ class WebcamRenderer:
                 fh, fw = self.camera.height // gv, self.camera.width // gu
                 self._gain_tiles = np.ascontiguousarray(self.gain.reshape(fh, gv, fw, gu, 3).transpose(0, 2, 1, 3, 4))
             gain = self._gain_tiles[jj + ty, ii + tx].reshape(n * gv, gu * 3)
-        lit = self._sensor(rows, gain, ae, rng)
-        if self.fx.jpeg_quality > 0:
-            strip = lit.reshape(n, gv, gu, 3).transpose(1, 0, 2, 3).reshape(gv, n * gu, 3)
-            tiles = mjpg_roundtrip(strip, self.fx.jpeg_quality).reshape(gv, n, gu, 3).transpose(1, 0, 2, 3)
-        else:
-            tiles = lit.reshape(n, gv, gu, 3)
-        keep = changed[jj, ii]
+        tiles = self._sensor(rows, gain, ae, rng).reshape(n, gv, gu, 3)
         fh, fw = out.shape[0] // gv, out.shape[1] // gu
-        out.reshape(fh, gv, fw, gu, 3).transpose(0, 2, 1, 3, 4)[jj[keep] + ty, ii[keep] + tx] = tiles[keep]
+        out_t = out.reshape(fh, gv, fw, gu, 3).transpose(0, 2, 1, 3, 4)  # a view: the frame's MCUs
+        if self.fx.jpeg_quality > 0:  # the changed MCUs in raster order, beside them their neighbours from `out`
+            cj, ci = np.nonzero(coded)
+            keep = changed[cj, ci]
+            strip = np.empty((gv, len(cj), gu, 3), np.uint8)
+            strip[:, keep] = tiles.transpose(1, 0, 2, 3)
+            strip[:, ~keep] = out_t[cj[~keep] + ty, ci[~keep] + tx].transpose(1, 0, 2, 3)
+            coded_tiles = mjpg_roundtrip(strip.reshape(gv, len(cj) * gu, 3), self.fx.jpeg_quality)
+            tiles = coded_tiles.reshape(gv, len(cj), gu, 3).transpose(1, 0, 2, 3)[keep]
+        out_t[jj + ty, ii + tx] = tiles
 
     def background(self, index: int) -> np.ndarray:
         """Finished background frame `index` (mod `background_frames`): the lit table with its
