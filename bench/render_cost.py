@@ -11,10 +11,18 @@ times are taken per frame on the wall clock:
 
     python bench/render_cost.py [--frames 600] [--presets ideal,webcam] [--set KEY=VALUE ...]
                                 [--reference /path/to/an/older/checkout]
+    python bench/render_cost.py --loop-nice SECONDS [--nices 10,0] [--rounds N] [--loop-priority NICE]
 
-`render_cost(preset, frames)` returns the figures as a dict (for other benchmarks). The times
-are wall clock (what a loaded machine makes of them) and, for ``render``, the rendering
-thread's CPU time.
+`render_cost(preset, frames)` returns the figures as a dict (for other benchmarks). Each time is
+given as wall clock (what a loaded machine makes of it) and as CPU time: of the calling thread
+(`time.thread_time_ns`) and, for ``render``, of the whole process (OpenCV's worker threads
+included). With ``--reference`` the sweep also runs in the reference checkout (a subprocess),
+printed as ``webcam (reference)``.
+
+**The loop beside the rendering thread** (``--loop-nice SECONDS``): `rodservo bench loop`'s run
+with the sim camera's rendering thread at each ``--nices`` value of `SimCamera.render_nice` in
+turn: compute p50/p99, overruns, the frame age (cycle start − capture time) and the thread's
+wall/CPU per frame, and the frames the loop's read had to render itself.
 
 **Same look** (``--reference``, default the checkout the bench lives in): the webcam renderer
 draws the same 24 scenes (the packaged config's start poses and a sweep about them, frame

@@ -290,15 +290,17 @@ class WebcamRenderer:
     finished background frames (the lit table with its own noise, through the MJPG round
     trip). Each frame then draws, lights, noises and compresses only the region where
     something is (`dynamic_box`: the rod over its exposure, the grippers, arms, markers and
-    their shadows, padded and aligned to the JPEG blocks), pasted into one of those
-    background frames; `render(..., full_frame=True)` (and any frame with occluders, `Shadow`
-    regions or a defocus blur) processes the whole image the same way, with fresh noise
-    everywhere. ≈ 6.7 ms of CPU per 640×480 frame, p99 9.1 ms, against 10.1 / 15.0 ms before
-    (`bench/render_cost.py --reference`, which also compares the look)."""
+    their shadows, padded and aligned to the JPEG blocks), and of that region only the JPEG
+    blocks that differ from the bare table are lit, noised and coded (`_expose_changed`), into
+    one of those background frames; `render(..., full_frame=True)` (and any frame with
+    occluders, `Shadow` regions or a defocus blur, or a frame size that the blocks do not
+    divide) processes the whole drawn region the same way, with fresh noise everywhere.
+    ≈ 4.3 ms of CPU per 640×480 frame, p99 ≈ 5-6 ms on a shared 2-vCPU VM, against 5.4 / 6-11 ms
+    before (`bench/render_cost.py --reference`, which also compares the look)."""
 
     background_frames = 16  # the finished background frames kept (~15 MB); frame k shows number k mod 16
     block = (16, 8)  # the dynamic region is aligned to JPEG's 4:2:2 MCU (16×8 px), so its blocks stay the frame's
-    full_frame_above = 0.85  # a region larger than this fraction of the frame: the whole frame (no gain)
+    full_frame_above = 0.85  # (frames the blocks do not divide) a region larger than this fraction: the whole frame
 
     def __init__(self, camera: "PinholeCamera", style: "SimCameraConfig", rod_height: float | None = None):
         self.camera, self.style = camera, style
