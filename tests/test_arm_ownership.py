@@ -420,8 +420,12 @@ def test_a_failed_connect_stops_the_arm_that_connected(make_pair):
     with pytest.raises(DriverError, match=r"arm 'right'.*cannot connect"):
         d.connect()
     t_fail = time.monotonic()
+    # the fake controller records what it receives when it reads its socket (on a busy machine a
+    # little after the worker sent it): the stop must reach it within the stop bound
+    ok, _ = wait_until(lambda: [c["name"] for c in pair.commands("left")][-2:] == ["speedStop", "stopScript"],
+                       BOUND_S)
     names = [c["name"] for c in pair.commands("left")]
-    assert "setWatchdog" in names and names[-2:] == ["speedStop", "stopScript"], names
+    assert ok and "setWatchdog" in names and names[-2:] == ["speedStop", "stopScript"], names
     stop_script = pair.commands("left", "stopScript")[-1]
     assert pair["left"].status()["runtime_state"] == "STOPPED"
     print(f"left arm stopScript {(t_fail - stop_script['mono']) * 1000:.0f} ms before connect() raised")

@@ -104,6 +104,27 @@ def test_worker_replaces_a_command_that_is_not_renewed_by_zero(fake_pair, driver
     assert st0.healthy, st0.fault_reason
 
 
+def test_a_command_computed_from_a_stale_state_is_never_sent_as_new(fake_pair, driver_on):
+    """The loop reads, computes, sends. A process stopped between its read and its send (SIGSTOP
+    after the loop's stall check) posts a command computed from an old state: the worker ages
+    it from that read, not from the post, and sends zero instead. A fresh read, then a send, goes out."""
+    d = driver_on()
+    d.read()
+    time.sleep(d.hold_s + 0.05)  # "stopped" between the read and the send
+    t0 = time.monotonic()
+    d.send(np.array([0.01, 0, 0, 0.01, 0, 0]))
+    time.sleep(0.3)
+    moved = [c for c in fake_pair.commands("left", "speedL") if c["mono"] >= t0 and any(c["xd"])]
+    assert not moved, moved
+    assert fake_pair["left"].status()["velocity"] == [0.0] * 6
+    d.read()
+    t1 = time.monotonic()
+    d.send(np.array([0.01, 0, 0, 0.01, 0, 0]))
+    ok, _ = wait_until(lambda: [c for c in fake_pair.commands("left", "speedL") if c["mono"] >= t1 and any(c["xd"])],
+                       1.0)
+    assert ok, "a command computed from a fresh state was not sent"
+
+
 def test_controller_watchdog_stops_the_arm_when_the_worker_dies(fake_pair, driver_on):
     """Without any stop() from the driver, the controller's watchdog ends the dead worker's motion."""
     d = driver_on(command_hold_s=1.0)

@@ -23,7 +23,10 @@ Layers that stop the arm when something goes wrong:
    same `Limits` the central limiter applies, looking ahead `command_hold_s`; or an arm
    unhealthy) and sends zero instead (`refusals`, `last_refusal`);
 2. the worker replaces a command the loop has not renewed within ``command_hold_s`` (default
-   ``speedl_time``) by zero velocity, and stops the arm if the driver's process dies;
+   ``speedl_time``) by zero velocity, and stops the arm if the driver's process dies; a
+   command's age counts from the read of the state it was computed from (the loop's `read()`
+   before the `send()`), so one posted by a process stopped (SIGSTOP, a paused VM) between
+   that read and its post is never sent as new: zero instead;
 3. the controller's RTDE watchdog (``setWatchdog(watchdog_hz)``) stops the program when the
    worker stops sending (the worker kicks it while idle);
 4. an arm whose worker has died or stops answering is stopped by the driver itself, from the
@@ -124,8 +127,11 @@ class UR5Config:
 
 # --- shared memory layout --------------------------------------------------------------------
 # command block
-C_SEQ, C_CMD_SEQ, C_T_POST, C_VX, C_VY, C_WZ, C_MODE, C_STOP_SEQ = range(8)
-C_LEN = 8
+# C_T_BASIS: when the state the command was computed from was read (the loop's read() before
+# this send): the worker judges a command's age from it, so a process stopped (SIGSTOP, a paused
+# VM) between its read and its post cannot have a stale command sent as if it were new
+C_SEQ, C_CMD_SEQ, C_T_POST, C_VX, C_VY, C_WZ, C_MODE, C_STOP_SEQ, C_T_BASIS = range(9)
+C_LEN = 9
 MODE_IDLE, MODE_RUN, MODE_STOP, MODE_SHUTDOWN = 0, 1, 2, 3
 # state block
 (S_SEQ, S_PHASE, S_HEARTBEAT, S_X, S_Y, S_Z, S_RX, S_RY, S_RZ, S_TS, S_CONNECTED, S_RUNTIME, S_SAFETY,
@@ -389,7 +395,8 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
             last_send = now()
             stop_seq_done, stop_ok = last_stop_seq, float(ok1 and ok2)
         elif c and mode == MODE_RUN and playing:
-            fresh = t - c[C_T_POST] < hold
+            basis = c[C_T_BASIS] if 0.0 < c[C_T_BASIS] <= c[C_T_POST] else c[C_T_POST]
+            fresh = t - basis < hold  # the command's age from the state it was computed from
             v6 = [c[C_VX], c[C_VY], 0.0, 0.0, 0.0, c[C_WZ]]
             if c[C_CMD_SEQ] != last_cmd_seq and fresh:
                 last_cmd_seq = c[C_CMD_SEQ]
@@ -525,6 +532,8 @@ class UR5Driver(RobotDriver):
         self._connected = False
         self.hold_s = float(self.ucfg.command_hold_s or self.ucfg.speedl_time)
         self._ctx = mp.get_context("spawn")
+        self._read_t: float | None = None  # monotonic time of the last read()
+        self._sent_t = 0.0  # ... and of the last send()
         self._write_lock = threading.Lock()  # one writer per command block, even if stop() comes from a thread
         self._locks: list = []  # the arms' ownership locks (rodservo.drivers.ownership), held while connected
 
@@ -682,9 +691,10 @@ class UR5Driver(RobotDriver):
             pass
 
     # --- state ------------------------------------------------------------------------------
-    def _post(self, arm: _Arm, *, mode: int, v=(0.0, 0.0, 0.0)) -> None:
+    def _post(self, arm: _Arm, *, mode: int, v=(0.0, 0.0, 0.0), basis_t: float | None = None) -> None:
         with self._write_lock:
-            vals = {C_MODE: float(mode), C_T_POST: time.monotonic()}
+            t_post = time.monotonic()
+            vals = {C_MODE: float(mode), C_T_POST: t_post, C_T_BASIS: float(basis_t or t_post)}
             if mode == MODE_RUN:
                 arm.cmd_seq += 1
                 vals.update({C_CMD_SEQ: float(arm.cmd_seq), C_VX: float(v[0]), C_VY: float(v[1]),
@@ -754,6 +764,7 @@ class UR5Driver(RobotDriver):
 
     def read(self) -> RobotState:
         t = time.monotonic()
+        self._read_t = t  # the basis of the next send's command (see `send`)
         arms = tuple(self._arm_state(a, t) for a in self._arms)
         return RobotState(arms=arms, t_read=self.clock.now())
 
@@ -768,7 +779,13 @@ class UR5Driver(RobotDriver):
     def send(self, command: np.ndarray) -> np.ndarray:
         if not self._connected:
             raise DriverError("ur5 driver: send() before connect()", source="ur5")
+        # the command was computed from the state the caller read last (the loop reads, then sends);
+        # without a read since the last send, from the state this send reads
+        basis = self._read_t if self._read_t is not None and self._read_t > self._sent_t else None
         state = self.read()
+        if basis is None:
+            basis = self._read_t
+        self._sent_t = time.monotonic()
         try:
             cmd = np.asarray(command, dtype=float).reshape(-1)
         except (TypeError, ValueError):
@@ -777,7 +794,7 @@ class UR5Driver(RobotDriver):
         out = self.gate(cmd, state.pose_vector, refusal=unhealthy)
         for i, arm in enumerate(self._arms):
             if arm.proc is not None:
-                self._post(arm, mode=MODE_RUN, v=out[AXES_PER_ARM * i: AXES_PER_ARM * (i + 1)])
+                self._post(arm, mode=MODE_RUN, v=out[AXES_PER_ARM * i: AXES_PER_ARM * (i + 1)], basis_t=basis)
         return out
 
     def _worker_gone(self, arm: _Arm, now: float) -> bool:
