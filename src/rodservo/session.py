@@ -187,7 +187,16 @@ def make_extractor(cfg: Config):
         return None
     from rodservo.controller.perception.image_pipeline import CenterlineExtractor
 
+    set_opencv_threads(cfg.perception.opencv_threads)
     return CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
+
+
+def set_opencv_threads(n: int) -> None:
+    """OpenCV's worker threads for this process (`perception.opencv_threads`; 0 = OpenCV's default).
+    Process-wide, so it is set here, where a run builds its pipeline, not in the pure pipeline."""
+    import cv2
+
+    cv2.setNumThreads(int(n) if n > 0 else -1)
 
 
 def sim_rig(cfg: Config, clock: Clock | None = None):

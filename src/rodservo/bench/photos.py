@@ -248,6 +248,10 @@ def _reason_key(reason: str) -> str:
 
 
 def run(args) -> int:
+    from rodservo.config.perception_schema import PerceptionConfig
+    from rodservo.session import set_opencv_threads
+
+    set_opencv_threads(PerceptionConfig().opencv_threads)  # as a run's pipeline has it
     folder = Path(args.dir)
     if args.repeat < 1:
         raise ConfigError(f"--repeat: {args.repeat} must be >= 1")

@@ -167,6 +167,12 @@ class PerceptionConfig:
                                                doc="rod length in the image [px]; null = learned at the first valid frame")
     expected_width_px: float | None = setting(
         None, gt=0.0, doc="rod width in the image [px]; null = learned at the first valid frame")
+    opencv_threads: int = setting(
+        1, min=0, max=64,
+        doc="OpenCV's worker threads in the process that runs the pipeline (0 = OpenCV's default, one per core). "
+            "1: the pipeline's small-ROI calls gain nothing from them in wall time, and they cost CPU the loop's "
+            "other threads need (bench photos: warm p99 4.4 ms wall either way, CPU of the process 5.0-5.7 ms "
+            "with them against 4.5 ms without)")
     orient: Literal["right_marker", "first_u"] = setting(
         "right_marker", doc="first point = the one nearest the right marker (paper), or the one with larger u")
     som: SOMConfig = setting(default_factory=SOMConfig)
