@@ -74,7 +74,6 @@ class _FakeArmController:
         self.received: list[tuple[float, np.ndarray]] = []
         self.published = (self.arm.pose.copy(), 0.0, 0)  # pose, controller time, acked seq
         self.published_velocity = np.zeros(3)  # the arm's velocity at the published state (its measured speed)
-        self.published_at = 0.0  # host time of the tick that published the state
         self.scheduled: list[tuple[float, str]] = []  # (host monotonic time, fault) applied at that tick
         self.dead = False  # the `die` fault ended the controller
         self.tick_t: float | None = None  # host time of the last tick run
@@ -124,7 +123,6 @@ class _FakeArmController:
                 self.controller_time += self.dt
                 self.published = (self.arm.pose.copy(), self.controller_time, self.acked_seq)
                 self.published_velocity = self.arm.velocity.copy()
-                self.published_at = t
 
     def _run(self):
         next_t = time.monotonic()
