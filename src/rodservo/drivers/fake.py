@@ -204,11 +204,13 @@ class FakeRobotDriver(RobotDriver):
         for c in self.controllers:
             c.start()
         deadline = time.monotonic() + 1.0
-        while any(c.published[1] <= 0 for c in self.controllers):
+        while True:
             for c in self.controllers:
                 with c.lock:
                     c.advance(time.monotonic())
-            if any(c.published[1] <= 0 for c in self.controllers) and time.monotonic() > deadline:
+            if all(c.published[1] > 0 for c in self.controllers):
+                break
+            if time.monotonic() > deadline:
                 raise DriverError("fake driver: controller did not start", "robot")
             time.sleep(0.002)
         self._t0 = self.clock.now()
