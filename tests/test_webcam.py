@@ -2,6 +2,7 @@
 import dataclasses
 import hashlib
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,6 +12,8 @@ from rodservo.clock import SimClock
 from rodservo.config import config_from_mapping, load_config
 from rodservo.drivers.camera_sim import PoseHistory, SimCamera, render_priority
 from rodservo.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
 from rodservo.sim.camera import PinholeCamera, SimCameraConfig, render_scene, true_centerline_px
 from rodservo.sim.webcam import (IDEAL, WEBCAM, NoiseBank, WebcamRenderer, add_sensor_noise, exposure_gain,
                                  gripper_parts, mjpg_roundtrip, psnr)
@@ -475,19 +478,20 @@ def test_webcam_frame_in_budget_shape_and_plausible():
     assert img[int(round(c[1])), int(round(c[0]))].max() < 120  # the rod is still dark where the truth says
 
 
-def test_runs_on_the_real_clock():
-    """A real clock: a thread of the camera's own renders the frames as they fall due; the loop's
-    reads (30 Hz) only take the newest delivered one: the same frame ages and newest-frame
+@pytest.mark.parametrize("render_in", ["process", "thread"])
+def test_runs_on_the_real_clock(render_in):
+    """A real clock: a process (or a thread) of the camera's own renders the frames as they fall due;
+    the loop's reads (30 Hz) only take the newest delivered one: the same frame ages and newest-frame
     behaviour as on a simulated clock, and the read costs next to nothing."""
     import time
 
     from rodservo.clock import RealClock
 
-    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
+    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05, render_in=render_in)
     cfg.camera.sim.preset = "webcam"
     clock = RealClock()
     cam, _, _ = camera_on(cfg, render=True, clock=clock)
-    assert cam.threaded
+    assert cam.threaded and cam.render_in == render_in
     cam.connect()
     try:
         assert cam.read_latest() is None
@@ -508,10 +512,13 @@ def test_runs_on_the_real_clock():
         assert idx == sorted(idx) and len(set(idx)) >= 8
         assert len(cam.render_s) >= 1 and len(cam.render_s) + cam.loop_rendered >= 8  # (the read renders a late one)
         assert frames[-1][1].image.shape == (480, 640, 3)
-        assert thread_alive(cam)
+        assert renderer_alive(cam)
+        truth = frames[-1][1].truth
+        img = frames[-1][1].image
+        assert img[int(round(truth[25][1])), int(round(truth[25][0]))].max() < 120  # the rod where the truth says
     finally:
         cam.disconnect()
-    assert not thread_alive(cam)
+    assert not renderer_alive(cam)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values are Linux's")
@@ -524,7 +531,7 @@ def test_the_rendering_thread_runs_at_a_lower_priority_than_the_loop():
 
     from rodservo.clock import RealClock
 
-    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
+    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05, render_in="thread")
     cfg.camera.sim.preset = "webcam"
     mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     cam, clock, _ = camera_on(cfg, render=True, clock=RealClock())
@@ -559,13 +566,129 @@ def thread_alive(cam) -> bool:
     return any(t.name == f"rodservo-sim-camera-{id(cam):x}" and t.is_alive() for t in threading.enumerate())  # its own
 
 
-def test_the_rendering_thread_reports_an_unreachable_rod_at_the_next_read():
+def pid_alive(pid) -> bool:
+    """Process `pid` exists and is not a zombie (Linux /proc)."""
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, TypeError):
+        return False if pid is None else os.path.exists(f"/proc/{pid}")
+
+
+def renderer_alive(cam) -> bool:
+    return thread_alive(cam) if cam.render_in == "thread" else pid_alive(cam.render_pid)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice values and affinity are Linux's")
+def test_the_rendering_process_runs_below_the_loop_on_a_cpu_of_its_own():
+    """The rendering process (the default on a real clock) takes `render_priority` of the loop
+    thread's nice value, as the OS reports it for that process, and is kept on one CPU, the last the
+    loop's process may use (camera_sim_process.pin_renderer); the loop's thread keeps both its own."""
+    import os
+    import threading
+
+    from rodservo.clock import RealClock
+
+    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
+    cfg.camera.sim.preset = "webcam"
+    assert cfg.camera.sim.render_in == "process"
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    cpus = os.sched_getaffinity(0)
+    cam, clock, _ = camera_on(cfg, render=True, clock=RealClock())
+    cam.connect()
+    try:
+        pid = cam.render_pid
+        assert pid != os.getpid() and pid_alive(pid)
+        want = render_priority(mine, cam.render_nice)
+        assert cam.render_thread_nice == want == os.getpriority(os.PRIO_PROCESS, pid)
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
+        if len(cpus) >= 2:
+            assert os.sched_getaffinity(pid) == {max(cpus)}
+        assert os.sched_getaffinity(0) == cpus
+    finally:
+        cam.disconnect()
+    assert not pid_alive(pid)
+
+
+def test_a_rendering_process_that_dies_is_a_lost_camera_at_the_next_due_read():
+    """SIGKILL the rendering process: once a frame falls due that it did not deliver (and the newest
+    is too old to stand in), the read raises DriverError (source camera) naming it, which the loop
+    treats as a lost camera; it never waits on the dead process."""
+    import os
+    import signal
     import time
 
     from rodservo.clock import RealClock
     from rodservo.errors import DriverError
 
     cfg = sim_cfg(exposure_s=0.02, latency_s=0.05)
+    cfg.camera.sim.preset = "webcam"
+    cam, clock, _ = camera_on(cfg, render=True, clock=RealClock())
+    cam.connect()
+    try:
+        end = time.monotonic() + 10.0
+        while cam.read_latest() is None and time.monotonic() < end:
+            time.sleep(1 / 30.0)
+        os.kill(cam.render_pid, signal.SIGKILL)
+        worst, t_kill = 0.0, time.monotonic()
+        with pytest.raises(DriverError, match="rendering process died") as err:
+            while time.monotonic() - t_kill < 5.0:
+                w = time.monotonic()
+                cam.read_latest()
+                worst = max(worst, time.monotonic() - w)
+                time.sleep(1 / 30.0)
+        assert err.value.source == "camera"
+        assert time.monotonic() - t_kill <= cfg.camera.max_frame_age_s + 1.0
+        assert worst < 0.5  # a read never waits on the dead process
+    finally:
+        cam.disconnect()
+
+
+def test_the_rendering_process_leaves_by_itself_when_its_parent_dies(tmp_path):
+    """A parent killed (SIGKILL: no clean-up) leaves no renderer behind: it notices within its
+    bound (parent pid checked at least every 0.25 s) and exits."""
+    import subprocess
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import sys, time\n"
+        f"sys.path.insert(0, {str(ROOT / 'src')!r})\n"
+        "from rodservo.config import load_config\n"
+        "from rodservo.clock import RealClock\n"
+        "from rodservo.drivers.camera_sim import SimCamera\n"
+        "from rodservo.sim.world import SimWorld\n"
+        "import numpy as np\n"
+        "cfg = load_config(None)\n"
+        "r = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)\n"
+        "cam = SimCamera(cfg, SimWorld(cfg), lambda: r, RealClock(), render=True)\n"
+        "cam.connect()\n"
+        "print(cam.render_pid, flush=True)\n"
+        "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(parent.stdout.readline())
+        assert pid_alive(pid)
+        parent.kill()
+        parent.wait(5)
+        end = time.monotonic() + 5.0
+        while pid_alive(pid) and time.monotonic() < end:
+            time.sleep(0.02)
+        assert not pid_alive(pid), "the rendering process outlived its parent"
+    finally:
+        parent.kill()
+
+
+@pytest.mark.parametrize("render_in", ["process", "thread"])
+def test_the_renderer_reports_an_unreachable_rod_at_the_next_read(render_in):
+    import time
+
+    from rodservo.clock import RealClock
+    from rodservo.errors import DriverError
+
+    cfg = sim_cfg(exposure_s=0.02, latency_s=0.05, render_in=render_in)
     clock = RealClock()
     far = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
     far[0] -= 2.0  # the grippers 2 m further apart than the rod is long

@@ -422,6 +422,7 @@ class Loop:
                     self.stage_times[name].append(val)
                 self._starts.append(t0)
                 self._publish(rec, obs)
+                self.camera.cycle_done()  # (a camera with background work starts it now: off the compute)
                 if rec.refused:
                     self.fault_at = t0
                     raise Fault(f"the {self.robot.name or 'robot'} driver refused the command: {rec.refused}", "limits")

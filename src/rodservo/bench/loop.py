@@ -26,10 +26,11 @@ def add_arguments(p, seconds: float = 300.0, interval: float = 30.0):
     p.add_argument("--perception", choices=["image", "truth"], default="image",
                    help="centerline from rendered images (the full pipeline) or the simulator's truth")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
-    p.add_argument("--camera-thread", choices=["on", "off"], default="on",
-                   help="the simulated camera renders on a thread of its own as frames fall due (on, as a real "
-                        "camera's grabber) or on the loop's thread when read (off: to measure what the thread saves "
-                        "and what sharing the interpreter with it costs)")
+    p.add_argument("--camera-render", choices=["process", "thread", "loop"], default=None,
+                   help="where the simulated camera renders its frames: in a process of its own as they fall due "
+                        "(process, camera.sim.render_in's default), in a thread of the loop's process (thread: what "
+                        "sharing the interpreter costs) or on the loop's thread when read (loop: what rendering "
+                        "off the loop saves); default: camera.sim.render_in")
     from rodservo.viz import add_view_arguments
 
     add_view_arguments(p)
@@ -110,9 +111,14 @@ def run(args) -> int:
     viewer = sink_from_args(args, cfg, name="bench loop")
     try:
         s = build_session(cfg, RealClock())
-        if hasattr(s.camera, "threaded"):
-            s.camera.threaded = args.camera_thread == "on"
-        res = soak(s, args.seconds, args.interval, args.json, sinks=[viewer] if viewer else [])
+        if hasattr(s.camera, "threaded") and args.camera_render is not None:
+            s.camera.threaded = args.camera_render != "loop"
+            s.camera.render_in = args.camera_render if args.camera_render != "loop" else s.camera.render_in
+
+        def processes() -> dict:
+            pid = getattr(s.camera, "render_pid", None) if getattr(s.camera, "_proc", None) is not None else None
+            return {"renderer": pid} if pid else {}
+        res = soak(s, args.seconds, args.interval, args.json, sinks=[viewer] if viewer else [], processes=processes)
     finally:
         if viewer is not None:
             viewer.close()
@@ -189,12 +195,13 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
         a, b, c = _pc(vals)
         print(f"  {name:<14} p50 {a:6.3f} ms  p99 {b:6.3f} ms  max {c:7.3f} ms")
     render_s = getattr(s.camera, "render_s", None)
-    if render_s:  # the simulated camera's own thread (a real clock): not in the loop's compute
+    if render_s:  # the simulated camera's own process or thread (a real clock): not in the loop's compute
         a, b, c = _pc(render_s)
         ca, cb, cc = _pc(s.camera.render_cpu_s)
-        print(f"  rendering thread: {len(render_s)} frames, wall p50 {a:.2f} ms  p99 {b:.2f} ms  max {c:.2f} ms; "
+        where = "process" if getattr(s.camera, "render_in", "thread") == "process" else "thread"
+        print(f"  rendering {where}: {len(render_s)} frames, wall p50 {a:.2f} ms  p99 {b:.2f} ms  max {c:.2f} ms; "
               f"CPU p50 {ca:.2f} ms  p99 {cb:.2f} ms (off the loop's thread); "
-              f"{getattr(s.camera, 'loop_rendered', 0)} frames rendered by the loop's read (the thread late)")
+              f"{getattr(s.camera, 'loop_rendered', 0)} frames rendered by the loop's read (the {where} late)")
     stages = {k: np.asarray(v) for k, v in loop.stage_times.items()}
     if "camera" in stages and len(stages["camera"]) == len(loop.cycle_times):
         rest = np.asarray(loop.cycle_times) - stages["camera"]
@@ -215,6 +222,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
                        "outcome": res.outcome, "reason": res.reason,
                        "wake_lateness_ms": _pc(loop.wake_lateness), "p50_ms": p50, "p99_ms": p99, "max_ms": mx,
                        "stages": {k: _pc(v) for k, v in loop.stage_times.items()},
+                       "render_in": getattr(s.camera, "render_in", None) if render_s else None,
                        "render_thread_ms": _pc(render_s) if render_s else None,
                        "render_thread_cpu_ms": _pc(s.camera.render_cpu_s) if render_s else None}, fh, indent=1)
     return res

@@ -299,3 +299,8 @@ class Camera(ABC):
     @abstractmethod
     def disconnect(self) -> None:
         """Close the device. Safe to call more than once."""
+
+    def cycle_done(self) -> None:
+        """The loop has done this cycle's work (read → update → write) and will sleep until the next
+        one: a camera that does work of its own in the background (the simulated camera's renderer)
+        may start it now, off the loop's compute. Real cameras do nothing here."""

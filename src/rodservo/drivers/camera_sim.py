@@ -31,22 +31,24 @@ between them). The pose source is asked on the loop's thread only (in `read_late
 
 Where frames are rendered depends on the clock:
 
-* **a real clock** (`rodservo run`, `bench loop`): a thread of the camera's own renders each
+* **a real clock** (`rodservo run`, `bench loop`): a process of the camera's own
+  (``camera.sim.render_in`` ``process``, the default: `rodservo.drivers.camera_sim_process`) or a
+  thread (``thread``, for comparison) renders each
   frame as it falls due — as soon as the poses the loop has seen reach the end of its exposure
   — and keeps the newest few; `read_latest` only picks the newest one whose delivery time has
   come, so the loop's camera stage is the cost of taking a frame, as with a real camera's
   grabber thread. A frame whose rendering ends after its delivery time is delivered when it
   ends (never early); when the renderer falls behind it skips to the newest frame the poses
-  cover, as a camera drops frames. A frame that is due but not rendered yet (the thread
-  starved of CPU on a loaded machine) is replaced by the thread's newest one while that is
+  cover, as a camera drops frames. A frame that is due but not rendered yet (the renderer
+  starved of CPU on a loaded machine) is replaced by the renderer's newest one while that is
   at most ``camera.max_frame_age_s`` less one frame period old (a late frame, as from a busy
   camera: the loop still accepts it); older
   than that, the read renders the due frame itself, with a rod solver of its own (the
   renderer's caches are read-only once built; `loop_rendered` counts them), so a starved
-  thread never makes the loop hold on stale frames: it costs the loop the rendering, as on a
-  simulated clock.
-  `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time on the thread. The
-  thread runs at a lower priority than the loop's thread (`render_priority`: `render_nice` = 10
+  renderer never makes the loop hold on stale frames: it costs the loop the rendering, as on a
+  simulated clock. A rendering process that died is a lost camera (DriverError) at that read.
+  `render_s` / `render_cpu_s` hold each frame's rendering wall and CPU time in the renderer. It
+  runs at a lower priority than the loop's thread (`render_priority`: `render_nice` = 10
   nice levels lower, but not below nice 0 unless the loop is there: 0 beside a loop at
   ``loop.nice`` -10, 1 beside one at 0; Linux sets nice values per thread; elsewhere it keeps the
   loop's; `render_thread_nice` says what it got), so on a busy CPU the loop's cycle goes first and
@@ -61,11 +63,9 @@ Where frames are rendered depends on the clock:
   time. The ideal preset (no exposure, latency or phase) renders exactly today's frames at
   the loop's 30 Hz read instants.
 
-The thread, not a process: the renderer spends most of its time in OpenCV and numpy calls that
-release the GIL, and the loop's own stages likewise, so the two share the interpreter with
-little waiting (`python bench/render_cost.py --beside SECONDS` measures how much a rendering thread
-slows a loop-like workload beside it); a process would need the poses sent to it and every
-frame (0.9 MB) copied back.
+A process, not a thread, by default: a thread shares the interpreter's lock with the loop, and
+measured in the loop that doubled its centerline stage (camera_sim_process's docstring); the
+process costs the loop the copy of each frame (0.9 MB, the camera stage's p50 0.25 ms).
 """
 from __future__ import annotations
 
@@ -124,6 +124,11 @@ class SimCameraBlock(SimCameraConfig):
     """The simulated camera (driver `sim`): a pinhole camera above the table and how it renders the
     scene; the dry run's camera is the `webcam` preset unless the config says `ideal`."""
 
+    render_in: Literal["process", "thread"] = setting(
+        "process", doc="where a real clock's frames are rendered: 'process' (a rendering process of the camera's own: "
+                       "it has its own interpreter, so it never holds the loop's; the default) or 'thread' (a thread "
+                       "in the loop's process, as before; for comparison: `rodservo bench loop --camera-render`); "
+                       "a simulated clock renders on the loop's thread, deterministically, either way")
     preset: Literal["ideal", "webcam"] = setting(
         "webcam", doc="camera effects: 'webcam' (a Logitech C270-class USB webcam in lab light, see "
                       "rodservo/sim/webcam.py; the dry run's default) or 'ideal' (none: the exact renderer the "
@@ -172,6 +177,8 @@ class SimCamera(Camera):
         self._drawn: tuple = ()
         self.connected = False
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
+        self.render_in = getattr(self.style, "render_in", "process")  # (threaded) a process or a thread: module docstring
+        self._proc = None  # the rendering process (threaded, render_in 'process'): camera_sim_process.RenderProcess
         self._lock = threading.Lock()  # the history, the rendered frames and the error (threaded)
         self._loop_world: SimWorld | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
         self._loop_rng = np.random.default_rng(2)
@@ -191,6 +198,7 @@ class SimCamera(Camera):
         self.render_s = array.array("d")  # per rendered frame (threaded): wall time [s]
         self.render_cpu_s = array.array("d")  # ... and the rendering thread's CPU time [s]
         self.render_thread_nice: int | None = None  # the rendering thread's nice value (None: not set here, module docstring)
+        self.render_pid: int | None = None  # the rendering process (render_in 'process')
 
     # -- the camera's clock ------------------------------------------------------------
     def capture_interval(self, k: int) -> tuple[float, float]:
@@ -208,11 +216,15 @@ class SimCamera(Camera):
     # -- Camera ------------------------------------------------------------------------------
     def connect(self) -> None:
         self.disconnect()
+        process = self.threaded and self.render_in == "process"
         if self.threaded:
             if self.render and self.effects.image_effects:
                 self._webcam().background(0)  # the renderer's caches built now (then read-only, shared by both threads)
-            if self._loop_world is None:
+            if self._loop_world is None and not process:
                 self._loop_world = SimWorld(self.cfg)
+        if process:
+            self._start_process()
+            return
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
@@ -228,11 +240,78 @@ class SimCamera(Camera):
                                             daemon=True)
             self._thread.start()
 
+    def _start_process(self) -> None:
+        """Start the rendering process, wait until it is ready, then start the camera's clock (so no
+        frame falls due while it starts)."""
+        from rodservo.drivers.camera_sim_process import RenderProcess
+
+        pose = np.asarray(self.pose_source(), dtype=float)
+        try:
+            mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            nice = render_priority(mine, self.render_nice)
+        except (AttributeError, OSError):
+            nice = None
+        proc = RenderProcess(self.cfg, render=self.render, n_slots=self._ready.maxlen + 1, pose_len=pose.size,
+                             height=self.height, width=self.width, nice=nice)
+        try:
+            proc.wait_ready()
+        except BaseException:
+            proc.close()
+            raise
+        self._proc, self.render_pid, self.render_thread_nice = proc, proc.pid, proc.nice
+        self._frame = None
+        self._drawn = ()
+        self._ready.clear()
+        self._error = None
+        self.connected = True
+        now = self.clock.now()
+        self._t0 = now + self.effects.phase_s
+        self.history.add(now, pose)
+        proc.push_pose(now, pose)
+        proc.start_clock(self._t0)
+
+    def _read_from_process(self, now: float, pose: np.ndarray) -> Frame | None:
+        """`read_latest` with the rendering process (module docstring of camera_sim_process)."""
+        proc = self._proc
+        self.history.add(now, pose)  # for a frame this read renders itself
+        drawn = tuple(id(o) for o in self.occluders)
+        if drawn != self._drawn:
+            proc.set_occluders(self.occluders)
+            self._drawn = drawn
+        proc.push_pose(now, pose)
+        for f in proc.take(self._ready.maxlen):
+            if self._ready and f["index"] <= self._ready[-1].index:
+                continue  # rendered by a read meanwhile (the renderer was late): that frame stays the one served
+            self._ready.append(Frame(image=f["image"], timestamp=f["timestamp"], index=f["index"], truth=f["truth"],
+                                     meta={"pose": f["pose"], "exposure": f["exposure"],
+                                           "delivered": f["delivered"]}))
+            self.render_s.append(f["wall"])
+            self.render_cpu_s.append(f["cpu"])
+        error = proc.error()
+        if error is not None:
+            raise DriverError(error, "camera")
+        k = self.newest_delivered(now)
+        frame = next((f for f in reversed(self._ready) if f.index <= k), None)
+        late = k >= 0 and (frame is None or frame.index < k)
+        if late and frame is not None and now - frame.timestamp <= self.take_late_within_s:
+            return frame  # the renderer is a little behind (a busy CPU): its newest frame, still fresh enough
+        if late:  # due, and the renderer's newest is too old: dead, or starved of CPU
+            if not proc.alive():
+                raise DriverError(f"sim camera: the rendering process died (exit code {proc.exitcode})",
+                                  "camera")
+            frame = self._make_frame(k)  # rendered here, with this process's own solver
+            self.loop_rendered += 1
+            proc.note_loop_rendered(k)
+            self._ready.append(frame)
+        return frame
+
     def read_latest(self) -> Frame | None:
         if not self.connected:
             raise DriverError("sim camera: read before connect", "camera")
         now = self.clock.now()
         pose = self.pose_source()
+        if self._proc is not None:
+            return self._read_from_process(now, np.asarray(pose, dtype=float))
         if self._thread is not None:
             with self._lock:
                 self.history.add(now, pose)
@@ -263,8 +342,20 @@ class SimCamera(Camera):
             self._frame, self._drawn = self._make_frame(k), drawn  # occluders changed: the frame again, with them
         return self._frame
 
+    def cycle_done(self) -> None:
+        """The loop's cycle is done: the rendering process is woken now (if a frame's poses came with this
+        cycle's read), so that it renders while the loop sleeps rather than beside its compute. A caller
+        that never calls this (a script reading frames) has the renderer woken at each read instead."""
+        proc = self._proc
+        if proc is not None:
+            proc.defer_wake = True
+            proc.wake_if_due()
+
     def disconnect(self) -> None:
         self.connected = False
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            proc.close()
         thread, self._thread = self._thread, None
         if thread is not None:
             self._stop.set()
