@@ -301,3 +301,74 @@ def test_every_valid_centerline_is_audited_against_the_simulators_truth():
     assert obs.audit(truth + [WRONG_PX * 0.9, 0], truth) < WRONG_PX and obs.frames_valid_wrong == 0
     assert obs.audit(truth + [0, 4.0], truth) > WRONG_PX and obs.frames_valid_wrong == 1
     assert obs.audit(truth[::-1], truth) > WRONG_PX and obs.frames_valid_wrong == 2
+
+
+class _CyclicGarbage:
+    """A policy wrapper that leaves one reference cycle behind every step (garbage only the cyclic
+    collector frees) and notes whether the collector was switched on during the step."""
+
+    alive = 0
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.enabled_in_steps = set()
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def step(self, obs):
+        import gc
+
+        class Node:
+            def __init__(self):
+                _CyclicGarbage.alive += 1
+                self.me = self
+
+            def __del__(self):
+                _CyclicGarbage.alive -= 1
+        Node()
+        self.enabled_in_steps.add(gc.isenabled())
+        return self.inner.step(obs)
+
+
+@pytest.mark.parametrize("between", [True, False])
+def test_garbage_is_collected_between_cycles_not_in_them(between):
+    """`loop.gc_between_cycles` (the default): the cyclic collector is off during the cycles and runs
+    between them, so garbage made every cycle is still freed (at most ~10 s of it alive, the full
+    collection's period) and the collector is on again after the run; false: Python's own schedule."""
+    import gc
+
+    cfg = near_target_config()
+    cfg.loop.gc_between_cycles = between
+    loop, _ = make_loop(cfg)
+    loop.policy = policy = _CyclicGarbage(loop.policy)
+    _CyclicGarbage.alive = 0
+    assert gc.isenabled()
+    res = loop.run(max_seconds=40.0)
+    assert res.outcome in ("time_limit", "converged") and loop.cycles >= 60
+    assert policy.enabled_in_steps == {not between}
+    assert gc.isenabled()
+    made = loop.cycles
+    assert _CyclicGarbage.alive <= min(made, int(loop.gc_full_every_s * cfg.loop.rate_hz) + 2) or not between
+    gc.collect()
+    assert _CyclicGarbage.alive == 0
+
+
+def test_the_loop_wakes_the_rendering_process_after_its_cycle():
+    """On a real clock the loop tells the camera when its cycle's work is done (`cycle_done`): the
+    simulated camera's rendering process is then woken there, not at the read, and renders every
+    frame itself (the loop's read renders none but, at most, the very first)."""
+    cfg = near_target_config()
+    cfg.camera.sim.preset = "webcam"
+    cfg.perception.source = "image"
+    loop, s = make_loop(cfg, clock=RealClock())
+    cam = s.camera
+    assert cam.render_in == "process" and cam._proc is not None
+    try:
+        res = loop.run(max_seconds=3.0)
+        assert res.outcome in ("time_limit", "converged")
+        assert cam._proc.defer_wake
+        assert len(cam.render_s) >= 0.8 * loop.cycles and cam.loop_rendered <= 1
+    finally:
+        s.robot.disconnect()
+        cam.disconnect()

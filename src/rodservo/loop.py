@@ -398,6 +398,11 @@ class Loop:
         # it in ~80 ms, more than two cycles. Freezing it keeps the collector's pauses short.
         gc.collect()
         gc.freeze()
+        gc_between = bool(self.cfg.loop.gc_between_cycles)
+        gc_was_enabled = gc.isenabled()
+        if gc_between:
+            gc.disable()  # collected between cycles instead (`_collect_garbage`)
+        self._gc_full_at = self.clock.now() + self.gc_full_every_s
         t_start = self.t_start = self.clock.now()
         try:
             k = 0
@@ -422,7 +427,11 @@ class Loop:
                     self.stage_times[name].append(val)
                 self._starts.append(t0)
                 self._publish(rec, obs)
-                self.camera.cycle_done()  # (a camera with background work starts it now: off the compute)
+                cycle_done = getattr(self.camera, "cycle_done", None)  # (a camera with background work starts it
+                if cycle_done is not None:  # now, off the compute; a camera not derived from Camera may lack it)
+                    cycle_done()
+                if gc_between:
+                    self._collect_garbage(t_start + (k + 1) * self.dt)
                 if rec.refused:
                     self.fault_at = t0
                     raise Fault(f"the {self.robot.name or 'robot'} driver refused the command: {rec.refused}", "limits")
@@ -475,9 +484,26 @@ class Loop:
             self._final_event("stop", t=t_stop - t_start, confirmed=self.stop_confirmed, outcome=outcome,
                               reason=reason, stop_call_s=stop_call_s, measured=self.stop_record)
             gc.unfreeze()  # here, so an exception escaping the handlers above cannot skip it
+            if gc_between and gc_was_enabled:
+                gc.enable()
         summary = self.summary(outcome, reason, self.clock.now() - t_start)
         self._final_event("summary", **summary)
         return RunResult(outcome, reason, code, summary)
+
+    gc_full_every_s = 10.0  # `loop.gc_between_cycles`: a full collection this often, when a cycle leaves the time
+    gc_full_slack_s = 0.020  # ... this much before the next deadline (else at a later cycle)
+
+    def _collect_garbage(self, next_deadline: float) -> None:
+        """`loop.gc_between_cycles`: Python's cyclic collector between cycles, after the cycle's work
+        (the young generations every cycle: ~0.01 ms; everything every `gc_full_every_s` once a cycle
+        leaves `gc_full_slack_s`: ~5 ms after the freeze at the start), so that no collection falls
+        into a cycle's compute."""
+        now = self.clock.now()
+        if now >= self._gc_full_at and next_deadline - now >= self.gc_full_slack_s:
+            gc.collect()
+            self._gc_full_at = now + self.gc_full_every_s
+        else:
+            gc.collect(1)
 
     def _publish(self, rec: CycleRecord, obs) -> None:
         """Phase and target events, then the cycle's view to every sink."""

@@ -257,6 +257,11 @@ class LoopConfig:
                         doc="scheduling priority of the run's process and its driver workers (Unix nice value; "
                             "below 0 needs root or CAP_SYS_NICE: without it the run keeps the normal priority and the "
                             "status says so); a busy PC then does not starve the loop")
+    gc_between_cycles: bool = setting(True, doc="Python's cyclic garbage collector runs between cycles, after a cycle's "
+                                                "work (the young objects every cycle, all of them every 10 s when the "
+                                                "cycle leaves 20 ms), not when an allocation in a cycle's compute "
+                                                "triggers it (a collection there took 0.8-2 ms, some 3 % of cycles); "
+                                                "false: Python's own schedule")
 
 
 @dataclass

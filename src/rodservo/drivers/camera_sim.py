@@ -82,17 +82,14 @@ import numpy as np
 
 from rodservo.clock import Clock
 from rodservo.drivers.base import Camera, Frame
-from rodservo.errors import DriverError, RodUnreachable
-from rodservo.geometry import PoseHistory
+from rodservo.errors import DriverError
+from rodservo.drivers.camera_sim_frames import _DUE_FRAMES, PoseHistory, SimFrames  # noqa: F401
 from rodservo.config.fields import setting
 from rodservo.sim.camera import SimCameraConfig
 from rodservo.sim.world import SimWorld
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
-
-_DUE_FRAMES = 1e-6  # frames due within this fraction of a period count as due (float rounding)
-
 
 def render_priority(loop_nice: int, by: int) -> int:
     """The rendering thread's nice value beside a loop thread at `loop_nice`: `by` levels lower,
@@ -136,15 +133,12 @@ class SimCameraBlock(SimCameraConfig):
                       "value, a value overrides it")
 
 
-class SimCamera(Camera):
+class SimCamera(SimFrames, Camera):
     """Renders the simulated rod between the grippers' poses on its own clock (module docstring)."""
 
     name = "sim"
     config_cls = SimCameraBlock
     needs_pose_source = True
-    max_blur_samples = 8  # sub-exposure instants at most (the rod moving fast)
-    blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
-    min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
     render_nice = 10  # the rendering thread runs this many nice levels below the loop (`render_priority`): the loop first
 
     @classmethod
@@ -154,32 +148,15 @@ class SimCamera(Camera):
 
     def __init__(self, cfg: "Config", world: SimWorld, pose_source: Callable[[], np.ndarray], clock: Clock,
                  render: bool = True, rng: np.random.Generator | None = None, threaded: bool | None = None):
-        from rodservo.sim.camera import PinholeCamera
-
-        self.cfg = cfg
-        self.world = world
+        SimFrames.__init__(self, cfg, world, render=render, rng=rng)
         self.pose_source = pose_source
         self.clock = clock
-        self.width, self.height = cfg.camera.width, cfg.camera.height
-        self.style = cfg.camera.sim
-        self.camera = PinholeCamera(self.style, self.width, self.height)
-        self.effects = self.style.effects()
-        self.render = render
-        self.rng = rng or np.random.default_rng(1)  # the ideal renderer's noise (as before)
-        self.occluders: list = []
-        fx = self.effects
-        self.period = 1.0 / (cfg.camera.fps * (1.0 + fx.clock_error_ppm * 1e-6))
-        self.exposure, self.latency = fx.exposure_s, fx.latency_s
-        self.history = PoseHistory(keep_s=self.exposure + self.latency + 4 * self.period + 0.5)
-        self._renderer = None
-        self._t0: float | None = None
         self._frame: Frame | None = None
         self._drawn: tuple = ()
         self.connected = False
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
         self.render_in = getattr(self.style, "render_in", "process")  # (threaded) a process or a thread: module docstring
         self._proc = None  # the rendering process (threaded, render_in 'process'): camera_sim_process.RenderProcess
-        self._lock = threading.Lock()  # the history, the rendered frames and the error (threaded)
         self._loop_world: SimWorld | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
         self._loop_rng = np.random.default_rng(2)
         self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
@@ -199,32 +176,24 @@ class SimCamera(Camera):
         self.render_cpu_s = array.array("d")  # ... and the rendering thread's CPU time [s]
         self.render_thread_nice: int | None = None  # the rendering thread's nice value (None: not set here, module docstring)
         self.render_pid: int | None = None  # the rendering process (render_in 'process')
-
-    # -- the camera's clock ------------------------------------------------------------
-    def capture_interval(self, k: int) -> tuple[float, float]:
-        """(start, end) of frame k's exposure on the loop's clock."""
-        t = self._t0 + k * self.period
-        return t, t + self.exposure
-
-    def delivery_time(self, k: int) -> float:
-        return self.capture_interval(k)[1] + self.latency
-
-    def newest_delivered(self, now: float) -> int:
-        """Index of the newest frame delivered by `now` (−1: none yet)."""
-        return math.floor((now - self._t0 - self.exposure - self.latency) / self.period + _DUE_FRAMES)
+        self.render_fallback: str | None = None  # why a rendering process could not be set up (then: a thread)
 
     # -- Camera ------------------------------------------------------------------------------
     def connect(self) -> None:
         self.disconnect()
-        process = self.threaded and self.render_in == "process"
         if self.threaded:
             if self.render and self.effects.image_effects:
                 self._webcam().background(0)  # the renderer's caches built now (then read-only, shared by both threads)
-            if self._loop_world is None and not process:
-                self._loop_world = SimWorld(self.cfg)
-        if process:
-            self._start_process()
-            return
+        if self.threaded and self.render_in == "process":
+            from rodservo.drivers.camera_sim_process import RenderProcessUnavailable
+
+            try:
+                self._start_process()
+                return
+            except RenderProcessUnavailable as exc:  # no shared memory here (a file-size limit, no memfd): a thread
+                self.render_in, self.render_fallback = "thread", str(exc)
+        if self.threaded and self._loop_world is None:
+            self._loop_world = SimWorld(self.cfg)
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
@@ -402,84 +371,10 @@ class SimCamera(Camera):
             with self._lock:
                 self._error = DriverError(f"sim camera: rendering failed ({exc.__class__.__name__}: {exc})", "camera")
 
-    def _pose_at(self, t: float) -> np.ndarray:
-        with self._lock:
-            return self.history.at(t)
-
-    # -- one frame ------------------------------------------------------------------------
+    # -- one frame, on the calling thread ------------------------------------------------
     def _own(self):
         """(rod solver, noise generator) of the calling thread: the loop's read has its own when the
         rendering thread runs (no solver state shared between threads)."""
         if self._thread is not None and threading.current_thread() is not self._thread and self._loop_world is not None:
             return self._loop_world, self._loop_rng
         return self.world, self.rng
-
-    def _rod(self, r: np.ndarray) -> np.ndarray:
-        try:
-            return self._own()[0].rod_points(r)
-        except RodUnreachable as exc:
-            raise DriverError(f"sim camera: {exc}", "camera") from None
-
-    def _make_frame(self, k: int) -> Frame:
-        from rodservo.sim.camera import render_scene, true_centerline_px
-
-        t_start, t_end = self.capture_interval(k)
-        t_mid = t_start + 0.5 * self.exposure
-        r_mid = self._pose_at(t_mid)
-        blur = self.render and self.effects.blurs_motion
-        r_start = self._pose_at(t_start) if blur else None
-        r_end = self._pose_at(t_end) if blur else None
-        moving = blur and self._gripper_motion_px(r_start, r_end) >= self.min_motion_px
-        points_start = self._rod(r_start) if moving else None  # solved in time order (warm starts)
-        points = self._rod(r_mid)
-        points_end = self._rod(r_end) if moving else None
-        truth = true_centerline_px(self.camera, points, self.cfg.perception.n_points)
-        image = None
-        if self.render:
-            if not self.effects.image_effects:
-                world, rng = self._own()
-                image = render_scene(self.camera, self.style, points, world.marker_grippers(r_mid),
-                                     rng=rng, occluders=self.occluders or None)
-            else:
-                rods, poses = [points], [r_mid]
-                if moving:
-                    rods, poses = self._exposure_samples(points_start, points, points_end, r_start, r_mid, r_end)
-                image = self._webcam().render(rods, [self.world.marker_grippers(r) for r in poses], frame_index=k,
-                                              t=t_mid - self._t0, occluders=self.occluders or None)
-        meta = {"pose": r_mid, "exposure": (t_start, t_end), "delivered": self.delivery_time(k)}
-        return Frame(image=image, timestamp=t_mid, index=k, truth=truth, meta=meta)
-
-    def _exposure_samples(self, p0, p1, p2, r0, r1, r2):
-        """Rod points and poses at M instants spread evenly over the exposure (M odd, from the
-        fastest rod point's image motion), interpolated start → middle → end."""
-        uv0, uv2 = self.camera.project(p0), self.camera.project(p2)
-        motion_px = float(np.max(np.linalg.norm(uv2 - uv0, axis=1))) if len(p0) == len(p2) else 0.0
-        if motion_px < 0.5 * self.blur_step_px:
-            return [p1], [r1]
-        m = int(min(self.max_blur_samples, 1 + math.ceil(motion_px / self.blur_step_px)))
-        m += 1 - m % 2  # odd: the middle sample is mid-exposure
-        rods, poses = [], []
-        for f in np.linspace(0.0, 1.0, m):
-            if f <= 0.5:
-                a = 2.0 * f
-                rods.append((1 - a) * p0 + a * p1)
-                poses.append((1 - a) * r0 + a * r1)
-            else:
-                a = 2.0 * f - 1.0
-                rods.append((1 - a) * p1 + a * p2)
-                poses.append((1 - a) * r1 + a * r2)
-        return rods, poses
-
-    def _gripper_motion_px(self, r0: np.ndarray, r1: np.ndarray) -> float:
-        """Image motion of the grippers (and of points 0.1 m along their headings) from r0 to r1."""
-        def pts(r):
-            g = np.asarray(self.world.marker_grippers(r), float)
-            return np.concatenate([g[:, :2], g[:, :2] + 0.1 * np.stack([np.cos(g[:, 2]), np.sin(g[:, 2])], 1)])
-        return float(np.max(np.linalg.norm(self.camera.project(pts(r1)) - self.camera.project(pts(r0)), axis=1)))
-
-    def _webcam(self):
-        if self._renderer is None:
-            from rodservo.sim.webcam import WebcamRenderer
-
-            self._renderer = WebcamRenderer(self.camera, self.style)
-        return self._renderer

@@ -141,7 +141,7 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
            n_points: int, height: int, width: int, render: bool) -> None:
     import cv2
 
-    from rodservo.drivers.camera_sim import SimCamera
+    from rodservo.drivers.camera_sim_frames import SimFrames
     from rodservo.sim.world import SimWorld
 
     header, rows, metas, slots, occ = b.header, b.rows, b.metas, b.slots, b.occ
@@ -155,7 +155,7 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
     except OSError:
         header[H_NICE] = math.nan
     cv2.setNumThreads(1)  # the second core, not both
-    cam = SimCamera(cfg, SimWorld(cfg), lambda: None, None, render=render, threaded=False)
+    cam = SimFrames(cfg, SimWorld(cfg), render=render)
     if render and cam.effects.image_effects:
         cam._webcam().background(0)  # the caches built before the first frame
     header[H_PHASE] = READY
@@ -176,7 +176,6 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
             return
         time.sleep(0.005)
     cam._t0 = header[H_T0]
-    cam.connected = True
     seen_rows = 0
     occ_version = 0.0
 
@@ -235,6 +234,10 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
         k += 1
 
 
+class RenderProcessUnavailable(Exception):
+    """A rendering process cannot be set up here (SimCamera then renders in a thread)."""
+
+
 def pin_renderer(pid: int) -> int | None:
     """Keep the rendering process on one CPU, the last of those this process may use, when there
     are two or more (Linux); the CPU, or None. Woken by the loop, Linux would otherwise often run it
@@ -275,18 +278,29 @@ class RenderProcess:
                 "height": int(height), "width": int(width), "render": bool(render)}
         self.n_slots, self.pose_len, self.n_points = dims["n_slots"], dims["pose_len"], dims["n_points"]
         size = Blocks.size(**dims)
-        mem_fd = os.memfd_create("rodservo-sim-camera", os.MFD_CLOEXEC)
+        try:
+            mem_fd = os.memfd_create("rodservo-sim-camera", os.MFD_CLOEXEC)
+        except (AttributeError, OSError) as exc:  # not Linux
+            raise RenderProcessUnavailable(f"no anonymous shared memory here ({exc})") from None
         wake_r, self._wake_w = os.pipe()
         try:
-            os.ftruncate(mem_fd, size)
-            self._mm = mmap.mmap(mem_fd, size)
+            try:
+                os.ftruncate(mem_fd, size)
+                self._mm = mmap.mmap(mem_fd, size)
+            except OSError as exc:  # e.g. a file-size limit (RLIMIT_FSIZE) below its 5 MB
+                os.close(self._wake_w)
+                raise RenderProcessUnavailable(f"cannot size its {size / 1e6:.1f} MB of shared memory ({exc})") from None
             self.b = Blocks(self._mm, **dims)
             env = dict(os.environ)
             src = os.path.dirname(os.path.dirname(os.path.abspath(rodservo.__file__)))  # where this rodservo is
             env["PYTHONPATH"] = os.pathsep.join([src] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-            self.proc = subprocess.Popen([sys.executable, "-m", "rodservo.drivers.camera_sim_process"],
-                                         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env,
-                                         pass_fds=(mem_fd, wake_r), close_fds=True)
+            try:
+                self.proc = subprocess.Popen([sys.executable, "-m", "rodservo.drivers.camera_sim_process"],
+                                             stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env,
+                                             pass_fds=(mem_fd, wake_r), close_fds=True)
+            except OSError as exc:
+                os.close(self._wake_w)
+                raise RenderProcessUnavailable(f"cannot start it ({exc})") from None
             try:
                 pickle.dump(dict(dims, cfg=cfg, mem_fd=mem_fd, wake_fd=wake_r, parent_pid=os.getpid(), nice=nice),
                             self.proc.stdin)
