@@ -66,6 +66,8 @@ def main() -> int:
             workers = worker_pids()
             out = {f"worker {n}": pid for n, pid in zip(("left", "right"), workers)}
             out.update({f"fake {n}": f.proc.pid for n, f in fakes.items()})
+            if getattr(s.camera, "_proc", None) is not None:  # the simulated camera's rendering process
+                out["renderer"] = s.camera.render_pid
             return out
 
         res = soak(s, a.seconds, a.interval, a.json, processes=processes)

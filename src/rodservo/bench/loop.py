@@ -8,6 +8,7 @@ the whole run's figures per stage. `rodservo bench soak` is the same with 30 min
 """
 from __future__ import annotations
 
+import array
 import json
 import sys
 import time
@@ -130,6 +131,18 @@ def run(args) -> int:
     return 0
 
 
+def _rendering(camera) -> str:
+    """Where the simulated camera renders (a real clock), for the bench's first line."""
+    if not getattr(camera, "threaded", False):
+        return ", frames rendered on the loop's thread" if hasattr(camera, "threaded") else ""
+    proc = getattr(camera, "_proc", None)
+    if proc is not None:
+        cpu = f" on CPU {proc.cpu}" if proc.cpu is not None else ""
+        return f", frames rendered in a process of their own (pid {proc.pid}{cpu}, nice {camera.render_thread_nice})"
+    why = f" ({camera.render_fallback})" if getattr(camera, "render_fallback", None) else ""
+    return f", frames rendered in a thread{why}"
+
+
 def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes=None):
     """Run session `s`'s servo for `seconds` of real time, retargeting at every convergence; print
     figures every `interval` s (compute p50/p99/max, overruns, memory of this process and of
@@ -140,6 +153,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     rng = np.random.default_rng(cfg.target.seed)
     reports = []
     state = {"next_report": None, "last_index": 0, "targets": 0, "t0": None, "overruns": 0}
+    frame_ages = array.array("d")  # cycle start − the used frame's capture time, per cycle with a frame
 
     def memory() -> dict:
         mem = {"main": rss_mb()}
@@ -149,6 +163,8 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
 
     def on_cycle(loop, rec):
         now = time.monotonic()
+        if rec.frame_age == rec.frame_age:  # (NaN: no frame yet)
+            frame_ages.append(rec.frame_age)
         if state["t0"] is None:
             state["t0"] = now
             state["next_report"] = now + interval
@@ -178,7 +194,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
         loop = s.loop(on_cycle=on_cycle, sinks=list(sinks))
         print(f"bench loop: {seconds:g} s at {cfg.loop.rate_hz:g} Hz, {cfg.robot.driver} arms + {cfg.camera.driver} "
               f"camera (preset {cfg.camera.sim.preset}), perception {cfg.perception.source}, features "
-              f"{cfg.features.kind} p={s.features.p}" + (", viewer on" if sinks else ""), flush=True)
+              f"{cfg.features.kind} p={s.features.p}" + (", viewer on" if sinks else "") + _rendering(s.camera), flush=True)
         rss0 = rss_mb()
         res = loop.run(max_seconds=seconds)
     finally:
@@ -194,6 +210,10 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     for name, vals in loop.stage_times.items():
         a, b, c = _pc(vals)
         print(f"  {name:<14} p50 {a:6.3f} ms  p99 {b:6.3f} ms  max {c:7.3f} ms")
+    if frame_ages:
+        a, b, c = _pc(frame_ages)
+        print(f"  frame age (cycle start − capture, the camera's latency included) p50 {a:.1f} ms  p99 {b:.1f} ms  "
+              f"max {c:.1f} ms")
     render_s = getattr(s.camera, "render_s", None)
     if render_s:  # the simulated camera's own process or thread (a real clock): not in the loop's compute
         a, b, c = _pc(render_s)
@@ -222,6 +242,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
                        "outcome": res.outcome, "reason": res.reason,
                        "wake_lateness_ms": _pc(loop.wake_lateness), "p50_ms": p50, "p99_ms": p99, "max_ms": mx,
                        "stages": {k: _pc(v) for k, v in loop.stage_times.items()},
+                       "frame_age_ms": _pc(frame_ages) if frame_ages else None,
                        "render_in": getattr(s.camera, "render_in", None) if render_s else None,
                        "render_thread_ms": _pc(render_s) if render_s else None,
                        "render_thread_cpu_ms": _pc(s.camera.render_cpu_s) if render_s else None}, fh, indent=1)
