@@ -163,8 +163,9 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
 
     def on_cycle(loop, rec):
         now = time.monotonic()
-        if rec.frame_age == rec.frame_age:  # (NaN: no frame yet)
-            frame_ages.append(rec.frame_age)
+        age = rec.record.frame_age
+        if age == age:  # (NaN: no frame yet)
+            frame_ages.append(age)
         if state["t0"] is None:
             state["t0"] = now
             state["next_report"] = now + interval
