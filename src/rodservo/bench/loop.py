@@ -154,6 +154,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     reports = []
     state = {"next_report": None, "last_index": 0, "targets": 0, "t0": None, "overruns": 0}
     frame_ages = array.array("d")  # cycle start − the used frame's capture time, per cycle with a frame
+    centerline_by_start = {True: array.array("d"), False: array.array("d")}  # the stage's time, warm / cold starts
 
     def memory() -> dict:
         mem = {"main": rss_mb()}
@@ -166,6 +167,9 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
         age = rec.record.frame_age
         if age == age:  # (NaN: no frame yet)
             frame_ages.append(age)
+        stage = rec.record.stages.get("centerline")
+        if rec.centerline is not None and stage is not None:
+            centerline_by_start[bool(getattr(rec.centerline, "warm", False))].append(stage)
         if state["t0"] is None:
             state["t0"] = now
             state["next_report"] = now + interval
@@ -211,6 +215,16 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     for name, vals in loop.stage_times.items():
         a, b, c = _pc(vals)
         print(f"  {name:<14} p50 {a:6.3f} ms  p99 {b:6.3f} ms  max {c:7.3f} ms")
+    warm, cold = centerline_by_start[True], centerline_by_start[False]
+    if warm or cold:
+        line = "  centerline stage by start:"
+        for name, vals in (("warm", warm), ("cold", cold)):
+            if vals:
+                a, b, c = _pc(vals)
+                line += f" {name} {len(vals)} frames p50 {a:.2f} ms  p99 {b:.2f} ms  max {c:.2f} ms;"
+            else:
+                line += f" {name} 0 frames;"
+        print(line.rstrip(";"))
     if frame_ages:
         a, b, c = _pc(frame_ages)
         print(f"  frame age (cycle start − capture, the camera's latency included) p50 {a:.1f} ms  p99 {b:.1f} ms  "
@@ -244,6 +258,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
                        "wake_lateness_ms": _pc(loop.wake_lateness), "p50_ms": p50, "p99_ms": p99, "max_ms": mx,
                        "stages": {k: _pc(v) for k, v in loop.stage_times.items()},
                        "frame_age_ms": _pc(frame_ages) if frame_ages else None,
+                       "centerline_warm_ms": _pc(warm) if warm else None, "centerline_cold_frames": len(cold),
                        "render_in": getattr(s.camera, "render_in", None) if render_s else None,
                        "render_thread_ms": _pc(render_s) if render_s else None,
                        "render_thread_cpu_ms": _pc(s.camera.render_cpu_s) if render_s else None}, fh, indent=1)
