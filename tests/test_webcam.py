@@ -601,6 +601,9 @@ def test_the_rendering_process_runs_below_the_loop_on_a_cpu_of_its_own():
     try:
         pid = cam.render_pid
         assert pid != os.getpid() and pid_alive(pid)
+        from rodservo.drivers.camera_sim_process import H_LOOP_DONE
+
+        assert cam._proc.b.header[H_LOOP_DONE] == -1  # frame 0 is the renderer's to render (not "done by the loop")
         want = render_priority(mine, cam.render_nice)
         assert cam.render_thread_nice == want == os.getpriority(os.PRIO_PROCESS, pid)
         assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine

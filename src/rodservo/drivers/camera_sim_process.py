@@ -291,6 +291,8 @@ class RenderProcess:
                 os.close(self._wake_w)
                 raise RenderProcessUnavailable(f"cannot size its {size / 1e6:.1f} MB of shared memory ({exc})") from None
             self.b = Blocks(self._mm, **dims)
+            self.b.header[H_LOOP_DONE] = -1.0  # no frame rendered by the loop yet (the memory starts zeroed: frame 0)
+            self.b.header[H_WANT_T] = math.inf
             env = dict(os.environ)
             src = os.path.dirname(os.path.dirname(os.path.abspath(rodservo.__file__)))  # where this rodservo is
             env["PYTHONPATH"] = os.pathsep.join([src] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
