@@ -83,7 +83,7 @@ import numpy as np
 from rodservo.clock import Clock
 from rodservo.drivers.base import Camera, Frame
 from rodservo.errors import DriverError
-from rodservo.drivers.camera_sim_frames import _DUE_FRAMES, PoseHistory, SimFrames  # noqa: F401
+from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
 from rodservo.config.fields import setting
 from rodservo.sim.camera import SimCameraConfig
 from rodservo.sim.world import SimWorld
@@ -259,12 +259,8 @@ class SimCamera(SimFrames, Camera):
         error = proc.error()
         if error is not None:
             raise DriverError(error, "camera")
-        k = self.newest_delivered(now)
-        frame = next((f for f in reversed(self._ready) if f.index <= k), None)
-        late = k >= 0 and (frame is None or frame.index < k)
-        if late and frame is not None and now - frame.timestamp <= self.take_late_within_s:
-            return frame  # the renderer is a little behind (a busy CPU): its newest frame, still fresh enough
-        if late:  # due, and the renderer's newest is too old: dead, or starved of CPU
+        k, frame = self._served(now, tuple(self._ready))
+        if frame is None and k >= 0:  # due, and the renderer's newest is too old: dead, or starved of CPU
             if not proc.alive():
                 raise DriverError(f"sim camera: the rendering process died (exit code {proc.exitcode})",
                                   "camera")
@@ -273,6 +269,18 @@ class SimCamera(SimFrames, Camera):
             proc.note_loop_rendered(k)
             self._ready.append(frame)
         return frame
+
+    def _served(self, now: float, ready: tuple) -> tuple[int, Frame | None]:
+        """(k, frame): the newest delivered frame index and the ready frame a read serves for it —
+        frame k itself, or while frame k is not rendered yet the renderer's newest one if it is at
+        most `take_late_within_s` old (a busy CPU). (k ≥ 0, None): the read must render frame k;
+        (−1, None): none delivered yet."""
+        k = self.newest_delivered(now)
+        frame = next((f for f in reversed(ready) if f.index <= k), None)
+        late = k >= 0 and (frame is None or frame.index < k)
+        if late and (frame is None or now - frame.timestamp > self.take_late_within_s):
+            return k, None
+        return k, frame
 
     def read_latest(self) -> Frame | None:
         if not self.connected:
@@ -291,12 +299,8 @@ class SimCamera(SimFrames, Camera):
                 self._wake.set()
             if error is not None:
                 raise error
-            k = self.newest_delivered(now)
-            frame = next((f for f in reversed(ready) if f.index <= k), None)
-            late = k >= 0 and (frame is None or frame.index < k)
-            if late and frame is not None and now - frame.timestamp <= self.take_late_within_s:
-                return frame  # the thread is a little behind (a busy CPU): its newest frame, still fresh enough
-            if late:  # due, and the thread's newest is too old (it starved of CPU): rendered here, with the loop's own solver
+            k, frame = self._served(now, ready)
+            if frame is None and k >= 0:  # due, and the thread's newest is too old (it starved of CPU): rendered here, with the loop's own solver
                 frame = self._make_frame(k)
                 self.loop_rendered += 1
                 with self._lock:
@@ -351,7 +355,7 @@ class SimCamera(SimFrames, Camera):
                         self._wake.wait(0.25)
                     continue
                 # behind (a slow frame, a loaded CPU): the newest frame the poses cover, as a camera drops frames
-                k = max(k, math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES))
+                k = max(k, self.newest_covered(seen))
                 with self._lock:
                     done = max((f.index for f in self._ready), default=-1)
                 if done >= k:  # the loop's read rendered it (this thread was late)

@@ -67,6 +67,11 @@ class SimFrames:
         """Index of the newest frame delivered by `now` (−1: none yet)."""
         return math.floor((now - self._t0 - self.exposure - self.latency) / self.period + _DUE_FRAMES)
 
+    def newest_covered(self, seen: float) -> int:
+        """Index of the newest frame whose exposure has ended by `seen` (the newest pose time a
+        renderer has): where a renderer that fell behind skips to, as a camera drops frames."""
+        return math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES)
+
     def _pose_at(self, t: float) -> np.ndarray:
         with self._lock:
             return self.history.at(t)

@@ -208,7 +208,7 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
                 sleep(0.25)
             continue
         # behind (a slow frame, a loaded CPU): the newest frame the poses cover, as a camera drops frames
-        k = max(k, math.floor((seen - cam._t0 - cam.exposure) / cam.period + 1e-6))
+        k = max(k, cam.newest_covered(seen))
         done = int(header[H_LOOP_DONE])
         if done >= k:  # the loop's read rendered it (this process was late)
             k = done + 1
