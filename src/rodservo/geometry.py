@@ -18,7 +18,22 @@ def polyline_length(points: np.ndarray) -> float:
     p = np.asarray(points, dtype=float)
     if len(p) < 2:
         return 0.0
-    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+    d = p[1:] - p[:-1]
+    return float(np.hypot(d[:, 0], d[:, 1]).sum())
+
+
+_STEPS: dict[int, np.ndarray] = {}
+
+
+def _steps(n: int) -> np.ndarray:
+    """0, 1, …, n − 1 as floats (cached, read-only): `np.linspace(0, L, n)` is this × L / (n − 1), L last."""
+    u = _STEPS.get(n)
+    if u is None:
+        u = np.arange(n, dtype=float)
+        u.flags.writeable = False
+        if len(_STEPS) < 64:
+            _STEPS[n] = u
+    return u
 
 
 def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
@@ -28,12 +43,19 @@ def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
         raise ValueError("resample_polyline: empty polyline")
     if len(p) == 1:
         return np.repeat(p, n, axis=0)
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    d = p[1:] - p[:-1]
+    s = np.empty(len(p))
+    s[0] = 0.0
+    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=s[1:])
     if s[-1] <= 0:
         return np.repeat(p[:1], n, axis=0)
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], axis=1)
+    t = _steps(n) * (s[-1] / (n - 1)) if n > 1 else np.zeros(n)  # (= np.linspace(0, s[-1], n), cheaper)
+    if n > 1:
+        t[-1] = s[-1]
+    out = np.empty((n, 2))
+    out[:, 0] = np.interp(t, s, p[:, 0])
+    out[:, 1] = np.interp(t, s, p[:, 1])
+    return out
 
 
 def base_to_world(base_pose, pose) -> np.ndarray:

@@ -127,27 +127,34 @@ def mask_points(mask: np.ndarray, offset=(0, 0)) -> np.ndarray:
     return pts
 
 
-def _pool(pts: np.ndarray, max_samples: int) -> tuple[np.ndarray, np.ndarray | None]:
+def _pool(pts: np.ndarray, max_samples: int, columns=None) -> tuple[np.ndarray, np.ndarray | None]:
     """Pool pixels into f×f blocks so that about `max_samples` remain: (block centroids,
     pixel counts). Exact first moments, no aliasing (a raster-order stride biases the
-    centroids of a diagonal rod by ~1 px); f = 1 returns the pixels themselves."""
+    centroids of a diagonal rod by ~1 px); f = 1 returns the pixels themselves. `columns`: the
+    points' u and v as contiguous arrays, when the caller has them."""
     m = len(pts)
     f = int(np.ceil(np.sqrt(m / max(1, max_samples))))
     if f <= 1:
         return pts, None
-    u = pts[:, 0].astype(np.int64)
-    v = pts[:, 1].astype(np.int64)
-    u0, v0 = u.min(), v.min()
-    bu, bv = (u - u0) // f, (v - v0) // f
-    nb = int(bu.max()) + 1
-    key = bv * nb + bu
-    size = int(key.max()) + 1
-    cnt = np.bincount(key, minlength=size)
-    su = np.bincount(key, pts[:, 0], minlength=size)
-    sv = np.bincount(key, pts[:, 1], minlength=size)
-    nz = np.flatnonzero(cnt)
-    c = cnt[nz].astype(np.float64)
-    return np.stack([su[nz] / c, sv[nz] / c], axis=1).astype(np.float32), c.astype(np.float32)
+    pu, pv = columns if columns is not None else (pts[:, 0], pts[:, 1])
+    u = pu.astype(np.intp)
+    v = pv.astype(np.intp)
+    u -= u.min()
+    v -= v.min()
+    u //= f
+    v //= f
+    key = v * (int(u.max()) + 1)
+    key += u
+    cnt = np.bincount(key)
+    su = np.bincount(key, pu)
+    sv = np.bincount(key, pv)
+    nz = cnt > 0
+    c = cnt[nz].astype(np.float32)
+    out = np.empty((len(c), 2), np.float32)
+    out[:, 0] = su[nz]
+    out[:, 1] = sv[nz]
+    out /= c[:, None]
+    return out, c
 
 
 def _line_init(pts: np.ndarray, n: int) -> np.ndarray:
@@ -222,12 +229,17 @@ def _resample_smooth(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None = None,
-               hidden: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               hidden: np.ndarray | None = None, d2_first: np.ndarray | None = None,
+               pp: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Batch SOM iterations (float32) on samples P with optional weights; returns (nodes
     float64, per-node weight won, last squared distances M×N). `hidden` (N bool): nodes that
-    win no samples and follow their visible neighbours (`_fill_hidden`) — an occluded stretch."""
+    win no samples and follow their visible neighbours (`_fill_hidden`) — an occluded stretch.
+    `d2_first`: the squared distances to the nodes `W` as given (`_sq_dist`), when the caller has
+    them already (not modified); `pp`: |p|² per sample (float32)."""
     n = len(W)
     Pf = np.ascontiguousarray(P, dtype=np.float32)
+    if pp is None:
+        pp = np.einsum("ij,ij->i", Pf, Pf)
     W0 = np.asarray(W, dtype=np.float64)
     W = np.asarray(W, dtype=np.float32).copy()
     if weights is None:
@@ -235,56 +247,77 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
     else:
         px, py = Pf[:, 0] * weights, Pf[:, 1] * weights
     cnt = np.zeros(n)
+    sums = np.empty((n, 2))
     d2 = None
-    for sigma in sigmas:
-        d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
+    for i, sigma in enumerate(sigmas):
+        d2 = d2_first if (i == 0 and d2_first is not None) else _sq_dist(Pf, W, pp)
         if hidden is not None:
+            d2 = d2.copy() if d2 is d2_first else d2
             d2[:, hidden] = np.inf  # (d2 is recomputed for the final nodes below)
         win = d2.argmin(axis=1)
         cnt = np.bincount(win, weights, minlength=n).astype(np.float64)
-        sums = np.stack([np.bincount(win, px, minlength=n), np.bincount(win, py, minlength=n)], axis=1)
+        sums[:, 0] = np.bincount(win, px, minlength=n)
+        sums[:, 1] = np.bincount(win, py, minlength=n)
         if sigma > 0.05:
             H = _neighbourhood(n, sigma)
-            sums = H @ sums
+            num = H @ sums
             den = H @ cnt
         else:
-            den = cnt
+            num, den = sums, cnt
         ok = den > 1e-9
         if hidden is not None:
             ok &= ~hidden
-        W[ok] = (sums[ok] / den[ok, None]).astype(np.float32)
+        if ok.all():
+            W[:] = num / den[:, None]
+        else:
+            W[ok] = (num[ok] / den[ok, None]).astype(np.float32)
         if hidden is not None:
             W = _fill_hidden(W, W0, hidden).astype(np.float32)
-    if hidden is not None:  # distances to the final nodes
-        d2 = (W * W).sum(1)[None, :] - 2.0 * (Pf @ W.T)
-    d2 = d2 + np.einsum("ij,ij->i", Pf, Pf)[:, None]
+    if hidden is not None or d2 is None:  # distances to the final nodes
+        d2 = _sq_dist(Pf, W, pp)
     return W.astype(np.float64), cnt, d2
 
 
-def _extend_end(W: np.ndarray, full: tuple[np.ndarray, np.ndarray], end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
+def _sq_dist(Pf: np.ndarray, W: np.ndarray, pp: np.ndarray) -> np.ndarray:
+    """(M, N) float32 squared distances |p_i − w_j|² = |p_i|² − 2 p_i·w_j + |w_j|², `pp` = |p_i|²
+    (float32; within ~0.03 px² of the exact value for image coordinates)."""
+    Wf = np.asarray(W, np.float32)
+    d2 = Pf @ (Wf.T * np.float32(-2.0))
+    d2 += np.einsum("ij,ij->i", Wf, Wf)[None, :]
+    d2 += pp[:, None]
+    return d2
+
+
+def _extend_end(W: np.ndarray, full: tuple, end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
     """Move node `end` along the end tangent to the mask's extent there, minus `inset`, and
     sideways onto the middle of the mask pixels at the tip (the end of a curved rod leaves
-    the tangent line)."""
+    the tangent line). `full` = (u, v) of the mask pixels, and optionally True when they are in
+    raster order (v ascending, as `mask_points` gives them: only the rows near the end are read)."""
     t = W[end] - W[inward]
-    norm = np.hypot(t[0], t[1])
+    norm = float(np.hypot(t[0], t[1]))
     if norm < 1e-9:
         return W[end]
     t = t / norm
     nrm = np.array([-t[1], t[0]], np.float32)
     reach = 2.0 * norm + 4.0 * half_width + 4.0  # the end cell and the cap lie within this radius
-    fx, fy = full
-    dx, dy = fx - np.float32(W[end, 0]), fy - np.float32(W[end, 1])
+    fx, fy = full[0], full[1]
+    ex, ey = np.float32(W[end, 0]), np.float32(W[end, 1])
+    if len(full) > 2 and full[2]:
+        lo, hi = np.searchsorted(fy, (ey - np.float32(reach), ey + np.float32(reach)), side="left")
+        fx, fy = fx[lo:hi], fy[lo:hi]
+    dx, dy = fx - ex, fy - ey
     keep = (dx * dx + dy * dy) < reach * reach
     dx, dy = dx[keep], dy[keep]
     along = dx * np.float32(t[0]) + dy * np.float32(t[1])
     across = dx * nrm[0] + dy * nrm[1]
     sel = (along > -norm) & (np.abs(across) < 2.0 * half_width + 2.0)
-    if not np.any(sel):
+    if not sel.any():
         return W[end]
     a_sel = along[sel]
     ext = float(a_sel.max())
     tip = (a_sel > ext - 2.0 * half_width) & (a_sel > 0.0)
-    side = float(across[sel][tip].mean()) if np.any(tip) else 0.0
+    n_tip = int(np.count_nonzero(tip))
+    side = float(across[sel][tip].sum(dtype=np.float64)) / n_tip if n_tip else 0.0
     return W[end] + max(ext - inset, 0.0) * t + side * nrm
 
 
@@ -306,8 +339,9 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     if len(full) < 4:
         raise ValueError(f"som_fit: {len(full)} mask pixels; at least 4 are needed")
     n = int(n_nodes or n_points)
-    P, wts = _pool(full, max_samples)
-    fxy = (np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1]))
+    fu, fv = np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1])
+    fxy = (fu, fv, bool(fv[0] <= fv[-1] and (fv[1:] >= fv[:-1]).all()))  # raster order (`_extend_end`)
+    P, wts = _pool(full, max_samples, (fu, fv))
     if init is not None:
         W0 = np.asarray(init, dtype=np.float64)
         if len(W0) != n:
@@ -335,17 +369,20 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     area = len(full)
     hidden = None
     radius = 0.0
+    Pf = np.ascontiguousarray(P, dtype=np.float32)
+    pp = np.einsum("ij,ij->i", Pf, Pf)
+    d2_first = None
     if occlusion:
         hw0 = expected_half_width or 0.5 * area / max(polyline_length(W0), 1.0)
         radius = float(support_radius if support_radius is not None else hw0 + 4.0)
-        Pf = P.astype(np.float64)
-        g0 = ((W0 * W0).sum(1)[None, :] - 2.0 * (Pf @ W0.T) + (Pf * Pf).sum(1)[:, None]).min(axis=0)
+        d2_first = _sq_dist(Pf, W0, pp)
+        g0 = d2_first.min(axis=0)
         hidden = g0 > radius * radius
         if hidden.sum() > n - 2:  # (almost) nothing of the previous chain is visible: plain fit
             hidden = None
         elif not hidden.any():
             hidden = None
-    W, cnt, d2 = _batch_som(P, W0, sig, wts, hidden)
+    W, cnt, d2 = _batch_som(Pf, W0, sig, wts, hidden, d2_first=d2_first, pp=pp)
     node_gap = np.sqrt(np.maximum(d2.min(axis=0), 0.0))
     raw_len = polyline_length(W)
     spacing = raw_len / max(1, n - 1)
@@ -371,10 +408,9 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     support, psup = 1.0, None
     if len(chain) >= 2:  # a chain point is seen when it lies on the mask (a pooled sample near it)
         seen_r = 0.5 * half_width + 2.5
-        Pf = P.astype(np.float64)
-        gc = ((chain * chain).sum(1)[None, :] - 2.0 * (Pf @ chain.T) + (Pf * Pf).sum(1)[:, None]).min(axis=0)
+        gc = _sq_dist(Pf, chain, pp).min(axis=0)
         psup = gc <= seen_r * seen_r
-        support = float(psup.mean())
+        support = np.count_nonzero(psup) / len(psup)
     return SOMFit(points=chain, nodes=W, counts=cnt, node_gap=node_gap, area=area,
                   half_width=float(half_width), iterations=len(sig), hidden=hidden, support=support,
                   point_support=psup, support_radius=radius)
@@ -481,7 +517,7 @@ def mask_outside_chain(mask: np.ndarray, offset, chain: np.ndarray, radius: floa
 def _margin(x: float) -> float:
     """Score of a check at `x` = value / bound (valid: x <= 1): 1 up to half the bound, then
     falling linearly to 0.5 at the bound."""
-    return float(np.clip(1.5 - max(x, 0.5), 0.5, 1.0))
+    return min(max(1.5 - max(float(x), 0.5), 0.5), 1.0)
 
 
 def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_half_width: float | None = None,
@@ -579,12 +615,13 @@ def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_ha
                 return False, (f"rod width {w[k]:.1f} px at node {k} vs {ref:.1f} px {what} "
                                "(rod beside or over itself, or not the rod)"), 0.0
     if previous is not None and len(previous) == len(pts):
-        jump = float(np.mean(np.linalg.norm(pts - previous, axis=1)))
+        d = pts - previous
+        jump = float(np.hypot(d[:, 0], d[:, 1]).sum()) / len(d)
         if jump > max_jump_px:
             return False, f"jump: points moved {jump:.1f} px on average since the last valid frame (max {max_jump_px:.0f})", 0.0
         scores.append(_margin(jump / max_jump_px))
-    support = float(np.clip(fit.support, 0.0, 1.0))
-    return True, "", float(np.clip(support * min(scores), 0.0, 1.0))
+    support = min(max(float(fit.support), 0.0), 1.0)
+    return True, "", min(max(support * min(scores), 0.0), 1.0)
 
 
 # --------------------------------------------------------------------------------------------

@@ -160,7 +160,11 @@ class ImagePipeline:
             u1, v1 = min(w, int(mu + half) + 1), min(h, int(mv + half) + 1)
             if u1 - u0 < 4 * s or v1 - v0 < 4 * s:
                 return None
-            small = np.ascontiguousarray(image[v0:v1:s, u0:u1:s])  # (= the whole image's INTER_NEAREST shrink)
+            if s == 1:
+                small = image[v0:v1, u0:u1]
+            else:  # (u0, v0 on the grid of s: the same pixels as the whole image's INTER_NEAREST shrink)
+                nu, nv = (u1 - u0) // s, (v1 - v0) // s
+                small = cv2.resize(image[v0:v0 + nv * s, u0:u0 + nu * s], (nu, nv), interpolation=cv2.INTER_NEAREST)
             hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
             m = marker_mask(hsv, c.marker_hsv_low, c.marker_hsv_high, c.marker_hue_wrap, c.marker_value_min_rel,
                             c.background_kernel_px / s, min_area)
@@ -593,7 +597,7 @@ class ImagePipeline:
                            f"{v.max_gap_px:g} px; max {v.max_outside_fraction * 100:.0f}%): the mask holds more than "
                            "the rod (a shadow edge, another object) or the chain missed part of it"), 0.0
         if v.max_outside_fraction > 0:  # one more of the checks' margins (confidence = support × the smallest)
-            conf = min(conf, float(np.clip(fit.support, 0.0, 1.0)) * _margin(frac / v.max_outside_fraction))
+            conf = min(conf, min(max(float(fit.support), 0.0), 1.0) * _margin(frac / v.max_outside_fraction))
         return True, "", conf
 
     @staticmethod

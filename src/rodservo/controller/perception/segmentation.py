@@ -50,9 +50,11 @@ def channel_image(bgr: np.ndarray, name: str) -> np.ndarray:
         # max / min over each pixel's B, G, R: a 1×3 dilation / erosion of the H × 3W array, read
         # at the G columns (3× faster than splitting the channels)
         h, w = bgr.shape[:2]
-        flat = np.ascontiguousarray(bgr).reshape(h, 3 * w)
+        if bgr.strides[1:] != (3, 1):
+            bgr = np.ascontiguousarray(bgr)
+        flat = bgr.reshape(h, 3 * w)  # (a view, also of a crop: its rows need not be contiguous)
         op = cv2.dilate if name == "value" else cv2.erode
-        return np.ascontiguousarray(op(flat, _ROW3)[:, 1::3])
+        return cv2.extractChannel(op(flat, _ROW3).reshape(h, w, 3), 1)
     raise ValueError(f"unknown channel {name!r}; one of {', '.join(CHANNELS)}")
 
 
@@ -72,13 +74,26 @@ def table_background(ch: np.ndarray, kernel_px: float, dark_rod: bool = True, sc
     shrink = s > 1 and min(h, w) >= 4 * s
     small = cv2.resize(ch, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA) if shrink else ch
     k = max(3, int(round(kernel_px / (s if shrink else 1))) | 1)
-    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+    kernel = _square(k)
     nearby = cv2.dilate(small, kernel) if dark_rod else cv2.erode(small, kernel)
     bg = cv2.erode(nearby, kernel) if dark_rod else cv2.dilate(nearby, kernel)
     if shrink:
         bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
         nearby = cv2.resize(nearby, (w, h), interpolation=cv2.INTER_LINEAR) if with_nearby else None
     return (bg, nearby) if with_nearby else bg
+
+
+_SQUARES: dict[int, np.ndarray] = {}
+
+
+def _square(k: int) -> np.ndarray:
+    """The k×k rectangular structuring element (cached)."""
+    el = _SQUARES.get(k)
+    if el is None:
+        el = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+        if len(_SQUARES) < 64:
+            _SQUARES[k] = el
+    return el
 
 
 def ratio_threshold(contrast: float) -> float:
@@ -141,23 +156,30 @@ def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float,
     saturation and value within the bounds, and value ≥ `value_min_rel` × the table's value
     around it (`table_background` of the value channel with `kernel_px`, computed around each
     candidate piece of at least `min_area` pixels only; smaller pieces are left out)."""
-    lo, hi = np.array(low, np.uint8), np.array(high, np.uint8)
+    lo, hi = tuple(int(x) for x in low), tuple(int(x) for x in high)
     m = cv2.inRange(hsv, lo, hi)
     if hue_wrap < 180:
-        lo2 = np.array([hue_wrap, lo[1], lo[2]], np.uint8)
-        hi2 = np.array([180, hi[1], hi[2]], np.uint8)
-        m = cv2.bitwise_or(m, cv2.inRange(hsv, lo2, hi2))
+        m = cv2.bitwise_or(m, cv2.inRange(hsv, (int(hue_wrap), lo[1], lo[2]), (180, hi[1], hi[2])))
     if value_min_rel <= 0:
         return m
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    out = np.zeros_like(m)
     v = hsv[:, :, 2]
     h, w = m.shape
     g = int(np.ceil(kernel_px)) + 2  # the closing at a pixel depends on the pixels within ~kernel_px
+    boxes = []
     for cnt in contours:
         x, y, bw, bh = cv2.boundingRect(cnt)
-        if bw * bh < min_area:
-            continue
+        if bw * bh >= min_area:
+            boxes.append((x, y, bw, bh))
+    if len(boxes) == 1 and len(contours) == 1:  # (the usual window about one marker) in place: nothing
+        x, y, bw, bh = boxes[0]                 # of m lies outside the one piece's box
+        x0, y0, x1, y1 = max(0, x - g), max(0, y - g), min(w, x + bw + g), min(h, y + bh + g)
+        vb = np.ascontiguousarray(v[y0:y1, x0:x1])
+        sub = m[y0:y1, x0:x1]
+        cv2.bitwise_and(sub, _beyond(vb, table_background(vb, kernel_px, True, 1), value_min_rel, dark=False), dst=sub)
+        return m
+    out = np.zeros_like(m)
+    for x, y, bw, bh in boxes:
         x0, y0, x1, y1 = max(0, x - g), max(0, y - g), min(w, x + bw + g), min(h, y + bh + g)
         vb = np.ascontiguousarray(v[y0:y1, x0:x1])
         bright = _beyond(vb, table_background(vb, kernel_px, True, 1), value_min_rel, dark=False)
