@@ -25,6 +25,7 @@ sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 from rodservo.bench.loop import soak, worker_pids  # noqa: E402
 from rodservo.clock import RealClock  # noqa: E402
 from rodservo.commands.common import load_with_overrides  # noqa: E402
+from rodservo.loop import raise_priority  # noqa: E402
 from rodservo.session import build_session  # noqa: E402
 from rodservo.testing.fake_ur import FakeURProcess, tool_down_pose  # noqa: E402
 
@@ -61,7 +62,9 @@ def main() -> int:
             x, y, th = arm.start_pose
             fakes[arm.name] = FakeURProcess(hosts[arm.name], tool_down_pose(x, y, th, z=0.2),
                                             record=tmp / f"fake_{arm.name}.jsonl", max_lifetime=a.seconds + 600)
+        priority = raise_priority(cfg.loop.nice)  # as `rodservo run` does, before the driver's workers start
         s = build_session(cfg, RealClock())
+
         def processes():
             workers = worker_pids()
             out = {f"worker {n}": pid for n, pid in zip(("left", "right"), workers)}
@@ -70,7 +73,7 @@ def main() -> int:
                 out["renderer"] = s.camera.render_pid
             return out
 
-        res = soak(s, a.seconds, a.interval, a.json, processes=processes)
+        res = soak(s, a.seconds, a.interval, a.json, processes=processes, priority=priority)
     finally:
         for f in fakes.values():
             f.stop()

@@ -1,5 +1,6 @@
 """The servo loop in simulation (simulated clock): phases, convergence, holds, faults, schedule."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -372,3 +373,51 @@ def test_the_loop_wakes_the_rendering_process_after_its_cycle():
     finally:
         s.robot.disconnect()
         cam.disconnect()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="CPU affinity needs Linux and two or more CPUs")
+def test_the_loop_keeps_off_the_rendering_process_cpu_while_it_runs():
+    """The rendering process is pinned to the background CPU (`rodservo.cpus`); while the loop runs,
+    its thread may use every other CPU it had but not that one, and it has all of them back after
+    the run, also when the run ends on an exception."""
+    from rodservo.cpus import background_cpu
+
+    before = os.sched_getaffinity(0)
+    bg = max(before)
+
+    class Spy:
+        def __init__(self, inner, seen, fail_at=None):
+            self.inner, self.seen, self.fail_at = inner, seen, fail_at
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def step(self, obs):
+            self.seen.append(os.sched_getaffinity(0))
+            if self.fail_at is not None and len(self.seen) >= self.fail_at:
+                raise RuntimeError("policy bug")
+            return self.inner.step(obs)
+
+    for fail_at in (None, 3):
+        cfg = near_target_config()
+        cfg.camera.sim.preset = "webcam"
+        cfg.perception.source = "image"
+        loop, s = make_loop(cfg, clock=RealClock())
+        cam = s.camera
+        seen: list = []
+        try:
+            assert cam.render_on_cpu == background_cpu() == bg
+            assert os.sched_getaffinity(cam.render_pid) == {bg}
+            assert loop.background_cpus() == {bg}
+            loop.policy = Spy(loop.policy, seen, fail_at)
+            res = loop.run(max_seconds=1.0)
+            if fail_at is None:
+                assert res.outcome in ("time_limit", "converged") and seen
+            else:
+                assert res.outcome == "fault" and "policy bug" in res.reason and len(seen) == fail_at
+            assert all(m == before - {bg} for m in seen), seen[:3]
+            assert os.sched_getaffinity(0) == before
+        finally:
+            s.robot.disconnect()
+            cam.disconnect()

@@ -352,6 +352,34 @@ def test_sink_never_blocks_the_caller_and_drops_when_full(tmp_path):
 
 
 @needs_rerun
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2
+                    or not sys.platform.startswith("linux"), reason="CPU affinity needs Linux and two or more CPUs")
+def test_the_viewer_process_and_its_sender_run_on_the_background_cpu(tmp_path):
+    """Every thread of the viewer process (Rerun's included) and the sender thread here are pinned to
+    `rodservo.cpus.background_cpu`, which the loop keeps off; the calling thread keeps its CPUs."""
+    from rodservo.cpus import background_cpu
+
+    before = os.sched_getaffinity(0)
+    sink = _file_sink(tmp_path / "cpu.rrd")
+    try:
+        bg = background_cpu()
+        assert sink.background_cpu == bg == max(before)
+        for v in _views(4):
+            sink.on_cycle(v)
+        end = time.monotonic() + 10.0
+        while sink.sent < 4 and time.monotonic() < end:
+            time.sleep(0.02)
+        assert sink.sent == 4
+        tasks = os.listdir(f"/proc/{sink.proc.pid}/task")
+        assert len(tasks) >= 2  # (Rerun's threads)
+        assert all(os.sched_getaffinity(int(t)) == {bg} for t in tasks)
+        assert os.sched_getaffinity(sink._thread.native_id) == {bg}
+        assert os.sched_getaffinity(0) == before
+    finally:
+        sink.close()
+
+
+@needs_rerun
 def test_a_viewer_process_that_dies_costs_one_line_and_never_stops_the_caller(tmp_path, capfd):
     views = _views(6)
     sink = _file_sink(tmp_path / "dies.rrd")

@@ -585,7 +585,7 @@ def renderer_alive(cam) -> bool:
 def test_the_rendering_process_runs_below_the_loop_on_a_cpu_of_its_own():
     """The rendering process (the default on a real clock) takes `render_priority` of the loop
     thread's nice value, as the OS reports it for that process, and is kept on one CPU, the last the
-    loop's process may use (camera_sim_process.pin_renderer); the loop's thread keeps both its own."""
+    loop's process may use (rodservo.cpus.pin_to_background); the loop's thread keeps both its own."""
     import os
     import threading
 

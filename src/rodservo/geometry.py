@@ -13,13 +13,23 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+def _segment_lengths(p: np.ndarray) -> np.ndarray:
+    """(K − 1,) lengths of the segments of a float (K, 2) polyline: the same numbers as
+    np.linalg.norm(np.diff(p, axis=0), axis=1), bit for bit, at a fraction of its cost."""
+    du = p[1:, 0] - p[:-1, 0]
+    dv = p[1:, 1] - p[:-1, 1]
+    du *= du
+    dv *= dv
+    du += dv
+    return np.sqrt(du, out=du)
+
+
 def polyline_length(points: np.ndarray) -> float:
     """Total length of an ordered (K, 2) polyline."""
     p = np.asarray(points, dtype=float)
     if len(p) < 2:
         return 0.0
-    d = p[1:] - p[:-1]
-    return float(np.hypot(d[:, 0], d[:, 1]).sum())
+    return float(_segment_lengths(p).sum())
 
 
 _STEPS: dict[int, np.ndarray] = {}
@@ -43,10 +53,9 @@ def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
         raise ValueError("resample_polyline: empty polyline")
     if len(p) == 1:
         return np.repeat(p, n, axis=0)
-    d = p[1:] - p[:-1]
     s = np.empty(len(p))
     s[0] = 0.0
-    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=s[1:])
+    np.cumsum(_segment_lengths(p), out=s[1:])
     if s[-1] <= 0:
         return np.repeat(p[:1], n, axis=0)
     t = _steps(n) * (s[-1] / (n - 1)) if n > 1 else np.zeros(n)  # (= np.linspace(0, s[-1], n), cheaper)

@@ -54,6 +54,7 @@ import numpy as np
 from rodservo.clock import Clock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter
+from rodservo import cpus
 from rodservo.controller.control.policy import Policy
 from rodservo.drivers.base import STILL_SPEED, Camera, RobotDriver, refuse_outside_envelope
 from rodservo.errors import Fault, RodservoError
@@ -403,6 +404,7 @@ class Loop:
         if gc_between:
             gc.disable()  # collected between cycles instead (`_collect_garbage`)
         self._gc_full_at = self.clock.now() + self.gc_full_every_s
+        cpus_before = cpus.keep_off(self.background_cpus())  # (restored in the finally below)
         t_start = self.t_start = self.clock.now()
         try:
             k = 0
@@ -486,9 +488,18 @@ class Loop:
             gc.unfreeze()  # here, so an exception escaping the handlers above cannot skip it
             if gc_between and gc_was_enabled:
                 gc.enable()
+            cpus.restore(cpus_before)
         summary = self.summary(outcome, reason, self.clock.now() - t_start)
         self._final_event("summary", **summary)
         return RunResult(outcome, reason, code, summary)
+
+    def background_cpus(self) -> set[int]:
+        """The CPUs the camera's and the sinks' background work is pinned to (`rodservo.cpus`:
+        `render_on_cpu` of the simulated camera, `background_cpu` of the viewer): the loop's thread
+        keeps off them while it runs."""
+        found = {getattr(self.camera, "render_on_cpu", None)}
+        found.update(getattr(s, "background_cpu", None) for s in self.sinks)
+        return {c for c in found if c is not None}
 
     gc_full_every_s = 10.0  # `loop.gc_between_cycles`: a full collection this often, when a cycle leaves the time
     gc_full_slack_s = 0.020  # ... this much before the next deadline (else at a later cycle)

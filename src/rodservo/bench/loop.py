@@ -109,6 +109,9 @@ def run(args) -> int:
     cfg.perception.source = args.perception
     cfg.robot.driver = "sim"
     cfg.camera.driver = "sim"
+    from rodservo.loop import raise_priority
+
+    priority = raise_priority(cfg.loop.nice)  # as `rodservo run` does, before the session's processes start
     viewer = sink_from_args(args, cfg, name="bench loop")
     try:
         s = build_session(cfg, RealClock())
@@ -119,7 +122,8 @@ def run(args) -> int:
         def processes() -> dict:
             pid = getattr(s.camera, "render_pid", None) if getattr(s.camera, "_proc", None) is not None else None
             return {"renderer": pid} if pid else {}
-        res = soak(s, args.seconds, args.interval, args.json, sinks=[viewer] if viewer else [], processes=processes)
+        res = soak(s, args.seconds, args.interval, args.json, sinks=[viewer] if viewer else [], processes=processes,
+                   priority=priority)
     finally:
         if viewer is not None:
             viewer.close()
@@ -143,10 +147,11 @@ def _rendering(camera) -> str:
     return f", frames rendered in a thread{why}"
 
 
-def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes=None):
+def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes=None, priority: str = ""):
     """Run session `s`'s servo for `seconds` of real time, retargeting at every convergence; print
     figures every `interval` s (compute p50/p99/max, overruns, memory of this process and of
-    `processes()` — {name: pid} — per window) and at the end. Returns the loop's RunResult."""
+    `processes()` — {name: pid} — per window) and at the end; `priority`: why `loop.nice` was not
+    applied ('' when it was), for the first line. Returns the loop's RunResult."""
     from rodservo.sim.sampling import random_reachable_pose
 
     cfg = s.cfg
@@ -197,9 +202,14 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     try:
         s.camera.connect()
         loop = s.loop(on_cycle=on_cycle, sinks=list(sinks))
+        viewer = any(getattr(x, "background_cpu", False) is not False for x in sinks)  # (the Rerun sink has one)
+        off = sorted(loop.background_cpus())
         print(f"bench loop: {seconds:g} s at {cfg.loop.rate_hz:g} Hz, {cfg.robot.driver} arms + {cfg.camera.driver} "
               f"camera (preset {cfg.camera.sim.preset}), perception {cfg.perception.source}, features "
-              f"{cfg.features.kind} p={s.features.p}" + (", viewer on" if sinks else "") + _rendering(s.camera), flush=True)
+              f"{cfg.features.kind} p={s.features.p}" + (", viewer on" if viewer else "")
+              + (f", {len(sinks) - viewer} other sink(s)" if len(sinks) > viewer else "") + _rendering(s.camera)
+              + (f"; the loop's thread kept off CPU {', '.join(map(str, off))} (background work)" if off else "")
+              + (f"; {priority}" if priority else ""), flush=True)
         rss0 = rss_mb()
         res = loop.run(max_seconds=seconds)
     finally:

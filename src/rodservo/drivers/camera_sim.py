@@ -178,6 +178,13 @@ class SimCamera(SimFrames, Camera):
         self.render_pid: int | None = None  # the rendering process (render_in 'process')
         self.render_fallback: str | None = None  # why a rendering process could not be set up (then: a thread)
 
+    @property
+    def render_on_cpu(self) -> int | None:
+        """The CPU the rendering process is pinned to (`rodservo.cpus.pin_to_background`), or None (no
+        process, or not pinned). The loop keeps its own thread off it while it runs (`Loop.run`)."""
+        proc = self._proc
+        return None if proc is None else proc.cpu
+
     # -- Camera ------------------------------------------------------------------------------
     def connect(self) -> None:
         self.disconnect()

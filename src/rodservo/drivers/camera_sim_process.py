@@ -4,9 +4,10 @@ Why a process. Beside the loop, a rendering *thread* takes the interpreter's loc
 parts (the rod solver, the renderer's bookkeeping): in `rodservo bench loop` (2 cores) the loop's
 centerline stage went from p50 2.7 / p99 4.6 ms (frames rendered on the loop's thread) to p50 7.1 /
 p99 12.5 ms beside the thread. A process has an interpreter of its own. Two more things were
-needed for the loop to run as if the renderer were not there (`pin_renderer`, `cycle_done`):
+needed for the loop to run as if the renderer were not there (`rodservo.cpus`, `cycle_done`):
 
-* the renderer is kept on one CPU (the last the loop's process may use): woken by the loop, Linux
+* the renderer is kept on one CPU (`rodservo.cpus.background_cpu`: the last the loop's process
+  may use), and the loop's thread keeps off that CPU while it runs: woken by the loop, Linux
   otherwise often runs it on the loop's own CPU, and stages of 0.2 ms reached 4.3 ms at p99 (the
   loop waiting one scheduler slice);
 * the loop wakes it when its cycle's work is done (`SimCamera.cycle_done`), so that it renders while
@@ -46,6 +47,8 @@ import select
 import time
 
 import numpy as np
+
+from rodservo.cpus import pin_to_background
 
 POSE_RING = 512  # pose rows (17 s of the loop's 30 Hz reads; the renderer needs the last second at most)
 ERR_LEN = 400
@@ -238,22 +241,6 @@ class RenderProcessUnavailable(Exception):
     """A rendering process cannot be set up here (SimCamera then renders in a thread)."""
 
 
-def pin_renderer(pid: int) -> int | None:
-    """Keep the rendering process on one CPU, the last of those this process may use, when there
-    are two or more (Linux); the CPU, or None. Woken by the loop, Linux would otherwise often run it
-    on the loop's own CPU (it places a woken task near its waker): measured in `rodservo bench loop`
-    on 2 cores, that put its 7 ms of rendering into the loop's cycle (stages of 0.2 ms at 4.3 ms at
-    p99) or, woken at the cycle's end, into the loop's cache (centerline p99 5.3-5.6 ms; pinned 4.9)."""
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) < 2:
-            return None
-        os.sched_setaffinity(pid, {cpus[-1]})
-        return cpus[-1]
-    except (AttributeError, OSError):
-        return None
-
-
 class RenderProcess:
     """The loop's side of the rendering process: starts it, feeds it the poses the loop reads, takes
     the frames it renders (module docstring). Every call returns at once; none waits on the renderer
@@ -313,7 +300,7 @@ class RenderProcess:
             os.close(mem_fd)
             os.close(wake_r)
         os.set_blocking(self._wake_w, False)
-        self.cpu = pin_renderer(self.proc.pid)
+        self.cpu = pin_to_background(self.proc.pid)  # (`rodservo.cpus`: the loop keeps off that CPU)
         self._poses = 0
         self._taken = 0
         self._woken_for = math.nan

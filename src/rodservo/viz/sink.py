@@ -9,7 +9,8 @@ bounded; events are never dropped. On a simulated clock (``lossless``: `rodservo
 
 Rerun's logging and encoding (the `CycleLogger`: JPEG and PNG encoding, Rerun's serialisation)
 run in the viewer process (`rodservo.viz.worker`, nice 19, a session of its own so that Ctrl-C
-on the terminal does not cut its file short). Here only a sender thread (nice 19) remains: it
+on the terminal does not cut its file short), kept with its sender thread on the background CPU
+(`rodservo.cpus`: the loop's thread keeps off it). Here only that sender thread (nice 19) remains: it
 looks at the deque every `poll_s` (it is never woken by the control thread: waking a thread
 makes the kernel switch to it), keeps of each view what the logger reads (the record, the
 targets; the camera image and the image pipeline's layers only at the image cadence, as the
@@ -36,6 +37,7 @@ import sys
 import threading
 import time
 
+from rodservo.cpus import pin_to_background
 from rodservo.errors import InputError
 from rodservo.sinks import CycleView, Sink
 
@@ -94,6 +96,9 @@ class RerunSink(Sink):
                 from None
         finally:
             os.close(log_fd)
+        # on the background CPU (`rodservo.cpus`), before it starts Rerun's threads (they inherit it);
+        # the loop keeps off that CPU while it runs
+        self.background_cpu = pin_to_background(self.proc.pid)
         self._fd = self.proc.stdin.fileno()
         opts = {"save": None if save is None else str(save), "url": url, "name": name,
                 "flush_timeout_s": float(flush_timeout_s), "logger": logger_options}
@@ -176,6 +181,8 @@ class RerunSink(Sink):
 
     def _run(self) -> None:
         _lowest_priority()
+        if self.background_cpu is not None:
+            pin_to_background(threading.get_native_id())
         while True:
             closing = self._closing  # read before draining: what was queued before close() is sent
             while self._q and not self._dead:

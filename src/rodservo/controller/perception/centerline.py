@@ -615,8 +615,7 @@ def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_ha
                 return False, (f"rod width {w[k]:.1f} px at node {k} vs {ref:.1f} px {what} "
                                "(rod beside or over itself, or not the rod)"), 0.0
     if previous is not None and len(previous) == len(pts):
-        d = pts - previous
-        jump = float(np.hypot(d[:, 0], d[:, 1]).sum()) / len(d)
+        jump = float(np.mean(np.linalg.norm(pts - previous, axis=1)))
         if jump > max_jump_px:
             return False, f"jump: points moved {jump:.1f} px on average since the last valid frame (max {max_jump_px:.0f})", 0.0
         scores.append(_margin(jump / max_jump_px))
