@@ -288,11 +288,42 @@ def _sq_dist(Pf: np.ndarray, W: np.ndarray, pp: np.ndarray) -> np.ndarray:
     return d2
 
 
-def _extend_end(W: np.ndarray, full: tuple, end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
+_EMPTY = (np.zeros(0, np.float32), np.zeros(0, np.float32))
+
+
+def _pixels_near(fu: np.ndarray, fv: np.ndarray, mask: np.ndarray | None = None, offset=(0, 0)):
+    """near(cx, cy, r) → (u, v) float32 of the points (`fu`, `fv`) in the box |u − cx| ≤ r,
+    |v − cy| ≤ r (a superset of the disc of radius r about (cx, cy)), in their order. With the
+    `mask` they came from (``mask_points(mask, offset)``, uint8) the box is read from the mask;
+    points in raster order (v ascending) are sliced by rows; others are all returned."""
+    if mask is not None and mask.dtype == np.uint8 and mask.ndim == 2:
+        ou, ov = int(offset[0]), int(offset[1])
+        h, w = mask.shape
+
+        def near(cx, cy, r):
+            u0, u1 = max(int(np.floor(cx - r)) - ou - 1, 0), min(int(np.ceil(cx + r)) - ou + 2, w)
+            v0, v1 = max(int(np.floor(cy - r)) - ov - 1, 0), min(int(np.ceil(cy + r)) - ov + 2, h)
+            if u0 >= u1 or v0 >= v1:
+                return _EMPTY
+            nz = cv2.findNonZero(mask[v0:v1, u0:u1])
+            if nz is None:
+                return _EMPTY
+            q = nz.reshape(-1, 2).astype(np.float32)
+            q += np.array((u0 + ou, v0 + ov), np.float32)  # (integers: the very values of mask_points)
+            return q[:, 0], q[:, 1]
+        return near
+    if len(fv) and fv[0] <= fv[-1] and bool((fv[1:] >= fv[:-1]).all()):
+        def near(cx, cy, r):
+            lo, hi = np.searchsorted(fv, (np.float32(cy - r), np.float32(cy + r)), side="left")
+            return fu[lo:hi], fv[lo:hi]
+        return near
+    return lambda cx, cy, r: (fu, fv)
+
+
+def _extend_end(W: np.ndarray, near, end: int, inward: int, half_width: float, inset: float) -> np.ndarray:
     """Move node `end` along the end tangent to the mask's extent there, minus `inset`, and
     sideways onto the middle of the mask pixels at the tip (the end of a curved rod leaves
-    the tangent line). `full` = (u, v) of the mask pixels, and optionally True when they are in
-    raster order (v ascending, as `mask_points` gives them: only the rows near the end are read)."""
+    the tangent line). `near` = `_pixels_near` of the mask's pixels."""
     t = W[end] - W[inward]
     norm = float(np.hypot(t[0], t[1]))
     if norm < 1e-9:
@@ -300,11 +331,8 @@ def _extend_end(W: np.ndarray, full: tuple, end: int, inward: int, half_width: f
     t = t / norm
     nrm = np.array([-t[1], t[0]], np.float32)
     reach = 2.0 * norm + 4.0 * half_width + 4.0  # the end cell and the cap lie within this radius
-    fx, fy = full[0], full[1]
     ex, ey = np.float32(W[end, 0]), np.float32(W[end, 1])
-    if len(full) > 2 and full[2]:
-        lo, hi = np.searchsorted(fy, (ey - np.float32(reach), ey + np.float32(reach)), side="left")
-        fx, fy = fx[lo:hi], fy[lo:hi]
+    fx, fy = near(float(ex), float(ey), reach)
     dx, dy = fx - ex, fy - ey
     keep = (dx * dx + dy * dy) < reach * reach
     dx, dy = dx[keep], dy[keep]
@@ -326,7 +354,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
             max_samples: int = 800, sigma_start: float = 1.0, sigma_end: float = 0.6,
             end_correction: bool = True, end_inset: str = "half_width", n_nodes: int | None = None,
             coarse_nodes: int = 12, occlusion: bool = False, support_radius: float | None = None,
-            expected_half_width: float | None = None) -> SOMFit:
+            expected_half_width: float | None = None, mask: np.ndarray | None = None, offset=(0, 0)) -> SOMFit:
     """Batch SOM on (M, 2) pixel points (see module docstring); returns the chain and diagnostics.
 
     `occlusion` (warm start only): nodes of `init` with no point within `support_radius`
@@ -334,13 +362,15 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     win no samples and keep the previous chain's shape, moved with their visible neighbours
     (`_fill_hidden`); an end whose node is hidden keeps its previous (moved) position, no end
     correction. `SOMFit.support` is the fraction of the final chain's points that lie on the
-    mask (a point within half the half-width + 2.5 px; 1.0 = all of the chain seen)."""
+    mask (a point within half the half-width + 2.5 px; 1.0 = all of the chain seen). `mask`,
+    `offset`: the uint8 mask the points came from (``pts = mask_points(mask, offset)``), when the
+    caller has it: the end correction then reads the pixels near each end from it (same result)."""
     full = np.asarray(pts, dtype=np.float32)
     if len(full) < 4:
         raise ValueError(f"som_fit: {len(full)} mask pixels; at least 4 are needed")
     n = int(n_nodes or n_points)
     fu, fv = np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1])
-    fxy = (fu, fv, bool(fv[0] <= fv[-1] and (fv[1:] >= fv[:-1]).all()))  # raster order (`_extend_end`)
+    fxy = _pixels_near(fu, fv, mask, offset)  # (`_extend_end`'s look-ups near the ends)
     P, wts = _pool(full, max_samples, (fu, fv))
     if init is not None:
         W0 = np.asarray(init, dtype=np.float64)
@@ -434,7 +464,7 @@ def som_centerline(mask: np.ndarray, n_points: int = 50, init: np.ndarray | None
     """
     pts = mask_points(mask, offset)
     fit = som_fit(pts, n_points, init, iterations=iterations, max_samples=max_samples,
-                  end_correction=end_correction, end_inset=end_inset, **kwargs)
+                  end_correction=end_correction, end_inset=end_inset, mask=mask, offset=offset, **kwargs)
     if right_marker is not None:
         return orient_chain(fit.points, right_marker)
     return fit.points

@@ -427,7 +427,7 @@ class ImagePipeline:
         explain = (lambda hidden_pts: self.occluder_explains(
             image, hidden_pts, self.table_colour(image[v0:v1, u0:u1], raw, bg), bg, roi)) if occl else None
         fit, ok, reason, conf = self._fit_and_check(pts, self._prev if warm else None, markers[0], prev,
-                                                    occlusion=occl, explain=explain)
+                                                    occlusion=occl, explain=explain, mask=mask, offset=roi[:2])
         if ok:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
         if ok:
@@ -508,7 +508,7 @@ class ImagePipeline:
             init = som_fit(pts, c.n_points, resample_polyline(path, c.n_points), warm_iterations=4,
                            max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
                            end_correction=s.end_correction, end_inset=s.end_inset,
-                           expected_half_width=self.expected_half_width).points
+                           expected_half_width=self.expected_half_width, mask=sel.rod, offset=off).points
             hw = self.expected_half_width or 0.5 * len(pts) / max(polyline_length(init), 1.0)
         hw2 = self.expected_half_width or hw
         sel = split(mask, init, off, hw2 + (4.0 if warm else 2.0), min_piece, junctions=True)
@@ -520,7 +520,7 @@ class ImagePipeline:
                                 markers, roi, sel.rod, tm, timestamp, area=len(pts))
         prev = self._prev if self._invalid_streak < v.jump_reset_frames else None
         fit, ok, reason, conf = self._fit_and_check(pts, init, markers[0], prev, iterations=2,
-                                                    junctions=sel.junctions)
+                                                    junctions=sel.junctions, mask=sel.rod, offset=off)
         if ok and fit.point_support is not None:  # the rod along the whole chain: no stretch bridged
             run = np.convolve((~fit.point_support).astype(int), np.ones(2, int), mode="valid")
             if run.size and run.max() >= 2:
@@ -606,14 +606,14 @@ class ImagePipeline:
         return np.array([np.hypot(*(points[0] - markers[0])), np.hypot(*(points[-1] - markers[1]))])
 
     def _fit_and_check(self, pts, init, right_marker, prev, occlusion=False, explain=None, iterations=None,
-                       junctions=None):
+                       junctions=None, mask=None, offset=(0, 0)):
         c, v, s = self.cfg, self.cfg.validity, self.cfg.som
         fit = som_fit(pts, c.n_points, init, iterations=iterations, warm_iterations=s.warm_iterations,
                       cold_iterations=s.cold_iterations,
                       max_samples=s.max_samples, sigma_start=s.sigma_start, sigma_end=s.sigma_end,
                       end_correction=s.end_correction, end_inset=s.end_inset, occlusion=occlusion,
                       support_radius=(self.expected_half_width + v.max_gap_px) if self.expected_half_width else None,
-                      expected_half_width=self.expected_half_width)
+                      expected_half_width=self.expected_half_width, mask=mask, offset=offset)
         flip = False
         if c.orient == "right_marker":
             oriented = orient_chain(fit.points, right_marker)
