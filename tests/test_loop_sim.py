@@ -379,12 +379,14 @@ def test_the_loop_wakes_the_rendering_process_after_its_cycle():
                     reason="CPU affinity needs Linux and two or more CPUs")
 def test_the_loop_keeps_off_the_rendering_process_cpu_while_it_runs():
     """The rendering process is pinned to the background CPU (`rodservo.cpus`); while the loop runs,
-    its thread may use every other CPU it had but not that one, and it has all of them back after
-    the run, also when the run ends on an exception."""
+    its thread may use every other CPU it had but not that one when two or more others remain (on
+    two CPUs it keeps both: confined to one it would share it with everything else there), and it
+    has all of them back after the run, also when the run ends on an exception."""
     from rodservo.cpus import background_cpu
 
     before = os.sched_getaffinity(0)
     bg = max(before)
+    during = before - {bg} if len(before) >= 3 else before
 
     class Spy:
         def __init__(self, inner, seen, fail_at=None):
@@ -416,8 +418,37 @@ def test_the_loop_keeps_off_the_rendering_process_cpu_while_it_runs():
                 assert res.outcome in ("time_limit", "converged") and seen
             else:
                 assert res.outcome == "fault" and "policy bug" in res.reason and len(seen) == fail_at
-            assert all(m == before - {bg} for m in seen), seen[:3]
+            assert all(m == during for m in seen), seen[:3]
             assert os.sched_getaffinity(0) == before
         finally:
             s.robot.disconnect()
             cam.disconnect()
+
+
+def test_keep_off_leaves_the_loop_at_least_two_cpus(monkeypatch):
+    """`cpus.keep_off` takes a CPU away from the calling thread only when two or more remain, and
+    `restore` gives back what it had (the system calls recorded at the lowest layer, os)."""
+    from rodservo import cpus
+
+    calls = []
+    mask = {"now": {0, 1, 2, 3}}
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(mask["now"]), raising=False)
+
+    def setaff(pid, cpu_set):
+        calls.append((pid, set(cpu_set)))
+        mask["now"] = set(cpu_set)
+    monkeypatch.setattr(os, "sched_setaffinity", setaff, raising=False)
+    assert cpus.background_cpu() == 3
+    before = cpus.keep_off({3, None})
+    assert before == {0, 1, 2, 3} and calls == [(0, {0, 1, 2})]
+    cpus.restore(before)
+    assert mask["now"] == {0, 1, 2, 3}
+    mask["now"] = {0, 1}
+    calls.clear()
+    assert cpus.keep_off({1}) is None and calls == []  # one CPU would be left: the loop keeps both
+    assert cpus.keep_off({5}) is None and cpus.keep_off(()) is None and calls == []
+    mask["now"] = {0, 1, 2}
+    assert cpus.keep_off({1, 2}) is None  # (one left)
+    assert cpus.keep_off({2}) == {0, 1, 2} and mask["now"] == {0, 1}
+    cpus.restore(None)  # nothing to do
+    assert mask["now"] == {0, 1}

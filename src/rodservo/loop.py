@@ -195,6 +195,8 @@ class Loop:
         self.wake_lateness: array.array = array.array("d")
         self.overruns = 0
         self.cycles = 0
+        self.run_cpus: list[int] = []  # the CPUs the loop's thread ran on (`run`; `rodservo.cpus`) ...
+        self.run_background_cpus: list[int] = []  # ... and those the background work was pinned to
         self.holds = 0
         self.hold_since: float | None = None
         self.hold_reason = ""
@@ -404,7 +406,9 @@ class Loop:
         if gc_between:
             gc.disable()  # collected between cycles instead (`_collect_garbage`)
         self._gc_full_at = self.clock.now() + self.gc_full_every_s
-        cpus_before = cpus.keep_off(self.background_cpus())  # (restored in the finally below)
+        self.run_background_cpus = sorted(self.background_cpus())
+        cpus_before = cpus.keep_off(self.run_background_cpus)  # (restored in the finally below)
+        self.run_cpus = cpus.current()  # the CPUs the loop's thread runs on
         t_start = self.t_start = self.clock.now()
         try:
             k = 0

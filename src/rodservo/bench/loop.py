@@ -203,12 +203,10 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
         s.camera.connect()
         loop = s.loop(on_cycle=on_cycle, sinks=list(sinks))
         viewer = any(getattr(x, "background_cpu", False) is not False for x in sinks)  # (the Rerun sink has one)
-        off = sorted(loop.background_cpus())
         print(f"bench loop: {seconds:g} s at {cfg.loop.rate_hz:g} Hz, {cfg.robot.driver} arms + {cfg.camera.driver} "
               f"camera (preset {cfg.camera.sim.preset}), perception {cfg.perception.source}, features "
               f"{cfg.features.kind} p={s.features.p}" + (", viewer on" if viewer else "")
               + (f", {len(sinks) - viewer} other sink(s)" if len(sinks) > viewer else "") + _rendering(s.camera)
-              + (f"; the loop's thread kept off CPU {', '.join(map(str, off))} (background work)" if off else "")
               + (f"; {priority}" if priority else ""), flush=True)
         rss0 = rss_mb()
         res = loop.run(max_seconds=seconds)
@@ -218,6 +216,10 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
         s.camera.disconnect()
     p50, p99, mx = _pc(loop.cycle_times)
     print(f"\nwhole run: {loop.cycles} cycles, {loop.overruns} overruns, outcome {res.outcome}: {res.reason}")
+    bg = loop.run_background_cpus
+    if bg:
+        print(f"CPUs: background work (renderer, viewer) on CPU {', '.join(map(str, bg))}; the loop's thread on "
+              f"{', '.join(map(str, loop.run_cpus or ['?']))} (rodservo.cpus)")
     print(f"cycle compute  p50 {p50:.2f} ms  p99 {p99:.2f} ms  max {mx:.2f} ms  (budget {1000 / cfg.loop.rate_hz:.1f} ms)")
     a, b, c = _pc(loop.wake_lateness)
     print(f"wake-up lateness (sleep → cycle start, the OS's share) p50 {a:.3f} ms  p99 {b:.3f} ms  max {c:.2f} ms; "

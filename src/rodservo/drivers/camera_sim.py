@@ -201,14 +201,7 @@ class SimCamera(SimFrames, Camera):
                 self.render_in, self.render_fallback = "thread", str(exc)
         if self.threaded and self._loop_world is None:
             self._loop_world = SimWorld(self.cfg)
-        self.connected = True
-        now = self.clock.now()
-        self._t0 = now + self.effects.phase_s
-        self._frame = None
-        with self._lock:
-            self.history.add(now, self.pose_source())
-            self._ready.clear()
-            self._error = None
+        self._start_clock(np.asarray(self.pose_source(), dtype=float))
         if self.threaded:
             self._stop = threading.Event()
             self._want_t = math.inf
@@ -235,16 +228,23 @@ class SimCamera(SimFrames, Camera):
             proc.close()
             raise
         self._proc, self.render_pid, self.render_thread_nice = proc, proc.pid, proc.nice
-        self._frame = None
         self._drawn = ()
-        self._ready.clear()
-        self._error = None
+        now = self._start_clock(pose)
+        proc.push_pose(now, pose)
+        proc.start_clock(self._t0)
+
+    def _start_clock(self, pose: np.ndarray) -> float:
+        """Connected from now: the camera's clock starts (frame 0's exposure begins `phase_s` from
+        now), nothing rendered or ready yet, `pose` the first in the history; returns now."""
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
-        self.history.add(now, pose)
-        proc.push_pose(now, pose)
-        proc.start_clock(self._t0)
+        self._frame = None
+        with self._lock:
+            self.history.add(now, pose)
+            self._ready.clear()
+            self._error = None
+        return now
 
     def _read_from_process(self, now: float, pose: np.ndarray) -> Frame | None:
         """`read_latest` with the rendering process (module docstring of camera_sim_process)."""
@@ -255,14 +255,12 @@ class SimCamera(SimFrames, Camera):
             proc.set_occluders(self.occluders)
             self._drawn = drawn
         proc.push_pose(now, pose)
-        for f in proc.take(self._ready.maxlen):
-            if self._ready and f["index"] <= self._ready[-1].index:
+        for frame, wall, cpu in proc.take(self._ready.maxlen):
+            if self._ready and frame.index <= self._ready[-1].index:
                 continue  # rendered by a read meanwhile (the renderer was late): that frame stays the one served
-            self._ready.append(Frame(image=f["image"], timestamp=f["timestamp"], index=f["index"], truth=f["truth"],
-                                     meta={"pose": f["pose"], "exposure": f["exposure"],
-                                           "delivered": f["delivered"]}))
-            self.render_s.append(f["wall"])
-            self.render_cpu_s.append(f["cpu"])
+            self._ready.append(frame)
+            self.render_s.append(wall)
+            self.render_cpu_s.append(cpu)
         error = proc.error()
         if error is not None:
             raise DriverError(error, "camera")

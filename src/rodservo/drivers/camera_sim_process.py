@@ -363,20 +363,24 @@ class RenderProcess:
         except OSError:  # full: the renderer has wake-ups to read already; closed: it is gone
             self.wakes_dropped += 1
 
-    def take(self, keep: int) -> list[dict]:
-        """The frames published since the last call (the newest `keep` of them copied out), oldest first."""
+    def take(self, keep: int) -> list[tuple]:
+        """The frames published since the last call (the newest `keep` of them copied out), oldest
+        first: (Frame, rendering wall time [s], rendering CPU time [s]) each, the Frame as the
+        camera's own `_make_frame` makes it."""
+        from rodservo.drivers.base import Frame
+
         b = self.b
         published = int(b.header[H_PUBLISHED])
         out = []
         pl = self.pose_len
         for j in range(max(self._taken, published - keep), published):
             m = b.metas[j % self.n_slots]
-            out.append({"index": int(m[M_INDEX]), "timestamp": float(m[M_TIMESTAMP]),
-                        "exposure": (float(m[M_T_START]), float(m[M_T_END])), "delivered": float(m[M_DELIVERED]),
-                        "wall": float(m[M_WALL]), "cpu": float(m[M_CPU]),
-                        "pose": m[M_FIXED:M_FIXED + pl].copy(),
-                        "truth": m[M_FIXED + pl:].reshape(self.n_points, 2).copy(),
-                        "image": b.slots[j % self.n_slots].copy() if b.slots is not None else None})
+            meta = {"pose": m[M_FIXED:M_FIXED + pl].copy(), "exposure": (float(m[M_T_START]), float(m[M_T_END])),
+                    "delivered": float(m[M_DELIVERED])}
+            frame = Frame(image=b.slots[j % self.n_slots].copy() if b.slots is not None else None,
+                          timestamp=float(m[M_TIMESTAMP]), index=int(m[M_INDEX]),
+                          truth=m[M_FIXED + pl:].reshape(self.n_points, 2).copy(), meta=meta)
+            out.append((frame, float(m[M_WALL]), float(m[M_CPU])))
         if published != self._taken:
             self._taken = published
             b.header[H_TAKEN] = published  # after the copies: the renderer may fill those slots again
