@@ -43,6 +43,25 @@ def test_offset_for_crops():
     assert np.abs(full - crop).max() < 0.5
 
 
+@pytest.mark.parametrize("offset", [(0, 0), (20, 50), (20.5, 50.25)])
+def test_the_end_correction_reads_the_same_pixels_from_the_mask_as_from_the_points(offset):
+    """`som_fit(..., mask=, offset=)` looks up the pixels near each end in the mask; the chain is the
+    one it gives from the points alone (in raster order, and shuffled), cold and warm, for integer
+    offsets and fractional ones (where it reads the points instead)."""
+    img, rod, truth = make_frame("strong", "noise", np.random.default_rng(7))
+    m = _mask(img)[50:, 20:].copy()
+    pts = cl.mask_points(m, offset)
+    shuffled = pts[np.random.default_rng(1).permutation(len(pts))]
+    cold = cl.som_fit(pts, 50)
+    assert np.array_equal(cl.som_fit(pts, 50, mask=m, offset=offset).points, cold.points)
+    init = cold.points + 1.5
+    warm = cl.som_fit(pts, 50, init, occlusion=True)
+    assert np.array_equal(cl.som_fit(pts, 50, init, occlusion=True, mask=m, offset=offset).points, warm.points)
+    pooled_the_same = cl.som_fit(shuffled, 50, init, occlusion=True, max_samples=10 ** 6).points
+    assert np.abs(pooled_the_same - cl.som_fit(pts, 50, init, occlusion=True, max_samples=10 ** 6,
+                                               mask=m, offset=offset).points).max() < 1e-3
+
+
 def test_orient_chain_by_marker():
     p = np.stack([np.linspace(0, 100, 10), np.zeros(10)], axis=1)
     assert cl.orient_chain(p, (105, 0))[0, 0] == 100

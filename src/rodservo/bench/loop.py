@@ -202,7 +202,9 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     try:
         s.camera.connect()
         loop = s.loop(on_cycle=on_cycle, sinks=list(sinks))
-        viewer = any(getattr(x, "background_cpu", False) is not False for x in sinks)  # (the Rerun sink has one)
+        from rodservo.viz.sink import RerunSink  # (no Rerun import: that happens in the viewer's process)
+
+        viewer = any(isinstance(x, RerunSink) for x in sinks)
         print(f"bench loop: {seconds:g} s at {cfg.loop.rate_hz:g} Hz, {cfg.robot.driver} arms + {cfg.camera.driver} "
               f"camera (preset {cfg.camera.sim.preset}), perception {cfg.perception.source}, features "
               f"{cfg.features.kind} p={s.features.p}" + (", viewer on" if viewer else "")

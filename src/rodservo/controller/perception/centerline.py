@@ -234,7 +234,7 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
     """Batch SOM iterations (float32) on samples P with optional weights; returns (nodes
     float64, per-node weight won, last squared distances M×N). `hidden` (N bool): nodes that
     win no samples and follow their visible neighbours (`_fill_hidden`) — an occluded stretch.
-    `d2_first`: the squared distances to the nodes `W` as given (`_sq_dist`), when the caller has
+    `d2_first`: the squared distances to the nodes `W` as given (`_node_sq_dist`), when the caller has
     them already (not modified); `pp`: |p|² per sample (float32)."""
     n = len(W)
     Pf = np.ascontiguousarray(P, dtype=np.float32)
@@ -250,7 +250,7 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
     sums = np.empty((n, 2))
     d2 = None
     for i, sigma in enumerate(sigmas):
-        d2 = d2_first if (i == 0 and d2_first is not None) else _sq_dist(Pf, W, pp)
+        d2 = d2_first if (i == 0 and d2_first is not None) else _node_sq_dist(Pf, W, pp)
         if hidden is not None:
             d2 = d2.copy() if d2 is d2_first else d2
             d2[:, hidden] = np.inf  # (d2 is recomputed for the final nodes below)
@@ -274,11 +274,11 @@ def _batch_som(P: np.ndarray, W: np.ndarray, sigmas, weights: np.ndarray | None 
         if hidden is not None:
             W = _fill_hidden(W, W0, hidden).astype(np.float32)
     if hidden is not None or d2 is None:  # distances to the final nodes
-        d2 = _sq_dist(Pf, W, pp)
+        d2 = _node_sq_dist(Pf, W, pp)
     return W.astype(np.float64), cnt, d2
 
 
-def _sq_dist(Pf: np.ndarray, W: np.ndarray, pp: np.ndarray) -> np.ndarray:
+def _node_sq_dist(Pf: np.ndarray, W: np.ndarray, pp: np.ndarray) -> np.ndarray:
     """(M, N) float32 squared distances |p_i − w_j|² = |p_i|² − 2 p_i·w_j + |w_j|², `pp` = |p_i|²
     (float32; within ~0.03 px² of the exact value for image coordinates)."""
     Wf = np.asarray(W, np.float32)
@@ -296,7 +296,8 @@ def _pixels_near(fu: np.ndarray, fv: np.ndarray, mask: np.ndarray | None = None,
     |v − cy| ≤ r (a superset of the disc of radius r about (cx, cy)), in their order. With the
     `mask` they came from (``mask_points(mask, offset)``, uint8) the box is read from the mask;
     points in raster order (v ascending) are sliced by rows; others are all returned."""
-    if mask is not None and mask.dtype == np.uint8 and mask.ndim == 2:
+    if (mask is not None and mask.dtype == np.uint8 and mask.ndim == 2
+            and float(offset[0]).is_integer() and float(offset[1]).is_integer()):
         ou, ov = int(offset[0]), int(offset[1])
         h, w = mask.shape
 
@@ -405,7 +406,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     if occlusion:
         hw0 = expected_half_width or 0.5 * area / max(polyline_length(W0), 1.0)
         radius = float(support_radius if support_radius is not None else hw0 + 4.0)
-        d2_first = _sq_dist(Pf, W0, pp)
+        d2_first = _node_sq_dist(Pf, W0, pp)
         g0 = d2_first.min(axis=0)
         hidden = g0 > radius * radius
         if hidden.sum() > n - 2:  # (almost) nothing of the previous chain is visible: plain fit
@@ -438,7 +439,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     support, psup = 1.0, None
     if len(chain) >= 2:  # a chain point is seen when it lies on the mask (a pooled sample near it)
         seen_r = 0.5 * half_width + 2.5
-        gc = _sq_dist(Pf, chain, pp).min(axis=0)
+        gc = _node_sq_dist(Pf, chain, pp).min(axis=0)
         psup = gc <= seen_r * seen_r
         support = np.count_nonzero(psup) / len(psup)
     return SOMFit(points=chain, nodes=W, counts=cnt, node_gap=node_gap, area=area,
