@@ -51,10 +51,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rodservo import cpus
 from rodservo.clock import Clock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter
-from rodservo import cpus
 from rodservo.controller.control.policy import Policy
 from rodservo.drivers.base import STILL_SPEED, Camera, RobotDriver, refuse_outside_envelope
 from rodservo.errors import Fault, RodservoError
@@ -407,10 +407,11 @@ class Loop:
             gc.disable()  # collected between cycles instead (`_collect_garbage`)
         self._gc_full_at = self.clock.now() + self.gc_full_every_s
         self.run_background_cpus = sorted(self.background_cpus())
-        cpus_before = cpus.keep_off(self.run_background_cpus)  # (restored in the finally below)
-        self.run_cpus = cpus.current()  # the CPUs the loop's thread runs on
+        cpus_before = None
         t_start = self.t_start = self.clock.now()
         try:
+            cpus_before = cpus.keep_off(self.run_background_cpus)  # (restored in the finally below)
+            self.run_cpus = cpus.current()  # the CPUs the loop's thread runs on
             k = 0
             consecutive = 0
             while True:
