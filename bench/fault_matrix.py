@@ -19,9 +19,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from conftest import near_target_config  # noqa: E402
+
 from rodservo.clock import RealClock  # noqa: E402
 from rodservo.drivers.fake import FAULTS  # noqa: E402
-from rodservo.loop import Loop, StopRequest, install_signal_handlers  # noqa: E402
+from rodservo.loop import StopRequest, install_signal_handlers  # noqa: E402
 from rodservo.session import build_session  # noqa: E402
 
 

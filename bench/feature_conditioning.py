@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "src"), str(ROOT)]
 
 from rodservo.config.schema import Config  # noqa: E402
-from rodservo.models import load_feature_map, packaged_model_path  # noqa: E402
 from rodservo.experiments.jacobian import centerline_pairs  # noqa: E402
+from rodservo.models import load_feature_map, packaged_model_path  # noqa: E402
 from rodservo.session import sim_camera_model  # noqa: E402
 from rodservo.sim.sampling import path_poses, random_reachable_pose, rod_at_pose  # noqa: E402
 from rodservo.sim.world import SimWorld  # noqa: E402

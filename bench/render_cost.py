@@ -85,12 +85,8 @@ def _sweep_times(preset: str, frames: int, overrides: dict) -> dict:
     (imports inside): `render_cost` runs its source in another checkout for ``--reference``."""
     import time
 
-    import numpy as np
-
     import rodservo.sim.camera as sc
-    from rodservo.clock import SimClock
     from rodservo.config import load_config
-    from rodservo.drivers.camera_sim import SimCamera
     from rodservo.sim.world import SimWorld
 
     cfg = load_config(None)

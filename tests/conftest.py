@@ -1,7 +1,9 @@
 """Shared fixtures: small, fast configurations of the simulated rig."""
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +12,12 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from rodservo.config.schema import Config  # noqa: E402
+
+# The suite's own lock folder (every process it starts inherits it): a test never takes, nor is refused
+# by, a lock of a user's run or of another suite on this machine (rodservo.drivers.ownership). A test that
+# is about the folder itself sets RODSERVO_LOCK_DIR explicitly.
+_LOCKS = tempfile.TemporaryDirectory(prefix="rodservo-test-locks-")
+os.environ["RODSERVO_LOCK_DIR"] = _LOCKS.name
 
 
 def near_target_config(**changes) -> Config:

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ur_fixtures import make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
 
 from rodservo.drivers import ownership
-from ur_fixtures import make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"

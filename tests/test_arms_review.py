@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from ur_fixtures import make_pair, needs_ur_rtde  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,8 +136,8 @@ def test_the_start_envelope_is_checked_for_a_driver_without_its_own_limits():
     from rodservo.config.schema import Config
     from rodservo.drivers.base import StartRefused
     from rodservo.drivers.registry import build_rig
-    from rodservo.loop import Loop
     from rodservo.learning.collect import CollectWalk
+    from rodservo.loop import Loop
 
     cfg = Config()
     cfg.robot.driver = "fake"

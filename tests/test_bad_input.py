@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from rodservo.cli import main
 from rodservo.config import Config, ConfigError, config_from_mapping, describe
 from rodservo.controller.features import PCAFeatures
-from rodservo.models import load_feature_map, save_feature_map
 from rodservo.errors import InputError, RodservoError
+from rodservo.models import load_feature_map, save_feature_map
 from rodservo.session import load_target_file
 
 KEYS = [k for k, tp, _, _ in describe(Config) if tp not in ("mapping", "list of mappings") and "[]" not in k]

@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from ur_fixtures import make_pair, needs_ur_rtde, wait_until  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]

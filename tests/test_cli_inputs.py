@@ -22,7 +22,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from test_bad_input import _cli  # main([...]) with stdout/stderr captured and argparse's exit caught
 
 from rodservo.controller.features import PCAFeatures

@@ -8,11 +8,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from rodservo.controller.features.dae import DAEFeatures  # noqa: E402
-from rodservo.learning.network import build_autoencoder, dae_from_module  # noqa: E402
-from rodservo.models import load_feature_map, save_feature_map  # noqa: E402
 from rodservo.errors import InputError  # noqa: E402
+from rodservo.learning.network import build_autoencoder, dae_from_module  # noqa: E402
 from rodservo.learning.train import TrainSettings, train_dae  # noqa: E402
+from rodservo.models import load_feature_map, save_feature_map  # noqa: E402
 
 
 def _shapes(n=600, N=20, seed=0):

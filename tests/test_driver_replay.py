@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import near_target_config
+
 from rodservo.clock import SimClock
 from rodservo.config import config_from_mapping, to_mapping
 from rodservo.drivers.registry import ROBOT_DRIVERS, build_rig, robot_driver_names

@@ -2,8 +2,17 @@
 import numpy as np
 import pytest
 
-from rodservo.controller.control.estimators import (DEFAULT_SR1_MIN_COS, ESTIMATORS, SR1_FALLBACK, JacobianEstimator,
-                                                    bfgs_update, dfp_update, initial_jacobian, r1_update, sr1_update)
+from rodservo.controller.control.estimators import (
+    DEFAULT_SR1_MIN_COS,
+    ESTIMATORS,
+    SR1_FALLBACK,
+    JacobianEstimator,
+    bfgs_update,
+    dfp_update,
+    initial_jacobian,
+    r1_update,
+    sr1_update,
+)
 
 UPDATES = {"r1": r1_update, "sr1": sr1_update, "dfp": dfp_update, "bfgs": bfgs_update}
 

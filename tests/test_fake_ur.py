@@ -9,10 +9,9 @@ import textwrap
 import time
 
 import pytest
-
-from rodservo.testing.fake_ur import (FakeURProcess, matrix_to_rotvec, rotvec_to_matrix, tool_down_pose,
-                                      yaw_of_rotvec)
 from ur_fixtures import free_loopback_hosts, needs_ur_rtde, wait_until
+
+from rodservo.testing.fake_ur import FakeURProcess, matrix_to_rotvec, rotvec_to_matrix, tool_down_pose, yaw_of_rotvec
 
 
 @pytest.mark.parametrize("theta", [-3.0, -1.0, -0.3, 0.0, 0.2, 1.5, 3.1])

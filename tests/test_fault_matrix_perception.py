@@ -15,13 +15,13 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
-
 from conftest import near_target_config
+
 from rodservo.bench.occlusion import make_occluder
 from rodservo.clock import SimClock
 from rodservo.drivers.base import Camera
 from rodservo.errors import DriverError
-from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT, EXIT_TIME_LIMIT, Loop
+from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT, EXIT_TIME_LIMIT
 from rodservo.session import build_session
 from rodservo.sim.camera import marker_points_xy
 

@@ -8,9 +8,9 @@ import pytest
 
 from rodservo.config.schema import Config
 from rodservo.controller.features import PCAFeatures
+from rodservo.errors import InputError
 from rodservo.models import load_feature_map, load_for_config, packaged_model_path, save_feature_map
 from rodservo.session import load_features
-from rodservo.errors import InputError
 
 
 def _shapes(n=400, N=50, seed=0):

@@ -48,7 +48,6 @@ import shlex  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-
 from ur_fixtures import FakePair, needs_ur_rtde  # noqa: E402
 
 README = Path(__file__).resolve().parents[1] / "README.md"

@@ -20,7 +20,6 @@ import copy
 
 import numpy as np
 import pytest
-
 from test_bad_input import _assert_one_clear_line, _cli
 
 from rodservo.config.schema import Config
@@ -30,11 +29,17 @@ from rodservo.learning.sim_prior import sim_prior_for
 from rodservo.learning.train import TrainSettings
 from rodservo.loop import Loop
 from rodservo.models import load_feature_map, load_for_config, packaged_model_path, save_feature_map
-from rodservo.session import home_pose, load_prior, simulated_target, sim_rig
+from rodservo.session import home_pose, load_prior, sim_rig, simulated_target
 from rodservo.sim.camera import PinholeCamera, true_centerline_px
-from rodservo.sim.shapes_from_sim import (Randomisation, arc_length_px, fit_placement, nominal_view, start_shape,
-                                          view_centerlines, walk_shapes)
-
+from rodservo.sim.shapes_from_sim import (
+    Randomisation,
+    arc_length_px,
+    fit_placement,
+    nominal_view,
+    start_shape,
+    view_centerlines,
+    walk_shapes,
+)
 
 
 def rod_config(length: float) -> Config:

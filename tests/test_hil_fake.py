@@ -3,8 +3,8 @@
 The loop converges through the fake arms, and every injected robot fault stops all arms and
 ends the run with exit code 1, a reason naming the arm, within 0.5 s of the fault.
 """
-import os
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -12,11 +12,11 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import near_target_config
+
 from rodservo.clock import RealClock
 from rodservo.drivers.fake import FAULTS
-from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT, Loop
+from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT
 from rodservo.runlog import load_run
 from rodservo.session import build_session
 

@@ -1,7 +1,8 @@
 """Hardware-in-the-loop: `rodservo run --driver ur5` against two fake UR controllers.
 
 The real ur_rtde wheel (in the driver's worker processes) talks RTDE to two fake controllers
-(own processes, 127.0.0.2 and 127.0.0.3, started at config/dual_ur5.yaml's start poses); the
+(own processes, on two loopback addresses free at that moment, never the README's 127.0.0.2 and
+127.0.0.3, where a user's own fakes may run; started at config/dual_ur5.yaml's start poses); the
 simulated camera renders the rod between the grippers' *measured* poses. The fake controllers
 record every command they receive, so the test checks what reached the "robots".
 """
@@ -17,15 +18,15 @@ import time
 from pathlib import Path
 
 import pytest
+from ur_fixtures import free_loopback_hosts, needs_ur_rtde, wait_until
 
 from rodservo.config import load_config
 from rodservo.testing.fake_ur import FakeURProcess, tool_down_pose
-from ur_fixtures import _port_free, needs_ur_rtde, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
-HOSTS = {"left": "127.0.0.2", "right": "127.0.0.3"}
 FAULT_BOUND_S = 0.5
+HOSTS: dict[str, str] = {}  # set by the `fakes` fixture: two loopback addresses free at that moment
 
 
 pytestmark = [needs_ur_rtde]
@@ -33,10 +34,9 @@ pytestmark = [needs_ur_rtde]
 
 @pytest.fixture
 def fakes(tmp_path):
+    global HOSTS
     cfg = load_config(CONFIG)
-    for host in HOSTS.values():
-        ok, _ = wait_until(lambda: all(_port_free(host, p) for p in (30004, 30003, 29999)), 30, step=0.2)
-        assert ok, f"ports 30004/30003/29999 on {host} are taken by another process"
+    HOSTS = dict(zip(("left", "right"), free_loopback_hosts(2), strict=True))
     record = tmp_path / "controllers.jsonl"
     started = {}
     try:

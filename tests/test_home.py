@@ -14,7 +14,6 @@ import time
 
 import numpy as np
 import pytest
-
 from test_arms_review import CONFIG, WIDE, _env, _hosts, _planar, _start_poses
 from ur_fixtures import make_pair, needs_ur_rtde  # noqa: F401
 

@@ -3,10 +3,9 @@ import pytest
 
 from rodservo.bench.centerline import errors, make_frame, markers_for
 from rodservo.config.perception_schema import PerceptionConfig
-from rodservo.sim.camera import SimCameraConfig
 from rodservo.controller.perception.image_pipeline import CenterlineExtractor, ImagePipeline
 from rodservo.drivers.base import Camera, Frame
-from rodservo.sim.camera import PinholeCamera, render_px, render_scene, true_centerline_px
+from rodservo.sim.camera import PinholeCamera, SimCameraConfig, render_px, render_scene, true_centerline_px
 
 STYLE = SimCameraConfig()
 

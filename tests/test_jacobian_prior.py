@@ -8,8 +8,13 @@ from rodservo.controller.control.jacobian_prior import JacobianPrior
 from rodservo.controller.features import PCAFeatures
 from rodservo.errors import InputError
 from rodservo.learning.prior import fit_jacobian_prior
-from rodservo.models import (add_jacobian_prior, load_feature_map, load_jacobian_prior, packaged_model_path,
-                             save_feature_map)
+from rodservo.models import (
+    add_jacobian_prior,
+    load_feature_map,
+    load_jacobian_prior,
+    packaged_model_path,
+    save_feature_map,
+)
 
 N = 10  # centerline points of the synthetic rod
 SAT = np.array([0.01, 0.02, 0.1])  # robot units per second at full speed; J is per scaled unit

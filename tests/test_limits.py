@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import near_target_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import near_target_config
 from rodservo.clock import SimClock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter, Limits, command_verdict

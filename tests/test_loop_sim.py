@@ -4,11 +4,11 @@ import os
 
 import numpy as np
 import pytest
-
 from conftest import near_target_config
+
 from rodservo.clock import RealClock, SimClock
 from rodservo.controller.control.estimators import ESTIMATORS
-from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT, EXIT_TIME_LIMIT, Loop
+from rodservo.loop import EXIT_CONVERGED, EXIT_FAULT, EXIT_TIME_LIMIT
 from rodservo.runlog import RunLog, load_run
 from rodservo.session import build_session
 

@@ -10,10 +10,9 @@ import pytest
 from rodservo.bench import occlusion as bench
 from rodservo.bench.centerline import errors, markers_for, point_to_polyline
 from rodservo.config.perception_schema import PerceptionConfig
-from rodservo.sim.camera import SimCameraConfig
-from rodservo.controller.perception.centerline import som_fit, mask_points
+from rodservo.controller.perception.centerline import mask_points, som_fit
 from rodservo.controller.perception.image_pipeline import ImagePipeline
-from rodservo.sim.camera import render_px
+from rodservo.sim.camera import SimCameraConfig, render_px
 
 STYLE = SimCameraConfig(noise_std=3.0)
 MIN_CONF = PerceptionConfig().min_confidence

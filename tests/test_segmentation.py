@@ -7,6 +7,7 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
+from test_image_pipeline import StillCamera
 
 from rodservo.bench import segmentation as bs
 from rodservo.bench.centerline import errors, markers_for
@@ -17,7 +18,6 @@ from rodservo.controller.perception.image_pipeline import ImagePipeline
 from rodservo.controller.perception.tuning import TuneError, tune, yaml_text
 from rodservo.errors import ConfigError
 from rodservo.sim.camera import Shadow, SimCameraConfig, render_px
-from test_image_pipeline import StillCamera
 
 CFG = PerceptionConfig(source="image")
 

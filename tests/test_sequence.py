@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import near_target_config
+
 from rodservo.clock import SimClock
 from rodservo.config import config_from_mapping, to_mapping
 from rodservo.errors import ConfigError
@@ -111,8 +111,8 @@ def test_snapshot_save_target_writes_the_shape_in_view(tmp_path):
     import subprocess
     import sys
 
-    from rodservo.session import load_target_file, simulated_target, home_pose, load_features
     from rodservo.config.schema import Config
+    from rodservo.session import home_pose, load_features, load_target_file, simulated_target
 
     out = tmp_path / "home.json"
     p = subprocess.run([sys.executable, "-m", "rodservo.cli", "snapshot", "--out", str(tmp_path / "s.png"),

@@ -1,8 +1,14 @@
 import numpy as np
 
-from rodservo.sim.camera import SimCameraConfig
-from rodservo.sim.camera import (PinholeCamera, Shadow, marker_points_xy, render_px, render_scene,
-                                 true_centerline_px)
+from rodservo.sim.camera import (
+    PinholeCamera,
+    Shadow,
+    SimCameraConfig,
+    marker_points_xy,
+    render_px,
+    render_scene,
+    true_centerline_px,
+)
 
 
 def test_projection_conventions():

@@ -10,11 +10,11 @@ import time
 
 import numpy as np
 import pytest
+from ur_fixtures import driver_on, fake_pair, make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
 
 from rodservo.drivers.ur5 import UR5Driver, rotvec_yaw
 from rodservo.errors import DriverError
 from rodservo.testing.fake_ur import tool_down_pose
-from ur_fixtures import driver_on, fake_pair, make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
 
 pytestmark = needs_ur_rtde
 

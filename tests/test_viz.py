@@ -479,7 +479,6 @@ def test_web_viewer_on_loopback_only_analytics_off_and_its_loss_harmless(rerun_h
     """No display: the web viewer, bound to 127.0.0.1 only, with the analytics off; then the
     viewer goes away mid-run: the sink never raises and the .rrd file has every cycle."""
     import json
-
     from types import SimpleNamespace
 
     from rodservo.viz.sink import RerunSink

@@ -7,14 +7,13 @@ import pickle
 
 import cv2
 import numpy as np
-import pytest
+from test_real_frames import H, W, frames
+from test_viz import AXES, _file_sink, entity_paths, needs_rerun, read_rrd, rerun_home, rows  # noqa: F401
 
 from rodservo.controller.perception.image_pipeline import ImagePipeline
 from rodservo.controller.perception.tuning import tune
 from rodservo.runlog import CycleRecord
 from rodservo.sinks import CycleView
-from test_real_frames import H, W, frames
-from test_viz import AXES, _file_sink, entity_paths, needs_rerun, read_rrd, rerun_home, rows  # noqa: F401
 
 
 def _clutter_views(n: int = 12):

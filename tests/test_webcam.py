@@ -15,9 +15,19 @@ from rodservo.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 from rodservo.sim.camera import PinholeCamera, SimCameraConfig, render_scene, true_centerline_px
-from rodservo.sim.webcam import (IDEAL, WEBCAM, NoiseBank, WebcamRenderer, add_sensor_noise, exposure_gain,
-                                 gripper_parts, mjpg_roundtrip, psnr)
+from rodservo.sim.webcam import (
+    IDEAL,
+    WEBCAM,
+    NoiseBank,
+    WebcamRenderer,
+    add_sensor_noise,
+    exposure_gain,
+    gripper_parts,
+    mjpg_roundtrip,
+    psnr,
+)
 from rodservo.sim.world import SimWorld
+
 
 def style(**kw) -> SimCameraConfig:
     """The ideal preset with only the given effects on."""

@@ -42,7 +42,7 @@ WRONG_PX = 3.0  # a valid centerline this far (mean, px) from the truth counts a
 class Observer:
     """Arms + camera → `Observation` (see module docstring)."""
 
-    def __init__(self, cfg: "Config", robot: "RobotDriver", camera: "Camera", features=None, extractor=None,
+    def __init__(self, cfg: Config, robot: RobotDriver, camera: Camera, features=None, extractor=None,
                  pose_tap=None, history_s: float = 2.0):
         self.cfg = cfg
         self.robot, self.camera, self.features, self.extractor = robot, camera, features, extractor

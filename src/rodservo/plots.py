@@ -13,8 +13,8 @@ turn run logs and experiment results into these arrays.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import matplotlib
 

@@ -91,7 +91,7 @@ class CycleRecord:
         return {f.name: to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
-    def from_json(cls, rec: dict) -> "CycleRecord":
+    def from_json(cls, rec: dict) -> CycleRecord:
         """A record from its JSON form; missing or mistyped fields get their defaults."""
         stages = rec.get("stages") if isinstance(rec.get("stages"), dict) else {}
         return cls(

@@ -26,9 +26,9 @@ if TYPE_CHECKING:  # pragma: no cover
 class CycleView:
     """One cycle as the loop saw it (see module docstring)."""
 
-    record: "CycleRecord"
-    frame: "Frame | None" = None  # the camera frame of this cycle (its image may be None: truth, no render)
-    centerline: "CenterlineResult | None" = None  # the image pipeline's result (None: truth or no frame)
+    record: CycleRecord
+    frame: Frame | None = None  # the camera frame of this cycle (its image may be None: truth, no render)
+    centerline: CenterlineResult | None = None  # the image pipeline's result (None: truth or no frame)
     target_c: np.ndarray | None = None  # the target centerline (N, 2) px, once known
     target_s: np.ndarray | None = None  # the target features
     saturation: np.ndarray | None = None  # per command axis

@@ -16,11 +16,10 @@ import time
 import numpy as np
 
 from rodservo.config.perception_schema import PerceptionConfig
-from rodservo.sim.camera import SimCameraConfig
 from rodservo.controller.perception import centerline as cl
 from rodservo.controller.perception.image_pipeline import ImagePipeline
 from rodservo.geometry import resample_polyline
-from rodservo.sim.camera import Shadow, render_px
+from rodservo.sim.camera import Shadow, SimCameraConfig, render_px
 
 SHAPES = ("straight", "bent", "s_shape", "strong", "random")
 CONDITIONS = ("clean", "noise", "blur_noise", "shadow")

@@ -15,8 +15,7 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import (add_config_arguments, load_with_overrides, positive_seconds,
-                                      refuse_devices)
+from rodservo.commands.common import add_config_arguments, load_with_overrides, positive_seconds, refuse_devices
 from rodservo.signals import check_stop
 
 

@@ -22,10 +22,9 @@ import numpy as np
 
 from rodservo.bench.centerline import analytic_rod_px, errors, markers_for
 from rodservo.config.perception_schema import PerceptionConfig
-from rodservo.sim.camera import SimCameraConfig
 from rodservo.controller.perception.image_pipeline import ImagePipeline
 from rodservo.geometry import resample_polyline
-from rodservo.sim.camera import render_px
+from rodservo.sim.camera import SimCameraConfig, render_px
 
 SHAPES = ("straight", "bent", "s_shape")
 LEVELS = (0.0, 0.10, 0.20)

@@ -27,8 +27,8 @@ import numpy as np
 
 from rodservo.bench.centerline import analytic_rod_px, errors, markers_for
 from rodservo.config.perception_schema import PerceptionConfig
-from rodservo.errors import ConfigError
 from rodservo.controller.perception.image_pipeline import ImagePipeline
+from rodservo.errors import ConfigError
 from rodservo.geometry import resample_polyline
 from rodservo.sim.camera import Shadow, SimCameraConfig, render_px
 

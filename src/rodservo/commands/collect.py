@@ -5,8 +5,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from rodservo.commands.common import (add_config_arguments, integer, load_with_overrides, number, output_folder,
-                                     same_config_command, seed)
+from rodservo.commands.common import (
+    add_config_arguments,
+    integer,
+    load_with_overrides,
+    number,
+    output_folder,
+    same_config_command,
+    seed,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,11 +59,10 @@ def run(args) -> int:
     workers = args.workers if args.workers is not None else default_workers()
     if workers < 1:
         raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
-    from rodservo.viz import collect_logger_from_args
-
     from rodservo.commands.common import overrun_advice
-    from rodservo.errors import Fault
     from rodservo.drivers.base import StartRefused
+    from rodservo.errors import Fault
+    from rodservo.viz import collect_logger_from_args
 
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:

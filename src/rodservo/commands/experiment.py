@@ -15,8 +15,15 @@ import sys
 import time
 from pathlib import Path
 
-from rodservo.commands.common import (add_config_arguments, integer, load_with_overrides, number, output_folder,
-                                      parse_estimators, refuse_devices)
+from rodservo.commands.common import (
+    add_config_arguments,
+    integer,
+    load_with_overrides,
+    number,
+    output_folder,
+    parse_estimators,
+    refuse_devices,
+)
 from rodservo.errors import InputError
 
 
@@ -60,8 +67,14 @@ def _positive(name, value):
 
 
 def run_jacobian(args) -> int:
-    from rodservo.experiments.jacobian import (CircleSpec, check_trajectory, format_table, run_jacobian_experiment,
-                                               summarize, write_outputs)
+    from rodservo.experiments.jacobian import (
+        CircleSpec,
+        check_trajectory,
+        format_table,
+        run_jacobian_experiment,
+        summarize,
+        write_outputs,
+    )
     from rodservo.session import home_pose, load_features
 
     for name in ("seconds", "radius", "period", "rot_period", "window"):

@@ -61,8 +61,8 @@ def _home(args, cfg, clock, stop) -> int:
     from rodservo.controller.control.homing import ReturnToStart
     from rodservo.drivers.base import StartRefused
     from rodservo.drivers.registry import build_rig
-    from rodservo.loop import EXIT_FAULT, Loop, raise_priority, stop_text
     from rodservo.errors import RodservoError
+    from rodservo.loop import EXIT_FAULT, Loop, raise_priority, stop_text
     from rodservo.session import make_extractor
     from rodservo.signals import Interrupted
 

@@ -22,7 +22,6 @@ from rodservo.controller.control.servo import shape_error_px
 from rodservo.errors import InputError
 from rodservo.runlog import RunData, load_run
 
-
 MAX_TRANSITIONS = 100  # transitional centerlines a figure can show apart
 
 

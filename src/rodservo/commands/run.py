@@ -13,8 +13,13 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
-from rodservo.commands.common import (add_config_arguments, load_with_overrides, output_folder, overrun_advice,
-                                     positive_seconds)
+from rodservo.commands.common import (
+    add_config_arguments,
+    load_with_overrides,
+    output_folder,
+    overrun_advice,
+    positive_seconds,
+)
 from rodservo.config.fields import shown
 from rodservo.errors import ConfigError, RodservoError
 
@@ -221,13 +226,12 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     import traceback
 
     from rodservo.config import to_mapping
-    from rodservo.loop import EXIT_FAULT, Interrupted, RunResult
+    from rodservo.config.caps import overrides_in_force
     from rodservo.errors import InputError
+    from rodservo.loop import EXIT_FAULT, Interrupted, RunResult
     from rodservo.runlog import RunLog, RunLogError
     from rodservo.session import build_session
     from rodservo.status import LiveStatus, NullStatus, PlainStatus, StatusBoard
-
-    from rodservo.config.caps import overrides_in_force
 
     overrides = overrides_in_force(cfg)  # safety caps raised above their defaults: in the header and the status
     log = RunLog(log_path)

@@ -25,7 +25,6 @@ from pathlib import Path
 from rodservo.commands.common import add_config_arguments, integer, load_with_overrides, number, output_file
 from rodservo.errors import ConfigError, DriverError
 
-
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
@@ -56,7 +55,6 @@ def open_camera(cfg, clock):
 
 
 def run(args, camera_factory=None) -> int:
-    import cv2
 
     from rodservo.clock import RealClock
     from rodservo.controller.perception.image_pipeline import ImagePipeline
@@ -145,7 +143,6 @@ def save_target(path: Path, shapes: list, cfg) -> None:
 
 
 def _tune(args, cfg, frame, current, out) -> int:
-    import cv2
 
     from rodservo.controller.perception.image_pipeline import ImagePipeline
     from rodservo.controller.perception.tuning import TuneError, draw_tuning, seen_line, tune, yaml_text

@@ -70,10 +70,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import time
 
-    from rodservo.models import save_feature_map
     from rodservo.errors import InputError
     from rodservo.learning.dataset import load_dataset
     from rodservo.learning.train import TrainSettings, fit_pca
+    from rodservo.models import save_feature_map
 
     if args.from_sim == bool(args.data):
         raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
@@ -146,7 +146,7 @@ def _verdict(args, fm, n_samples: int, cfg) -> int:
     """Whether `run` will take the model just written (rodservo.learning.verdict), and the next command."""
     import sys
 
-    from rodservo.learning.verdict import next_command, model_verdict
+    from rodservo.learning.verdict import model_verdict, next_command
 
     v = model_verdict(fm.meta, n_samples, cfg.features.max_reconstruction_px if cfg else None, fm.kind)
     print(v.line, file=sys.stderr)
@@ -221,7 +221,14 @@ def _train_with_bar(c, settings, meta, show, init=None):
                 print(f"epoch {epoch}/{epochs}: train {tr:.3f} px, val {va:.3f} px (RMS), lr {lr:.0e}", flush=True)
 
         return train_dae(c, settings, meta, progress=line)
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     with Progress(TextColumn("[bold]train DAE"), BarColumn(), MofNCompleteColumn(), TextColumn("epochs"),
                   TextColumn("train {task.fields[tr]} px  val {task.fields[va]} px  lr {task.fields[lr]}"),
@@ -238,9 +245,9 @@ def _from_sim(args, p, hidden) -> int:
     """--from-sim: simulate the measured rod's shapes and train the DAE on them (no arm motion); then the
     verdict (`rodservo.learning.verdict.from_sim_verdict`): exit 1 when `run` would not take the model."""
     import sys
+    import time
 
     import numpy as np
-    import time
 
     from rodservo.config import load_config
     from rodservo.errors import InputError

@@ -20,6 +20,7 @@ import ipaddress
 import re
 import socket
 import threading
+
 from rodservo.errors import ConfigError
 
 # `Config` (rodservo.config.schema) is named in annotations only, as a string: the schema imports
@@ -96,7 +97,7 @@ def resolve(host: str, timeout_s: float) -> set[str]:
     return {str(canonical_ip(ipaddress.ip_address(info[4][0].split("%", 1)[0]))) for info in result["infos"]}
 
 
-def check_arm_addresses(cfg: "Config", timeout_s: float | None = None) -> dict[str, set[str]]:
+def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str, set[str]]:
     """For a driver that connects to `robot.arms[].host`: resolve every arm's address (bounded by
     `timeout_s`, default ``robot.<driver>.resolve_timeout_s``) and refuse (ConfigError, one line
     naming the arm and the host) a name that does not resolve, and two arms sharing an address.

@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 from rodservo.config.fields import setting
 from rodservo.errors import ConfigError
@@ -87,7 +87,7 @@ class _Capped:
     unit: str
 
 
-def _capped_values(cfg: "Config") -> Iterator[_Capped]:
+def _capped_values(cfg: Config) -> Iterator[_Capped]:
     for i, arm in enumerate(cfg.robot.arms):
         for j, ax in enumerate(("vx", "vy")):
             yield _Capped(f"robot.arms[{i}].saturation[{j}] ({arm.name} {ax})", arm.saturation[j], "linear_speed",
@@ -115,7 +115,7 @@ def cap_message(key: str, value: float, cap_name: str, cap: float, unit: str) ->
             f"a lab that needs more raises caps.{cap_name} (at most {_ceiling(cap_name):g} {unit})")
 
 
-def check_caps(cfg: "Config") -> None:
+def check_caps(cfg: Config) -> None:
     """Refuse (ConfigError, one line naming the cap) every safety value above its cap, and every
     deceleration too weak to stop the arms within ``robot.stop_timeout_s`` (`check_stop_bound`)."""
     for c in _capped_values(cfg):
@@ -128,7 +128,7 @@ def check_caps(cfg: "Config") -> None:
 STOP_COMMAND_RESERVE_S = 0.1  # of robot.stop_timeout_s, for the stop command to reach the arm (measured: 4-56 ms)
 
 
-def _decelerations(cfg: "Config") -> Iterator[tuple[str, str, float, float, str]]:
+def _decelerations(cfg: Config) -> Iterator[tuple[str, str, float, float, str]]:
     """(key, arm, deceleration, the arm's top speed it must stop from, unit) for every value that
     sets how fast an arm stops: robot.ur5.stop_deceleration (the stop) and robot.ur5.acceleration
     (every zero speedL: a hold, a command not renewed; speedL decelerates the rotation at the same
@@ -149,7 +149,7 @@ not, so `rodservo run` on the arms refuses what `--driver sim` accepts)."""
             yield f"robot.arms[{i}].acceleration[1]", arm.name, arm.acceleration[1], sat[2], "rad/s"
 
 
-def check_stop_bound(cfg: "Config") -> None:
+def check_stop_bound(cfg: Config) -> None:
     """Floors on every value that lengthens a stop: an arm at its saturation speed must come to
     rest within ``robot.stop_timeout_s`` less `STOP_COMMAND_RESERVE_S` (ConfigError, one line
     naming the key, the arm, the time it would take and the least value allowed)."""
@@ -171,7 +171,7 @@ def check_stop_bound(cfg: "Config") -> None:
                               f"saturation, or raise robot.stop_timeout_s)")
 
 
-def check_run_time(seconds: float, cfg: "Config", key: str = "--max-seconds") -> float:
+def check_run_time(seconds: float, cfg: Config, key: str = "--max-seconds") -> float:
     """A run's time limit: finite, > 0 and within caps.run_time_s (ConfigError otherwise)."""
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise ConfigError(f"{key}: {seconds!r} is not allowed; expected a finite number of seconds > 0")
@@ -184,7 +184,7 @@ _UNITS = {"linear_speed": "m/s", "angular_speed": "rad/s", "linear_acceleration"
           "angular_acceleration": "rad/s^2", "hold_timeout_s": "s", "frame_age_s": "s", "run_time_s": "s"}
 
 
-def overrides_in_force(cfg: "Config") -> list[str]:
+def overrides_in_force(cfg: Config) -> list[str]:
     """The caps this config raises above their defaults, one line each, e.g.
     ``caps.linear_speed = 0.1 m/s (default 0.05 m/s, ceiling 0.25 m/s)``: for the status display
     and the run log's header. Empty when every cap is at its default (or lower)."""

@@ -99,7 +99,7 @@ class RobotDriver(ABC):
     start_envelope_pending: bool = False
 
     @classmethod
-    def from_config(cls, cfg, clock) -> "RobotDriver":
+    def from_config(cls, cfg, clock) -> RobotDriver:
         """The driver for a whole `Config` on the loop's clock (nothing connected yet); a
         registered driver must define it."""
         raise NotImplementedError(f"{cls.__name__} cannot be built from a config")
@@ -189,7 +189,7 @@ class StartRefused(ConfigError):
             fix = f"bring the arms back to their start_pose with: {home_command}"
         super().__init__(f"{problem} (nothing moved); {fix}")
 
-    def with_home_command(self, home_command: str) -> "StartRefused":
+    def with_home_command(self, home_command: str) -> StartRefused:
         """The same refusal, ending with `home_command` (the exact command line to run)."""
         return StartRefused(self.problem, self.needs_pendant, home_command)
 
@@ -283,7 +283,7 @@ class Camera(ABC):
     height: int = 480
 
     @classmethod
-    def from_config(cls, cfg, clock, **context) -> "Camera":
+    def from_config(cls, cfg, clock, **context) -> Camera:
         """The camera for a whole `Config` on the loop's clock (not opened yet); a registered
         camera must define it."""
         raise NotImplementedError(f"{cls.__name__} cannot be built from a config")

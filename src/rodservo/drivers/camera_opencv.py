@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 
 from rodservo.clock import Clock, RealClock
-from rodservo.drivers.base import Camera, Frame
 from rodservo.config.fields import setting
+from rodservo.drivers.base import Camera, Frame
 from rodservo.errors import ConfigError, DriverError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -94,7 +94,7 @@ class OpenCVCamera(Camera):
     config_cls = OpenCVCameraConfig
 
     @classmethod
-    def from_config(cls, cfg, clock: Clock) -> "OpenCVCamera":
+    def from_config(cls, cfg, clock: Clock) -> OpenCVCamera:
         return cls(cfg.camera, clock)
 
     def __init__(self, cfg: CameraConfig, clock: Clock | None = None, capture_factory=None):

@@ -28,8 +28,8 @@ import cv2
 import numpy as np
 
 from rodservo.clock import Clock, RealClock
-from rodservo.drivers.base import Camera, Frame
 from rodservo.config.fields import setting
+from rodservo.drivers.base import Camera, Frame
 from rodservo.errors import DriverError, InputError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -118,7 +118,7 @@ class ReplayCamera(Camera):
     config_cls = ReplayConfig
 
     @classmethod
-    def from_config(cls, cfg, clock: Clock) -> "ReplayCamera":
+    def from_config(cls, cfg, clock: Clock) -> ReplayCamera:
         return cls(cfg.camera, clock)
 
     def __init__(self, cfg: CameraConfig, clock: Clock | None = None):

@@ -75,16 +75,17 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from rodservo.clock import Clock
-from rodservo.drivers.base import Camera, Frame
-from rodservo.errors import DriverError
-from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
 from rodservo.config.fields import setting
+from rodservo.drivers.base import Camera, Frame
+from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
+from rodservo.errors import DriverError
 from rodservo.sim.camera import SimCameraConfig
 from rodservo.sim.world import SimWorld
 
@@ -142,11 +143,11 @@ class SimCamera(SimFrames, Camera):
     render_nice = 10  # the rendering thread runs this many nice levels below the loop (`render_priority`): the loop first
 
     @classmethod
-    def from_config(cls, cfg: "Config", clock: Clock, *, pose_source: Callable[[], np.ndarray],
-                    render: bool = False) -> "SimCamera":
+    def from_config(cls, cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarray],
+                    render: bool = False) -> SimCamera:
         return cls(cfg, SimWorld(cfg), pose_source, clock, render=render or cfg.perception.source == "image")
 
-    def __init__(self, cfg: "Config", world: SimWorld, pose_source: Callable[[], np.ndarray], clock: Clock,
+    def __init__(self, cfg: Config, world: SimWorld, pose_source: Callable[[], np.ndarray], clock: Clock,
                  render: bool = True, rng: np.random.Generator | None = None, threaded: bool | None = None):
         SimFrames.__init__(self, cfg, world, render=render, rng=rng)
         self.pose_source = pose_source

@@ -33,7 +33,7 @@ class SimFrames:
     blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
     min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
 
-    def __init__(self, cfg: "Config", world: "SimWorld", *, render: bool = True,
+    def __init__(self, cfg: Config, world: SimWorld, *, render: bool = True,
                  rng: np.random.Generator | None = None):
         from rodservo.sim.camera import PinholeCamera
 

@@ -144,14 +144,14 @@ class FakeRobotDriver(RobotDriver):
     checks_start_envelope = True
 
     @classmethod
-    def from_config(cls, cfg: "Config", clock: Clock) -> "FakeRobotDriver":
+    def from_config(cls, cfg: Config, clock: Clock) -> FakeRobotDriver:
         return cls(cfg, clock)
 
     @classmethod
-    def command_horizon_s(cls, cfg: "Config") -> float:
+    def command_horizon_s(cls, cfg: Config) -> float:
         return float(cfg.robot.fake.latency_s)
 
-    def __init__(self, cfg: "Config", clock: Clock | None = None):
+    def __init__(self, cfg: Config, clock: Clock | None = None):
         self.cfg = cfg
         self.clock = clock or RealClock()
         self.arm_names = tuple(a.name for a in cfg.robot.arms)

@@ -18,15 +18,24 @@ needs them, only when it runs.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rodservo.config.driver_table import (CAMERA_DRIVERS, ROBOT_DRIVERS, camera_config_blocks,  # noqa: F401
-                                          camera_driver_class, camera_driver_names, register_camera_driver,
-                                          register_robot_driver, robot_config_blocks, robot_driver_class,
-                                          robot_driver_names)
+from rodservo.config.driver_table import (  # noqa: F401
+    CAMERA_DRIVERS,
+    ROBOT_DRIVERS,
+    camera_config_blocks,
+    camera_driver_class,
+    camera_driver_names,
+    register_camera_driver,
+    register_robot_driver,
+    robot_config_blocks,
+    robot_driver_class,
+    robot_driver_names,
+)
 from rodservo.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -35,7 +44,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from rodservo.drivers.base import Camera, RobotDriver
 
 
-def make_robot(cfg: "Config", clock: "Clock") -> "RobotDriver":
+def make_robot(cfg: Config, clock: Clock) -> RobotDriver:
     """The robot driver named by ``robot.driver``, built from the config."""
     cls = robot_driver_class(cfg.robot.driver)
     if clock.simulated and cls.real_time_only:
@@ -44,7 +53,7 @@ def make_robot(cfg: "Config", clock: "Clock") -> "RobotDriver":
     return cls.from_config(cfg, clock)
 
 
-def limits_for(cfg: "Config"):
+def limits_for(cfg: Config):
     """The command limits of the configured robot driver (the central limiter's and the
     driver's own: the same `Limits`, the same look-ahead)."""
     return robot_driver_class(cfg.robot.driver).limits_from_config(cfg)
@@ -64,8 +73,8 @@ class PoseTap:
         return self.pose
 
 
-def make_camera(cfg: "Config", clock: "Clock", *, pose_source: Callable[[], np.ndarray] | None = None,
-                render: bool = False) -> "Camera":
+def make_camera(cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarray] | None = None,
+                render: bool = False) -> Camera:
     """The camera named by ``camera.driver``. A camera that renders the simulated rod
     (``needs_pose_source``) draws it between the poses `pose_source` gives; it renders images
     when the perception uses them, or when `render` asks for them (a video of a truth run)."""
@@ -83,13 +92,13 @@ class Rig:
     """The devices of a run: the arms, the camera, and (HIL with the simulated camera) the
     `PoseTap` that the loop feeds with each measured state."""
 
-    robot: "RobotDriver"
-    camera: "Camera"
+    robot: RobotDriver
+    camera: Camera
     pose_tap: PoseTap | None = None
-    clock: "Clock | None" = None  # the clock both run on
+    clock: Clock | None = None  # the clock both run on
 
 
-def build_rig(cfg: "Config", clock: "Clock", *, render: bool = False) -> Rig:
+def build_rig(cfg: Config, clock: Clock, *, render: bool = False) -> Rig:
     """Robot and camera from the config; nothing is connected yet. A camera that needs the
     grippers' poses takes the robot's true poses where the driver knows them
     (`TruePoseSource`: the simulators), else a `PoseTap` of the measured ones."""

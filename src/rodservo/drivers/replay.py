@@ -44,10 +44,10 @@ class ReplayRobotDriver(RobotDriver):
     config_cls = ReplayRobotConfig
 
     @classmethod
-    def from_config(cls, cfg: "Config", clock: Clock) -> "ReplayRobotDriver":
+    def from_config(cls, cfg: Config, clock: Clock) -> ReplayRobotDriver:
         return cls(cfg, clock)
 
-    def __init__(self, cfg: "Config", clock: Clock):
+    def __init__(self, cfg: Config, clock: Clock):
         self.cfg = cfg
         self.rc = cfg.robot.replay
         self.clock = clock

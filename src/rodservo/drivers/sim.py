@@ -59,14 +59,14 @@ class SimRobotDriver(RobotDriver):
     max_substep = 0.005
 
     @classmethod
-    def from_config(cls, cfg: "Config", clock: Clock) -> "SimRobotDriver":
+    def from_config(cls, cfg: Config, clock: Clock) -> SimRobotDriver:
         return cls(cfg, clock)
 
     @classmethod
-    def command_horizon_s(cls, cfg: "Config") -> float:
+    def command_horizon_s(cls, cfg: Config) -> float:
         return float(cfg.robot.sim.latency_s)
 
-    def __init__(self, cfg: "Config", clock: Clock, rng: np.random.Generator | None = None):
+    def __init__(self, cfg: Config, clock: Clock, rng: np.random.Generator | None = None):
         self.cfg = cfg
         self.clock = clock
         self.arm_names = tuple(a.name for a in cfg.robot.arms)

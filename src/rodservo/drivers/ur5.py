@@ -507,16 +507,16 @@ class UR5Driver(RobotDriver):
     checks_start_envelope = True
 
     @classmethod
-    def from_config(cls, cfg: "Config", clock: Clock) -> "UR5Driver":
+    def from_config(cls, cfg: Config, clock: Clock) -> UR5Driver:
         return cls(cfg, clock)
 
     @classmethod
-    def command_horizon_s(cls, cfg: "Config") -> float:
+    def command_horizon_s(cls, cfg: Config) -> float:
         """A command stays in force until the worker replaces it by zero: `command_hold_s`."""
         u = cfg.robot.ur5
         return float(u.command_hold_s or u.speedl_time)
 
-    def __init__(self, cfg: "Config", clock: Clock | None = None):
+    def __init__(self, cfg: Config, clock: Clock | None = None):
         robot_cfg = cfg.robot
         self.cfg = robot_cfg
         self.ucfg = robot_cfg.ur5

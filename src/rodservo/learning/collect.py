@@ -292,7 +292,7 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                          resumed_chunks=resumed, complete=complete, reasons=reasons, continued=sum(partial.values()))
 
 
-def _after_kept(out: Path, res: "ChunkResult", kept: int) -> tuple["ChunkResult", int]:
+def _after_kept(out: Path, res: ChunkResult, kept: int) -> tuple[ChunkResult, int]:
     """`res` continuing the `kept` samples of its chunk already on disk (a stopped chunk resumed):
     (the whole chunk, its skipped count). With nothing kept, `res` as it is."""
     if not kept:
@@ -447,10 +447,8 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
     from rodservo.clock import RealClock, SimClock
     from rodservo.drivers.registry import build_rig
     from rodservo.errors import Fault
-    from rodservo.loop import Loop
+    from rodservo.loop import Loop, raise_priority
     from rodservo.session import make_extractor
-
-    from rodservo.loop import raise_priority
 
     if rig is None:
         rig = build_rig(cfg, SimClock() if cfg.robot.driver == "sim" else RealClock())
@@ -515,8 +513,15 @@ class _Progress:
 
     def __enter__(self):
         if self.enabled:
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TaskProgressColumn,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
             self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TaskProgressColumn(), TextColumn("{task.fields[rate]}"),

@@ -21,10 +21,17 @@ import time
 import numpy as np
 
 from rodservo.errors import InputError
-from rodservo.sim.shapes_from_sim import (NominalView, Randomisation, fit_placement, nominal_view, start_shape,
-                                          view_centerlines, walk_shapes)
-
 from rodservo.learning.sim_prior import SOURCE, sim_prior_for  # noqa: F401 - re-exported
+from rodservo.sim.shapes_from_sim import (
+    NominalView,
+    Randomisation,
+    fit_placement,
+    nominal_view,
+    start_shape,
+    view_centerlines,
+    walk_shapes,
+)
+
 DEFAULT_SAMPLES = 16000
 DEFAULT_EPOCHS = 30
 DEFAULT_LR = 5e-4  # from the packaged DAE's weights (warm start)

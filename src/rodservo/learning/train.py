@@ -32,9 +32,9 @@ import numpy as np
 
 from rodservo.controller.features import DAEFeatures, PCAFeatures, data_hash
 from rodservo.controller.features.dae import DEFAULT_HIDDEN
-from rodservo.learning.network import build_autoencoder, dae_from_module
 from rodservo.errors import InputError
 from rodservo.learning import DEFAULT_NORMALISATION, DEFAULT_WHITEN_FLOOR_PX
+from rodservo.learning.network import build_autoencoder, dae_from_module
 
 
 @dataclass

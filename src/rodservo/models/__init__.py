@@ -172,7 +172,7 @@ def _check_finite(fm: FeatureMap, state: dict, p: Path) -> None:
                          f"reconstruction (weights too large?); train it again")
 
 
-def adopt_model_features(cfg: "Config") -> str:
+def adopt_model_features(cfg: Config) -> str:
     """A model file records its kind and p: with ``features.model`` set (and the file there), they
     replace ``features.kind`` / ``features.p`` in `cfg` (which only choose the packaged model when no
     model is given). '' when they already agreed, else one line saying what the model changed."""
@@ -196,7 +196,7 @@ def packaged_model_path(kind: str, p: int) -> Path:
     return MODELS_DIR / f"{kind}_p{int(p)}.pt"
 
 
-def camera_meta(cfg: "Config") -> dict:
+def camera_meta(cfg: Config) -> dict:
     """What a model records about the camera it was made for: the driver, the image size, and
     (the simulated camera) its geometry: focal_px, center, yaw, height, focal length, tilt,
     distortion (`PinholeCamera.describe`)."""
@@ -207,7 +207,7 @@ def camera_meta(cfg: "Config") -> dict:
             **PinholeCamera(cam.sim, cam.width, cam.height).describe()}
 
 
-def load_for_config(path: str | Path, cfg: "Config") -> FeatureMap:
+def load_for_config(path: str | Path, cfg: Config) -> FeatureMap:
     """Load a model file and refuse it (one-line InputError) if it does not fit `cfg`:
     other N, other image size, or another p than ``features.p`` / kind than ``features.kind``, or
     validation figures in its metadata that would widen the out-of-training-data limit beyond its cap."""

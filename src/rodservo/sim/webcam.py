@@ -53,8 +53,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rodservo.sim.draw import (_SHIFT, FILL_LEVEL, _blend, _fix, disc_coverage_px, draw_overlays, marker_points_xy,
-                               rod_fill_levels_px)
+from rodservo.sim.draw import (
+    _SHIFT,
+    FILL_LEVEL,
+    _blend,
+    _fix,
+    disc_coverage_px,
+    draw_overlays,
+    marker_points_xy,
+    rod_fill_levels_px,
+)
 
 # `PinholeCamera` and `SimCameraConfig` (rodservo.sim.camera) are named in annotations only, as strings:
 # the camera module imports this one, so importing it back, even under TYPE_CHECKING, would close a cycle.
@@ -302,7 +310,7 @@ class WebcamRenderer:
     block = (16, 8)  # the dynamic region is aligned to JPEG's 4:2:2 MCU (16×8 px), so its blocks stay the frame's
     full_frame_above = 0.85  # (frames the blocks do not divide) a region larger than this fraction: the whole frame
 
-    def __init__(self, camera: "PinholeCamera", style: "SimCameraConfig", rod_height: float | None = None):
+    def __init__(self, camera: PinholeCamera, style: SimCameraConfig, rod_height: float | None = None):
         self.camera, self.style = camera, style
         self.fx = style.effects()
         self.rod_height = float(style.rod_height if rod_height is None else rod_height)

@@ -47,7 +47,7 @@ class ViewTarget:
     image_hz: float = 10.0
 
     @classmethod
-    def checked(cls, mode=None, save=None, port=9876, image_hz=10.0) -> "ViewTarget":
+    def checked(cls, mode=None, save=None, port=9876, image_hz=10.0) -> ViewTarget:
         if mode not in (None, "auto", "native", "web"):
             raise InputError(f"--view: {mode!r} is not allowed; expected native or web (or nothing)")
         if not isinstance(port, int) or not 1024 <= port <= 65534:

@@ -167,7 +167,7 @@ class JacobianEstimator:
         self.skipped: dict[str, int] = {}
 
     @classmethod
-    def from_config(cls, kind: str, J0: np.ndarray, ec) -> "JacobianEstimator":
+    def from_config(cls, kind: str, J0: np.ndarray, ec) -> JacobianEstimator:
         """An estimator with the guards of an `EstimatorConfig` (`cfg.estimator`)."""
         return cls(kind, J0, min_step=ec.min_step, eps=ec.eps, max_condition=ec.max_condition,
                    min_agreement=ec.min_agreement, sr1_min_cos=ec.sr1_min_cos)

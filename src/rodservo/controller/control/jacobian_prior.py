@@ -298,7 +298,7 @@ class JacobianPrior:
         }
 
     @classmethod
-    def from_state(cls, state: dict, encode_batch=None, **overrides) -> "JacobianPrior":
+    def from_state(cls, state: dict, encode_batch=None, **overrides) -> JacobianPrior:
         """The prior from `state()`'s plain data (ValueError when it is not one); `overrides`
         replace stored settings (e.g. min_support)."""
         if not isinstance(state, dict) or state.get("format") != PRIOR_FORMAT:

@@ -69,7 +69,7 @@ class Limits:
     acceleration: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per arm (linear, angular)
 
     @classmethod
-    def from_config(cls, cfg: "Config", lookahead_s: float | None = None) -> "Limits":
+    def from_config(cls, cfg: Config, lookahead_s: float | None = None) -> Limits:
         arms = cfg.robot.arms
         return cls(arm_names=tuple(a.name for a in arms),
                    saturation=np.concatenate([a.saturation for a in arms]).astype(float),
@@ -173,7 +173,7 @@ class LimitInfo:
 class CommandLimiter:
     """Makes every command pass `command_verdict` (see module docstring)."""
 
-    def __init__(self, cfg: "Config" | None = None, lookahead_s: float | None = None, *, limits: Limits | None = None):
+    def __init__(self, cfg: Config | None = None, lookahead_s: float | None = None, *, limits: Limits | None = None):
         self.limits = limits if limits is not None else Limits.from_config(cfg, lookahead_s)
         L = self.limits
         self.n_arms = L.n_arms

@@ -152,7 +152,7 @@ class ServoPhase:
     """Broyden updates (eq. 9-13) on the motion accumulated since the last update, the MPC
     command (eq. 15-19) on e = s* − s, convergence on T3 and a guard against a diverging estimate."""
 
-    def __init__(self, cfg: "Config", estimator: JacobianEstimator, target: Target, mpc: MPCController,
+    def __init__(self, cfg: Config, estimator: JacobianEstimator, target: Target, mpc: MPCController,
                  sat: np.ndarray, dt: float, obs: Observation):
         self.cfg, self.estimator, self.target, self.mpc = cfg, estimator, target, mpc
         self.sat, self.dt = sat, dt
@@ -223,7 +223,7 @@ class ShapeServo(Policy):
 
     name = "servo"
 
-    def __init__(self, cfg: "Config", features_encode, target: Target | None = None,
+    def __init__(self, cfg: Config, features_encode, target: Target | None = None,
                  target_pose: np.ndarray | None = None, estimator: str | None = None, *, sequence=None,
                  target_check=None, prior=None, sim_prior=None):
         self.cfg = cfg

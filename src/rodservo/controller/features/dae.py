@@ -107,7 +107,7 @@ class DAEFeatures(FeatureMap):
         return st
 
     @classmethod
-    def from_state(cls, state: dict, meta: dict) -> "DAEFeatures":
+    def from_state(cls, state: dict, meta: dict) -> DAEFeatures:
         n_enc, n_dec = int(state["n_enc"]), int(state["n_dec"])
         enc = [(np.asarray(state[f"enc{i}_w"], np.float32), np.asarray(state[f"enc{i}_b"], np.float32))
                for i in range(n_enc)]

@@ -24,7 +24,7 @@ class PCAFeatures(FeatureMap):
         self.components = components  # (p, 2N), orthonormal rows
 
     @classmethod
-    def fit(cls, centerlines: np.ndarray, k: int, meta: dict | None = None) -> "PCAFeatures":
+    def fit(cls, centerlines: np.ndarray, k: int, meta: dict | None = None) -> PCAFeatures:
         x = np.asarray(centerlines, dtype=np.float64).reshape(len(centerlines), -1)
         if len(x) < 2:
             raise ValueError("PCA needs at least two centerlines")

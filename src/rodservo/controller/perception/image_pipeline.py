@@ -64,8 +64,16 @@ import cv2
 import numpy as np
 
 from rodservo.config.perception_schema import PerceptionConfig
-from rodservo.controller.perception.centerline import (CenterlineResult, _margin, assess_centerline, chain_band,
-                                                       mask_outside_chain, mask_points, orient_chain, som_fit)
+from rodservo.controller.perception.centerline import (
+    CenterlineResult,
+    _margin,
+    assess_centerline,
+    chain_band,
+    mask_outside_chain,
+    mask_points,
+    orient_chain,
+    som_fit,
+)
 from rodservo.controller.perception.rodpath import marker_path, split, through_crossings
 from rodservo.controller.perception.segmentation import channel_image, marker_blobs, marker_mask, normalised_mask
 from rodservo.geometry import polyline_length, resample_polyline

@@ -41,9 +41,14 @@ from rodservo.config.perception_schema import PerceptionConfig
 from rodservo.controller.perception.centerline import CenterlineResult
 from rodservo.controller.perception.image_pipeline import ImagePipeline
 from rodservo.controller.perception.rodpath import band, marker_path
+from rodservo.controller.perception.segmentation import (
+    CHANNELS,
+    channel_image,
+    marker_blobs,
+    marker_mask,
+    table_background,
+)
 from rodservo.errors import InputError
-from rodservo.controller.perception.segmentation import (CHANNELS, channel_image, marker_blobs, marker_mask,
-                                                         table_background)
 
 
 class TuneError(InputError):
