@@ -81,11 +81,20 @@ class RobotDriver(ABC):
 
     A driver class also declares, for the registry (drivers/registry.py): ``name``,
     ``config_cls`` (its config block's dataclass, or None), ``real_time_only`` and the
-    constructor ``from_config(cfg, clock)``."""
+    constructor ``from_config(cfg, clock)``; and what it is, which every check asks (never
+    its name):
+
+    * ``simulated``: its arms are simulated in step with the loop's clock, which may then be a
+      simulated one (`run --sim-time`, `home` and `collect` as fast as the CPU allows);
+    * ``ground_truth``: it knows where its arms and the rod truly are: a ``scene``
+      (`rodservo.sim.scene.RodScene`) or `true_pose_vector` (`TruePoseSource`) that the
+      simulated camera draws, whatever the driver reports."""
 
     name: str = ""
     config_cls: type | None = None
     real_time_only: bool = False
+    simulated: bool = False
+    ground_truth: bool = False
     arm_names: tuple[str, ...] = ()
     limits: Limits | None = None  # what `send` re-checks with (set by `limits_from_config`)
     tolerance = DRIVER_TOLERANCE
@@ -274,11 +283,19 @@ class Frame:
 class Camera(ABC):
     """A source of frames; ``read_latest`` hands out only the newest frame. Registry
     declarations as for `RobotDriver`, plus ``needs_pose_source`` (a camera that renders the
-    simulated rod between the grippers' poses: ``from_config(cfg, clock, pose_source=, render=)``)."""
+    simulated rod, a `rodservo.sim.scene.RodScene`: ``from_config(cfg, clock, scene=, render=)``),
+    and what it is, which every check asks (never its name):
+
+    * ``simulated``: its images are rendered from a simulation like the packaged feature models'
+      (``features.model: null`` may take a packaged model; a real camera needs one made of its rod);
+    * ``ground_truth``: its frames carry the true centerline (``Frame.truth``: ``perception.source:
+      truth`` and the audit of perception against the truth)."""
 
     name: str = ""
     config_cls: type | None = None
     needs_pose_source: bool = False
+    simulated: bool = False
+    ground_truth: bool = False
     width: int = 640
     height: int = 480
 

@@ -87,7 +87,7 @@ from rodservo.drivers.base import Camera, Frame
 from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
 from rodservo.errors import DriverError
 from rodservo.sim.camera import SimCameraConfig
-from rodservo.sim.world import SimWorld
+from rodservo.sim.scene import ElasticaScene, RodScene, scene_row
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
@@ -140,17 +140,30 @@ class SimCamera(SimFrames, Camera):
     name = "sim"
     config_cls = SimCameraBlock
     needs_pose_source = True
+    simulated = True
+    ground_truth = True
     render_nice = 10  # the rendering thread runs this many nice levels below the loop (`render_priority`): the loop first
 
     @classmethod
-    def from_config(cls, cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarray],
-                    render: bool = False) -> SimCamera:
-        return cls(cfg, SimWorld(cfg), pose_source, clock, render=render or cfg.perception.source == "image")
+    def from_config(cls, cfg: Config, clock: Clock, *, scene: RodScene | None = None,
+                    pose_source: Callable[[], np.ndarray] | None = None, render: bool = False) -> SimCamera:
+        """The camera drawing `scene` (or the elastica between the poses of `pose_source`)."""
+        if scene is None:
+            if pose_source is None:
+                raise DriverError("sim camera: needs a scene or a pose source", "camera")
+            scene = ElasticaScene(cfg, pose_source)
+        return cls(cfg, scene, None, clock, render=render or cfg.perception.source == "image")
 
-    def __init__(self, cfg: Config, world: SimWorld, pose_source: Callable[[], np.ndarray], clock: Clock,
+    def __init__(self, cfg: Config, world, pose_source: Callable[[], np.ndarray] | None, clock: Clock,
                  render: bool = True, rng: np.random.Generator | None = None, threaded: bool | None = None):
+        """`world`: a `RodScene` to draw (`pose_source` None), or an elastica solver (`SimWorld`)
+        drawn between the poses `pose_source` gives (an `ElasticaScene` of the two)."""
+        if pose_source is not None:
+            world = ElasticaScene(cfg, pose_source, world)
+        elif not isinstance(world, RodScene):
+            raise TypeError(f"sim camera: {type(world).__name__} is not a scene (rodservo.sim.scene.RodScene)")
         SimFrames.__init__(self, cfg, world, render=render, rng=rng)
-        self.pose_source = pose_source
+        self.pose_source = pose_source if pose_source is not None else getattr(world, "pose_source", None)
         self.clock = clock
         self._frame: Frame | None = None
         self._drawn: tuple = ()
@@ -158,7 +171,7 @@ class SimCamera(SimFrames, Camera):
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
         self.render_in = getattr(self.style, "render_in", "process")  # (threaded) a process or a thread: module docstring
         self._proc = None  # the rendering process (threaded, render_in 'process'): camera_sim_process.RenderProcess
-        self._loop_world: SimWorld | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
+        self._loop_scene: RodScene | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
         self._loop_rng = np.random.default_rng(2)
         self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
         # a due frame not rendered yet: the thread's newest one is taken while it is at most this old (the loop's
@@ -178,6 +191,11 @@ class SimCamera(SimFrames, Camera):
         self.render_thread_nice: int | None = None  # the rendering thread's nice value (None: not set here, module docstring)
         self.render_pid: int | None = None  # the rendering process (render_in 'process')
         self.render_fallback: str | None = None  # why a rendering process could not be set up (then: a thread)
+
+    @property
+    def world(self):
+        """The elastica solver of an `ElasticaScene` (None for another scene)."""
+        return getattr(self.scene, "world", None)
 
     @property
     def render_on_cpu(self) -> int | None:
@@ -200,9 +218,9 @@ class SimCamera(SimFrames, Camera):
                 return
             except RenderProcessUnavailable as exc:  # no shared memory here (a file-size limit, no memfd): a thread
                 self.render_in, self.render_fallback = "thread", str(exc)
-        if self.threaded and self._loop_world is None:
-            self._loop_world = SimWorld(self.cfg)
-        self._start_clock(np.asarray(self.pose_source(), dtype=float))
+        if self.threaded and self._loop_scene is None:
+            self._loop_scene = self.scene.fork()
+        self._start_clock()
         if self.threaded:
             self._stop = threading.Event()
             self._want_t = math.inf
@@ -215,14 +233,17 @@ class SimCamera(SimFrames, Camera):
         frame falls due while it starts)."""
         from rodservo.drivers.camera_sim_process import RenderProcess
 
-        pose = np.asarray(self.pose_source(), dtype=float)
+        now = self.clock.now()
+        self.scene.record(now)
+        pose = np.asarray(self.scene.poses_at(now), dtype=float)
         try:
             mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
             nice = render_priority(mine, self.render_nice)
         except (AttributeError, OSError):
             nice = None
+        sampled = None if self.scene.quasi_static else (pose.size, int(self.scene.rod_at(now).shape[0]))
         proc = RenderProcess(self.cfg, render=self.render, n_slots=self._ready.maxlen + 1, pose_len=pose.size,
-                             height=self.height, width=self.width, nice=nice)
+                             height=self.height, width=self.width, nice=nice, sampled=sampled)
         try:
             proc.wait_ready()
         except BaseException:
@@ -230,32 +251,38 @@ class SimCamera(SimFrames, Camera):
             raise
         self._proc, self.render_pid, self.render_thread_nice = proc, proc.pid, proc.nice
         self._drawn = ()
-        now = self._start_clock(pose)
-        proc.push_pose(now, pose)
+        now = self._start_clock()
+        proc.push_pose(now, self._row(now))
         proc.start_clock(self._t0)
 
-    def _start_clock(self, pose: np.ndarray) -> float:
+    def _row(self, now: float) -> np.ndarray:
+        """What the rendering process is handed at `now`: the poses (a quasi-static scene: it solves
+        the rod itself), or the scene's whole state (`rodservo.sim.scene.scene_row`)."""
+        if self.scene.quasi_static:
+            return np.asarray(self.scene.poses_at(now), dtype=float)
+        return scene_row(self.scene, now)
+
+    def _start_clock(self) -> float:
         """Connected from now: the camera's clock starts (frame 0's exposure begins `phase_s` from
-        now), nothing rendered or ready yet, `pose` the first in the history; returns now."""
+        now), nothing rendered or ready yet, the scene recorded at now; returns now."""
         self.connected = True
         now = self.clock.now()
         self._t0 = now + self.effects.phase_s
         self._frame = None
+        self.scene.record(now)
         with self._lock:
-            self.history.add(now, pose)
             self._ready.clear()
             self._error = None
         return now
 
-    def _read_from_process(self, now: float, pose: np.ndarray) -> Frame | None:
+    def _read_from_process(self, now: float) -> Frame | None:
         """`read_latest` with the rendering process (module docstring of camera_sim_process)."""
         proc = self._proc
-        self.history.add(now, pose)  # for a frame this read renders itself
         drawn = tuple(id(o) for o in self.occluders)
         if drawn != self._drawn:
             proc.set_occluders(self.occluders)
             self._drawn = drawn
-        proc.push_pose(now, pose)
+        proc.push_pose(now, self._row(now))
         for frame, wall, cpu in proc.take(self._ready.maxlen):
             if self._ready and frame.index <= self._ready[-1].index:
                 continue  # rendered by a read meanwhile (the renderer was late): that frame stays the one served
@@ -292,12 +319,11 @@ class SimCamera(SimFrames, Camera):
         if not self.connected:
             raise DriverError("sim camera: read before connect", "camera")
         now = self.clock.now()
-        pose = self.pose_source()
+        self.scene.record(now)  # on the loop's thread: a simulator advances to now here
         if self._proc is not None:
-            return self._read_from_process(now, np.asarray(pose, dtype=float))
+            return self._read_from_process(now)
         if self._thread is not None:
             with self._lock:
-                self.history.add(now, pose)
                 error = self._error
                 ready = tuple(self._ready)
             if now >= self._want_t:  # the rendering thread waits for poses up to then: wake it (once)
@@ -312,7 +338,6 @@ class SimCamera(SimFrames, Camera):
                 with self._lock:
                     self._ready.append(frame)
             return frame
-        self.history.add(now, pose)
         k = self.newest_delivered(now)
         if k < 0:
             return None
@@ -350,13 +375,11 @@ class SimCamera(SimFrames, Camera):
         try:
             while not stop.is_set():
                 t_end = self.capture_interval(k)[1]
-                with self._lock:
-                    seen = self.history.t[-1]
+                seen = self.scene.latest_t()
                 if seen < t_end:
                     self._wake.clear()
                     self._want_t = t_end
-                    with self._lock:  # (a read between the check and the request: seen again)
-                        seen = self.history.t[-1]
+                    seen = self.scene.latest_t()  # (a read between the check and the request: seen again)
                     if seen < t_end:
                         self._wake.wait(0.25)
                     continue
@@ -383,8 +406,8 @@ class SimCamera(SimFrames, Camera):
 
     # -- one frame, on the calling thread ------------------------------------------------
     def _own(self):
-        """(rod solver, noise generator) of the calling thread: the loop's read has its own when the
+        """(scene, noise generator) of the calling thread: the loop's read has its own when the
         rendering thread runs (no solver state shared between threads)."""
-        if self._thread is not None and threading.current_thread() is not self._thread and self._loop_world is not None:
-            return self._loop_world, self._loop_rng
-        return self.world, self.rng
+        if self._thread is not None and threading.current_thread() is not self._thread and self._loop_scene is not None:
+            return self._loop_scene, self._loop_rng
+        return self.scene, self.rng

@@ -2,9 +2,12 @@
 
 Shared by the camera driver (`rodservo.drivers.camera_sim.SimCamera`, which adds reading, the
 rendering thread or process and the newest-frame logic) and its rendering process
-(`rodservo.drivers.camera_sim_process`), which makes the same frames from the poses the loop
+(`rodservo.drivers.camera_sim_process`), which makes the same frames from the states the loop
 hands it. Frame k is exposed over [t_k, t_k + exposure], t_k = t_0 + k / f, and delivered
-`latency` after its exposure ends (camera_sim's module docstring)."""
+`latency` after its exposure ends (camera_sim's module docstring). What a frame shows comes
+from a scene (`rodservo.sim.scene.RodScene`): the rod's points and the grippers' poses at the
+frame's instants, so a rod that moves by itself (a cable settling on MuJoCo) is drawn where
+it was at each instant of the exposure."""
 from __future__ import annotations
 
 import math
@@ -15,30 +18,29 @@ import numpy as np
 
 from rodservo.drivers.base import Frame
 from rodservo.errors import DriverError, RodUnreachable
-from rodservo.geometry import PoseHistory
+from rodservo.geometry import PoseHistory  # noqa: F401 (re-exported)
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
-    from rodservo.sim.world import SimWorld
+    from rodservo.sim.scene import RodScene
 
 _DUE_FRAMES = 1e-6  # frames due within this fraction of a period count as due (float rounding)
 
 
 class SimFrames:
-    """The simulated camera's clock and frames: frame k rendered at the poses of its exposure,
-    from a `PoseHistory` of the grippers' poses (motion blur over the exposure, the true
-    centerline through the same camera model)."""
+    """The simulated camera's clock and frames: frame k rendered from the scene at the instants of
+    its exposure (motion blur over it, the true centerline through the same camera model)."""
 
     max_blur_samples = 8  # sub-exposure instants at most (the rod moving fast)
     blur_step_px = 0.5  # one instant per this much motion of the fastest rod point (none below half of it)
     min_motion_px = 0.05  # grippers moving less than this during the exposure: the rod is not solved again
 
-    def __init__(self, cfg: Config, world: SimWorld, *, render: bool = True,
+    def __init__(self, cfg: Config, scene: RodScene, *, render: bool = True,
                  rng: np.random.Generator | None = None):
         from rodservo.sim.camera import PinholeCamera
 
         self.cfg = cfg
-        self.world = world
+        self.scene = scene
         self.width, self.height = cfg.camera.width, cfg.camera.height
         self.style = cfg.camera.sim
         self.camera = PinholeCamera(self.style, self.width, self.height)
@@ -49,7 +51,6 @@ class SimFrames:
         fx = self.effects
         self.period = 1.0 / (cfg.camera.fps * (1.0 + fx.clock_error_ppm * 1e-6))
         self.exposure, self.latency = fx.exposure_s, fx.latency_s
-        self.history = PoseHistory(keep_s=self.exposure + self.latency + 4 * self.period + 0.5)
         self._renderer = None
         self._t0: float | None = None
         self._lock = threading.Lock()  # the history (and, in SimCamera, the rendered frames and the error)
@@ -72,54 +73,53 @@ class SimFrames:
         renderer has): where a renderer that fell behind skips to, as a camera drops frames."""
         return math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES)
 
-    def _pose_at(self, t: float) -> np.ndarray:
-        with self._lock:
-            return self.history.at(t)
-
     # -- one frame ------------------------------------------------------------------------
     def _own(self):
-        """(rod solver, noise generator) of the calling thread (SimCamera: the loop's read has its own
+        """(scene, noise generator) of the calling thread (SimCamera: the loop's read has its own
         when its rendering thread runs)."""
-        return self.world, self.rng
+        return self.scene, self.rng
 
-    def _rod(self, r: np.ndarray) -> np.ndarray:
+    def _rod(self, t: float) -> np.ndarray:
         try:
-            return self._own()[0].rod_points(r)
+            return self._own()[0].rod_at(t)
         except RodUnreachable as exc:
             raise DriverError(f"sim camera: {exc}", "camera") from None
 
     def _make_frame(self, k: int) -> Frame:
         from rodservo.sim.camera import render_scene, true_centerline_px
 
+        scene = self._own()[0]
         t_start, t_end = self.capture_interval(k)
         t_mid = t_start + 0.5 * self.exposure
-        r_mid = self._pose_at(t_mid)
-        blur = self.render and self.effects.blurs_motion
-        r_start = self._pose_at(t_start) if blur else None
-        r_end = self._pose_at(t_end) if blur else None
-        moving = blur and self._gripper_motion_px(r_start, r_end) >= self.min_motion_px
-        points_start = self._rod(r_start) if moving else None  # solved in time order (warm starts)
-        points = self._rod(r_mid)
-        points_end = self._rod(r_end) if moving else None
+        r_mid = np.asarray(scene.poses_at(t_mid), dtype=float)
+        g_mid = np.asarray(scene.grippers_at(t_mid), dtype=float)
+        blur = self.render and self.effects.blurs_motion and self.exposure > 0
+        g_start = np.asarray(scene.grippers_at(t_start), dtype=float) if blur else None
+        g_end = np.asarray(scene.grippers_at(t_end), dtype=float) if blur else None
+        # a quasi-static rod moves only with the grippers; a rod with dynamics may move by itself
+        moving = blur and (not getattr(scene, "quasi_static", True)
+                           or self._gripper_motion_px(g_start, g_end) >= self.min_motion_px)
+        points_start = self._rod(t_start) if moving else None  # solved in time order (warm starts)
+        points = self._rod(t_mid)
+        points_end = self._rod(t_end) if moving else None
         truth = true_centerline_px(self.camera, points, self.cfg.perception.n_points)
         image = None
         if self.render:
             if not self.effects.image_effects:
-                world, rng = self._own()
-                image = render_scene(self.camera, self.style, points, world.marker_grippers(r_mid),
-                                     rng=rng, occluders=self.occluders or None)
+                image = render_scene(self.camera, self.style, points, list(g_mid), rng=self._own()[1],
+                                     occluders=self.occluders or None)
             else:
-                rods, poses = [points], [r_mid]
+                rods, grips = [points], [g_mid]
                 if moving:
-                    rods, poses = self._exposure_samples(points_start, points, points_end, r_start, r_mid, r_end)
-                image = self._webcam().render(rods, [self.world.marker_grippers(r) for r in poses], frame_index=k,
+                    rods, grips = self._exposure_samples(points_start, points, points_end, g_start, g_mid, g_end)
+                image = self._webcam().render(rods, [list(g) for g in grips], frame_index=k,
                                               t=t_mid - self._t0, occluders=self.occluders or None)
         meta = {"pose": r_mid, "exposure": (t_start, t_end), "delivered": self.delivery_time(k)}
         return Frame(image=image, timestamp=t_mid, index=k, truth=truth, meta=meta)
 
     def _exposure_samples(self, p0, p1, p2, r0, r1, r2):
-        """Rod points and poses at M instants spread evenly over the exposure (M odd, from the
-        fastest rod point's image motion), interpolated start → middle → end."""
+        """Rod points and gripper poses at M instants spread evenly over the exposure (M odd, from
+        the fastest rod point's image motion), interpolated start → middle → end."""
         uv0, uv2 = self.camera.project(p0), self.camera.project(p2)
         motion_px = float(np.max(np.linalg.norm(uv2 - uv0, axis=1))) if len(p0) == len(p2) else 0.0
         if motion_px < 0.5 * self.blur_step_px:
@@ -138,12 +138,13 @@ class SimFrames:
                 poses.append((1 - a) * r1 + a * r2)
         return rods, poses
 
-    def _gripper_motion_px(self, r0: np.ndarray, r1: np.ndarray) -> float:
-        """Image motion of the grippers (and of points 0.1 m along their headings) from r0 to r1."""
-        def pts(r):
-            g = np.asarray(self.world.marker_grippers(r), float)
+    def _gripper_motion_px(self, g0: np.ndarray, g1: np.ndarray) -> float:
+        """Image motion of the grippers (table-frame poses, and points 0.1 m along their headings)
+        from g0 to g1."""
+        def pts(g):
+            g = np.asarray(g, float)
             return np.concatenate([g[:, :2], g[:, :2] + 0.1 * np.stack([np.cos(g[:, 2]), np.sin(g[:, 2])], 1)])
-        return float(np.max(np.linalg.norm(self.camera.project(pts(r1)) - self.camera.project(pts(r0)), axis=1)))
+        return float(np.max(np.linalg.norm(self.camera.project(pts(g1)) - self.camera.project(pts(g0)), axis=1)))
 
     def _webcam(self):
         if self._renderer is None:

@@ -17,9 +17,12 @@ needed for the loop to run as if the renderer were not there (`rodservo.cpus`, `
 How the two share the work, without locks or pipes the loop could block on (the pattern of the
 ur5 driver's workers), in one anonymous shared memory file (`Blocks`):
 
-* the **pose ring** (loop → renderer): every `read_latest` appends (clock time, poses) to a ring
-  of `POSE_RING` rows and then advances a count; the renderer keeps its own `PoseHistory` from it
-  and renders frame k once the poses reach the end of its exposure, as the thread does;
+* the **pose ring** (loop → renderer): every `read_latest` appends (clock time, state) to a ring
+  of `POSE_RING` rows and then advances a count: the poses for the elastica (the renderer solves
+  the rod itself, `rodservo.sim.scene.ElasticaScene`), the whole state (poses, grippers, rod
+  points: `rodservo.sim.scene.scene_row`) for a scene with dynamics of its own (MuJoCo); the
+  renderer keeps its own copy of the scene from it and renders frame k once the states reach
+  the end of its exposure, as the thread does;
 * the **frame slots** (renderer → loop): `n_slots` images and their metadata (index, times,
   poses, true centerline, rendering wall and CPU time). The renderer fills publication j's slot
   (j mod n_slots) only once the loop has *taken* publication j − n_slots, then advances the
@@ -73,7 +76,8 @@ class Blocks:
     """The shared memory of one camera and its renderer: one anonymous memory file (Linux memfd),
     mapped by both processes, cut into numpy views (module docstring)."""
 
-    def __init__(self, mm, *, n_slots: int, pose_len: int, n_points: int, height: int, width: int, render: bool):
+    def __init__(self, mm, *, n_slots: int, pose_len: int, n_points: int, height: int, width: int, render: bool,
+                 row_len: int | None = None):
         self.mm = mm
         off = 0
 
@@ -84,18 +88,21 @@ class Blocks:
             return a
 
         mlen = meta_len(pose_len, n_points)
+        row_len = pose_len if row_len is None else row_len
         self.header = take(H_LEN, np.float64, (H_LEN,))
-        self.rows = take(POSE_RING * (1 + pose_len), np.float64, (POSE_RING, 1 + pose_len))
+        self.rows = take(POSE_RING * (1 + row_len), np.float64, (POSE_RING, 1 + row_len))
         self.metas = take(n_slots * mlen, np.float64, (n_slots, mlen))
         self.occ = take(OCC_LEN, np.uint8, (OCC_LEN,))
         self.err = take(ERR_LEN, np.uint8, (ERR_LEN,))
         self.slots = take(n_slots * height * width * 3, np.uint8, (n_slots, height, width, 3)) if render else None
 
     @staticmethod
-    def size(*, n_slots: int, pose_len: int, n_points: int, height: int, width: int, render: bool) -> int:
+    def size(*, n_slots: int, pose_len: int, n_points: int, height: int, width: int, render: bool,
+             row_len: int | None = None) -> int:
         def r8(n):
             return (n + 7) // 8 * 8
-        return (8 * (H_LEN + POSE_RING * (1 + pose_len) + n_slots * meta_len(pose_len, n_points)) + r8(OCC_LEN)
+        row_len = pose_len if row_len is None else row_len
+        return (8 * (H_LEN + POSE_RING * (1 + row_len) + n_slots * meta_len(pose_len, n_points)) + r8(OCC_LEN)
                 + r8(ERR_LEN) + (r8(n_slots * height * width * 3) if render else 0))
 
 
@@ -110,13 +117,13 @@ def main() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # group gets them), which stops us: the stop flag, or SIGKILL
     args = pickle.load(sys.stdin.buffer)
     sys.stdin.close()
-    dims = {k: args[k] for k in ("n_slots", "pose_len", "n_points", "height", "width", "render")}
+    dims = {k: args[k] for k in ("n_slots", "pose_len", "n_points", "height", "width", "render", "row_len")}
     mm = mmap.mmap(args["mem_fd"], Blocks.size(**dims))
     os.close(args["mem_fd"])
     b = Blocks(mm, **dims)
     b.header[H_PID] = os.getpid()
     try:
-        _serve(args["cfg"], b, args["wake_fd"], args["parent_pid"], args["nice"], **dims)
+        _serve(args["cfg"], b, args["wake_fd"], args["parent_pid"], args["nice"], args["sampled"], **dims)
     except BaseException as exc:  # noqa: BLE001 - one line for the loop, then leave
         from rodservo.errors import DriverError
 
@@ -140,12 +147,12 @@ def read_error(b: Blocks) -> str | None:
     return b.err.tobytes().split(b"\0", 1)[0].decode("utf-8", "replace") or "sim camera: rendering failed"
 
 
-def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n_slots: int, pose_len: int,
-           n_points: int, height: int, width: int, render: bool) -> None:
+def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, sampled, *, n_slots: int,
+           pose_len: int, n_points: int, height: int, width: int, render: bool, row_len: int) -> None:
     import cv2
 
     from rodservo.drivers.camera_sim_frames import SimFrames
-    from rodservo.sim.world import SimWorld
+    from rodservo.sim.scene import ElasticaScene, SampledScene
 
     header, rows, metas, slots, occ = b.header, b.rows, b.metas, b.slots, b.occ
     if nice is not None:
@@ -158,7 +165,9 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
     except OSError:
         header[H_NICE] = math.nan
     cv2.setNumThreads(1)  # the second core, not both
-    cam = SimFrames(cfg, SimWorld(cfg), render=render)
+    scene = ElasticaScene(cfg) if sampled is None else SampledScene(*sampled)
+    add = scene.add if sampled is None else scene.add_row
+    cam = SimFrames(cfg, scene, render=render)
     if render and cam.effects.image_effects:
         cam._webcam().background(0)  # the caches built before the first frame
     header[H_PHASE] = READY
@@ -189,9 +198,9 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, *, n
         first = max(seen_rows, n - POSE_RING + 8)  # rows the loop may be overwriting are left out
         for i in range(first, n):
             row = rows[i % POSE_RING]
-            cam.history.add(float(row[0]), row[1:].copy())
+            add(float(row[0]), row[1:].copy())
         seen_rows = n
-        return cam.history.t[-1] if cam.history.t else -math.inf
+        return scene.latest_t()
 
     k, published = 0, 0
     while not gone():
@@ -254,15 +263,19 @@ class RenderProcess:
     stop_timeout_s = 2.0  # at most one frame's rendering; then it is killed
 
     def __init__(self, cfg, *, render: bool, n_slots: int, pose_len: int, height: int, width: int,
-                 nice: int | None):
+                 nice: int | None, sampled: tuple[int, int] | None = None):
+        """`sampled`: (poses, rod points) of a scene that is not quasi-static (its rows are whole
+        states, `rodservo.sim.scene.scene_row`); None: the elastica (rows are poses)."""
         import mmap
         import subprocess
         import sys
 
         import rodservo
 
+        row_len = int(pose_len) if sampled is None else int(sampled[0]) + 6 + 2 * int(sampled[1])
         dims = {"n_slots": int(n_slots), "pose_len": int(pose_len), "n_points": int(cfg.perception.n_points),
-                "height": int(height), "width": int(width), "render": bool(render)}
+                "height": int(height), "width": int(width), "render": bool(render), "row_len": row_len}
+        self.row_len = row_len
         self.n_slots, self.pose_len, self.n_points = dims["n_slots"], dims["pose_len"], dims["n_points"]
         size = Blocks.size(**dims)
         try:
@@ -291,8 +304,8 @@ class RenderProcess:
                 os.close(self._wake_w)
                 raise RenderProcessUnavailable(f"cannot start it ({exc})") from None
             try:
-                pickle.dump(dict(dims, cfg=cfg, mem_fd=mem_fd, wake_fd=wake_r, parent_pid=os.getpid(), nice=nice),
-                            self.proc.stdin)
+                pickle.dump(dict(dims, cfg=cfg, mem_fd=mem_fd, wake_fd=wake_r, parent_pid=os.getpid(), nice=nice,
+                                 sampled=None if sampled is None else tuple(int(v) for v in sampled)), self.proc.stdin)
                 self.proc.stdin.close()
             except OSError:  # it died at once: wait_ready says so
                 pass

@@ -7,11 +7,15 @@ of its own, with
 * ``config_cls`` — the dataclass of its config block (``robot.<name>`` / ``camera.<name>``),
   defined beside it (None: no block);
 * ``from_config(cfg, clock, **context)`` — the one constructor the factories call;
-* ``real_time_only`` — True when it runs threads of its own in real time (no `SimClock`).
+* ``real_time_only`` — True when it runs threads of its own in real time (no `SimClock`);
+* ``simulated`` / ``ground_truth`` — what it is (`rodservo.drivers.base.RobotDriver`): every
+  check asks these, never the driver's name.
 
 A new driver is its file, its test and one line in the driver table,
-`rodservo.config.driver_table` (or `register_robot_driver` / `register_camera_driver` from a
-test or a plug-in); the config schema reads that table without importing this module or any
+`rodservo.config.driver_table` (or, from an installed package, an entry point in the groups
+``rodservo.robot_drivers`` / ``rodservo.cameras``: a plug-in, found at start-up; a test may call
+`register_robot_driver` / `register_camera_driver`); the config schema reads that table without
+importing this module or any
 driver. The modules are imported lazily, when a config section asks for its blocks or a driver
 is built, so hardware SDKs (ur_rtde, a camera backend) are imported only by the driver that
 needs them, only when it runs.
@@ -74,16 +78,21 @@ class PoseTap:
 
 
 def make_camera(cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarray] | None = None,
-                render: bool = False) -> Camera:
+                render: bool = False, scene=None) -> Camera:
     """The camera named by ``camera.driver``. A camera that renders the simulated rod
-    (``needs_pose_source``) draws it between the poses `pose_source` gives; it renders images
-    when the perception uses them, or when `render` asks for them (a video of a truth run)."""
+    (``needs_pose_source``) draws `scene` (a `rodservo.sim.scene.RodScene`), or the elastica
+    between the poses `pose_source` gives; it renders images when the perception uses them, or
+    when `render` asks for them (a video of a truth run)."""
     cls = camera_driver_class(cfg.camera.driver)
     if cls.needs_pose_source:
-        if pose_source is None:
+        if scene is None and pose_source is None:
             raise ConfigError(f"camera.driver: {cfg.camera.driver!r} needs the grippers' poses "
                               f"(a simulated robot, or a pose source)")
-        return cls.from_config(cfg, clock, pose_source=pose_source, render=render)
+        if scene is None:
+            from rodservo.sim.scene import ElasticaScene
+
+            scene = ElasticaScene(cfg, pose_source)
+        return cls.from_config(cfg, clock, scene=scene, render=render)
     return cls.from_config(cfg, clock)
 
 
@@ -98,18 +107,29 @@ class Rig:
     clock: Clock | None = None  # the clock both run on
 
 
+def robot_scene(robot):
+    """The scene a robot driver's simulator gives the simulated camera (`rodservo.sim.scene`): its
+    ``scene`` attribute (a simulator with a rod of its own: MuJoCo, a lab's), else None."""
+    from rodservo.sim.scene import RodScene
+
+    scene = getattr(robot, "scene", None)
+    return scene if isinstance(scene, RodScene) else None
+
+
 def build_rig(cfg: Config, clock: Clock, *, render: bool = False) -> Rig:
-    """Robot and camera from the config; nothing is connected yet. A camera that needs the
-    grippers' poses takes the robot's true poses where the driver knows them
-    (`TruePoseSource`: the simulators), else a `PoseTap` of the measured ones."""
+    """Robot and camera from the config; nothing is connected yet. A camera that draws the
+    simulated rod draws the driver's own scene where it has one (`robot_scene`: MuJoCo), else
+    the elastica between the robot's true poses where the driver knows them (`TruePoseSource`:
+    the `sim` driver), else between the measured ones (a `PoseTap`: real or fake arms)."""
     from rodservo.drivers.base import TruePoseSource
 
     robot = make_robot(cfg, clock)
-    tap, pose_source = None, None
+    tap, pose_source, scene = None, None, None
     if camera_driver_class(cfg.camera.driver).needs_pose_source:
-        if isinstance(robot, TruePoseSource):
+        scene = robot_scene(robot)
+        if scene is None and isinstance(robot, TruePoseSource):
             pose_source = robot.true_pose_vector
-        else:
+        elif scene is None:
             tap = pose_source = PoseTap(np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float))
-    camera = make_camera(cfg, clock, pose_source=pose_source, render=render)
+    camera = make_camera(cfg, clock, pose_source=pose_source, render=render, scene=scene)
     return Rig(robot, camera, tap, clock)

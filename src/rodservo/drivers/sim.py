@@ -56,6 +56,8 @@ class SimRobotDriver(RobotDriver):
 
     name = "sim"
     config_cls = SimRobotConfig
+    simulated = True
+    ground_truth = True
     max_substep = 0.005
 
     @classmethod
