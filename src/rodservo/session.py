@@ -54,8 +54,10 @@ def feature_model_path(cfg: Config):
 
     if cfg.features.model:
         return Path(cfg.features.model)
+    from rodservo.drivers.registry import camera_simulated
+
     path = packaged_model_path(cfg.features.kind, cfg.features.p)
-    return path if path.is_file() and cfg.camera.driver == "sim" else None
+    return path if path.is_file() and camera_simulated(cfg) else None
 
 
 def load_prior(cfg: Config, features):
@@ -77,13 +79,16 @@ def load_features(cfg: Config, fit_samples: int = 2000):
     from rodservo.controller.features import PCAFeatures
     from rodservo.models import camera_meta, load_for_config, packaged_model_path
 
+    from rodservo.drivers.registry import camera_simulated
+
     fc = cfg.features
     if fc.model:
         return load_for_config(fc.model, cfg)
-    if cfg.camera.driver != "sim":
+    if not camera_simulated(cfg):
         raise InputError(f"features.model: null, but the packaged models were made from simulated images; "
                          f"make one of this rod and camera ('rodservo collect', 'rodservo train') "
-                         f"and set features.model (camera.driver is {cfg.camera.driver!r})")
+                         f"and set features.model (camera.driver {cfg.camera.driver!r} is a real camera: it does "
+                         f"not declare simulated images)")
     path = packaged_model_path(fc.kind, fc.p)
     if path.is_file():
         return load_for_config(path, cfg)
@@ -212,17 +217,18 @@ def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target
                   features=None, estimator: str | None = None, render: bool = False) -> Session:
     """Everything a run needs; nothing is connected yet (`render`: the sim camera renders images
     even for perception from the simulator's truth, e.g. for a video)."""
-    from rodservo.drivers.registry import build_rig
+    from rodservo.drivers.registry import build_rig, camera_ground_truth
 
     clock = clock or RealClock()
     extractor = make_extractor(cfg)
-    if extractor is None and cfg.camera.driver != "sim":
-        raise ConfigError(f"perception.source: 'truth' needs camera.driver 'sim' (camera.driver is "
-                          f"{cfg.camera.driver!r}); use perception.source: image")
+    if extractor is None and not camera_ground_truth(cfg):
+        raise ConfigError(f"perception.source: 'truth' needs a camera whose frames carry the true centerline "
+                          f"(camera.driver {cfg.camera.driver!r} does not declare ground_truth); use "
+                          f"perception.source: image")
     rig = build_rig(cfg, clock, render=render)
     features = features if features is not None else load_features(cfg)
-    if precomputed_target and cfg.camera.driver != "sim":
-        raise ConfigError("a precomputed target needs the simulated camera")
+    if precomputed_target and not camera_ground_truth(cfg):
+        raise ConfigError("a precomputed target needs a camera that gives the true centerline (the simulated one)")
     sequence = []
     for item in target_items(cfg):  # a Target (file), or the pose to record one at
         if isinstance(item, str):

@@ -48,7 +48,10 @@ def run(args) -> int:
     cfg = load_with_overrides(args)
     # simulated arms: the simulator's true centerline by default (fast; --source image renders every sample);
     # real arms see through the camera
-    source = args.source or ("truth" if cfg.robot.driver == "sim" and not args.via_drivers else "image")
+    from rodservo.drivers.registry import camera_ground_truth, robot_simulated
+
+    simulator = cfg.robot.driver == "sim" and not args.via_drivers  # the elastica's shapes directly, no loop
+    source = args.source or ("truth" if simulator or (robot_simulated(cfg) and camera_ground_truth(cfg)) else "image")
     cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source=source))
     if not 0 < args.speed <= 1:
         raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction in (0, 1]")

@@ -308,8 +308,11 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
         data["robot"]["driver"] = args.driver
     if getattr(args, "camera", None):
         data["camera"]["driver"] = args.camera
-    elif getattr(args, "driver", None) == "sim":
-        data["camera"]["driver"] = "sim"  # a dry run simulates the camera too, unless --camera says otherwise
+    elif getattr(args, "driver", None):
+        from rodservo.drivers.registry import robot_driver_class
+
+        if getattr(robot_driver_class(args.driver), "simulated", False):
+            data["camera"]["driver"] = "sim"  # a dry run simulates the camera too, unless --camera says otherwise
     arms = data["robot"]["arms"]
     for item in getattr(args, "arm_host", []) or []:
         name, sep, host = item.partition("=")
@@ -360,9 +363,11 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
     if not raised:  # the loop ran at the normal priority: it needs the right to raise it
         tips.append(f"give loop.nice ({cfg.loop.nice}) its right: run as root, or once 'sudo setcap cap_sys_nice+ep "
                     f"$(readlink -f $(which python3))'")
-    if cfg.robot.driver == "sim" and sim_time_option:
+    from rodservo.drivers.registry import camera_simulated, robot_simulated
+
+    if robot_simulated(cfg) and sim_time_option:
         tips.append("for a dry run add --sim-time (a simulated clock: no deadline to miss)")
-    if cfg.camera.driver == "sim" and sim_time_option:  # (not for a collection: it is another camera)
+    if camera_simulated(cfg) and sim_time_option:  # (not for a collection: it is another camera)
         tips.append("--set camera.sim.preset=ideal renders cheaper frames (the exact rod, no webcam effects)")
     return "the PC did not keep up with the loop: " + "; ".join(tips)
 

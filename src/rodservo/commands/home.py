@@ -48,7 +48,9 @@ def run(args) -> int:
     if not 0 < args.speed <= 1:  # (nan fails too)
         raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction in (0, 1]")
     cfg = load_with_overrides(args)
-    clock = SimClock() if cfg.robot.driver == "sim" else RealClock()  # the simulator homes as fast as the CPU allows
+    from rodservo.drivers.registry import robot_simulated
+
+    clock = SimClock() if robot_simulated(cfg) else RealClock()  # a simulator homes as fast as the CPU allows
     stop = StopRequest()
     with install_signal_handlers(stop, signals.pending()):  # from here a signal ends through the clean-up
         return _home(args, cfg, clock, stop)

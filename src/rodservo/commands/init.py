@@ -39,7 +39,9 @@ def run(args) -> int:
         raise InputError(f"{out}: cannot write ({(exc.strerror or exc.__class__.__name__).lower()})") from None
     shown = out.name if out.parent.resolve() == Path.cwd().resolve() else str(out)
     cfg = load_config(out)  # what was written loads
-    if cfg.robot.driver == "sim":  # simulated arms and camera: no hosts to set, nothing to connect to
+    from rodservo.drivers.registry import robot_simulated
+
+    if robot_simulated(cfg):  # simulated arms and camera: no hosts to set, nothing to connect to
         print(f"wrote {out} (from the packaged {src.name}); edit the rod, the simulated camera and the target",
               file=sys.stderr)
         print(f"next: rodservo run --config {shown}   (a dry run: simulated arms, camera and rod)", file=sys.stderr)

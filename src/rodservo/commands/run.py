@@ -37,7 +37,8 @@ def add_arguments(p):
     p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to DIR/<time>/run.jsonl")
     p.add_argument("--estimator", choices=["r1", "sr1", "dfp", "bfgs"], help="override estimator.kind")
     p.add_argument("--sim-time", action="store_true",
-                   help="run on a simulated clock, as fast as the CPU allows (sim driver only)")
+                   help="run on a simulated clock, as fast as the CPU allows (a simulated robot driver: sim, mujoco, "
+                        "a plug-in's)")
     p.add_argument("--inject-fault", action="append", default=[], metavar="ARM:FAULT@SECONDS", type=_parse_fault,
                    help="fake driver: make ARM fail with FAULT at run time SECONDS (faults: "
                         "disconnect, protective_stop, emergency_stop, program_stopped, frozen, slow, die)")
@@ -207,8 +208,12 @@ def run(args) -> int:
     faults = _parse_faults(args.inject_fault, [a.name for a in cfg.robot.arms])
     if faults and cfg.robot.driver != "fake":
         raise ConfigError("--inject-fault: only the fake driver can be told to fail")
-    if args.sim_time and cfg.robot.driver != "sim":
-        raise ConfigError("--sim-time: only with the sim driver (real and fake arms run in real time)")
+    from rodservo.drivers.registry import robot_simulated
+
+    if args.sim_time and not robot_simulated(cfg):
+        raise ConfigError(f"--sim-time: robot.driver {cfg.robot.driver!r} does not simulate its arms (real and fake "
+                          f"arms run in real time); a simulated clock needs a simulator (sim, mujoco, a plug-in that "
+                          f"declares simulated = True)")
     max_seconds = cfg.loop.max_seconds  # --max-seconds is put there (checked against caps.run_time_s)
     clock = SimClock() if args.sim_time else RealClock()
     stop = StopRequest()

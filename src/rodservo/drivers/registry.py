@@ -48,6 +48,22 @@ if TYPE_CHECKING:  # pragma: no cover
     from rodservo.drivers.base import Camera, RobotDriver
 
 
+def robot_simulated(cfg: Config) -> bool:
+    """The configured robot driver's arms are simulated in step with the loop's clock (a simulated
+    clock allowed: `RobotDriver.simulated`)."""
+    return bool(getattr(robot_driver_class(cfg.robot.driver), "simulated", False))
+
+
+def camera_simulated(cfg: Config) -> bool:
+    """The configured camera renders a simulation like the packaged models' images (`Camera.simulated`)."""
+    return bool(getattr(camera_driver_class(cfg.camera.driver), "simulated", False))
+
+
+def camera_ground_truth(cfg: Config) -> bool:
+    """The configured camera's frames carry the true centerline (`Camera.ground_truth`)."""
+    return bool(getattr(camera_driver_class(cfg.camera.driver), "ground_truth", False))
+
+
 def make_robot(cfg: Config, clock: Clock) -> RobotDriver:
     """The robot driver named by ``robot.driver``, built from the config."""
     cls = robot_driver_class(cfg.robot.driver)

@@ -451,7 +451,9 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
     from rodservo.session import make_extractor
 
     if rig is None:
-        rig = build_rig(cfg, SimClock() if cfg.robot.driver == "sim" else RealClock())
+        from rodservo.drivers.registry import robot_simulated
+
+        rig = build_rig(cfg, SimClock() if robot_simulated(cfg) else RealClock())
     clock = rig.clock
     why = raise_priority(cfg.loop.nice)  # before the driver's workers start: they inherit it
     if why:

@@ -261,6 +261,7 @@ class ShapeServo(Policy):
         self.segment = 0
         self.segments: list[dict] = []
         self.servo_started_at: float | None = None
+        self.work_started_at: float | None = None  # when the recording ended (None: no shape to record)
         self.converged_at: float | None = None
         self.reached_at: float | None = None  # start of the final below-threshold stretch (of the last shape)
         self._servo: ServoPhase | None = None
@@ -351,6 +352,8 @@ class ShapeServo(Policy):
                 self.targets[self._recording] = self._record.target
             if done:
                 self._next_record()
+                if self._phase != "record_target":  # every shape recorded, the arms home: the work starts
+                    self.work_started_at = obs.t
             if len(self.targets) > 1:
                 note = f"shape {self._recording + 1}/{len(self.targets)}: {note}"
             return v, StepInfo("record_target", note=note)
