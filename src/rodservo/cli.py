@@ -52,7 +52,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="rodservo", description="Visual shape servoing of elastic rods.")
+    from rodservo.config.driver_table import drivers_help
+
+    parser = _Parser(prog="rodservo", description="Visual shape servoing of elastic rods.",
+                     epilog=drivers_help() + "\n(plug-ins: packages with entry points in the groups "
+                            "rodservo.robot_drivers and rodservo.cameras)",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     from rodservo import __version__
 
     parser.add_argument("--version", action="version", version=f"rodservo {__version__}")

@@ -50,8 +50,14 @@ def open_camera(cfg, clock):
     from rodservo.session import home_pose
 
     cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source="image"))  # render images
-    pose = PoseTap(home_pose(cfg)) if camera_driver_class(cfg.camera.driver).needs_pose_source else None
-    return make_camera(cfg, clock, pose_source=pose)
+    if not camera_driver_class(cfg.camera.driver).needs_pose_source:
+        return make_camera(cfg, clock)
+    from rodservo.drivers.registry import make_robot, robot_scene, robot_simulated
+
+    scene = robot_scene(make_robot(cfg, clock)) if robot_simulated(cfg) else None  # a simulator's own rod (MuJoCo)
+    if scene is not None:
+        return make_camera(cfg, clock, scene=scene)
+    return make_camera(cfg, clock, pose_source=PoseTap(home_pose(cfg)))
 
 
 def run(args, camera_factory=None) -> int:
