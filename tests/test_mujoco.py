@@ -136,7 +136,8 @@ def test_a_rod_leaving_the_table_is_an_arm_fault():
     assert d.read().healthy
     drive(d, clock, [0.0, 0.01, 0.0, 0.0, -0.01, 0.0], 3.0)  # both grippers toward the edge (+y)
     state = d.read()
-    assert not state.healthy and "left the table" in state.fault_reason and "past the table's edge" in state.fault_reason
+    assert not state.healthy and "left the table" in state.fault_reason
+    assert "past the table's edge" in state.fault_reason
 
 
 def test_a_rod_that_cannot_lie_on_the_table_is_refused_at_the_start():
