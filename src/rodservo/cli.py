@@ -19,7 +19,8 @@ from rodservo.signals import early_signals
 
 COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
-    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation, photos)",
+    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, "
+             "segmentation, photos, mujoco)",
     "check": "pre-flight: connect to arms and camera, move nothing",
     "home": "drive the arms back to their start_pose (where run and collect start)",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",
@@ -43,6 +44,7 @@ BENCHES = {
     "robustness": "control success per camera effect and rig/model mismatch (simulated webcam)",
     "segmentation": "centerline under lighting gradients, shadows, dimming, MJPG; hard frames",
     "photos": "the first-day path (tune, cold, warm) on a folder of labelled real photographs",
+    "mujoco": "the MuJoCo rod against the elastica (px per preset), and the engine's cost and real-time factor",
 }
 
 

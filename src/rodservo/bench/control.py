@@ -5,14 +5,19 @@ servoing starts on the first cycle) or from exploration (``--set estimator.initi
 the table gives both time ratios — from the start of servoing, and from the start of work on
 the target — and ‖Ĵ₀ − J‖/‖J‖ against the simulator's true Jacobian at the start pose.
 
-A fixed, seeded set of random reachable targets in the dual-arm simulator; every estimator
-starts from the same home pose for each target. The target shape c̄* is what the paper's
-procedure would record (the simulator moved continuously to the target pose). Runs on a
-simulated clock (as fast as the CPU allows; the loop's compute time is measured on the wall
-clock). Reported per estimator: success rate, median time from the start of servoing until
+A fixed, seeded set of random reachable targets; every estimator starts from the same home pose
+for each target, on the configured robot driver and camera (the `sim` elastica, the `mujoco`
+rod, a plug-in's simulator). The target shape c̄* is recorded through that rig, the paper's
+procedure (``--record-targets rig``, the default: the arms move to the target pose, 5 frames at
+rest through the camera and the perception, back home: `ShapeServo`'s recording) and the time
+"from the start of work" starts once the arms are back; ``--record-targets sim`` takes the
+elastica's exact shape instead (the tables measured before). Runs on a simulated clock (as fast
+as the CPU allows; the loop's compute time is measured on the wall clock). Reported per estimator: success rate, median time from the start of servoing until
 the shape is reached (T3 below `convergence.t3_px`, held), the ratio of that time to the
 shortest time the saturation allows for the target's pose change (max_i |Δr_i| / v_max,i),
-final T3, and the loop's compute time per cycle.
+final T3, the loop's compute time per cycle, what the servo needed (cycles held, the drivers'
+refusals, J₀'s source and the simulator's J₀ confirmed or refused → explored) and, on MuJoCo,
+the engine's cost per step and real-time factor.
 """
 from __future__ import annotations
 
@@ -39,6 +44,9 @@ def add_arguments(p):
                    help="a model made in simulation: J_0 from the simulator through the map fitted to the first frame "
                         "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse it "
                         "and explore)")
+    p.add_argument("--record-targets", choices=["rig", "sim"], default="rig",
+                   help="the target shapes recorded through the configured driver and camera (rig: the paper's "
+                        "procedure, the default) or the elastica's exact shapes (sim: as measured before)")
     p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
 
 
@@ -47,33 +55,85 @@ def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
     return float(np.max(np.abs(goal - home) / sat))
 
 
+def _recording_servo(cfg, features, target_pose, estimator, prior, sim_prior):
+    """The servo, recording its target at `target_pose` through the rig (the paper's procedure); it
+    also keeps the true centerlines of the frames it records (`true_target`: the simulator's shape
+    of the recorded target, for the true final T3)."""
+    from rodservo.controller.control.servo import RecordTarget, ShapeServo
+
+    class RecordingServo(ShapeServo):
+        loop = None
+
+        def step(self, obs):
+            rec = self._record if self.phase == "record_target" else None
+            frame = self.loop.last_frame if self.loop is not None else None
+            if (rec is not None and rec.stage == "record" and obs.c is not None and frame is not None
+                    and frame.truth is not None and frame.index == obs.frame_index):
+                self.truths.append(np.asarray(frame.truth, dtype=float))
+            return super().step(obs)
+
+        @property
+        def true_target(self):
+            return np.mean(self.truths[:RecordTarget.frames], axis=0) if self.truths else None
+
+    servo = RecordingServo(cfg, features.encode, target_pose=np.asarray(target_pose, dtype=float),
+                           estimator=estimator, prior=prior, sim_prior=sim_prior)
+    servo.truths = []
+    return servo
+
+
 def run_one(cfg, features, target, estimator: str, max_seconds: float, true_target_c=None, prior=None,
             sim_prior=None) -> dict:
-    """One servo run to `target` in the simulated rig (simulated clock). With `true_target_c`,
-    also the true shape error at the end (the simulator's centerline against the true target)."""
-    from rodservo.controller.control.servo import ShapeServo, shape_error_px
+    """One servo run to `target` on the configured rig (a simulated clock). `target`: a `Target`, or
+    the pose to record it at through the rig (the paper's procedure; the time from the start of work
+    then starts once the arms are back home, and `max_seconds` is for the work, the recording
+    added). With `true_target_c` (or a target recorded through the rig), also the true shape error at
+    the end (the simulator's centerline against the true target)."""
+    from rodservo.controller.control.servo import ShapeServo, Target, shape_error_px
     from rodservo.loop import Loop
     from rodservo.session import sim_rig
 
     clock, rig, extractor = sim_rig(cfg)
-    servo = ShapeServo(cfg, features.encode, target=target, estimator=estimator, prior=prior, sim_prior=sim_prior)
+    recorded = not isinstance(target, Target)
+    if recorded:
+        servo = _recording_servo(cfg, features, target, estimator, prior, sim_prior)
+        sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+        home = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+        max_seconds += 2.0 * float(np.max(np.abs(np.asarray(target) - home) / sat)) / cfg.target.record_speed + 4.0
+    else:
+        servo = ShapeServo(cfg, features.encode, target=target, estimator=estimator, prior=prior, sim_prior=sim_prior)
     rig.robot.connect()
     rig.camera.connect()
     loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=features, extractor=extractor, pose_tap=rig.pose_tap)
-    res = loop.run(max_seconds=max_seconds)
+    servo.loop = loop
+    try:
+        res = loop.run(max_seconds=max_seconds)
+    finally:
+        rig.camera.disconnect()
+        rig.robot.disconnect()
+    start = servo.work_started_at if servo.work_started_at is not None else loop.t_start
     reach = work = None
     if servo.reached_at is not None and servo.servo_started_at is not None:
         reach = servo.reached_at - servo.servo_started_at
-        work = servo.reached_at - loop.t_start  # from the start of work on the target (J_0 included)
+        work = servo.reached_at - start  # from the start of work on the target (J_0 included, the recording not)
+    if true_target_c is None:
+        true_target_c = getattr(servo, "true_target", None)
     true_t3 = None
     frame = loop.last_frame
     if true_target_c is not None and frame is not None and frame.truth is not None:
         true_t3 = shape_error_px(frame.truth, true_target_c)
     obs = loop.observer
+    check = servo.summary()["sim_prior_check"]
+    engine = rig.robot.engine_stats() if hasattr(rig.robot, "engine_stats") else None
     return {"outcome": res.outcome, "reason": res.reason, "reach_s": reach, "work_s": work,
-            "j0": servo.j0_source, "J0": servo.J0, "sim_prior_check": servo.summary()["sim_prior_check"],
-            "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None, "final_t3_px": res.summary["final_t3_px"],
-            "final_true_t3_px": true_t3, "cycle_compute": loop.cycle_times, "overruns": loop.overruns,
+            "j0": servo.j0_source, "J0": servo.J0, "sim_prior_check": check,
+            "explore_s": servo.servo_started_at - start if servo.servo_started_at is not None else None,
+            "final_t3_px": res.summary["final_t3_px"], "final_true_t3_px": true_t3,
+            "cycle_compute": loop.cycle_times, "overruns": loop.overruns,
+            "holds": loop.holds, "refusals": int(rig.robot.refusals),
+            "sim_j0_refused": bool(check) and not str(check).startswith("confirmed"),
+            "record_s": (servo.work_started_at - loop.t_start) if servo.work_started_at is not None else None,
+            "engine": engine, "segments": servo.segments,
             "frames": obs.frames, "frames_invalid": obs.frames_invalid, "frames_audited": obs.frames_audited,
             "frames_valid_wrong": obs.frames_valid_wrong, "valid_error_max_px": obs.valid_error_max_px,
             "centerline_s": np.asarray(loop.stage_times.get("centerline", []), dtype=float)}
@@ -100,7 +160,8 @@ def run(args) -> int:
     J_home = true_jacobian(SimWorld(cfg), sim_camera_model(cfg), features, home, sat, cfg.perception.n_points)
     rng = np.random.default_rng(args.seed)
     poses = [random_reachable_pose(cfg, rng) for _ in range(args.targets)]
-    targets = [simulated_target(cfg, pose, features) for pose in poses]
+    targets = ([simulated_target(cfg, pose, features) for pose in poses] if args.record_targets == "sim"
+               else poses)  # rig: each recorded through the configured driver and camera, in its run
     bounds = [saturation_bound(cfg, home, pose) for pose in poses]
     j0_how = ("from its prior" if prior is not None else
               "from the simulator where exploration confirms it" if sim_prior is not None else "by exploration")
@@ -111,7 +172,10 @@ def run(args) -> int:
                   f"{'work' if args.success_from == 'work' else 'servoing'}); model {cfg.features.model or 'packaged'}"
                   f"{' (from simulation)' if features.meta.get('source') == 'simulation' else ''}, J0 "
                   f"{j0_how}"
-                  f"{f' (map {args.sim_prior_map})' if sim_prior is not None and args.sim_prior_map != 'none' else ''}")
+                  f"{f' (map {args.sim_prior_map})' if sim_prior is not None and args.sim_prior_map != 'none' else ''}; "
+                  f"robot {cfg.robot.driver}, camera {cfg.camera.driver}"
+                  f"{' ' + cfg.camera.sim.preset if cfg.camera.driver == 'sim' else ''}, targets recorded "
+                  f"{'through the rig' if args.record_targets == 'rig' else 'from the elastica'}")
     results = {}
     t_wall = time.perf_counter()
     for kind in kinds:
@@ -131,7 +195,8 @@ def run(args) -> int:
     table = Table(title="Table II (simulation, dual arm, 30 Hz)")
     for col in ("estimator", "success", "converged", "J0", "median reach [s]", "median ratio", "max ratio",
                 "median work ratio", "max work ratio", "median |J0-J|/|J|", "median final T3 [px]",
-                "max final T3 [px]", "cycle p50 [ms]", "cycle p99 [ms]", "overruns"):
+                "max final T3 [px]", "cycle p50 [ms]", "cycle p99 [ms]", "overruns", "held cycles",
+                "refusals", "J_sim refused"):
         table.add_column(col, justify="right")
     summary = {}
     for kind, rows in results.items():
@@ -142,6 +207,7 @@ def run(args) -> int:
         sources = sorted({r["j0"] for r in rows if r["j0"]})
         reach = [r["reach_s"] for r in conv if r["reach_s"] is not None]
         t3 = [r["final_t3_px"] for r in rows if r["final_t3_px"] is not None]
+        true_t3 = [r["final_true_t3_px"] for r in rows if r["final_true_t3_px"] is not None]
         cyc = np.concatenate([r["cycle_compute"] for r in rows]) * 1000
         s = {"success": sum(r["success"] for r in rows), "converged": len(conv), "n": len(rows),
              "median_reach_s": float(np.median(reach)) if reach else None,
@@ -152,7 +218,11 @@ def run(args) -> int:
              "median_j0_error": float(np.median(jerr)) if jerr else None, "j0": sources,
              "median_t3": float(np.median(t3)) if t3 else None, "max_t3": float(np.max(t3)) if t3 else None,
              "cycle_p50_ms": float(np.percentile(cyc, 50)), "cycle_p99_ms": float(np.percentile(cyc, 99)),
-             "overruns": int(sum(r["overruns"] for r in rows))}
+             "overruns": int(sum(r["overruns"] for r in rows)),
+             "holds": int(sum(r["holds"] for r in rows)), "runs_with_holds": sum(r["holds"] > 0 for r in rows),
+             "refusals": int(sum(r["refusals"] for r in rows)),
+             "sim_j0_refused": sum(r["sim_j0_refused"] for r in rows),
+             "median_true_t3": (float(np.median(true_t3)) if true_t3 else None)}
         summary[kind] = s
 
         def f(x, fmt="{:.2f}"):
@@ -161,7 +231,8 @@ def run(args) -> int:
         table.add_row(kind, f"{s['success']}/{s['n']}", f"{s['converged']}/{s['n']}", "+".join(sources) or "-",
                       f(s["median_reach_s"]), f(s["median_ratio"]), f(s["max_ratio"]), f(s["median_work_ratio"]),
                       f(s["max_work_ratio"]), f(s["median_j0_error"], "{:.3f}"), f(s["median_t3"]), f(s["max_t3"]),
-                      f(s["cycle_p50_ms"]), f(s["cycle_p99_ms"]), str(s["overruns"]))
+                      f(s["cycle_p50_ms"]), f(s["cycle_p99_ms"]), str(s["overruns"]),
+                      f"{s['holds']} ({s['runs_with_holds']} runs)", str(s["refusals"]), str(s["sim_j0_refused"]))
     console.print(table)
     explore = [r["explore_s"] for rows in results.values() for r in rows if r["explore_s"] is not None]
     console.print(f"saturation bound per target [s]: median {np.median(bounds):.2f}, "
@@ -181,6 +252,19 @@ def run(args) -> int:
         ok = sum(c.startswith("confirmed") for c in checks)
         console.print(f"J_sim (the simulator's J_0): confirmed by the exploration in {ok} of {len(checks)} runs; e.g. "
                       f"{checks[0]}")
+    engines = [r["engine"] for rows in results.values() for r in rows if r.get("engine")]
+    if engines:
+        steps = sum(e["steps"] for e in engines)
+        us = sum(e["step_us"] * e["steps"] for e in engines) / max(1, steps)
+        e0 = engines[0]
+        console.print(f"MuJoCo {e0['mujoco']} ({e0['segments']} segments, time step {e0['timestep'] * 1e3:.3g} ms, "
+                      f"friction/bending {e0['friction_ratio']:.3g}): {steps} engine steps, {us:.0f} µs per step, "
+                      f"{us * 1e-3 / e0['timestep'] / cfg.loop.rate_hz:.1f} ms per {cfg.loop.rate_hz:g} Hz cycle, "
+                      f"real-time factor {e0['timestep'] * 1e6 / us:.2f} (a timing: on a quiet machine)")
+    true = {k: s["median_true_t3"] for k, s in summary.items() if s["median_true_t3"] is not None}
+    if true:
+        console.print("median final true T3 (the simulator's centerline against the recorded target's): "
+                      + ", ".join(f"{k} {x:.2f} px" for k, x in true.items()))
     if args.json:
         out = {k: [{kk: vv for kk, vv in r.items() if kk not in ("cycle_compute", "centerline_s")} for r in rows]
                for k, rows in results.items()}

@@ -6,9 +6,12 @@ preset as a whole, each of its effects alone over a range, or a mismatch between
 the feature model (which stays the one trained on the ideal rig: rod length and width, the camera
 moved or turned after training, arm latency, command noise). For each cell and each of
 `--targets` seeded random reachable target poses, each estimator servos from the home pose;
-the target shape is recorded through the same camera and pipeline (the paper's V-D procedure:
-frames of the rig at the target pose, averaged), so a constant perception bias cancels as it
-would on the real rig. Reported per cell (the `bench control` criterion: T3 ≤ 1.5 px held 0.5 s
+the target shape is recorded through the cell's robot driver, camera and pipeline (the paper's
+V-D procedure, `rodservo.bench.control.run_one`: the arms move to the target pose, frames at rest
+averaged, back home), so a constant perception bias cancels as it would on the real rig. The
+cells of the group "physics" hold a MuJoCo rod (`robot.driver: mujoco`, the `mujoco` extra):
+friction μ 0.1-0.8 on the soft cable, the stiffness from the stiff rod to the rubber hose, and
+plasticity (a yield strain: MuJoCo 4), with the packaged model (made of the elastica's shapes). Reported per cell (the `bench control` criterion: T3 ≤ 1.5 px held 0.5 s
 within 3× the saturation bound): success per estimator, the median time ÷ bound, the median
 final T3 (the loop's, and the true one: the simulator's centerline against the true target),
 the perception validity rate (new frames with a valid, confident centerline), how many of those
@@ -85,13 +88,33 @@ CELLS: list[tuple[str, str, dict]] = [
     ("mismatch", "command noise 15 %", {"robot.sim.command_noise": 0.15}),
 ]
 
+_MJ = {"robot.driver": "mujoco"}
+PHYSICS: list[tuple[str, str, dict]] = [  # the MuJoCo rod (the `mujoco` extra); cells whose label starts "mujoco"
+    ("physics", "mujoco stiff rod μ 0.3", {**_MJ, "robot.mujoco.preset": "stiff_rod", "robot.mujoco.friction": 0.3}),
+    ("physics", "mujoco stiff rod μ 0.6", {**_MJ, "robot.mujoco.preset": "stiff_rod", "robot.mujoco.friction": 0.6}),
+    *[("physics", f"mujoco soft cable μ {mu:g}", {**_MJ, "robot.mujoco.preset": "soft_cable",
+                                                   "robot.mujoco.friction": mu}) for mu in (0.1, 0.3, 0.5, 0.8)],
+    *[("physics", f"mujoco cable E {label} μ 0.5", {**_MJ, "robot.mujoco.preset": "soft_cable",
+                                                     "robot.mujoco.youngs_modulus": e, "robot.mujoco.friction": 0.5})
+      for label, e in (("1 GPa", 1.0e9), ("200 MPa", 2.0e8))],
+    ("physics", "mujoco rubber hose μ 0.5", {**_MJ, "robot.mujoco.preset": "rubber_hose",
+                                             "robot.mujoco.friction": 0.5}),
+    *[("physics", f"mujoco soft cable plastic {ys * 100:g} % μ 0.5", {**_MJ, "robot.mujoco.preset": "soft_cable",
+                                                                      "robot.mujoco.friction": 0.5,
+                                                                      "robot.mujoco.yield_strain": ys})
+      for ys in (0.01, 0.003)],
+]
+CELLS += PHYSICS
+
 
 def add_arguments(p):
     add_config_arguments(p)
     p.add_argument("--targets", type=int, default=6, help="seeded random targets per cell (default 6)")
     p.add_argument("--seed", type=int, default=1, help="seed of the target set")
     p.add_argument("--estimators", default="r1,bfgs", help="comma-separated estimators (default r1,bfgs)")
-    p.add_argument("--cells", default="", help="only the cells whose label contains one of these (comma-separated)")
+    p.add_argument("--cells", default="", help="only the cells whose label contains one of these (comma-separated); "
+                                               "the MuJoCo cells (labels 'mujoco ...': friction, stiffness, "
+                                               "plasticity) need the mujoco extra")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: the CPU count)")
     p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
     p.add_argument("--out", metavar="DIR", default="bench_out/robustness", type=output_folder, help="heat map and JSON go here")
@@ -116,69 +139,36 @@ def cell_config(base, changes: dict):
     return config_from_mapping(data, source="bench robustness cell")
 
 
-def perceived_target(cfg, pose: np.ndarray, features, frames: int = 5):
-    """(Target as the rig records it, the true target centerline): the rig at `pose` (the rod
-    reached continuously from home), `frames` frames through the camera and the image pipeline,
-    the valid centerlines averaged (paper V-D). None when no frame gives a valid centerline."""
-    from rodservo.clock import SimClock
-    from rodservo.controller.control.servo import Target
-    from rodservo.drivers.camera_sim import SimCamera
-    from rodservo.session import make_extractor
-    from rodservo.sim.sampling import rod_at_pose
-    from rodservo.sim.world import SimWorld
-
-    world = SimWorld(cfg)
-    rod_at_pose(cfg, pose, world)
-    clock = SimClock()
-    cam = SimCamera(cfg, world, lambda: pose, clock, render=True)
-    pipe = make_extractor(cfg)
-    cam.connect()
-    cs, truth, last = [], None, None
-    for _ in range(int(3 * cfg.camera.fps)):
-        clock.advance(1.0 / cfg.camera.fps)
-        f = cam.read_latest()
-        if f is None or f.index == last:
-            continue
-        last, truth = f.index, f.truth
-        res = pipe.extract(f.image)
-        if res.valid and res.confidence >= cfg.perception.min_confidence:
-            cs.append(np.asarray(res.points, float))
-        if len(cs) >= frames:
-            break
-    if not cs:
-        return None, truth
-    c = np.mean(cs, axis=0)
-    return Target(c, np.asarray(features.encode(c), float), np.asarray(pose, float)), np.asarray(truth, float)
-
-
 def first_frame(cfg, frames: int = 5) -> np.ndarray | None:
     """The mean valid centerline of the rig's first frames at the arms' start poses (what
-    `rodservo train --from-sim` measures the rod in), or None."""
+    `rodservo train --from-sim` measures the rod in), through the cell's robot driver and camera,
+    or None."""
     from rodservo.clock import SimClock
-    from rodservo.drivers.camera_sim import SimCamera
-    from rodservo.session import home_pose, make_extractor
-    from rodservo.sim.world import SimWorld
+    from rodservo.drivers.registry import build_rig
+    from rodservo.session import make_extractor
 
-    world = SimWorld(cfg)
-    world.reset()
-    home = home_pose(cfg)
-    world.rod_points(home)
     clock = SimClock()
-    cam = SimCamera(cfg, world, lambda: home, clock, render=True)
+    rig = build_rig(cfg, clock, render=True)
     pipe = make_extractor(cfg)
-    cam.connect()
+    rig.robot.connect()
+    rig.camera.connect()
     cs, last = [], None
-    for _ in range(int(3 * cfg.camera.fps)):
-        clock.advance(1.0 / cfg.camera.fps)
-        f = cam.read_latest()
-        if f is None or f.index == last:
-            continue
-        last = f.index
-        res = pipe.extract(f.image)
-        if res.valid:
-            cs.append(np.asarray(res.points, float))
-        if len(cs) >= frames:
-            break
+    try:
+        for _ in range(int(3 * cfg.camera.fps)):
+            clock.advance(1.0 / cfg.camera.fps)
+            rig.robot.read()
+            f = rig.camera.read_latest()
+            if f is None or f.index == last:
+                continue
+            last = f.index
+            res = pipe.extract(f.image)
+            if res.valid:
+                cs.append(np.asarray(res.points, float))
+            if len(cs) >= frames:
+                break
+    finally:
+        rig.camera.disconnect()
+        rig.robot.disconnect()
     return np.mean(cs, axis=0) if cs else None
 
 
@@ -227,26 +217,25 @@ def run_cell(job) -> dict:
     cfg = cell_config(base, changes)
     bound = saturation_bound(cfg, home_pose(cfg), pose)
     t0 = time.perf_counter()
-    try:
-        target, true_c = perceived_target(cfg, pose, features)
-        why = "" if target is not None else "no valid centerline at the target pose"
-    except RodservoError as exc:  # the rig cannot hold the rod there (a shorter rod): no target
-        target, why = None, str(exc)
     out = {"cell": label, "bound_s": bound, "runs": {}}
     for kind in kinds:
-        if target is None:
-            out["runs"][kind] = {"outcome": "no target", "reason": why, "success": False, "ratio": None,
+        try:  # the target recorded through the cell's rig, then servoed to (the paper's procedure)
+            r = run_one(cfg, features, pose, kind, max_seconds=cfg.estimator.exploration.step_s * 12 * 2
+                        + ratio_limit * bound + 4.0,
+                        sim_prior=sim_prior_for(cfg, features))  # a from-sim model: J_0 from the simulator, confirmed
+        except RodservoError as exc:  # the rig cannot hold the rod there (a shorter rod): no target
+            out["runs"][kind] = {"outcome": "no target", "reason": str(exc), "success": False, "ratio": None,
                                  "final_t3_px": None, "final_true_t3_px": None, "frames": 0, "frames_invalid": 0,
                                  "frames_audited": 0, "frames_valid_wrong": 0, "valid_error_max_px": 0.0,
-                                 "centerline_p99_ms": None}
+                                 "centerline_p99_ms": None, "holds": 0, "refusals": 0}
             continue
-        r = run_one(cfg, features, target, kind, max_seconds=cfg.estimator.exploration.step_s * 12 * 2
-                    + ratio_limit * bound + 4.0, true_target_c=true_c,
-                    sim_prior=sim_prior_for(cfg, features))  # a from-sim model: J_0 from the simulator where confirmed
+        if r["outcome"] != "converged" and r.get("record_s") is None:
+            r["outcome"] = "no target"  # never recorded (no valid centerline at the target pose)
         ratio = None if r["reach_s"] is None else r["reach_s"] / bound
         cl = r.pop("centerline_s")
         r.pop("cycle_compute")
         r.pop("J0")
+        r.pop("segments", None)
         r.update(ratio=ratio, success=r["outcome"] == "converged" and ratio is not None and ratio <= ratio_limit,
                  centerline_p99_ms=float(np.percentile(cl, 99) * 1e3) if cl.size else None)
         out["runs"][kind] = r
@@ -331,11 +320,22 @@ def run(args) -> int:
         raise InputError(f"--targets: {args.targets} is not allowed; expected >= 1")
     base = load_with_overrides(args)
     base = dataclasses.replace(base, perception=dataclasses.replace(base.perception, source="image"))
-    base.robot.driver, base.camera.driver = "sim", "sim"
+    from rodservo.drivers.registry import robot_simulated
+
+    if not robot_simulated(base):
+        raise InputError(f"robot.driver: {base.robot.driver!r} does not simulate its arms; bench robustness runs "
+                         f"on a simulated clock (sim, mujoco, a plug-in's simulator)")
+    base.camera.driver = "sim"  # the cells are the simulated camera's effects
     base.camera.sim.preset = "ideal"  # every cell starts from the ideal camera (the webcam is a cell)
     base.camera.max_frame_age_s = 0.1
     wanted = [w.strip() for w in args.cells.split(",") if w.strip()]
     cells = [c for c in CELLS if not wanted or any(w in c[1] for w in wanted)]
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        if wanted and any(c in PHYSICS for c in cells):
+            raise InputError("--cells: the MuJoCo cells need the mujoco extra (pip install -e '.[mujoco]')") from None
+        cells = [c for c in cells if c not in PHYSICS]  # all cells: those this install can run
     if not cells:
         raise InputError(f"--cells: {args.cells!r} matches no cell; cells: " + ", ".join(c[1] for c in CELLS))
     features = load_features(base)  # the model of the ideal rig, for every cell
