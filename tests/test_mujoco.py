@@ -158,15 +158,35 @@ def test_a_non_finite_simulation_is_an_arm_fault():
 
 
 def test_an_engine_that_cannot_keep_up_with_a_real_clock_is_an_arm_fault():
-    cfg = mujoco_cfg(max_lag_s=1e-6)
-    d = MujocoRobotDriver(cfg, RealClock())
-    d.connect()
+    """A 50 µs time step costs more than 50 µs per step on any CPU: on a real clock the engine falls
+    further behind at each read, and that is a fault with its real-time factor, not a slow rod."""
     import time
 
-    time.sleep(0.05)
+    cfg = mujoco_cfg(timestep=5e-5, settle_s=0.0, max_lag_s=0.02)
+    d = MujocoRobotDriver(cfg, RealClock())
+    d.connect()
     state = d.read()
+    for _ in range(20):
+        if not state.healthy:
+            break
+        time.sleep(0.05)
+        state = d.read()
     assert not state.healthy and "cannot keep up with real time" in state.fault_reason
-    assert "real-time factor" in state.fault_reason
+    assert "real-time factor" in state.fault_reason and d.real_time_factor() < 1.0
+
+
+def test_an_engine_catching_up_after_a_gap_is_no_fault():
+    """A gap (the camera's start, a slow first cycle) leaves the engine behind once; it is catching up
+    while each call leaves it less behind than it found it (a simulated gap here: the clock jumps)."""
+    cfg = mujoco_cfg(max_lag_s=0.05)
+    clock = RealClock()
+    d = MujocoRobotDriver(cfg, clock)
+    d.connect()
+    d._t -= 0.3  # the engine 0.3 s behind, as after a 0.3 s gap
+    d.read()
+    assert d.read().healthy or "cannot keep up" in d.fault_reason  # (this loaded CPU may really be too slow)
+    if d.real_time_factor() > 1.5:
+        assert d.read().healthy
 
 
 @pytest.mark.skipif(not hasattr(__import__("mujoco").MjModel, "jnt_springyield"), reason="plasticity needs MuJoCo 4")

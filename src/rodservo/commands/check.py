@@ -102,9 +102,16 @@ def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:
     kind = cfg.camera.driver
     try:
         tap = None
-        if camera_driver_class(kind).needs_pose_source:  # render the rod between the measured poses
-            tap = PoseTap(poses if poses is not None and np.all(np.isfinite(poses)) else home_pose(cfg))
-        cam = make_camera(cfg, clock, pose_source=tap)
+        from rodservo.drivers.registry import robot_simulated
+
+        if camera_driver_class(kind).needs_pose_source and robot_simulated(cfg):  # the simulator's own rod (MuJoCo)
+            from rodservo.commands.snapshot import open_camera
+
+            cam = open_camera(cfg, clock)
+        else:
+            if camera_driver_class(kind).needs_pose_source:  # render the rod between the measured poses
+                tap = PoseTap(poses if poses is not None and np.all(np.isfinite(poses)) else home_pose(cfg))
+            cam = make_camera(cfg, clock, pose_source=tap)
     except RodservoError as exc:
         rep.add("FAIL", f"camera ({kind})", str(exc))
         return

@@ -5,7 +5,7 @@ base-frame velocity under acceleration limits, with latency) holding a rod or ca
 MuJoCo simulates with friction against the table, gravity, inertia and, on MuJoCo 4,
 plasticity (`rodservo.sim.mujoco_rod`). The rod is set in ``robot.mujoco`` (a preset, each key
 left null taking the preset's value) and ``rod.length``; it starts at rest in the elastica's
-equilibrium at the arms' start poses (where a lab lays it) and settles for 0.25 s.
+equilibrium at the arms' start poses (where a lab lays it) and settles (``settle_s``, 0.25 s).
 
 Clock. The engine advances in step with the loop's clock: every `read`, `send` and camera
 read steps it, ``timestep`` at a time, up to the clock's time (the arms move and the grippers
@@ -77,6 +77,8 @@ class MujocoRobotConfig:
     slip_tolerance_m: float = setting(0.003, gt=0.0, max=0.05,
                                       doc="an end this far from its gripper has slipped: an arm fault")
     slip_tolerance_rad: float = setting(0.1, gt=0.0, max=1.0, doc="... or turned this far in it")
+    settle_s: float = setting(0.25, min=0.0, max=10.0,
+                              doc="the rod laid at the start poses settles this long (simulated) before the run")
     max_lag_s: float = setting(0.1, gt=0.0, max=1.0,
                                doc="a real clock: the engine more than this behind the clock is an arm fault "
                                    "(it cannot keep up; a simulated clock never falls behind)")
@@ -194,7 +196,8 @@ class MujocoRobotDriver(RobotDriver):
         mc = self.mc
         self.rod = MujocoRod(self.material, self.world.rod_points(r), grippers, table_size=tuple(mc.table_size),
                              table_center=tuple(mc.table_center), lift_tolerance_m=mc.lift_tolerance_m,
-                             slip_tolerance_m=mc.slip_tolerance_m, slip_tolerance_rad=mc.slip_tolerance_rad)
+                             slip_tolerance_m=mc.slip_tolerance_m, slip_tolerance_rad=mc.slip_tolerance_rad,
+                             settle_s=mc.settle_s)
         fault = self.rod.fault()
         if fault:
             raise ConfigError(f"robot.mujoco: the rod cannot lie at the start poses ({fault}); check the preset, "
@@ -226,6 +229,7 @@ class MujocoRobotDriver(RobotDriver):
         if n <= 0 or self.fault_reason:
             return
         w0 = time.perf_counter()
+        lag_before = t - self._t
         rod = self.rod
         for _ in range(n):
             t_next = self._t + dt
@@ -246,7 +250,9 @@ class MujocoRobotDriver(RobotDriver):
         if not self.clock.simulated and not self.fault_reason:
             lag = self.clock.now() - self._t
             self.max_lag_s = max(self.max_lag_s, lag)
-            if lag > self.mc.max_lag_s:
+            # behind by more than allowed, and further behind than before these steps: it cannot keep up (an engine
+            # that catches up, after a gap such as the camera's start, is behind less after each call)
+            if lag > self.mc.max_lag_s and lag >= lag_before:
                 self._latch(f"the engine cannot keep up with real time ({lag:.2f} s behind the clock, allowed "
                             f"{self.mc.max_lag_s:g} s; real-time factor {self.real_time_factor():.2f}): run on a "
                             f"simulated clock (--sim-time), or fewer robot.mujoco.segments / a longer timestep")

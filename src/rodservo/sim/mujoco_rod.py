@@ -227,6 +227,7 @@ class MujocoRod:
         self._fault = ""
         self.place(points0, grippers)
         self.set_grippers(grippers)
+        mujoco.mj_forward(self.model, self.data)  # the grippers' frames there (the fault checks read them)
         self.step(max(0, int(round(settle_s / mat.timestep))))
         self.steps = 0
 
