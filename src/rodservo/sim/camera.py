@@ -100,7 +100,7 @@ class SimCameraConfig:
     light_gradient_angle: float | None = setting(None, min=-3.2, max=3.2, doc=_fx(
         "image direction atan2(dv, du) [rad] in which the light grows"))
     light_direction: list[float] | None = setting(None, length=2, min=-3.2, max=3.2, doc=_fx(
-        "[azimuth, elevation] [rad] of the main light, table frame (where the shadows fall, the rod's sheen)"))
+        "azimuth, elevation of the main light [rad], table frame (where the shadows fall, the rod's sheen)"))
     shadow_strength: float | None = setting(None, min=0.0, max=1.0, doc=_fx(
         "fraction of the light that the rod, grippers and arms block in their shadows' cores on the table "
         "(0 = no shadows)"))
