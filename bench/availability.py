@@ -125,7 +125,8 @@ def main() -> int:
             t = [x["mono"] for x in f.records("command") if x["mono"] > (r["t_freeze"] or 0)
                  and (x["name"] == "speedStop" or (x["name"] == "speedL" and not any(x["xd"])))]
             t += [x["mono"] for x in f.records("dashboard") if x["mono"] > (r["t_freeze"] or 0) and x["line"] == "stop"]
-            t += [x["mono"] for x in f.records("event") if x["mono"] > (r["t_freeze"] or 0) and x.get("event") == "watchdog"]
+            t += [x["mono"] for x in f.records("event")
+                  if x["mono"] > (r["t_freeze"] or 0) and x.get("event") == "watchdog"]
             stops[name] = (min(t) - r["t_freeze"]) if t and r["t_freeze"] else None
         print(f"stall: the left worker frozen {a.stall:g} s: exit {r['code']} ({r['reason'][:90]}); first stop "
               + ", ".join(f"{n} {1e3 * v:.0f} ms" if v is not None else f"{n} none" for n, v in stops.items())

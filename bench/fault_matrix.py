@@ -67,7 +67,8 @@ def main():
         for _ in range(args.repeats):
             res, dt = one(fault)
             lat.append(dt)
-        print(f"{fault:<17} {res.exit_code:>4}  {np.median(lat) * 1000:15.0f} ms {np.max(lat) * 1000:5.0f} ms  {res.reason}")
+        print(f"{fault:<17} {res.exit_code:>4}  {np.median(lat) * 1000:15.0f} ms {np.max(lat) * 1000:5.0f} ms  "
+              f"{res.reason}")
 
 
 if __name__ == "__main__":

@@ -148,7 +148,8 @@ def render_cost(preset: str = "webcam", frames: int = 600, overrides: dict | Non
         import tempfile
 
         code = "\n".join([_PATH_LINE, "import numpy as np", inspect.getsource(_Sweep), inspect.getsource(_sweep_times),
-                          "import json; json.dump(_sweep_times(sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])), "
+                          "import json; json.dump(_sweep_times(sys.argv[2], int(sys.argv[3]), "
+                          "json.loads(sys.argv[4])), "
                           "open(sys.argv[5], 'w'))"])
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([sys.executable, "-c", code, str(checkout), preset, str(frames), json.dumps(overrides or {}),
@@ -214,7 +215,7 @@ def look_stats(images: np.ndarray, truths: np.ndarray) -> dict:
     hp = band - np.stack([cv2.blur(b, (5, 5)) for b in band])
     offs = np.arange(-8.0, 8.5, 1.0)
     prof = []
-    for g, c in zip(grey, truths):
+    for g, c in zip(grey, truths, strict=False):
         n = len(c)
         c = c[int(0.2 * n):int(0.8 * n)]
         d = np.gradient(c, axis=0)
@@ -393,7 +394,8 @@ def loop_beside_the_renderer(seconds: float, nices: list[int], repeats: int = 1,
         w50, w99, _ = _pc(cam.render_s)
         u50, u99, _ = _pc(cam.render_cpu_s)
         print(f"{rep + 1:5d} {str(got):>4} {len(res.compute):6d} {res.overruns:8d} {c50:11.2f} {c99:6.2f} "
-              f"{np.median(a) * 1e3:7.1f} {np.percentile(a, 99) * 1e3:6.1f} {a.max() * 1e3:6.1f} {w50:15.2f} {w99:6.2f} "
+              f"{np.median(a) * 1e3:7.1f} {np.percentile(a, 99) * 1e3:6.1f} {a.max() * 1e3:6.1f} {w50:15.2f} "
+              f"{w99:6.2f} "
               f"{u50:7.2f} {u99:6.2f} {cam.loop_rendered:13d}")
 
 
@@ -446,7 +448,8 @@ def main(argv=None) -> int:
                                            "render_process_cpu"))
         name = preset if checkout is None else f"{preset} (reference)"
         print(f"{name:20} {r['frames']:6d}  {a['median_ms']:13.2f} {a['p99_ms']:6.2f}  {ac['median_ms']:7.2f} "
-              f"{ac['p99_ms']:6.2f}   {b['median_ms']:15.2f} {b['p99_ms']:6.2f}  {bc['median_ms']:7.2f} {bc['p99_ms']:6.2f}"
+              f"{ac['p99_ms']:6.2f}   {b['median_ms']:15.2f} {b['p99_ms']:6.2f}  {bc['median_ms']:7.2f} "
+              f"{bc['p99_ms']:6.2f}"
               f"  {bp['median_ms']:11.2f} {bp['p99_ms']:6.2f}")
     if not args.no_look:
         compare_look(args.reference, timed=args.frames)

@@ -79,7 +79,7 @@ def main() -> int:
             f.stop()
     out = {"n_per_arm": a.n, "rate_hz": a.rate, "connect_s": t_connect, "stop_s": t_stop, "stop_confirmed": stopped,
            "cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
-    for name, fake in zip(names, fakes):
+    for name, fake in zip(names, fakes, strict=False):
         first = {}
         for r in fake.records("command"):
             if r["name"] == "speedL":

@@ -67,7 +67,7 @@ def main() -> int:
 
         def processes():
             workers = worker_pids()
-            out = {f"worker {n}": pid for n, pid in zip(("left", "right"), workers)}
+            out = {f"worker {n}": pid for n, pid in zip(("left", "right"), workers, strict=False)}
             out.update({f"fake {n}": f.proc.pid for n, f in fakes.items()})
             if getattr(s.camera, "_proc", None) is not None:  # the simulated camera's rendering process
                 out["renderer"] = s.camera.render_pid

@@ -13,6 +13,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from rodservo.config.schema import Config  # noqa: E402
 
+# the fake UR controller fixtures (fake_pair, make_pair, driver_on) for every test module, without an import
+# that a test's parameter of the same name would shadow
+pytest_plugins = ["ur_fixtures"]
+
 # The suite's own lock folder (every process it starts inherits it): a test never takes, nor is refused
 # by, a lock of a user's run or of another suite on this machine (rodservo.drivers.ownership). A test that
 # is about the folder itself sets RODSERVO_LOCK_DIR explicitly.

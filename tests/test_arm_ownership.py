@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ur_fixtures import make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
+from ur_fixtures import needs_ur_rtde, robot_config, wait_until
 
 from rodservo.drivers import ownership
 
@@ -188,7 +188,8 @@ def test_a_second_driver_is_refused_before_it_connects_and_the_first_keeps_comma
         scripts = len(pair["left"].records("script"))
         second = UR5Driver(robot_config({"left": f"::ffff:{pair.hosts['left']}", "right": pair.hosts["right"]}))
         t0 = time.monotonic()
-        with pytest.raises(ownership.ArmInUse, match=rf"arm 'left' \(controller ::ffff:{pair.hosts['left']}\): in use by "
+        with pytest.raises(ownership.ArmInUse, match=rf"arm 'left' \(controller ::ffff:{pair.hosts['left']}\): in use "
+                                                     rf"by "
                                                      rf"this process"):
             second.connect()
         assert time.monotonic() - t0 < 1.0  # refused at once, before any worker started

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from ur_fixtures import make_pair, needs_ur_rtde  # noqa: F401
+from ur_fixtures import needs_ur_rtde
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
@@ -66,7 +66,8 @@ def test_collect_on_the_arms_ends_at_start_pose_so_run_may_start(make_pair, tmp_
         at = _planar(pair, arm)
         off = at - np.asarray(start[arm])
         assert math.hypot(off[0], off[1]) <= 0.005 and abs(off[2]) <= 0.025, (arm, at, start[arm])
-        print(f"after collect, arm '{arm}': {math.hypot(off[0], off[1]) * 1000:.2f} mm, {off[2]:+.4f} rad from start_pose")
+        print(f"after collect, arm '{arm}': {math.hypot(off[0], off[1]) * 1000:.2f} mm, {off[2]:+.4f} rad from "
+              f"start_pose")
         assert pair[arm].status()["velocity"] == [0.0] * 6, arm
         # the way home was limited like every motion: no command above the arm's saturation
         for r in pair.commands(arm, "speedL"):
@@ -121,7 +122,8 @@ def test_collect_from_outside_the_start_envelope_is_refused_before_any_motion(ma
     assert p.returncode == 2, p.stderr[-3000:]
     last = [x for x in p.stderr.splitlines() if x.strip()][-1]
     assert "refusing to start: arm 'left' distance from start_pose" in last and "nothing moved" in last, last
-    assert f"start_pose with: rodservo home --config {CONFIG} --camera sim --arm-host" in last, last  # the exact command
+    assert f"start_pose with: rodservo home --config {CONFIG} --camera sim --arm-host" in last, last  # the exact
+    # command
     for arm in ("left", "right"):
         assert not [r for r in pair.commands(arm, "speedL") if any(r["xd"])], f"arm '{arm}' received a motion command"
         assert "stopScript" in [c["name"] for c in pair.commands(arm)], arm

@@ -117,7 +117,8 @@ def test_truncated_models_are_refused(good_model, tmp_path_factory, frac):
 
 
 @settings(max_examples=150, deadline=None)
-@given(payload=st.recursive(JUNK, lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=4), c, max_size=3),
+@given(payload=st.recursive(JUNK,
+                            lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=4), c, max_size=3),
                             max_leaves=20))
 def test_bad_target_files_are_refused(tmp_path_factory, payload):
     p = tmp_path_factory.mktemp("tg") / "target.json"

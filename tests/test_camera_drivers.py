@@ -186,7 +186,8 @@ def test_frozen_frames():
 
 
 def test_black_frames():
-    cam, _, _ = _camera(lambda k: _img(k) if k < 10 else np.random.default_rng(k).integers(0, 4, (48, 64, 3), dtype=np.uint8))
+    cam, _, _ = _camera(lambda k: _img(k) if k < 10
+                        else np.random.default_rng(k).integers(0, 4, (48, 64, 3), dtype=np.uint8))
     cam.connect()
     try:
         assert "black" in _wait_error(cam)

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ur_fixtures import make_pair, needs_ur_rtde, wait_until  # noqa: F401
+from ur_fixtures import needs_ur_rtde, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"

@@ -28,5 +28,6 @@ def test_lab_config_dry_run_with_rendered_images_converges(tmp_path):
 
 def test_time_limit_exit_3(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "rodservo.cli", "run", "--driver", "sim", "--sim-time", "--quiet",
-                           "--log-dir", str(tmp_path), "--max-seconds", "3"], capture_output=True, text=True, timeout=120)
+                           "--log-dir", str(tmp_path), "--max-seconds", "3"],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3

@@ -50,7 +50,7 @@ def test_training_is_deterministic_with_a_seed_and_learns():
     c = _shapes()
     a = train_dae(c, TrainSettings(p=2, **SMALL))
     b = train_dae(c, TrainSettings(p=2, **SMALL))
-    for (wa, ba), (wb, bb) in zip(a.model.enc + a.model.dec, b.model.enc + b.model.dec):
+    for (wa, ba), (wb, bb) in zip(a.model.enc + a.model.dec, b.model.enc + b.model.dec, strict=False):
         assert np.array_equal(wa, wb) and np.array_equal(ba, bb)
     other = train_dae(c, TrainSettings(p=2, **dict(SMALL, seed=4)))
     assert not np.array_equal(other.model.enc[0][0], a.model.enc[0][0])

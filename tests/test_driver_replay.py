@@ -110,7 +110,8 @@ def test_missing_log_is_one_line_exit_2(tmp_path):
 def test_a_new_driver_touches_its_file_its_test_and_one_registry_line():
     """What adding `replay` touched: the driver file, this test, the registry line, and the
     generated config reference — no schema, factory or command-line file names it."""
-    names = [p for p in (ROOT / "src" / "rodservo").rglob("*.py") if "replay" in p.read_text() and p.name != "replay.py"]
+    names = [p for p in (ROOT / "src" / "rodservo").rglob("*.py")
+             if "replay" in p.read_text() and p.name != "replay.py"]
     mentions = {str(p.relative_to(ROOT)) for p in names
                 if any('"replay"' in line and "robot" in line.lower() or "ReplayRobot" in line
                        for line in p.read_text().splitlines())}

@@ -132,7 +132,8 @@ def test_the_circle_runs_through_the_one_loop_with_its_safety_net(monkeypatch):
     cfg.camera.sim.preset = "ideal"
     feats = load_features(cfg)
     sink = Phases()
-    res = run_jacobian_experiment(cfg, feats, CircleSpec(radius=0.008, period=8, rot_period=6, rot_amplitude=0.06, ramp=1.5), 4.0, kinds=["r1"], sinks=[sink])
+    res = run_jacobian_experiment(cfg, feats, CircleSpec(radius=0.008, period=8, rot_period=6, rot_amplitude=0.06,
+                                                         ramp=1.5), 4.0, kinds=["r1"], sinks=[sink])
     assert set(sink.seen) == {"explore", "circle"} and sink.seen["circle"] >= 115
     assert res.cycles == sum(sink.seen.values()) and res.steps > 0
     cfg.estimator.starved_s = 0.5

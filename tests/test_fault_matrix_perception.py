@@ -117,7 +117,7 @@ def assert_stopped_after(res, s, rec, t_fault=T_FAULT, reason=None, max_delay=No
 def assert_held_during(rec, t0, t1, settle=0.0):
     """Every cycle in [t0 + settle, t1) held and sent zero."""
     n = 0
-    for t, sent, hold in zip(rec["t"], rec["sent"], rec["hold"]):
+    for t, sent, hold in zip(rec["t"], rec["sent"], rec["hold"], strict=False):
         if t0 + settle <= t < t1:
             n += 1
             assert hold, f"cycle at {t:.3f} s acted during the fault"
@@ -126,7 +126,7 @@ def assert_held_during(rec, t0, t1, settle=0.0):
 
 
 def assert_acting_after(rec, t):
-    later = [(h, sent) for tt, sent, h in zip(rec["t"], rec["sent"], rec["hold"]) if tt >= t]
+    later = [(h, sent) for tt, sent, h in zip(rec["t"], rec["sent"], rec["hold"], strict=False) if tt >= t]
     assert later and any(not h for h, _ in later), "never resumed"
     assert any(np.any(sent != 0) for h, sent in later if not h), "resumed but never moved"
 
@@ -210,7 +210,8 @@ def _cut(cam, last):
     f = cam.inner.read_latest()
     img = f.image.copy()
     c = f.truth[25]
-    cv2.circle(img, (int(round(c[0])), int(round(c[1]))), 20, tuple(int(x) for x in cam.inner.cfg.camera.sim.background), -1)
+    cv2.circle(img, (int(round(c[0])), int(round(c[1]))), 20,
+               tuple(int(x) for x in cam.inner.cfg.camera.sim.background), -1)
     return dataclasses.replace(f, image=img)
 
 
@@ -247,11 +248,12 @@ def test_invalid_centerline_holds_then_stops(name, fault, reason):
     loop, s, rec = make_loop(cfg, fault)
     res = loop.run(max_seconds=10)
     report(name, res, rec)
-    assert_stopped_after(res, s, rec, reason=f"hold for more than {HOLD_TIMEOUT:g} s", max_delay=HOLD_TIMEOUT + 2.0 / 30)
+    assert_stopped_after(res, s, rec, reason=f"hold for more than {HOLD_TIMEOUT:g} "
+                                             f"s", max_delay=HOLD_TIMEOUT + 2.0 / 30)
     assert reason in res.reason, res.reason
     assert_held_during(rec, T_FAULT, rec["stop_t"])
     # no valid centerline was acted on after the fault
-    assert not any(v for t, v in zip(rec["t"], rec["valid"]) if t >= T_FAULT)
+    assert not any(v for t, v in zip(rec["t"], rec["valid"], strict=False) if t >= T_FAULT)
 
 
 @pytest.mark.parametrize("name,fault,lasts,stale", [
@@ -301,7 +303,8 @@ def test_hand_over_the_rod_for_one_second_holds_then_resumes_and_converges():
     res = loop.run(max_seconds=40)
     assert res.exit_code == EXIT_CONVERGED, res.reason
     assert res.summary["final_t3_px"] <= 2.0
-    during = [(v, c, h) for t, v, c, h in zip(rec["t"], rec["valid"], rec["conf"], rec["hold"]) if t_on <= t < t_off]
+    during = [(v, c, h) for t, v, c, h in zip(rec["t"], rec["valid"], rec["conf"], rec["hold"], strict=False)
+              if t_on <= t < t_off]
     assert during and all(h for _, _, h in during), "acted while a fifth of the rod was hidden"
     # the centerline stayed valid and continuous (bridged), only its confidence was low
     assert np.mean([v for v, _, _ in during]) >= 0.9
@@ -309,9 +312,9 @@ def test_hand_over_the_rod_for_one_second_holds_then_resumes_and_converges():
     assert max(confs) < cfg.perception.min_confidence and min(confs) > 0.6
     assert_held_during(rec, t_on, t_off)
     assert_acting_after(rec, t_off)
-    after = [c for t, v, c in zip(rec["t"], rec["valid"], rec["conf"]) if t >= t_off + 0.1 and v]
+    after = [c for t, v, c in zip(rec["t"], rec["valid"], rec["conf"], strict=False) if t >= t_off + 0.1 and v]
     assert np.median(after) >= 0.95
-    held_s = sum(1 for t, h in zip(rec["t"], rec["hold"]) if h and t >= t_on) / cfg.loop.rate_hz
+    held_s = sum(1 for t, h in zip(rec["t"], rec["hold"], strict=False) if h and t >= t_on) / cfg.loop.rate_hz
     print(f"\n[fault row] hand over a fifth of the rod {t_on:g}-{t_off:g} s: held {held_s:.2f} s, "
           f"confidence while hidden {min(confs):.2f}-{max(confs):.2f}, resumed, converged at "
           f"{rec['t'][-1]:.2f} s, T3 {res.summary['final_t3_px']:.2f} px")

@@ -165,7 +165,8 @@ def test_step_6_with_a_dae_model_takes_its_kind_from_the_file(tmp_path):
              "--sim-time", "--no-status", "--summary-json", "s.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
     assert ("rodservo: features: dae p = 6 from models/rod1_dae_p6.pt (the model file's own; the config's "
-            "features.kind 'pca' / features.p 6 choose the packaged model only when features.model is null)") in p.stderr
+            "features.kind 'pca' / features.p 6 choose the packaged model only when features.model is "
+            "null)") in p.stderr
     assert json.loads((tmp_path / "s.json").read_text())["outcome"] == "converged"
     log = next((tmp_path / "runs").glob("*/run.jsonl"))
     header = json.loads(log.read_text().splitlines()[0])

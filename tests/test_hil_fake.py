@@ -39,7 +39,7 @@ def test_loop_converges_through_the_fake_arms():
         s.robot.disconnect()
     assert res.exit_code == EXIT_CONVERGED, res.reason
     assert res.summary["final_t3_px"] <= 2.0
-    for arm, sat in zip(cfg.robot.arms, np.split(loop.limiter.saturation, 2)):
+    for arm, sat in zip(cfg.robot.arms, np.split(loop.limiter.saturation, 2), strict=False):
         rec = np.array([c for _, c in s.robot.received(arm.name)])
         assert len(rec) > 100
         assert np.all(np.abs(rec) <= sat * (1 + 1e-9))

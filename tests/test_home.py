@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 from test_arms_review import CONFIG, WIDE, _env, _hosts, _planar, _start_poses
-from ur_fixtures import make_pair, needs_ur_rtde  # noqa: F401
+from ur_fixtures import needs_ur_rtde
 
 SAT = (0.01, 0.1)  # dual_ur5.yaml: each arm's saturation, m/s (vx, vy) and rad/s (wz)
 IDEAL = ["--camera", "sim", "--set", "camera.sim.preset=ideal"]
@@ -128,7 +128,7 @@ def test_home_needs_only_the_box_and_the_gripper_distance():
     def state(left):
         poses = [left, list(cfg.robot.arms[1].start_pose)]
         return RobotState(tuple(ArmState(name=a.name, pose=np.asarray(p, float), timestamp=0.0)
-                                for a, p in zip(cfg.robot.arms, poses)), t_read=0.0)
+                                for a, p in zip(cfg.robot.arms, poses, strict=False)), t_read=0.0)
 
     off = list(cfg.robot.arms[0].start_pose)
     off[0] += 0.03  # 30 mm from start_pose, inside the box
@@ -148,7 +148,8 @@ def test_home_needs_only_the_box_and_the_gripper_distance():
 @pytest.mark.parametrize("speed", ["0", "1.5", "nan", "-1"])
 def test_a_bad_speed_is_one_line_and_exit_2(speed, tmp_path):
     p = _cli("home", "--driver", "sim", "--speed", speed, cwd=tmp_path, timeout=120)
-    assert p.returncode == 2 and _last(p).startswith((f"rodservo: --speed: {speed}", f"rodservo: argument --speed: {speed}")) and \
+    assert p.returncode == 2 and _last(p).startswith((f"rodservo: --speed: {speed}", f"rodservo: argument --speed: "
+                                                                                     f"{speed}")) and \
         len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 

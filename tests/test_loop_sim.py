@@ -253,7 +253,8 @@ def test_the_centerline_goes_with_the_poses_at_the_frames_capture_time():
     cfg.camera.max_frame_age_s = 0.2
     loop, s = make_loop(cfg)
     seen = []
-    loop.on_cycle = lambda lp, view: seen.append(view) if view.frame is not None and view.record.phase == "record_target" else None
+    loop.on_cycle = (lambda lp, view: seen.append(view)
+                     if view.frame is not None and view.record.phase == "record_target" else None)
     loop.run(max_seconds=6)
     moving = [v for v in seen if np.abs(v.record.r - v.record.r_frame).max() > 2e-4]
     assert len(moving) > 20  # the arms move while frames are in flight

@@ -46,7 +46,7 @@ def test_workspace_boundary_blocks_outward_motion_only(cfg):
 
 
 def _distance(cfg, r):
-    a, b = (base_to_world(arm.base_pose, p)[:2] for arm, p in zip(cfg.robot.arms, r.reshape(2, 3)))
+    a, b = (base_to_world(arm.base_pose, p)[:2] for arm, p in zip(cfg.robot.arms, r.reshape(2, 3), strict=False))
     return float(np.linalg.norm(b - a))
 
 
@@ -87,7 +87,8 @@ def test_pose_violation_messages(cfg):
 def _state(cfg, poses):
     from rodservo.drivers.base import ArmState, RobotState
 
-    return RobotState(tuple(ArmState(a.name, np.asarray(p, float), 1.0) for a, p in zip(cfg.robot.arms, poses)), 0.0)
+    return RobotState(tuple(ArmState(a.name, np.asarray(p, float), 1.0)
+                            for a, p in zip(cfg.robot.arms, poses, strict=False)), 0.0)
 
 
 def test_start_envelope_is_the_box_the_start_pose_and_the_gripper_distance(cfg):

@@ -246,7 +246,8 @@ def test_a_marker_on_a_gripper_housing_does_not_make_the_housing_look_like_rod()
     res = pipe.extract(frame.image)
     assert res.valid, res.reason
     (ru, rv), (lu, lv) = res.markers
-    roi = (int(max(lu - 40, 0)), int(max(min(lv, rv) - 170, 0)), int(min(ru + 40, 640)), int(min(max(lv, rv) + 150, 480)))
+    roi = (int(max(lu - 40, 0)), int(max(min(lv, rv) - 170, 0)), int(min(ru + 40, 640)),
+           int(min(max(lv, rv) + 150, 480)))
     raw = pipe.segment(frame.image, roi, res.markers)
     mask, pieces = pipe.clean(raw)
     assert pieces == 1

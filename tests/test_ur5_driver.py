@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from ur_fixtures import driver_on, fake_pair, make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
+from ur_fixtures import needs_ur_rtde, robot_config, wait_until
 
 from rodservo.drivers.ur5 import UR5Driver, rotvec_yaw
 from rodservo.errors import DriverError

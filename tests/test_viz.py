@@ -60,7 +60,7 @@ def rows(batches, component: str, timeline: str = "t") -> list[tuple[float, obje
         tcol = rb.column(timeline)
         duration = pa.types.is_duration(tcol.type)
         ts = tcol.cast(pa.int64()).to_pylist()
-        for t, v in zip(ts, rb.column(component).to_pylist()):
+        for t, v in zip(ts, rb.column(component).to_pylist(), strict=False):
             if v is None or t is None:
                 continue
             got.append((t / 1e9 if duration else t, v))
@@ -183,7 +183,7 @@ def test_replay_of_a_sim_run_log_reads_back(sim_run, tmp_path, capsys):
     with_c = [c for c in run.cycles if c.c is not None]
     logged = rows(data["/camera/centerline"], "LineStrips2D:strips")
     assert len(logged) == len(with_c) > 100  # one centerline per cycle that had one
-    for (t, strips), rec in zip(logged, with_c):
+    for (t, strips), rec in zip(logged, with_c, strict=False):
         assert t == pytest.approx(rec.t, abs=1e-6)
         np.testing.assert_allclose(np.asarray(strips[0]), rec.c, atol=1e-3)  # float32 in the file
     # the camera image: the recorded video's frames at 10 Hz of loop time (every third cycle at 30 Hz)
@@ -299,7 +299,7 @@ def test_sink_streams_frames_overlays_and_series(tmp_path):
     logged = rows(data["/camera/centerline"], "LineStrips2D:strips")
     with_c = [v.record for v in views if v.record.c is not None]
     assert len(logged) == len(with_c)
-    for (t, strips), rec in zip(logged, with_c):
+    for (t, strips), rec in zip(logged, with_c, strict=False):
         assert t == pytest.approx(rec.t, abs=1e-6)
         np.testing.assert_allclose(np.asarray(strips[0]), rec.c, atol=1e-3)
     clears = rows(data["/camera/centerline"], "Clear:is_recursive")
@@ -638,7 +638,7 @@ def test_run_with_view_save_writes_what_the_run_log_records(rerun_home, tmp_path
     with_c = [c for c in run.cycles if c.c is not None]
     logged = rows(data["/camera/centerline"], "LineStrips2D:strips")
     assert len(logged) == len(with_c) > 60
-    for (t, strips), rec in zip(logged, with_c):
+    for (t, strips), rec in zip(logged, with_c, strict=False):
         assert t == pytest.approx(rec.t, abs=1e-6)
         np.testing.assert_allclose(np.asarray(strips[0]), rec.c, atol=1e-3)
     images = rows(data["/camera/image"], "EncodedImage:blob")

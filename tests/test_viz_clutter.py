@@ -111,4 +111,5 @@ def test_what_the_loop_sends_for_the_clutter_is_small():
     b = clutter_boxes(m, (10, 20, 410, 320))
     assert len(b) == MAX_CLUTTER_BOXES and np.all(np.diff(b[:, 4]) <= 0)
     assert b[0, 0] >= 10 and b[0, 1] >= 20  # image pixels (the ROI's offset added)
-    assert clutter_boxes(None, (0, 0, 1, 1)) is None and len(clutter_boxes(np.zeros((5, 5), np.uint8), (0, 0, 5, 5))) == 0
+    assert clutter_boxes(None, (0, 0, 1, 1)) is None
+    assert len(clutter_boxes(np.zeros((5, 5), np.uint8), (0, 0, 5, 5))) == 0

@@ -145,7 +145,8 @@ def test_tilt_makes_a_square_a_trapezoid_of_the_expected_size():
     cam = PinholeCamera(style(tilt=[th, 0.0]), 640, 480)
     cx, cy = cam.center
     H, f = cam.camera_height, cam.focal_length_px
-    sq = np.array([[cx - a / 2, cy + a / 2], [cx + a / 2, cy + a / 2], [cx + a / 2, cy - a / 2], [cx - a / 2, cy - a / 2]])
+    sq = np.array([[cx - a / 2, cy + a / 2], [cx + a / 2, cy + a / 2], [cx + a / 2, cy - a / 2],
+                   [cx - a / 2, cy - a / 2]])
     uv = cam.project(sq)
     top, bottom = uv[1, 0] - uv[0, 0], uv[2, 0] - uv[3, 0]
     depth = lambda dy: (dy + H * np.tan(th)) * np.sin(th) + H * np.cos(th)  # along the optical axis
@@ -426,7 +427,7 @@ def test_only_the_changed_blocks_are_coded_and_decode_as_in_the_whole_frame():
 def test_same_seed_same_frames_other_seed_other_frames():
     a, b, c = _webcam_frames(3), _webcam_frames(3), _webcam_frames(4)
     assert len(a) == 6
-    for fa, fb, fc in zip(a, b, c):
+    for fa, fb, fc in zip(a, b, c, strict=False):
         assert fa.index == fb.index and fa.timestamp == fb.timestamp
         assert np.array_equal(fa.image, fb.image) and np.array_equal(fa.truth, fb.truth)
         assert not np.array_equal(fa.image, fc.image)

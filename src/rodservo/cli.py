@@ -19,7 +19,8 @@ from rodservo.signals import early_signals
 
 COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
-    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation, photos)",
+    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, "
+             "segmentation, photos)",
     "check": "pre-flight: connect to arms and camera, move nothing",
     "home": "drive the arms back to their start_pose (where run and collect start)",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",

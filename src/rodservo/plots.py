@@ -45,7 +45,7 @@ def mark_phases(ax, phases: Sequence[tuple[float, str]], t_end: float | None = N
         return
     ends = [t for t, _ in phases[1:]] + [t_end if t_end is not None else phases[-1][0]]
     trans = matplotlib.transforms.blended_transform_factory(ax.transData, ax.transAxes)
-    for (t0, name), t1 in zip(phases, ends):
+    for (t0, name), t1 in zip(phases, ends, strict=False):
         color = PHASE_COLORS.get(name, "#eeeeee")
         if t1 > t0:
             ax.axvspan(t0, t1, color=color, alpha=0.5, lw=0, zorder=0)
@@ -139,7 +139,7 @@ def plot_centerline_progress(path, centerlines: Sequence[np.ndarray], times: Seq
     fig, ax = plt.subplots(figsize=(8, 6))
     n = len(centerlines)
     cmap = plt.get_cmap("viridis")
-    for i, (c, tt) in enumerate(zip(centerlines, times)):
+    for i, (c, tt) in enumerate(zip(centerlines, times, strict=False)):
         c = np.asarray(c, dtype=float)
         if i == 0:
             style = dict(color="tab:blue", lw=2.0, label=f"initial (t = {tt:.1f} s)")
@@ -220,7 +220,7 @@ def plot_jacobian_validation(path, series: dict, title="", circle_start: float |
     if has_j:
         rows.append(("jerr", "‖Ĵ − J_true‖_F / ‖J_true‖_F"))
     fig, axes = plt.subplots(len(rows), 1, figsize=(10, 2.4 * len(rows) + 0.6), sharex=True)
-    for ax, (key, label) in zip(axes, rows):
+    for ax, (key, label) in zip(axes, rows, strict=False):
         for name, s in series.items():
             y = np.asarray(s.get(key, []), dtype=float)
             if not y.size:

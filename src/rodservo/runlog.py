@@ -403,7 +403,7 @@ def _shallow(value, depth: int):
         return None
     if isinstance(value, list):
         kept = [_shallow(v, depth + 1) for v in value]
-        return None if any(k is None and v is not None for k, v in zip(kept, value)) else kept
+        return None if any(k is None and v is not None for k, v in zip(kept, value, strict=False)) else kept
     if isinstance(value, dict):
         kept = {str(k): _shallow(v, depth + 1) for k, v in value.items()}
         return None if any(kept[str(k)] is None and v is not None for k, v in value.items()) else kept

@@ -135,10 +135,12 @@ def render_table(snap: dict):
     t.add_row("time", f"{_fmt(snap.get('t'), '.1f', ' s')}   cycles {snap.get('cycles', 0)}")
     rate, target = snap.get("rate_hz"), snap.get("target_hz") or 0
     slow = _finite(rate) and target and rate < 0.95 * target and snap.get("cycles", 0) > target
-    t.add_row("loop rate", Text(f"{_fmt(rate, '.1f', ' Hz')} (target {target:.0f} Hz)" + ("  BELOW TARGET" if slow else ""),
+    t.add_row("loop rate", Text(f"{_fmt(rate, '.1f', ' Hz')} (target {target:.0f} "
+                                f"Hz)" + ("  BELOW TARGET" if slow else ""),
                                 style="bold red" if slow else ""))
     overruns = snap.get("overruns", 0) or 0
-    cc = Text(f"p50 {_fmt_ms(snap.get('p50'))} ms  p99 {_fmt_ms(snap.get('p99'))} ms  max {_fmt_ms(snap.get('max'))} ms  ")
+    cc = Text(f"p50 {_fmt_ms(snap.get('p50'))} ms  p99 {_fmt_ms(snap.get('p99'))} ms  max {_fmt_ms(snap.get('max'))} "
+              f"ms  ")
     cc.append(f"overruns {overruns}", style="bold yellow" if overruns else "")
     t.add_row("cycle compute", cc)
     for i, row in enumerate(_stage_rows(snap.get("stages") or {})):
@@ -150,7 +152,7 @@ def render_table(snap: dict):
     cmd, sat = snap.get("command"), snap.get("saturation")
     names = snap.get("axis_names", [])
     if cmd is not None and sat is not None:
-        for name, c, s in zip(names, cmd, sat):
+        for name, c, s in zip(names, cmd, sat, strict=False):
             frac = min(1.0, abs(c) / s) if s else 0.0
             bar = "█" * int(round(frac * 20))
             saturated = frac >= 0.999

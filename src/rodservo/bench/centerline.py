@@ -159,7 +159,8 @@ def _sequence(cfg, style, n: int, rng) -> dict:
         th = 0.9 * np.sin(2 * np.pi * t + 0.5 * np.sin(ph)) * (0.6 + 0.4 * np.cos(ph)) + 0.2 * np.sin(2 * ph)
         ds = 500.0 / 399
         xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(th[:-1]), np.sin(th[:-1])], 1) * ds, axis=0)])
-        xy += np.array([320.0, 240.0]) - 0.5 * (xy.max(axis=0) + xy.min(axis=0)) + 20 * np.array([np.sin(ph), np.cos(2 * ph)])
+        xy += (np.array([320.0, 240.0]) - 0.5 * (xy.max(axis=0) + xy.min(axis=0))
+               + 20 * np.array([np.sin(ph), np.cos(2 * ph)]))
         frames.append(make_frame("random", CONDITIONS[k % 2], rng, style, rod_px=xy))
     pipe = ImagePipeline(cfg, 640, 480)
     wall, cpu, errs, invalid, steps = [], [], [], 0, {}
@@ -304,14 +305,16 @@ def run(args) -> int:
               f"cold {r['skeleton']['median_ms'] / r['som_cold']['median_ms']:.1f}x vs the skeleton method")
     seq = _sequence(cfg, style, args.sequence, rng) if args.sequence > 0 else None
     if seq:
-        print(f"moving-rod sequence, {seq['frames']} frames through one pipeline (warm): wall p50 {seq['wall_p50']:.2f} ms "
+        print(f"moving-rod sequence, {seq['frames']} frames through one pipeline (warm): wall p50 "
+              f"{seq['wall_p50']:.2f} ms "
               f"p99 {seq['wall_p99']:.2f} ms max {seq['wall_max']:.2f} ms; thread CPU p50 {seq['cpu_p50']:.2f} ms "
               f"p99 {seq['cpu_p99']:.2f} ms; mean {seq['mean_px']:.3f} px, max {seq['max_px']:.2f} px, "
               f"end max {seq['end_max_px']:.2f} px, invalid {seq['invalid']}")
         print("  per step p50/p99 [ms]: " + "  ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}" for k, v in seq["steps"].items()))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"methods": rows, "stage_warm_ms": {"p50": float(np.median(sw)), "p99": float(np.percentile(sw, 99))},
+            json.dump({"methods": rows,
+                       "stage_warm_ms": {"p50": float(np.median(sw)), "p99": float(np.percentile(sw, 99))},
                        "stage_cold_ms": {"p50": float(np.median(sc)), "p99": float(np.percentile(sc, 99))},
                        "invalid": invalid, "sequence": seq}, f, indent=1)
     return 0

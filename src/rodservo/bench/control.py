@@ -37,7 +37,8 @@ def add_arguments(p):
                         "of work on the target (exploration included)")
     p.add_argument("--sim-prior-map", choices=["none", "turned90", "mirrored"], default="none",
                    help="a model made in simulation: J_0 from the simulator through the map fitted to the first frame "
-                        "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse it "
+                        "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse "
+                        "it "
                         "and explore)")
     p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
 
@@ -72,7 +73,8 @@ def run_one(cfg, features, target, estimator: str, max_seconds: float, true_targ
     obs = loop.observer
     return {"outcome": res.outcome, "reason": res.reason, "reach_s": reach, "work_s": work,
             "j0": servo.j0_source, "J0": servo.J0, "sim_prior_check": servo.summary()["sim_prior_check"],
-            "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None, "final_t3_px": res.summary["final_t3_px"],
+            "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None,
+            "final_t3_px": res.summary["final_t3_px"],
             "final_true_t3_px": true_t3, "cycle_compute": loop.cycle_times, "overruns": loop.overruns,
             "frames": obs.frames, "frames_invalid": obs.frames_invalid, "frames_audited": obs.frames_audited,
             "frames_valid_wrong": obs.frames_valid_wrong, "valid_error_max_px": obs.valid_error_max_px,
@@ -116,7 +118,7 @@ def run(args) -> int:
     t_wall = time.perf_counter()
     for kind in kinds:
         rows = []
-        for i, (target, bound) in enumerate(zip(targets, bounds)):
+        for i, (target, bound) in enumerate(zip(targets, bounds, strict=False)):
             r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior, sim_prior=sim_prior)
             check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
             r["bound_s"] = bound

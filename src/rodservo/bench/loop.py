@@ -221,7 +221,8 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     if bg:
         print(f"CPUs: background work (renderer, viewer) on CPU {', '.join(map(str, bg))}; the loop's thread on "
               f"{', '.join(map(str, loop.run_cpus or ['?']))} (rodservo.cpus)")
-    print(f"cycle compute  p50 {p50:.2f} ms  p99 {p99:.2f} ms  max {mx:.2f} ms  (budget {1000 / cfg.loop.rate_hz:.1f} ms)")
+    print(f"cycle compute  p50 {p50:.2f} ms  p99 {p99:.2f} ms  max {mx:.2f} ms  (budget {1000 / cfg.loop.rate_hz:.1f} "
+          f"ms)")
     a, b, c = _pc(loop.wake_lateness)
     print(f"wake-up lateness (sleep → cycle start, the OS's share) p50 {a:.3f} ms  p99 {b:.3f} ms  max {c:.2f} ms; "
           f"cycles started > 10 ms late: {int(np.sum(np.asarray(loop.wake_lateness) > 0.010))}")

@@ -117,7 +117,8 @@ def _row(errs, confs, valid, times, min_conf) -> dict:
             "conf_min": float(c.min()) if len(c) else float("nan"),
             "conf_med": float(np.median(c)) if len(c) else float("nan"),
             "conf_max": float(c.max()) if len(c) else float("nan"),
-            "hold": float(np.mean([(not v) or cc < min_conf for v, cc in zip(valid, confs)])) if n else float("nan"),
+            "hold": (float(np.mean([(not v) or cc < min_conf for v, cc in zip(valid, confs, strict=False)])) if n
+                     else float("nan")),
             "ms_p50": float(np.median(times) * 1e3) if len(times) else float("nan"),
             "ms_max": float(np.max(times) * 1e3) if len(times) else float("nan")}
 
@@ -187,7 +188,8 @@ def run(args) -> int:
             r = rows.get(f"{ph}@{lv:.2f}")
             if r is None:
                 continue
-            print(f"{lv * 100:5.0f}% {ph:>5s} {r['n']:4d} {r['valid'] * 100:5.0f}% {r['mean_px']:8.2f} {r['max_px']:7.2f} "
+            print(f"{lv * 100:5.0f}% {ph:>5s} {r['n']:4d} {r['valid'] * 100:5.0f}% {r['mean_px']:8.2f} "
+                  f"{r['max_px']:7.2f} "
                   f"{r['end_mean_px']:8.2f} {r['end_max_px']:8.2f} {r['conf_min']:8.2f} {r['conf_med']:5.2f} "
                   f"{r['conf_max']:5.2f} {r['hold'] * 100:5.0f}% {r['ms_p50']:7.2f} {r['ms_max']:7.2f}")
     if cold_reasons:

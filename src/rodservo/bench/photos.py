@@ -23,7 +23,8 @@ the path, *cluttered* otherwise.
 
 Printed: counts per class, tune's success on clean cables, the median error of the right ones,
 the refusal reasons, and frame → centerline p50 / p99 (cold and warm: the pipeline's own
-`timings['total']`, wall clock, over `--repeat` warm frames per case, and the CPU time of the extracting thread, which a machine shared
+`timings['total']`, wall clock, over `--repeat` warm frames per case, and the CPU time of the extracting thread, which
+a machine shared
 with other work does not inflate, and the process's CPU time, which also counts the work OpenCV hands to
 its own worker threads: the bench runs nothing else).
 """
@@ -46,7 +47,8 @@ RIGHT_PX = 3.0
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("dir", metavar="DIR", help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
+    parser.add_argument("dir", metavar="DIR", help="folder of labelled photographs (NAME.jpg + NAME.txt [+ "
+                                                   "NAME_mask_K.png])")
     parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
     parser.add_argument("--json", default=None, help="also write the figures and each case to this JSON file")
     parser.add_argument("--verbose", action="store_true", help="print one line per case")

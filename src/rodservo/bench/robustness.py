@@ -94,7 +94,8 @@ def add_arguments(p):
     p.add_argument("--cells", default="", help="only the cells whose label contains one of these (comma-separated)")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: the CPU count)")
     p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
-    p.add_argument("--out", metavar="DIR", default="bench_out/robustness", type=output_folder, help="heat map and JSON go here")
+    p.add_argument("--out", metavar="DIR", default="bench_out/robustness", type=output_folder, help="heat map and JSON "
+                                                                                                    "go here")
     p.add_argument("--from-sim", action="store_true",
                    help="every cell with a DAE made in simulation for the rod measured in that cell's first frame "
                         "(rodservo train --from-sim: its length and placement from the frame, rod.length from the "
@@ -350,7 +351,8 @@ def run(args) -> int:
     console = Console(width=200)
     console.print(f"[bold]bench robustness[/]: {len(cells)} cells × {args.targets} targets (seed {args.seed}) × "
                   f"{', '.join(kinds)}, rendered images + SOM + features {base.features.kind} p={features.p} "
-                  f"({'made in simulation for the rod in each cell' if args.from_sim else 'trained on the ideal rig'}), "
+                  f"({'made in simulation for the rod in each cell' if args.from_sim else 'trained on the ideal rig'})"
+                  ", "
                   f"{workers} processes")
     t0 = time.perf_counter()
     if workers == 1:
@@ -365,7 +367,8 @@ def run(args) -> int:
     groups = {label: group for group, label, _ in cells}
     t = Table(title="robustness (success = T3 ≤ 1.5 px held 0.5 s within 3× the saturation bound)")
     for col in ("cell", *[f"{k} success" for k in kinds], *[f"{k} med ratio" for k in kinds],
-                *[f"{k} med T3 / true [px]" for k in kinds], "validity", "valid > 3 px", "valid max err [px]", "centerline p99 [ms]", "misses"):
+                *[f"{k} med T3 / true [px]" for k in kinds], "validity", "valid > 3 px", "valid max err [px]",
+                "centerline p99 [ms]", "misses"):
         t.add_column(col, justify="right" if col != "misses" else "left")
 
     def f(x, fmt="{:.2f}"):

@@ -322,7 +322,8 @@ def hard_frame(rng, kind: str | None = None, size=SIZE) -> dict:
         img = apply_gain(img, light["gain"])
     img = mjpg(add_noise(img, noise, rng), quality)
     clean_style = dataclasses.replace(style, rod_color=SimCameraConfig().rod_color) if kind == "wrong_colour" else style
-    clean = mjpg(add_noise(render_px(size[0], size[1], clean_style, rod if kind != "no_rod" else draw_rod, mk), noise, rng), 90)
+    clean = mjpg(add_noise(render_px(size[0], size[1], clean_style, rod if kind != "no_rod" else draw_rod, mk), noise,
+                           rng), 90)
     return {"image": img, "rod": rod, "truth": resample_polyline(rod[::-1], 50), "kind": kind,
             "should_be_valid": should, "clean": clean, "text": f"{text}, noise {noise:.1f}, q{quality}"}
 
@@ -501,7 +502,8 @@ def run_hard(n: int, seed: int, cfg=None) -> dict:
                 continue
             res = pipe.extract(h["image"])
             j = judge(res, h["rod"], h["truth"])
-            row = out["kinds"].setdefault(h["kind"], {"n": 0, "valid": 0, "wrong": 0, "should_be_valid": h["should_be_valid"]})
+            row = out["kinds"].setdefault(h["kind"], {"n": 0, "valid": 0, "wrong": 0,
+                                                      "should_be_valid": h["should_be_valid"]})
             row["n"] += 1
             row["valid"] += int(j["valid"])
             row["wrong"] += int(j["wrong"])
@@ -513,7 +515,8 @@ def run_hard(n: int, seed: int, cfg=None) -> dict:
 
 def run(args) -> int:
     conds = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    methods = list(METHODS) if args.methods.strip() == "all" else [m.strip() for m in args.methods.split(",") if m.strip()]
+    methods = (list(METHODS) if args.methods.strip() == "all"
+               else [m.strip() for m in args.methods.split(",") if m.strip()])
     for c in conds:
         if c not in CONDITIONS:
             raise ConfigError(f"--conditions: unknown condition {c!r}; allowed: {', '.join(CONDITIONS)}")
@@ -543,7 +546,8 @@ def run(args) -> int:
             results[f"{c}/{m}"] = r
             w, k = r["warm"], r["cold"]
             print(f"{c:14s} {m:12s} |      {w['valid'] * 100:5.1f}% {w['mean_px']:5.2f} {w['max_px']:5.2f} "
-                  f"{w['wrong']:5d} {w['p50_ms']:5.2f}/{w['p99_ms']:5.2f} {w['cpu_p50_ms']:5.2f}/{w['cpu_p99_ms']:5.2f} |"
+                  f"{w['wrong']:5d} {w['p50_ms']:5.2f}/{w['p99_ms']:5.2f} "
+                  f"{w['cpu_p50_ms']:5.2f}/{w['cpu_p99_ms']:5.2f} |"
                   f"      {k['valid'] * 100:5.1f}% {k['mean_px']:5.2f} {k['max_px']:5.2f} {k['wrong']:5d} "
                   f"{k['p50_ms']:5.2f}/{k['p99_ms']:5.2f} {k['cpu_p50_ms']:5.2f}/{k['cpu_p99_ms']:5.2f}")
             if r["reasons"] and (w["valid"] < 0.99 or k["valid"] < 0.99):

@@ -73,7 +73,7 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
         time.sleep(0.2)
         s2 = robot.read()
         poses = []
-        for arm, a1, a2 in zip(rc.arms, s1.arms, s2.arms):
+        for arm, a1, a2 in zip(rc.arms, s1.arms, s2.arms, strict=False):
             label = f"arm '{arm.name}'"
             if not (a2.connected and a2.healthy):
                 rep.add("FAIL", f"{label} state", a2.reason or "unhealthy")

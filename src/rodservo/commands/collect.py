@@ -18,21 +18,26 @@ from rodservo.commands.common import (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)  # --config, --driver, --camera, --arm-host, --set
-    parser.add_argument("--samples", type=integer(1, 100_000_000), default=40000, help="valid samples to collect (default 40000)")
+    parser.add_argument("--samples", type=integer(1, 100_000_000), default=40000, help="valid samples to collect "
+                                                                                       "(default 40000)")
     parser.add_argument("--out", required=True, type=output_folder, help="dataset folder (chunk_*.npz + manifest.json)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     parser.add_argument("--source", choices=["truth", "image"],
-                        help="centerline from the simulator's truth or the rendered image (default: truth on the fast simulated path, image on the arms)")
+                        help="centerline from the simulator's truth or the rendered image (default: truth on the fast "
+                             "simulated path, image on the arms)")
     parser.add_argument("--seed", type=seed, default=0, help="random seed (chunk i uses (seed, i))")
-    parser.add_argument("--chunk-size", type=integer(1, 1_000_000), default=2000, help="samples per chunk file (default 2000)")
+    parser.add_argument("--chunk-size", type=integer(1, 1_000_000), default=2000, help="samples per chunk file "
+                                                                                       "(default 2000)")
     parser.add_argument("--step-s", type=number(0, 60, low_open=True), default=0.3,
                         help="sim: largest step between samples, in seconds of saturation speed (default 0.3)")
     parser.add_argument("--workers", type=integer(1, 256), default=None,
                         help="sim: parallel worker processes (default: the CPU count, at most 8)")
     parser.add_argument("--via-drivers", action="store_true",
                         help="with driver sim: move through the driver + CommandLimiter loop like real arms (slow)")
-    parser.add_argument("--speed", type=number(0, 1, low_open=True), default=1.0, help="arms: fraction of the saturation speed (default 1)")
-    parser.add_argument("--record-every", type=integer(1, 10_000), default=3, help="arms: record a sample every this many cycles")
+    parser.add_argument("--speed", type=number(0, 1, low_open=True), default=1.0, help="arms: fraction of the "
+                                                                                       "saturation speed (default 1)")
+    parser.add_argument("--record-every", type=integer(1, 10_000), default=3, help="arms: record a sample every this "
+                                                                                   "many cycles")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     from rodservo.viz import add_view_arguments
 

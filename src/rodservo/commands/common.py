@@ -55,7 +55,7 @@ def _set_key(data: dict, dotted: str, value, source: str) -> None:
         steps.append(m.group(1))
         steps.extend(int(i) for i in re.findall(r"\[([0-9]+)\]", m.group(2)))
     node = data
-    for step, nxt in zip(steps[:-1], steps[1:]):
+    for step, nxt in zip(steps[:-1], steps[1:], strict=True):
         if isinstance(step, int):  # node is a list (checked below)
             if step >= len(node):
                 raise ConfigError(f"{source}: {dotted}: no item {step}; the list has {len(node)}")
@@ -153,9 +153,8 @@ def device(text: str) -> str:
 
         n = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if n == 0 or int(m.group(1) or 0) >= n:
-            raise argparse.ArgumentTypeError(f"{shown(text)}: this machine has "
-                                             f"{f'{n} CUDA device(s) (cuda:0..cuda:{n - 1})' if n else 'no CUDA device'};"
-                                             f" use cpu")
+            found = f"{n} CUDA device(s) (cuda:0..cuda:{n - 1})" if n else "no CUDA device"
+            raise argparse.ArgumentTypeError(f"{shown(text)}: this machine has {found}; use cpu")
     return text
 
 

@@ -29,7 +29,8 @@ def add_arguments(p):
     from rodservo.commands.common import input_path, integer, output_folder
 
     p.add_argument("runlog", metavar="RUNLOG", type=input_path, help="a run log (run.jsonl) or the run's folder")
-    p.add_argument("--out", metavar="DIR", type=output_folder, help="folder for the PNG files (default: RUNLOG's folder/plots)")
+    p.add_argument("--out", metavar="DIR", type=output_folder, help="folder for the PNG files (default: RUNLOG's "
+                                                                    "folder/plots)")
     p.add_argument("--transitions", type=integer(0, MAX_TRANSITIONS), default=6,
                    help="transitional centerlines drawn between the initial and the final one (default 6)")
 

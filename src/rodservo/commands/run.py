@@ -34,7 +34,8 @@ def add_arguments(p):
     p.add_argument("--summary-json", metavar="PATH", help="write the run summary here (an existing file is refused "
                                                           "unless --overwrite-summary)")
     p.add_argument("--overwrite-summary", action="store_true", help="let --summary-json replace an existing file")
-    p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to DIR/<time>/run.jsonl")
+    p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to "
+                                                                                        "DIR/<time>/run.jsonl")
     p.add_argument("--estimator", choices=["r1", "sr1", "dfp", "bfgs"], help="override estimator.kind")
     p.add_argument("--sim-time", action="store_true",
                    help="run on a simulated clock, as fast as the CPU allows (sim driver only)")
@@ -113,7 +114,8 @@ def print_summary(summary: dict, stream=None) -> None:
     t3 = summary.get("final_t3_px")
     lines = [
         f"outcome        {summary['outcome']}: {summary['reason']}",
-        f"estimator      {summary.get('estimator')}   cycles {summary['cycles']}   duration {summary['duration_s']:.2f} s"
+        f"estimator      {summary.get('estimator')}   cycles {summary['cycles']}   duration "
+        f"{summary['duration_s']:.2f} s"
         + (f"   servo {summary['servo_time_s']:.2f} s" if summary.get("servo_time_s") is not None else ""),
         f"final T3       {'-' if t3 is None else f'{t3:.2f} px'} (mean per point)   "
         f"final |e| {_num(summary.get('final_e_norm'))}",
@@ -283,7 +285,8 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             cleanup.add("viewer", viewer.close)
         connected = True  # from the first connect attempt on, the arms are stopped on the way out
         connect_devices(robot, camera, stop, starting=board.starting,
-                        arms=f"{cfg.robot.driver}: {', '.join(a.name for a in cfg.robot.arms)}", camera_name=cfg.camera.driver)
+                        arms=f"{cfg.robot.driver}: {', '.join(a.name for a in cfg.robot.arms)}",
+                        camera_name=cfg.camera.driver)
         board.starting("first cycle")
         result = loop.run(max_seconds)
     except Interrupted as exc:

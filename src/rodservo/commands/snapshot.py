@@ -12,7 +12,8 @@ the rod differs from the table in, measured on the rod's own path between the ma
 width and length), checked by running the pipeline with them; print what it saw (the rod's and
 the table's colour, the contrast, the clutter it ignored) and the settings as a `perception:`
 YAML block to paste into the config, and write the frame annotated with what they select
-(marker pixels magenta, rod mask green, ignored clutter orange, the centerline) to `--out`. Exit 2 with one line when the frame does not allow it (markers or rod not found);
+(marker pixels magenta, rod mask green, ignored clutter orange, the centerline) to `--out`. Exit 2 with one line when
+the frame does not allow it (markers or rod not found);
 the frame with the current settings' overlay is still written.
 """
 from __future__ import annotations
@@ -30,8 +31,10 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 def add_arguments(p) -> None:
     add_config_arguments(p)
-    p.add_argument("--out", required=True, metavar="PNG", type=output_file(*IMAGE_SUFFIXES), help="annotated image to write")
-    p.add_argument("--raw", metavar="PNG", type=output_file(*IMAGE_SUFFIXES), help="also write the unannotated frame here")
+    p.add_argument("--out", required=True, metavar="PNG", type=output_file(*IMAGE_SUFFIXES), help="annotated image to "
+                                                                                                  "write")
+    p.add_argument("--raw", metavar="PNG", type=output_file(*IMAGE_SUFFIXES), help="also write the unannotated frame "
+                                                                                   "here")
     p.add_argument("--timeout", type=number(0, 600, low_open=True), default=5.0,
                    help="seconds to wait for a frame (at most 600)")
     p.add_argument("--frames", type=integer(1, 10_000), default=1,
@@ -86,7 +89,8 @@ def run(args, camera_factory=None) -> int:
                 shapes.append(result.points)
             done += 1
         if frame is None:
-            raise DriverError(f"snapshot: no frame from camera '{cfg.camera.driver}' within {args.timeout:g} s", "camera")
+            raise DriverError(f"snapshot: no frame from camera '{cfg.camera.driver}' within {args.timeout:g} "
+                              f"s", "camera")
     finally:
         camera.disconnect()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -97,7 +101,8 @@ def run(args, camera_factory=None) -> int:
     if not _imwrite(out, ImagePipeline.draw(frame.image, result)):
         raise ConfigError(f"--out: cannot write {out}")
     verdict = "valid" if result.valid else f"INVALID ({result.reason})"
-    extra = f", length {result.length_px:.0f} px, confidence {result.confidence:.2f}" if result.points is not None else ""
+    extra = (f", length {result.length_px:.0f} px, confidence {result.confidence:.2f}" if result.points is not None
+             else "")
     print(f"snapshot: {out} — centerline {verdict}{extra}, {result.timings.get('total', 0) * 1e3:.1f} ms")
     if target_path is None:
         print(f"next: {_collect_next(args)}   (or --tune first: the marker and rod settings)", file=sys.stderr)

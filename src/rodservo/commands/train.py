@@ -9,17 +9,23 @@ DEFAULT_HIDDEN_ARG = "1200,160,128,64"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", type=input_path, help="dataset folder written by 'rodservo collect' (not with --from-sim)")
-    parser.add_argument("--out", required=True, type=output_file(), help="model file to write (.pt); checked before training")
+    parser.add_argument("--data", type=input_path, help="dataset folder written by 'rodservo collect' (not with "
+                                                        "--from-sim)")
+    parser.add_argument("--out", required=True, type=output_file(), help="model file to write (.pt); checked before "
+                                                                         "training")
     parser.add_argument("--features", choices=["dae", "pca"], default="dae", help="model kind (default dae)")
-    parser.add_argument("--p", type=integer(1, 64), default=None, help="feature dimension p (default 6, the configs' features.p; the paper's is 4)")
-    parser.add_argument("--k", type=integer(1, 64), default=None, help="PCA components (same as --p for --features pca)")
+    parser.add_argument("--p", type=integer(1, 64), default=None, help="feature dimension p (default 6, the configs' "
+                                                                       "features.p; the paper's is 4)")
+    parser.add_argument("--k", type=integer(1, 64), default=None, help="PCA components (same as --p for --features "
+                                                                       "pca)")
     parser.add_argument("--epochs", type=integer(1, 100_000), default=None,
-                        help="most epochs (early stopping ends sooner; default 300, 30 with --from-sim, 20 with --init)")
+                        help="most epochs (early stopping ends sooner; default 300, 30 with --from-sim, 20 with "
+                             "--init)")
     parser.add_argument("--schedule", choices=["cosine", "plateau"], default="cosine",
                         help="learning rate after the initial 0.001: cosine to 1e-5 over --epochs (default), "
                              "or halved when validation stalls")
-    parser.add_argument("--patience", type=integer(1, 100_000), default=25, help="epochs without validation gain before stopping")
+    parser.add_argument("--patience", type=integer(1, 100_000), default=25, help="epochs without validation gain "
+                                                                                 "before stopping")
     parser.add_argument("--hidden", default=DEFAULT_HIDDEN_ARG,
                         help="encoder hidden layer sizes (paper: 1200,160,128,64; the decoder mirrors them)")
     parser.add_argument("--batch-size", type=integer(2, 1_000_000), default=None,
@@ -37,16 +43,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--whiten-floor-px", type=number(0, 1e6, low_open=True), default=DEFAULT_WHITEN_FLOOR_PX,
                         help="with --normalise whiten: spreads below this [px] are not amplified "
                              f"(default {DEFAULT_WHITEN_FLOOR_PX:g})")
-    parser.add_argument("--val-fraction", type=number(0, 0.9), default=0.1, help="held-out validation share (default 0.1)")
-    parser.add_argument("--device", type=device, default="cpu", help="cpu (default), or cuda / cuda:N where CUDA is there")
+    parser.add_argument("--val-fraction", type=number(0, 0.9), default=0.1, help="held-out validation share (default "
+                                                                                 "0.1)")
+    parser.add_argument("--device", type=device, default="cpu", help="cpu (default), or cuda / cuda:N where CUDA is "
+                                                                     "there")
     parser.add_argument("--threads", type=integer(1, 1024), default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--seed", type=seed, default=0, help="seed: same data + seed → same model")
-    parser.add_argument("--samples", type=integer(1, 2 ** 31 - 1), default=None, help="use only the first this many samples")
+    parser.add_argument("--samples", type=integer(1, 2 ** 31 - 1), default=None, help="use only the first this many "
+                                                                                      "samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
     parser.add_argument("--max-minutes", type=number(0, 10_080, low_open=True), default=None,
                         help="stop training after this long (at most a week; best weights kept; default none; with "
-                             "--from-sim what is left of 170 s after the simulation, so the whole command stays under 3 minutes)")
-    parser.add_argument("--config", type=input_path, help="check the data against this config (N, image size) before training")
+                             "--from-sim what is left of 170 s after the simulation, so the whole command stays under "
+                             "3 minutes)")
+    parser.add_argument("--config", type=input_path, help="check the data against this config (N, image size) before "
+                                                          "training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
                         help="store the Jacobian prior (J_0 from this data, so the servo need not explore) "
@@ -90,7 +101,8 @@ def run(args) -> int:
         raise InputError(f"--p: {p} is not allowed; expected 1..64")
     if not args.whiten_floor_px > 0:
         raise InputError(f"--whiten-floor-px: {args.whiten_floor_px} is not allowed; expected > 0")
-    if args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9 or (args.lr is not None and args.lr <= 0):
+    if (args.epochs < 1 or args.batch_size < 2 or not 0 <= args.val_fraction < 0.9
+            or (args.lr is not None and args.lr <= 0)):
         raise InputError("--epochs >= 1, --batch-size >= 2, 0 <= --val-fraction < 0.9 and --lr > 0 are required")
     try:
         hidden = tuple(int(h) for h in args.hidden.split(","))
@@ -126,8 +138,9 @@ def run(args) -> int:
         save_feature_map(fm, args.out, jacobian_prior=_fit_prior(args, ds, fm, cfg))
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
         return _verdict(args, fm, len(ds), cfg)
-    settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
-                             lr=args.lr or 1e-3, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
+    settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs,
+                             batch_size=args.batch_size, lr=args.lr or 1e-3, val_fraction=args.val_fraction,
+                             patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
                              normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,

@@ -24,7 +24,8 @@ run_time_s             1800 s      28800 s      loop.max_seconds (and ``run --ma
 
 Floors (`check_stop_bound`): every value that sets how fast an arm stops (robot.ur5.stop_deceleration,
 robot.ur5.acceleration for the ur5 driver; robot.arms[].acceleration for the fake driver) must bring an arm at its
-saturation speed (linear: hypot(vx, vy), the limits saturate each axis) to rest within robot.stop_timeout_s less 0.1 s (the stop command's own time to
+saturation speed (linear: hypot(vx, vy), the limits saturate each axis) to rest within robot.stop_timeout_s less 0.1 s
+(the stop command's own time to
 reach the arm): a deceleration of 1e-6 would "stop" an arm in days.
 
 Fixed bounds (no override): the gripper distance lies inside (0, rod.length); each workspace

@@ -24,7 +24,8 @@ class CameraConfig(BlockSection):
     width: int = setting(640, min=16, max=4096, doc="image width [px]")
     height: int = setting(480, min=16, max=4096, doc="image height [px]")
     fps: float = setting(30.0, gt=0.0, max=1000.0, doc="frame rate [Hz]")
-    max_frame_age_s: float = setting(0.2, gt=0.0, doc="older frames are refused by the loop (no motion on stale images) "
+    max_frame_age_s: float = setting(0.2, gt=0.0, doc="older frames are refused by the loop (no motion on stale "
+                                                      "images) "
                                                       "[s]; a USB webcam's frames are 60-100 ms old when they arrive; "
                                                       "capped by caps.frame_age_s")
     blocks: dict = blocks_setting()
@@ -50,8 +51,10 @@ class SOMConfig:
     warm_iterations: int = setting(2, min=1, max=100, doc="batch iterations warm-started from the previous chain")
     sigma_start: float = setting(1.0, gt=0.0, max=4.0,
                                  doc="cold start: initial neighbourhood width (fraction of the coarse chain's length)")
-    sigma_end: float = setting(0.6, min=0.0, max=10.0, doc="final neighbourhood width [nodes] (the last iteration uses 0)")
-    end_correction: bool = setting(True, doc="extend the end nodes to the rod's tips (a plain SOM stops ~half a spacing short)")
+    sigma_end: float = setting(0.6, min=0.0, max=10.0, doc="final neighbourhood width [nodes] (the last iteration uses "
+                                                           "0)")
+    end_correction: bool = setting(True, doc="extend the end nodes to the rod's tips (a plain SOM stops ~half a "
+                                             "spacing short)")
     end_inset: Literal["half_width", "none"] = setting(
         "half_width", doc="tip = mask extent minus half the rod width (round ends), or the extent itself (square ends)")
 
@@ -64,13 +67,16 @@ class ValidityConfig:
     min_marker_area_px: int = setting(20, min=1, doc="red blobs smaller than this are not markers")
     length_tolerance: float = setting(0.15, gt=0.0, max=1.0,
                                       doc="chain length may differ from the expected rod length by this fraction")
-    max_gap_px: float = setting(4.0, gt=0.0, doc="a chain node farther than half-width + this from every rod pixel = gap (rod cut/occluded)")
-    max_turn_deg: float = setting(100.0, gt=0.0, max=180.0, doc="turn between consecutive chain segments above this = fold")
+    max_gap_px: float = setting(4.0, gt=0.0, doc="a chain node farther than half-width + this from every rod pixel = "
+                                                 "gap (rod cut/occluded)")
+    max_turn_deg: float = setting(100.0, gt=0.0, max=180.0, doc="turn between consecutive chain segments above this = "
+                                                                "fold")
     max_jump_px: float = setting(25.0, gt=0.0, doc="mean point motion from the last valid frame above this = jump")
     jump_reset_frames: int = setting(15, min=1, doc="after this many invalid frames in a row the jump check restarts")
     max_components: int = setting(1, min=1, max=10, doc="more large mask pieces than this = rod cut in two / occluded")
     min_component_fraction: float = setting(0.05, gt=0.0, max=1.0,
-                                            doc="mask pieces smaller than this fraction of the largest are dropped as noise")
+                                            doc="mask pieces smaller than this fraction of the largest are dropped as "
+                                                "noise")
     max_hidden_fraction: float = setting(
         0.25, min=0.0, max=0.9,
         doc="occlusion: up to this fraction of the chain may be hidden (by a hand, a tool) and bridged from the "
@@ -156,15 +162,18 @@ class PerceptionConfig:
         doc="'normalised' (and the markers' value bound): size of the closing that estimates the table's "
             "brightness [px]; must exceed the rod's width in the image (about 2x the width + 1: larger fills "
             "more of the corners of shadows and dark objects)")
-    background_scale: int = setting(1, min=1, max=8, doc="the table's brightness is estimated on the ROI shrunk by this factor")
-    rod_value_max: int = setting(120, min=0, max=255, doc="'dark': HSV value (max of B, G, R) at or below which a pixel is rod")
+    background_scale: int = setting(1, min=1, max=8, doc="the table's brightness is estimated on the ROI shrunk by "
+                                                         "this factor")
+    rod_value_max: int = setting(120, min=0, max=255, doc="'dark': HSV value (max of B, G, R) at or below which a "
+                                                          "pixel is rod")
     rod_hsv_low: list[int] = setting([0, 0, 0], length=3, min=0, max=255, doc="'hsv': rod HSV lower bound")
     rod_hsv_high: list[int] = setting([180, 255, 120], length=3, min=0, max=255, doc="'hsv': rod HSV upper bound")
     opening_px: int = setting(3, min=0, max=31, doc="morphological opening kernel size [px] (0 = none)")
     roi_margin_px: int = setting(30, min=0, max=2000, doc="margin added around the region the rod can occupy [px]")
     marker_search_scale: int = setting(2, min=1, max=8, doc="markers are searched on an image shrunk by this factor")
     expected_length_px: float | None = setting(None, gt=0.0,
-                                               doc="rod length in the image [px]; null = learned at the first valid frame")
+                                               doc="rod length in the image [px]; null = learned at the first valid "
+                                                   "frame")
     expected_width_px: float | None = setting(
         None, gt=0.0, doc="rod width in the image [px]; null = learned at the first valid frame")
     opencv_threads: int = setting(

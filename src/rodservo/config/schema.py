@@ -135,15 +135,19 @@ class RodConfig:
 class FeaturesConfig:
     """Shape features s = f(c̄) (paper Section III-A)."""
 
-    kind: Literal["dae", "pca"] = setting("dae", doc="feature extractor: the paper's deep autoencoder, or the PCA baseline")
+    kind: Literal["dae", "pca"] = setting("dae", doc="feature extractor: the paper's deep autoencoder, or the PCA "
+                                                     "baseline")
     p: int = setting(6, min=1, max=64, doc="feature dimension (paper: 4; >= q so every pose direction is seen)")
     model: str | None = setting(None, path=True,
                                 doc="model file (a relative path in a config file is relative to that file's folder); "
                                     "null = the packaged model for kind/p (pca without a model is fitted on simulated "
                                     "shapes); a model file records its kind and p, which then replace kind and p here")
-    max_reconstruction_px: float = setting(8.0, gt=0.0, max=MAX_RECONSTRUCTION_PX, doc="mean reconstruction error [px] above which a shape counts as outside "
+    max_reconstruction_px: float = setting(8.0, gt=0.0, max=MAX_RECONSTRUCTION_PX, doc="mean reconstruction error [px] "
+                                                                                       "above which a shape counts as "
+                                                                                       "outside "
                                                            "the model's training data: flagged and held (no motion); "
-                                                           "raised to 2× the model's validation p99 / 3× its mean where larger")
+                                                           "raised to 2× the model's validation p99 / 3× its mean "
+                                                           "where larger")
 
 
 @dataclass
@@ -161,11 +165,14 @@ class ExplorationConfig:
 class EstimatorConfig:
     """Online Jacobian estimator (paper eq. 9-13, see controller/control/estimators.py)."""
 
-    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("r1", doc="Broyden-type update (r1 tracks best: rodservo experiment jacobian)")
+    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("r1", doc="Broyden-type update (r1 tracks best: rodservo "
+                                                                  "experiment jacobian)")
     min_step: float = setting(0.4, gt=0.0, max=10.0,
                               doc="accumulated motion (in saturation-seconds) needed before an update")
-    eps: float = setting(1e-9, gt=0.0, max=0.1, doc="relative threshold under which an update's denominator counts as zero")
-    max_condition: float = setting(300.0, gt=1.0, max=1e8, doc="updates that would raise cond(J) above this are refused "
+    eps: float = setting(1e-9, gt=0.0, max=0.1, doc="relative threshold under which an update's denominator counts as "
+                                                    "zero")
+    max_condition: float = setting(300.0, gt=1.0, max=1e8, doc="updates that would raise cond(J) above this are "
+                                                               "refused "
                                                        "(the packaged models' true J: cond 3-30)")
     min_agreement: float = setting(0.0, min=0.0, max=1.0,
                                    doc="dfp/bfgs: skip an update when cos∠(measured y, predicted J u) is below this")
@@ -181,7 +188,8 @@ class EstimatorConfig:
                                            "higher is stricter")
     exploration: ExplorationConfig = setting(default_factory=ExplorationConfig)
     divergence_factor: float = setting(3.0, gt=1.0, max=100.0,
-                                       doc="stop when ‖e‖ stays above this × its best value so far (diverging estimate)")
+                                       doc="stop when ‖e‖ stays above this × its best value so far (diverging "
+                                           "estimate)")
     divergence_s: float = setting(1.5, gt=0.0, max=60.0, doc="... for this long [s]")
     starved_s: float = setting(2.0, gt=0.0, max=60.0,
                                doc="stop when the arms travel less than a fifth of the path the sent commands ask "
@@ -228,10 +236,12 @@ class TargetConfig:
     pose, or a sequence of shapes servoed in turn."""
 
     mode: Literal["pose", "file", "random", "sequence"] = setting("random", doc="how the target is obtained")
-    pose: list[float] | None = setting(None, min=-10.0, max=10.0, doc="target gripper poses (3 per arm, base frames) for mode 'pose'")
+    pose: list[float] | None = setting(None, min=-10.0, max=10.0, doc="target gripper poses (3 per arm, base frames) "
+                                                                      "for mode 'pose'")
     file: str | None = setting(None, path=True, doc="centerline file (.npy or .json, N×2 pixels) for mode 'file'")
     seed: int = setting(1, min=0, max=2**32 - 1, doc="seed of mode 'random'")
-    record_speed: float = setting(1.0, gt=0.0, max=1.0, doc="fraction of saturation used to move to / from the target pose")
+    record_speed: float = setting(1.0, gt=0.0, max=1.0, doc="fraction of saturation used to move to / from the target "
+                                                            "pose")
     sequence: list[WaypointConfig] = setting(
         default_factory=list, doc="mode 'sequence': the shapes in order, each reached (its own convergence) before "
                                   "the next; the poses are recorded first, then J_0, then one shape after the other")
@@ -244,7 +254,8 @@ class LoopConfig:
     rate_hz: float = setting(30.0, min=1.0, max=500.0, doc="loop rate [Hz]")
     max_consecutive_overruns: int = setting(30, min=1, max=100,
                                             doc="this many overruns in a row stop the run (30 = 1 s without one cycle "
-                                                "on time; the arms' own command hold stops them sooner if commands stop)")
+                                                "on time; the arms' own command hold stops them sooner if commands "
+                                                "stop)")
     max_seconds: float = setting(120.0, gt=0.0, doc="time limit of a run [s] (exit 3); always finite, capped by "
                                                     "caps.run_time_s")
     hold_timeout_s: float = setting(2.0, gt=0.0, doc="a 'hold' fault that lasts longer stops the run [s] (capped by "
@@ -257,7 +268,8 @@ class LoopConfig:
                         doc="scheduling priority of the run's process and its driver workers (Unix nice value; "
                             "below 0 needs root or CAP_SYS_NICE: without it the run keeps the normal priority and the "
                             "status says so); a busy PC then does not starve the loop")
-    gc_between_cycles: bool = setting(True, doc="Python's cyclic garbage collector runs between cycles, after a cycle's "
+    gc_between_cycles: bool = setting(True, doc="Python's cyclic garbage collector runs between cycles, after a "
+                                                "cycle's "
                                                 "work (the young objects every cycle, all of them every 10 s when the "
                                                 "cycle leaves 20 ms), not when an allocation in a cycle's compute "
                                                 "triggers it (a collection there took 0.8-2 ms, some 3 % of cycles); "
@@ -288,10 +300,12 @@ class Config:
                               f"allowed: 0 < min < max < rod.length")
         q = 3 * len(self.robot.arms)
         if len(self.mpc.q) not in (1, q):
-            raise ConfigError(f"mpc.q: {self.mpc.q} has {len(self.mpc.q)} entries; 1 or {q} (one per command axis) allowed")
+            raise ConfigError(f"mpc.q: {self.mpc.q} has {len(self.mpc.q)} entries; 1 or {q} (one per command axis) "
+                              f"allowed")
         if self.target.mode == "pose":
             if self.target.pose is None or len(self.target.pose) != q:
-                raise ConfigError(f"target.pose: {self.target.pose!r} must list {q} numbers (3 per arm) for mode 'pose'")
+                raise ConfigError(f"target.pose: {self.target.pose!r} must list {q} numbers (3 per arm) for mode "
+                                  f"'pose'")
         if self.target.mode == "file" and not self.target.file:
             raise ConfigError("target.file: null; a centerline file is needed for mode 'file'")
         if self.target.mode == "sequence":

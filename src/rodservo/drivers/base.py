@@ -210,7 +210,7 @@ def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = Tr
     distance between the two grippers inside ``robot.gripper_distance``."""
     out = []
     poses = []
-    for arm, a in zip(cfg.robot.arms, state.arms):
+    for arm, a in zip(cfg.robot.arms, state.arms, strict=False):
         label = f"arm '{arm.name}'"
         pose = np.asarray(a.pose, dtype=float)
         poses.append(pose)
@@ -231,7 +231,8 @@ def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = Tr
         out.append(EnvelopeCheck(f"{label} distance from start_pose", near,
                                  f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad" + (
                                      "" if near else f" (allowed {START_TOLERANCE[0] * 1000:g} mm, "
-                                                     f"{START_TOLERANCE[1]:g} rad; start_pose {list(arm.start_pose)})")))
+                                                     f"{START_TOLERANCE[1]:g} rad; start_pose "
+                                                     f"{list(arm.start_pose)})")))
     d = limits.gripper_distance(np.concatenate(poses)) if all(np.all(np.isfinite(p)) for p in poses) else None
     if d is not None:
         dmin, dmax = cfg.robot.gripper_distance

@@ -46,12 +46,14 @@ class OpenCVCameraConfig:
     fourcc: str = setting("MJPG", doc="pixel format requested (4 characters, e.g. MJPG, YUYV); empty = leave as is")
     buffer_size: int = setting(1, min=0, max=64, doc="driver buffer in frames (1 = lowest latency; 0 = leave as is)")
     auto_exposure: bool = setting(False, doc="let the camera control exposure (false: locked at `exposure`)")
-    exposure: float | None = setting(None, doc="exposure value in the backend's units (V4L2: 100 µs steps); null = leave as is")
+    exposure: float | None = setting(None, doc="exposure value in the backend's units (V4L2: 100 µs steps); null = "
+                                               "leave as is")
     auto_white_balance: bool = setting(False, doc="let the camera control white balance (false: locked)")
     white_balance_k: float | None = setting(None, gt=1000.0, max=12000.0,
                                             doc="white balance temperature [K] when locked; null = leave as is")
     gain: float | None = setting(None, min=0.0, doc="sensor gain (backend units); null = leave as is")
-    resize: bool = setting(False, doc="resize frames to width×height when the camera delivers another size (else: error)")
+    resize: bool = setting(False, doc="resize frames to width×height when the camera delivers another size (else: "
+                                      "error)")
     open_timeout_s: float = setting(3.0, gt=0.0, max=60.0, doc="time allowed for the first frame after opening [s]")
     lost_timeout_s: float = setting(0.5, gt=0.0, max=60.0,
                                     doc="no good frame (read fails / device closed) for this long = camera lost [s]")
@@ -259,7 +261,8 @@ class OpenCVCamera(Camera):
             if level < o.black_level:
                 black_since = now if black_since is None else black_since
                 if now - black_since >= o.black_timeout_s:
-                    self._fail(f"black frames (mean level {level:.1f} < {o.black_level:g}) for {now - black_since:.2f} s")
+                    self._fail(f"black frames (mean level {level:.1f} < {o.black_level:g}) for {now - black_since:.2f} "
+                               f"s")
                     return
             else:
                 black_since = None

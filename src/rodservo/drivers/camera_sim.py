@@ -140,7 +140,8 @@ class SimCamera(SimFrames, Camera):
     name = "sim"
     config_cls = SimCameraBlock
     needs_pose_source = True
-    render_nice = 10  # the rendering thread runs this many nice levels below the loop (`render_priority`): the loop first
+    render_nice = 10  # the rendering thread runs this many nice levels below the loop (`render_priority`): the loop
+    # first
 
     @classmethod
     def from_config(cls, cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarray],
@@ -156,7 +157,8 @@ class SimCamera(SimFrames, Camera):
         self._drawn: tuple = ()
         self.connected = False
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
-        self.render_in = getattr(self.style, "render_in", "process")  # (threaded) a process or a thread: module docstring
+        self.render_in = getattr(self.style, "render_in", "process")  # (threaded) a process or a thread: module
+        # docstring
         self._proc = None  # the rendering process (threaded, render_in 'process'): camera_sim_process.RenderProcess
         self._loop_world: SimWorld | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
         self._loop_rng = np.random.default_rng(2)
@@ -175,7 +177,8 @@ class SimCamera(SimFrames, Camera):
         self._want_t = math.inf
         self.render_s = array.array("d")  # per rendered frame (threaded): wall time [s]
         self.render_cpu_s = array.array("d")  # ... and the rendering thread's CPU time [s]
-        self.render_thread_nice: int | None = None  # the rendering thread's nice value (None: not set here, module docstring)
+        self.render_thread_nice: int | None = None  # the rendering thread's nice value (None: not set here, module
+        # docstring)
         self.render_pid: int | None = None  # the rendering process (render_in 'process')
         self.render_fallback: str | None = None  # why a rendering process could not be set up (then: a thread)
 
@@ -306,7 +309,8 @@ class SimCamera(SimFrames, Camera):
             if error is not None:
                 raise error
             k, frame = self._served(now, ready)
-            if frame is None and k >= 0:  # due, and the thread's newest is too old (it starved of CPU): rendered here, with the loop's own solver
+            if frame is None and k >= 0:  # due, and the thread's newest is too old (it starved of CPU): rendered here,
+            # with the loop's own solver
                 frame = self._make_frame(k)
                 self.loop_rendered += 1
                 with self._lock:

@@ -276,7 +276,8 @@ class RenderProcess:
                 self._mm = mmap.mmap(mem_fd, size)
             except OSError as exc:  # e.g. a file-size limit (RLIMIT_FSIZE) below its 5 MB
                 os.close(self._wake_w)
-                raise RenderProcessUnavailable(f"cannot size its {size / 1e6:.1f} MB of shared memory ({exc})") from None
+                raise RenderProcessUnavailable(f"cannot size its {size / 1e6:.1f} MB of shared memory "
+                                               f"({exc})") from None
             self.b = Blocks(self._mm, **dims)
             self.b.header[H_LOOP_DONE] = -1.0  # no frame rendered by the loop yet (the memory starts zeroed: frame 0)
             self.b.header[H_WANT_T] = math.inf

@@ -142,7 +142,7 @@ class SimRobotDriver(RobotDriver):
         """Each simulated arm's speed now (on the loop's clock)."""
         self._advance(self.clock.now())
         return {name: (float(np.hypot(a.velocity[0], a.velocity[1])), float(abs(a.velocity[2])))
-                for name, a in zip(self.arm_names, self.arms)}
+                for name, a in zip(self.arm_names, self.arms, strict=False)}
 
     def stop(self, timeout: float = 0.5) -> bool:
         self._pending.clear()

@@ -84,7 +84,8 @@ class UR5Config:
     connects_to_hosts: ClassVar[bool] = True  # robot.arms[].host are resolved and checked (config/addresses.py)
 
     rtde_frequency: float = setting(125.0, gt=0.0, max=500.0, doc="RTDE frequency [Hz] (125 CB3, 500 e-Series)")
-    speedl_time: float = setting(0.1, gt=0.0, max=1.0, doc="speedL `time` argument [s]: the arm stops by itself after it")
+    speedl_time: float = setting(0.1, gt=0.0, max=1.0, doc="speedL `time` argument [s]: the arm stops by itself after "
+                                                           "it")
     acceleration: float = setting(0.25, gt=0.0, max=2.0, doc="speedL acceleration [m/s^2]")
     call_timeout_s: float = setting(0.1, gt=0.0, max=5.0, doc="bound on every call into ur_rtde inside the loop [s]")
     connect_timeout_s: float = setting(10.0, gt=0.0, max=120.0, doc="bound on connecting each arm [s]")
@@ -103,7 +104,8 @@ class UR5Config:
     stop_deceleration: float = setting(0.5, gt=0.0, max=5.0, doc="speedStop deceleration [m/s^2]")
     poll_s: float = setting(0.002, gt=0.0, max=0.05, doc="worker poll period for new commands and state [s]")
     saturation_tolerance: float = setting(1e-6, min=0.0, max=0.1,
-                                          doc="relative tolerance on abs(axis) <= saturation before a command is refused")
+                                          doc="relative tolerance on abs(axis) <= saturation before a command is "
+                                              "refused")
     workspace_tolerance: list[float] = setting([0.001, 0.001, 0.01], length=3, min=0.0, max=0.02,
                                                doc="tolerance of the workspace box check: x, y [m], theta [rad]")
     distance_tolerance: float = setting(0.002, min=0.0, max=0.02, doc="tolerance of the gripper-distance check [m]")
@@ -152,7 +154,8 @@ SPEED_VARIABLE = "actual_TCP_speed"  # always subscribed: the stop is verified o
 SUPPORTED_VERSIONS = {3: 5, 5: 5}  # major: lowest minor
 IN_USE_TEXT = "already in use"
 RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
-BIT_PROTECTIVE, BIT_SAFEGUARD, BIT_SYSTEM_ESTOP, BIT_ROBOT_ESTOP, BIT_ESTOP, BIT_VIOLATION, BIT_FAULT = 2, 4, 5, 6, 7, 8, 9
+(BIT_PROTECTIVE, BIT_SAFEGUARD, BIT_SYSTEM_ESTOP, BIT_ROBOT_ESTOP, BIT_ESTOP, BIT_VIOLATION,
+ BIT_FAULT) = 2, 4, 5, 6, 7, 8, 9
 
 
 def _write_block(arr, values: dict) -> None:
@@ -852,8 +855,8 @@ class UR5Driver(RobotDriver):
         for arm in self._arms:
             s = _read_block(arm.st) if arm.st is not None else None
             alive = arm.proc is not None and arm.proc.is_alive()
-            stale = now - s[S_HEARTBEAT] > self.ucfg.call_timeout_s or now - s[S_TS_ADVANCED] > self.ucfg.stale_timeout_s \
-                if s is not None else True
+            stale = (now - s[S_HEARTBEAT] > self.ucfg.call_timeout_s
+                     or now - s[S_TS_ADVANCED] > self.ucfg.stale_timeout_s) if s is not None else True
             if s is None or not s[S_HAVE_STATE] or not alive or stale or int(s[S_PHASE]) != PHASE_READY:
                 out[arm.name] = (math.nan, math.nan)
             else:

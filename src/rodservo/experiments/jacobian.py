@@ -411,10 +411,10 @@ def format_table(summary: dict, res: JacobianResult) -> str:
                       f(row["T1w"]["p95"]), f(row["T2"]["mean"]), f(row["T2"]["p95"]), f(row["T2_rel_median"]),
                       f(row["jerr"]["mean"]), f(row["jerr"]["final"])])
     widths = [max(len(c), *(len(r[i]) for r in table)) for i, c in enumerate(cols)]
-    lines.append("  ".join(c.rjust(w) for c, w in zip(cols, widths)))
+    lines.append("  ".join(c.rjust(w) for c, w in zip(cols, widths, strict=False)))
     lines.append("  ".join("-" * w for w in widths))
     for r in table:
-        lines.append("  ".join(x.rjust(w) for x, w in zip(r, widths)))
+        lines.append("  ".join(x.rjust(w) for x, w in zip(r, widths, strict=False)))
     return "\n".join(lines)
 
 

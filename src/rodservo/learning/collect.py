@@ -301,7 +301,8 @@ def _after_kept(out: Path, res: ChunkResult, kept: int) -> tuple[ChunkResult, in
 
     arrays, header = dsio.read_chunk(out / dsio.chunk_name(res.index))
     whole = ChunkResult(res.index, np.concatenate([arrays["centerlines"][:kept], res.centerlines]),
-                        np.concatenate([arrays["poses"][:kept], res.poses]), np.concatenate([arrays["t"][:kept], res.t]),
+                        np.concatenate([arrays["poses"][:kept], res.poses]),
+                        np.concatenate([arrays["t"][:kept], res.t]),
                         res.skipped, res.reasons, res.seconds, res.stopped)
     return whole, int(header.get("skipped", 0)) + res.skipped
 

@@ -120,7 +120,8 @@ def read_manifest(folder: str | Path) -> dict | None:
     return m
 
 
-def write_manifest(folder: str | Path, meta: dict, chunks: list[dict], complete: bool, stats: dict | None = None) -> None:
+def write_manifest(folder: str | Path, meta: dict, chunks: list[dict], complete: bool,
+                   stats: dict | None = None) -> None:
     folder = Path(folder)
     chunks = sorted(chunks, key=lambda c: c["index"])
     doc = {

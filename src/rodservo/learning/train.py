@@ -148,7 +148,8 @@ def train_dae(centerlines: np.ndarray, settings: TrainSettings, meta: dict | Non
         "decoder": [int(s.p), *[int(h) for h in reversed(s.hidden)], 2 * n_points],
         "activation": "relu",
         "batchnorm": bool(s.batchnorm),
-        "normalisation": ("x = (c - mean) / scale (per-coordinate mean, one scalar scale)" if s.normalisation == "scalar"
+        "normalisation": ("x = (c - mean) / scale (per-coordinate mean, one scalar "
+                          "scale)" if s.normalisation == "scalar"
                           else f"whitened on the principal axes, floor {s.whiten_floor_px:g} px (folded into the "
                                "first encoder and last decoder layers)"),
         "optimizer": f"adam lr {s.lr:g} ({s.schedule}) batch {s.batch_size}",

@@ -103,7 +103,8 @@ def from_sim_verdict(meta: dict, n_samples: int, default_limit_px: float | None 
                               f"--max-minutes)", v.limit_px)
     if first_frame_error_px is not None:
         if not (np.isfinite(first_frame_error_px) and first_frame_error_px <= v.limit_px):
-            return Verdict(False, f"model NOT usable by 'rodservo run': the rod in the camera's first frames is outside "
+            return Verdict(False, f"model NOT usable by 'rodservo run': the rod in the camera's first frames is "
+                                  f"outside "
                                   f"its training data (reconstruction error {first_frame_error_px:.1f} px > the limit "
                                   f"{v.limit_px:.1f} px, at most {MAX_RECONSTRUCTION_PX:g}); check rod.length, the "
                                   f"workspace and the gripper distance against the rig, or measure the rod again "

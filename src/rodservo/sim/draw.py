@@ -157,7 +157,8 @@ def rod_fill_levels_px(width: int, height: int, rods_px, width_px: float):
     for p in rods:
         if cov is not None:
             layer[:] = 0
-        cv2.fillPoly(layer, [_fix((rod_outline_px(p, half - 0.5 / k) - o) * k)], FILL_LEVEL, cv2.LINE_8, _SHIFT)  # (a fill takes the sub-pixels its edge touches: half of one more each side)
+        cv2.fillPoly(layer, [_fix((rod_outline_px(p, half - 0.5 / k) - o) * k)], FILL_LEVEL, cv2.LINE_8, _SHIFT)  # (a
+        # fill takes the sub-pixels its edge touches: half of one more each side)
         c = cv2.resize(cv2.resize(layer, (2 * bw, 2 * bh), interpolation=cv2.INTER_AREA), (bw, bh),
                        interpolation=cv2.INTER_AREA)
         if len(rods) == 1:

@@ -471,7 +471,7 @@ class ElasticRod:
         stable = st["stable"]
         for j in range(1, m + 1):
             t = j / m
-            sub = pose if j == m else tuple(a + t * (b - a) for a, b in zip(old, pose))
+            sub = pose if j == m else tuple(a + t * (b - a) for a, b in zip(old, pose, strict=False))
             res = None
             if m == 1 and st.get("prev") is not None:
                 guess = self._secant_predictor(st, pose)

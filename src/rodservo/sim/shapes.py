@@ -125,7 +125,8 @@ def sim_chunk(cfg: Config, index: int, n_samples: int, *, seed: int, source: str
     t_sim = 0.0
     r = sampler.start.copy()
     if not sampler.safe(r):
-        raise InputError(f"collect: the start poses are outside the safety limits ({sampler.limiter.pose_violation(r)})")
+        raise InputError(f"collect: the start poses are outside the safety limits "
+                         f"({sampler.limiter.pose_violation(r)})")
     reported = 0
     while k < n_samples:
         goal = sampler.waypoint()

@@ -14,23 +14,33 @@ about 0.7 m above the rod, in typical lab light.
 
 | key | webcam | where the number comes from |
 |---|---|---|
-| `camera.fps` | 30 Hz (unchanged key) | the C270's UVC descriptors offer 640×480 MJPG at 30 fps (the mbed LogitechC270 driver's frame table); the paper runs it at 30 fps |
-| `focal_length_px` | 715 px (the default in both presets) | the Horus/Ciclop 3D-scanner docs calibrate a C270 at 1280×960 to fx = fy = 1430 px → 715 px at 640×480; consistent with Logitech's 55° diagonal field of view at 720p (2·atan(734/1430) = 54°) |
-| `height` | 0.715 m (default in both presets) | chosen so that focal_px = 715 / 0.715 = 1000 px/m, the scale the packaged models were trained on (the image covers 0.64 × 0.48 m of the rod's plane) |
+| `camera.fps` | 30 Hz (unchanged key) | the C270's UVC descriptors offer 640×480 MJPG at 30 fps (the mbed LogitechC270
+driver's frame table); the paper runs it at 30 fps |
+| `focal_length_px` | 715 px (the default in both presets) | the Horus/Ciclop 3D-scanner docs calibrate a C270 at
+1280×960 to fx = fy = 1430 px → 715 px at 640×480; consistent with Logitech's 55° diagonal field of view at 720p
+(2·atan(734/1430) = 54°) |
+| `height` | 0.715 m (default in both presets) | chosen so that focal_px = 715 / 0.715 = 1000 px/m, the scale the
+packaged models were trained on (the image covers 0.64 × 0.48 m of the rod's plane) |
 | `tilt` | [0.026, −0.017] rad (1.5°, −1°) | a camera levelled by hand on a clamp or tripod: typical lab value |
-| `distortion` | [−0.05, 0.02] | mild barrel, ≈ 5 px at the corners. The Horus docs run their C270 with distortion correction off, i.e. it is small; the value is a typical webcam-lens magnitude, not a C270 calibration |
-| `exposure_s` | 0.02 s | indoor auto-exposure under 50 Hz mains light (multiples of 10 ms do not flicker); typical lab value |
-| `latency_s` | 0.05 s | issue #13: MJPG frames arrive 50-100 ms late (readout ≈ one frame, encoding, USB, decoding). Mid-exposure to delivery = exposure/2 + latency = 60 ms; the loop reads each frame 60-93 ms after its timestamp |
+| `distortion` | [−0.05, 0.02] | mild barrel, ≈ 5 px at the corners. The Horus docs run their C270 with distortion
+correction off, i.e. it is small; the value is a typical webcam-lens magnitude, not a C270 calibration |
+| `exposure_s` | 0.02 s | indoor auto-exposure under 50 Hz mains light (multiples of 10 ms do not flicker); typical lab
+value |
+| `latency_s` | 0.05 s | issue #13: MJPG frames arrive 50-100 ms late (readout ≈ one frame, encoding, USB, decoding).
+Mid-exposure to delivery = exposure/2 + latency = 60 ms; the loop reads each frame 60-93 ms after its timestamp |
 | `phase_s` | 0.011 s | the camera's clock is not synchronised with the loop's: any value in [0, 1/fps) |
 | `clock_error_ppm` | 50 | a typical crystal's tolerance (±50 ppm): the frame phase walks one period in ≈ 11 min |
 | `motion_blur` | on | follows from the exposure |
 | `read_noise` | 1.5 grey levels | typical small-pixel CMOS (a few e⁻ at ≈ 0.05 grey levels per e⁻, plus quantisation) |
-| `shot_noise` | 0.05 (variance per grey level) | 255 / full well, ≈ 5000 e⁻ for the C270's ≈ 2.8 µm pixels: std 2.5 grey levels at mid grey |
+| `shot_noise` | 0.05 (variance per grey level) | 255 / full well, ≈ 5000 e⁻ for the C270's ≈ 2.8 µm pixels: std 2.5
+grey levels at mid grey |
 | `jpeg_quality` | 80 | typical webcam MJPG quality (≈ 1-2 bits per pixel); not measured on a C270 |
-| `vignetting` | 0.2 at the corners | what is left after a webcam ISP's lens-shading correction (cos⁴ of the 29° corner angle alone is 43 %) |
+| `vignetting` | 0.2 at the corners | what is left after a webcam ISP's lens-shading correction (cos⁴ of the 29° corner
+angle alone is 43 %) |
 | `light_gradient` | 0.25 across the image | ceiling lights or a window off to one side: typical lab |
 | `light_direction` | azimuth 2.3, elevation 1.05 rad (60°) | one dominant ceiling fixture |
-| `shadow_strength`, `shadow_softness_px` | 0.35, 5 px | diffuse lab light: soft partial shadows from an extended fixture |
+| `shadow_strength`, `shadow_softness_px` | 0.35, 5 px | diffuse lab light: soft partial shadows from an extended
+fixture |
 | `exposure_drift`, `..._period_s` | 4 %, 15 s | auto-exposure hunting and mains/daylight change: typical |
 | `texture`, `texture_scale_px` | 3 %, 1.5 px | a plain laminate table: typical |
 | `rod_sheen` | 0.3 | a glossy plastic-sheathed rod under a ceiling light |
@@ -257,7 +267,7 @@ def _outline(xr, yr, step: float) -> np.ndarray:
     """A rectangle's closed outline, edges split every `step` metres (so lens distortion bends them)."""
     c = np.array([[xr[0], yr[0]], [xr[1], yr[0]], [xr[1], yr[1]], [xr[0], yr[1]], [xr[0], yr[0]]], float)
     pts = []
-    for a, b in zip(c[:-1], c[1:]):
+    for a, b in zip(c[:-1], c[1:], strict=True):
         n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
         pts.append(a + (b - a) * (np.arange(n)[:, None] / n))
     return np.concatenate(pts)
@@ -284,7 +294,7 @@ def gripper_parts(pose) -> dict:
     (each (outline, z)) and 'fingers' (a list of two)."""
     arm, housing, *fingers = np.split(_to_table(pose, _ALL), _CUTS)
     return {"arm": (arm, ARM[2]), "housing": (housing, HOUSING[2]),
-            "fingers": [(f, z) for f, (_, z) in zip(fingers, _PARTS["fingers"])]}
+            "fingers": [(f, z) for f, (_, z) in zip(fingers, _PARTS["fingers"], strict=False)]}
 
 
 # ---------------------------------------------------------------------------------------
@@ -444,7 +454,7 @@ class WebcamRenderer:
         layer = np.zeros((h // s + 1, w // s + 1), np.uint8)
         thick = max(1, int(round(thick_px / s)))
         cv2.polylines(layer, [_fix((rod_uv - o) / s)], False, 255, thick, cv2.LINE_AA, _SHIFT)
-        for hull, arm in zip(hulls[0::2], hulls[1::2]):
+        for hull, arm in zip(hulls[0::2], hulls[1::2], strict=False):
             cv2.fillPoly(layer, [_fix((hull - o) / s), _fix((arm - o) / s)], 255, cv2.LINE_AA, _SHIFT)
         bx, by, bw, bh = cv2.boundingRect(layer)
         if bw == 0 or bh == 0:
@@ -458,7 +468,8 @@ class WebcamRenderer:
             sub = cv2.GaussianBlur(sub, (0, 0), sig)
         Y0, X0 = y0 * s, x0 * s
         Y1, X1 = min(h, y1 * s), min(w, x1 * s)
-        light = cv2.addWeighted(sub, -float(self.fx.shadow_strength), sub, 0.0, 255.0)  # 255 where lit, 255 (1 - strength) in a shadow's core
+        light = cv2.addWeighted(sub, -float(self.fx.shadow_strength), sub, 0.0, 255.0)  # 255 where lit, 255 (1 -
+        # strength) in a shadow's core
         up = cv2.resize(light, ((x1 - x0) * s, (y1 - y0) * s), interpolation=cv2.INTER_LINEAR)[:Y1 - Y0, :X1 - X0]
         region = img[Y0:Y1, X0:X1]
         region[:] = cv2.multiply(region, cv2.cvtColor(up, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)

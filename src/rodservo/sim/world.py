@@ -30,7 +30,7 @@ class SimWorld:
     def gripper_world_poses(self, r: np.ndarray) -> list[np.ndarray]:
         """Table-frame (x, y, phi) of each gripper for stacked base-frame poses r."""
         r = np.asarray(r, dtype=float).reshape(-1, 3)
-        return [base_to_world(b, pose) for b, pose in zip(self.base_poses, r)]
+        return [base_to_world(b, pose) for b, pose in zip(self.base_poses, r, strict=False)]
 
     def rod_ends(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(start, end) poses for the solver: position and tangent along the rod."""

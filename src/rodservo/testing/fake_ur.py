@@ -365,7 +365,7 @@ class Robot:
     # --- inputs / script -----------------------------------------------------------------
     def apply_inputs(self, names: list[str], values: list, conn) -> None:
         cmd = None
-        for name, val in zip(names, values):
+        for name, val in zip(names, values, strict=False):
             if name.startswith("input_int_register_"):
                 i = int(name.rsplit("_", 1)[1])
                 self.in_int[i] = int(val)
@@ -466,13 +466,13 @@ class Robot:
             self.speed_until = math.inf
             self.rec.write("event", event="speedl_time_elapsed")
         for sl in (slice(0, 3), slice(3, 6)):
-            dv = [t - v for t, v in zip(self.target[sl], self.vel[sl])]
+            dv = [t - v for t, v in zip(self.target[sl], self.vel[sl], strict=False)]
             n = math.sqrt(sum(x * x for x in dv))
             lim = self.accel * dt
             if n > lim > 0:
                 dv = [x * lim / n for x in dv]
-            self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv)]
-        self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3])]
+            self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv, strict=False)]
+        self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3], strict=False)]
         w = self.vel[3:6]
         if any(w):
             self.rot = _matmul(_axis_angle_matrix(w, dt), self.rot)

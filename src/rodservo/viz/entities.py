@@ -20,7 +20,8 @@ A run (`CycleLogger`), image coordinates in pixels (u right, v down):
 ``metrics/e_norm``              ‖e‖ = ‖s* − s‖
 ``metrics/cond``                cond(Ĵ); ``metrics/jacobian_updates`` the number of Broyden updates so far
 ``metrics/reconstruction_px``   the feature model's reconstruction error (the out-of-training-data check)
-``perception/clutter_pieces``   how many pieces of clutter the image pipeline ignored (`CenterlineResult.clutter_pieces`)
+``perception/clutter_pieces``   how many pieces of clutter the image pipeline ignored
+(`CenterlineResult.clutter_pieces`)
 ``features/s{i}``               feature s_i and its target s*_i (one plot each)
 ``commands/{arm}.{axis}``       the policy's command, what was sent, ± the saturation band
 ``limits/sat_scale``            the saturation scale the limiter applied (1 = untouched)
@@ -348,7 +349,8 @@ class CycleLogger:
             b = np.asarray(boxes, dtype=float).reshape(-1, 5)
             n = int(getattr(res, "clutter_pieces", 0) or 0)
             label = f"clutter ignored ({n} piece{'s' if n != 1 else ''})"
-            self.rec.log("camera/clutter", rr.Boxes2D(mins=b[:, :2], sizes=b[:, 2:4], labels=[label] + [""] * (len(b) - 1)))
+            self.rec.log("camera/clutter", rr.Boxes2D(mins=b[:, :2], sizes=b[:, 2:4],
+                                                      labels=[label] + [""] * (len(b) - 1)))
             self._shown.add("camera/clutter")
         else:
             self._clear("camera/clutter")

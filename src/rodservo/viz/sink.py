@@ -15,7 +15,8 @@ looks at the deque every `poll_s` (it is never woken by the control thread: waki
 makes the kernel switch to it), keeps of each view what the logger reads (the record, the
 targets; the camera image and the image pipeline's layers only at the image cadence, as the
 logger's own `wants_image` would; the clutter the pipeline ignored as the boxes of its largest
-pieces, `entities.clutter_boxes`, and its piece count every cycle) and writes it to the pipe: a pickle of a few kB, and the
+pieces, `entities.clutter_boxes`, and its piece count every cycle) and writes it to the pipe: a pickle of a few kB, and
+the
 image's 0.9 MB straight from its array (`worker.write_message`; the write itself releases the
 GIL). Measured: `rodservo bench loop --view-save` against the same run without it.
 

@@ -106,7 +106,8 @@ def _disk_full(path) -> bool:
 
 def main() -> int:
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, 19)  # the lowest CPU priority (absolute: whatever the parent's): the loop first
+        os.setpriority(os.PRIO_PROCESS, 0, 19)  # the lowest CPU priority (absolute: whatever the parent's): the loop
+        # first
     except OSError:
         pass
     stdin = sys.stdin.buffer

@@ -48,7 +48,8 @@ DEFAULT_SR1_MIN_COS = 0.3  # SR1 falls back to R1 below this |cos∠(Jᵀr, u)| 
 @dataclass(frozen=True)
 class UpdateResult:
     applied: bool
-    reason: str = ""  # why skipped: 'small step', 'degenerate denominator', 'disagreeing step', 'non-finite', 'ill-conditioned'
+    reason: str = ""  # why skipped: 'small step', 'degenerate denominator', 'disagreeing step', 'non-finite',
+    # 'ill-conditioned'
     form: str = ""  # the update applied: the estimator's kind, or 'r1' for an SR1 step that fell back to R1
 
 

@@ -89,7 +89,7 @@ class Limits:
         if self.n_arms != 2:
             return None
         r = np.asarray(pose, dtype=float).reshape(-1, 3)
-        a, b = (base_to_world(bp, p)[:2] for bp, p in zip(self.base_poses, r))
+        a, b = (base_to_world(bp, p)[:2] for bp, p in zip(self.base_poses, r, strict=False))
         return float(np.linalg.norm(b - a))
 
     def distance_rate(self, command: np.ndarray, pose: np.ndarray) -> tuple[float, float, np.ndarray] | None:
@@ -97,8 +97,9 @@ class Limits:
         if self.n_arms != 2:
             return None
         r = np.asarray(pose, dtype=float).reshape(2, 3)
-        pw = [base_to_world(bp, p)[:2] for bp, p in zip(self.base_poses, r)]
-        vw = [rotate_velocity(bp[2], v)[:2] for bp, v in zip(self.base_poses, np.reshape(command, (2, 3)))]
+        pw = [base_to_world(bp, p)[:2] for bp, p in zip(self.base_poses, r, strict=False)]
+        vw = [rotate_velocity(bp[2], v)[:2]
+              for bp, v in zip(self.base_poses, np.reshape(command, (2, 3)), strict=False)]
         delta = pw[1] - pw[0]
         d = float(np.linalg.norm(delta))
         if d <= 1e-9:
@@ -237,7 +238,7 @@ class CommandLimiter:
             sign = -1.0
         else:
             return False
-        vw = [rotate_velocity(bp[2], v)[:2] for bp, v in zip(L.base_poses, cmd.reshape(2, 3))]
+        vw = [rotate_velocity(bp[2], v)[:2] for bp, v in zip(L.base_poses, cmd.reshape(2, 3), strict=False)]
         parts = [min(0.0, sign * float(n @ vw[0])), max(0.0, sign * float(n @ vw[1]))]
         for i, bp in enumerate(L.base_poses):
             v = vw[i] - sign * parts[i] * n

@@ -6,7 +6,8 @@ Public library function: `som_centerline(mask, n_points=50, init=None, ...)` →
 The model is the paper's 1-D self-organising map (Section III-B): N neurons on a chain, each
 mask pixel pulls its winning neuron (eq. 3) and the neurons in a winning field around it
 (eq. 4), the field shrinking to zero. Here it is run in *batch* form — every mask sample is
-assigned to its winner at once and each neuron moves to the neighbourhood-weighted mean of the samples won by it and by its chain
+assigned to its winner at once and each neuron moves to the neighbourhood-weighted mean of the samples won by it and by
+its chain
 neighbours (Gaussian neighbourhood of width σ nodes, σ shrinking, the last iteration σ = 0, i.e.
 plain centroids). This is the fixed point the per-sample form approaches. The samples are the
 mask pixels pooled into f×f blocks (block centroid, weighted by its pixel count; f chosen so
@@ -433,7 +434,8 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
         out = np.concatenate([[e] for e in ends[:1] if e is not None] + [W] + [[e] for e in ends[1:] if e is not None])
     chain = resample_polyline(out, n_points) if hidden is None else _resample_smooth(out, n_points)
     if len(chain) >= 2:  # refine the width with the corrected length
-        half_width = 0.5 * area / max(seen * polyline_length(chain) + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)
+        half_width = 0.5 * area / max(seen * polyline_length(chain)
+                                      + (2 * half_width if end_inset == "half_width" else 0.0), 1.0)
     if not radius:
         radius = float(half_width + 4.0)
     support, psup = 1.0, None
@@ -648,7 +650,8 @@ def assess_centerline(fit: SOMFit, *, expected_length: float | None, expected_ha
     if previous is not None and len(previous) == len(pts):
         jump = float(np.mean(np.linalg.norm(pts - previous, axis=1)))
         if jump > max_jump_px:
-            return False, f"jump: points moved {jump:.1f} px on average since the last valid frame (max {max_jump_px:.0f})", 0.0
+            return (False, f"jump: points moved {jump:.1f} px on average since the last valid frame "
+                           f"(max {max_jump_px:.0f})", 0.0)
         scores.append(_margin(jump / max_jump_px))
     support = min(max(float(fit.support), 0.0), 1.0)
     return True, "", min(max(support * min(scores), 0.0), 1.0)
@@ -759,9 +762,10 @@ def _longest_skeleton_path(skel: np.ndarray) -> np.ndarray:
     vs, us = np.nonzero(skel)
     if len(us) == 0:
         return np.zeros((0, 2))
-    index = {(int(v), int(u)): i for i, (v, u) in enumerate(zip(vs, us))}
+    index = {(int(v), int(u)): i for i, (v, u) in enumerate(zip(vs, us, strict=True))}
     nbrs = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
-    adj = [[index[(v + dv, u + du)] for dv, du in nbrs if (v + dv, u + du) in index] for v, u in zip(vs, us)]
+    adj = [[index[(v + dv, u + du)] for dv, du in nbrs if (v + dv, u + du) in index]
+           for v, u in zip(vs, us, strict=True)]
 
     def bfs(src):
         dist = np.full(len(us), -1)

@@ -162,7 +162,7 @@ class ImagePipeline:
         h, w = image.shape[:2]
         min_area = max(1.0, c.validity.min_marker_area_px / (s * s))
         pts, rads = [], []
-        for (mu, mv), r in zip(prev, radii):
+        for (mu, mv), r in zip(prev, radii, strict=False):
             half = c.validity.max_jump_px + 2.0 * r + c.background_kernel_px + 2 * s
             u0, v0 = max(0, int(mu - half)) // s * s, max(0, int(mv - half)) // s * s
             u1, v1 = min(w, int(mu + half) + 1), min(h, int(mv + half) + 1)
@@ -234,7 +234,7 @@ class ImagePipeline:
         """(u, v, r) in ROI pixels of each marker's disc as `find_markers` found it, + 3 px."""
         if markers is None or not len(markers) or len(self.marker_radii) != len(markers):
             return
-        for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii):
+        for (mu, mv), r in zip(np.asarray(markers, float), self.marker_radii, strict=False):
             yield int(round(mu - roi[0])), int(round(mv - roi[1])), int(np.ceil(r + 3))
 
     def fill_markers(self, ch: np.ndarray, roi, markers: np.ndarray | None) -> np.ndarray:
@@ -466,7 +466,8 @@ class ImagePipeline:
         k = int(np.argmax(d))
         reach = self._reach()
         if d[k] > reach:
-            return False, (f"{'right' if k == 0 else 'left'} end of the chain at ({points[0 if k == 0 else -1][0]:.0f}, "
+            return False, (f"{'right' if k == 0 else 'left'} end of the chain at "
+                           f"({points[0 if k == 0 else -1][0]:.0f}, "
                            f"{points[0 if k == 0 else -1][1]:.0f}) is {d[k]:.0f} px from its marker (max {reach:.0f}): "
                            "not the rod that joins the markers"), 0.0
         if self.expected_end_marker is not None and v.max_end_shift_px is not None:

@@ -21,7 +21,8 @@ separation from the table around it, |log contrast| over the spread of the table
 and other objects off that path play no part. The candidates are then run through the real
 image pipeline (a cold start that has learned nothing) with the proposed settings, best score
 first (then each again with its contrast 1.5× farther from the table's in log terms: a stricter
-threshold, where lighter clutter crossing the rod's path passes the first); the first valid one wins, its width and length measured (the config keeps them: later
+threshold, where lighter clutter crossing the rod's path passes the first); the first valid one wins, its width and
+length measured (the config keeps them: later
 cold starts search the ellipse they allow), the closing's kernel set to about twice the width,
 and the pipeline run once more with everything proposed (that result is what the annotated image
 shows). `TuneResult.seen` says what it saw: the rod's and the table's colour, the contrast and
@@ -157,7 +158,7 @@ def _rod_candidates(image: np.ndarray, markers: np.ndarray, radii, kernel_px: in
     crop = image[v0:v1, u0:u1]
     off = (u0, v0)
     keep = np.full(crop.shape[:2], 255, np.uint8)
-    for c, r in zip(markers, radii):
+    for c, r in zip(markers, radii, strict=False):
         cv2.circle(keep, (int(round(c[0] - u0)), int(round(c[1] - v0))), int(np.ceil(r * 1.6 + 4)), 0, -1)
     opening = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     out = []
