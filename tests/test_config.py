@@ -67,8 +67,9 @@ def test_cli_bad_override_is_one_line_exit_2():
 
 
 # ---------------------------------------------------------------------------- caps and overrides
-from rodservo.config.caps import CapsConfig, overrides_in_force  # noqa: E402
+from rodservo.config.caps import CapsConfig  # noqa: E402
 from rodservo.config.fields import describe  # noqa: E402
+from rodservo.config.schema import overrides_in_force  # noqa: E402
 
 
 def test_shipped_configs_are_within_the_caps_and_override_nothing():

@@ -7,6 +7,10 @@ Parsed from the source (ast), so it holds whatever a test happens to import firs
   control) — imports nothing from learning/, commands/, drivers/, bench/, testing/, the loop and
   its I/O (session, observer, runlog, sinks, status, recorder, models, cli), nor the standard
   library's I/O and concurrency modules, anywhere in a module (function-level imports included);
+* no import runs back up the layers (`LAYERS`, low to high: base, core, devices, loop, learning,
+  session, experiments, edge): a module imports its own layer and the layers below, never above, with
+  every import counted as for the cycles (the learning code reaching into the command line, or a driver
+  into the loop's run log, is an arrow back up);
 * no import cycle at all: every import counts, at module level, inside a function (a lazy
   import that hides a cycle is still a cycle) and under ``if TYPE_CHECKING:`` (a cycle among
   the types is one among the modules). Drivers named by a "module:Class" string in
@@ -27,6 +31,22 @@ EDGE = ("rodservo.learning", "rodservo.commands", "rodservo.drivers", "rodservo.
 IO_MODULES = ("socket", "subprocess", "multiprocessing", "threading", "asyncio", "signal", "pathlib", "shutil",
               "tempfile", "io", "pickle", "os", "urllib", "http", "torch", "rtde_control", "rtde_receive", "rerun",
               "json", "yaml")
+
+
+# Low to high. The longest matching prefix places a module; every package module has a layer.
+LAYERS = (
+    ("base", ("rodservo", "rodservo.errors", "rodservo.clock", "rodservo.geometry", "rodservo.cpus",
+              "rodservo.signals", "rodservo.streams", "rodservo.config")),
+    ("core", CORE),
+    ("devices", ("rodservo.drivers", "rodservo.models", "rodservo.testing", "rodservo.records", "rodservo.sinks",
+                 "rodservo.plots")),
+    ("loop", ("rodservo.observer", "rodservo.pipeline", "rodservo.runlog", "rodservo.loop", "rodservo.recorder",
+              "rodservo.status", "rodservo.viz")),
+    ("learning", ("rodservo.learning",)),
+    ("session", ("rodservo.session",)),
+    ("experiments", ("rodservo.experiments",)),
+    ("edge", ("rodservo.commands", "rodservo.bench", "rodservo.cli")),
+)
 
 
 def module_name(path: Path) -> str:
@@ -195,3 +215,69 @@ def test_the_scan_catches_a_forbidden_import(tmp_path, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "PKG", tmp_path / "rodservo")
     every, top = imports(fake)
     assert "rodservo.drivers.registry" in top and "socket" in every and "socket" not in top
+
+
+def layer_of(name: str) -> int:
+    """The index in `LAYERS` of the longest prefix that names the module (KeyError: none does)."""
+    best = None
+    for i, (_, prefixes) in enumerate(LAYERS):
+        for p in prefixes:
+            if _in(name, (p,)) and (best is None or len(p) > best[1]):
+                best = (i, len(p))
+    if best is None:
+        raise KeyError(f"{name} has no layer in test_layering.LAYERS")
+    return best[0]
+
+
+def arrows_up(graph: dict[str, set[str]]) -> list[str]:
+    """Every import from a module to one in a higher layer, as 'a (layer) -> b (layer)'."""
+    out = []
+    for name in sorted(graph):
+        for dep in sorted(graph[name]):
+            if layer_of(dep) > layer_of(name):
+                out.append(f"{name} ({LAYERS[layer_of(name)][0]}) -> {dep} ({LAYERS[layer_of(dep)][0]})")
+    return out
+
+
+def test_every_module_has_a_layer_and_no_import_runs_back_up():
+    graph = import_graph(_modules())
+    for name in graph:
+        layer_of(name)  # a new top-level module must be given its place
+    up = arrows_up(graph)
+    assert not up, "imports back up the layers (move what they need down):\n" + "\n".join(up)
+    assert len(graph) > 50
+
+
+def _copy_of_the_package(tmp_path) -> Path:
+    import shutil
+
+    dst = tmp_path / "rodservo"
+    shutil.copytree(PKG, dst, ignore=shutil.ignore_patterns("__pycache__", "*.pt", "*.pyc"))
+    return dst
+
+
+def test_a_planted_arrow_up_and_a_planted_cycle_fail_in_a_copy_of_the_package(tmp_path, monkeypatch):
+    """The checkers themselves can fail, on the real package's code: in a temporary copy, one import
+    back up (the learning code reaching into the command line, as `learning/from_sim.py` once did,
+    inside a function) is reported as an arrow up and as nothing else; then one lazy import closing a
+    cycle (the config reaching the loop, which imports the config) is reported as a cycle."""
+    pkg = _copy_of_the_package(tmp_path)
+    monkeypatch.setattr(__import__(__name__), "PKG", pkg)
+    graph = import_graph(_modules())
+    assert not arrows_up(graph) and not import_cycles(graph)  # the copy is as clean as the package
+
+    train = pkg / "learning" / "train.py"
+    train.write_text(train.read_text() + "\n\ndef _planted():\n    from rodservo.commands.snapshot import run\n"
+                                         "    return run\n")
+    graph = import_graph(_modules())
+    assert arrows_up(graph) == ["rodservo.learning.train (learning) -> rodservo.commands (edge)",  # its package
+                                "rodservo.learning.train (learning) -> rodservo.commands.snapshot (edge)"]
+    assert not import_cycles(graph)
+
+    train.write_text(train.read_text().split("\n\ndef _planted():")[0])
+    fields = pkg / "config" / "fields.py"
+    fields.write_text(fields.read_text() + "\n\ndef _planted():\n    import rodservo.loop\n    return rodservo.loop\n")
+    graph = import_graph(_modules())
+    cycles = import_cycles(graph)
+    assert cycles and any({"rodservo.config.fields", "rodservo.loop"} <= set(c) for c in cycles), cycles
+    assert "rodservo.config.fields (base) -> rodservo.loop (loop)" in arrows_up(graph)

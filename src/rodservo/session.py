@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from rodservo.clock import Clock, RealClock
-from rodservo.config.schema import Config
+from rodservo.config.schema import Config, home_pose  # noqa: F401 - home_pose: kept importable from here
 from rodservo.controller.control.servo import ShapeServo, Target, shape_error_px
 from rodservo.errors import ConfigError, InputError
+from rodservo.pipeline import make_extractor, set_opencv_threads  # noqa: F401 - kept importable from here
 
 
 @dataclass
@@ -36,10 +37,6 @@ class Session:
 
         return Loop(self.cfg, self.robot, self.camera, policy if policy is not None else self.servo, self.clock,
                     features=self.features, extractor=self.extractor, pose_tap=self.pose_tap, **kw)
-
-
-def home_pose(cfg: Config) -> np.ndarray:
-    return np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
 
 
 def sim_camera_model(cfg: Config):
@@ -179,24 +176,6 @@ def simulated_target(cfg: Config, pose: np.ndarray, features) -> Target:
 
     c = true_centerline_px(sim_camera_model(cfg), rod_at_pose(cfg, pose), cfg.perception.n_points)
     return Target(c, np.asarray(features.encode(c), dtype=float), np.asarray(pose, dtype=float))
-
-
-def make_extractor(cfg: Config):
-    """The image pipeline when `perception.source` is 'image', else None."""
-    if cfg.perception.source != "image":
-        return None
-    from rodservo.controller.perception.image_pipeline import CenterlineExtractor
-
-    set_opencv_threads(cfg.perception.opencv_threads)
-    return CenterlineExtractor(cfg.perception, cfg.camera.width, cfg.camera.height)
-
-
-def set_opencv_threads(n: int) -> None:
-    """OpenCV's worker threads for this process (`perception.opencv_threads`; 0 = OpenCV's default).
-    Process-wide, so it is set here, where a run builds its pipeline, not in the pure pipeline."""
-    import cv2
-
-    cv2.setNumThreads(int(n) if n > 0 else -1)
 
 
 def sim_rig(cfg: Config, clock: Clock | None = None):

@@ -17,9 +17,7 @@ import numpy as np
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.controller.perception.centerline import CenterlineResult
     from rodservo.drivers.base import Frame
-
-# `CycleRecord` (rodservo.runlog) is named in annotations only, as a string: the run log imports this
-# module, so importing it back, even under TYPE_CHECKING, would close an import cycle.
+    from rodservo.records import CycleRecord
 
 
 @dataclass

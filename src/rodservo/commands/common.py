@@ -7,11 +7,11 @@ import re
 from pathlib import Path
 
 from rodservo.config import config_from_mapping, to_mapping
-from rodservo.config.addresses import check_arm_addresses, host_problem
+from rodservo.config.addresses import host_problem
 from rodservo.config.bounded_yaml import parse_yaml
-from rodservo.config.caps import check_run_time
+from rodservo.config.controllers import check_arm_addresses
 from rodservo.config.fields import shown
-from rodservo.config.schema import Config
+from rodservo.config.schema import Config, check_run_time
 from rodservo.errors import ConfigError
 
 

@@ -228,7 +228,7 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
     import traceback
 
     from rodservo.config import to_mapping
-    from rodservo.config.caps import overrides_in_force
+    from rodservo.config.schema import overrides_in_force
     from rodservo.errors import InputError
     from rodservo.loop import EXIT_FAULT, Interrupted, RunResult
     from rodservo.runlog import RunLog, RunLogError

@@ -18,12 +18,12 @@ the frame with the current settings' overlay is still written.
 """
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from pathlib import Path
 
 from rodservo.commands.common import add_config_arguments, integer, load_with_overrides, number, output_file
+from rodservo.drivers.camera import open_camera
 from rodservo.errors import ConfigError, DriverError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -45,16 +45,6 @@ def add_arguments(p) -> None:
     p.add_argument("--tune", action="store_true",
                    help="propose marker and rod settings from the frame: print them as YAML to paste into the "
                         "config, and save the frame annotated with what they select")
-
-
-def open_camera(cfg, clock):
-    """The configured camera (a function so that tests and tools can point it elsewhere)."""
-    from rodservo.drivers.registry import PoseTap, camera_driver_class, make_camera
-    from rodservo.session import home_pose
-
-    cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source="image"))  # render images
-    pose = PoseTap(home_pose(cfg)) if camera_driver_class(cfg.camera.driver).needs_pose_source else None
-    return make_camera(cfg, clock, pose_source=pose)
 
 
 def run(args, camera_factory=None) -> int:

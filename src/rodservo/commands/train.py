@@ -59,6 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=input_path, help="check the data against this config (N, image size) before "
                                                           "training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                        help="override a config key, as on every other command (YAML value), e.g. --set "
+                             "rod.length=0.55; applies to --config (the packaged sim.yaml with --from-sim, the "
+                             "defaults with --data)")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
                         help="store the Jacobian prior (J_0 from this data, so the servo need not explore) "
                              "in the model file (default on)")
@@ -117,10 +121,8 @@ def run(args) -> int:
     ds = load_dataset(args.data, limit=args.samples)
     _check_finite_data(ds, args.data)
     cfg = None
-    if args.config:
-        from rodservo.config import load_config
-
-        cfg = load_config(args.config)
+    if args.config or args.overrides:
+        cfg = _config(args, args.config)
         if ds.n_points != cfg.perception.n_points:
             raise InputError(f"{args.data}: data has N = {ds.n_points} points, {args.config} asks for "
                              f"perception.n_points = {cfg.perception.n_points}")
@@ -254,6 +256,19 @@ def _train_with_bar(c, settings, meta, show, init=None):
         return train_dae(c, settings, meta, progress=progress)
 
 
+def _config(args, path):
+    """The config at `path` (None: the defaults) with the command line's --set overrides, validated."""
+    if not args.overrides:
+        from rodservo.config import load_config
+
+        return load_config(path) if path else None
+    import argparse
+
+    from rodservo.commands.common import load_with_overrides
+
+    return load_with_overrides(argparse.Namespace(**{**vars(args), "config": path}), resolve_hosts=False)
+
+
 def _from_sim(args, p, hidden) -> int:
     """--from-sim: simulate the measured rod's shapes and train the DAE on them (no arm motion); then the
     verdict (`rodservo.learning.verdict.from_sim_verdict`): exit 1 when `run` would not take the model."""
@@ -262,7 +277,6 @@ def _from_sim(args, p, hidden) -> int:
 
     import numpy as np
 
-    from rodservo.config import load_config
     from rodservo.errors import InputError
     from rodservo.learning import from_sim
     from rodservo.learning.train import TrainSettings
@@ -271,7 +285,7 @@ def _from_sim(args, p, hidden) -> int:
     if args.features != "dae" or args.prior_only:
         raise InputError("--from-sim trains a DAE; --features pca and --prior-only need --data")
     t_start = time.perf_counter()
-    cfg = load_config(args.config or "sim.yaml")
+    cfg = _config(args, args.config or "sim.yaml")
     length, where = from_sim.rod_length_px_for(cfg, args.rod_length_px)
     width, placement, first = cfg.perception.expected_width_px, None, None
     if length is None:

@@ -6,8 +6,8 @@ controller), broadcast and multicast addresses, a port (``host:port``: RTDE's po
 a URL, spaces, and names that are not host names (RFC 1123). `host_problem` checks the
 spelling only and runs for every driver (a typo in the lab file is a typo in a dry run too).
 
-`check_arm_addresses` runs for the drivers that talk to a network (the config block's class sets
-``connects_to_hosts``: the `ur5` driver): each name is resolved, bounded in time (a lookup may
+`rodservo.config.controllers.check_arm_addresses` runs for the drivers that talk to a network (the
+config block's class sets ``connects_to_hosts``: the `ur5` driver): each name is resolved, bounded in time (a lookup may
 hang without a network; it runs in a daemon thread joined with a timeout), and two arms whose
 addresses overlap (the same controller would receive both arms' commands) are refused. Addresses
 are compared as parsed IPs: an IPv4-mapped IPv6 address (``::ffff:127.0.0.2``) is the IPv4
@@ -21,10 +21,8 @@ import re
 import socket
 import threading
 
-from rodservo.errors import ConfigError
-
-# `Config` (rodservo.config.schema) is named in annotations only, as a string: the schema imports
-# this module, so importing it back, even under TYPE_CHECKING, would close an import cycle.
+# `check_arm_addresses`, which reads a whole `Config`, lives above the schema (which imports this
+# module): rodservo.config.controllers.
 
 RTDE_PORT = 30004
 _LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
@@ -95,36 +93,3 @@ def resolve(host: str, timeout_s: float) -> set[str]:
     if "error" in result:
         raise result["error"]
     return {str(canonical_ip(ipaddress.ip_address(info[4][0].split("%", 1)[0]))) for info in result["infos"]}
-
-
-def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str, set[str]]:
-    """For a driver that connects to `robot.arms[].host`: resolve every arm's address (bounded by
-    `timeout_s`, default ``robot.<driver>.resolve_timeout_s``) and refuse (ConfigError, one line
-    naming the arm and the host) a name that does not resolve, and two arms sharing an address.
-    Returns {arm name: addresses}; {} for drivers that do not talk to a network."""
-    block = cfg.robot.blocks.get(cfg.robot.driver)
-    if not getattr(type(block), "connects_to_hosts", False):
-        return {}
-    if timeout_s is None:
-        timeout_s = float(getattr(block, "resolve_timeout_s", 2.0))
-    out: dict[str, set[str]] = {}
-    for i, arm in enumerate(cfg.robot.arms):
-        where = f"robot.arms[{i}].host (arm '{arm.name}')"
-        try:
-            out[arm.name] = resolve(arm.host, timeout_s)
-        except TimeoutError:
-            raise ConfigError(f"{where}: {arm.host!r} did not resolve within {timeout_s:g} s "
-                              f"(no name server answering?); give the controller's IP address") from None
-        except (OSError, UnicodeError) as exc:
-            reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
-            raise ConfigError(f"{where}: {arm.host!r} does not resolve ({reason}); "
-                              f"give the controller's IP address or a known host name") from None
-    names = list(out)
-    for a in range(len(names)):
-        for b in range(a + 1, len(names)):
-            shared = out[names[a]] & out[names[b]]
-            if shared:
-                raise ConfigError(f"robot.arms: arms '{names[a]}' and '{names[b]}' both name the controller "
-                                  f"{sorted(shared)[0]} (hosts {cfg.robot.arms[a].host!r}, "
-                                  f"{cfg.robot.arms[b].host!r}); each arm needs its own")
-    return out

@@ -59,7 +59,7 @@ class ReplayRobotDriver(RobotDriver):
         self.commands: list[tuple[float, np.ndarray]] = []
 
     def connect(self) -> None:
-        from rodservo.runlog import load_run
+        from rodservo.records import load_run
 
         if not self.rc.path:
             raise InputError("robot.replay.path: empty; a run log to replay is needed for driver 'replay'")

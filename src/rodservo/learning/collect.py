@@ -449,7 +449,7 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
     from rodservo.drivers.registry import build_rig
     from rodservo.errors import Fault
     from rodservo.loop import Loop, raise_priority
-    from rodservo.session import make_extractor
+    from rodservo.pipeline import make_extractor
 
     if rig is None:
         rig = build_rig(cfg, SimClock() if cfg.robot.driver == "sim" else RealClock())

@@ -152,8 +152,8 @@ def measure_rod(cfg, frames: int = 5, timeout: float = 5.0, camera=None) -> tupl
     `frames`), through the image pipeline, and their mean centerline; the arms stay where they are
     (at their start poses: `placement_from_frame`)."""
     from rodservo.clock import RealClock
-    from rodservo.commands.snapshot import open_camera
     from rodservo.controller.perception.image_pipeline import ImagePipeline
+    from rodservo.drivers.camera import open_camera
     from rodservo.errors import DriverError
 
     camera = camera if camera is not None else open_camera(cfg, RealClock())

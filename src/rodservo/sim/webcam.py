@@ -55,14 +55,21 @@ the arm 12 cm above the rod's plane), so the true centerline and every drawn edg
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from rodservo.sim.camera_model import (  # noqa: F401 - the effects and presets, kept importable from here
+    IDEAL,
+    PRESETS,
+    WEBCAM,
+    Effects,
+    PinholeCamera,
+    SimCameraConfig,
+    resolve_effects,
+)
 from rodservo.sim.draw import (
     _SHIFT,
     FILL_LEVEL,
@@ -73,76 +80,6 @@ from rodservo.sim.draw import (
     marker_points_xy,
     rod_fill_levels_px,
 )
-
-# `PinholeCamera` and `SimCameraConfig` (rodservo.sim.camera) are named in annotations only, as strings:
-# the camera module imports this one, so importing it back, even under TYPE_CHECKING, would close a cycle.
-
-
-@dataclass(frozen=True)
-class Effects:
-    """Every effect key of `SimCameraConfig`, resolved against its preset."""
-
-    exposure_s: float
-    latency_s: float
-    phase_s: float
-    clock_error_ppm: float
-    tilt: tuple[float, float]
-    distortion: tuple[float, float]
-    vignetting: float
-    light_gradient: float
-    light_gradient_angle: float
-    light_direction: tuple[float, float]
-    shadow_strength: float
-    shadow_softness_px: float
-    exposure_drift: float
-    exposure_drift_period_s: float
-    grippers: bool
-    texture: float
-    texture_scale_px: float
-    rod_sheen: float
-    motion_blur: bool
-    read_noise: float
-    shot_noise: float
-    jpeg_quality: int
-
-    @property
-    def image_effects(self) -> bool:
-        """Any effect on the image itself (else the ideal renderer draws the frame)."""
-        return bool(self.vignetting or self.light_gradient or self.shadow_strength or self.exposure_drift
-                    or self.grippers or self.texture or self.rod_sheen or self.read_noise or self.shot_noise
-                    or self.jpeg_quality or self.blurs_motion)
-
-    @property
-    def blurs_motion(self) -> bool:
-        return bool(self.motion_blur and self.exposure_s > 0)
-
-
-IDEAL = Effects(exposure_s=0.0, latency_s=0.0, phase_s=0.0, clock_error_ppm=0.0, tilt=(0.0, 0.0),
-                distortion=(0.0, 0.0), vignetting=0.0, light_gradient=0.0, light_gradient_angle=0.0,
-                light_direction=(2.3, 1.05), shadow_strength=0.0, shadow_softness_px=5.0, exposure_drift=0.0,
-                exposure_drift_period_s=15.0, grippers=False, texture=0.0, texture_scale_px=1.5, rod_sheen=0.0,
-                motion_blur=False, read_noise=0.0, shot_noise=0.0, jpeg_quality=0)
-
-WEBCAM = dataclasses.replace(
-    IDEAL, exposure_s=0.02, latency_s=0.05, phase_s=0.011, clock_error_ppm=50.0, tilt=(0.026, -0.017),
-    distortion=(-0.05, 0.02), vignetting=0.2, light_gradient=0.25, light_gradient_angle=0.6,
-    shadow_strength=0.35, shadow_softness_px=5.0, exposure_drift=0.04, exposure_drift_period_s=15.0,
-    grippers=True, texture=0.03, texture_scale_px=1.5, rod_sheen=0.3, motion_blur=True, read_noise=1.5,
-    shot_noise=0.05, jpeg_quality=80)
-
-PRESETS = {"ideal": IDEAL, "webcam": WEBCAM}
-
-
-def resolve_effects(style: SimCameraConfig) -> Effects:
-    """The preset's effects with every non-null effect key of `style` put in."""
-    base = PRESETS[style.preset]
-    given = {}
-    for f in dataclasses.fields(Effects):
-        v = getattr(style, f.name)
-        if v is not None:
-            given[f.name] = tuple(float(x) for x in v) if isinstance(v, list) else v
-    return dataclasses.replace(base, **given) if given else base
-
 
 # ---------------------------------------------------------------------------------------
 # static layers
