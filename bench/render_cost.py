@@ -389,7 +389,7 @@ def loop_beside_the_renderer(seconds: float, nices: list[int], repeats: int = 1,
     print(f"\n{'round':>5} {'nice':>4} {'cycles':>6} {'overruns':>8} {'compute p50':>11} {'p99':>6} "
           f"{'age p50':>7} {'p99':>6} {'max':>6} {'render wall p50':>15} {'p99':>6} {'CPU p50':>7} {'p99':>6} "
           f"{'loop-rendered':>13}  [ms]")
-    for rep, nice, got, res, a, cpu, cam in rows:
+    for rep, _nice, got, res, a, _cpu, cam in rows:
         c50, c99, _ = _pc(res.compute)
         w50, w99, _ = _pc(cam.render_s)
         u50, u99, _ = _pc(cam.render_cpu_s)

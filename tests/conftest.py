@@ -48,3 +48,20 @@ def near_cfg():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+# The quick tier (`python -m pytest -m "not slow"`): the unit layer. These modules run the system end to end
+# (commands in subprocesses, real-time loops, fake UR controllers through the real ur_rtde wheel, training),
+# so every test in them is marked slow here; a slow test elsewhere carries @pytest.mark.slow itself.
+SLOW_MODULES = {
+    "test_arm_ownership", "test_arms_review", "test_bad_input", "test_cli_exits", "test_cli_inputs", "test_cli_run",
+    "test_clone_layout", "test_collect", "test_collect_arms", "test_command_matrix", "test_dae", "test_fake_ur",
+    "test_fault_matrix_perception", "test_first_day", "test_from_sim", "test_hil_fake", "test_hil_ur5", "test_home",
+    "test_loop_sim", "test_sequence", "test_ur5_driver",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)

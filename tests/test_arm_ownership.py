@@ -308,7 +308,7 @@ def test_a_stop_that_cannot_be_measured_is_not_confirmed():
             if freeze:
                 # from the first cycle on (whatever then ends the run on this busy machine, the left
                 # arm's state is frozen when the stop is verified)
-                loop.on_cycle = lambda lp, view: rig.robot.inject("left", "frozen") if lp.cycles == 1 else None
+                loop.on_cycle = lambda lp, view, rig=rig: rig.robot.inject("left", "frozen") if lp.cycles == 1 else None
             res = loop.run()
         finally:
             rig.robot.disconnect()

@@ -52,7 +52,7 @@ def _lab(pair, *extra) -> list[str]:
 def _stopped(pair) -> None:
     """Each fake controller ended with its control script stopped and the arm still."""
     for arm in ("left", "right"):
-        ok, _ = wait_until(lambda: pair[arm].status()["runtime_state"] == "STOPPED", 3.0)
+        ok, _ = wait_until(lambda arm=arm: pair[arm].status()["runtime_state"] == "STOPPED", 3.0)
         assert ok, f"arm {arm}: control script still running"
         assert pair[arm].status()["velocity"] == [0.0] * 6
         names = [c["name"] for c in pair.commands(arm)]

@@ -72,6 +72,7 @@ def test_every_figure_on_the_front_page_is_backed_by_the_docs():
     assert not missing, f"figures on the front page that no docs page states: {missing}"
 
 
+@pytest.mark.slow
 def test_the_docs_site_builds_strictly(tmp_path):
     """`mkdocs build --strict`, as a user builds it: a broken link, anchor, include or API reference fails."""
     if importlib.util.find_spec("mkdocs") is None:

@@ -217,7 +217,7 @@ def test_hil_kill_9_of_the_main_process_stops_both_arms_within_the_bound(fakes, 
     p.kill()
     p.communicate(timeout=30)
     for name in ("left", "right"):
-        ok, _ = wait_until(lambda: _stop_after(started[name], t_kill) is not None, 2.0)
+        ok, _ = wait_until(lambda name=name: _stop_after(started[name], t_kill) is not None, 2.0)
         stop = _stop_after(started[name], t_kill)
         assert stop is not None, f"arm '{name}' received no stop"
         assert stop[0] < FAULT_BOUND_S, f"arm '{name}': {stop}"
@@ -244,5 +244,5 @@ def test_hil_disk_full_mid_run_stops_both_arms_with_one_line(fakes, tmp_path):
     text = log.read_text()
     rows = [json.loads(x) for x in text.splitlines()]
     assert text.endswith("\n") and sum(r["type"] == "cycle" for r in rows) > 30
-    for name, _, rows in _check_commands(cfg, started):  # a speedStop after each arm's last motion
+    for _name, _, _rows in _check_commands(cfg, started):  # a speedStop after each arm's last motion
         pass

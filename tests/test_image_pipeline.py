@@ -65,7 +65,7 @@ def test_pipeline_accuracy_on_rendered_frames(kind, cond):
 def test_warm_sequence_tracks_a_moving_rod():
     pipe = CenterlineExtractor(PerceptionConfig(), 640, 480)
     for k in range(10):
-        rod = _rod_from_angles(lambda t: 0.8 * np.sin(2 * np.pi * t) * (1 - 0.03 * k), start=(90.0 + k, 250.0))
+        rod = _rod_from_angles(lambda t, k=k: 0.8 * np.sin(2 * np.pi * t) * (1 - 0.03 * k), start=(90.0 + k, 250.0))
         res = pipe.extract(_render(rod))
         assert res.valid, res.reason
         assert res.warm == (k > 0)

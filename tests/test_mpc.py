@@ -10,9 +10,9 @@ def _numeric_minimiser(J, e, H, alpha, rho, Q, h=1e-3):
     central differences of `mpc_cost` (not from the closed form) give the minimiser in one Newton step."""
     q = J.shape[1]
     f = lambda v: mpc_cost(v, J, e, H, alpha, rho, Q)  # noqa: E731
-    I = np.eye(q) * h
-    g = np.array([(f(I[i]) - f(-I[i])) / (2 * h) for i in range(q)])
-    Hm = np.array([[(f(I[i] + I[j]) - f(I[i] - I[j]) - f(-I[i] + I[j]) + f(-I[i] - I[j])) / (4 * h * h)
+    eye = np.eye(q) * h
+    g = np.array([(f(eye[i]) - f(-eye[i])) / (2 * h) for i in range(q)])
+    Hm = np.array([[(f(eye[i] + eye[j]) - f(eye[i] - eye[j]) - f(-eye[i] + eye[j]) + f(-eye[i] - eye[j])) / (4 * h * h)
                     for j in range(q)] for i in range(q)])
     return np.linalg.solve(Hm, -g)
 

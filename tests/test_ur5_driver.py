@@ -394,10 +394,11 @@ def test_worker_stops_the_arm_when_the_driver_process_dies(fake_pair, tmp_path):
                        env=dict(os.environ, PYTHONPATH=os.path.join(root, "src") + os.pathsep + root))
     t_kill = float([ln for ln in p.stdout.splitlines() if ln.startswith("KILL")][0].split()[1])
     for arm in ("left", "right"):
-        stops, _ = wait_until(lambda: [c for c in fake_pair.commands(arm, "speedStop") if c["mono"] > t_kill], 2.0)
+        stops, _ = wait_until(lambda arm=arm: [c for c in fake_pair.commands(arm, "speedStop") if c["mono"] > t_kill],
+                              2.0)
         assert stops, f"arm '{arm}' not stopped after its driver died"
         assert stops[0]["mono"] - t_kill < 0.1
-        ok, _ = wait_until(lambda: fake_pair[arm].status()["velocity"] == [0.0] * 6, 1.0)
+        ok, _ = wait_until(lambda arm=arm: fake_pair[arm].status()["velocity"] == [0.0] * 6, 1.0)
         assert ok
 
 

@@ -12,8 +12,6 @@ from rodservo.clock import SimClock
 from rodservo.config import config_from_mapping, load_config
 from rodservo.drivers.camera_sim import PoseHistory, SimCamera, render_priority
 from rodservo.errors import ConfigError
-
-ROOT = Path(__file__).resolve().parents[1]
 from rodservo.sim.camera import PinholeCamera, SimCameraConfig, render_scene, true_centerline_px
 from rodservo.sim.webcam import (
     IDEAL,
@@ -27,6 +25,8 @@ from rodservo.sim.webcam import (
     psnr,
 )
 from rodservo.sim.world import SimWorld
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def style(**kw) -> SimCameraConfig:
@@ -149,7 +149,9 @@ def test_tilt_makes_a_square_a_trapezoid_of_the_expected_size():
                    [cx - a / 2, cy - a / 2]])
     uv = cam.project(sq)
     top, bottom = uv[1, 0] - uv[0, 0], uv[2, 0] - uv[3, 0]
-    depth = lambda dy: (dy + H * np.tan(th)) * np.sin(th) + H * np.cos(th)  # along the optical axis
+    def depth(dy):  # along the optical axis
+        return (dy + H * np.tan(th)) * np.sin(th) + H * np.cos(th)
+
     assert top == pytest.approx(f * a / depth(a / 2), rel=1e-9)
     assert bottom == pytest.approx(f * a / depth(-a / 2), rel=1e-9)
     assert top < bottom  # the far (top) edge is smaller
@@ -303,7 +305,9 @@ def test_motion_blur_widens_the_rod_along_its_motion():
     r = WebcamRenderer(cam, st)
     still = r.render([rods[6]], None)[:, 320].max(axis=1).astype(float)
     moving = r.render(rods, None)[:, 320].max(axis=1).astype(float)
-    dark = lambda col: np.sum((200.0 - col) / (200.0 - 40.0))  # rod width in px from the coverage
+    def dark(col):  # rod width in px from the coverage
+        return np.sum((200.0 - col) / (200.0 - 40.0))
+
     assert dark(still) == pytest.approx(8.0, abs=0.1) and dark(moving) == pytest.approx(8.0, abs=0.1)
     assert np.sum(moving < 199) >= np.sum(still < 199) + 5  # spread over the 6 px of motion
     assert (moving < 45).sum() <= (still < 45).sum() - 4  # its fully dark core shrinks by the motion

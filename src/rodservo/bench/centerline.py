@@ -244,23 +244,23 @@ def run(args) -> int:
             mask, off = rc.mask, rc.roi[:2]
             right = rc.markers[0]
             init = pres.points if pres.valid else None
-            for m in methods:
+            for m in methods:  # each closure is called at once, by timed(); its defaults bind this frame's values
                 if m == "skeleton":
-                    out, dt = timed(lambda: cl.skeleton_centerline(mask, N, offset=off), 1)
+                    out, dt = timed(lambda mask=mask, off=off: cl.skeleton_centerline(mask, N, offset=off), 1)
                 elif m == "competitive":
-                    out, dt = timed(lambda: cl.competitive_learning(mask, N, steps=args.steps, offset=off,
-                                                                     start=right, rng=np.random.default_rng(fi)), 1)
+                    out, dt = timed(lambda mask=mask, off=off, right=right, fi=fi: cl.competitive_learning(
+                        mask, N, steps=args.steps, offset=off, start=right, rng=np.random.default_rng(fi)), 1)
                 elif m == "som_per_sample":
-                    out, dt = timed(lambda: cl.som_per_sample(mask, N, steps=args.steps, offset=off,
-                                                               rng=np.random.default_rng(fi)), 1)
+                    out, dt = timed(lambda mask=mask, off=off, fi=fi: cl.som_per_sample(
+                        mask, N, steps=args.steps, offset=off, rng=np.random.default_rng(fi)), 1)
                 elif m == "som_cold":
-                    out, dt = timed(lambda: cl.som_fit(cl.mask_points(mask, off), N, None, **fit_kw).points,
-                                    args.repeat)
+                    out, dt = timed(lambda mask=mask, off=off: cl.som_fit(cl.mask_points(mask, off), N, None,
+                                                                          **fit_kw).points, args.repeat)
                 else:
                     if init is None:
                         continue
-                    out, dt = timed(lambda: cl.som_fit(cl.mask_points(mask, off), N, init, **fit_kw).points,
-                                    args.repeat)
+                    out, dt = timed(lambda mask=mask, off=off, init=init: cl.som_fit(
+                        cl.mask_points(mask, off), N, init, **fit_kw).points, args.repeat)
                 times[m].append(dt[0])
                 cpu_times[m].append(dt[1])
                 e = errors(out, rod, truth)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import array
 import json
+import math
 import sys
 import time
 
@@ -169,7 +170,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     def on_cycle(loop, rec):
         now = time.monotonic()
         age = rec.record.frame_age
-        if age == age:  # (NaN: no frame yet)
+        if not math.isnan(age):  # (NaN: no frame yet)
             frame_ages.append(age)
         stage = rec.record.stages.get("centerline")
         if rec.centerline is not None and stage is not None:

@@ -134,7 +134,7 @@ def run(args) -> int:
         for shape in SHAPES:
             for place in PLACES:
                 for kind in KINDS:
-                    for k in range(args.frames):
+                    for _ in range(args.frames):
                         rng = np.random.default_rng(args.seed * 10007 + fi)
                         fi += 1
                         prev, img, img2, rod, truth = occluded_case(shape, level, place, kind, rng)

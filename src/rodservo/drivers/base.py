@@ -301,7 +301,7 @@ class Camera(ABC):
     def disconnect(self) -> None:
         """Close the device. Safe to call more than once."""
 
-    def cycle_done(self) -> None:
+    def cycle_done(self) -> None:  # noqa: B027 - a hook with a default that does nothing, not abstract
         """The loop has done this cycle's work (read → update → write) and will sleep until the next
         one: a camera that does work of its own in the background (the simulated camera's renderer)
         may start it now, off the loop's compute. Real cameras do nothing here."""

@@ -770,7 +770,7 @@ class ElasticRod:
         sigma_prev = 0.0
         mu = np.zeros(2)
         it = 0
-        for it in range(1, max_iter + 1):
+        for it in range(1, max_iter + 1):  # noqa: B007 - the count is read after the loop
             d = np.diff(np.concatenate(([p0], theta, [p1])))
             wd = self._w * d
             mu = self._ls_multipliers(theta, 2.0 * (wd[:-1] - wd[1:]))

@@ -986,7 +986,8 @@ def parse_args(argv=None) -> Options:
         if len(version) != 4 or min(version) < 0 or max(version) >= 2 ** 32:
             raise ValueError
     except ValueError:
-        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD")
+        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD") \
+            from None
     if a.pose:
         pose = _floats(a.pose, 6, "--pose")
     elif a.planar_pose:

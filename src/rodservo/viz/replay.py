@@ -138,7 +138,7 @@ def replay_run(run: RunData, rec, *, video: Path | None = None, image_hz: float 
     finally:
         if frames is not None:
             frames.close()
-    for t, name, fields in _event_times(run, target_t):
+    for _t, name, fields in _event_times(run, target_t):
         logger.event(name, fields)
         rep.events += 1
     if run.summary:
