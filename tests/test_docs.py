@@ -89,3 +89,12 @@ def test_the_docs_site_builds_strictly(tmp_path):
     assert "secant condition" in api  # the docstrings made it into the reference
     first_day = (tmp_path / "site" / "first_day" / "index.html").read_text()
     assert "rodservo collect --config dual_ur5.yaml --samples 40000 --out data/rod1" in first_day  # the README's table
+
+
+def test_the_shared_options_table_is_current():
+    from rodservo.commands.options_table import options_markdown
+
+    text = (DOCS / "commands.md").read_text()
+    table = text.split("<!-- options-table:start -->\n", 1)[1].split("<!-- options-table:end -->", 1)[0]
+    assert table == options_markdown(), "regenerate the table in docs/commands.md from options_markdown()"
+    assert "| `train` | ✓ |  |  |  | ✓ |" in table  # train takes --set, as every config-reading command does
