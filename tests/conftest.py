@@ -58,10 +58,25 @@ SLOW_MODULES = {
     "test_clone_layout", "test_collect", "test_collect_arms", "test_command_matrix", "test_dae", "test_fake_ur",
     "test_fault_matrix_perception", "test_first_day", "test_from_sim", "test_hil_fake", "test_hil_ur5", "test_home",
     "test_loop_sim", "test_sequence", "test_ur5_driver",
+    # a run, a bench or a viewer process per test (or per module, in a fixture)
+    "test_driver_replay", "test_experiment", "test_plot", "test_viz",
+}
+# single slow tests in modules of the unit layer (a command in a subprocess, a bench, a copy of the package)
+SLOW_TESTS = {
+    "test_centerline.py::test_bench_centerline_smoke",
+    "test_jacobian_prior.py::test_train_command_stores_a_prior_and_prior_only_keeps_the_weights",
+    "test_layering.py::test_a_planted_arrow_up_and_a_planted_cycle_fail_in_a_copy_of_the_package",
+    "test_limits.py::test_whatever_the_limiter_emits_every_driver_accepts",
+    "test_occlusion.py::test_bench_occlusion_runs_and_prints_a_table",
+    "test_real_frames.py::test_the_bench_refuses_a_bad_label_line_in_one_line",
+    "test_segmentation.py::test_bench_segmentation_runs_and_prints_a_table",
+    "test_segmentation.py::test_hard_frames_are_never_judged_valid_and_wrong",
+    "test_viz_clutter.py::test_the_clutter_reaches_the_viewers_log_as_boxes_and_a_count",
 }
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        if module in SLOW_MODULES or f"{module}.py::{item.originalname}" in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)

@@ -88,7 +88,8 @@ class CycleRecord:
     @classmethod
     def from_json(cls, rec: dict) -> CycleRecord:
         """A record from its JSON form; missing or mistyped fields get their defaults."""
-        stages = rec.get("stages") if isinstance(rec.get("stages"), dict) else {}
+        raw = rec.get("stages")
+        stages: dict = raw if isinstance(raw, dict) else {}
         return cls(
             t=float(rec["t"]), phase=str(rec.get("phase")), note=str(rec.get("note") or ""),
             r=_array(rec.get("r"), 1), s=_array(rec.get("s"), 1), c=_centerline(rec.get("c")),
@@ -156,7 +157,7 @@ class RunData:
     def phases(self) -> list[tuple[float, str]]:
         """[(t_start, phase)] from the cycles' phase changes (and, in a sequence of shapes, the
         shape's number: 'servo 2')."""
-        out = []
+        out: list[tuple[float, str]] = []
         sequence = any(c.segment for c in self.cycles)
         for c in self.cycles:
             name = f"{c.phase} {c.segment + 1}" if sequence and c.phase in ("servo", "converged") else c.phase
@@ -171,7 +172,9 @@ class RunData:
                 if c is not None]
 
     def hold_spans(self) -> list[tuple[float, float]]:
-        spans, start, last = [], None, None
+        spans: list[tuple[float, float]] = []
+        start: float | None = None
+        last = 0.0
         for c in self.cycles:
             if c.hold:
                 start = c.t if start is None else start
@@ -179,7 +182,7 @@ class RunData:
             elif start is not None:
                 spans.append((start, c.t))
                 start = None
-        if start is not None:
+        if start is not None:  # (last is then a held cycle's time)
             spans.append((start, last))
         return spans
 
@@ -232,7 +235,12 @@ def load_run(path: str | os.PathLike) -> RunData:
     mid-write) and unknown records. A missing file or one that is not a run log is an
     `InputError` (one line)."""
     p = _resolve(path)
-    header, summary, cycles, events, bad, notes = None, None, [], [], 0, []
+    header: dict | None = None
+    summary: dict | None = None
+    cycles: list[CycleRecord] = []
+    events: list[dict] = []
+    bad = 0
+    notes: list[str] = []
     try:
         with open(p, encoding="utf-8", errors="replace") as f:
             for line in f:
@@ -312,8 +320,8 @@ def _shallow(value, depth: int):
     if depth > _MAX_DEPTH:
         return None
     if isinstance(value, list):
-        kept = [_shallow(v, depth + 1) for v in value]
-        return None if any(k is None and v is not None for k, v in zip(kept, value, strict=False)) else kept
+        items = [_shallow(v, depth + 1) for v in value]
+        return None if any(k is None and v is not None for k, v in zip(items, value, strict=False)) else items
     if isinstance(value, dict):
         kept = {str(k): _shallow(v, depth + 1) for k, v in value.items()}
         return None if any(kept[str(k)] is None and v is not None for k, v in value.items()) else kept

@@ -68,7 +68,8 @@ class RunLog(Sink):
     def _fail(self, exc: OSError) -> None:
         self.error = f"run log {self.path}: {_why(exc)}"
         try:
-            os.ftruncate(self._fd, self._good)  # no partial last line
+            if self._fd is not None:  # (write() only runs with the file open)
+                os.ftruncate(self._fd, self._good)  # no partial last line
         except OSError:
             pass
         self._close_fd()

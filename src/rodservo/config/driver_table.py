@@ -10,6 +10,7 @@ with `register_robot_driver` / `register_camera_driver` (a class or "module:Clas
 from __future__ import annotations
 
 import importlib
+from typing import Any
 
 from rodservo.errors import ConfigError
 
@@ -29,7 +30,7 @@ CAMERA_DRIVERS: dict[str, object] = {
 _loaded: dict[str, type] = {}
 
 
-def _load(spec) -> type:
+def _load(spec) -> Any:  # a driver class (its class attributes are read)
     if not isinstance(spec, str):
         return spec
     if spec not in _loaded:
@@ -56,14 +57,14 @@ def camera_driver_names() -> tuple[str, ...]:
     return tuple(CAMERA_DRIVERS)
 
 
-def robot_driver_class(name: str) -> type:
+def robot_driver_class(name: str) -> Any:  # a RobotDriver subclass, loaded by name (rodservo.drivers.base)
     if name not in ROBOT_DRIVERS:
         raise ConfigError(f"robot.driver: {name!r} is not allowed; expected one of "
                           + ", ".join(repr(n) for n in ROBOT_DRIVERS))
     return _load(ROBOT_DRIVERS[name])
 
 
-def camera_driver_class(name: str) -> type:
+def camera_driver_class(name: str) -> Any:  # a Camera subclass, loaded by name (rodservo.drivers.base)
     if name not in CAMERA_DRIVERS:
         raise ConfigError(f"camera.driver: {name!r} is not allowed; expected one of "
                           + ", ".join(repr(n) for n in CAMERA_DRIVERS))

@@ -30,18 +30,18 @@ from rodservo.errors import ConfigError
 def setting(default: Any = dataclasses.MISSING, *, min: float | None = None,
             max: float | None = None, length: int | None = None, doc: str = "",
             default_factory: Any = dataclasses.MISSING, gt: float | None = None,
-            choices: tuple | None = None, path: bool = False):
+            choices: tuple | typing.Callable[[], tuple] | None = None, path: bool = False):
     """A config field with bounds (`min`/`max` inclusive, `gt` exclusive) and a doc line; `path`: the
     string is a file or folder path (relative in a file: to that file's folder, `resolve_paths`)."""
     meta = {"min": min, "max": max, "gt": gt, "length": length, "doc": doc, "choices": choices, "path": path}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     if isinstance(default, (list, dict)):
-        value = default
-        return dataclasses.field(default_factory=lambda: _copy(value), metadata=meta)
-    if dataclasses.is_dataclass(default):
-        value = default
-        return dataclasses.field(default_factory=lambda: dataclasses.replace(value), metadata=meta)
+        items = default
+        return dataclasses.field(default_factory=lambda: _copy(items), metadata=meta)
+    if dataclasses.is_dataclass(default) and not isinstance(default, type):
+        proto = default
+        return dataclasses.field(default_factory=lambda: dataclasses.replace(proto), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -296,8 +296,8 @@ def describe(cls, prefix: str = "") -> list[tuple[str, str, str, str]]:
         base = _strip_optional(tp) if _is_optional(tp) else tp
         if f.default is not dataclasses.MISSING:
             default = f.default
-        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            default = f.default_factory()  # type: ignore[misc]
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
         else:
             default = None
         if dataclasses.is_dataclass(base):
@@ -325,7 +325,7 @@ def resolve_paths(obj, base, prefix: str = "") -> list[tuple[str, str, str]]:
     import os
     from pathlib import Path
 
-    changed = []
+    changed: list[tuple[str, str, str]] = []
     if not dataclasses.is_dataclass(obj):
         return changed
     for f in dataclasses.fields(obj):
