@@ -281,7 +281,7 @@ def to_mapping(obj) -> Any:
 
 
 def describe(cls, prefix: str = "") -> list[tuple[str, str, str, str]]:
-    """(key, type, default, doc) rows for every setting: the README's config reference."""
+    """(key, type, default, doc) rows for every setting: the config reference (docs/config_reference.md)."""
     rows = []
     hints = _hints(cls)
     for f in dataclasses.fields(cls):

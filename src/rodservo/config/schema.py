@@ -170,7 +170,7 @@ class ExplorationConfig:
     step_s: float = setting(0.2, gt=0.0, max=5.0,
                             doc="each motion lasts this long at saturation speed along one axis [s] (0.2: the 2q "
                                 "motions take about 4 s; 0.3 took 5.3 s, too long against the shortest targets' "
-                                "3x bound counted from the start of work: README, No collection)")
+                                "3x bound counted from the start of work: docs/results/features.md)")
     settle_cycles: int = setting(2, min=0, max=100, doc="cycles waited after each motion before measuring")
 
 
@@ -291,7 +291,7 @@ class LoopConfig:
 
 @dataclass
 class Config:
-    """A whole rodservo configuration (see README, 'Configuration')."""
+    """A whole rodservo configuration (see docs/configuration.md)."""
 
     loop: LoopConfig = setting(default_factory=LoopConfig)
     robot: RobotConfig = setting(default_factory=RobotConfig)

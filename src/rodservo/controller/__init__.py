@@ -1,4 +1,4 @@
-"""The numerical core of the loop, in the order of the loop's diagram (README, "The loop"):
+"""The numerical core of the loop, in the order of the loop's diagram (docs/loop.md):
 
 * `perception` — camera frame → rod mask → SOM centerline c̄ (paper III-B, V-A);
 * `features` — s = f(c̄): the DAE (the paper's method) and PCA (its baseline) (III-A);

@@ -9,7 +9,7 @@ why and how many samples it needs when it fails.
 
 How many samples: `MIN_SAMPLES` is the smallest simulated collection (fast path, the lab's
 config) from which the default training gave a usable model, measured as validation error against
-sample count (README, "The lab's first day"). A random walk on the arms covers its workspace
+sample count (docs/first_day.md). A random walk on the arms covers its workspace
 the same way, at 10 samples a second.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 # measured: rodservo collect --config dual_ur5.yaml --driver sim --samples 20000, then
-# rodservo train --samples N (README "How many samples"): 2000 samples were refused (limit 54 px),
+# rodservo train --samples N (docs/first_day.md, "How many samples"): 2000 samples were refused (limit 54 px),
 # 3000 passed (20.9 px); 5000 passed at 28.6 px with one seed, 20.8 px with another: the margin
 MIN_SAMPLES = 3000
 RECOMMENDED_SAMPLES = 5000

@@ -37,7 +37,7 @@ from rodservo.sim.draw import Shadow, draw_disc_px, draw_overlays, draw_rod_px, 
 from rodservo.sim.webcam import renderer_for
 
 
-def render_px(width: int, height: int, style: SimCameraConfig, rod_px: np.ndarray, markers_px: np.ndarray,
+def render_px(width: int, height: int, style: SimCameraConfig, rod_px: np.ndarray, markers_px: np.ndarray | list,
               rng: np.random.Generator | None = None, occluders=None, shadows=None) -> np.ndarray:
     """Render a scene given in pixels: background, rod, marker discs, occluders, shadows, noise, blur."""
     row = np.tile(np.asarray(style.background, np.uint8), width).reshape(1, width, 3)
@@ -68,7 +68,8 @@ def render_scene(camera: PinholeCamera, style: SimCameraConfig, rod_points_xy, g
                                                   None if grippers is None else [grippers], rng=rng,
                                                   occluders=occluders, shadows=shadows)
     rod_px = camera.project(rod_points_xy)
-    markers_px = camera.project(marker_points_xy(grippers, style.marker_offset)) if grippers is not None else []
+    markers_px: np.ndarray | list = (camera.project(marker_points_xy(grippers, style.marker_offset))
+                                     if grippers is not None else [])
     return render_px(camera.width, camera.height, style, rod_px, markers_px, rng, occluders, shadows)
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -124,6 +124,7 @@ class SimCameraConfig:
             self.focal_px = round(f / self.height, 9)
 
     def validate(self) -> None:
+        assert self.focal_px is not None  # set in __post_init__
         if self.focal_length_px is not None and not _consistent(self.focal_px, self.focal_length_px, self.height):
             raise ConfigError(f"focal_px: {self.focal_px:g} disagrees with focal_length_px / height = "
                               f"{self.focal_length_px:g} / {self.height:g}; give one of them")
@@ -135,6 +136,7 @@ class SimCameraConfig:
     @property
     def focal_length(self) -> float:
         """The lens's focal length [px] (focal_px x height)."""
+        assert self.focal_px is not None  # set in __post_init__
         return float(self.focal_px) * float(self.height)
 
     def effects(self):
@@ -170,6 +172,7 @@ class PinholeCamera:
         self.cfg = cfg
         self.width = int(width)
         self.height = int(height)
+        assert cfg.focal_px is not None  # set in SimCameraConfig.__post_init__
         self.focal_px = float(cfg.focal_px)
         self.center = np.asarray(cfg.center, dtype=float)
         self.yaw = float(cfg.yaw)
@@ -331,7 +334,7 @@ PRESETS = {"ideal": IDEAL, "webcam": WEBCAM}
 def resolve_effects(style: SimCameraConfig) -> Effects:
     """The preset's effects with every non-null effect key of `style` put in."""
     base = PRESETS[style.preset]
-    given = {}
+    given: dict[str, Any] = {}
     for f in dataclasses.fields(Effects):
         v = getattr(style, f.name)
         if v is not None:

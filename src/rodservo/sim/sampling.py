@@ -45,8 +45,7 @@ def rod_at_pose(cfg: Config, goal: np.ndarray, world: SimWorld | None = None,
     world = world or SimWorld(cfg)
     start = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float) if start is None else start
     sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
-    points = None
-    for r in path_poses(start, np.asarray(goal, dtype=float), sat):
+    for r in path_poses(start, np.asarray(goal, dtype=float), sat):  # (at least 2 poses: start and goal)
         points = world.rod_points(r)
     return points
 
@@ -56,7 +55,7 @@ def random_walk_shapes(cfg: Config, n: int, rng: np.random.Generator, step_s: fl
     world = SimWorld(cfg)
     sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
     r = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
-    out = []
+    out: list = []
     while len(out) < n:
         goal = random_reachable_pose(cfg, rng, margin=0.0)
         for p in path_poses(r, goal, sat, step_s)[1:]:

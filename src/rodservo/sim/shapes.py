@@ -161,7 +161,7 @@ def sim_chunk(cfg: Config, index: int, n_samples: int, *, seed: int, source: str
                 reasons[why] = reasons.get(why, 0) + 1
                 if skipped > max(100, max_skip_fraction * n_samples):
                     raise InputError(f"collect: chunk {index}: {skipped} invalid centerlines "
-                                     f"(most common: {max(reasons, key=reasons.get)!r})")
+                                     f"(most common: {max(reasons, key=lambda k: reasons[k])!r})")
                 continue
             cs[k], ps[k], ts[k] = c, r, t_sim
             k += 1

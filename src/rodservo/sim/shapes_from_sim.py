@@ -23,7 +23,7 @@ The camera. What calibration would fix is randomised per sample instead (`Random
   (the rod's width, 5-12 px, moves where the SOM puts a tip by about this much), a smooth
   sideways wobble of amplitude ≤ `wobble_px`, and white noise N(0, σ) per coordinate with σ
   uniform in [0, `noise_px`] (the pipeline's mean error on rendered frames is 0.12-0.16 px, its
-  largest 0.5-1.3 px: README, *Segmentation*).
+  largest 0.5-1.3 px: docs/results/perception.md, *Segmentation*).
 
 The sample is the N-point centerline at equal arc length from the right gripper to the left,
 the layout of every centerline in the project (`rodservo.sim.camera.true_centerline_px`).

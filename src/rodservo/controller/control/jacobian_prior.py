@@ -163,6 +163,7 @@ class JacobianPrior:
         if not support.covered:
             return None, support
         # the encoder's derivative at the fitted shape, not at the observed one (see the module docstring)
+        assert local.jacobian is not None  # fitted with the shape
         J = self.chain(local.shape, local.jacobian, saturation)
         if not np.all(np.isfinite(J)):
             return None, dataclasses.replace(support, covered=False, score=0.0, reason="non-finite Jacobian")

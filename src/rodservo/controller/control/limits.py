@@ -175,7 +175,10 @@ class CommandLimiter:
     """Makes every command pass `command_verdict` (see module docstring)."""
 
     def __init__(self, cfg: Config | None = None, lookahead_s: float | None = None, *, limits: Limits | None = None):
-        self.limits = limits if limits is not None else Limits.from_config(cfg, lookahead_s)
+        if limits is None:
+            assert cfg is not None, "CommandLimiter: a config or limits"
+            limits = Limits.from_config(cfg, lookahead_s)
+        self.limits = limits
         L = self.limits
         self.n_arms = L.n_arms
         self.saturation = L.saturation

@@ -14,7 +14,7 @@ column of J) and the feature change y_k it made are compared with J_sim's predic
 
 J_sim is used where every motion has cos_k ≥ `min_cos` and ρ_k within [1/`max_ratio`, `max_ratio`].
 The thresholds (0.85 and 1.5), measured on the rig of ``bench/rig_differs.yaml`` (webcam frames, a
-camera the map was not told; README, *No collection*): through the fitted map the worst of the six
+camera the map was not told; docs/features.md, *No collection*): through the fitted map the worst of the six
 motions has cos 0.96 with 0.3 s motions and 0.90 with 0.2 s ones (the default: the feature noise
 grows as the motion shrinks, 1 − cos about ∝ 1/amplitude²), gains 0.76-1.27; through a map turned
 90° the worst motion has cos −0.42 and gains 0.21-0.35 (20 runs, 0.2 s motions), mirrored −0.61 and

@@ -424,7 +424,7 @@ def som_fit(pts: np.ndarray, n_points: int = 50, init: np.ndarray | None = None,
     if end_correction and n >= 3:
         inset = half_width if end_inset == "half_width" else 0.0
         inward = 2 if n >= 5 else 1
-        ends = []
+        ends: list[np.ndarray | None] = []
         for end, inw in ((0, inward), (n - 1, n - 1 - inward)):
             if hidden is not None and (hidden[end] or hidden[inw]):
                 ends.append(None)  # an occluded end stays where the previous chain had it
