@@ -72,6 +72,7 @@ SLOW_TESTS = {
     "test_segmentation.py::test_bench_segmentation_runs_and_prints_a_table",
     "test_segmentation.py::test_hard_frames_are_never_judged_valid_and_wrong",
     "test_viz_clutter.py::test_the_clutter_reaches_the_viewers_log_as_boxes_and_a_count",
+    "test_webcam.py::test_runs_on_the_real_clock",  # a real clock: frames as they fall due
 }
 
 

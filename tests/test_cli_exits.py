@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ur_fixtures import needs_ur_rtde, wait_until
+from ur_fixtures import free_loopback_hosts, needs_ur_rtde, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
@@ -62,8 +62,9 @@ def _stopped(pair) -> None:
 # --- connect-time failures ---------------------------------------------------------------------
 
 def test_wrong_robot_addresses_end_in_one_line_and_a_clean_clean_up(tmp_path):
-    p = _run(["run", "--config", str(CONFIG), "--camera", "sim", "--arm-host", "left=127.0.0.98", "--arm-host",
-              "right=127.0.0.99", "--no-status", "--max-seconds", "5", "--log-dir", str(tmp_path)], timeout=60)
+    left, right = free_loopback_hosts(2)  # no controller there at this moment, whatever else runs on the machine
+    p = _run(["run", "--config", str(CONFIG), "--camera", "sim", "--arm-host", f"left={left}", "--arm-host",
+              f"right={right}", "--no-status", "--max-seconds", "5", "--log-dir", str(tmp_path)], timeout=60)
     line = _one_line(p, 1, "cannot connect", "verify the IP")
     assert line.startswith("rodservo: stopped:")
     log = next(tmp_path.glob("*/run.jsonl"))
