@@ -79,7 +79,7 @@ class SimRobotDriver(RobotDriver):
         self.rng = rng or np.random.default_rng(0)
         self._pending: collections.deque = collections.deque()  # (t_apply, command)
         self._active = np.zeros(3 * len(self.arms))
-        self._t = None
+        self._t: float | None = None
         self.connected = False
         self.sent: list[tuple[float, np.ndarray]] = []
         self.keep_history = False

@@ -161,7 +161,8 @@ class ImagePipeline:
         s = int(c.marker_search_scale)
         h, w = image.shape[:2]
         min_area = max(1.0, c.validity.min_marker_area_px / (s * s))
-        pts, rads = [], []
+        found: list[tuple[float, float]] = []
+        rads: list[float] = []
         for (mu, mv), r in zip(prev, radii, strict=False):
             half = c.validity.max_jump_px + 2.0 * r + c.background_kernel_px + 2 * s
             u0, v0 = max(0, int(mu - half)) // s * s, max(0, int(mv - half)) // s * s
@@ -182,9 +183,9 @@ class ImagePipeline:
             a, (bu, bv), br = blobs[0]
             if not 0.5 <= (br * s) / max(r, 1e-9) <= 2.0:
                 return None
-            pts.append((bu * s + u0 + (s - 1) / 2.0, bv * s + v0 + (s - 1) / 2.0))
+            found.append((bu * s + u0 + (s - 1) / 2.0, bv * s + v0 + (s - 1) / 2.0))
             rads.append(br * s)
-        pts = np.array(pts, float)
+        pts = np.array(found, float)
         if np.hypot(*(pts[0] - pts[1])) < 2.0 * max(rads):  # (both windows found the same blob)
             return None
         return pts, np.array(rads, float)
@@ -291,7 +292,7 @@ class ImagePipeline:
         keep = np.zeros_like(mask)
         if corridor is not None and big.sum() >= 2:
             corridor = corridor()
-            along = []
+            along: list[int] = []
             for i in np.flatnonzero(big):
                 one = np.zeros_like(mask)
                 cv2.drawContours(one, contours, int(i), 255, -1)
@@ -301,8 +302,8 @@ class ImagePipeline:
                 if n_all and n_in >= 0.8 * n_all:
                     along.append(int(i))
             if len(along) >= 2:
-                for i in along:
-                    cv2.drawContours(keep, contours, i, 255, -1)
+                for k in along:
+                    cv2.drawContours(keep, contours, k, 255, -1)
                 return cv2.bitwise_and(mask, keep), int(big.sum()) - len(along) + 1
         cv2.drawContours(keep, contours, best, 255, -1)
         return cv2.bitwise_and(mask, keep), int(big.sum())
@@ -386,7 +387,8 @@ class ImagePipeline:
                     self.expected_length = result.length_px
                 if self.expected_half_width is None:
                     self.expected_half_width = result.half_width_px
-                if self.expected_end_marker is None and self.cfg.orient == "right_marker":
+                if (self.expected_end_marker is None and self.cfg.orient == "right_marker"
+                        and result.points is not None):  # (a valid result has its points)
                     self.expected_end_marker = self._end_marker(result.points, markers)
         else:
             self._note_invalid()
