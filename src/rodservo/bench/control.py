@@ -12,9 +12,9 @@ procedure (``--record-targets rig``, the default: the arms move to the target po
 rest through the camera and the perception, back home: `ShapeServo`'s recording) and the time
 "from the start of work" starts once the arms are back; ``--record-targets sim`` takes the
 elastica's exact shape instead (the tables measured before). Runs on a simulated clock (as fast
-as the CPU allows; the loop's compute time is measured on the wall clock). Reported per estimator: success rate, median time from the start of servoing until
-the shape is reached (T3 below `convergence.t3_px`, held), the ratio of that time to the
-shortest time the saturation allows for the target's pose change (max_i |Δr_i| / v_max,i),
+as the CPU allows; the loop's compute time is measured on the wall clock). Reported per
+estimator: success rate, median time from the start of servoing until the shape is reached
+(T3 below `convergence.t3_px`, held), the ratio of that time to the shortest time the saturation allows for the target's pose change (max_i |Δr_i| / v_max,i),
 final T3, the loop's compute time per cycle, what the servo needed (cycles held, the drivers'
 refusals, J₀'s source and the simulator's J₀ confirmed or refused → explored) and, on MuJoCo,
 the engine's cost per step and real-time factor.
@@ -42,7 +42,8 @@ def add_arguments(p):
                         "of work on the target (exploration included)")
     p.add_argument("--sim-prior-map", choices=["none", "turned90", "mirrored"], default="none",
                    help="a model made in simulation: J_0 from the simulator through the map fitted to the first frame "
-                        "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse it "
+                        "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse "
+                        "it "
                         "and explore)")
     p.add_argument("--record-targets", choices=["rig", "sim"], default="rig",
                    help="the target shapes recorded through the configured driver and camera (rig: the paper's "
@@ -172,7 +173,8 @@ def run(args) -> int:
                   f"{'work' if args.success_from == 'work' else 'servoing'}); model {cfg.features.model or 'packaged'}"
                   f"{' (from simulation)' if features.meta.get('source') == 'simulation' else ''}, J0 "
                   f"{j0_how}"
-                  f"{f' (map {args.sim_prior_map})' if sim_prior is not None and args.sim_prior_map != 'none' else ''}; "
+                  f"{f' (map {args.sim_prior_map})' if sim_prior is not None and args.sim_prior_map != 'none' else ''}"
+                  f"; "
                   f"robot {cfg.robot.driver}, camera {cfg.camera.driver}"
                   f"{' ' + cfg.camera.sim.preset if cfg.camera.driver == 'sim' else ''}, targets recorded "
                   f"{'through the rig' if args.record_targets == 'rig' else 'from the elastica'}")
@@ -180,7 +182,7 @@ def run(args) -> int:
     t_wall = time.perf_counter()
     for kind in kinds:
         rows = []
-        for i, (target, bound) in enumerate(zip(targets, bounds)):
+        for target, bound in zip(targets, bounds, strict=False):
             r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior, sim_prior=sim_prior)
             check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
             r["bound_s"] = bound

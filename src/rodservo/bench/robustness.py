@@ -11,8 +11,9 @@ V-D procedure, `rodservo.bench.control.run_one`: the arms move to the target pos
 averaged, back home), so a constant perception bias cancels as it would on the real rig. The
 cells of the group "physics" hold a MuJoCo rod (`robot.driver: mujoco`, the `mujoco` extra):
 friction μ 0.1-0.8 on the soft cable, the stiffness from the stiff rod to the rubber hose, and
-plasticity (a yield strain: MuJoCo 4), with the packaged model (made of the elastica's shapes). Reported per cell (the `bench control` criterion: T3 ≤ 1.5 px held 0.5 s
-within 3× the saturation bound): success per estimator, the median time ÷ bound, the median
+plasticity (a yield strain: MuJoCo 4), with the packaged model (made of the elastica's shapes).
+Reported per cell (the `bench control` criterion: T3 ≤ 1.5 px held 0.5 s within 3× the
+saturation bound): success per estimator, the median time ÷ bound, the median
 final T3 (the loop's, and the true one: the simulator's centerline against the true target),
 the perception validity rate (new frames with a valid, confident centerline), how many of those
 valid centerlines lie more than 3 px (mean) from the simulator's true one (confidently wrong:
@@ -117,7 +118,8 @@ def add_arguments(p):
                                                "plasticity) need the mujoco extra")
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: the CPU count)")
     p.add_argument("--ratio-limit", type=float, default=3.0, help="success needs time ≤ this × the saturation bound")
-    p.add_argument("--out", metavar="DIR", default="bench_out/robustness", type=output_folder, help="heat map and JSON go here")
+    p.add_argument("--out", metavar="DIR", default="bench_out/robustness", type=output_folder, help="heat map and JSON "
+                                                                                                    "go here")
     p.add_argument("--from-sim", action="store_true",
                    help="every cell with a DAE made in simulation for the rod measured in that cell's first frame "
                         "(rodservo train --from-sim: its length and placement from the frame, rod.length from the "
@@ -350,7 +352,8 @@ def run(args) -> int:
     console = Console(width=200)
     console.print(f"[bold]bench robustness[/]: {len(cells)} cells × {args.targets} targets (seed {args.seed}) × "
                   f"{', '.join(kinds)}, rendered images + SOM + features {base.features.kind} p={features.p} "
-                  f"({'made in simulation for the rod in each cell' if args.from_sim else 'trained on the ideal rig'}), "
+                  f"({'made in simulation for the rod in each cell' if args.from_sim else 'trained on the ideal rig'})"
+                  ", "
                   f"{workers} processes")
     t0 = time.perf_counter()
     if workers == 1:
@@ -365,7 +368,8 @@ def run(args) -> int:
     groups = {label: group for group, label, _ in cells}
     t = Table(title="robustness (success = T3 ≤ 1.5 px held 0.5 s within 3× the saturation bound)")
     for col in ("cell", *[f"{k} success" for k in kinds], *[f"{k} med ratio" for k in kinds],
-                *[f"{k} med T3 / true [px]" for k in kinds], "validity", "valid > 3 px", "valid max err [px]", "centerline p99 [ms]", "misses"):
+                *[f"{k} med T3 / true [px]" for k in kinds], "validity", "valid > 3 px", "valid max err [px]",
+                "centerline p99 [ms]", "misses"):
         t.add_column(col, justify="right" if col != "misses" else "left")
 
     def f(x, fmt="{:.2f}"):

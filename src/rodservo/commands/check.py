@@ -73,7 +73,7 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
         time.sleep(0.2)
         s2 = robot.read()
         poses = []
-        for arm, a1, a2 in zip(rc.arms, s1.arms, s2.arms):
+        for arm, a1, a2 in zip(rc.arms, s1.arms, s2.arms, strict=False):
             label = f"arm '{arm.name}'"
             if not (a2.connected and a2.healthy):
                 rep.add("FAIL", f"{label} state", a2.reason or "unhealthy")
@@ -105,7 +105,7 @@ def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:
         from rodservo.drivers.registry import robot_simulated
 
         if camera_driver_class(kind).needs_pose_source and robot_simulated(cfg):  # the simulator's own rod (MuJoCo)
-            from rodservo.commands.snapshot import open_camera
+            from rodservo.drivers.camera import open_camera
 
             cam = open_camera(cfg, clock)
         else:

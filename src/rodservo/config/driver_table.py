@@ -24,6 +24,7 @@ why); a plug-in that cannot be imported is one line naming the package, when it 
 from __future__ import annotations
 
 import importlib
+from typing import Any
 
 from rodservo.errors import ConfigError
 
@@ -81,7 +82,7 @@ def find_plugins(force: bool = False) -> None:
             PLUGINS[(kind, ep.name)] = origin
 
 
-def _load(spec, kind: str = "", name: str = "") -> type:
+def _load(spec, kind: str = "", name: str = "") -> Any:  # a driver class (its class attributes are read)
     if not isinstance(spec, str):
         return spec
     if spec not in _loaded:
@@ -117,7 +118,7 @@ def camera_driver_names() -> tuple[str, ...]:
     return tuple(CAMERA_DRIVERS)
 
 
-def robot_driver_class(name: str) -> type:
+def robot_driver_class(name: str) -> Any:  # a RobotDriver subclass, loaded by name (rodservo.drivers.base)
     find_plugins()
     if name not in ROBOT_DRIVERS:
         raise ConfigError(f"robot.driver: {name!r} is not allowed; expected one of "
@@ -125,7 +126,7 @@ def robot_driver_class(name: str) -> type:
     return _load(ROBOT_DRIVERS[name], "robot", name)
 
 
-def camera_driver_class(name: str) -> type:
+def camera_driver_class(name: str) -> Any:  # a Camera subclass, loaded by name (rodservo.drivers.base)
     find_plugins()
     if name not in CAMERA_DRIVERS:
         raise ConfigError(f"camera.driver: {name!r} is not allowed; expected one of "

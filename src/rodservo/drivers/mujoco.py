@@ -173,7 +173,7 @@ class MujocoRobotDriver(RobotDriver):
         self._active = np.zeros(3 * len(self.arms))
         self._t: float | None = None
         self._read_pose: np.ndarray | None = None
-        self.rod: MujocoRod | None = None
+        self._rod: MujocoRod | None = None
         self.samples = SampledScene(3 * len(self.arms), self.material.segments + 1)
         self.scene = MujocoScene(self)
         self.connected = False
@@ -185,6 +185,14 @@ class MujocoRobotDriver(RobotDriver):
         self.sent: list[tuple[float, np.ndarray]] = []
 
     # -- the rod ---------------------------------------------------------------------------
+    @property
+    def rod(self) -> MujocoRod:
+        """The MuJoCo rod (laid at the start poses on first use)."""
+        if self._rod is None:
+            self._build()
+        assert self._rod is not None
+        return self._rod
+
     def _poses(self) -> np.ndarray:
         return np.concatenate([a.pose for a in self.arms])
 
@@ -194,11 +202,11 @@ class MujocoRobotDriver(RobotDriver):
         r = self._poses()
         grippers = self.world.marker_grippers(r)
         mc = self.mc
-        self.rod = MujocoRod(self.material, self.world.rod_points(r), grippers, table_size=tuple(mc.table_size),
+        self._rod = MujocoRod(self.material, self.world.rod_points(r), grippers, table_size=tuple(mc.table_size),
                              table_center=tuple(mc.table_center), lift_tolerance_m=mc.lift_tolerance_m,
                              slip_tolerance_m=mc.slip_tolerance_m, slip_tolerance_rad=mc.slip_tolerance_rad,
                              settle_s=mc.settle_s)
-        fault = self.rod.fault()
+        fault = self._rod.fault()
         if fault:
             raise ConfigError(f"robot.mujoco: the rod cannot lie at the start poses ({fault}); check the preset, "
                               f"timestep and the arms' start_pose")
@@ -218,7 +226,7 @@ class MujocoRobotDriver(RobotDriver):
 
     def _advance(self, t: float) -> None:
         """The arms and the rod up to clock time `t`, one engine step at a time (module docstring)."""
-        if self.rod is None:
+        if self._rod is None:
             self._build()
         if self._t is None:
             self._t = t
@@ -264,7 +272,7 @@ class MujocoRobotDriver(RobotDriver):
     def engine_stats(self) -> dict:
         """The engine's cost: steps, wall seconds, µs per step, per 30 Hz-cycle equivalent, real-time factor."""
         per = self.step_wall_s / self.steps if self.steps else math.nan
-        return {"mujoco": self.rod.version if self.rod is not None else None, "steps": self.steps,
+        return {"mujoco": self._rod.version if self._rod is not None else None, "steps": self.steps,
                 "step_us": 1e6 * per, "cycle_ms": 1e3 * per * (1.0 / self.cfg.loop.rate_hz) / self.material.timestep,
                 "real_time_factor": self.real_time_factor(), "max_lag_s": self.max_lag_s,
                 "segments": self.material.segments, "timestep": self.material.timestep,
@@ -277,7 +285,7 @@ class MujocoRobotDriver(RobotDriver):
 
     # -- RobotDriver ------------------------------------------------------------------------
     def connect(self) -> None:
-        if self.rod is None:
+        if self._rod is None:
             self._build()
         self.connected = True
         if self._t is None:

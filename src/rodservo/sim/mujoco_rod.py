@@ -153,7 +153,7 @@ def rod_xml(mat: RodMaterial, table_size: tuple[float, float], table_center: tup
     def joints(i: int, f: float = 1.0) -> str:
         """The three hinges of joint i; `f`: the stiffness factor (2 at a clamp: a half-length element)."""
         b, t = f * kb, f * kt
-        yf = f' springyield="{mat.yield_angle / f:.9g}"' if yb else ""
+        yf = f' springyield="{mat.yield_angle / f:.9g}"' if yb and mat.yield_angle is not None else ""
         return (f'<joint name="bz{i}" type="hinge" axis="0 0 1" stiffness="{b:.9g}" damping="{b * mat.damping_s:.9g}" '
                 f'armature="{f * arm_b:.9g}"{yf}/>'
                 f'<joint name="by{i}" type="hinge" axis="0 1 0" stiffness="{b:.9g}" damping="{b * mat.damping_s:.9g}" '
@@ -208,8 +208,8 @@ class MujocoRod:
 
             raise ConfigError(f"robot.mujoco.yield_strain: plasticity needs MuJoCo 4 (springyield); this is MuJoCo "
                               f"{self.version}; set it null for an elastic rod")
-        self.table_size = tuple(float(v) for v in table_size)
-        self.table_center = tuple(float(v) for v in table_center)
+        self.table_size = (float(table_size[0]), float(table_size[1]))
+        self.table_center = (float(table_center[0]), float(table_center[1]))
         self.lift_tolerance_m = float(lift_tolerance_m)
         self.slip_tolerance_m = float(slip_tolerance_m)
         self.slip_tolerance_rad = float(slip_tolerance_rad)

@@ -94,7 +94,10 @@ class ElasticaScene:
 
     def poses_at(self, t: float) -> np.ndarray:
         with self.lock:
-            return self.history.at(t)
+            pose = self.history.at(t)
+        if pose is None:
+            raise LookupError("the scene has no poses recorded yet")
+        return pose
 
     def grippers_at(self, t: float) -> np.ndarray:
         return np.asarray(self.world.marker_grippers(self.poses_at(t)), dtype=float)
