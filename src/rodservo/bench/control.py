@@ -14,7 +14,8 @@ rest through the camera and the perception, back home: `ShapeServo`'s recording)
 elastica's exact shape instead (the tables measured before). Runs on a simulated clock (as fast
 as the CPU allows; the loop's compute time is measured on the wall clock). Reported per
 estimator: success rate, median time from the start of servoing until the shape is reached
-(T3 below `convergence.t3_px`, held), the ratio of that time to the shortest time the saturation allows for the target's pose change (max_i |Δr_i| / v_max,i),
+(T3 below `convergence.t3_px`, held), the ratio of that time to the shortest time the
+saturation allows for the target's pose change (max_i |Δr_i| / v_max,i),
 final T3, the loop's compute time per cycle, what the servo needed (cycles held, the drivers'
 refusals, J₀'s source and the simulator's J₀ confirmed or refused → explored) and, on MuJoCo,
 the engine's cost per step and real-time factor.
