@@ -46,6 +46,7 @@ nav:
       - Perception: perception.md
       - Learned features: features.md
       - Robots: robots.md
+      - A physical rod (MuJoCo): mujoco.md
       - Hardware: hardware.md
       - Live view: viewer.md
   - Safety:
