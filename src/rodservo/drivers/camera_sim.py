@@ -1,9 +1,10 @@
 """The simulated camera (camera driver `sim`): renders the simulated rod between the grippers.
 
-`SimCamera` renders the rod between the grippers' poses (from a pose source: the simulated
-arms' true poses, or for hardware-in-the-loop runs the poses measured by another driver)
-through the simulated pinhole camera (`rodservo.sim.camera`), and returns the true
-centerline with each frame.
+`SimCamera` draws a scene (`rodservo.sim.scene.RodScene`: the rod's points and the grippers'
+poses at a time) through the simulated pinhole camera (`rodservo.sim.camera`), and returns the
+true centerline with each frame: the robot driver's own scene where it has one (MuJoCo's rod),
+else the elastica between the grippers' poses from a pose source (the simulated arms' true
+poses, or for hardware-in-the-loop runs the poses measured by another driver).
 
 It runs on its own clock, as a USB webcam does. Frame k is exposed over
 [t_k, t_k + exposure] with t_k = t_0 + k / f, f = ``camera.fps`` × (1 + clock_error_ppm·1e-6),
@@ -22,12 +23,13 @@ camera:
 * ``Frame.meta``: ``pose`` (the stacked gripper poses at the capture time), ``exposure``
   (start, end), ``delivered`` (the delivery time).
 
-The pose source only says where the grippers are *now*, so every pose it gives (at each read,
-and at `connect`) is kept with its clock time for a short while, and a frame is rendered at the
-poses interpolated (linearly) at its capture time; with motion blur at instants spread over
-its exposure (the rod solved at the exposure's start, middle and end, its points interpolated
-between them). The pose source is asked on the loop's thread only (in `read_latest` and
-`connect`), so a simulated robot is never advanced from two threads.
+The scene is recorded at each read and at `connect` (`scene.record(now)`: the elastica's keeps
+the poses with their clock times for a short while; a simulator with a state of its own has
+stepped to now), and a frame is rendered from the scene at its capture time (the poses
+interpolated, the rod there); with motion blur at instants spread over its exposure (the rod at
+the exposure's start, middle and end, its points interpolated between them). The scene is
+recorded on the loop's thread only (in `read_latest` and `connect`), so a simulated robot is
+never advanced from two threads.
 
 Where frames are rendered depends on the clock:
 
