@@ -243,3 +243,33 @@ def test_run_on_the_mujoco_rod_converges_on_a_simulated_clock(tmp_path):
                  "--set", "perception.source=truth", "--set", "camera.sim.preset=ideal", "--set", "target.mode=pose",
                  "--set", "target.pose=[0.36, 0.012, 0.08, 0.34, -0.01, -0.06]"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_the_first_frames_of_a_mujoco_rig_show_the_mujoco_rod():
+    """`train --from-sim` and `snapshot` measure the rod in the configured camera's first frames: on the
+    mujoco driver those show its rod (the driver's scene), not the elastica at the start poses."""
+    from rodservo.drivers.camera import open_camera
+    from rodservo.drivers.mujoco import MujocoScene
+
+    cfg = mujoco_cfg(preset="soft_cable")
+    cam = open_camera(cfg, SimClock())
+    assert isinstance(cam.scene, MujocoScene)
+
+
+@pytest.mark.slow
+def test_the_first_day_on_the_mujoco_rod(tmp_path):
+    """collect (through the loop, on a simulated clock), train (PCA: seconds), then run with that model
+    and its prior, all on the soft cable at μ 0.8, as on the `sim` driver."""
+    rig = ["--driver", "mujoco", "--set", "robot.mujoco.preset=soft_cable", "--set", "robot.mujoco.friction=0.8",
+           "--set", "loop.nice=0"]
+    proc = _cli(["collect", *rig, "--samples", "300", "--out", "data", "--no-progress"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    proc = _cli(["train", "--data", "data", "--features", "pca", "--out", "m.pt", "--no-progress", *rig], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    proc = _cli(["run", *rig, "--sim-time", "--quiet", "--max-seconds", "60", "--set", "features.model=m.pt",
+                 "--set", "perception.source=truth", "--set", "camera.sim.preset=ideal", "--set", "target.mode=pose",
+                 "--set", "target.pose=[0.36, 0.012, 0.08, 0.34, -0.01, -0.06]", "--summary-json", "s.json"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    import json
+
+    assert json.loads((tmp_path / "s.json").read_text())["j0"] == "prior"
