@@ -49,6 +49,7 @@ def add_arguments(p):
     p.add_argument("--record-targets", choices=["rig", "sim"], default="rig",
                    help="the target shapes recorded through the configured driver and camera (rig: the paper's "
                         "procedure, the default) or the elastica's exact shapes (sim: as measured before)")
+    p.add_argument("--progress", action="store_true", help="one line per run as it ends")
     p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
 
 
@@ -194,6 +195,12 @@ def run(args) -> int:
             counted = r["work_ratio"] if args.success_from == "work" else r["ratio"]
             r["success"] = r["outcome"] == "converged" and counted is not None and counted <= args.ratio_limit
             rows.append(r)
+            if args.progress:  # one line per run as it ends (a long bench on MuJoCo: minutes per run on a busy CPU)
+                def g(x):
+                    return "-" if x is None else f"{x:.2f}"
+                console.print(f"  {kind} #{i}: {r['outcome']}, work ratio {g(r['work_ratio'])}, ratio {g(r['ratio'])}, "
+                              f"T3 {g(r['final_t3_px'])} px, J0 {r['j0'] or '-'}, held {r['holds']} cycles, "
+                              f"refusals {r['refusals']}{'' if r['success'] else ' (miss: ' + str(r['reason']) + ')'}")
         results[kind] = rows
     table = Table(title="Table II (simulation, dual arm, 30 Hz)")
     for col in ("estimator", "success", "converged", "J0", "median reach [s]", "median ratio", "max ratio",
