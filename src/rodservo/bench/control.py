@@ -184,7 +184,7 @@ def run(args) -> int:
     t_wall = time.perf_counter()
     for kind in kinds:
         rows = []
-        for target, bound in zip(targets, bounds, strict=False):
+        for i, (target, bound) in enumerate(zip(targets, bounds, strict=False)):
             r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior, sim_prior=sim_prior)
             check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
             r["bound_s"] = bound
