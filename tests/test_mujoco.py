@@ -146,7 +146,8 @@ def test_a_rod_that_cannot_lie_on_the_table_is_refused_at_the_start():
         MujocoRobotDriver(cfg, SimClock()).connect()
 
 
-def test_a_non_finite_simulation_is_an_arm_fault():
+def test_a_non_finite_simulation_is_an_arm_fault(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the current folder
     cfg = mujoco_cfg()
     clock = SimClock()
     d = MujocoRobotDriver(cfg, clock)

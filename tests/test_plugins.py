@@ -22,9 +22,13 @@ FAST = ["--set", "perception.source=truth", "--set", "camera.sim.preset=ideal", 
 def plugin_path(tmp_path_factory) -> Path:
     """The example installed (pip, no dependencies: rodservo is the one under test) into a folder of
     its own, put on the path of the processes the tests start."""
+    import shutil
+
     target = tmp_path_factory.mktemp("plugins")
+    source = tmp_path_factory.mktemp("source") / EXAMPLE.name  # built from a copy: no build/ left in the repository
+    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
     proc = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-                           "--target", str(target), str(EXAMPLE)], capture_output=True, text=True, timeout=300)
+                           "--target", str(target), str(source)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (target / "rodservo_plugin_example").is_dir()
     return target

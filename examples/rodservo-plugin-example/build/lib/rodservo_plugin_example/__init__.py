@@ -1,1 +1,0 @@
-"""A worked example of a rodservo plug-in (README.md): a robot driver and a camera."""
