@@ -265,7 +265,8 @@ def test_the_first_day_on_the_mujoco_rod(tmp_path):
            "--set", "loop.nice=0"]
     proc = _cli(["collect", *rig, "--samples", "300", "--out", "data", "--no-progress"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = _cli(["train", "--data", "data", "--features", "pca", "--out", "m.pt", "--no-progress", *rig], tmp_path)
+    proc = _cli(["train", "--data", "data", "--features", "pca", "--out", "m.pt", "--no-progress",
+                 "--set", "robot.driver=mujoco", *rig[2:]], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     proc = _cli(["run", *rig, "--sim-time", "--quiet", "--max-seconds", "60", "--set", "features.model=m.pt",
                  "--set", "perception.source=truth", "--set", "camera.sim.preset=ideal", "--set", "target.mode=pose",
