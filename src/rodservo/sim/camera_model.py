@@ -167,6 +167,8 @@ class PinholeCamera:
     similarity u = u0 + focal_px (R_yaw p)_x, v = v0 − focal_px (R_yaw p)_y, computed in that
     form so the ideal images stay bit for bit the same."""
 
+    _webcam_renderer: tuple[str, Any] | None = None  # (style's repr, renderer), cached by rodservo.sim.webcam
+
     def __init__(self, cfg: SimCameraConfig | None = None, width: int = 640, height: int = 480):
         cfg = cfg or SimCameraConfig()
         self.cfg = cfg

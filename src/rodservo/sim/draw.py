@@ -153,7 +153,7 @@ def rod_fill_levels_px(width: int, height: int, rods_px, width_px: float):
     bw, bh = box[2] - box[0], box[3] - box[1]
     o = np.array(box[:2], float) - 0.5 + 0.5 / k  # pixel centres at integers: sub-pixel centres at (i + 0.5) / k - 0.5
     layer = np.zeros((bh * k, bw * k), np.uint8)
-    cov = None
+    cov: np.ndarray | None = None
     for p in rods:
         if cov is not None:
             layer[:] = 0
@@ -235,7 +235,7 @@ def apply_shadows(img: np.ndarray, shadows) -> np.ndarray:
     height, width = img.shape[:2]
     gain = np.ones((height, width), np.float32)
     for sh in shadows:
-        layer = np.zeros((height, width), np.float32)
+        layer: np.ndarray = np.zeros((height, width), np.float32)
         cv2.fillPoly(layer, [_fix(sh.polygon_px)], 1.0, cv2.LINE_AA, _SHIFT)
         if sh.blur_px > 0:
             layer = cv2.GaussianBlur(layer, (0, 0), sh.blur_px)

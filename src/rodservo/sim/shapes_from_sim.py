@@ -134,7 +134,8 @@ def walk_shapes(cfg: Config, n: int, rng: np.random.Generator, step_s: float = 0
     limiter = CommandLimiter(cfg)
     sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
     r = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
-    poses, shapes = [], []
+    poses: list[np.ndarray] = []
+    shapes: list[np.ndarray] = []
     failures = 0
     while len(shapes) < n:
         goal = random_reachable_pose(cfg, rng, margin=0.0)
@@ -173,12 +174,14 @@ def view_centerlines(shapes: np.ndarray, view: NominalView, n_points: int, rng: 
         if rand is None:
             scale, yaw, off = view.px_per_m, view.yaw, np.zeros(2)
         else:
+            assert rng is not None  # (a random camera needs its generator)
             scale = view.px_per_m * (1.0 + rng.uniform(-rand.scale_band, rand.scale_band))
             yaw = view.yaw + np.deg2rad(rng.uniform(-rand.rotation_deg, rand.rotation_deg))
             off = rng.uniform(-rand.offset_px, rand.offset_px, size=2)
         c, s = np.cos(yaw), np.sin(yaw)
         uv = np.stack([c * p[:, 0] + s * p[:, 1], -(-s * p[:, 0] + c * p[:, 1])], axis=1) * scale + off
         if rand is not None:
+            assert rng is not None
             uv = _lens(uv, rng, rand)
             out[i] = _pipeline_error(resample_polyline(uv, 4 * n_points), n_points, rng, rand)
         else:
@@ -224,8 +227,8 @@ def _pipeline_error(dense: np.ndarray, n_points: int, rng: np.random.Generator, 
     normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
     x = np.linspace(0.0, 1.0, n_points)
-    wobble = sum(rng.uniform(-rand.wobble_px, rand.wobble_px) * np.sin(np.pi * k * x + rng.uniform(0, np.pi))
-                 for k in (2, 3)) / 2.0
+    wobble = np.asarray(sum(rng.uniform(-rand.wobble_px, rand.wobble_px) * np.sin(np.pi * k * x + rng.uniform(0, np.pi))
+                            for k in (2, 3)) / 2.0)
     pts = pts + wobble[:, None] * normal
     return pts + rng.normal(0.0, rng.uniform(0.0, rand.noise_px), size=pts.shape)
 

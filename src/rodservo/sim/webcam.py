@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -112,7 +113,7 @@ def table_image(width: int, height: int, color, texture: float, scale_px: float,
     img = np.repeat(row, height, axis=0)
     if texture <= 0:
         return img
-    n = np.random.default_rng([int(seed), 7]).standard_normal((height, width)).astype(np.float32)
+    n: np.ndarray = np.random.default_rng([int(seed), 7]).standard_normal((height, width)).astype(np.float32)
     if scale_px > 0:
         n = cv2.GaussianBlur(n, (0, 0), scale_px)
     n /= max(float(n.std()), 1e-6)
@@ -182,7 +183,10 @@ def mjpg_roundtrip(img: np.ndarray, quality: int) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", img, params)
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 BGR image
         raise RuntimeError("cv2.imencode failed")
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if out is None:  # pragma: no cover - it decodes what it encoded
+        raise RuntimeError("cv2.imdecode failed")
+    return out
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -210,13 +214,14 @@ def _outline(xr, yr, step: float) -> np.ndarray:
     return np.concatenate(pts)
 
 
-_PARTS = {"arm": (_outline(*ARM[:2], 0.01), ARM[2]),
+_PARTS: dict[str, Any] = {"arm": (_outline(*ARM[:2], 0.01), ARM[2]),
           "housing": (_outline(*HOUSING[:2], 0.01), HOUSING[2]),
           "fingers": [(_outline(xr, yr, 0.005), z) for xr, yr, z in FINGERS]}
 
 
-_ALL = np.concatenate([_PARTS["arm"][0], _PARTS["housing"][0]] + [o for o, _ in _PARTS["fingers"]])
-_CUTS = np.cumsum([len(_PARTS["arm"][0]), len(_PARTS["housing"][0])] + [len(o) for o, _ in _PARTS["fingers"]])[:-1]
+_ALL: np.ndarray = np.concatenate([_PARTS["arm"][0], _PARTS["housing"][0]] + [o for o, _ in _PARTS["fingers"]])
+_CUTS: np.ndarray = np.cumsum([len(_PARTS["arm"][0]), len(_PARTS["housing"][0])]
+                              + [len(o) for o, _ in _PARTS["fingers"]])[:-1]
 _PER_GRIPPER = 2 + len(FINGERS)  # outlines drawn per gripper: arm, housing, fingers
 
 
@@ -274,7 +279,7 @@ class WebcamRenderer:
         self.noise = NoiseBank(h * w * 3, style.seed) if self.noisy else None
         az, el = self.fx.light_direction
         self.shadow_shift = -np.array([np.cos(az), np.sin(az)]) / np.tan(max(el, 0.05))  # per metre of height
-        self._light_img = None
+        self._light_img: float | None = None
         self._backgrounds: list[np.ndarray] | None = None
         self._gain_tiles: np.ndarray | None = None  # `gain` as (rows, columns) of MCUs, each (8, 16, 3)
 
@@ -425,7 +430,8 @@ class WebcamRenderer:
         if drawn is None:
             return
         levels, box = drawn
-        nz = cv2.findNonZero(levels if levels.dtype == np.uint8 else cv2.compare(levels, 0.0, cv2.CMP_GT))
+        above = cv2.compare(levels, 0.0, cv2.CMP_GT) if levels.dtype != np.uint8 else None  # type: ignore[call-overload]
+        nz = cv2.findNonZero(levels if above is None else above)
         if nz is None:
             return
         bw = box[2] - box[0]
@@ -483,6 +489,7 @@ class WebcamRenderer:
             if ae != 1.0:
                 cv2.addWeighted(f, ae, f, 0.0, 0.0, dst=f)
         if self.noisy:
+            assert self.noise is not None  # made with `noisy`
             add_sensor_noise(f, fx.read_noise, fx.shot_noise, style.noise_std, self.noise.window(rng, f.size))
         cv2.max(f, 0.0, dst=f)
         return cv2.convertScaleAbs(f)  # rounds, saturates at 255
