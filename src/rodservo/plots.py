@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -139,6 +140,7 @@ def plot_centerline_progress(path, centerlines: Sequence[np.ndarray], times: Seq
     fig, ax = plt.subplots(figsize=(8, 6))
     n = len(centerlines)
     cmap = plt.get_cmap("viridis")
+    style: dict[str, Any]
     for i, (c, tt) in enumerate(zip(centerlines, times, strict=False)):
         c = np.asarray(c, dtype=float)
         if i == 0:

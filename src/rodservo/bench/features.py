@@ -54,7 +54,7 @@ def _parse_ps(text: str) -> list[int]:
     from rodservo.errors import InputError
 
     try:
-        out = []
+        out: list = []
         for part in text.split(","):
             if "-" in part:
                 a, b = part.split("-")
@@ -92,7 +92,7 @@ def time_torch_encoder(fm, frames: np.ndarray, n: int) -> tuple[float, float]:
     """The same encoder as a torch module (folded layers), inference_mode, 1 thread."""
     import torch
 
-    layers = []
+    layers: list = []
     for i, (w, b) in enumerate(fm.enc):
         lin = torch.nn.Linear(w.shape[0], w.shape[1])
         with torch.no_grad():

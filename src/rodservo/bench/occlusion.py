@@ -126,7 +126,7 @@ def _row(errs, confs, valid, times, min_conf) -> dict:
 def run(args) -> int:
     cfg = PerceptionConfig(source="image")
     min_conf = cfg.min_confidence
-    groups = {}  # (phase, level) → lists
+    groups: dict = {}  # (phase, level) → lists
     examples = []
     cold_reasons: dict[str, int] = {}
     fi = 0
@@ -155,6 +155,7 @@ def run(args) -> int:
                             g["times"].append(res.timings.get("total", np.nan))
                             g["confs"].append(res.confidence if res.valid else 0.0)
                             if res.valid:
+                                assert res.points is not None  # a valid result has its points
                                 g["errs"].append(errors(res.points, rod, truth))
                             elif len(examples) < 8:
                                 examples.append(f"{phase} {level:.0%} {shape}/{place}/{kind}: {res.reason}")
@@ -166,6 +167,7 @@ def run(args) -> int:
                         g["times"].append(time.perf_counter() - t0)
                         g["confs"].append(rc.confidence if rc.valid else 0.0)
                         if rc.valid:
+                            assert rc.points is not None  # a valid result has its points
                             g["errs"].append(errors(rc.points, rod, truth))
                         elif level > 0:
                             key = ("end off its marker distance" if "marker (max" in rc.reason else

@@ -167,8 +167,8 @@ class FakeRobotDriver(RobotDriver):
         self._sent_at: dict[int, float] = {}  # seq → host time sent (oldest unacknowledged)
         self._last_ts = [(-1.0, 0.0)] * len(self.controllers)  # (controller time, host time it changed)
         self._scheduled: list[tuple[float, str, str]] = []  # (run time, arm, fault)
-        self._t0 = None
-        self._t0_host = None
+        self._t0: float | None = None
+        self._t0_host: float | None = None
         self.connected = False
         self.commands_sent: list[tuple[float, np.ndarray]] = []
         self.stop_calls: list[float] = []  # clock times of each stop() call
