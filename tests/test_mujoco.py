@@ -268,9 +268,12 @@ def test_the_first_day_on_the_mujoco_rod(tmp_path):
     proc = _cli(["train", "--data", "data", "--features", "pca", "--out", "m.pt", "--no-progress",
                  "--set", "robot.driver=mujoco", *rig[2:]], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    # a target among the collected shapes (300 samples cover 30 s of the walk: a pose outside them is, rightly,
+    # "never seen" and held)
+    pose = np.load(tmp_path / "data" / "chunk_00000.npz")["poses"][150]
     proc = _cli(["run", *rig, "--sim-time", "--quiet", "--max-seconds", "60", "--set", "features.model=m.pt",
                  "--set", "perception.source=truth", "--set", "camera.sim.preset=ideal", "--set", "target.mode=pose",
-                 "--set", "target.pose=[0.36, 0.012, 0.08, 0.34, -0.01, -0.06]", "--summary-json", "s.json"], tmp_path)
+                 "--set", f"target.pose=[{', '.join(f'{v:.5f}' for v in pose)}]", "--summary-json", "s.json"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     import json
 
