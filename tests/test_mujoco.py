@@ -260,9 +260,11 @@ def test_the_first_frames_of_a_mujoco_rig_show_the_mujoco_rod():
 @pytest.mark.slow
 def test_the_first_day_on_the_mujoco_rod(tmp_path):
     """collect (through the loop, on a simulated clock), train (PCA: seconds), then run with that model
-    and its prior, all on the soft cable at μ 0.8, as on the `sim` driver."""
-    rig = ["--driver", "mujoco", "--set", "robot.mujoco.preset=soft_cable", "--set", "robot.mujoco.friction=0.8",
-           "--set", "loop.nice=0"]
+    and its prior, on the MuJoCo rod, as on the `sim` driver. (The stiff rod: with only 300 samples a
+    friction-held cable's target, recorded from home, lies 1.4 px / 0.46 σ from every shape its walk
+    passed at that pose, the path it came by, and is rightly held as never seen; the cable's first day
+    with 3000 samples: docs/mujoco.md.)"""
+    rig = ["--driver", "mujoco", "--set", "robot.mujoco.preset=stiff_rod", "--set", "loop.nice=0"]
     proc = _cli(["collect", *rig, "--samples", "300", "--out", "data", "--no-progress"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     proc = _cli(["train", "--data", "data", "--features", "pca", "--out", "m.pt", "--no-progress",
