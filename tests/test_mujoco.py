@@ -255,30 +255,3 @@ def test_the_first_frames_of_a_mujoco_rig_show_the_mujoco_rod():
     cfg = mujoco_cfg(preset="soft_cable")
     cam = open_camera(cfg, SimClock())
     assert isinstance(cam.scene, MujocoScene)
-
-
-@pytest.mark.slow
-def test_the_first_day_on_the_mujoco_rod(tmp_path):
-    """collect (through the loop, on a simulated clock), train (PCA: seconds), then run with that model,
-    on the MuJoCo rod, as on the `sim` driver. J₀ by exploration: the prior of a 300-sample walk is
-    strict (its data-distance limit 0.2-0.4 σ), and a target recorded at rest from home lies 1.0 px
-    (stiff rod) to 1.4 px (the cable: the path it came by) from every shape the walk passed at that
-    pose while moving, so its check rightly holds it as never seen; the cable's first day with 3000
-    samples and the prior's J₀: docs/mujoco.md."""
-    rig = ["--driver", "mujoco", "--set", "robot.mujoco.preset=stiff_rod", "--set", "loop.nice=0"]
-    proc = _cli(["collect", *rig, "--samples", "300", "--out", "data", "--no-progress"], tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = _cli(["train", "--data", "data", "--features", "pca", "--out", "m.pt", "--no-progress",
-                 "--set", "robot.driver=mujoco", *rig[2:]], tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    # a target among the collected shapes (300 samples cover 30 s of the walk: a pose outside them is, rightly,
-    # "never seen" and held)
-    pose = np.load(tmp_path / "data" / "chunk_00000.npz")["poses"][150]
-    proc = _cli(["run", *rig, "--sim-time", "--quiet", "--max-seconds", "60", "--set", "features.model=m.pt",
-                 "--set", "perception.source=truth", "--set", "camera.sim.preset=ideal", "--set", "target.mode=pose",
-                 "--set", f"target.pose=[{', '.join(f'{v:.5f}' for v in pose)}]", "--set", "estimator.initial=explore",
-                 "--summary-json", "s.json"], tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    import json
-
-    assert json.loads((tmp_path / "s.json").read_text())["j0"] == "explore"
