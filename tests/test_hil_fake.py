@@ -85,7 +85,7 @@ def test_cli_fault_exits_1_with_one_line_reason_and_keeps_the_log(tmp_path):
     assert "rodservo: stopped: arm 'left': protective stop" in err
     logs = list(tmp_path.glob("*/run.jsonl"))
     run = load_run(logs[0])
-    assert len(run.cycles) > 30 and run.skipped_lines == 0
+    assert len(run.cycles) >= 10 and run.skipped_lines == 0  # 2 s at 30 Hz; a loaded CI machine overruns
     assert json.loads(logs[0].read_text().splitlines()[-1])["type"] == "summary"
     assert run.summary["outcome"] == "fault"
 

@@ -1,4 +1,4 @@
-"""The simulated camera's world interface (`rodservo.sim.scene`): the rod's points and the grippers'
+"""The simulated camera's world interface (`rodservo.drivers.scene`): the rod's points and the grippers'
 poses at a time. The elastica's scene draws what the camera always drew; a scene with a state of its
 own (a rod that moves by itself) is drawn where the rod was at each frame's capture instant — on a
 simulated clock, and through the rendering process on a real one — so the webcam preset's exposure
@@ -14,7 +14,7 @@ from rodservo.clock import RealClock, SimClock
 from rodservo.config.schema import Config
 from rodservo.drivers.camera_sim import SimCamera
 from rodservo.sim.camera import true_centerline_px
-from rodservo.sim.scene import ElasticaScene, RodScene, SampledScene, scene_row
+from rodservo.drivers.scene import ElasticaScene, RodScene, SampledScene, scene_row
 from rodservo.sim.world import SimWorld
 
 SPEED = 0.02  # m/s: the synthetic rod slides along +y at this speed, by itself

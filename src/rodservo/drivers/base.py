@@ -87,7 +87,7 @@ class RobotDriver(ABC):
     * ``simulated``: its arms are simulated in step with the loop's clock, which may then be a
       simulated one (`run --sim-time`, `home` and `collect` as fast as the CPU allows);
     * ``ground_truth``: it knows where its arms and the rod truly are: a ``scene``
-      (`rodservo.sim.scene.RodScene`) or `true_pose_vector` (`TruePoseSource`) that the
+      (`rodservo.drivers.scene.RodScene`) or `true_pose_vector` (`TruePoseSource`) that the
       simulated camera draws, whatever the driver reports."""
 
     name: str = ""
@@ -284,7 +284,7 @@ class Frame:
 class Camera(ABC):
     """A source of frames; ``read_latest`` hands out only the newest frame. Registry
     declarations as for `RobotDriver`, plus ``needs_pose_source`` (a camera that renders the
-    simulated rod, a `rodservo.sim.scene.RodScene`: ``from_config(cfg, clock, scene=, render=)``),
+    simulated rod, a `rodservo.drivers.scene.RodScene`: ``from_config(cfg, clock, scene=, render=)``),
     and what it is, which every check asks (never its name):
 
     * ``simulated``: its images are rendered from a simulation like the packaged feature models'

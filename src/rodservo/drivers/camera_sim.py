@@ -1,6 +1,6 @@
 """The simulated camera (camera driver `sim`): renders the simulated rod between the grippers.
 
-`SimCamera` draws a scene (`rodservo.sim.scene.RodScene`: the rod's points and the grippers'
+`SimCamera` draws a scene (`rodservo.drivers.scene.RodScene`: the rod's points and the grippers'
 poses at a time) through the simulated pinhole camera (`rodservo.sim.camera`), and returns the
 true centerline with each frame: the robot driver's own scene where it has one (MuJoCo's rod),
 else the elastica between the grippers' poses from a pose source (the simulated arms' true
@@ -89,7 +89,7 @@ from rodservo.drivers.base import Camera, Frame
 from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
 from rodservo.errors import DriverError
 from rodservo.sim.camera import SimCameraConfig
-from rodservo.sim.scene import ElasticaScene, RodScene, scene_row
+from rodservo.drivers.scene import ElasticaScene, RodScene, scene_row
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
@@ -164,7 +164,7 @@ class SimCamera(SimFrames, Camera):
         if pose_source is not None:
             world = ElasticaScene(cfg, pose_source, world)
         elif not isinstance(world, RodScene):
-            raise TypeError(f"sim camera: {type(world).__name__} is not a scene (rodservo.sim.scene.RodScene)")
+            raise TypeError(f"sim camera: {type(world).__name__} is not a scene (rodservo.drivers.scene.RodScene)")
         SimFrames.__init__(self, cfg, world, render=render, rng=rng)
         self.pose_source = pose_source if pose_source is not None else getattr(world, "pose_source", None)
         self.clock = clock
@@ -262,7 +262,7 @@ class SimCamera(SimFrames, Camera):
 
     def _row(self, now: float) -> np.ndarray:
         """What the rendering process is handed at `now`: the poses (a quasi-static scene: it solves
-        the rod itself), or the scene's whole state (`rodservo.sim.scene.scene_row`)."""
+        the rod itself), or the scene's whole state (`rodservo.drivers.scene.scene_row`)."""
         if self.scene.quasi_static:
             return np.asarray(self.scene.poses_at(now), dtype=float)
         return scene_row(self.scene, now)

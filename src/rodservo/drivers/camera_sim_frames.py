@@ -5,7 +5,7 @@ rendering thread or process and the newest-frame logic) and its rendering proces
 (`rodservo.drivers.camera_sim_process`), which makes the same frames from the states the loop
 hands it. Frame k is exposed over [t_k, t_k + exposure], t_k = t_0 + k / f, and delivered
 `latency` after its exposure ends (camera_sim's module docstring). What a frame shows comes
-from a scene (`rodservo.sim.scene.RodScene`): the rod's points and the grippers' poses at the
+from a scene (`rodservo.drivers.scene.RodScene`): the rod's points and the grippers' poses at the
 frame's instants, so a rod that moves by itself (a cable settling on MuJoCo) is drawn where
 it was at each instant of the exposure."""
 from __future__ import annotations
@@ -22,7 +22,7 @@ from rodservo.geometry import PoseHistory  # noqa: F401 (re-exported)
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
-    from rodservo.sim.scene import RodScene
+    from rodservo.drivers.scene import RodScene
 
 _DUE_FRAMES = 1e-6  # frames due within this fraction of a period count as due (float rounding)
 

@@ -19,8 +19,8 @@ ur5 driver's workers), in one anonymous shared memory file (`Blocks`):
 
 * the **pose ring** (loop → renderer): every `read_latest` appends (clock time, state) to a ring
   of `POSE_RING` rows and then advances a count: the poses for the elastica (the renderer solves
-  the rod itself, `rodservo.sim.scene.ElasticaScene`), the whole state (poses, grippers, rod
-  points: `rodservo.sim.scene.scene_row`) for a scene with dynamics of its own (MuJoCo); the
+  the rod itself, `rodservo.drivers.scene.ElasticaScene`), the whole state (poses, grippers, rod
+  points: `rodservo.drivers.scene.scene_row`) for a scene with dynamics of its own (MuJoCo); the
   renderer keeps its own copy of the scene from it and renders frame k once the states reach
   the end of its exposure, as the thread does;
 * the **frame slots** (renderer → loop): `n_slots` images and their metadata (index, times,
@@ -152,7 +152,7 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, samp
     import cv2
 
     from rodservo.drivers.camera_sim_frames import SimFrames
-    from rodservo.sim.scene import ElasticaScene, SampledScene
+    from rodservo.drivers.scene import ElasticaScene, SampledScene
 
     header, rows, metas, slots, occ = b.header, b.rows, b.metas, b.slots, b.occ
     if nice is not None:
@@ -265,7 +265,7 @@ class RenderProcess:
     def __init__(self, cfg, *, render: bool, n_slots: int, pose_len: int, height: int, width: int,
                  nice: int | None, sampled: tuple[int, int] | None = None):
         """`sampled`: (poses, rod points) of a scene that is not quasi-static (its rows are whole
-        states, `rodservo.sim.scene.scene_row`); None: the elastica (rows are poses)."""
+        states, `rodservo.drivers.scene.scene_row`); None: the elastica (rows are poses)."""
         import mmap
         import subprocess
         import sys

@@ -19,7 +19,7 @@ leaving the table, an end slipping from its gripper, or an engine that cannot ke
 the arms unhealthy with that reason and halt them; the loop stops on the unhealthy state
 (exit 1). Only a new driver (a new run) lays the rod down again.
 
-The camera draws this rod: `scene` is a `rodservo.sim.scene.SampledScene` of every step's
+The camera draws this rod: `scene` is a `rodservo.drivers.scene.SampledScene` of every step's
 state (`rodservo.drivers.registry.build_rig` hands it to the simulated camera).
 """
 from __future__ import annotations
@@ -104,7 +104,7 @@ def _import_mujoco():
 
 
 class MujocoScene:
-    """The rod as the camera sees it (`rodservo.sim.scene.RodScene`): `record` advances the
+    """The rod as the camera sees it (`rodservo.drivers.scene.RodScene`): `record` advances the
     engine to the camera's read time; the rest reads the driver's recorded states."""
 
     quasi_static = False
@@ -153,7 +153,7 @@ class MujocoRobotDriver(RobotDriver):
 
     def __init__(self, cfg: Config, clock: Clock, rng: np.random.Generator | None = None):
         _import_mujoco()
-        from rodservo.sim.scene import SampledScene
+        from rodservo.drivers.scene import SampledScene
         from rodservo.sim.world import SimWorld
 
         if cfg.rod.mode != "dual" or len(cfg.robot.arms) != 2:

@@ -96,7 +96,7 @@ class PoseTap:
 def make_camera(cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarray] | None = None,
                 render: bool = False, scene=None) -> Camera:
     """The camera named by ``camera.driver``. A camera that renders the simulated rod
-    (``needs_pose_source``) draws `scene` (a `rodservo.sim.scene.RodScene`), or the elastica
+    (``needs_pose_source``) draws `scene` (a `rodservo.drivers.scene.RodScene`), or the elastica
     between the poses `pose_source` gives; it renders images when the perception uses them, or
     when `render` asks for them (a video of a truth run)."""
     cls = camera_driver_class(cfg.camera.driver)
@@ -105,7 +105,7 @@ def make_camera(cfg: Config, clock: Clock, *, pose_source: Callable[[], np.ndarr
             raise ConfigError(f"camera.driver: {cfg.camera.driver!r} needs the grippers' poses "
                               f"(a simulated robot, or a pose source)")
         if scene is None:
-            from rodservo.sim.scene import ElasticaScene
+            from rodservo.drivers.scene import ElasticaScene
 
             scene = ElasticaScene(cfg, pose_source)
         return cls.from_config(cfg, clock, scene=scene, render=render)
@@ -124,9 +124,9 @@ class Rig:
 
 
 def robot_scene(robot):
-    """The scene a robot driver's simulator gives the simulated camera (`rodservo.sim.scene`): its
+    """The scene a robot driver's simulator gives the simulated camera (`rodservo.drivers.scene`): its
     ``scene`` attribute (a simulator with a rod of its own: MuJoCo, a lab's), else None."""
-    from rodservo.sim.scene import RodScene
+    from rodservo.drivers.scene import RodScene
 
     scene = getattr(robot, "scene", None)
     return scene if isinstance(scene, RodScene) else None
