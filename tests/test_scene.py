@@ -13,8 +13,8 @@ import pytest
 from rodservo.clock import RealClock, SimClock
 from rodservo.config.schema import Config
 from rodservo.drivers.camera_sim import SimCamera
-from rodservo.sim.camera import true_centerline_px
 from rodservo.drivers.scene import ElasticaScene, RodScene, SampledScene, scene_row
+from rodservo.sim.camera import true_centerline_px
 from rodservo.sim.world import SimWorld
 
 SPEED = 0.02  # m/s: the synthetic rod slides along +y at this speed, by itself

@@ -87,9 +87,9 @@ from rodservo.clock import Clock
 from rodservo.config.fields import setting
 from rodservo.drivers.base import Camera, Frame
 from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
+from rodservo.drivers.scene import ElasticaScene, RodScene, scene_row
 from rodservo.errors import DriverError
 from rodservo.sim.camera import SimCameraConfig
-from rodservo.drivers.scene import ElasticaScene, RodScene, scene_row
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
