@@ -418,7 +418,7 @@ def test_a_guarded_stream_escapes_what_the_encoding_cannot_show():
     s = GuardedStream(io.TextIOWrapper(raw, encoding="ascii"), "stderr")
     s.write("arm 'linké' and 'link\udcc3'\n")
     s.flush()
-    assert raw.getvalue() == b"arm 'link\\xe9' and 'link\\udcc3'\n" and s.lost is None
+    assert raw.getvalue() == b"arm 'link\\xe9' and 'link\\xc3'\n" and s.lost is None  # a name's byte: \\xNN
 
 
 @pytest.mark.parametrize("err,code,want", [(32, 0, 0), (32, 1, 1), (28, 0, 1), (28, 3, 3)])

@@ -118,8 +118,6 @@ def _main(argv: list[str] | None, early) -> int:
 
 
 INT_MAX = 2 ** 31 - 1  # every count, size and index option: what a C int holds
-OUTPUT_FILE_DESTS = ("json", "summary_json", "record", "raw", "save", "save_target", "view_save")
-INPUT_PATH_DESTS = ("config", "data", "runlog", "video", "prior_only")  # read: a file or folder, never a FIFO
 
 
 def _not_readable_kind(text: str) -> str:
@@ -150,33 +148,56 @@ def _chosen_parsers(parser: argparse.ArgumentParser, args) -> list[argparse.Argu
 def guard_args(parser: argparse.ArgumentParser, args) -> None:
     """The checks every command and bench gets before any work, whatever its own `add_arguments`
     says: every number option finite (a plain ``type=float`` takes nan and inf), every plain
-    ``type=int`` option a count from 0 to INT_MAX, every seed >= 0, and every output file
-    (--json, --summary-json, --record, --raw, --save, --save-target, --view-save) writable, not
-    a folder, a device or a pipe; every input path (--config, --data, RUNLOG, --video,
-    --prior-only) not a FIFO, device or socket. A bad one is the parser's one line, exit 2."""
+    ``type=int`` option a count from 0 to INT_MAX, every seed >= 0; every input path (an option
+    whose type has the path role "read", rodservo.commands.common) not a FIFO, device or socket
+    (output paths are checked by their types: writable, not a folder, a device or a pipe). A path
+    keeps the bytes it was given; every other text (``--set`` values, names, hosts) is made the
+    text its bytes spell in UTF-8 (`_text`), whatever the locale, or refused when they spell none.
+    A bad one is the parser's one line, exit 2."""
     import math
 
-    from rodservo.commands.common import check_output_file
+    from rodservo.commands.common import path_role
 
     for p in _chosen_parsers(parser, args):
         for action in p._actions:
             value = getattr(args, action.dest, None)
-            if value is None or not action.option_strings:
+            if value is None or isinstance(action, argparse._SubParsersAction):
                 continue
-            flag = action.option_strings[-1] if action.option_strings[-1].startswith("--") else action.option_strings[0]
+            flag = (action.option_strings[-1] if action.option_strings[-1].startswith("--")
+                    else action.option_strings[0]) if action.option_strings else action.metavar or action.dest
+            role = path_role(action)
             values = value if isinstance(value, list) else [value]
+            if role is None and any(isinstance(v, str) for v in values):
+                values = [_text(p, flag, v) if isinstance(v, str) else v for v in values]
+                setattr(args, action.dest, values if isinstance(value, list) else values[0])
             for v in values:
                 if action.type is float and isinstance(v, float) and not math.isfinite(v):
                     p.error(f"argument {flag}: {v!r} is not allowed; expected a finite number")
                 if action.type is int and isinstance(v, int) and not 0 <= v <= INT_MAX:
                     p.error(f"argument {flag}: {v} is not allowed; expected a whole number from 0 to {INT_MAX}")
-                if action.dest in INPUT_PATH_DESTS and isinstance(v, str) and _not_readable_kind(v):
-                    p.error(f"argument {flag}: {v!r} is {_not_readable_kind(v)}, not a file or folder")
-                if action.dest in OUTPUT_FILE_DESTS and isinstance(v, str):
-                    try:
-                        check_output_file(v)
-                    except ValueError as exc:
-                        p.error(f"argument {flag}: {exc}")
+                if role == "read" and isinstance(v, str) and _not_readable_kind(v):
+                    p.error(f"argument {flag}: {_path_text(v)!r} is {_not_readable_kind(v)}, not a file or folder")
+
+
+def _path_text(text: str) -> str:
+    """A path for a message: its characters where its bytes are UTF-8, the other bytes as \\xNN."""
+    return os.fsencode(text).decode("utf-8", "backslashreplace")
+
+
+def _text(p: argparse.ArgumentParser, flag: str, text: str) -> str:
+    """A command-line text as the characters its bytes spell in UTF-8. Python decodes the command
+    line in the locale's encoding: in the C locale (ASCII) 'é' arrives as two lone surrogates that
+    no YAML parser, file name or message can take. Bytes that are not UTF-8 at all are refused."""
+    if not any("\udc80" <= ch <= "\udcff" for ch in text):
+        return text
+    raw = os.fsencode(text)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        p.error(f"argument {flag}: {_path_text(text)!r} is not UTF-8 text (a value and a name are text; a file "
+                f"name with such bytes can be given only to an option that takes a path, not in --set or a "
+                f"config file)")
+        raise  # (p.error exits)
 
 
 def _crash_report() -> str:

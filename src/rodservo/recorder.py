@@ -21,7 +21,12 @@ class VideoRecorder(Sink):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fourcc = cv2.VideoWriter_fourcc(*("mp4v" if self.path.suffix.lower() in (".mp4", ".m4v") else "MJPG"))
         self.size = (cfg.camera.width, cfg.camera.height)
-        self.writer = cv2.VideoWriter(str(self.path), fourcc, float(cfg.loop.rate_hz), self.size)
+        from rodservo.cvio import open_video_writer
+
+        try:  # any path: OpenCV gets a name it can take (rodservo.cvio)
+            self.writer = open_video_writer(self.path, fourcc, float(cfg.loop.rate_hz), self.size)
+        except OSError as exc:
+            raise InputError(f"--record: cannot write a video to {self.path} ({(exc.strerror or '').lower()})") from None
         if not self.writer.isOpened():
             raise InputError(f"--record: cannot write a video to {self.path} (try .mp4 or .avi)")
         self.frames = 0
@@ -43,4 +48,8 @@ class VideoRecorder(Sink):
         self.frames += 1
 
     def close(self) -> None:
-        self.writer.release()
+        try:
+            self.writer.release()
+        except OSError as exc:
+            raise InputError(f"--record: the video could not be given its name {self.path} "
+                             f"({(exc.strerror or '').lower()})") from None

@@ -330,7 +330,7 @@ def load_run(path: str | os.PathLike) -> RunData:
                     continue
                 try:
                     rec = json.loads(line)
-                except (json.JSONDecodeError, RecursionError):  # RecursionError: nested too deep to parse
+                except (ValueError, RecursionError):  # a JSONDecodeError; an int of > 4300 digits; nested too deep
                     bad += 1
                     continue
                 if not isinstance(rec, dict):

@@ -3,7 +3,9 @@
 `rodservo.cli.main` wraps both streams in `GuardedStream` for the whole command:
 
 * a character the terminal's encoding cannot show (a non-ASCII arm name under ``LC_ALL=C
-  PYTHONUTF8=0``) is written as a backslash escape instead of raising UnicodeEncodeError;
+  PYTHONUTF8=0``) is written as a backslash escape instead of raising UnicodeEncodeError; a
+  byte of a file name that is not text (Python holds it as a lone surrogate) is written as
+  ``\\xNN``, the byte it is (`ESCAPE`);
 * a stream whose reader went away (``2>&1 | head -2``: EPIPE) or whose device is full
   (``>/dev/full``: ENOSPC) stops taking output; the command carries on and keeps its own exit
   code: a fault stays a fault (exit 1) even when nobody reads its line. The file descriptor is
@@ -15,9 +17,30 @@
 """
 from __future__ import annotations
 
+import codecs
 import errno
 import os
 import sys
+
+ESCAPE = "rodservo-escape"
+
+
+def _escape(exc: UnicodeError):
+    """Codec error handler: a lone surrogate (a byte of a name that is not text) as ``\\xNN``,
+    any other character the encoding cannot show as Python's backslash escape."""
+    if not isinstance(exc, UnicodeEncodeError):
+        raise exc
+    out = []
+    for ch in exc.object[exc.start:exc.end]:
+        o = ord(ch)
+        if 0xDC80 <= o <= 0xDCFF:
+            out.append(f"\\x{o - 0xDC00:02x}")
+        else:
+            out.append(ch.encode("ascii", "backslashreplace").decode("ascii"))
+    return "".join(out), exc.end
+
+
+codecs.register_error(ESCAPE, _escape)
 
 
 class GuardedStream:
@@ -31,7 +54,7 @@ class GuardedStream:
             stream, self.lost = open(os.devnull, "w", encoding="utf-8"), "closed"
         self._stream = stream
         try:
-            stream.reconfigure(errors="backslashreplace")
+            stream.reconfigure(errors=ESCAPE)
         except (AttributeError, ValueError, OSError):  # not a TextIOWrapper (a test's capture)
             pass
 
@@ -47,7 +70,7 @@ class GuardedStream:
         except UnicodeEncodeError:
             enc = getattr(self._stream, "encoding", None) or "ascii"
             try:
-                return self._stream.write(text.encode(enc, "backslashreplace").decode(enc, "replace"))
+                return self._stream.write(text.encode(enc, ESCAPE).decode(enc, "replace"))
             except (OSError, ValueError) as exc:
                 self._lose(exc)
         except (OSError, ValueError) as exc:  # ValueError: the stream was closed

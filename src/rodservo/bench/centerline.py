@@ -129,6 +129,8 @@ def errors(points: np.ndarray, rod_px: np.ndarray, truth: np.ndarray) -> tuple[f
 
 
 def add_arguments(parser) -> None:
+    from rodservo.commands.common import output_file
+
     parser.add_argument("--frames", type=int, default=8, help="frames per shape (each shape cycles the conditions)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--repeat", type=int, default=5, help="timing repeats of the fast methods per frame")
@@ -136,7 +138,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--skip-slow", action="store_true", help="skip the per-sample SOM and CL")
     parser.add_argument("--sequence", type=int, default=300,
                         help="frames of a moving rod run through one warm pipeline (stage p50/p99); 0 = skip")
-    parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--json", default=None, type=output_file(), help="also write the figures to this JSON file")
 
 
 def _stats(times, errs, cpu) -> dict:

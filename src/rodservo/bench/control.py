@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
+from rodservo.commands.common import add_config_arguments, load_with_overrides, output_file, parse_estimators
 from rodservo.signals import check_stop
 
 
@@ -39,7 +39,7 @@ def add_arguments(p):
                    help="a model made in simulation: J_0 from the simulator through the map fitted to the first frame "
                         "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse it "
                         "and explore)")
-    p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
+    p.add_argument("--json", metavar="PATH", type=output_file(), help="also write the per-run results as JSON")
 
 
 def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:

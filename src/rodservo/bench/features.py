@@ -29,8 +29,10 @@ import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="config file (default: the packaged simulated config)")
-    parser.add_argument("--data", help="dataset folder to train on (default: collect --samples simulated samples)")
+    from rodservo.commands.common import input_path, output_file
+
+    parser.add_argument("--config", type=input_path, help="config file (default: the packaged simulated config)")
+    parser.add_argument("--data", type=input_path, help="dataset folder to train on (default: collect --samples simulated samples)")
     parser.add_argument("--samples", type=int, default=12000, help="training samples (default 12000)")
     parser.add_argument("--test", type=int, default=100, help="held-out test shapes (paper: 100)")
     parser.add_argument("--p", default="2-9", help="feature dimensions, e.g. '2-9' or '4,6' (default 2-9)")
@@ -47,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch threads for training (default: torch's)")
     parser.add_argument("--timing-frames", type=int, default=3000, help="frames timed per encoder")
-    parser.add_argument("--json", help="also write the results to this JSON file")
+    parser.add_argument("--json", type=output_file(), help="also write the results to this JSON file")
 
 
 def _parse_ps(text: str) -> list[int]:

@@ -15,7 +15,13 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, positive_seconds, refuse_devices
+from rodservo.commands.common import (
+    add_config_arguments,
+    load_with_overrides,
+    output_file,
+    positive_seconds,
+    refuse_devices,
+)
 from rodservo.signals import check_stop
 
 
@@ -25,7 +31,7 @@ def add_arguments(p, seconds: float = 300.0, interval: float = 30.0):
     p.add_argument("--interval", type=positive_seconds, default=interval, help="report every this many seconds")
     p.add_argument("--perception", choices=["image", "truth"], default="image",
                    help="centerline from rendered images (the full pipeline) or the simulator's truth")
-    p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    p.add_argument("--json", metavar="PATH", type=output_file(), help="also write the figures as JSON")
     p.add_argument("--camera-render", choices=["process", "thread", "loop"], default=None,
                    help="where the simulated camera renders its frames: in a process of its own as they fall due "
                         "(process, camera.sim.render_in's default), in a thread of the loop's process (thread: what "

@@ -98,11 +98,13 @@ def occluded_case(shape: str, fraction: float, place: str, kind: str, rng: np.ra
 
 
 def add_arguments(parser) -> None:
+    from rodservo.commands.common import output_file
+
     parser.add_argument("--frames", type=int, default=3, help="random rods per shape × place × kind × level")
     parser.add_argument("--hold-frames", type=int, default=30,
                         help="occluded frames in a row after the first (the rod still), the last one measured too")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--json", default=None, type=output_file(), help="also write the figures to this JSON file")
 
 
 def _row(errs, confs, valid, times, min_conf) -> dict:

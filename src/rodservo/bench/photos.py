@@ -30,6 +30,7 @@ its own worker threads: the bench runs nothing else).
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -43,25 +44,42 @@ MARKER_RADIUS = 9
 MARKER_OFFSET = 30.0
 CLEAN_PX = 20
 RIGHT_PX = 3.0
+MAX_PIXELS = 4096 * 4096  # a photograph above this is skipped from its header (20000 x 20000 took 7.9 GB)
+MAX_LABEL_BYTES = 16 << 20  # a label file: lines of numbers
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("dir", metavar="DIR", help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
+    from rodservo.commands.common import input_path, output_file, output_folder
+
+    parser.add_argument("dir", metavar="DIR", type=input_path, help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
     parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
-    parser.add_argument("--json", default=None, help="also write the figures and each case to this JSON file")
+    parser.add_argument("--json", default=None, type=output_file(), help="also write the figures and each case to this JSON file")
     parser.add_argument("--verbose", action="store_true", help="print one line per case")
     parser.add_argument("--repeat", type=int, default=10,
                         help="warm extractions per case for the timing (the first is scored; default 10)")
-    parser.add_argument("--frames-out", metavar="DIR", default=None,
+    parser.add_argument("--frames-out", metavar="DIR", default=None, type=output_folder,
                         help="also write each case's frame with the markers painted to DIR/NAME_cK/frame.png (a "
                              "folder that `rodservo snapshot --tune --camera replay` can play); keep it outside "
                              "any repository if the photographs' licence says so")
 
 
 def read_labels(path: Path) -> list[np.ndarray]:
-    """The polylines of a label file: [(n, 2) float array] per line; raises ConfigError on a bad line."""
+    """The polylines of a label file: [(n, 2) float array] per line; raises ConfigError on a bad
+    line, a file that is not text, or one that is not a regular file (a FIFO is never opened
+    for a blocking read)."""
+    from rodservo.cvio import path_text, read_bytes
+
+    try:
+        data = read_bytes(path, max_bytes=MAX_LABEL_BYTES)
+    except OSError as exc:
+        raise ConfigError(f"{path_text(path)}: cannot read ({(exc.strerror or '').lower()})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path_text(path)}: not a text file (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                          f"expected lines 'n x0 y0 ... x(n-1) y(n-1)'") from None
     out = []
-    for i, line in enumerate(path.read_text().splitlines()):
+    for i, line in enumerate(text.splitlines()):
         vals = line.split()
         if not vals:
             continue
@@ -69,17 +87,20 @@ def read_labels(path: Path) -> list[np.ndarray]:
             n = int(vals[0])
             xy = np.array([float(x) for x in vals[1:]], float)
         except ValueError:
-            raise ConfigError(f"{path}:{i + 1}: not numbers; expected 'n x0 y0 ... x(n-1) y(n-1)'") from None
-        if n < 2 or len(xy) != 2 * n:
-            raise ConfigError(f"{path}:{i + 1}: {len(xy)} coordinates for n = {n}; expected 2n, n >= 2")
+            raise ConfigError(f"{path_text(path)}:{i + 1}: not numbers; expected 'n x0 y0 ... x(n-1) y(n-1)'") from None
+        if n < 2 or len(xy) != 2 * n or not np.all(np.isfinite(xy)):
+            raise ConfigError(f"{path_text(path)}:{i + 1}: {len(xy)} coordinates for n = {n}; expected 2n finite "
+                              f"numbers, n >= 2")
         out.append(xy.reshape(n, 2))
     return out
 
 
 def photographs(folder: Path) -> list[tuple[Path, Path]]:
     """[(image, labels)] of the folder, sorted by name."""
+    from rodservo.cvio import path_text
+
     if not folder.is_dir():
-        raise ConfigError(f"bench photos: {folder} is not a folder")
+        raise ConfigError(f"bench photos: {path_text(folder)} is not a folder")
     pairs = []
     for img in sorted(folder.iterdir()):
         if img.suffix.lower() in (".jpg", ".jpeg", ".png") and "_mask" not in img.stem:
@@ -87,7 +108,7 @@ def photographs(folder: Path) -> list[tuple[Path, Path]]:
             if txt.is_file():
                 pairs.append((img, txt))
     if not pairs:
-        raise ConfigError(f"bench photos: no NAME.jpg / NAME.png with a NAME.txt label file in {folder}")
+        raise ConfigError(f"bench photos: no NAME.jpg / NAME.png with a NAME.txt label file in {path_text(folder)}")
     return pairs
 
 
@@ -260,18 +281,31 @@ def run(args) -> int:
     pairs = photographs(folder)
     if args.limit and args.limit > 0:
         pairs = pairs[:args.limit]
-    cases, skipped = [], Counter()
+    from rodservo.cvio import PathError, path_text, read_image, write_image
+
+    cases, skipped, skipped_photos = [], Counter(), 0
     for img_path, txt in pairs:
-        image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+        try:  # any path, never a blocking open of a FIFO, the size from the header (rodservo.cvio)
+            image = read_image(img_path, cv2.IMREAD_COLOR, max_pixels=MAX_PIXELS)
+        except PathError as exc:  # not a regular file, or too large: skipped, one line
+            print(f"bench photos: skipped {exc}", file=sys.stderr)
+            skipped_photos += 1
+            continue
+        except OSError as exc:
+            raise ConfigError(f"bench photos: cannot read {path_text(img_path)} ({(exc.strerror or '').lower()})") \
+                from None
         if image is None:
-            raise ConfigError(f"bench photos: cannot read {img_path} as an image")
+            raise ConfigError(f"bench photos: cannot read {path_text(img_path)} as an image")
         h, w = image.shape[:2]
         labels = read_labels(txt)
         masks = {}
         for k in range(len(labels)):
             mp = img_path.with_name(f"{img_path.stem}_mask_{k}.png")
             if mp.is_file():
-                m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
+                try:
+                    m = read_image(mp, cv2.IMREAD_GRAYSCALE, max_pixels=MAX_PIXELS)
+                except (PathError, OSError):
+                    m = None
                 if m is not None and m.shape == (h, w):
                     masks[k] = m
         for k, label in enumerate(labels):
@@ -283,11 +317,11 @@ def run(args) -> int:
                 d = Path(args.frames_out) / f"{img_path.stem}_c{k}"
                 try:
                     d.mkdir(parents=True, exist_ok=True)
-                    ok_w = cv2.imwrite(str(d / "frame.png"), paint_markers(image, marker_positions(label)))
+                    ok_w = write_image(d / "frame.png", paint_markers(image, marker_positions(label)))
                 except OSError:
                     ok_w = False
                 if not ok_w:
-                    raise ConfigError(f"--frames-out: cannot write {d / 'frame.png'}")
+                    raise ConfigError(f"--frames-out: cannot write {path_text(d / 'frame.png')}")
             case = run_case(image, label, args.repeat)
             case.update(image=img_path.name, cable=k, clean=is_clean(k, labels, masks, (w, h)))
             cases.append(case)
@@ -297,6 +331,7 @@ def run(args) -> int:
                       f"{f' {err:.2f} px' if err is not None else ''} {case['reason'][:150]}")
     summary = summarise(cases)
     summary["skipped"] = dict(skipped)
+    summary["skipped_photographs"] = skipped_photos
     print_summary(summary, folder, len(pairs))
     if args.json:
         try:
@@ -334,6 +369,8 @@ def summarise(cases: list[dict]) -> dict:
 def print_summary(s: dict, folder: Path, n_images: int) -> None:
     print(f"bench photos: {folder} ({n_images} photographs); markers r {MARKER_RADIUS} px painted "
           f"{MARKER_OFFSET:g} px beyond each end; right = mean symmetric error <= {RIGHT_PX:g} px")
+    if s.get("skipped_photographs"):
+        print(f"  skipped photographs: {s['skipped_photographs']} (not regular files or too large; each named above)")
     if s.get("skipped"):
         print("  skipped cables: " + ", ".join(f"{v} {k}" for k, v in s["skipped"].items()))
     for cls in ("clean", "cluttered", "all"):

@@ -419,6 +419,8 @@ def make_pipeline(method: str, cfg: PerceptionConfig, first_clean: np.ndarray | 
 
 
 def add_arguments(parser) -> None:
+    from rodservo.commands.common import output_file
+
     parser.add_argument("--sequences", type=int, default=4, help="sequences per condition (each its own rod and light)")
     parser.add_argument("--frames", type=int, default=25, help="frames per sequence")
     parser.add_argument("--conditions", default=",".join(CONDITIONS), help=f"comma list of: {', '.join(CONDITIONS)}")
@@ -428,7 +430,7 @@ def add_arguments(parser) -> None:
                         help="also this many random hard frames (bench.segmentation.hard_frame), cold and after a "
                              "clean frame; 0 = skip")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--json", default=None, type=output_file(), help="also write the figures to this JSON file")
 
 
 def _pct(x, q) -> float:

@@ -18,7 +18,8 @@ from rodservo.errors import ConfigError
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
     from rodservo.drivers.registry import camera_driver_names, robot_driver_names
 
-    p.add_argument("--config", metavar="YAML", help="config file (default: the packaged simulated config)")
+    p.add_argument("--config", metavar="YAML", type=input_path,
+                   help="config file (default: the packaged simulated config)")
     p.add_argument("--driver", choices=robot_driver_names(), help="override robot.driver")
     p.add_argument("--camera", choices=camera_driver_names(), help="override camera.driver")
     p.add_argument("--arm-host", action="append", default=[], metavar="NAME=IP",
@@ -231,6 +232,16 @@ def check_output_folder(text: str) -> Path:
     return path
 
 
+# Every option that names a file or folder has one of the path types below; each carries its
+# `path_role` ("read", "write file", "write folder", "write"), which rodservo.cli.guard_args and
+# the tests read from the parsers: a path keeps the bytes it was given (a name that is not UTF-8
+# stays that name), every other text of the command line must be UTF-8 (guard_args).
+
+def _role(parse, role: str):
+    parse.path_role = role
+    return parse
+
+
 def output_file(*suffixes: str):
     """argparse type: `check_output_file` (the value stays a str)."""
     def parse(text: str) -> str:
@@ -241,7 +252,7 @@ def output_file(*suffixes: str):
         return text
 
     parse.__name__ = "output file"
-    return parse
+    return _role(parse, "write file")
 
 
 def output_folder(text: str) -> str:
@@ -258,6 +269,24 @@ def input_path(text: str) -> str:
     if not text or not text.strip():
         raise argparse.ArgumentTypeError("an empty path is not allowed")
     return text
+
+
+def output_path(text: str) -> str:
+    """argparse type: a file or a folder to write into, not empty (the command decides which)."""
+    if not text or not text.strip():
+        raise argparse.ArgumentTypeError("an empty path is not allowed")
+    return text
+
+
+_role(output_folder, "write folder")
+_role(input_path, "read")
+_role(output_path, "write")
+
+
+def path_role(action: argparse.Action) -> str | None:
+    """The path role of an option's type ("read", "write file", "write folder", "write"), None
+    for an option that does not name a file or folder."""
+    return getattr(action.type, "path_role", None)
 
 
 def refuse_devices(args, command: str) -> None:

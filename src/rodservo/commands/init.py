@@ -12,9 +12,11 @@ from pathlib import Path
 
 
 def add_arguments(p) -> None:
+    from rodservo.commands.common import output_path
+
     p.add_argument("--config", default="dual_ur5.yaml", metavar="NAME",
                    help="the packaged config to copy (default dual_ur5.yaml; also: sim.yaml)")
-    p.add_argument("--out", metavar="PATH", help="where to write it (default: its name, in the current folder)")
+    p.add_argument("--out", metavar="PATH", type=output_path, help="where to write it (default: its name, in the current folder)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
 
 

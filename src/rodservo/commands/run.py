@@ -16,6 +16,7 @@ from typing import NamedTuple
 from rodservo.commands.common import (
     add_config_arguments,
     load_with_overrides,
+    output_file,
     output_folder,
     overrun_advice,
     positive_seconds,
@@ -31,7 +32,7 @@ def add_arguments(p):
     p.add_argument("--no-status", action="store_true", help="plain log lines instead of the live display")
     p.add_argument("--max-seconds", type=positive_seconds,
                    help="time limit of the run [s] (overrides loop.max_seconds; finite, within caps.run_time_s)")
-    p.add_argument("--summary-json", metavar="PATH", help="write the run summary here (an existing file is refused "
+    p.add_argument("--summary-json", metavar="PATH", type=output_file(), help="write the run summary here (an existing file is refused "
                                                           "unless --overwrite-summary)")
     p.add_argument("--overwrite-summary", action="store_true", help="let --summary-json replace an existing file")
     p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to DIR/<time>/run.jsonl")
@@ -41,7 +42,7 @@ def add_arguments(p):
     p.add_argument("--inject-fault", action="append", default=[], metavar="ARM:FAULT@SECONDS", type=_parse_fault,
                    help="fake driver: make ARM fail with FAULT at run time SECONDS (faults: "
                         "disconnect, protective_stop, emergency_stop, program_stopped, frozen, slow, die)")
-    p.add_argument("--record", metavar="VIDEO", help="record the camera view with centerlines to a video file")
+    p.add_argument("--record", metavar="VIDEO", type=output_file(), help="record the camera view with centerlines to a video file")
     p.add_argument("--quiet", action="store_true", help="no status and no summary table (exit code only)")
     from rodservo.viz import add_view_arguments
 

@@ -111,12 +111,13 @@ def run(args, camera_factory=None) -> int:
 
 
 def _imwrite(path, image) -> bool:
-    """cv2.imwrite that says False (instead of raising) when the file cannot be written."""
-    import cv2
+    """cv2.imwrite for any path (`rodservo.cvio.write_image`) that says False (instead of raising)
+    when the file cannot be written."""
+    from rodservo.cvio import write_image
 
     try:
-        return bool(cv2.imwrite(str(path), image))
-    except cv2.error:
+        return write_image(path, image)
+    except OSError:
         return False
 
 

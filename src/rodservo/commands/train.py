@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "rod's length in metres, the workspace and the gripper-distance limits")
     parser.add_argument("--rod-length-px", type=float, default=None,
                         help="with --from-sim: the rod's length in the image [px] (rodservo snapshot --tune prints it)")
-    parser.add_argument("--init", metavar="MODEL",
+    parser.add_argument("--init", metavar="MODEL", type=input_path,
                         help="with --data: fine-tune this DAE model file (e.g. one made --from-sim) on the data "
                              "instead of training from scratch (lr 3e-5, batch 100, 20 epochs by default); the data "
                              "also gives the prior")

@@ -18,7 +18,7 @@ def add_arguments(p):
     p.add_argument("--save", metavar="RRD", type=output_file(".rrd"), help="write an .rrd file instead of opening the viewer")
     p.add_argument("--open", dest="viewer", nargs="?", const="auto", choices=["auto", "native", "web"],
                    metavar="native|web", help="open the viewer (also with --save); default without --save")
-    p.add_argument("--video", metavar="VIDEO", help="the run's --record video (default: the one its header names)")
+    p.add_argument("--video", metavar="VIDEO", type=input_path, help="the run's --record video (default: the one its header names)")
     p.add_argument("--no-video", action="store_true", help="do not look for the recorded video")
     p.add_argument("--port", type=integer(1024, 65534), default=9876, help="the viewer's gRPC port on 127.0.0.1 (default 9876)")
     p.add_argument("--image-hz", type=number(0, 120), default=10.0,

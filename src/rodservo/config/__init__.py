@@ -7,7 +7,7 @@ from pathlib import Path
 import yaml
 
 from rodservo.config.bounded_yaml import parse_yaml, read_text
-from rodservo.config.fields import describe, from_mapping, resolve_paths, setting, to_mapping
+from rodservo.config.fields import describe, from_mapping, fs_paths, resolve_paths, setting, to_mapping
 from rodservo.config.schema import Config
 from rodservo.errors import ConfigError
 
@@ -42,8 +42,11 @@ def resolve_config_path(name: str | os.PathLike) -> Path:
 
 
 def config_from_mapping(data: dict | None, source: str = "") -> Config:
-    """Validate a plain mapping (e.g. parsed YAML) into a `Config`."""
-    return from_mapping(Config, data, source=source)
+    """Validate a plain mapping (e.g. parsed YAML) into a `Config`; its path settings in the form
+    the file functions take (`fields.fs_path_text`: a non-ASCII name in the C locale)."""
+    cfg = from_mapping(Config, data, source=source)
+    fs_paths(cfg)
+    return cfg
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:

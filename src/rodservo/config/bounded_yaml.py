@@ -17,6 +17,7 @@ YAML 1.1 (PyYAML) reads ``1e300`` as a *string*; numbers need a dot and a signed
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import yaml
@@ -26,6 +27,8 @@ from rodservo.errors import ConfigError
 MAX_BYTES = 1 << 20  # 1 MiB; the shipped configs are ~3 kB
 MAX_DEPTH = 32  # the schema nests 4 deep (robot.arms[0].saturation)
 MAX_NODES = 20000  # values after alias expansion; a full config has ~300
+MAX_NUMBER_CHARS = 100  # a plain scalar YAML reads as an integer: Python reads at most 4300 digits; a config's have < 20
+_INT_LIKE = re.compile(r"[-+]?(0b[0-1_]+|0x[0-9a-fA-F_]+|[0-9][0-9_:]*)")
 
 _Base = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
@@ -81,6 +84,9 @@ def _scan(text: str, source: str) -> None:
         elif isinstance(ev, yaml.ScalarEvent):
             nodes += 1
             close(ev.anchor, 1)
+            if not ev.style and len(ev.value) > MAX_NUMBER_CHARS and _INT_LIKE.fullmatch(ev.value):
+                raise ConfigError(f"{source}: a number of {len(ev.value)} digits{_where(ev.start_mark)}; a number in a "
+                                  f"config has at most {MAX_NUMBER_CHARS} digits")
         elif isinstance(ev, yaml.AliasEvent):
             n = sizes.get(ev.anchor, 1)  # an undefined alias: the composer reports it below
             nodes += n
@@ -95,12 +101,16 @@ def parse_yaml(text: str, source: str):
     try:
         _scan(text, source)
         return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    except ConfigError:
+        raise
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(f"{source}: not valid YAML{_where(mark)}: {problem}") from None
     except RecursionError:  # not reached after _scan's depth bound; kept as the last guard
         raise ConfigError(f"{source}: nested too deep") from None
+    except ValueError as exc:  # a constructor's conversion (int digits): not reached after _scan; the last guard
+        raise ConfigError(f"{source}: a value YAML cannot read ({str(exc).split(';')[0]})") from None
 
 
 def read_text(path: str | os.PathLike, what: str = "config file", max_bytes: int = MAX_BYTES) -> str:

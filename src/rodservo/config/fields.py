@@ -348,3 +348,36 @@ def resolve_paths(obj, base, prefix: str = "") -> list[tuple[str, str, str]]:
             for i, item in enumerate(value):
                 changed += resolve_paths(item, base, f"{key}[{i}]")
     return changed
+
+
+def fs_path_text(text: str) -> str:
+    """A path written as text (a config file, ``--set``) in the form Python's file functions take:
+    its characters' UTF-8 bytes, decoded in the file system's encoding. The same text where that
+    encoding is UTF-8; in the C locale (ASCII) 'é' becomes the surrogates of its two bytes, so
+    that the file named in UTF-8 on disk is the one opened (its characters would not encode)."""
+    import os
+
+    try:
+        return os.fsdecode(text.encode("utf-8", "surrogateescape"))
+    except UnicodeError:
+        return text
+
+
+def fs_paths(obj) -> None:
+    """Every path setting (`setting(path=True)`) of config object `obj` in place in the form the
+    file functions take (`fs_path_text`)."""
+    if not dataclasses.is_dataclass(obj):
+        return
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if _is_blocks(f):
+            for block in value.values():
+                fs_paths(block)
+        elif f.metadata.get("path"):
+            if isinstance(value, str) and value:
+                setattr(obj, f.name, fs_path_text(value))
+        elif dataclasses.is_dataclass(value):
+            fs_paths(value)
+        elif isinstance(value, list):
+            for item in value:
+                fs_paths(item)

@@ -69,8 +69,15 @@ def open_video(path: Path, timeout: float = OPEN_TIMEOUT_S):
     import threading
 
     box: list = []
-    worker = threading.Thread(target=lambda: box.append(cv2.VideoCapture(str(path))), daemon=True,
-                              name="replay-open")
+    from rodservo.cvio import open_video_capture
+
+    def opener():
+        try:
+            box.append(open_video_capture(path))  # any path (rodservo.cvio)
+        except (OSError, InputError) as exc:
+            box.append(exc)
+
+    worker = threading.Thread(target=opener, daemon=True, name="replay-open")
     worker.start()
     deadline = time.monotonic() + timeout
     while worker.is_alive() and time.monotonic() < deadline:
@@ -78,6 +85,10 @@ def open_video(path: Path, timeout: float = OPEN_TIMEOUT_S):
     if not box:
         raise DriverError(f"replay: opening {path} took over {timeout:g} s (a stalled disk or network mount?)",
                           "camera")
+    if isinstance(box[0], InputError):
+        raise box[0]
+    if isinstance(box[0], OSError):
+        raise DriverError(f"replay: cannot open video {path} ({(box[0].strerror or '').lower()})", "camera")
     return box[0]
 
 
@@ -205,7 +216,12 @@ class ReplayCamera(Camera):
 
     def _load(self, i: int) -> np.ndarray | None:
         if self._files is not None:
-            img = cv2.imread(str(self._files[i]), cv2.IMREAD_COLOR)
+            from rodservo.cvio import read_image
+
+            try:  # any path (rodservo.cvio); the frame size was checked at connect
+                img = read_image(self._files[i], cv2.IMREAD_COLOR, max_pixels=None)
+            except (OSError, InputError):
+                img = None
             if img is None:
                 raise DriverError(f"replay: cannot read {self._files[i]}", "camera")
             return img

@@ -56,12 +56,14 @@ def require_rerun(what: str = "--view"):
 
 def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     """The viewer flags, in a group of their own (no rerun import: `--help` works without the extra)."""
+    from rodservo.commands.common import output_file
+
     g = parser.add_argument_group(f"viewer (Rerun; needs the viz extra: {INSTALL_HINT})")
     g.add_argument("--view", nargs="?", const="auto", choices=["auto", "native", "web"], metavar="native|web",
                    help="stream every cycle to a Rerun viewer on 127.0.0.1: the native viewer (spawned, or the "
                         "one already listening on --view-port), or 'web' (a browser viewer served on "
                         "127.0.0.1); default: native with a display, web without one")
-    g.add_argument("--view-save", metavar="RRD", help="also write the stream to this .rrd file (works headless); "
+    g.add_argument("--view-save", metavar="RRD", type=output_file(".rrd"), help="also write the stream to this .rrd file (works headless); "
                                                       "open it later with 'rerun FILE.rrd'")
     g.add_argument("--view-port", type=int, default=9876, metavar="PORT",
                    help="the viewer's gRPC port on 127.0.0.1 (default 9876; the web viewer's page is on PORT+1)")

@@ -217,7 +217,7 @@ class CycleLogger:
         self._updates = 0
         self._setup_done = False
         if config_text:
-            rec.log("run/config", rr.TextDocument(config_text, media_type="text/plain"), static=True)
+            rec.log("run/config", rr.TextDocument(_utf8(config_text), media_type="text/plain"), static=True)
         # styles once, static: the per-cycle logs carry only the geometry (a third of the cost)
         styles = {
             "camera/image": rr.EncodedImage.from_fields(draw_order=-20),
@@ -446,17 +446,17 @@ class CycleLogger:
 
             from rodservo.runlog import to_plain
 
-            self.rec.log("run/summary", rr.TextDocument(yaml.safe_dump(to_plain(fields), sort_keys=False),
+            self.rec.log("run/summary", rr.TextDocument(_utf8(yaml.safe_dump(to_plain(fields), sort_keys=False)),
                                                         media_type="text/plain"), static=True)
             return
         else:
             extra = ", ".join(f"{k}={v}" for k, v in fields.items() if k not in ("t", "wall", "type", "name"))
             text = f"{name}" + (f": {extra}" if extra else "")
-        self.rec.log("events", rr.TextLog(text[:4000], level=level))
+        self.rec.log("events", rr.TextLog(_utf8(text[:4000]), level=level))
 
     def note(self, text: str, level: str = "WARN") -> None:
         self._set_time(self.last_t)
-        self.rec.log("events", self.rr.TextLog(text, level=level))
+        self.rec.log("events", self.rr.TextLog(_utf8(text), level=level))
 
     def flush(self) -> None:
         self.cols.flush(self.rr)
@@ -595,3 +595,8 @@ class JacobianLogger:
         self.flush()
         if self.stream is not None:
             self.stream.close()
+
+
+def _utf8(text: str) -> str:
+    """Text Rerun can take: a file name's bytes that are not UTF-8 (lone surrogates) as \\xNN."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")

@@ -55,7 +55,12 @@ class _Frames:
     def __init__(self, path: Path):
         import cv2
 
-        self.cap = cv2.VideoCapture(str(path))
+        from rodservo.cvio import open_video_capture
+
+        try:  # any path (rodservo.cvio)
+            self.cap = open_video_capture(path)
+        except OSError as exc:
+            raise InputError(f"--video {path}: cannot open the video ({(exc.strerror or '').lower()})") from None
         if not self.cap.isOpened():
             raise InputError(f"--video {path}: cannot open the video")
         self.count = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)

@@ -292,7 +292,7 @@ def open_recording(save, url: str | None, name: str = "run", application_id: str
     if url is not None:
         sinks.append(rr.GrpcSink(url))
     rec.set_sinks(*sinks)
-    rec.send_recording_name(name)
+    rec.send_recording_name(name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace"))
     return ViewStream(rec, save=None if save is None else Path(save), url=url)
 
 
