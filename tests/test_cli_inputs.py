@@ -47,9 +47,10 @@ def files(tmp_path_factory):
     (d / "hold_text.yaml").write_text("loop:\n  hold_timeout_s: 1e300\n")  # YAML 1.1: a string
     (d / "hold_num.yaml").write_text("loop:\n  hold_timeout_s: 1.0e+300\n")  # a number
     (d / "latin1.yaml").write_bytes("loop:\n  rate_hz: 30 # \xe9\n".encode("latin-1"))
-    (d / "same_hosts.yaml").write_text(Path(LAB).read_text().replace("192.168.1.102", "192.168.1.101"))
-    (d / "names.yaml").write_text(Path(LAB).read_text().replace("192.168.1.101", "left-ur5.invalid")
-                                  .replace("192.168.1.102", "right-ur5.invalid"))
+    (d / "same_hosts.yaml").write_text(Path(LAB).read_text().replace("192.0.2.101", "127.0.0.61")
+                                       .replace("192.0.2.102", "127.0.0.61"))
+    (d / "names.yaml").write_text(Path(LAB).read_text().replace("192.0.2.101", "left-ur5.invalid")
+                                  .replace("192.0.2.102", "right-ur5.invalid"))
     (d / "conf_dir").mkdir()
     (d / "big.yaml").write_bytes(b"# " + b"x" * (1100 * 1024) + b"\n")  # a regular file past the size bound
     rng = np.random.default_rng(0)
@@ -165,7 +166,7 @@ CASES = [
     ("host_bad_name", [*UR5, "--arm-host", "left=ur5_left", *OK_HOSTS], "not a valid host name", False),
     ("host_same_twice", [*UR5, "--arm-host", "left=127.0.0.3", *OK_HOSTS], "both name the controller", False),
     ("host_same_in_file", ["run", "--config", "{d}/same_hosts.yaml", "--camera", "sim", "--no-status",
-                           "--log-dir", "{runs}"], "both name the controller '192.168.1.101'", False),
+                           "--log-dir", "{runs}"], "both name the controller '127.0.0.61'", False),
     ("host_same_resolved", [*UR5, "--arm-host", "left=localhost", "--arm-host", "right=127.0.0.1"],
      "both name the controller 127.0.0.1", False),
     ("host_does_not_resolve", [*UR5, "--arm-host", "left=no-such-ur5.invalid", *OK_HOSTS],

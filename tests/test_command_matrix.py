@@ -230,7 +230,8 @@ def make_files(tmp: Path) -> dict:
     (tmp / "é" / "run.jsonl").write_text(log.read_text())
     files["nonascii_log"] = tmp / "é" / "run.jsonl"
     text = CONFIG.read_text(encoding="utf-8").replace("name: left", "name: linké")
-    (tmp / "nonascii.yaml").write_text(text.replace("192.168.1.102", "192.168.1.101"), encoding="utf-8")
+    (tmp / "nonascii.yaml").write_text(text.replace("192.0.2.101", "127.0.0.62").replace("192.0.2.102", "127.0.0.62"),
+                                       encoding="utf-8")
     files["nonascii"] = tmp / "nonascii.yaml"
     return files
 

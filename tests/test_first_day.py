@@ -204,7 +204,7 @@ def test_check_with_the_sim_driver_lists_no_hosts_and_a_missing_webcam_is_one_li
     p = _cli("check", "--config", "dual_ur5.yaml", "--driver", "sim", "--camera", "opencv", "--set",
              "camera.device=/dev/video-none", cwd=tmp_path, timeout=120)
     assert p.returncode == 1
-    assert "192.168.1.10" not in p.stderr and "connect sim arms (left, right)" in p.stderr
+    assert "192.0.2.10" not in p.stderr and "connect sim arms (left, right)" in p.stderr
     assert "WARN" not in p.stderr and "ERROR" not in p.stderr and "OpenCV" not in p.stderr  # OpenCV's own lines
     assert "FAIL camera (opencv): camera '/dev/video-none': cannot open device (not present or busy)" in p.stderr
     p = _cli("snapshot", "--config", "dual_ur5.yaml", "--driver", "sim", "--camera", "opencv", "--set",

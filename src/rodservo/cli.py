@@ -77,14 +77,42 @@ def main(argv: list[str] | None = None) -> int:
     """The one guarded entry of every command and bench: guarded output streams (rodservo.streams),
     the stop signals handled from the first instruction (rodservo.signals), every argument checked
     before any work (`guard_args`), and one line + an exit code for whatever happens."""
+    from rodservo.resources import install
+    from rodservo.signals import Interrupted
     from rodservo.streams import guarded_streams
 
-    with guarded_streams() as streams, early_signals() as early:
-        return streams.finish(_main(argv, early))
+    install()  # a library that cannot load under a memory limit: one line naming the limit (rodservo.resources)
+    # `argv is None`: the process's own command line (`rodservo ...`): the signal handlers stay to its end
+    with guarded_streams() as streams, early_signals(process=argv is None) as early:
+        try:
+            try:
+                code = _main(argv, early)
+                code = early.finish(code)
+            except Interrupted:  # a signal as _main ended (it raises once: a later one is only recorded)
+                code = early.finish(None)
+        finally:
+            _end_children()
+        return early.exit_code(streams.finish(code))
+
+
+def _end_children() -> None:
+    """Whatever this command started (a viewer: rodservo.children) ends with it, on every way out."""
+    try:
+        from rodservo.children import end_all
+
+        end_all()
+    except Exception:  # noqa: BLE001 - never in the way of the exit code
+        pass
 
 
 def _main(argv: list[str] | None, early) -> int:
     try:
+        try:
+            os.getcwd()
+        except OSError:
+            print("rodservo: the current folder no longer exists (deleted?); cd to a folder that exists and run "
+                  "the command again", file=sys.stderr)
+            return 2
         parser = build_parser()
         try:
             args = parser.parse_args(argv)

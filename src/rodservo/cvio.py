@@ -166,7 +166,8 @@ class VideoWriter:
                                   os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_CLOEXEC", 0))
             base = self.path.name
             if not opencv_can_take(base):
-                self._tmp = base = f".rodservo-video-{os.getpid()}{self.path.suffix if opencv_can_take(self.path.suffix) else ''}"
+                suffix = self.path.suffix if opencv_can_take(self.path.suffix) else ""
+                self._tmp = base = f".rodservo-video-{os.getpid()}{suffix}"
             name = f"{_proc_fd(self._dirfd)}/{base}"
         self._writer = cv2.VideoWriter(name, fourcc, float(fps), size)
 

@@ -149,7 +149,11 @@ class install_signal_handlers:
         return self
 
     def _handler(self, signum, frame):
-        self.stop.request(f"interrupted by {signal.Signals(signum).name}")
+        from rodservo import signals
+
+        reason = f"interrupted by {signal.Signals(signum).name}"
+        self.stop.request(reason)
+        signals.record(reason)  # the command's end sees it too, should the command end 0 all the same
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():

@@ -26,7 +26,8 @@ class VideoRecorder(Sink):
         try:  # any path: OpenCV gets a name it can take (rodservo.cvio)
             self.writer = open_video_writer(self.path, fourcc, float(cfg.loop.rate_hz), self.size)
         except OSError as exc:
-            raise InputError(f"--record: cannot write a video to {self.path} ({(exc.strerror or '').lower()})") from None
+            raise InputError(f"--record: cannot write a video to {self.path} ({(exc.strerror or '').lower()})") \
+                from None
         if not self.writer.isOpened():
             raise InputError(f"--record: cannot write a video to {self.path} (try .mp4 or .avi)")
         self.frames = 0

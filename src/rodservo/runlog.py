@@ -44,18 +44,42 @@ def to_plain(v, digits: int | None = 6):
     return v
 
 
+# What a reader takes from a run log is bounded: a value no quantity of the rig reaches (px, m, s,
+# rad/s, cond(J)) — 1e308 written by hand, a NaN — is read as missing, so that no figure's axis, no
+# viewer's timeline and no integer conversion meets it; a cycle whose time is beyond `MAX_T` is
+# skipped like one without a time. `load_run` notes how many of each it met.
+MAX_ABS = 1e12
+MAX_T = 1e7  # seconds since the loop started: 116 days; caps.run_time_s allows 8 hours
+
+
 def _array(v, ndim: int) -> np.ndarray | None:
     if v is None:
         return None
     try:
         a = np.asarray([np.nan if x is None else x for x in v] if ndim == 1 else v, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return None
-    return a if a.ndim == ndim else None
+    if a.ndim != ndim:
+        return None
+    with np.errstate(invalid="ignore"):
+        a[~(np.abs(a) <= MAX_ABS)] = np.nan
+    return a
 
 
 def _float(v) -> float:
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else float("nan")
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        try:
+            f = float(v)
+        except OverflowError:  # an int beyond any float
+            return float("nan")
+        return f if abs(f) <= MAX_ABS else float("nan")
+    return float("nan")
+
+
+def _time(v) -> float | None:
+    """A time of the run log (seconds since the loop started): finite and within `MAX_T`, else None."""
+    f = _float(v)
+    return f if abs(f) <= MAX_T else None
 
 
 @dataclass
@@ -95,7 +119,7 @@ class CycleRecord:
         """A record from its JSON form; missing or mistyped fields get their defaults."""
         stages = rec.get("stages") if isinstance(rec.get("stages"), dict) else {}
         return cls(
-            t=float(rec["t"]), phase=str(rec.get("phase")), note=str(rec.get("note") or ""),
+            t=_time(rec["t"]), phase=str(rec.get("phase")), note=str(rec.get("note") or ""),
             r=_array(rec.get("r"), 1), s=_array(rec.get("s"), 1), c=_centerline(rec.get("c")),
             cmd=_array(rec.get("cmd"), 1), sent=_array(rec.get("sent"), 1),
             e=_float(rec.get("e")), t3=_float(rec.get("t3")), cond=_float(rec.get("cond")),
@@ -105,7 +129,7 @@ class CycleRecord:
             ws=list(rec.get("ws") or []) if isinstance(rec.get("ws"), list) else [], dist=bool(rec.get("dist")),
             frame_age=_float(rec.get("frame_age")), refused=str(rec.get("refused") or ""),
             r_frame=_array(rec.get("r_frame"), 1),
-            segment=int(rec.get("segment") or 0) if isinstance(rec.get("segment"), (int, float)) else 0)
+            segment=int(_float(rec.get("segment"))) if 0 <= _float(rec.get("segment")) <= 1e6 else 0)
 
 
 def _centerline(c) -> np.ndarray | None:
@@ -322,7 +346,7 @@ def load_run(path: str | os.PathLike) -> RunData:
     mid-write) and unknown records. A missing file or one that is not a run log is an
     `InputError` (one line)."""
     p = _resolve(path)
-    header, summary, cycles, events, bad, notes = None, None, [], [], 0, []
+    header, summary, cycles, events, bad, notes, untimed = None, None, [], [], 0, [], 0
     try:
         with open(p, encoding="utf-8", errors="replace") as f:
             for line in f:
@@ -339,8 +363,10 @@ def load_run(path: str | os.PathLike) -> RunData:
                 kind = rec.get("type")
                 if kind == "header" and header is None:
                     header = _sane_header(rec, notes)
-                elif kind == "cycle" and isinstance(rec.get("t"), (int, float)) and math.isfinite(rec["t"]):
+                elif kind == "cycle" and _time(rec.get("t")) is not None:
                     cycles.append(CycleRecord.from_json(rec))
+                elif kind == "cycle":
+                    untimed += 1
                 elif kind == "event":
                     events.append(_sane_event(rec))
                 elif kind == "summary":
@@ -349,8 +375,12 @@ def load_run(path: str | os.PathLike) -> RunData:
         raise InputError(f"{p}: cannot read the run log ({exc.strerror or exc.__class__.__name__})") from None
     if header is None and not cycles:
         raise InputError(f"{p}: not a run log (no header or cycle records; expected the JSONL of 'rodservo run')")
+    if untimed:
+        notes.append(f"{untimed} cycle record(s) without a time within {MAX_T:g} s skipped")
     if not cycles:
-        raise InputError(f"{p}: run log without cycle records (the run ended before its first cycle)")
+        raise InputError(f"{p}: run log without cycle records (the run ended before its first cycle)"
+                         if not untimed else f"{p}: run log without a cycle record that has a time within "
+                         f"{MAX_T:g} s ({untimed} without)")
     return RunData(p, header, cycles, events, summary, bad, notes)
 
 
@@ -436,6 +466,8 @@ def _sane_flat(rec: dict) -> dict:
 
 def _sane_event(rec: dict) -> dict:
     out = _sane_flat(rec)
+    if "t" in out:  # placed on the timelines: a time within bounds, or none
+        out["t"] = _time(out["t"])
     if out.get("name") == "target":  # readers take arrays from it
         out["c"] = _centerline(out.get("c"))
         s = _array(out.get("s"), 1)

@@ -147,3 +147,25 @@ class guarded_streams:
     def __exit__(self, *exc):
         sys.stdout, sys.stderr = self._old
         return False
+
+
+def shell_word(word) -> str:
+    """A word of a command line printed for pasting back into a shell (the ``next:`` lines): quoted
+    as ``shlex.quote`` does where the terminal shows it as it is; otherwise bash's ``$'...'`` with
+    each byte outside printable ASCII as ``\\xNN`` — a name with bytes that are not UTF-8, or any
+    non-ASCII name in the C locale, pastes back as exactly its bytes (bash, zsh, ksh)."""
+    import shlex
+
+    text = os.fspath(word) if isinstance(word, os.PathLike) else str(word)
+    try:
+        raw = os.fsencode(text)
+    except UnicodeError:
+        raw = text.encode("utf-8", "surrogateescape")
+    enc = getattr(sys.stderr, "encoding", None) or "utf-8"
+    try:
+        if raw.decode("utf-8") == text:  # all text: shown as itself where the terminal's encoding takes it
+            text.encode(enc)
+            return shlex.quote(text)
+    except UnicodeError:
+        pass
+    return "$'" + "".join(chr(c) if 0x20 <= c < 0x7F and c not in (0x27, 0x5C) else f"\\x{c:02x}" for c in raw) + "'"

@@ -32,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from rodservo.commands.common import input_path, output_file
 
     parser.add_argument("--config", type=input_path, help="config file (default: the packaged simulated config)")
-    parser.add_argument("--data", type=input_path, help="dataset folder to train on (default: collect --samples simulated samples)")
+    parser.add_argument("--data", type=input_path,
+                        help="dataset folder to train on (default: collect --samples simulated samples)")
     parser.add_argument("--samples", type=int, default=12000, help="training samples (default 12000)")
     parser.add_argument("--test", type=int, default=100, help="held-out test shapes (paper: 100)")
     parser.add_argument("--p", default="2-9", help="feature dimensions, e.g. '2-9' or '4,6' (default 2-9)")

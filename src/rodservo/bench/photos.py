@@ -51,9 +51,11 @@ MAX_LABEL_BYTES = 16 << 20  # a label file: lines of numbers
 def add_arguments(parser) -> None:
     from rodservo.commands.common import input_path, output_file, output_folder
 
-    parser.add_argument("dir", metavar="DIR", type=input_path, help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
+    parser.add_argument("dir", metavar="DIR", type=input_path,
+                        help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
     parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
-    parser.add_argument("--json", default=None, type=output_file(), help="also write the figures and each case to this JSON file")
+    parser.add_argument("--json", default=None, type=output_file(),
+                        help="also write the figures and each case to this JSON file")
     parser.add_argument("--verbose", action="store_true", help="print one line per case")
     parser.add_argument("--repeat", type=int, default=10,
                         help="warm extractions per case for the timing (the first is scored; default 10)")

@@ -153,7 +153,9 @@ def run(args) -> int:
         print(("rodservo check: FAILED" if rep.failed else "rodservo check: all OK") + " (nothing was moved)",
               file=sys.stderr)
         if not rep.failed:
-            conf = f" --config {args.config}" if args.config else ""
+            from rodservo.streams import shell_word
+
+            conf = f" --config {shell_word(args.config)}" if args.config else ""
             print(f"next: rodservo snapshot{conf} --tune --out tune.png   (proposes the marker and rod "
                   f"settings from one frame; moves nothing)", file=sys.stderr)
     return 1 if rep.failed else 0

@@ -92,17 +92,19 @@ def run(args) -> int:
         print("collection incomplete: run again with --resume", file=sys.stderr)
         print(f"next: {_resume_command()}", file=sys.stderr)
         return 1
-    model = f"models/{Path(args.out).name}.pt"  # the model file records its kind and p
-    conf = f" --config {args.config}" if args.config else ""
+    from rodservo.streams import shell_word
+
+    model = shell_word(f"models/{Path(args.out).name}.pt")  # the model file records its kind and p
+    conf = f" --config {shell_word(args.config)}" if args.config else ""
     p = f" --p {cfg.features.p}" if cfg.features.p != 6 else ""
-    print(f"next: rodservo train --data {args.out}{conf}{p} --out {model}   "
+    print(f"next: rodservo train --data {shell_word(args.out)}{conf}{p} --out {model}   "
           f"(the DAE, CPU, a few minutes)", file=sys.stderr)
     return 0
 
 
 def _resume_command() -> str:
     """This very command line with --resume (what continues the collection)."""
-    import shlex
+    from rodservo.streams import shell_word
 
     argv = [a for a in sys.argv[1:] if a != "--resume"]
-    return "rodservo " + " ".join(shlex.quote(a) for a in argv) + " --resume"
+    return "rodservo " + " ".join(shell_word(a) for a in argv) + " --resume"

@@ -399,8 +399,9 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
 def same_config_command(command: str, args) -> str:
     """The command line of `rodservo <command>` with the same config and overrides as `args`
     (--config, --driver, --camera, --arm-host, --set), quoted for a shell: the exact next command a
-    line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``)."""
-    import shlex
+    line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``); each word as
+    `rodservo.streams.shell_word` quotes it (pasteable whatever bytes a name has)."""
+    from rodservo.streams import shell_word
 
     words = ["rodservo", command]
     if getattr(args, "config", None):
@@ -412,4 +413,4 @@ def same_config_command(command: str, args) -> str:
         words += ["--arm-host", item]
     for item in getattr(args, "overrides", None) or []:
         words += ["--set", item]
-    return " ".join(shlex.quote(w) for w in words)
+    return " ".join(shell_word(w) for w in words)

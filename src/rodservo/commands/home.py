@@ -21,13 +21,17 @@ import numpy as np
 
 from rodservo.commands.common import add_config_arguments, load_with_overrides, same_config_command
 
+MIN_SPEED = 0.05  # 0.5 mm/s at the default saturation: the default boxes' time bound is then 8 minutes
 HANDLES_SIGNALS = True  # a stop signal at any moment ends through the one clean-up (rodservo/signals.py)
 
 
 def add_arguments(p) -> None:
     add_config_arguments(p)  # --config, --driver, --camera, --arm-host, --set
-    p.add_argument("--speed", type=float, default=0.5,
-                   help="fraction of the arms' saturation speed (default 0.5; at most 1)")
+    from rodservo.commands.common import number
+
+    p.add_argument("--speed", type=number(MIN_SPEED, 1.0, what="a fraction of the saturation speed"), default=0.5,
+                   help=f"fraction of the arms' saturation speed (default 0.5; from {MIN_SPEED:g} to 1: slower "
+                        f"would stretch the time bound past any wait)")
 
 
 def _offsets(cfg, r: np.ndarray) -> str:
@@ -45,9 +49,15 @@ def run(args) -> int:
     from rodservo.errors import InputError
     from rodservo.loop import StopRequest, install_signal_handlers
 
-    if not 0 < args.speed <= 1:  # (nan fails too)
-        raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction in (0, 1]")
+    if not MIN_SPEED <= args.speed <= 1:  # (nan fails too)
+        raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction from {MIN_SPEED:g} to 1")
     cfg = load_with_overrides(args)
+    from rodservo.controller.control.homing import ReturnToStart
+
+    bound = ReturnToStart(cfg, args.speed).seconds_from()
+    if bound > cfg.caps.run_time_s:  # a bound no one waits for is no bound
+        raise InputError(f"--speed {args.speed:g}: the way back may take up to {bound:.0f} s, above "
+                         f"caps.run_time_s ({cfg.caps.run_time_s:g} s); give a higher --speed")
     clock = SimClock() if cfg.robot.driver == "sim" else RealClock()  # the simulator homes as fast as the CPU allows
     stop = StopRequest()
     with install_signal_handlers(stop, signals.pending()):  # from here a signal ends through the clean-up

@@ -16,7 +16,8 @@ def add_arguments(p) -> None:
 
     p.add_argument("--config", default="dual_ur5.yaml", metavar="NAME",
                    help="the packaged config to copy (default dual_ur5.yaml; also: sim.yaml)")
-    p.add_argument("--out", metavar="PATH", type=output_path, help="where to write it (default: its name, in the current folder)")
+    p.add_argument("--out", metavar="PATH", type=output_path,
+                   help="where to write it (default: its name, in the current folder)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
 
 
@@ -39,7 +40,9 @@ def run(args) -> int:
         out.write_text(src.read_text(encoding="utf-8"), encoding="utf-8")
     except OSError as exc:
         raise InputError(f"{out}: cannot write ({(exc.strerror or exc.__class__.__name__).lower()})") from None
-    shown = out.name if out.parent.resolve() == Path.cwd().resolve() else str(out)
+    from rodservo.streams import shell_word
+
+    shown = shell_word(out.name if out.parent.resolve() == Path.cwd().resolve() else str(out))
     cfg = load_config(out)  # what was written loads
     if cfg.robot.driver == "sim":  # simulated arms and camera: no hosts to set, nothing to connect to
         print(f"wrote {out} (from the packaged {src.name}); edit the rod, the simulated camera and the target",

@@ -32,8 +32,8 @@ def add_arguments(p):
     p.add_argument("--no-status", action="store_true", help="plain log lines instead of the live display")
     p.add_argument("--max-seconds", type=positive_seconds,
                    help="time limit of the run [s] (overrides loop.max_seconds; finite, within caps.run_time_s)")
-    p.add_argument("--summary-json", metavar="PATH", type=output_file(), help="write the run summary here (an existing file is refused "
-                                                          "unless --overwrite-summary)")
+    p.add_argument("--summary-json", metavar="PATH", type=output_file(),
+                   help="write the run summary here (an existing file is refused unless --overwrite-summary)")
     p.add_argument("--overwrite-summary", action="store_true", help="let --summary-json replace an existing file")
     p.add_argument("--log-dir", metavar="DIR", default="runs", type=output_folder, help="run logs go to DIR/<time>/run.jsonl")
     p.add_argument("--estimator", choices=["r1", "sr1", "dfp", "bfgs"], help="override estimator.kind")
@@ -42,7 +42,8 @@ def add_arguments(p):
     p.add_argument("--inject-fault", action="append", default=[], metavar="ARM:FAULT@SECONDS", type=_parse_fault,
                    help="fake driver: make ARM fail with FAULT at run time SECONDS (faults: "
                         "disconnect, protective_stop, emergency_stop, program_stopped, frozen, slow, die)")
-    p.add_argument("--record", metavar="VIDEO", type=output_file(), help="record the camera view with centerlines to a video file")
+    p.add_argument("--record", metavar="VIDEO", type=output_file(),
+                   help="record the camera view with centerlines to a video file")
     p.add_argument("--quiet", action="store_true", help="no status and no summary table (exit code only)")
     from rodservo.viz import add_view_arguments
 
@@ -357,10 +358,12 @@ def _remove_refused_run(log_path: Path) -> None:
 
 def next_after_run(args, cfg, result, log_path: Path) -> str:
     """The next command to run after this run (README: each command prints it)."""
-    conf = f" --config {args.config}" if args.config else ""
-    plot = f"rodservo plot {log_path} --out {log_path.parent / 'plots'}"
+    from rodservo.streams import shell_word
+
+    conf = f" --config {shell_word(args.config)}" if args.config else ""
+    plot = f"rodservo plot {shell_word(log_path)} --out {shell_word(log_path.parent / 'plots')}"
     if result.exit_code == 0:
-        return f"next: {plot}   (figures of this run; 'rodservo view {log_path}' replays it in the viewer)"
+        return f"next: {plot}   (figures of this run; 'rodservo view {shell_word(log_path)}' replays it in the viewer)"
     if result.exit_code == 3:
         return f"next: {plot}   (where it stalled), or run again with a longer --max-seconds"
     reason = result.reason or ""

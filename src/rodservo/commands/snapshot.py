@@ -103,9 +103,12 @@ def run(args, camera_factory=None) -> int:
         print(f"next: {_collect_next(args)}   (or --tune first: the marker and rod settings)", file=sys.stderr)
     if target_path is not None:
         save_target(target_path, shapes, cfg)
-        conf = f" --config {args.config}" if args.config else ""
+        from rodservo.streams import shell_word
+
+        conf = f" --config {shell_word(args.config)}" if args.config else ""
         print(f"saved the shape in view ({len(shapes)} valid frames averaged) → {target_path}")
-        print(f"next: rodservo run{conf} --set target.mode=file --set target.file={target_path}   (or list it in "
+        print(f"next: rodservo run{conf} --set target.mode=file --set {shell_word(f'target.file={target_path}')}   "
+              f"(or list it in "
               f"target.sequence)", file=sys.stderr)
     return 0
 
@@ -170,6 +173,8 @@ def _tune(args, cfg, frame, current, out) -> int:
 
 def _collect_next(args) -> str:
     """The README's step after the snapshot: the collection (with this command's --config and --driver)."""
-    conf = f" --config {args.config}" if args.config else ""
+    from rodservo.streams import shell_word
+
+    conf = f" --config {shell_word(args.config)}" if args.config else ""
     driver = f" --driver {args.driver}" if getattr(args, "driver", None) else ""
     return f"rodservo collect{conf}{driver} --samples 40000 --out data/rod1"

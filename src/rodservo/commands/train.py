@@ -312,12 +312,15 @@ def _from_sim(args, p, hidden) -> int:
     first_err = None if first is None else float(res.model.reconstruction_error(np.asarray(first)[None])[0])
     v = from_sim_verdict(m, len(c), cfg.features.max_reconstruction_px, first_err)
     print(v.line, file=sys.stderr)
-    conf = f" --config {args.config}" if args.config else ""
+    from rodservo.streams import shell_word
+
+    conf = f" --config {shell_word(args.config)}" if args.config else ""
     if not v.usable:
         return 1
-    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 from the simulator where the first "
-          f"exploration motions confirm it, else by exploration: no arm data yet; later a short 'rodservo collect' "
-          f"and 'rodservo train --data DIR --init {args.out}' refine it)", file=sys.stderr)
+    print(f"next: rodservo run{conf} --set {shell_word(f'features.model={args.out}')}   (J0 from the simulator "
+          f"where the first exploration motions confirm it, else by exploration: no arm data yet; later a short "
+          f"'rodservo collect' and 'rodservo train --data DIR --init {shell_word(args.out)}' refine it)",
+          file=sys.stderr)
     return 0
 
 

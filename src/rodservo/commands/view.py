@@ -1,7 +1,8 @@
 """`rodservo view RUNLOG`: replay a run log into the Rerun viewer, or into an .rrd file to send on.
 
 ``rodservo view runs/<time>/run.jsonl`` opens the viewer (native with a display, the web viewer
-on 127.0.0.1 without one) with the whole run to scrub through; ``--save run.rrd`` writes the
+on 127.0.0.1 without one) with the whole run to scrub through (a viewer it started stays until
+its window is closed or Ctrl-C, then ends with the command); ``--save run.rrd`` writes the
 same stream to a file instead (headless; ``rerun run.rrd`` opens it on any machine with the
 viewer). The camera image comes from the run's ``--record`` video when the header names one
 that is still there, or from ``--video``. Needs the viz extra (``pip install -e '.[viz]'``).
@@ -15,10 +16,12 @@ def add_arguments(p):
     from rodservo.commands.common import input_path, integer, number, output_file
 
     p.add_argument("runlog", metavar="RUNLOG", type=input_path, help="a run log (run.jsonl) or the run's folder")
-    p.add_argument("--save", metavar="RRD", type=output_file(".rrd"), help="write an .rrd file instead of opening the viewer")
+    p.add_argument("--save", metavar="RRD", type=output_file(".rrd"),
+                   help="write an .rrd file instead of opening the viewer")
     p.add_argument("--open", dest="viewer", nargs="?", const="auto", choices=["auto", "native", "web"],
                    metavar="native|web", help="open the viewer (also with --save); default without --save")
-    p.add_argument("--video", metavar="VIDEO", type=input_path, help="the run's --record video (default: the one its header names)")
+    p.add_argument("--video", metavar="VIDEO", type=input_path,
+                   help="the run's --record video (default: the one its header names)")
     p.add_argument("--no-video", action="store_true", help="do not look for the recorded video")
     p.add_argument("--port", type=integer(1024, 65534), default=9876, help="the viewer's gRPC port on 127.0.0.1 (default 9876)")
     p.add_argument("--image-hz", type=number(0, 120), default=10.0,
@@ -71,4 +74,8 @@ def run(args) -> int:
           + f", {data.outcome} → {' and '.join(where)}")
     for note in dict.fromkeys(rep.notes):
         print(f"note: {note}")
+    if stream.viewer_pid is not None:  # the viewer started for this replay ends with rodservo (rodservo.children)
+        print("viewer: started for this replay; it ends with this command: "
+              + ("close its window, or Ctrl-C" if stream.page is None else "Ctrl-C when done"), flush=True)
+        stream.wait()
     return 0

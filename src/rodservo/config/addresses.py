@@ -7,9 +7,12 @@ a URL, spaces, and names that are not host names (RFC 1123). `host_problem` chec
 spelling only and runs for every driver (a typo in the lab file is a typo in a dry run too).
 
 `check_arm_addresses` runs for the drivers that talk to a network (the config block's class sets
-``connects_to_hosts``: the `ur5` driver): each name is resolved, bounded in time (a lookup may
-hang without a network; it runs in a daemon thread joined with a timeout), and two arms whose
-addresses overlap (the same controller would receive both arms' commands) are refused. Addresses
+``connects_to_hosts``: the `ur5` driver): an example address is refused before anything is
+dialled (`EXAMPLE_NETWORKS`: the documentation ranges of RFC 5737 and RFC 3849, where the packaged
+configs and the defaults put their placeholders, 192.0.2.101 and 192.0.2.102; no lab's controller
+can be there, so a placeholder never reaches somebody else's machine); each name is resolved,
+bounded in time (a lookup may hang without a network; it runs in a daemon thread joined with a
+timeout), and two arms whose addresses overlap (the same controller would receive both arms' commands) are refused. Addresses
 are compared as parsed IPs: an IPv4-mapped IPv6 address (``::ffff:127.0.0.2``) is the IPv4
 address it maps, and names are compared by what they resolve to. The same canonical addresses
 name the arms' locks (`rodservo.drivers.ownership`: one process per controller).
@@ -27,6 +30,13 @@ from rodservo.errors import ConfigError
 # this module, so importing it back, even under TYPE_CHECKING, would close an import cycle.
 
 RTDE_PORT = 30004
+EXAMPLE_NETWORKS = tuple(ipaddress.ip_network(n) for n in ("192.0.2.0/24", "198.51.100.0/24", "203.0.113.0/24",
+                                                           "2001:db8::/32"))
+
+
+def is_example(ip) -> bool:
+    """An address of the documentation ranges (RFC 5737, RFC 3849): a placeholder, never a controller."""
+    return any(ip.version == net.version and ip in net for net in EXAMPLE_NETWORKS)
 _LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 
@@ -108,8 +118,14 @@ def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str
     if timeout_s is None:
         timeout_s = float(getattr(block, "resolve_timeout_s", 2.0))
     out: dict[str, set[str]] = {}
+    how = ("set each arm's controller address: " + " ".join(f"--arm-host {a.name}=IP" for a in cfg.robot.arms)
+           + ", or in your config (rodservo init writes dual_ur5.yaml here: edit robot.arms[].host)")
     for i, arm in enumerate(cfg.robot.arms):
         where = f"robot.arms[{i}].host (arm '{arm.name}')"
+        ip = parse_ip(arm.host)
+        if ip is not None and is_example(ip):
+            raise ConfigError(f"{where}: {arm.host} is an example address (RFC 5737's documentation range, where "
+                              f"the packaged configs' placeholders are), never dialled; {how}")
         try:
             out[arm.name] = resolve(arm.host, timeout_s)
         except TimeoutError:
@@ -119,6 +135,10 @@ def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str
             reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
             raise ConfigError(f"{where}: {arm.host!r} does not resolve ({reason}); "
                               f"give the controller's IP address or a known host name") from None
+        examples = sorted(a for a in out[arm.name] if is_example(ipaddress.ip_address(a.split("%", 1)[0])))
+        if examples:
+            raise ConfigError(f"{where}: {arm.host!r} resolves to the example address {examples[0]} (never "
+                              f"dialled); {how}")
     names = list(out)
     for a in range(len(names)):
         for b in range(a + 1, len(names)):

@@ -69,8 +69,8 @@ class ArmConfig:
 
 def _default_arms() -> list[ArmConfig]:
     return [
-        ArmConfig(name="left", host="192.168.1.101", base_pose=[-0.55, 0.0, 0.0]),
-        ArmConfig(name="right", host="192.168.1.102", base_pose=[0.55, 0.0, math.pi]),
+        ArmConfig(name="left", host="192.0.2.101", base_pose=[-0.55, 0.0, 0.0]),
+        ArmConfig(name="right", host="192.0.2.102", base_pose=[0.55, 0.0, math.pi]),
     ]
 
 

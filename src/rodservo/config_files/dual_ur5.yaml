@@ -16,7 +16,7 @@ robot:
   driver: ur5
   arms:
     - name: left
-      host: 192.168.1.101
+      host: 192.0.2.101   # a placeholder, never dialled: your left controller's IP
       base_pose: [-0.55, 0.0, 0.0]            # measure roughly: used only by the gripper-distance limit and the sim
       start_pose: [0.35, 0.0, 0.0]            # where the arm holds the rod at the start (target home)
       workspace_min: [0.29, -0.06, -0.35]
@@ -24,7 +24,7 @@ robot:
       saturation: [0.01, 0.01, 0.1]           # the experiment's saturation: 0.01 m/s, 0.01 m/s, 0.1 rad/s
       acceleration: [0.1, 1.0]
     - name: right
-      host: 192.168.1.102
+      host: 192.0.2.102   # a placeholder, never dialled: your right controller's IP
       base_pose: [0.55, 0.0, 3.141592653589793]
       start_pose: [0.35, 0.0, 0.0]
       workspace_min: [0.29, -0.06, -0.35]

@@ -10,14 +10,14 @@ robot:
   driver: sim                # sim | fake | ur5
   arms:
     - name: left
-      host: 192.168.1.101
+      host: 192.0.2.101
       base_pose: [-0.55, 0.0, 0.0]            # arm base in the table frame (sim and distance limit only)
       start_pose: [0.35, 0.0, 0.0]
       workspace_min: [0.29, -0.06, -0.35]
       workspace_max: [0.41, 0.06, 0.35]
       saturation: [0.01, 0.01, 0.1]           # |vx|, |vy| [m/s], |wz| [rad/s] (paper V-D)
     - name: right
-      host: 192.168.1.102
+      host: 192.0.2.102
       base_pose: [0.55, 0.0, 3.141592653589793]
       start_pose: [0.35, 0.0, 0.0]
       workspace_min: [0.29, -0.06, -0.35]

@@ -69,20 +69,20 @@ def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = Non
     """The command to run after `rodservo train` (args: its --data, --out, --config): the run with this
     model when it is usable, else a longer collection into the same folder (``--resume`` keeps what
     is there) and the training again — and, for a DAE from a small collection, a PCA model now."""
-    import shlex
+    from rodservo.streams import shell_word
 
     conf = args.config or "dual_ur5.yaml"
     sim = " --driver sim" if (meta or {}).get("driver") == "sim" else ""
-    out, data = shlex.quote(str(args.out)), shlex.quote(str(args.data))
+    out, data = shell_word(str(args.out)), shell_word(str(args.data))
     if verdict.usable:
-        return (f"rodservo run --config {shlex.quote(conf)}{sim} --set features.model={out}   "
+        return (f"rodservo run --config {shell_word(conf)}{sim} --set {shell_word(f'features.model={args.out}')}   "
                 f"(records the target, then servos" + ("; without --driver sim: the arms)" if sim else
                                                         "; moves the arms: add --driver sim for a dry run first)"))
     want = max(RECOMMENDED_SAMPLES, 2 * n_samples)
-    line = (f"rodservo collect --config {shlex.quote(conf)}{sim} --samples {want} --out {data} --resume   (keeps the "
+    line = (f"rodservo collect --config {shell_word(conf)}{sim} --samples {want} --out {data} --resume   (keeps the "
             f"{n_samples} samples there; then this train command again)")
     if kind == "dae" and n_samples < MIN_SAMPLES:
-        line += (f"; or now: rodservo train --data {data} --config {shlex.quote(conf)} --out {out} --features pca   "
+        line += (f"; or now: rodservo train --data {data} --config {shell_word(conf)} --out {out} --features pca   "
                  f"(seconds)")
     return line
 

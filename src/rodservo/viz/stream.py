@@ -1,14 +1,20 @@
 """Where the Rerun stream goes: a viewer on 127.0.0.1 and/or an .rrd file, analytics off.
 
-* **native**: the Rerun viewer (``python -m rerun_cli``, the binary of the rerun-sdk wheel)
-  is spawned with ``--bind 127.0.0.1`` on `ViewTarget.port` unless something already listens
-  there (then we connect to it: "open or connect to"). It runs in a session of its own, so
-  Ctrl-C on the run leaves the viewer open with the whole run to scrub through.
+* **native**: the Rerun viewer (the ``rerun`` binary of the rerun-sdk wheel) is spawned with
+  ``--bind 127.0.0.1`` on `ViewTarget.port` unless something already listens there (then we
+  connect to it: "open or connect to"; a viewer the user started is never ended by rodservo).
 * **web**: ``rerun --serve-web --bind 127.0.0.1`` serves the browser viewer on port + 1 and the
   gRPC proxy on the port; the page's address is printed. This is the choice without a display
   (over ssh: ``ssh -L 9877:127.0.0.1:9877 lab-pc``). Rerun's in-process servers
   (``serve_grpc``/``serve_web_viewer``) bind 0.0.0.0, so they are never used.
 * **file**: ``FileSink`` writes the same stream to an .rrd file; no viewer, no display, no port.
+
+A viewer rodservo spawns is its child (`rodservo.children`): it ends when the command ends, on
+every way out, ``kill -9`` of rodservo included (Linux: a parent-death signal), so no web server
+is left serving with a quarter of the memory after the run. To keep a viewer across runs, start
+it yourself (``rerun --bind 127.0.0.1``, or ``python -m rerun_cli ...``): rodservo connects to it
+and leaves it alone. ``rodservo view`` keeps a viewer it spawned open until the window is
+closed or Ctrl-C (`ViewStream.wait`).
 
 Rerun's usage analytics are governed by ``analytics.json`` in Rerun's config folder
 (``$XDG_CONFIG_HOME/rerun`` or ``~/.config/rerun`` on Linux); the documented opt-out is
@@ -90,7 +96,7 @@ class ViewStream:
 
     def close(self, timeout_s: float = 3.0) -> str | None:
         """Flush everything to the viewer / file and close the file (its footer written); never
-        raises. A viewer we spawned keeps running: the user closes it. Returns a one-line note
+        raises. A viewer we spawned runs until the command ends (`rodservo.children`). Returns a one-line note
         when the viewer could not take the rest (closed by the user: up to ~5 s more here, the
         .rrd file is complete all the same), else None."""
         if self.closed:
@@ -108,6 +114,15 @@ class ViewStream:
                 note = note or f"closing the stream: {exc.__class__.__name__}: {exc}"
         return note
 
+    def wait(self, poll_s: float = 0.2) -> None:
+        """Until the viewer this stream spawned exits (its window closed); a stop signal ends the
+        wait (rodservo.signals: Interrupted). Returns at once for a viewer rodservo did not start."""
+        from rodservo import children
+
+        proc = next((p for p in children.running() if p.pid == self.viewer_pid), None)
+        while proc is not None and proc.poll() is None:
+            time.sleep(poll_s)
+
 
 def has_display() -> bool:
     """A native window can open: a display on Linux/BSD (X11 or Wayland); always elsewhere."""
@@ -118,6 +133,23 @@ def has_display() -> bool:
 
 def _rerun_cli() -> list[str]:
     return [sys.executable, "-m", "rerun_cli"]
+
+
+def rerun_binary() -> str:
+    """The rerun-sdk wheel's ``rerun`` binary (what ``python -m rerun_cli`` runs: $RERUN_CLI_PATH
+    when set), started directly, so that the viewer is rodservo's own child (`rodservo.children`)."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or not spec.origin:
+        raise InputError("--view: the Rerun viewer binary is not installed (pip install -e '.[viz]')")
+    folder = Path(spec.origin).parent
+    for cand in (folder / "Rerun.app" / "Contents" / "MacOS" / "Rerun", folder / "rerun", folder / "rerun.exe"):
+        if cand.is_file():
+            return str(cand)
+    raise InputError(f"--view: no rerun binary in {folder} (reinstall the viz extra)")
 
 
 def analytics_config() -> dict:
@@ -169,9 +201,45 @@ def analytics_off() -> str | None:
         off, where = cfg.get("analytics_enabled") is False, str(cfg.get("config_file_path", "rerun analytics"))
     if res.returncode != 0 or not off:
         last = (res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
-        raise InputError(f"--view: cannot turn Rerun's usage analytics off ('rerun analytics disable' exit "
-                         f"{res.returncode}: {last[0][:120]}); not starting Rerun")
+        why = f"'rerun analytics disable' exit {res.returncode}: {last[0][:120]}"
+        if sys.platform.startswith("linux"):  # a read-only HOME: Rerun's folders elsewhere, analytics off there
+            return _private_rerun_folders(why)
+        raise InputError(f"--view: cannot turn Rerun's usage analytics off ({why}); not starting Rerun")
     return f"Rerun's usage analytics turned off for this user ({where})"
+
+
+def _private_rerun_folders(why: str) -> str:
+    """Rerun's config and data folders (XDG_CONFIG_HOME, XDG_DATA_HOME) in a private temporary
+    folder of this process, with the analytics off there, for this process and every Rerun
+    process it starts (the viewer, the worker): where the user's own (~/.config/rerun: a
+    read-only HOME) cannot be written. Removed at exit. A note; InputError when even that fails."""
+    import atexit
+    import shutil
+
+    try:
+        folder = tempfile.mkdtemp(prefix="rodservo-rerun-")
+    except OSError as exc:
+        raise InputError(f"--view: cannot turn Rerun's usage analytics off ({why}) and no temporary folder for "
+                         f"its settings ({exc.strerror}); set XDG_CONFIG_HOME and XDG_DATA_HOME to writable "
+                         f"folders") from None
+    env = dict(os.environ, XDG_CONFIG_HOME=os.path.join(folder, "config"), XDG_DATA_HOME=os.path.join(folder, "data"))
+    try:
+        res = subprocess.run(_rerun_cli() + ["analytics", "disable"], capture_output=True, text=True, timeout=30,
+                             stdin=subprocess.DEVNULL, env=env)
+        cfg_file = Path(env["XDG_CONFIG_HOME"]) / "rerun" / "analytics.json"
+        off = res.returncode == 0 and json.loads(cfg_file.read_text()).get("analytics_enabled") is False
+    except (OSError, ValueError, AttributeError, subprocess.SubprocessError):
+        off = False
+    if not off:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise InputError(f"--view: cannot turn Rerun's usage analytics off ({why}), not even in a private "
+                         f"folder; set XDG_CONFIG_HOME and XDG_DATA_HOME to writable folders, or run "
+                         f"'rerun analytics disable' where HOME is writable; not starting Rerun")
+    os.environ["XDG_CONFIG_HOME"], os.environ["XDG_DATA_HOME"] = env["XDG_CONFIG_HOME"], env["XDG_DATA_HOME"]
+    atexit.register(shutil.rmtree, folder, True)
+    return (f"Rerun's settings folder cannot be written ({why[:80]}): Rerun runs with private settings, analytics "
+            f"off, in {folder} (removed at exit); to keep your own: set XDG_CONFIG_HOME / XDG_DATA_HOME to "
+            f"writable folders")
 
 
 def port_listening(port: int, host: str = LOOPBACK, timeout: float = 0.2) -> bool:
@@ -193,34 +261,40 @@ def private_log(name: str) -> tuple[Path, int]:
 
 
 def _spawn(args: list[str], ports: list[int], log_name: str) -> int:
-    """Start the rerun binary detached (own session), wait until every port listens; its pid.
-    Its output goes to a log file in a private temporary folder (`private_log`; named in the
-    error when it fails)."""
+    """Start the rerun binary as rodservo's child (`rodservo.children`: its own process group,
+    ended with rodservo on every way out), wait until every port listens; its pid. Its output
+    goes to a log file in a private temporary folder (`private_log`; named in the error when it
+    fails)."""
+    from rodservo import children
+
+    binary = rerun_binary()
     try:
         log_path, log = private_log(log_name)
     except OSError as exc:
         raise InputError(f"--view: cannot create the viewer's log file ({exc.strerror or exc.__class__.__name__})") \
             from None
     try:
-        proc = subprocess.Popen(_rerun_cli() + args, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        proc = children.spawn([binary] + args, stdout=log, stderr=subprocess.STDOUT)
     except OSError as exc:
         raise InputError(f"--view: cannot start the Rerun viewer ({exc.strerror or exc.__class__.__name__})") \
             from None
     finally:
         os.close(log)
     deadline = time.monotonic() + START_TIMEOUT_S
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            tail = [ln for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()][-1:] or [""]
-            raise InputError(f"--view: the Rerun viewer exited at start (exit code {proc.returncode}: "
-                             f"{tail[0].strip()[:160]}; log {log_path})")
-        if all(port_listening(p) for p in ports):
-            return proc.pid
-        time.sleep(0.05)
-    proc.terminate()
-    raise InputError(f"--view: the Rerun viewer did not listen on {LOOPBACK}:{ports[0]} within "
-                     f"{START_TIMEOUT_S:g} s (log {log_path})")
+    try:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                tail = [ln for ln in log_path.read_text(errors="replace").splitlines() if ln.strip()][-1:] or [""]
+                raise InputError(f"--view: the Rerun viewer exited at start (exit code {proc.returncode}: "
+                                 f"{tail[0].strip()[:160]}; log {log_path})")
+            if all(port_listening(p) for p in ports):
+                return proc.pid
+            time.sleep(0.05)
+        raise InputError(f"--view: the Rerun viewer did not listen on {LOOPBACK}:{ports[0]} within "
+                         f"{START_TIMEOUT_S:g} s (log {log_path})")
+    except BaseException:  # refused, or a signal while it started: it ends here
+        children.end(proc)
+        raise
 
 
 def grpc_url(port: int) -> str:
@@ -247,14 +321,15 @@ def start_viewer(mode: str, port: int) -> tuple[str, str | None, int | None, lis
     if mode == "native":
         pid = _spawn(["--bind", LOOPBACK, "--port", str(port), "--memory-limit", "25%", "--expect-data-soon",
                       "--hide-welcome-screen"], [port], f"rodservo-rerun-viewer-{port}.log")
-        notes.append(f"Rerun viewer started (pid {pid}, listening on {LOOPBACK}:{port} only)")
+        notes.append(f"Rerun viewer started (pid {pid}, listening on {LOOPBACK}:{port} only; it ends with this "
+                     f"command)")
         return grpc_url(port), None, pid, notes
     if port_listening(port + 1):
         raise InputError(f"--view web: port {port + 1} on {LOOPBACK} is taken; choose another --view-port")
     pid = _spawn(["--serve-web", "--bind", LOOPBACK, "--port", str(port), "--web-viewer-port", str(port + 1),
                   "--server-memory-limit", "25%"], [port, port + 1], f"rodservo-rerun-web-{port}.log")
     page = web_page(port)
-    notes.append(f"web viewer at {page} (pid {pid}, {LOOPBACK} only; over ssh: "
+    notes.append(f"web viewer at {page} (pid {pid}, {LOOPBACK} only, ends with this command; over ssh: "
                  f"ssh -L {port + 1}:{LOOPBACK}:{port + 1} -L {port}:{LOOPBACK}:{port} HOST)")
     return grpc_url(port), page, pid, notes
 
