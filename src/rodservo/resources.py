@@ -15,7 +15,7 @@ import sys
 
 from rodservo.errors import InputError
 
-GUARDED = ("torch",)  # the big native libraries a command may import late
+GUARDED = {"torch": 700}  # the big native libraries a command may import late: the address space they map [MB]
 
 
 class ResourceLimitError(InputError):
@@ -39,6 +39,28 @@ def limits_set() -> list[str]:
     return out
 
 
+def _headroom(need_mb: int) -> str:
+    """'' when the address-space limit leaves `need_mb` MB beside what this process maps now; else
+    the limit and the shortfall in words."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover
+        return ""
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft == resource.RLIM_INFINITY:
+        return ""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            size_kb = next(int(line.split()[1]) for line in fh if line.startswith("VmSize:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        return ""
+    left_mb = (soft // 1024 - size_kb) // 1024
+    if left_mb >= need_mb:
+        return ""
+    return (f"ulimit -v {soft // (1 << 20)} MB (RLIMIT_AS): {max(left_mb, 0)} MB of address space left, "
+            f"about {need_mb} MB needed")
+
+
 class _Loader(importlib.abc.Loader):
     """The real loader of a guarded module, its failure under a memory limit made one line."""
 
@@ -49,6 +71,10 @@ class _Loader(importlib.abc.Loader):
         return self._real.create_module(spec)
 
     def exec_module(self, module):
+        short = _headroom(GUARDED[self._name])
+        if short:  # refused before the loader tries: mapping it can abort the process (glibc's TLS) with no word
+            raise ResourceLimitError(f"cannot load {self._name} under this process's memory limit ({short}); raise "
+                                     f"the limit (e.g. 'ulimit -v unlimited') and run again")
         try:
             self._real.exec_module(module)
         except (ImportError, OSError, MemoryError) as exc:
