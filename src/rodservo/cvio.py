@@ -89,15 +89,17 @@ def image_size_of(data: bytes) -> tuple[int, int] | None:
         from PIL import Image
     except ImportError:  # pragma: no cover - Pillow comes with matplotlib
         return None
+    bomb = Image.MAX_IMAGE_PIXELS
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # DecompressionBombWarning: the size is all we want
         try:
+            Image.MAX_IMAGE_PIXELS = None  # the header only: the size, however large, is what is asked
             with Image.open(io.BytesIO(data)) as im:
                 return int(im.size[0]), int(im.size[1])
-        except Image.DecompressionBombError:
-            return (1 << 30, 1 << 30)
         except Exception:  # noqa: BLE001 - not an image Pillow knows: OpenCV's decoder says
             return None
+        finally:
+            Image.MAX_IMAGE_PIXELS = bomb
 
 
 DEFAULT_MAX_PIXELS = 64_000_000  # 8000 x 8000: a photograph, not a bomb (decoding 20000 x 20000 takes GBs)

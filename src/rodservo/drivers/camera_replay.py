@@ -64,7 +64,8 @@ def check_replay_path(path: Path) -> None:
 
 
 def open_video(path: Path, timeout: float = OPEN_TIMEOUT_S):
-    """cv2.VideoCapture(path), waited for at most `timeout` s in short steps, so that a stop
+    """The video capture of `path` (`rodservo.cvio.open_video_capture`: any path), waited for at most
+    `timeout` s in short steps, so that a stop
     signal (its handler runs between the steps) interrupts the wait; DriverError on time-out."""
     import threading
 

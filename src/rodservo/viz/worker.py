@@ -16,7 +16,9 @@ the number of out-of-band buffers, then one ``<Q`` length per buffer), the pickl
 and its buffers (the camera images, written straight from the arrays). Kinds: ``("open",
 options)``, ``("cycle", view)``, ``("event", name, fields)``, ``("note", text, level)``,
 ``("close", {})``. End of input (the parent died) closes the stream as ``close`` does, so the
-.rrd file keeps its footer. Only the parent's own pickles are read: the pipe is private to the
+.rrd file keeps its footer. From the end of input on, this process ends within the flush time
+plus `CLOSE_GRACE_S` whatever Rerun does (a stream to a viewer that is gone can keep its threads
+waiting for 15 s and more): it never outlives rodservo by more than that. Only the parent's own pickles are read: the pipe is private to the
 two processes (never a file or a socket).
 """
 from __future__ import annotations
@@ -26,10 +28,12 @@ import os
 import pickle
 import struct
 import sys
+import threading
 from types import SimpleNamespace
 
 _HEAD = struct.Struct("<II")
 _LEN = struct.Struct("<Q")
+CLOSE_GRACE_S = 3.0  # after the flush time: the process ends, closed or not
 DISK_FLOOR_BYTES = 4 << 20  # the .rrd's folder with less free space than this: the recording stops (a full disk)
 _FLOOR_ENV = "RODSERVO_VIEWER_DISK_FLOOR_BYTES"  # the tests' way to make a disk "full" (no tmpfs needed)
 
@@ -104,6 +108,24 @@ def _disk_full(path) -> bool:
     return st.f_bavail * st.f_frsize < floor
 
 
+_ending = threading.Event()
+
+
+def _watch(parent: int, seconds: float) -> None:
+    """A thread: once the input ended or the parent is gone (this process re-parented), end this
+    process `seconds` later, whatever Rerun is still waiting for."""
+    import time
+
+    while not _ending.is_set() and os.getppid() == parent:
+        _ending.wait(0.2)
+    time.sleep(seconds)
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        pass
+    os._exit(3)
+
+
 def main() -> int:
     try:
         os.setpriority(os.PRIO_PROCESS, 0, 19)  # the lowest CPU priority (absolute: whatever the parent's): the loop first
@@ -115,6 +137,8 @@ def main() -> int:
         _say("error the viewer process got no stream to open")
         return 2
     opts = msg[1]
+    threading.Thread(target=_watch, args=(os.getppid(), float(opts.get("flush_timeout_s", 3.0)) + CLOSE_GRACE_S),
+                     daemon=True, name="parent watch").start()
     try:
         from rodservo.viz.entities import CycleLogger
         from rodservo.viz.stream import open_recording
@@ -154,6 +178,7 @@ def main() -> int:
         except Exception as exc:  # noqa: BLE001 - a cycle the viewer cannot show never ends the recording
             errors += 1
             first_error = first_error or f"{exc.__class__.__name__}: {exc}"
+    _ending.set()  # the input ended (the parent closed it or died): `_watch` gives the close a bounded time
     close_note = None
     try:
         if errors:
