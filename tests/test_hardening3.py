@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import resource
-import shutil
 import signal
 import subprocess
 import sys
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ur_fixtures import make_pair, needs_ur_rtde  # noqa: F401
+from ur_fixtures import needs_ur_rtde
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
@@ -135,6 +134,7 @@ def run_log(tmp_path_factory) -> Path:
 
 # --- 7: OpenCV never sees a path it cannot take ------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["latin1", "c_locale"])
 def test_7_snapshot_and_record_write_under_names_opencv_cannot_take(kind, tmp_path):
     from rodservo.cvio import open_video_capture, read_image
@@ -157,6 +157,7 @@ def test_7_snapshot_and_record_write_under_names_opencv_cannot_take(kind, tmp_pa
     assert not list(tmp_path.glob(".rodservo-video-*"))  # the temporary name was renamed
 
 
+@pytest.mark.slow
 def test_7_bench_photos_reads_and_writes_through_any_name(tmp_path):
     photos = tmp_path / os.fsdecode(b"photos-\xe9")
     photos.mkdir()
@@ -222,12 +223,14 @@ def test_7_no_module_but_cvio_gives_opencv_a_path():
 
 # --- 8: the internal errors ---------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_8_a_label_file_that_is_not_text_is_one_line(tmp_path):
     labelled_photo(tmp_path)
     (tmp_path / "00000.txt").write_bytes(b"3 1 2 \xff\xfe 4 5 6\n")
     one_line(cli(["bench", "photos", tmp_path, "--repeat", "1"]), 2, "00000.txt", "not a text file")
 
 
+@pytest.mark.slow
 def test_8_a_replay_path_that_is_not_utf8(tmp_path):
     """In --set (YAML text) such bytes are refused in one line; a folder named in UTF-8 in the C
     locale, holding frames whose own names are not UTF-8, is played."""
@@ -249,6 +252,7 @@ def test_8_a_replay_path_that_is_not_utf8(tmp_path):
     assert "replay ended: 2 frames of replay-\\xc3\\xa9 played" in lines[-1], lines[-1]
 
 
+@pytest.mark.slow
 def test_8_non_ascii_values_and_names_in_the_c_locale():
     one_line(cli([*SIM_RUN, "--set", "estimator.kind=é"], env=_env(C_LOCALE)), 2, "estimator.kind", "'\\xe9'")
     p = cli(["check", "--driver", "sim", "--no-camera", "--set", "robot.arms[0].name=linké"], env=_env(C_LOCALE))
@@ -256,6 +260,7 @@ def test_8_non_ascii_values_and_names_in_the_c_locale():
     assert "arm 'link\\xe9'" in p.stderr + p.stdout and lines[-1].startswith("next: ")
 
 
+@pytest.mark.slow
 def test_8_a_yaml_number_of_5000_digits(tmp_path):
     (tmp_path / "big.yaml").write_text("loop:\n  rate_hz: " + "1" * 5000 + "\n")
     one_line(cli(["config", "--config", tmp_path / "big.yaml"]), 2, "big.yaml", "5000 digits", "line 2")
@@ -271,6 +276,7 @@ def _edited_log(src: Path, dst: Path, edit) -> Path:
     return dst
 
 
+@pytest.mark.slow
 @needs_rerun
 def test_8_view_of_a_log_with_1e308_times(run_log, tmp_path):
     def far(i, r):
@@ -284,6 +290,7 @@ def test_8_view_of_a_log_with_1e308_times(run_log, tmp_path):
     assert "without a time within" in p.stdout and (tmp_path / "far.rrd").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_8_plot_of_a_log_with_nan_and_1e308_values(run_log, tmp_path):
     def nan(i, r):
         r.update(t3=float("nan"), e=float("nan"), cond=float("nan"), segment=float("nan"), compute=float("nan"))
@@ -304,6 +311,7 @@ def test_8_plot_of_a_log_with_nan_and_1e308_values(run_log, tmp_path):
         assert (tmp_path / name / "t3_commands.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_8_run_from_a_deleted_folder(tmp_path):
     gone = tmp_path / "gone"
     gone.mkdir()
@@ -316,6 +324,7 @@ def test_8_run_from_a_deleted_folder(tmp_path):
     one_line(p, 2, "current folder no longer exists")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_AS as Linux counts it")
 def test_8_ulimit_v_names_the_limit(tmp_path):
     def limit():
@@ -329,6 +338,7 @@ def test_8_ulimit_v_names_the_limit(tmp_path):
 
 # --- 9: a FIFO among the photographs ------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_9_a_fifo_named_a_jpg_is_skipped_in_one_line(tmp_path):
     labelled_photo(tmp_path, "b")
     os.mkfifo(tmp_path / "a.jpg")
@@ -383,6 +393,7 @@ def _argv(name, dataset, tmp_path):
     return [a.format(data=dataset, tmp=tmp_path) for a in args], marker, sig
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc/PID/wchan, F_SETPIPE_SZ")
 @pytest.mark.parametrize("name", list(SIGNAL_CASES))
 def test_10_a_signal_after_the_last_figures_while_the_command_ends(name, dataset, tmp_path):
@@ -447,6 +458,7 @@ runpy.run_module("rodservo.cli", run_name="__main__", alter_sys=True)
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(SIGNAL_CASES))
 def test_10_a_signal_during_the_interpreters_shutdown(name, dataset, tmp_path):
     """The signal arrives after the command returned, while the interpreter shuts down (here a
@@ -504,6 +516,7 @@ def _start_with_viewer(args, tmp_path, tag):
     return proc, seen
 
 
+@pytest.mark.slow
 @needs_rerun
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
 @pytest.mark.parametrize("how", ["end", "sigterm", "kill -9"])
@@ -538,6 +551,7 @@ def test_11_the_web_viewer_ends_with_the_run(how, tmp_path):
             os.kill(int(row.split()[0]), signal.SIGKILL)
 
 
+@pytest.mark.slow
 @needs_rerun
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
 def test_11_view_keeps_its_web_viewer_until_ctrl_c_then_ends_it(run_log, tmp_path):
@@ -567,6 +581,7 @@ def test_11_view_keeps_its_web_viewer_until_ctrl_c_then_ends_it(run_log, tmp_pat
             os.kill(int(row.split()[0]), signal.SIGKILL)
 
 
+@pytest.mark.slow
 def test_11_a_child_started_by_rodservo_dies_with_it_on_kill_9(tmp_path):
     """`rodservo.children.spawn` at its own level: the parent-death signal set by the trampoline
     (survives the exec), the child in its own process group."""
@@ -597,6 +612,7 @@ def test_11_a_child_started_by_rodservo_dies_with_it_on_kill_9(tmp_path):
 
 # --- 12: the packaged config's example addresses ------------------------------------------------------------
 
+@pytest.mark.slow
 def test_12_the_example_addresses_are_never_dialled(tmp_path):
     for args in (["run", "--driver", "ur5", "--camera", "sim", "--no-status"],
                  ["run", "--config", CONFIG, "--camera", "sim", "--no-status"], ["check", "--config", CONFIG]):
@@ -611,6 +627,7 @@ def test_12_the_example_addresses_are_never_dialled(tmp_path):
         assert [a.host for a in cfg.robot.arms] == ["192.0.2.101", "192.0.2.102"]  # RFC 5737 TEST-NET-1
 
 
+@pytest.mark.slow
 @needs_ur_rtde
 def test_12_one_real_arm_and_one_placeholder_connects_to_neither(make_pair, tmp_path):
     pair = make_pair()
@@ -640,6 +657,7 @@ def _huge_png(path: Path, w: int, h: int) -> None:
         fh.write(chunk(b"IDAT", data) + chunk(b"IEND", b""))
 
 
+@pytest.mark.slow
 def test_13_a_20000_px_png_is_skipped_from_its_header(tmp_path):
     labelled_photo(tmp_path, "a")
     _huge_png(tmp_path / "b.png", 20000, 20000)
@@ -672,6 +690,7 @@ def _read_only_home(tmp_path) -> str:
     pytest.skip("no read-only folder to be HOME")
 
 
+@pytest.mark.slow
 @needs_rerun
 def test_13_view_save_with_a_read_only_home(run_log, tmp_path):
     env = _env({"HOME": _read_only_home(tmp_path)})
@@ -685,6 +704,7 @@ def test_13_view_save_with_a_read_only_home(run_log, tmp_path):
     assert not os.path.exists(private)  # removed at exit
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["latin1", "c_locale"])
 def test_13_next_hints_paste_back_to_the_same_bytes(kind, tmp_path):
     mark, env = (b"\xe9", _env()) if kind == "latin1" else ("é".encode(), _env(C_LOCALE))
@@ -697,6 +717,7 @@ def test_13_next_hints_paste_back_to_the_same_bytes(kind, tmp_path):
     assert pasted == os.fsencode(out.name), (hint, pasted)  # (written here: the hint names it as here)
 
 
+@pytest.mark.slow
 def test_13_home_speed_has_a_floor():
     one_line(cli(["home", "--driver", "sim", "--speed", "1e-9"]), 2, "--speed", "from 0.05 to 1")
     clean(cli(["home", "--driver", "sim", "--speed", "0.05"]), 0)

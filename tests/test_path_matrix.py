@@ -23,7 +23,7 @@ import os
 import shutil
 import subprocess
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -100,12 +100,12 @@ CASES = [
           "--log-dir", "{out_dir}", "--record", "{out_avi}"], (0, 3), ("out_json", "out_dir", "out_avi")),
     Case("run", ("view_save",), ["run", *SIM_RUN, "--max-seconds", "1", "--log-dir", "{out_dir}",
                                  "--view-save", "{out_rrd}"], (0, 3), ("out_rrd",), needs_rerun=True),
-    Case("bench loop", ("config", "json"), ["bench", "loop", "--config", "{config}", "--seconds", "1", "--interval", "1",
-                                            "--json", "{out_json}"], (0,), ("out_json",)),
+    Case("bench loop", ("config", "json"), ["bench", "loop", "--config", "{config}", "--seconds", "1", "--interval",
+                                            "1", "--json", "{out_json}"], (0,), ("out_json",)),
     Case("bench loop", ("view_save",), ["bench", "loop", "--seconds", "1", "--interval", "1", "--view-save",
                                         "{out_rrd}"], (0,), ("out_rrd",), needs_rerun=True),
-    Case("bench soak", ("config", "json"), ["bench", "soak", "--config", "{config}", "--seconds", "1", "--interval", "1",
-                                            "--json", "{out_json}"], (0,), ("out_json",)),
+    Case("bench soak", ("config", "json"), ["bench", "soak", "--config", "{config}", "--seconds", "1", "--interval",
+                                            "1", "--json", "{out_json}"], (0,), ("out_json",)),
     Case("bench soak", ("view_save",), ["bench", "soak", "--seconds", "1", "--interval", "1", "--view-save",
                                         "{out_rrd}"], (0,), ("out_rrd",), needs_rerun=True),
     Case("bench control", ("config", "json"), ["bench", "control", "--config", "{config}", "--targets", "1",
@@ -273,6 +273,7 @@ def problems(case: Case, proc, paths: dict, err: str) -> list[str]:
     return bad
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(NAMES))
 @pytest.mark.parametrize("case", CASES, ids=[f"{c.command.replace(' ', '-')}-{'+'.join(c.covers)}" for c in CASES])
 def test_path_matrix(case, kind, files, tmp_path):
@@ -300,8 +301,8 @@ def test_every_path_option_of_every_parser_is_in_the_matrix():
     assert not stale, f"cases for options that are not path options (any more): {stale}"
 
 
-PATH_WORDS = ("file", "folder", "path", "dir", "yaml", "json", "video", "model", "rrd", "png", "runlog", "log", "config",
-              "data", "out", "save", "record", "raw", "init")
+PATH_WORDS = ("file", "folder", "path", "dir", "yaml", "json", "video", "model", "rrd", "png", "runlog", "log",
+              "config", "data", "out", "save", "record", "raw", "init")
 NOT_PATHS = {("init", "config"): "a packaged config's name, not a path (rodservo init --config sim.yaml)",
              ("check", "json"): "a flag: the results as JSON on stdout",
              ("run", "overwrite_summary"): "a flag", ("view", "no_video"): "a flag",
@@ -332,6 +333,7 @@ def test_no_option_names_a_file_without_a_path_type():
         "\n".join(suspicious)
 
 
+@pytest.mark.slow
 def test_the_matrix_reads_what_it_wrote(files, tmp_path):
     """The run case's outputs are what they claim: the video has frames, the summary is JSON."""
     from rodservo.cvio import open_video_capture

@@ -19,7 +19,8 @@ from rodservo.signals import early_signals
 
 COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
-    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, segmentation, photos)",
+    "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, "
+             "segmentation, photos)",
     "check": "pre-flight: connect to arms and camera, move nothing",
     "home": "drive the arms back to their start_pose (where run and collect start)",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",
@@ -192,7 +193,7 @@ def guard_args(parser: argparse.ArgumentParser, args) -> None:
             if value is None or isinstance(action, argparse._SubParsersAction):
                 continue
             flag = (action.option_strings[-1] if action.option_strings[-1].startswith("--")
-                    else action.option_strings[0]) if action.option_strings else action.metavar or action.dest
+                    else action.option_strings[0]) if action.option_strings else str(action.metavar or action.dest)
             role = path_role(action)
             values = value if isinstance(value, list) else [value]
             if role is None and any(isinstance(v, str) for v in values):

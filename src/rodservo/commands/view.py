@@ -23,7 +23,8 @@ def add_arguments(p):
     p.add_argument("--video", metavar="VIDEO", type=input_path,
                    help="the run's --record video (default: the one its header names)")
     p.add_argument("--no-video", action="store_true", help="do not look for the recorded video")
-    p.add_argument("--port", type=integer(1024, 65534), default=9876, help="the viewer's gRPC port on 127.0.0.1 (default 9876)")
+    p.add_argument("--port", type=integer(1024, 65534), default=9876, help="the viewer's gRPC port on 127.0.0.1 "
+                                                                           "(default 9876)")
     p.add_argument("--image-hz", type=number(0, 120), default=10.0,
                    help="video frames per second of loop time put in the stream (default 10)")
 

@@ -79,7 +79,7 @@ class SimRobotDriver(RobotDriver):
         self.rng = rng or np.random.default_rng(0)
         self._pending: collections.deque = collections.deque()  # (t_apply, command)
         self._active = np.zeros(3 * len(self.arms))
-        self._t = None
+        self._t: float | None = None
         self.connected = False
         self.sent: list[tuple[float, np.ndarray]] = []
         self.keep_history = False
@@ -142,7 +142,7 @@ class SimRobotDriver(RobotDriver):
         """Each simulated arm's speed now (on the loop's clock)."""
         self._advance(self.clock.now())
         return {name: (float(np.hypot(a.velocity[0], a.velocity[1])), float(abs(a.velocity[2])))
-                for name, a in zip(self.arm_names, self.arms)}
+                for name, a in zip(self.arm_names, self.arms, strict=False)}
 
     def stop(self, timeout: float = 0.5) -> bool:
         self._pending.clear()

@@ -18,8 +18,8 @@ options)``, ``("cycle", view)``, ``("event", name, fields)``, ``("note", text, l
 ``("close", {})``. End of input (the parent died) closes the stream as ``close`` does, so the
 .rrd file keeps its footer. From the end of input on, this process ends within the flush time
 plus `CLOSE_GRACE_S` whatever Rerun does (a stream to a viewer that is gone can keep its threads
-waiting for 15 s and more): it never outlives rodservo by more than that. Only the parent's own pickles are read: the pipe is private to the
-two processes (never a file or a socket).
+waiting for 15 s and more): it never outlives rodservo by more than that. Only the parent's own
+pickles are read: the pipe is private to the two processes (never a file or a socket).
 """
 from __future__ import annotations
 
@@ -128,7 +128,8 @@ def _watch(parent: int, seconds: float) -> None:
 
 def main() -> int:
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, 19)  # the lowest CPU priority (absolute: whatever the parent's): the loop first
+        os.setpriority(os.PRIO_PROCESS, 0, 19)  # the lowest CPU priority (absolute: whatever the parent's): the loop
+        # first
     except OSError:
         pass
     stdin = sys.stdin.buffer
