@@ -36,7 +36,8 @@ IO_MODULES = ("socket", "subprocess", "multiprocessing", "threading", "asyncio",
 # Low to high. The longest matching prefix places a module; every package module has a layer.
 LAYERS = (
     ("base", ("rodservo", "rodservo.errors", "rodservo.clock", "rodservo.geometry", "rodservo.cpus",
-              "rodservo.signals", "rodservo.streams", "rodservo.config")),
+              "rodservo.signals", "rodservo.streams", "rodservo.config", "rodservo.pathargs", "rodservo.cvio",
+              "rodservo.children", "rodservo.resources")),
     ("core", CORE),
     ("devices", ("rodservo.drivers", "rodservo.models", "rodservo.testing", "rodservo.records", "rodservo.sinks",
                  "rodservo.plots")),

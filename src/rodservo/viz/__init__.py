@@ -56,7 +56,7 @@ def require_rerun(what: str = "--view"):
 
 def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     """The viewer flags, in a group of their own (no rerun import: `--help` works without the extra)."""
-    from rodservo.commands.common import output_file
+    from rodservo.pathargs import output_file
 
     g = parser.add_argument_group(f"viewer (Rerun; needs the viz extra: {INSTALL_HINT})")
     g.add_argument("--view", nargs="?", const="auto", choices=["auto", "native", "web"], metavar="native|web",
