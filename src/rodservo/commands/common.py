@@ -199,10 +199,12 @@ def _arm_names_used(args) -> list[tuple[str, str]]:
     return out
 
 
-def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
+def load_with_overrides(args, *, resolve_hosts: bool = True, connects: bool = True) -> Config:
     """The config file (or defaults) with the command line's overrides, validated once; for a
     driver that connects to the arms' hosts (ur5), the hosts are resolved too, bounded in time
-    (`rodservo.config.addresses`; `resolve_hosts=False` skips it)."""
+    (`rodservo.config.controllers`; `resolve_hosts=False` skips it), and an example address (a
+    placeholder of the packaged configs) is refused unless the command never dials the arms
+    (`connects=False`: `config` prints it, `snapshot` opens the camera only)."""
     if args.config:
         from rodservo.config import load_config
 
@@ -246,7 +248,7 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
         if arm not in names:
             raise ConfigError(f"{option}: no arm named {shown(arm)}; arms: {', '.join(names)}")
     if resolve_hosts:
-        check_arm_addresses(cfg)
+        check_arm_addresses(cfg, refuse_examples=connects)
     from rodservo.models import adopt_model_features
 
     args.features_note = adopt_model_features(cfg)  # a model file records its kind and p (run prints the note)

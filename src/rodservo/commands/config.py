@@ -28,5 +28,5 @@ def run(args) -> int:
         return 0
     from rodservo.config import dump_config
 
-    print(dump_config(load_with_overrides(args)), end="")
+    print(dump_config(load_with_overrides(args, connects=False)), end="")  # prints; dials nothing
     return 0

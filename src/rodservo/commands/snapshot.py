@@ -52,7 +52,7 @@ def run(args, camera_factory=None) -> int:
     from rodservo.clock import RealClock
     from rodservo.controller.perception.image_pipeline import ImagePipeline
 
-    cfg = load_with_overrides(args)
+    cfg = load_with_overrides(args, connects=False)  # the camera only: the arms are never dialled here
     out = Path(args.out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp"):
         raise ConfigError(f"--out: {args.out!r} must end in .png, .jpg or .bmp")

@@ -27,7 +27,8 @@ from rodservo.errors import ConfigError
 MAX_BYTES = 1 << 20  # 1 MiB; the shipped configs are ~3 kB
 MAX_DEPTH = 32  # the schema nests 4 deep (robot.arms[0].saturation)
 MAX_NODES = 20000  # values after alias expansion; a full config has ~300
-MAX_NUMBER_CHARS = 100  # a plain scalar YAML reads as an integer (Python reads at most 4300 digits)
+MAX_NUMBER_CHARS = 4300  # a plain scalar YAML reads as an integer: Python reads at most 4300 digits (the schema
+# then says what the key allows)
 _INT_LIKE = re.compile(r"[-+]?(0b[0-1_]+|0x[0-9a-fA-F_]+|[0-9][0-9_:]*)")
 
 _Base = getattr(yaml, "CSafeLoader", yaml.SafeLoader)

@@ -9,12 +9,14 @@ from rodservo.config.schema import Config
 from rodservo.errors import ConfigError
 
 
-def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str, set[str]]:
+def check_arm_addresses(cfg: Config, timeout_s: float | None = None, *,
+                        refuse_examples: bool = True) -> dict[str, set[str]]:
     """For a driver that connects to `robot.arms[].host`: refuse an example address (the packaged
     configs' placeholders, `rodservo.config.addresses.EXAMPLE_NETWORKS`: never dialled), resolve
     every arm's address (bounded by `timeout_s`, default ``robot.<driver>.resolve_timeout_s``) and
     refuse (ConfigError, one line naming the arm and the host, and how to set it) a name that does
-    not resolve or resolves to an example address, and two arms sharing an address.
+    not resolve or resolves to an example address (`refuse_examples`: the command dials the arms),
+    and two arms sharing an address.
     Returns {arm name: addresses}; {} for drivers that do not talk to a network."""
     block = cfg.robot.blocks.get(cfg.robot.driver)
     if not getattr(type(block), "connects_to_hosts", False):
@@ -27,7 +29,7 @@ def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str
     for i, arm in enumerate(cfg.robot.arms):
         where = f"robot.arms[{i}].host (arm '{arm.name}')"
         ip = parse_ip(arm.host)
-        if ip is not None and is_example(ip):
+        if refuse_examples and ip is not None and is_example(ip):
             raise ConfigError(f"{where}: {arm.host} is an example address (RFC 5737's documentation range, where "
                               f"the packaged configs' placeholders are), never dialled; {how}")
         try:
@@ -40,7 +42,7 @@ def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str
             raise ConfigError(f"{where}: {arm.host!r} does not resolve ({reason}); "
                               f"give the controller's IP address or a known host name") from None
         examples = sorted(a for a in out[arm.name] if is_example(ipaddress.ip_address(a.split("%", 1)[0])))
-        if examples:
+        if examples and refuse_examples:
             raise ConfigError(f"{where}: {arm.host!r} resolves to the example address {examples[0]} (never "
                               f"dialled); {how}")
     names = list(out)
