@@ -719,5 +719,5 @@ def test_13_next_hints_paste_back_to_the_same_bytes(kind, tmp_path):
 
 @pytest.mark.slow
 def test_13_home_speed_has_a_floor():
-    one_line(cli(["home", "--driver", "sim", "--speed", "1e-9"]), 2, "--speed", "from 0.05 to 1")
+    one_line(cli(["home", "--driver", "sim", "--speed", "1e-9"]), 2, "--speed", "a fraction from 0.05 to 1")
     clean(cli(["home", "--driver", "sim", "--speed", "0.05"]), 0)

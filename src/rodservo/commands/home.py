@@ -27,9 +27,7 @@ HANDLES_SIGNALS = True  # a stop signal at any moment ends through the one clean
 
 def add_arguments(p) -> None:
     add_config_arguments(p)  # --config, --driver, --camera, --arm-host, --set
-    from rodservo.commands.common import number
-
-    p.add_argument("--speed", type=number(MIN_SPEED, 1.0, what="a fraction of the saturation speed"), default=0.5,
+    p.add_argument("--speed", type=float, default=0.5,  # its range: run() (from MIN_SPEED to 1)
                    help=f"fraction of the arms' saturation speed (default 0.5; from {MIN_SPEED:g} to 1: slower "
                         f"would stretch the time bound past any wait)")
 

@@ -63,7 +63,7 @@ def add_view_arguments(parser: argparse.ArgumentParser) -> None:
                    help="stream every cycle to a Rerun viewer on 127.0.0.1: the native viewer (spawned, or the "
                         "one already listening on --view-port), or 'web' (a browser viewer served on "
                         "127.0.0.1); default: native with a display, web without one")
-    g.add_argument("--view-save", metavar="RRD", type=output_file(".rrd"),
+    g.add_argument("--view-save", metavar="RRD", type=output_file(),  # (.rrd: ViewTarget.checked says so)
                    help="also write the stream to this .rrd file (works headless); open it later with 'rerun FILE.rrd'")
     g.add_argument("--view-port", type=int, default=9876, metavar="PORT",
                    help="the viewer's gRPC port on 127.0.0.1 (default 9876; the web viewer's page is on PORT+1)")
