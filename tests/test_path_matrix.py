@@ -88,6 +88,7 @@ class Case:
     codes: tuple = (0,)
     outputs: tuple = ()  # placeholders that must exist afterwards (a file non-empty, a folder not empty)
     needs_rerun: bool = False
+    needs: str = ""  # a module the command needs (an optional extra); skipped without it
     note: str = ""
 
 
@@ -116,6 +117,9 @@ CASES = [
     Case("bench features", ("config", "data", "json"),  # (the data's last chunk is held out: two chunks)
          ["bench", "features", "--config", "{config}", "--data", "{data2}", "--p", "2", "--epochs", "1", "--test", "10",
           "--timing-frames", "1", "--threads", "1", "--json", "{out_json}"], (0,), ("out_json",)),
+    Case("bench mujoco", ("config", "json"), ["bench", "mujoco", "--config", "{config}", "--presets", "stiff_rod",
+                                              "--targets", "1", "--json", "{out_json}"], (0,), ("out_json",),
+         needs="mujoco"),
     Case("bench occlusion", ("json",), ["bench", "occlusion", "--frames", "1", "--hold-frames", "1", "--json",
                                         "{out_json}"], (0,), ("out_json",)),
     Case("bench robustness", ("config", "out"),
@@ -279,6 +283,8 @@ def problems(case: Case, proc, paths: dict, err: str) -> list[str]:
 def test_path_matrix(case, kind, files, tmp_path):
     if case.needs_rerun and not HAVE_RERUN:
         pytest.skip("the viz extra is not installed")
+    if case.needs:
+        pytest.importorskip(case.needs)
     f = files(kind)
     argv, paths = f.subst(case, tmp_path)
     env = _env(NAMES[kind][1])

@@ -20,7 +20,7 @@ from rodservo.signals import early_signals
 COMMANDS = {
     "run": "servo the rod to a target shape (the 30 Hz loop)",
     "bench": "benchmarks that print figures (sim, loop, control, centerline, features, soak, occlusion, robustness, "
-             "segmentation, photos)",
+             "segmentation, photos, mujoco)",
     "check": "pre-flight: connect to arms and camera, move nothing",
     "home": "drive the arms back to their start_pose (where run and collect start)",
     "snapshot": "save one annotated camera frame (markers, ROI, mask, centerline)",
@@ -44,6 +44,7 @@ BENCHES = {
     "robustness": "control success per camera effect and rig/model mismatch (simulated webcam)",
     "segmentation": "centerline under lighting gradients, shadows, dimming, MJPG; hard frames",
     "photos": "the first-day path (tune, cold, warm) on a folder of labelled real photographs",
+    "mujoco": "the MuJoCo rod against the elastica (px per preset), and the engine's cost and real-time factor",
 }
 
 
@@ -53,7 +54,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="rodservo", description="Visual shape servoing of elastic rods.")
+    from rodservo.config.driver_table import drivers_help
+
+    parser = _Parser(prog="rodservo", description="Visual shape servoing of elastic rods.",
+                     epilog=drivers_help() + "\n(plug-ins: packages with entry points in the groups "
+                            "rodservo.robot_drivers and rodservo.cameras)",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     from rodservo import __version__
 
     parser.add_argument("--version", action="version", version=f"rodservo {__version__}")

@@ -51,12 +51,13 @@ def run(args) -> int:
         raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction from {MIN_SPEED:g} to 1")
     cfg = load_with_overrides(args)
     from rodservo.controller.control.homing import ReturnToStart
+    from rodservo.drivers.registry import robot_simulated
 
     bound = ReturnToStart(cfg, args.speed).seconds_from()
     if bound > cfg.caps.run_time_s:  # a bound no one waits for is no bound
         raise InputError(f"--speed {args.speed:g}: the way back may take up to {bound:.0f} s, above "
                          f"caps.run_time_s ({cfg.caps.run_time_s:g} s); give a higher --speed")
-    clock = SimClock() if cfg.robot.driver == "sim" else RealClock()  # the simulator homes as fast as the CPU allows
+    clock = SimClock() if robot_simulated(cfg) else RealClock()  # a simulator homes as fast as the CPU allows
     stop = StopRequest()
     with install_signal_handlers(stop, signals.pending()):  # from here a signal ends through the clean-up
         return _home(args, cfg, clock, stop)
