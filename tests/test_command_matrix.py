@@ -230,7 +230,8 @@ def make_files(tmp: Path) -> dict:
     (tmp / "é" / "run.jsonl").write_text(log.read_text())
     files["nonascii_log"] = tmp / "é" / "run.jsonl"
     text = CONFIG.read_text(encoding="utf-8").replace("name: left", "name: linké")
-    (tmp / "nonascii.yaml").write_text(text.replace("192.168.1.102", "192.168.1.101"), encoding="utf-8")
+    (tmp / "nonascii.yaml").write_text(text.replace("192.0.2.101", "127.0.0.62").replace("192.0.2.102", "127.0.0.62"),
+                                       encoding="utf-8")
     files["nonascii"] = tmp / "nonascii.yaml"
     return files
 
@@ -418,7 +419,7 @@ def test_a_guarded_stream_escapes_what_the_encoding_cannot_show():
     s = GuardedStream(io.TextIOWrapper(raw, encoding="ascii"), "stderr")
     s.write("arm 'linké' and 'link\udcc3'\n")
     s.flush()
-    assert raw.getvalue() == b"arm 'link\\xe9' and 'link\\udcc3'\n" and s.lost is None
+    assert raw.getvalue() == b"arm 'link\\xe9' and 'link\\xc3'\n" and s.lost is None  # a name's byte: \\xNN
 
 
 @pytest.mark.parametrize("err,code,want", [(32, 0, 0), (32, 1, 1), (28, 0, 1), (28, 3, 3)])

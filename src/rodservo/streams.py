@@ -3,7 +3,9 @@
 `rodservo.cli.main` wraps both streams in `GuardedStream` for the whole command:
 
 * a character the terminal's encoding cannot show (a non-ASCII arm name under ``LC_ALL=C
-  PYTHONUTF8=0``) is written as a backslash escape instead of raising UnicodeEncodeError;
+  PYTHONUTF8=0``) is written as a backslash escape instead of raising UnicodeEncodeError; a
+  byte of a file name that is not text (Python holds it as a lone surrogate) is written as
+  ``\\xNN``, the byte it is (`ESCAPE`);
 * a stream whose reader went away (``2>&1 | head -2``: EPIPE) or whose device is full
   (``>/dev/full``: ENOSPC) stops taking output; the command carries on and keeps its own exit
   code: a fault stays a fault (exit 1) even when nobody reads its line. The file descriptor is
@@ -15,9 +17,30 @@
 """
 from __future__ import annotations
 
+import codecs
 import errno
 import os
 import sys
+
+ESCAPE = "rodservo-escape"
+
+
+def _escape(exc: UnicodeError):
+    """Codec error handler: a lone surrogate (a byte of a name that is not text) as ``\\xNN``,
+    any other character the encoding cannot show as Python's backslash escape."""
+    if not isinstance(exc, UnicodeEncodeError):
+        raise exc
+    out = []
+    for ch in exc.object[exc.start:exc.end]:
+        o = ord(ch)
+        if 0xDC80 <= o <= 0xDCFF:
+            out.append(f"\\x{o - 0xDC00:02x}")
+        else:
+            out.append(ch.encode("ascii", "backslashreplace").decode("ascii"))
+    return "".join(out), exc.end
+
+
+codecs.register_error(ESCAPE, _escape)
 
 
 class GuardedStream:
@@ -31,7 +54,7 @@ class GuardedStream:
             stream, self.lost = open(os.devnull, "w", encoding="utf-8"), "closed"
         self._stream = stream
         try:
-            stream.reconfigure(errors="backslashreplace")
+            stream.reconfigure(errors=ESCAPE)
         except (AttributeError, ValueError, OSError):  # not a TextIOWrapper (a test's capture)
             pass
 
@@ -47,7 +70,7 @@ class GuardedStream:
         except UnicodeEncodeError:
             enc = getattr(self._stream, "encoding", None) or "ascii"
             try:
-                return self._stream.write(text.encode(enc, "backslashreplace").decode(enc, "replace"))
+                return self._stream.write(text.encode(enc, ESCAPE).decode(enc, "replace"))
             except (OSError, ValueError) as exc:
                 self._lose(exc)
         except (OSError, ValueError) as exc:  # ValueError: the stream was closed
@@ -124,3 +147,25 @@ class guarded_streams:
     def __exit__(self, *exc):
         sys.stdout, sys.stderr = self._old
         return False
+
+
+def shell_word(word) -> str:
+    """A word of a command line printed for pasting back into a shell (the ``next:`` lines): quoted
+    as ``shlex.quote`` does where the terminal shows it as it is; otherwise bash's ``$'...'`` with
+    each byte outside printable ASCII as ``\\xNN`` — a name with bytes that are not UTF-8, or any
+    non-ASCII name in the C locale, pastes back as exactly its bytes (bash, zsh, ksh)."""
+    import shlex
+
+    text = os.fspath(word) if isinstance(word, os.PathLike) else str(word)
+    try:
+        raw = os.fsencode(text)
+    except UnicodeError:
+        raw = text.encode("utf-8", "surrogateescape")
+    enc = getattr(sys.stderr, "encoding", None) or "utf-8"
+    try:
+        if raw.decode("utf-8") == text:  # all text: shown as itself where the terminal's encoding takes it
+            text.encode(enc)
+            return shlex.quote(text)
+    except UnicodeError:
+        pass
+    return "$'" + "".join(chr(c) if 0x20 <= c < 0x7F and c not in (0x27, 0x5C) else f"\\x{c:02x}" for c in raw) + "'"

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, parse_estimators
+from rodservo.commands.common import add_config_arguments, load_with_overrides, output_file, parse_estimators
 from rodservo.signals import check_stop
 
 
@@ -50,7 +50,7 @@ def add_arguments(p):
                    help="the target shapes recorded through the configured driver and camera (rig: the paper's "
                         "procedure, the default) or the elastica's exact shapes (sim: as measured before)")
     p.add_argument("--progress", action="store_true", help="one line per run as it ends")
-    p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
+    p.add_argument("--json", metavar="PATH", type=output_file(), help="also write the per-run results as JSON")
 
 
 def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides
+from rodservo.commands.common import add_config_arguments, load_with_overrides, output_file
 
 PRESETS = {"stiff_rod": 0.3, "soft_cable": 0.5, "rubber_hose": 0.5}  # each at this friction unless --friction
 
@@ -32,7 +32,7 @@ def add_arguments(p):
     p.add_argument("--friction", type=float, default=None, help="μ for every preset (default: 0.3 stiff rod, 0.5 else)")
     p.add_argument("--targets", type=int, default=5, help="seeded random reachable targets per rod")
     p.add_argument("--seed", type=int, default=1, help="seed of the targets")
-    p.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    p.add_argument("--json", metavar="PATH", type=output_file(), help="also write the figures as JSON")
 
 
 def shape_px(a, b) -> float:

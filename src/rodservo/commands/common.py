@@ -13,12 +13,22 @@ from rodservo.config.controllers import check_arm_addresses
 from rodservo.config.fields import shown
 from rodservo.config.schema import Config, check_run_time
 from rodservo.errors import ConfigError
+from rodservo.pathargs import (  # noqa: F401 - the path types (rodservo.pathargs), where the commands look for them
+    check_output_file,
+    check_output_folder,
+    input_path,
+    output_file,
+    output_folder,
+    output_path,
+    path_role,
+)
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
     from rodservo.drivers.registry import camera_driver_names, robot_driver_names
 
-    p.add_argument("--config", metavar="YAML", help="config file (default: the packaged simulated config)")
+    p.add_argument("--config", metavar="YAML", type=input_path,
+                   help="config file (default: the packaged simulated config)")
     p.add_argument("--driver", choices=robot_driver_names(), help="override robot.driver")
     p.add_argument("--camera", choices=camera_driver_names(), help="override camera.driver")
     p.add_argument("--arm-host", action="append", default=[], metavar="NAME=IP",
@@ -158,107 +168,6 @@ def device(text: str) -> str:
     return text
 
 
-def _why(exc: OSError) -> str:
-    return (exc.strerror or exc.__class__.__name__).lower()
-
-
-def _nearest_existing(path: Path) -> Path:
-    p = path.absolute()
-    while not p.exists() and p.parent != p:
-        p = p.parent
-    return p
-
-
-def _probe_folder(folder: Path) -> None:
-    """OSError unless something can be created in `folder` (or, when it is missing, the missing
-    folders can be made under their nearest existing ancestor); leaves nothing behind."""
-    import os
-    import tempfile
-
-    base = _nearest_existing(folder)
-    if not base.is_dir():
-        raise NotADirectoryError(20, f"{base} is not a folder")
-    if base == folder.absolute():
-        fd, name = tempfile.mkstemp(prefix=".rodservo-probe-", dir=base)
-        os.close(fd)
-        os.unlink(name)
-    else:
-        os.rmdir(tempfile.mkdtemp(prefix=".rodservo-probe-", dir=base))
-
-
-def check_output_file(text: str, suffixes: tuple[str, ...] = ()) -> Path:
-    """An output file path, checked before any work: not empty, not a folder, not a device or
-    pipe (/dev/full, a FIFO), a suffix from `suffixes` when given, and its folder writable (or
-    makeable). ValueError with the reason (one line) otherwise."""
-    import stat
-
-    if not text or not text.strip():
-        raise ValueError("an empty path is not allowed; give a file name")
-    path = Path(text)
-    if suffixes and path.suffix.lower() not in suffixes:
-        raise ValueError(f"{shown(text)} must end in {', '.join(suffixes)}")
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        st = None
-    except OSError as exc:
-        raise ValueError(f"{shown(text)}: cannot write there ({_why(exc)})") from None
-    if st is not None:
-        if stat.S_ISDIR(st.st_mode):
-            raise ValueError(f"{shown(text)}: is a folder; give a file name")
-        if not stat.S_ISREG(st.st_mode):
-            raise ValueError(f"{shown(text)}: is a device or pipe, not a file; give a file name")
-    try:
-        _probe_folder(path.parent)
-    except OSError as exc:
-        raise ValueError(f"{shown(text)}: cannot write there ({_why(exc)})") from None
-    return path
-
-
-def check_output_folder(text: str) -> Path:
-    """An output folder, checked before any work: not empty, a folder if it exists, and writable
-    (or makeable). ValueError with the reason otherwise."""
-    if not text or not text.strip():
-        raise ValueError("an empty path is not allowed; give a folder")
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{shown(text)}: exists and is not a folder")
-    try:
-        _probe_folder(path)
-    except OSError as exc:
-        raise ValueError(f"{shown(text)}: cannot write there ({_why(exc)})") from None
-    return path
-
-
-def output_file(*suffixes: str):
-    """argparse type: `check_output_file` (the value stays a str)."""
-    def parse(text: str) -> str:
-        try:
-            check_output_file(text, tuple(s.lower() for s in suffixes))
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-        return text
-
-    parse.__name__ = "output file"
-    return parse
-
-
-def output_folder(text: str) -> str:
-    """argparse type: `check_output_folder` (the value stays a str)."""
-    try:
-        check_output_folder(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
-def input_path(text: str) -> str:
-    """argparse type: a path to read, not empty (whether it exists is the command's check)."""
-    if not text or not text.strip():
-        raise argparse.ArgumentTypeError("an empty path is not allowed")
-    return text
-
-
 def refuse_devices(args, command: str) -> None:
     """A command that runs the simulated arms and camera whatever the config says: an option that
     asks for other devices would not act, so it is refused (InputError, one line) instead of ignored."""
@@ -290,10 +199,12 @@ def _arm_names_used(args) -> list[tuple[str, str]]:
     return out
 
 
-def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
+def load_with_overrides(args, *, resolve_hosts: bool = True, connects: bool = True) -> Config:
     """The config file (or defaults) with the command line's overrides, validated once; for a
     driver that connects to the arms' hosts (ur5), the hosts are resolved too, bounded in time
-    (`rodservo.config.addresses`; `resolve_hosts=False` skips it)."""
+    (`rodservo.config.controllers`; `resolve_hosts=False` skips it), and an example address (a
+    placeholder of the packaged configs) is refused unless the command never dials the arms
+    (`connects=False`: `config` prints it, `snapshot` opens the camera only)."""
     if args.config:
         from rodservo.config import load_config
 
@@ -340,7 +251,7 @@ def load_with_overrides(args, *, resolve_hosts: bool = True) -> Config:
         if arm not in names:
             raise ConfigError(f"{option}: no arm named {shown(arm)}; arms: {', '.join(names)}")
     if resolve_hosts:
-        check_arm_addresses(cfg)
+        check_arm_addresses(cfg, refuse_examples=connects)
     from rodservo.models import adopt_model_features
 
     args.features_note = adopt_model_features(cfg)  # a model file records its kind and p (run prints the note)
@@ -374,8 +285,9 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
 def same_config_command(command: str, args) -> str:
     """The command line of `rodservo <command>` with the same config and overrides as `args`
     (--config, --driver, --camera, --arm-host, --set), quoted for a shell: the exact next command a
-    line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``)."""
-    import shlex
+    line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``); each word as
+    `rodservo.streams.shell_word` quotes it (pasteable whatever bytes a name has)."""
+    from rodservo.streams import shell_word
 
     words = ["rodservo", command]
     if getattr(args, "config", None):
@@ -387,4 +299,4 @@ def same_config_command(command: str, args) -> str:
         words += ["--arm-host", item]
     for item in getattr(args, "overrides", None) or []:
         words += ["--set", item]
-    return " ".join(shlex.quote(w) for w in words)
+    return " ".join(shell_word(w) for w in words)

@@ -52,7 +52,7 @@ def run(args, camera_factory=None) -> int:
     from rodservo.clock import RealClock
     from rodservo.controller.perception.image_pipeline import ImagePipeline
 
-    cfg = load_with_overrides(args)
+    cfg = load_with_overrides(args, connects=False)  # the camera only: the arms are never dialled here
     out = Path(args.out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp"):
         raise ConfigError(f"--out: {args.out!r} must end in .png, .jpg or .bmp")
@@ -98,20 +98,24 @@ def run(args, camera_factory=None) -> int:
         print(f"next: {_collect_next(args)}   (or --tune first: the marker and rod settings)", file=sys.stderr)
     if target_path is not None:
         save_target(target_path, shapes, cfg)
-        conf = f" --config {args.config}" if args.config else ""
+        from rodservo.streams import shell_word
+
+        conf = f" --config {shell_word(args.config)}" if args.config else ""
         print(f"saved the shape in view ({len(shapes)} valid frames averaged) → {target_path}")
-        print(f"next: rodservo run{conf} --set target.mode=file --set target.file={target_path}   (or list it in "
+        print(f"next: rodservo run{conf} --set target.mode=file --set {shell_word(f'target.file={target_path}')}   "
+              f"(or list it in "
               f"target.sequence)", file=sys.stderr)
     return 0
 
 
 def _imwrite(path, image) -> bool:
-    """cv2.imwrite that says False (instead of raising) when the file cannot be written."""
-    import cv2
+    """cv2.imwrite for any path (`rodservo.cvio.write_image`) that says False (instead of raising)
+    when the file cannot be written."""
+    from rodservo.cvio import write_image
 
     try:
-        return bool(cv2.imwrite(str(path), image))
-    except cv2.error:
+        return write_image(path, image)
+    except OSError:
         return False
 
 
@@ -164,6 +168,8 @@ def _tune(args, cfg, frame, current, out) -> int:
 
 def _collect_next(args) -> str:
     """The README's step after the snapshot: the collection (with this command's --config and --driver)."""
-    conf = f" --config {args.config}" if args.config else ""
+    from rodservo.streams import shell_word
+
+    conf = f" --config {shell_word(args.config)}" if args.config else ""
     driver = f" --driver {args.driver}" if getattr(args, "driver", None) else ""
     return f"rodservo collect{conf}{driver} --samples 40000 --out data/rod1"

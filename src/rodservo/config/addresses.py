@@ -7,12 +7,16 @@ a URL, spaces, and names that are not host names (RFC 1123). `host_problem` chec
 spelling only and runs for every driver (a typo in the lab file is a typo in a dry run too).
 
 `rodservo.config.controllers.check_arm_addresses` runs for the drivers that talk to a network (the
-config block's class sets ``connects_to_hosts``: the `ur5` driver): each name is resolved, bounded in time (a lookup may
-hang without a network; it runs in a daemon thread joined with a timeout), and two arms whose
-addresses overlap (the same controller would receive both arms' commands) are refused. Addresses
-are compared as parsed IPs: an IPv4-mapped IPv6 address (``::ffff:127.0.0.2``) is the IPv4
-address it maps, and names are compared by what they resolve to. The same canonical addresses
-name the arms' locks (`rodservo.drivers.ownership`: one process per controller).
+config block's class sets ``connects_to_hosts``: the `ur5` driver): an example address is refused
+before anything is dialled (`EXAMPLE_NETWORKS`: the documentation ranges of RFC 5737 and RFC 3849,
+where the packaged configs and the defaults put their placeholders, 192.0.2.101 and 192.0.2.102;
+no lab's controller can be there, so a placeholder never reaches somebody else's machine); each
+name is resolved, bounded in time (a lookup may hang without a network; it runs in a daemon
+thread joined with a timeout), and two arms whose addresses overlap (the same controller would
+receive both arms' commands) are refused. Addresses are compared as parsed IPs: an IPv4-mapped
+IPv6 address (``::ffff:127.0.0.2``) is the IPv4 address it maps, and names are compared by what
+they resolve to. The same canonical addresses name the arms' locks (`rodservo.drivers.ownership`:
+one process per controller).
 """
 from __future__ import annotations
 
@@ -25,6 +29,13 @@ import threading
 # module): rodservo.config.controllers.
 
 RTDE_PORT = 30004
+EXAMPLE_NETWORKS = tuple(ipaddress.ip_network(n) for n in ("192.0.2.0/24", "198.51.100.0/24", "203.0.113.0/24",
+                                                           "2001:db8::/32"))
+
+
+def is_example(ip) -> bool:
+    """An address of the documentation ranges (RFC 5737, RFC 3849): a placeholder, never a controller."""
+    return any(ip.version == net.version and ip in net for net in EXAMPLE_NETWORKS)
 _LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 

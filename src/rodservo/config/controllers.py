@@ -2,15 +2,21 @@
 and no two arms on one controller (the spelling of each address: `rodservo.config.addresses`)."""
 from __future__ import annotations
 
-from rodservo.config.addresses import resolve
+import ipaddress
+
+from rodservo.config.addresses import is_example, parse_ip, resolve
 from rodservo.config.schema import Config
 from rodservo.errors import ConfigError
 
 
-def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str, set[str]]:
-    """For a driver that connects to `robot.arms[].host`: resolve every arm's address (bounded by
-    `timeout_s`, default ``robot.<driver>.resolve_timeout_s``) and refuse (ConfigError, one line
-    naming the arm and the host) a name that does not resolve, and two arms sharing an address.
+def check_arm_addresses(cfg: Config, timeout_s: float | None = None, *,
+                        refuse_examples: bool = True) -> dict[str, set[str]]:
+    """For a driver that connects to `robot.arms[].host`: refuse an example address (the packaged
+    configs' placeholders, `rodservo.config.addresses.EXAMPLE_NETWORKS`: never dialled), resolve
+    every arm's address (bounded by `timeout_s`, default ``robot.<driver>.resolve_timeout_s``) and
+    refuse (ConfigError, one line naming the arm and the host, and how to set it) a name that does
+    not resolve or resolves to an example address (`refuse_examples`: the command dials the arms),
+    and two arms sharing an address.
     Returns {arm name: addresses}; {} for drivers that do not talk to a network."""
     block = cfg.robot.blocks.get(cfg.robot.driver)
     if not getattr(type(block), "connects_to_hosts", False):
@@ -18,8 +24,14 @@ def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str
     if timeout_s is None:
         timeout_s = float(getattr(block, "resolve_timeout_s", 2.0))
     out: dict[str, set[str]] = {}
+    how = ("set each arm's controller address: " + " ".join(f"--arm-host {a.name}=IP" for a in cfg.robot.arms)
+           + ", or in your config (rodservo init writes dual_ur5.yaml here: edit robot.arms[].host)")
     for i, arm in enumerate(cfg.robot.arms):
         where = f"robot.arms[{i}].host (arm '{arm.name}')"
+        ip = parse_ip(arm.host)
+        if refuse_examples and ip is not None and is_example(ip):
+            raise ConfigError(f"{where}: {arm.host} is an example address (RFC 5737's documentation range, where "
+                              f"the packaged configs' placeholders are), never dialled; {how}")
         try:
             out[arm.name] = resolve(arm.host, timeout_s)
         except TimeoutError:
@@ -29,6 +41,10 @@ def check_arm_addresses(cfg: Config, timeout_s: float | None = None) -> dict[str
             reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
             raise ConfigError(f"{where}: {arm.host!r} does not resolve ({reason}); "
                               f"give the controller's IP address or a known host name") from None
+        examples = sorted(a for a in out[arm.name] if is_example(ipaddress.ip_address(a.split("%", 1)[0])))
+        if examples and refuse_examples:
+            raise ConfigError(f"{where}: {arm.host!r} resolves to the example address {examples[0]} (never "
+                              f"dialled); {how}")
     names = list(out)
     for a in range(len(names)):
         for b in range(a + 1, len(names)):
