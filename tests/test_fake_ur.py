@@ -283,3 +283,68 @@ def test_exits_by_itself_when_idle_and_parses_negative_planar_poses(tmp_path):
     assert rows[0]["pose"][:3] == pytest.approx([-0.3, -0.05, 0.2])
     assert yaw_of_rotvec(rows[0]["pose"][3:]) == pytest.approx(-1.2)
     assert rows[-1]["event"] == "exit" and "idle" in rows[-1]["why"]
+
+
+def _wait_ready_line(path, timeout=30.0) -> dict:
+    """The fields of the 'fake_ur ready ...' line a fake wrote to `path` (its stdout)."""
+    ok, _ = wait_until(lambda: path.exists() and "fake_ur ready" in path.read_text(), timeout)
+    assert ok, f"no ready line in {path}"
+    line = next(x for x in path.read_text().splitlines() if x.startswith("fake_ur ready"))
+    return dict(kv.split("=", 1) for kv in line.split()[2:])
+
+
+def test_a_users_fake_outlives_the_shell_that_started_it_and_says_why_it_stops(tmp_path):
+    """Issue 30, item 4: started with `&` from a shell as the README shows, the fake must not die with
+    that shell (the parent-death guard is the tests' own, opt-in), nor after a fixed lifetime; stopped,
+    it says why in one line on stderr (and in its record)."""
+    host = free_loopback_hosts(1)[0]
+    out, err, rec = tmp_path / "out.txt", tmp_path / "err.txt", tmp_path / "rec.jsonl"
+    shell = subprocess.run(["bash", "-c", f"{sys.executable} -m rodservo.testing.fake_ur --host {host} "
+                                          f"--planar-pose=0.35,0,0 --record {rec} >{out} 2>{err} </dev/null &"],
+                           timeout=30)
+    assert shell.returncode == 0  # the shell has exited
+    pid = int(_wait_ready_line(out)["pid"])
+    try:
+        argv = open(f"/proc/{pid}/cmdline").read().split("\0")
+        assert "--exit-with-parent" not in argv and "--parent-pid" not in argv
+        time.sleep(2.0)  # four of its 0.5 s guard checks: a guard would have ended it by now
+        assert open(f"/proc/{pid}/stat").read().split()[2] != "Z"
+        os.kill(pid, signal.SIGTERM)
+        ok, _ = wait_until(lambda: "stopped" in err.read_text(), 15)
+        assert ok, err.read_text()
+    finally:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert err.read_text().strip().splitlines()[-1] == f"fake_ur {host}: stopped: SIGTERM"
+    import json
+
+    rows = [json.loads(x) for x in rec.read_text().splitlines()]
+    assert rows[-1]["event"] == "exit" and rows[-1]["why"] == "SIGTERM"
+
+
+@pytest.mark.parametrize("how, why", [("SIGINT", "SIGINT (Ctrl-C)"), ("quit", "'quit' on the control port"),
+                                      ("lifetime", "ran for 1 s (--max-lifetime)")])
+def test_a_fake_says_why_it_stopped(tmp_path, how, why):
+    host = free_loopback_hosts(1)[0]
+    args = [sys.executable, "-m", "rodservo.testing.fake_ur", "--host", host, "--exit-with-parent"]
+    if how == "lifetime":
+        args += ["--max-lifetime", "1"]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    try:
+        fields = dict(kv.split("=", 1) for kv in p.stdout.readline().split()[2:])
+        if how == "SIGINT":
+            p.send_signal(signal.SIGINT)
+        elif how == "quit":
+            import socket
+
+            with socket.create_connection((host, int(fields["control"])), timeout=5) as s:
+                s.sendall(b"quit\n")
+                assert s.recv(100).startswith(b"ok bye")
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0
+    assert err.strip().splitlines()[-1] == f"fake_ur {host}: stopped: {why}"

@@ -54,9 +54,12 @@ dashboard line) and every event (script start, faults, watchdog) is appended to 
 ``--record`` JSONL file with ``mono`` (CLOCK_MONOTONIC, comparable between processes on one
 Linux host) and ``wall`` time stamps, and flushed at once.
 
-Only loopback addresses are accepted. The process exits by itself when its parent dies,
-after ``--idle-exit`` seconds without any client, or after ``--max-lifetime`` seconds. The
-parent is the ``--parent-pid`` (`FakeURProcess` passes its own pid) or the process that
+Only loopback addresses are accepted. Started by a user (the README's first day) it runs until
+it is stopped: Ctrl-C, SIGTERM or SIGHUP, ``quit`` on the control port; it writes one line to
+stderr saying why it stopped (and records it). The guards for tests and scripts are opt-in:
+``--exit-with-parent`` (or ``--parent-pid N``; `FakeURProcess` passes its own pid) exits when
+the parent dies, ``--idle-exit S`` after S seconds without any client, ``--max-lifetime S``
+after S seconds whatever it is doing. The parent is the ``--parent-pid`` or the process that
 started it, read once when the module starts, before any work: read later, a parent that died
 in between (a loaded machine) would leave the fake with init as its parent and nothing to watch.
 """
@@ -257,9 +260,10 @@ class Options:
     script_port: int = SCRIPT_PORT
     dashboard_port: int = DASHBOARD_PORT
     control_port: int = 0
-    idle_exit: float = 600.0
-    max_lifetime: float = 3600.0
+    idle_exit: float = 0.0  # seconds without a client before it exits (0: never)
+    max_lifetime: float = 0.0  # seconds before it exits whatever it does (0: never)
     parent_pid: int = 0
+    exit_with_parent: bool = False  # exit when the parent (parent_pid, else the starter) dies
     record: str | None = None
     program_running: bool = False
     controller_version: tuple = CONTROLLER_VERSION
@@ -365,7 +369,7 @@ class Robot:
     # --- inputs / script -----------------------------------------------------------------
     def apply_inputs(self, names: list[str], values: list, conn) -> None:
         cmd = None
-        for name, val in zip(names, values):
+        for name, val in zip(names, values, strict=False):
             if name.startswith("input_int_register_"):
                 i = int(name.rsplit("_", 1)[1])
                 self.in_int[i] = int(val)
@@ -466,13 +470,13 @@ class Robot:
             self.speed_until = math.inf
             self.rec.write("event", event="speedl_time_elapsed")
         for sl in (slice(0, 3), slice(3, 6)):
-            dv = [t - v for t, v in zip(self.target[sl], self.vel[sl])]
+            dv = [t - v for t, v in zip(self.target[sl], self.vel[sl], strict=False)]
             n = math.sqrt(sum(x * x for x in dv))
             lim = self.accel * dt
             if n > lim > 0:
                 dv = [x * lim / n for x in dv]
-            self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv)]
-        self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3])]
+            self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv, strict=False)]
+        self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3], strict=False)]
         w = self.vel[3:6]
         if any(w):
             self.rot = _matmul(_axis_angle_matrix(w, dt), self.rot)
@@ -561,7 +565,8 @@ class Robot:
             self.rot = rotvec_to_matrix(vals[3:])
             return "ok pose"
         if cmd == "quit":
-            self.loop.call_soon(self.loop.stop)
+            stop = getattr(self, "stop_fake", None)
+            self.loop.call_soon(stop or self.loop.stop, *(("'quit' on the control port",) if stop else ()))
             return "ok bye"
         return f"error unknown command {cmd!r}"
 
@@ -898,13 +903,26 @@ async def serve(opts: Options) -> int:
     ctrl = await loop.create_server(lambda: ControlConn(robot), opts.host, opts.control_port, reuse_address=True)
     control_port = ctrl.sockets[0].getsockname()[1]
     robot.rec.write("event", event="started", pose=robot.tcp_pose, control_port=control_port, pid=os.getpid())
-    print(f"fake_ur ready host={opts.host} rtde={opts.rtde_port} script={opts.script_port} "
-          f"dashboard={opts.dashboard_port} control={control_port} pid={os.getpid()}", flush=True)
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    why_stopped: list[str] = []
+
+    def stop(why: str) -> None:
+        """End the fake with one line on stderr (and in the record) saying why."""
+        if not why_stopped:
+            why_stopped.append(why)
+            robot.rec.write("event", event="exit", why=why)
+            print(f"fake_ur {opts.host}: stopped: {why}", file=sys.stderr, flush=True)
+        loop.stop()
+
+    robot.stop_fake = stop
+    for sig, why in ((signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "SIGINT (Ctrl-C)"),
+                     (signal.SIGHUP, "SIGHUP (the terminal that started it closed? 'nohup' or 'setsid' keeps it)")):
         try:
-            loop.add_signal_handler(sig, loop.stop)
+            loop.add_signal_handler(sig, stop, why)
         except (NotImplementedError, RuntimeError):
             pass
+    # ready only once the stop signals are handled (a signal right after it says why, no traceback)
+    print(f"fake_ur ready host={opts.host} rtde={opts.rtde_port} script={opts.script_port} "
+          f"dashboard={opts.dashboard_port} control={control_port} pid={os.getpid()}", flush=True)
     ppid = _START_PPID
     parent = opts.parent_pid or ppid
     start = time.monotonic()
@@ -919,18 +937,15 @@ async def serve(opts: Options) -> int:
             now = time.monotonic()
             if now - last_check > 0.5:
                 last_check = now
-                if os.getppid() != ppid or not _pid_alive(parent):
-                    robot.rec.write("event", event="exit", why="parent died")
-                    loop.stop()
+                if opts.exit_with_parent and (os.getppid() != ppid or not _pid_alive(parent)):
+                    stop(f"its parent (pid {parent}) died (--exit-with-parent)")
                     return
                 clients = len(robot.rtde_conns) + len(robot.other_conns)
-                if clients == 0 and now - robot.last_client > opts.idle_exit:
-                    robot.rec.write("event", event="exit", why=f"idle for {opts.idle_exit:g} s")
-                    loop.stop()
+                if opts.idle_exit > 0 and clients == 0 and now - robot.last_client > opts.idle_exit:
+                    stop(f"idle for {opts.idle_exit:g} s (--idle-exit)")
                     return
-                if now - start > opts.max_lifetime:
-                    robot.rec.write("event", event="exit", why="max lifetime")
-                    loop.stop()
+                if opts.max_lifetime > 0 and now - start > opts.max_lifetime:
+                    stop(f"ran for {opts.max_lifetime:g} s (--max-lifetime)")
                     return
             next_t += period
             if next_t < now - 0.1:
@@ -972,9 +987,14 @@ def parse_args(argv=None) -> Options:
     p.add_argument("--rtde-port", type=int, default=RTDE_PORT)
     p.add_argument("--script-port", type=int, default=SCRIPT_PORT)
     p.add_argument("--dashboard-port", type=int, default=DASHBOARD_PORT)
-    p.add_argument("--idle-exit", type=float, default=600.0, help="exit after this long without clients [s]")
-    p.add_argument("--max-lifetime", type=float, default=3600.0, help="exit after this long in any case [s]")
-    p.add_argument("--parent-pid", type=int, default=0, help="exit when this process dies (default: the parent)")
+    p.add_argument("--idle-exit", type=float, default=0.0,
+                   help="exit after this long without clients [s] (default 0: never; for tests)")
+    p.add_argument("--max-lifetime", type=float, default=0.0,
+                   help="exit after this long whatever it does [s] (default 0: never; for tests)")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="exit when the process that started it dies (for tests; default: run until stopped)")
+    p.add_argument("--parent-pid", type=int, default=0,
+                   help="exit when this process dies (implies --exit-with-parent)")
     a = p.parse_args(argv)
     try:
         if not ipaddress.ip_address(a.host).is_loopback:
@@ -986,7 +1006,8 @@ def parse_args(argv=None) -> Options:
         if len(version) != 4 or min(version) < 0 or max(version) >= 2 ** 32:
             raise ValueError
     except ValueError:
-        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD")
+        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: "
+                         "expected MAJOR.MINOR.BUGFIX.BUILD") from None
     if a.pose:
         pose = _floats(a.pose, 6, "--pose")
     elif a.planar_pose:
@@ -999,7 +1020,8 @@ def parse_args(argv=None) -> Options:
     return Options(host=a.host, pose=pose, rate=a.rate, script_delay=a.script_delay, no_script=a.no_script,
                    speedl_time_stops=a.speedl_time_stops, rtde_port=a.rtde_port, script_port=a.script_port,
                    dashboard_port=a.dashboard_port, control_port=a.control_port, idle_exit=a.idle_exit,
-                   max_lifetime=a.max_lifetime, parent_pid=a.parent_pid, record=a.record,
+                   max_lifetime=a.max_lifetime, parent_pid=a.parent_pid,
+                   exit_with_parent=bool(a.exit_with_parent or a.parent_pid), record=a.record,
                    program_running=a.program_running, controller_version=version)
 
 
@@ -1027,7 +1049,8 @@ class FakeURProcess:
         self.host = host
         self.record = str(record) if record else None
         args = [sys.executable, "-m", "rodservo.testing.fake_ur", "--host", host, "--control-port", "0",
-                "--idle-exit", "120", "--max-lifetime", str(float(max_lifetime)), "--parent-pid", str(os.getpid())]
+                "--idle-exit", "120", "--max-lifetime", str(float(max_lifetime)), "--exit-with-parent",
+                "--parent-pid", str(os.getpid())]  # the tests' guards: the fake never outlives the test
         if pose is not None:
             args += ["--pose=" + ",".join(repr(float(v)) for v in pose)]
         elif planar_pose is not None:
