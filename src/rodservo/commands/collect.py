@@ -61,9 +61,12 @@ def run(args) -> int:
         raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
     from rodservo.commands.common import overrun_advice
     from rodservo.drivers.base import StartRefused
-    from rodservo.errors import Fault
+    from rodservo.errors import Fault, WriteError
+    from rodservo.learning.collect import CollectInterrupted
     from rodservo.viz import collect_logger_from_args
 
+    on_arms = cfg.robot.driver != "sim" or args.via_drivers
+    home = f"{same_config_command('home', args)}   (the arms back to start_pose), then " if on_arms else ""
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:
         rep = collect_to_folder(cfg, args.out, args.samples, seed=args.seed, source=cfg.perception.source,
@@ -73,8 +76,17 @@ def run(args) -> int:
                                 on_chunk=viewer.samples if viewer else None)
     except StartRefused as exc:  # the line ends with the exact command that brings the arms back
         raise exc.with_home_command(same_config_command("home", args)) from None
+    except CollectInterrupted as exc:  # Ctrl-C / SIGTERM: the arms are stopped, the samples before it on disk
+        print(f"next: {home}{_resume_command()}   (continues the collection)", file=sys.stderr)
+        print(f"rodservo: {exc.line}", file=sys.stderr)
+        return 1
+    except WriteError as exc:  # a full disk: the chunks before are kept, the temporary files removed
+        print(f"next: free some space, then {home}{_resume_command()}   (continues from the last chunk "
+              f"on disk)", file=sys.stderr)
+        print(f"rodservo: collect: {exc}; the chunks written before it are kept", file=sys.stderr)
+        return 1
     except Fault as exc:  # the arms are stopped; what was measured before the stop is on disk
-        print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
+        print(f"next: {home}{_resume_command()}   (continues the collection)", file=sys.stderr)
         advice = overrun_advice(str(exc), cfg, sim_time_option=False)
         if advice:
             print(f"rodservo: {advice}", file=sys.stderr)

@@ -6,6 +6,9 @@ import argparse
 from rodservo.commands.common import device, input_path, integer, number, output_file, seed
 
 DEFAULT_HIDDEN_ARG = "1200,160,128,64"
+# the wall-clock safety caps [min]: far above what the epochs take (300 epochs on 40 000 samples: about 8 min on a
+# quiet 2-core PC, 30 epochs --from-sim: under 1 min), so that only a stalled or starved machine meets them
+SAFETY_CAP_MINUTES = {"data": 120.0, "from-sim": 30.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,8 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=integer(1, 2 ** 31 - 1), default=None, help="use only the first this many samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
     parser.add_argument("--max-minutes", type=number(0, 10_080, low_open=True), default=None,
-                        help="stop training after this long (at most a week; best weights kept; default none; with "
-                             "--from-sim what is left of 170 s after the simulation, so the whole command stays under 3 minutes)")
+                        help="a wall-clock safety cap, at most a week (default: "
+                             f"{SAFETY_CAP_MINUTES['data']:g} min, {SAFETY_CAP_MINUTES['from-sim']:g} with "
+                             "--from-sim): the epochs decide how long training runs, so the model is the same on a "
+                             "quiet or a busy PC; a cap that cuts training short says so and exits 3 (the best "
+                             "epoch's weights written)")
     parser.add_argument("--config", type=input_path, help="check the data against this config (N, image size) before training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--prior", action=argparse.BooleanOptionalAction, default=True,
@@ -73,7 +79,6 @@ def run(args) -> int:
     from rodservo.errors import InputError
     from rodservo.learning.dataset import load_dataset
     from rodservo.learning.train import TrainSettings, fit_pca
-    from rodservo.models import save_feature_map
 
     if args.from_sim == bool(args.data):
         raise InputError("give --data DIR (a collection) or --from-sim (no collection), one of them")
@@ -123,7 +128,7 @@ def run(args) -> int:
         return _prior_only(args, ds, cfg)
     if args.features == "pca":
         fm = fit_pca(ds.centerlines, p, meta, seed=args.seed, val_fraction=args.val_fraction)
-        save_feature_map(fm, args.out, jacobian_prior=_fit_prior(args, ds, fm, cfg))
+        _save(fm, args.out, _fit_prior(args, ds, fm, cfg))
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
         return _verdict(args, fm, len(ds), cfg)
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
@@ -131,15 +136,52 @@ def run(args) -> int:
                              device=args.device, threads=args.threads,
                              storage_dtype="float16" if args.float16 else "float32",
                              normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
-                             max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+                             max_seconds=_cap_seconds(args, "data"))
     if args.init:
         return _fine_tune(args, ds, settings, meta, cfg)
     res = _train_with_bar(ds.centerlines, settings, meta, not args.no_progress)
-    save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
+    _save(res.model, args.out, _fit_prior(args, ds, res.model, cfg))
     m = res.model.meta
     print(f"DAE p = {p}: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); best epoch {res.best_epoch}, "
           f"validation RMS {m['val_rms_px']:.3f} px, mean per-point error {m['val_mean_px']:.3f} px → {args.out}")
-    return _verdict(args, res.model, len(ds), cfg)
+    code = _verdict(args, res.model, len(ds), cfg)
+    return _capped(args, res, settings) or code
+
+
+def _cap_seconds(args, kind: str) -> float:
+    """The wall-clock safety cap [s]: --max-minutes, else the default for `kind` ('data', 'from-sim')."""
+    return 60.0 * (args.max_minutes if args.max_minutes else SAFETY_CAP_MINUTES[kind])
+
+
+def _capped(args, res, settings) -> int:
+    """0 when the epochs (or early stopping) ended training; when the wall-clock safety cap cut it short, one
+    line saying so (the model then depends on the PC's speed and load) and 3, the time-limit exit."""
+    import sys
+
+    if not str(res.stopped).startswith("time limit"):
+        return 0
+    ran = res.model.meta.get("epochs_run", len(res.history))
+    print(f"rodservo: train: the wall-clock safety cap ({settings.max_seconds / 60:g} min, --max-minutes) cut "
+          f"training short after {ran} of {settings.epochs} epochs: this model depends on the PC's speed and load "
+          f"(the epochs decide it otherwise); the best epoch's weights are in {args.out}; train again on a quieter "
+          f"PC or with a larger --max-minutes", file=sys.stderr)
+    return 3
+
+
+def _save(fm, out, prior=None) -> None:
+    """save_feature_map, with the line a failed write (a full disk) gives: the model at `out` before stays."""
+    from pathlib import Path
+
+    from rodservo.errors import WriteError
+    from rodservo.models import save_feature_map
+
+    existed = Path(out).is_file()
+    try:
+        save_feature_map(fm, out, jacobian_prior=prior)
+    except WriteError as exc:
+        kept = f"the model already at {out} is unchanged" if existed else "nothing was written"
+        raise WriteError(f"train: {exc}; {kept} (the trained weights are lost: free some space and train "
+                         f"again)") from None
 
 
 def _verdict(args, fm, n_samples: int, cfg) -> int:
@@ -253,7 +295,6 @@ def _from_sim(args, p, hidden) -> int:
     from rodservo.errors import InputError
     from rodservo.learning import from_sim
     from rodservo.learning.train import TrainSettings
-    from rodservo.models import save_feature_map
 
     if args.features != "dae" or args.prior_only:
         raise InputError("--from-sim trains a DAE; --features pca and --prior-only need --data")
@@ -295,14 +336,12 @@ def _from_sim(args, p, hidden) -> int:
                              val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule,
                              seed=args.seed, device=args.device, threads=args.threads or 1,
                              storage_dtype="float16" if args.float16 else "float32", normalisation=args.normalise,
-                             whiten_floor_px=args.whiten_floor_px,
-                             max_seconds=args.max_minutes * 60 if args.max_minutes else
-                             max(20.0, from_sim.TOTAL_SECONDS - (time.perf_counter() - t_start)))
+                             whiten_floor_px=args.whiten_floor_px, max_seconds=_cap_seconds(args, "from-sim"))
     meta["data"] = "simulation"
     print(f"train: from the weights of {args.init or 'the packaged DAE'} (it knows the rod's shapes, not this rod or "
           f"camera)" if init is not None else "train: from scratch", flush=True)
     res = _train_with_bar(c, settings, meta, not args.no_progress, init)
-    save_feature_map(res.model, args.out)
+    _save(res.model, args.out)
     m = res.model.meta
     print(f"DAE p = {p} from simulation: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); "
           f"validation mean per-point error {m['val_mean_px']:.3f} px (p95 {m['val_p95_px']:.3f}, "
@@ -313,12 +352,13 @@ def _from_sim(args, p, hidden) -> int:
     v = from_sim_verdict(m, len(c), cfg.features.max_reconstruction_px, first_err)
     print(v.line, file=sys.stderr)
     conf = f" --config {args.config}" if args.config else ""
+    capped = _capped(args, res, settings)
     if not v.usable:
-        return 1
+        return capped or 1
     print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 from the simulator where the first "
           f"exploration motions confirm it, else by exploration: no arm data yet; later a short 'rodservo collect' "
           f"and 'rodservo train --data DIR --init {args.out}' refine it)", file=sys.stderr)
-    return 0
+    return capped
 
 
 def _fine_tune(args, ds, settings, meta, cfg) -> int:
@@ -327,7 +367,7 @@ def _fine_tune(args, ds, settings, meta, cfg) -> int:
 
     from rodservo.errors import InputError
     from rodservo.learning.train import fine_tune_dae
-    from rodservo.models import load_feature_map, save_feature_map
+    from rodservo.models import load_feature_map
 
     fm = load_feature_map(args.init)
     if fm.kind != "dae":
@@ -339,10 +379,10 @@ def _fine_tune(args, ds, settings, meta, cfg) -> int:
     settings = dataclasses.replace(settings, lr=args.lr or 3e-5, min_lr=(args.lr or 3e-5) / 10,
                                    threads=args.threads or 1)
     res = fine_tune_dae(fm, ds.centerlines, settings, meta)
-    save_feature_map(res.model, args.out, jacobian_prior=_fit_prior(args, ds, res.model, cfg))
+    _save(res.model, args.out, _fit_prior(args, ds, res.model, cfg))
     m = res.model.meta
     ft = m["fine_tuned"]
     print(f"fine-tuned {args.init} on {len(ds)} samples: {ft['epochs_run']} epochs in {res.seconds:.1f} s "
           f"({res.stopped}); validation RMS {ft['val_rms_px_before']:.3f} → {m['val_rms_px']:.3f} px, mean per-point "
           f"error {m['val_mean_px']:.3f} px (p99 {m['val_p99_px']:.3f}) → {args.out}")
-    return 0
+    return _capped(args, res, settings)

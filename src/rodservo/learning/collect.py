@@ -50,7 +50,7 @@ import numpy as np
 from rodservo.config.schema import Config
 from rodservo.controller.control.homing import ReturnToStart  # noqa: F401 - the way back, shared with `rodservo home`
 from rodservo.controller.control.policy import HOLD_CAMERA, Policy, StepInfo
-from rodservo.errors import InputError
+from rodservo.errors import InputError, WriteError
 from rodservo.sim.shapes import ChunkResult, PoseSampler, collect_arrays, sim_chunk, step_sizes  # noqa: F401
 
 # ---------------------------------------------------------------------------------------
@@ -114,6 +114,15 @@ def limit_blas_threads(n: int = 1) -> int | None:
 
 class Stop(Exception):
     """SIGTERM received: finish nothing more, keep what is written."""
+
+
+class CollectInterrupted(KeyboardInterrupt):
+    """A stop signal ended a collection on the arms; `line` says what is kept (the samples taken before it
+    are on disk, `--resume` continues from the next one) and where the arms were left."""
+
+    def __init__(self, line: str):
+        super().__init__(line)
+        self.line = line
 
 
 def _plan(samples: int, chunk_size: int) -> list[tuple[int, int]]:
@@ -222,7 +231,7 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
 
     header = dict(meta)
     t0 = time.perf_counter()
-    interrupted = False
+    interrupted: BaseException | None = None
 
     def chunk_done(entry: dict) -> None:
         """A chunk is on disk: into the manifest, and to the viewer."""
@@ -267,8 +276,8 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                     _merge(reasons, rs)
             else:
                 _run_pool(cfg, todo, seed, source, step_s, out, header, workers, progress, reasons, chunk_done)
-    except (KeyboardInterrupt, Stop):
-        interrupted = True
+    except (KeyboardInterrupt, Stop) as exc:
+        interrupted = exc
     finally:
         signal.signal(signal.SIGTERM, old_term)
         if blas_before:
@@ -282,10 +291,19 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                               "skipped": int(h.get("skipped", 0))}
         complete = all(i in final and final[i]["samples"] == n for i, n in plan)
         seconds = stats["seconds"] + time.perf_counter() - t0
-        dsio.write_manifest(out, meta, list(final.values()), complete=complete, stats={"seconds": round(seconds, 2)})
+        manifest_error = None
+        try:  # the chunk files are the truth (`scan_chunks`): a manifest that cannot be written loses nothing
+            dsio.write_manifest(out, meta, list(final.values()), complete=complete,
+                                stats={"seconds": round(seconds, 2)})
+        except WriteError as exc:
+            manifest_error = exc
         dsio.remove_temporaries(out)
+    if isinstance(interrupted, CollectInterrupted):
+        raise interrupted
     if interrupted:
         raise KeyboardInterrupt
+    if manifest_error is not None:
+        raise manifest_error
     return CollectReport(samples=sum(e["samples"] for e in final.values()),
                          skipped=sum(e["skipped"] for e in final.values()),
                          chunks_done=len(final), chunks_total=len(plan), seconds=time.perf_counter() - t0,
@@ -468,16 +486,17 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
             loop = Loop(cfg, rig.robot, rig.camera, policy, clock, extractor=extractor, pose_tap=rig.pose_tap,
                         stop=stop, sinks=sinks)
             res = loop.run()
-            if res.outcome == "interrupted":
-                raise KeyboardInterrupt
             if res.outcome != "completed":
                 from rodservo.learning.dataset import chunk_name
 
                 got, total = kept + policy.k, kept + n
-                if policy.k:  # measured under the same safety net before the stop: kept
+                if policy.k:  # measured under the same safety net before the stop (a fault, Ctrl-C): kept
                     yield dataclasses.replace(policy.result(index, time.perf_counter() - t0), stopped=res.reason)
                 what = (f"the {got} samples taken before the stop are kept in {chunk_name(index)}; --resume "
                         f"continues from sample {got + 1}") if got else "no sample of it to keep"
+                if res.outcome == "interrupted":
+                    raise CollectInterrupted(f"collect: chunk {index} {res.reason or 'interrupted'} after {got} of "
+                                             f"{total} samples ({what})")
                 raise Fault(f"collect: chunk {index} stopped after {got} of {total} samples: {res.reason} ({what})",
                             "collect")
             yield policy.result(index, time.perf_counter() - t0)
@@ -486,7 +505,8 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
             res = Loop(cfg, rig.robot, rig.camera, back, clock, extractor=extractor, pose_tap=rig.pose_tap,
                        stop=stop, sinks=sinks).run(max_seconds=back.seconds_from(cfg, speed))
             if res.outcome == "interrupted":
-                raise KeyboardInterrupt
+                raise CollectInterrupted(f"collect: every sample is saved; {res.reason or 'interrupted'} on the way "
+                                         f"back to start_pose, where the arms stopped")
             if res.outcome != "completed":
                 raise Fault(f"collect: every sample is saved, but the arms did not get back to their start_pose: "
                             f"{res.reason}; bring them back with `rodservo home` (the same --config) before "

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,12 +35,11 @@ def chunk_name(index: int) -> str:
 
 
 def _atomic_write_bytes(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        write(fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """`rodservo.errors.atomic_write`: a temporary file beside `path`, fsynced, renamed; on a failure
+    (a full disk) no temporary file is left and `WriteError` says why in one line."""
+    from rodservo.errors import atomic_write
+
+    atomic_write(path, write, what=f"dataset {path.parent}")
 
 
 def write_chunk(folder: str | Path, index: int, centerlines: np.ndarray, poses: np.ndarray,
@@ -101,9 +99,13 @@ def remove_temporaries(folder: str | Path) -> int:
     n = 0
     folder = Path(folder)
     if folder.is_dir():
-        for f in folder.glob(".chunk_*.tmp-*"):
-            f.unlink(missing_ok=True)
-            n += 1
+        for pattern in (".chunk_*.tmp-*", f".{MANIFEST}.tmp-*"):
+            for f in folder.glob(pattern):
+                try:
+                    f.unlink(missing_ok=True)
+                    n += 1
+                except OSError:
+                    pass
     return n
 
 
@@ -120,7 +122,8 @@ def read_manifest(folder: str | Path) -> dict | None:
     return m
 
 
-def write_manifest(folder: str | Path, meta: dict, chunks: list[dict], complete: bool, stats: dict | None = None) -> None:
+def write_manifest(folder: str | Path, meta: dict, chunks: list[dict], complete: bool,
+                   stats: dict | None = None) -> None:
     folder = Path(folder)
     chunks = sorted(chunks, key=lambda c: c["index"])
     doc = {

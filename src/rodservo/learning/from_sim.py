@@ -35,7 +35,6 @@ from rodservo.sim.shapes_from_sim import (
 DEFAULT_SAMPLES = 16000
 DEFAULT_EPOCHS = 30
 DEFAULT_LR = 5e-4  # from the packaged DAE's weights (warm start)
-TOTAL_SECONDS = 170.0  # train --from-sim's default budget, simulation included (the goal: under 3 minutes)
 
 
 def rod_length_px_for(cfg, given: float | None) -> tuple[float | None, str]:

@@ -74,8 +74,29 @@ def save_feature_map(fm: FeatureMap, path: str | Path, jacobian_prior=None) -> N
     }
     if jacobian_prior is not None:
         payload["jacobian_prior"] = _prior_payload(jacobian_prior)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    torch.save(payload, str(path))
+    _write_model(payload, path)
+
+
+def _write_model(payload: dict, path: str | Path) -> None:
+    """torch.save of `payload` to `path` through a temporary file beside it, fsynced and renamed into place
+    (`rodservo.errors.atomic_write`): on a full disk the model already at `path` survives byte for byte,
+    and `WriteError` says so in one line."""
+    import io
+
+    import torch
+
+    from rodservo.errors import atomic_write
+
+    buf = io.BytesIO()
+    torch.save(payload, buf)  # in memory first: torch's own writer reports a failed write as a RuntimeError
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        from rodservo.errors import WriteError, write_problem
+
+        raise WriteError(f"model file: cannot make the folder {path.parent} ({write_problem(exc)})") from None
+    atomic_write(path, lambda fh: fh.write(buf.getbuffer()), what="model file")
 
 
 def _read_payload(path: str | Path) -> tuple[FeatureMap, dict]:
@@ -89,15 +110,9 @@ def _read_payload(path: str | Path) -> tuple[FeatureMap, dict]:
 def add_jacobian_prior(path: str | Path, prior, out: str | Path | None = None) -> None:
     """Store `prior` in the model file `path` (written to `out`, default in place), leaving every other
     entry of the file — the weights above all — exactly as it was."""
-    import torch
-
     _, payload = _read_payload(path)
     payload["jacobian_prior"] = _prior_payload(prior)
-    out = Path(out or path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    torch.save(payload, str(tmp))
-    tmp.replace(out)
+    _write_model(payload, Path(out or path))
 
 
 def load_jacobian_prior(path: str | Path, features: FeatureMap | None = None, **overrides):
