@@ -223,3 +223,33 @@ def test_train_command_stores_a_prior_and_prior_only_keeps_the_weights(tmp_path)
     a, b = torch.load(str(bare), weights_only=True), torch.load(str(with_prior), weights_only=True)
     assert all(torch.equal(a["state"][k], b["state"][k]) for k in a["state"]) and "jacobian_prior" in b
     assert main(["train", "--data", str(data), "--prior-only", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
+
+
+def test_never_seen_is_measured_between_stretches_of_the_walk_not_between_neighbouring_samples():
+    """Issue 30, item 1: a collection on the arms records a sample every 0.1 s of motion, so each sample's
+    nearest other sample is the next one along the walk; a limit from those distances measured the sampling,
+    and every target off the walk's own path was 'never seen' (the PCA models of the first day). Measured
+    against other stretches of the walk, a shape between two passes of it is seen, and a far one is not."""
+    rng = np.random.default_rng(4)
+    steps, x, goal = [], np.zeros(3), rng.uniform(-4, 4, 3)
+    while len(steps) < 3000:  # a random-waypoint walk at full speed, 0.1 scaled units (0.1 s) a sample
+        if np.max(np.abs(goal - x)) < 0.1:
+            goal = rng.uniform(-4, 4, 3)
+        d = goal - x
+        x = x + d * min(1.0, 0.1 / np.max(np.abs(d)))
+        steps.append(x.copy())
+    r = np.array(steps) * SAT
+    c = np.array([shape(p) for p in r])
+    fm = PCAFeatures.fit(c, 6)
+    prior = fit_jacobian_prior(c, r, fm, SAT, n_modes=12)
+    assert prior.walk_window() == 30  # 3 s of full-speed motion at 0.1 s a sample
+    dense = JacobianPrior(prior.r * SAT, SAT, prior.z, prior.basis, prior.mean, prior.s)
+    sn = dense.s / dense.s_scale
+    next_sample = np.median(np.linalg.norm(np.diff(sn, axis=0), axis=1))
+    assert dense.distance_limit > 5 * next_sample  # not the sampling density
+    # poses off the walk's path (uniform in its box): their shapes are seen as long as the walk covers them
+    probes = rng.uniform(-3.5, 3.5, (200, 3)) * SAT
+    seen = np.mean([prior.seen(fm.encode(shape(p))) for p in probes])
+    assert seen > 0.9, seen
+    far = shape(np.array([30.0, 0.0, 0.0]) * SAT)
+    assert not prior.seen(fm.encode(far))

@@ -19,6 +19,7 @@ is not processed again: its centerline and features are reused.
 """
 from __future__ import annotations
 
+import math
 import time
 from typing import TYPE_CHECKING
 
@@ -131,8 +132,9 @@ class Observer:
             if not res.valid:
                 return None, None, f"centerline not valid: {res.reason}", HOLD_PERCEPTION
             if res.confidence < self.cfg.perception.min_confidence:
-                return None, None, (f"centerline confidence {res.confidence:.2f} below "
-                                    f"{self.cfg.perception.min_confidence:.2f} (rod partly hidden?)"), HOLD_PERCEPTION
+                shown = math.floor(res.confidence * 1000) / 1000  # 0.8499 is 0.849, not "0.85 below 0.85"
+                return None, None, (f"centerline confidence {shown:.3f} below "
+                                    f"{self.cfg.perception.min_confidence:g} (rod partly hidden?)"), HOLD_PERCEPTION
             c = np.asarray(res.points, dtype=float)
         stages["centerline"] = _perf() - ts
         if not self.truth and frame.truth is not None:
@@ -148,11 +150,26 @@ class Observer:
         self.reconstruction_px = shape_error_px(self.features.decode(s), c)
         stages["reconstruction"] = _perf() - ts
         if self.reconstruction_px > self.reconstruction_limit:
-            p = self.cfg.features.p
             return c, s, (f"shape outside the feature model's training data (reconstruction error "
-                          f"{self.reconstruction_px:.1f} px > {self.reconstruction_limit:g} px): the rod or the camera "
-                          f"differs from the ones the model was trained on; collect data and train a model for this "
-                          f"rod: rodservo collect --config <your config> --samples 40000 --out data/<rod> (real arms: "
-                          f"--driver ur5), then rodservo train --data data/<rod> --p {p} --out "
-                          f"models/<rod>_dae_p{p}.pt, and set features.model to that file"), HOLD_FEATURES
+                          f"{self.reconstruction_px:.1f} px > {self.reconstruction_limit:.1f} px): "
+                          f"{self._model_advice()}"), HOLD_FEATURES
         return c, s, "", ""
+
+    def _model_advice(self) -> str:
+        """What to do when the rod in view is outside the model's data: a model for this rod made in simulation
+        (a minute, no arm motion) where the model in use is not one already, else a collection."""
+        from rodservo.learning.verdict import RECOMMENDED_SAMPLES
+
+        p = self.cfg.features.p
+        meta = getattr(self.features, "meta", None) or {}
+        collect = (f"rodservo collect --config <your config> --samples {RECOMMENDED_SAMPLES} --out data/<rod>, then "
+                   f"rodservo train --data data/<rod> --config <your config> --out models/<rod>.pt")
+        if meta.get("from_sim"):  # made in simulation for a rod: this one differs from what it was told
+            return (f"the rod or the camera differs from what the simulated model was made for (rod.length, the "
+                    f"rod's length in the image: 'rodservo snapshot --tune' measures it); make it again "
+                    f"(rodservo train --from-sim --config <your config> --out models/<rod>_sim.pt, a minute, no arm "
+                    f"motion) or train on a collection: {collect}; then set features.model to that file")
+        return (f"the rod or the camera differs from the ones the model was trained on; make a model for this rod: "
+                f"in a minute and with no arm motion, rodservo train --from-sim --config <your config> --out "
+                f"models/<rod>_sim.pt (p = {p}), or from a collection on the arms: {collect}; then set "
+                f"features.model to that file")

@@ -125,7 +125,9 @@ def _allowed_pose(cfg: Config, pose, key: str) -> np.ndarray:
     pose = np.asarray(pose, dtype=float)
     bad = CommandLimiter(cfg).pose_violation(pose)
     if bad:
-        raise ConfigError(f"{key}: {list(pose)} is not allowed by the safety limits ({bad})")
+        from rodservo.config.fields import numbers
+
+        raise ConfigError(f"{key}: {numbers(pose)} is not allowed by the safety limits ({bad})")
     return pose
 
 

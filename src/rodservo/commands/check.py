@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, number
+from rodservo.commands.common import add_config_arguments, load_with_overrides, number, same_config_command
 from rodservo.errors import RodservoError
 
 
@@ -153,7 +153,7 @@ def run(args) -> int:
         print(("rodservo check: FAILED" if rep.failed else "rodservo check: all OK") + " (nothing was moved)",
               file=sys.stderr)
         if not rep.failed:
-            conf = f" --config {args.config}" if args.config else ""
-            print(f"next: rodservo snapshot{conf} --tune --out tune.png   (proposes the marker and rod "
+            snapshot = same_config_command("snapshot", args, "--tune", "--out", "tune.png")
+            print(f"next: {snapshot}   (proposes the marker and rod "
                   f"settings from one frame; moves nothing)", file=sys.stderr)
     return 1 if rep.failed else 0

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rodservo.commands.common import (
     add_config_arguments,
+    device_words,
     integer,
     load_with_overrides,
     number,
@@ -73,7 +74,7 @@ def run(args) -> int:
                                 driver=cfg.robot.driver, chunk_size=args.chunk_size, step_s=args.step_s,
                                 resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
                                 record_every=args.record_every, show_progress=not args.no_progress,
-                                on_chunk=viewer.samples if viewer else None)
+                                on_chunk=viewer.samples if viewer else None, collected_with=device_words(args))
     except StartRefused as exc:  # the line ends with the exact command that brings the arms back
         raise exc.with_home_command(same_config_command("home", args)) from None
     except CollectInterrupted as exc:  # Ctrl-C / SIGTERM: the arms are stopped, the samples before it on disk
@@ -95,7 +96,9 @@ def run(args) -> int:
     finally:
         if viewer is not None:
             viewer.close()
-    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons.items())) or "none"
+    from rodservo.learning.collect import reasons_text
+
+    reasons = reasons_text(rep.reasons)
     print(f"collected {rep.samples} samples in {rep.chunks_done}/{rep.chunks_total} chunks "
           f"({rep.resumed_chunks} kept from before" + (f", and {rep.continued} samples of a stopped one, continued"
                                                         if rep.continued else "") + f") in {rep.seconds:.1f} s; "

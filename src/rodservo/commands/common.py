@@ -367,20 +367,34 @@ def overrun_advice(reason: str, cfg, sim_time_option: bool = True) -> str:
     return "the PC did not keep up with the loop: " + "; ".join(tips)
 
 
-def same_config_command(command: str, args) -> str:
-    """The command line of `rodservo <command>` with the same config and overrides as `args`
-    (--config, --driver, --camera, --arm-host, --set), quoted for a shell: the exact next command a
-    line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``)."""
-    import shlex
-
-    words = ["rodservo", command]
-    if getattr(args, "config", None):
-        words += ["--config", str(args.config)]
+def device_words(args, drop_keys: tuple[str, ...] = ()) -> list[str]:
+    """The options of `args` that chose the devices and settings (--driver, --camera, --arm-host, --set; not
+    --config), as words: what every `next:` line carries on, so that the command it names runs on what got
+    the user here. `drop_keys`: --set keys the next command sets itself (e.g. features.model)."""
+    words: list[str] = []
     for flag, key in (("--driver", "driver"), ("--camera", "camera")):
         if getattr(args, key, None):
             words += [flag, str(getattr(args, key))]
     for item in getattr(args, "arm_host", None) or []:
         words += ["--arm-host", item]
     for item in getattr(args, "overrides", None) or []:
-        words += ["--set", item]
-    return " ".join(shlex.quote(w) for w in words)
+        if item.partition("=")[0].strip() not in drop_keys:
+            words += ["--set", item]
+    return words
+
+
+def shell_words(words) -> str:
+    """Words quoted for a shell, joined: a command line to paste."""
+    import shlex
+
+    return " ".join(shlex.quote(str(w)) for w in words)
+
+
+def same_config_command(command: str, args, *more: str, drop_keys: tuple[str, ...] = ()) -> str:
+    """The command line of `rodservo <command>` with the same config and overrides as `args`
+    (--config, --driver, --camera, --arm-host, --set), then `more` words, quoted for a shell: the exact
+    next command a line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``)."""
+    words = ["rodservo", command]
+    if getattr(args, "config", None):
+        words += ["--config", str(args.config)]
+    return shell_words([*words, *device_words(args, drop_keys), *more])

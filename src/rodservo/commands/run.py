@@ -355,8 +355,10 @@ def _remove_refused_run(log_path: Path) -> None:
 
 
 def next_after_run(args, cfg, result, log_path: Path) -> str:
-    """The next command to run after this run (README: each command prints it)."""
-    conf = f" --config {args.config}" if args.config else ""
+    """The next command to run after this run (README: each command prints it), with the options that chose
+    this run's config and devices (--config, --driver, --camera, --arm-host, --set)."""
+    from rodservo.commands.common import same_config_command
+
     plot = f"rodservo plot {log_path} --out {log_path.parent / 'plots'}"
     if result.exit_code == 0:
         return f"next: {plot}   (figures of this run; 'rodservo view {log_path}' replays it in the viewer)"
@@ -364,8 +366,10 @@ def next_after_run(args, cfg, result, log_path: Path) -> str:
         return f"next: {plot}   (where it stalled), or run again with a longer --max-seconds"
     reason = result.reason or ""
     if "never seen" in reason or "training data" in reason:  # the model does not cover it
-        return (f"next: rodservo collect{conf} --samples N --out DATA --resume   (more data around this shape, into "
-                f"the model's data folder), then 'rodservo train' again; or choose another target")
+        collect = same_config_command("collect", args, "--samples", "N", "--out", "DATA", "--resume",
+                                      drop_keys=("features.model",))
+        return (f"next: {collect}   (more data around this shape, into the model's data folder), then "
+                f"'rodservo train' again; or choose another target")
     if cfg.robot.driver in ("ur5", "fake"):
-        return f"next: rodservo check{conf}   (the arms' health and poses, moves nothing), then run again"
+        return f"next: {same_config_command('check', args)}   (the arms' health and poses, moves nothing), then run again"
     return f"next: {plot}   (what happened before the stop), then run again"

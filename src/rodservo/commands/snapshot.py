@@ -22,7 +22,14 @@ import sys
 import time
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, integer, load_with_overrides, number, output_file
+from rodservo.commands.common import (
+    add_config_arguments,
+    integer,
+    load_with_overrides,
+    number,
+    output_file,
+    same_config_command,
+)
 from rodservo.errors import ConfigError, DriverError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
@@ -103,10 +110,10 @@ def run(args, camera_factory=None) -> int:
         print(f"next: {_collect_next(args)}   (or --tune first: the marker and rod settings)", file=sys.stderr)
     if target_path is not None:
         save_target(target_path, shapes, cfg)
-        conf = f" --config {args.config}" if args.config else ""
+        run = same_config_command("run", args, "--set", "target.mode=file", "--set", f"target.file={target_path}",
+                                  drop_keys=("target.mode", "target.file"))
         print(f"saved the shape in view ({len(shapes)} valid frames averaged) → {target_path}")
-        print(f"next: rodservo run{conf} --set target.mode=file --set target.file={target_path}   (or list it in "
-              f"target.sequence)", file=sys.stderr)
+        print(f"next: {run}   (or list it in target.sequence)", file=sys.stderr)
     return 0
 
 
@@ -168,7 +175,6 @@ def _tune(args, cfg, frame, current, out) -> int:
 
 
 def _collect_next(args) -> str:
-    """The README's step after the snapshot: the collection (with this command's --config and --driver)."""
-    conf = f" --config {args.config}" if args.config else ""
-    driver = f" --driver {args.driver}" if getattr(args, "driver", None) else ""
-    return f"rodservo collect{conf}{driver} --samples 40000 --out data/rod1"
+    """The README's step after the snapshot: the collection, with this command's --config and the options that
+    chose its devices (--driver, --camera, --arm-host, --set)."""
+    return same_config_command("collect", args, "--samples", "40000", "--out", "data/rod1")

@@ -130,7 +130,7 @@ def run(args) -> int:
         fm = fit_pca(ds.centerlines, p, meta, seed=args.seed, val_fraction=args.val_fraction)
         _save(fm, args.out, _fit_prior(args, ds, fm, cfg))
         print(f"PCA k = {p}: validation mean per-point error {fm.meta['val_mean_px']:.3f} px → {args.out}")
-        return _verdict(args, fm, len(ds), cfg)
+        return _verdict(args, fm, len(ds), cfg, ds.meta)
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
                              lr=args.lr or 1e-3, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
                              device=args.device, threads=args.threads,
@@ -144,7 +144,7 @@ def run(args) -> int:
     m = res.model.meta
     print(f"DAE p = {p}: {m['epochs_run']} epochs in {res.seconds:.1f} s ({res.stopped}); best epoch {res.best_epoch}, "
           f"validation RMS {m['val_rms_px']:.3f} px, mean per-point error {m['val_mean_px']:.3f} px → {args.out}")
-    code = _verdict(args, res.model, len(ds), cfg)
+    code = _verdict(args, res.model, len(ds), cfg, ds.meta)
     return _capped(args, res, settings) or code
 
 
@@ -184,15 +184,17 @@ def _save(fm, out, prior=None) -> None:
                          f"again)") from None
 
 
-def _verdict(args, fm, n_samples: int, cfg) -> int:
-    """Whether `run` will take the model just written (rodservo.learning.verdict), and the next command."""
+def _verdict(args, fm, n_samples: int, cfg, data_meta: dict | None = None) -> int:
+    """Whether `run` will take the model just written (rodservo.learning.verdict), and the next command (with
+    the device options the data was collected with, `data_meta['collected_with']`)."""
     import sys
 
     from rodservo.learning.verdict import model_verdict, next_command
 
     v = model_verdict(fm.meta, n_samples, cfg.features.max_reconstruction_px if cfg else None, fm.kind)
     print(v.line, file=sys.stderr)
-    print(f"next: {next_command(v, args, n_samples, fm.meta, fm.kind)}", file=sys.stderr)
+    carried = (data_meta or {}).get("collected_with")
+    print(f"next: {next_command(v, args, n_samples, fm.meta, fm.kind, carried)}", file=sys.stderr)
     return 0 if v.usable else 1
 
 

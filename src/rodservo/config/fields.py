@@ -30,10 +30,13 @@ from rodservo.errors import ConfigError
 def setting(default: Any = dataclasses.MISSING, *, min: float | None = None,
             max: float | None = None, length: int | None = None, doc: str = "",
             default_factory: Any = dataclasses.MISSING, gt: float | None = None,
-            choices: tuple | None = None, path: bool = False):
+            choices: tuple | None = None, path: bool = False, index: bool = False):
     """A config field with bounds (`min`/`max` inclusive, `gt` exclusive) and a doc line; `path`: the
-    string is a file or folder path (relative in a file: to that file's folder, `resolve_paths`)."""
-    meta = {"min": min, "max": max, "gt": gt, "length": length, "doc": doc, "choices": choices, "path": path}
+    string is a file or folder path (relative in a file: to that file's folder, `resolve_paths`); `index`:
+    a string setting that also takes a whole number from 0 to MAX_INDEX (a device index: ``device: 7``),
+    kept as its string."""
+    meta = {"min": min, "max": max, "gt": gt, "length": length, "doc": doc, "choices": choices, "path": path,
+            "index": index}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     if isinstance(default, (list, dict)):
@@ -132,7 +135,14 @@ def shown(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def numbers(values) -> str:
+    """A list of numbers as a line shows it, '[0.37, 0.02, 0.0]': plain Python floats, never numpy's
+    'np.float64(0.37)' repr."""
+    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
+
+
 MAX_STR = 4096  # characters of a string setting (PATH_MAX)
+MAX_INDEX = 9999  # a device index (`setting(index=True)`)
 # integers a config may hold: what fits an int64 (numpy, C libraries); beyond it → refused
 INT_LIMIT = 2 ** 63 - 1
 
@@ -189,6 +199,10 @@ def _convert(tp, value, key: str, meta: dict, ctx: _Ctx):
         _check_range(value, key, meta, ctx, "a number")
         return value
     if tp is str:
+        if meta.get("index") and isinstance(value, int) and not isinstance(value, bool):
+            if not 0 <= value <= MAX_INDEX:
+                ctx.fail(key, value, f"a device index from 0 to {MAX_INDEX} or a path (a string)")
+            value = str(value)
         if not isinstance(value, str) or len(value) > MAX_STR:
             ctx.fail(key, value, f"a string of at most {MAX_STR} characters")
         choices = _choices(meta)

@@ -20,7 +20,7 @@ class CameraConfig(BlockSection):
     ``camera.replay``, ... beside each driver, see drivers/registry.py)."""
 
     driver: str = setting("sim", choices=_camera_driver_names, doc="camera driver")
-    device: str = setting("0", doc="opencv: device index or path (/dev/video0)")
+    device: str = setting("0", index=True, doc="opencv: device index (0, 7) or path (/dev/video0)")
     width: int = setting(640, min=16, max=4096, doc="image width [px]")
     height: int = setting(480, min=16, max=4096, doc="image height [px]")
     fps: float = setting(30.0, gt=0.0, max=1000.0, doc="frame rate [Hz]")

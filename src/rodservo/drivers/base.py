@@ -30,6 +30,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from rodservo.config.fields import numbers
 from rodservo.controller.control.limits import DRIVER_TOLERANCE, Limits, command_verdict
 from rodservo.errors import ConfigError
 
@@ -215,14 +216,14 @@ def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = Tr
         pose = np.asarray(a.pose, dtype=float)
         poses.append(pose)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
-            out.append(EnvelopeCheck(f"{label} pose", False, f"unknown (the controller reports {list(pose)})"))
+            out.append(EnvelopeCheck(f"{label} pose", False, f"unknown (the controller reports {numbers(pose)})"))
             continue
         lo, hi = np.asarray(arm.workspace_min, float), np.asarray(arm.workspace_max, float)
         shown = f"x {pose[0]:.4f} m, y {pose[1]:.4f} m, theta {pose[2]:.4f} rad"
         outside = [ax for k, ax in enumerate(("x", "y", "theta")) if not lo[k] <= pose[k] <= hi[k]]
         out.append(EnvelopeCheck(f"{label} pose inside its workspace", not outside,
-                                 f"{shown}: {', '.join(outside)} outside [{list(arm.workspace_min)}, "
-                                 f"{list(arm.workspace_max)}]" if outside else shown))
+                                 f"{shown}: {', '.join(outside)} outside [{numbers(arm.workspace_min)}, "
+                                 f"{numbers(arm.workspace_max)}]" if outside else shown))
         if not near_start:
             continue
         off = pose - np.asarray(arm.start_pose, float)
@@ -231,7 +232,7 @@ def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = Tr
         out.append(EnvelopeCheck(f"{label} distance from start_pose", near,
                                  f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad" + (
                                      "" if near else f" (allowed {START_TOLERANCE[0] * 1000:g} mm, "
-                                                     f"{START_TOLERANCE[1]:g} rad; start_pose {list(arm.start_pose)})")))
+                                                     f"{START_TOLERANCE[1]:g} rad; start_pose {numbers(arm.start_pose)})")))
     d = limits.gripper_distance(np.concatenate(poses)) if all(np.all(np.isfinite(p)) for p in poses) else None
     if d is not None:
         dmin, dmax = cfg.robot.gripper_distance

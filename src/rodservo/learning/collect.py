@@ -174,9 +174,11 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                       driver: str | None = None, chunk_size: int = 2000, step_s: float = 0.3,
                       resume: bool = False, workers: int = 1, via_drivers: bool = False, speed: float = 1.0,
                       record_every: int = 3, show_progress: bool = True, sinks=(), rig=None,
-                      on_chunk=None) -> CollectReport:
+                      on_chunk=None, collected_with: list[str] | None = None) -> CollectReport:
     """Collect `samples` samples into `out` in chunks (see module docstring and dataset.py).
-    `on_chunk(first_index, centerlines, poses)` is told each chunk written (a viewer)."""
+    `on_chunk(first_index, centerlines, poses)` is told each chunk written (a viewer). `collected_with`: the
+    command line's device options (--arm-host, --camera, --set ...), kept in the manifest so that `train`'s
+    `next:` line carries them on to `run`."""
     from rodservo.learning import dataset as dsio
 
     out = Path(out)
@@ -190,6 +192,8 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
     meta = collection_meta(cfg, source=source, driver=driver if path_kind == "robot" else "sim", seed=seed,
                            chunk_size=chunk_size, step_s=step_s)
     meta["path"] = path_kind
+    if collected_with:
+        meta["collected_with"] = [str(w) for w in collected_with]
 
     existing = dsio.scan_chunks(out)
     manifest = dsio.read_manifest(out) if out.is_dir() else None
@@ -377,6 +381,36 @@ def _run_pool(cfg, todo, seed, source, step_s, out, header, workers, progress, r
 # the robot path (real arms, or the sim/fake drivers through the registry), through the one loop
 
 
+def reason_kind(why: str) -> str:
+    """A skipped frame's reason as a kind, without its figures ('centerline confidence 0.812 below 0.85 (rod
+    partly hidden?)' → 'centerline confidence below 0.85'), so that a collection counts a few kinds, not one per
+    value."""
+    import re
+
+    if why.startswith("centerline not valid"):
+        return why.split(":")[0]
+    m = re.match(r"centerline confidence [0-9.]+ below ([0-9.eE+-]+)", why)
+    if m:
+        return f"centerline confidence below {m.group(1)}"
+    return re.sub(r"\s*\(.*$", "", re.sub(r"\d+(\.\d+)?", "N", why)).strip() or why
+
+
+def reasons_text(reasons: dict, most: int = 4) -> str:
+    """'centerline confidence below 0.85: 29, centerline not valid: 3' — the `most` commonest kinds of skipped
+    frame, then how many more kinds (one short line however many there were)."""
+    if not reasons:
+        return "none"
+    merged: dict[str, int] = {}
+    for k, v in reasons.items():
+        merged[reason_kind(str(k))] = merged.get(reason_kind(str(k)), 0) + int(v)
+    kinds = sorted(merged.items(), key=lambda kv: (-kv[1], kv[0]))
+    text = ", ".join(f"{k[:80]}: {v}" for k, v in kinds[:most])
+    rest = kinds[most:]
+    if rest:
+        text += f", and {len(rest)} more kind{'s' if len(rest) > 1 else ''} ({sum(v for _, v in rest)} frames)"
+    return text
+
+
 class CollectWalk(Policy):
     """The data-collection walk as a policy of the one loop: random safe waypoints (inside every
     box, the gripper distance allowed), driven at `speed`·saturation; every `record_every` cycles
@@ -436,8 +470,7 @@ class CollectWalk(Policy):
         n_pts = self.cfg.perception.n_points
         c = obs.c
         if c is None or c.shape != (n_pts, 2) or not np.all(np.isfinite(c)):
-            why = obs.hold or "no centerline"
-            why = why.split(":")[0] if why.startswith("centerline not valid") else why
+            why = reason_kind(obs.hold or "no centerline")
             self.skipped += 1
             self.reasons[why] = self.reasons.get(why, 0) + 1
             return

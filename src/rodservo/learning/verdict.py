@@ -65,22 +65,30 @@ def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = N
                          f"(at most {MAX_RECONSTRUCTION_PX:g}){note}", limit)
 
 
-def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None, kind: str = "dae") -> str:
+def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None, kind: str = "dae",
+                 collected_with: list[str] | None = None) -> str:
     """The command to run after `rodservo train` (args: its --data, --out, --config): the run with this
     model when it is usable, else a longer collection into the same folder (``--resume`` keeps what
-    is there) and the training again — and, for a DAE from a small collection, a PCA model now."""
+    is there) and the training again — and, for a DAE from a small collection, a PCA model now.
+    `collected_with`: the collection's device options (its manifest's), carried on to `run` and `collect`."""
     import shlex
 
     conf = args.config or "dual_ur5.yaml"
-    sim = " --driver sim" if (meta or {}).get("driver") == "sim" else ""
+    carried = [str(w) for w in collected_with or []]
+    pairs = list(zip(carried[::2], carried[1::2], strict=False))
+    carried = [w for flag, value in pairs if not (flag == "--set" and value.startswith("features.model="))
+               for w in (flag, value)]
+    sim = " --driver sim" if (meta or {}).get("driver") == "sim" and "--driver" not in carried else ""
+    more = "".join(f" {shlex.quote(w)}" for w in carried)
+    on_sim = bool(sim) or ("--driver", "sim") in pairs
     out, data = shlex.quote(str(args.out)), shlex.quote(str(args.data))
     if verdict.usable:
-        return (f"rodservo run --config {shlex.quote(conf)}{sim} --set features.model={out}   "
-                f"(records the target, then servos" + ("; without --driver sim: the arms)" if sim else
+        return (f"rodservo run --config {shlex.quote(conf)}{sim}{more} --set features.model={out}   "
+                f"(records the target, then servos" + ("; without --driver sim: the arms)" if on_sim else
                                                         "; moves the arms: add --driver sim for a dry run first)"))
     want = max(RECOMMENDED_SAMPLES, 2 * n_samples)
-    line = (f"rodservo collect --config {shlex.quote(conf)}{sim} --samples {want} --out {data} --resume   (keeps the "
-            f"{n_samples} samples there; then this train command again)")
+    line = (f"rodservo collect --config {shlex.quote(conf)}{sim}{more} --samples {want} --out {data} --resume   "
+            f"(keeps the {n_samples} samples there; then this train command again)")
     if kind == "dae" and n_samples < MIN_SAMPLES:
         line += (f"; or now: rodservo train --data {data} --config {shlex.quote(conf)} --out {out} --features pca   "
                  f"(seconds)")

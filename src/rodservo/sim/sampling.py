@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rodservo.config.fields import numbers
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter
 from rodservo.errors import ConfigError, RodUnreachable
@@ -28,7 +29,7 @@ def random_reachable_pose(cfg: Config, rng: np.random.Generator, margin: float =
         if not limiter.pose_violation(r):
             return r
     raise ConfigError(f"robot.arms[].workspace_min/max: none of {max_tries} random poses in the workspace boxes "
-                      f"keeps the grippers within robot.gripper_distance {list(cfg.robot.gripper_distance)} m "
+                      f"keeps the grippers within robot.gripper_distance {numbers(cfg.robot.gripper_distance)} m "
                       f"and the other limits; make the boxes fit the distance (or widen it below rod.length)")
 
 

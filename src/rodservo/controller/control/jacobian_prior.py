@@ -39,8 +39,13 @@ hold here). `score` is the smallest limit/value ratio; covered means score ≥ `
 
 `distance(s)` says how far a shape is, in the model's feature space (per-feature standard
 deviations of the data), from every shape in the data; `distance_limit` is the 99.9th
-percentile of that distance between data shapes and their nearest other data shape. Above it a
-target is "never seen". `shape_distance_px(c̄)` gives the same in pixels.
+percentile of that distance between data shapes and their nearest data shape from *another
+stretch of the walk* (more than `WALK_EXCLUDE_S` seconds of full-speed motion away along it).
+Above it a target is "never seen". Against the nearest other sample the limit would measure
+how densely the walk was sampled, not how it covers the shapes: the arms record a sample every
+0.1 s of motion, so the next sample is always near, and every target off the walk's own path
+was "never seen" (0.17 σ on 3000 samples from the arms, against a median 1.2 σ between parts
+of the walk). `shape_distance_px(c̄)` gives the same in pixels.
 """
 from __future__ import annotations
 
@@ -58,6 +63,7 @@ DEFAULT_H = 0.01  # chain-rule difference step [scaled units], as `experiments.j
 DEFAULT_MAX_FIT_PX = 1.5
 DEFAULT_MAX_OFFSET_PX = 2.0
 DEFAULT_MAX_OUTSIDE = 4.5
+WALK_EXCLUDE_S = 3.0  # `distance_limit`: neighbours closer than this along the walk [s at saturation] don't count
 
 
 @dataclass(frozen=True)
@@ -265,17 +271,27 @@ class JacobianPrior:
     def seen(self, s: np.ndarray) -> bool:
         return self.distance(s) <= self.distance_limit
 
+    def walk_window(self) -> int:
+        """Samples on each side of a sample that lie within `WALK_EXCLUDE_S` of it along the walk: the data's
+        samples are in walk order, a median step of |Δr̃|∞ apart (0.1 s on the arms, 0.3 s simulated)."""
+        if len(self.r) < 2:
+            return 0
+        step = float(np.median(np.max(np.abs(np.diff(self.r, axis=0)), axis=1)))
+        return int(min(np.ceil(WALK_EXCLUDE_S / step), len(self.r) // 4)) if step > 0 else 0
+
     def _distance_limit(self, n_probe: int = 2000) -> float:
-        """99.9th percentile of the distance from data shapes to their nearest *other* data shape."""
+        """99.9th percentile of the distance from data shapes to their nearest data shape of *another stretch*
+        of the walk (the `walk_window` samples on each side excluded: the module docstring)."""
         m = len(self.s)
         if m < 2:
             return float("inf")
         sn = self.s / self.s_scale
+        w = self.walk_window()
         pick = np.linspace(0, m - 1, min(n_probe, m)).round().astype(int)
         out = np.empty(len(pick))
         for j, i in enumerate(pick):
             d = np.einsum("ij,ij->i", sn - sn[i], sn - sn[i])
-            d[i] = np.inf
+            d[max(0, i - w):i + w + 1] = np.inf
             out[j] = np.sqrt(d.min())
         return float(np.percentile(out, 99.9))
 
