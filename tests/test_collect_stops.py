@@ -285,3 +285,53 @@ def test_train_on_a_full_disk_leaves_the_previous_model_byte_for_byte(small_disk
              cwd=tmp_path)
     assert p.returncode in (0, 1), p.stderr[-3000:]  # (2 epochs: the verdict may refuse it; it is written)
     assert _sha(out) != sha_before and sorted(f.name for f in disk.iterdir()) == ["rod1.pt"]
+
+
+# ------------------------------------------------------------------------------------ a signal in the last moments
+
+def _signal_on_disconnect(monkeypatch, sig):
+    """The simulated arms' disconnect (the last step of every command that moves them) delivers a real `sig` to
+    this process, as a user's Ctrl-C or a service manager's SIGTERM in the last moments of the command."""
+    from rodservo.drivers.sim import SimRobotDriver
+
+    real = SimRobotDriver.disconnect
+    sent = []
+
+    def disconnect(self):
+        if not sent:
+            sent.append(sig)
+            os.kill(os.getpid(), sig)
+        return real(self)
+
+    monkeypatch.setattr(SimRobotDriver, "disconnect", disconnect)
+    return sent
+
+
+def _command(argv):
+    from rodservo.cli import build_parser
+
+    args = build_parser().parse_args(argv)
+    return args, __import__(args._module, fromlist=["run"])
+
+
+def test_sigint_as_home_ends_is_exit_1_with_its_line(monkeypatch, capsys):
+    """Issue 29, item 10: SIGINT in `home` after the arms got back (the verified stop, the disconnect) gave 0."""
+    sent = _signal_on_disconnect(monkeypatch, signal.SIGINT)
+    args, module = _command(["home", "--driver", "sim"])
+    assert module.run(args) == 1 and sent
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == ("rodservo: home: interrupted by SIGINT as the arms were stopped at their start_pose and "
+                       "disconnected")
+    assert not any(x.startswith("next: ") for x in err)
+
+
+def test_sigterm_as_a_collection_ends_is_exit_1_with_its_line_and_keeps_every_sample(monkeypatch, capsys, tmp_path):
+    """Issue 29, item 10: SIGTERM at the end of `collect` (every chunk on disk, the arms back) gave -15."""
+    sent = _signal_on_disconnect(monkeypatch, signal.SIGTERM)
+    args, module = _command(["collect", "--driver", "sim", "--via-drivers", "--samples", "30", "--record-every", "1",
+                             "--out", str(tmp_path / "d"), "--no-progress"])
+    assert module.run(args) == 1 and sent
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == ("rodservo: collect: every sample is saved and the arms are back at their start_pose; "
+                       "interrupted by SIGTERM while they were stopped and disconnected")
+    assert len(dsio.load_dataset(tmp_path / "d")) == 30 and dsio.read_manifest(tmp_path / "d")["complete"]

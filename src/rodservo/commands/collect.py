@@ -14,6 +14,7 @@ from rodservo.commands.common import (
     output_folder,
     same_config_command,
     seed,
+    shell_words,
 )
 
 
@@ -78,7 +79,9 @@ def run(args) -> int:
     except StartRefused as exc:  # the line ends with the exact command that brings the arms back
         raise exc.with_home_command(same_config_command("home", args)) from None
     except CollectInterrupted as exc:  # Ctrl-C / SIGTERM: the arms are stopped, the samples before it on disk
-        print(f"next: {home}{_resume_command()}   (continues the collection)", file=sys.stderr)
+        then = (f"{_train_command(args, cfg)}   (the DAE, CPU, a few minutes)" if exc.complete else
+                f"{_resume_command()}   (continues the collection)")
+        print(f"next: {'' if exc.arms_home else home}{then}", file=sys.stderr)
         print(f"rodservo: {exc.line}", file=sys.stderr)
         return 1
     except WriteError as exc:  # a full disk: the chunks before are kept, the temporary files removed
@@ -107,12 +110,15 @@ def run(args) -> int:
         print("collection incomplete: run again with --resume", file=sys.stderr)
         print(f"next: {_resume_command()}", file=sys.stderr)
         return 1
-    model = f"models/{Path(args.out).name}.pt"  # the model file records its kind and p
-    conf = f" --config {args.config}" if args.config else ""
-    p = f" --p {cfg.features.p}" if cfg.features.p != 6 else ""
-    print(f"next: rodservo train --data {args.out}{conf}{p} --out {model}   "
-          f"(the DAE, CPU, a few minutes)", file=sys.stderr)
+    print(f"next: {_train_command(args, cfg)}   (the DAE, CPU, a few minutes)", file=sys.stderr)
     return 0
+
+
+def _train_command(args, cfg) -> str:
+    """The training of this collection (the model file records its kind and p)."""
+    words = ["rodservo", "train", "--data", str(args.out)] + (["--config", str(args.config)] if args.config else [])
+    words += ["--p", str(cfg.features.p)] if cfg.features.p != 6 else []
+    return shell_words([*words, "--out", f"models/{Path(args.out).name}.pt"])
 
 
 def _resume_command() -> str:

@@ -116,6 +116,10 @@ def _home(args, cfg, clock, stop) -> int:
         print("rodservo: home: the arms are at their start_pose, but the stop was not verified (see above)",
               file=sys.stderr)
         return EXIT_FAULT
+    if stop.requested:  # a signal in the last moments (the verified stop, the disconnect): a stop all the same
+        print(f"rodservo: home: {stop.reason} as the arms were stopped at their start_pose and disconnected",
+              file=sys.stderr)
+        return EXIT_FAULT
     print(f"next: {same_config_command('run', args)}", file=sys.stderr)
     return 0
 

@@ -42,7 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"(default {DEFAULT_WHITEN_FLOOR_PX:g})")
     parser.add_argument("--val-fraction", type=number(0, 0.9), default=0.1, help="held-out validation share (default 0.1)")
     parser.add_argument("--device", type=device, default="cpu", help="cpu (default), or cuda / cuda:N where CUDA is there")
-    parser.add_argument("--threads", type=integer(1, 1024), default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--threads", type=integer(1, 1024), default=None,
+                        help="torch CPU threads (default 1: the same model on every PC, and on a busy one 6x faster "
+                             "than two threads fighting over its cores, measured; more on a quiet many-core PC)")
     parser.add_argument("--seed", type=seed, default=0, help="seed: same data + seed → same model")
     parser.add_argument("--samples", type=integer(1, 2 ** 31 - 1), default=None, help="use only the first this many samples")
     parser.add_argument("--float16", action="store_true", help="store weights as float16 (half the file size)")
@@ -133,7 +135,7 @@ def run(args) -> int:
         return _verdict(args, fm, len(ds), cfg, ds.meta)
     settings = TrainSettings(p=p, hidden=hidden, batchnorm=args.batchnorm, epochs=args.epochs, batch_size=args.batch_size,
                              lr=args.lr or 1e-3, val_fraction=args.val_fraction, patience=args.patience, schedule=args.schedule, seed=args.seed,
-                             device=args.device, threads=args.threads,
+                             device=args.device, threads=args.threads or 1,
                              storage_dtype="float16" if args.float16 else "float32",
                              normalisation=args.normalise, whiten_floor_px=args.whiten_floor_px,
                              max_seconds=_cap_seconds(args, "data"))

@@ -120,9 +120,11 @@ class CollectInterrupted(KeyboardInterrupt):
     """A stop signal ended a collection on the arms; `line` says what is kept (the samples taken before it
     are on disk, `--resume` continues from the next one) and where the arms were left."""
 
-    def __init__(self, line: str):
+    def __init__(self, line: str, *, complete: bool = False, arms_home: bool = False):
         super().__init__(line)
         self.line = line
+        self.complete = complete  # every sample is on disk (the signal came on the way back, or after)
+        self.arms_home = arms_home  # the arms are at their start_pose
 
 
 def _plan(samples: int, chunk_size: int) -> list[tuple[int, int]]:
@@ -273,6 +275,10 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                                                     dict(header, skipped=skipped, reasons=res.reasons,
                                                          **({"stopped": res.stopped} if res.stopped else {}))))
                         _merge(reasons, res.reasons)
+                if stop.requested:  # a signal in the last moments (the arms' stop, the disconnect): still a stop
+                    raise CollectInterrupted(f"collect: every sample is saved and the arms are back at their "
+                                             f"start_pose; {stop.reason} while they were stopped and disconnected",
+                                             complete=True, arms_home=True)
             elif workers <= 1 or len(todo) <= 1:
                 for index, n in todo:
                     e, rs, _ = _run_inline(cfg, index, n, seed, source, step_s, out, header, progress)
@@ -539,7 +545,7 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
                        stop=stop, sinks=sinks).run(max_seconds=back.seconds_from(cfg, speed))
             if res.outcome == "interrupted":
                 raise CollectInterrupted(f"collect: every sample is saved; {res.reason or 'interrupted'} on the way "
-                                         f"back to start_pose, where the arms stopped")
+                                         f"back to start_pose, where the arms stopped", complete=True)
             if res.outcome != "completed":
                 raise Fault(f"collect: every sample is saved, but the arms did not get back to their start_pose: "
                             f"{res.reason}; bring them back with `rodservo home` (the same --config) before "
