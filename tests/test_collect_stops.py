@@ -18,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_steps import BUSY, HOME_THEN, controllers_first, follow_home_then_resume
+from cli_steps import cli as _cli
+from cli_steps import next_line as _next
 from ur_fixtures import FakePair, needs_ur_rtde, wait_until
 
 from rodservo.config.schema import Config
@@ -26,65 +29,8 @@ from rodservo.learning.collect import CollectInterrupted, collect_to_folder
 from rodservo.sinks import Sink
 
 
-def _cli(*args, cwd, timeout=300, **popen):
-    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
-    return subprocess.run([sys.executable, "-m", "rodservo.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd, env=env, **popen)
-
-
 def _sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _next(stderr: str) -> str:
-    lines = [x for x in stderr.splitlines() if x.startswith("next: ")]
-    assert lines, stderr[-3000:]
-    return lines[-1]
-
-
-# the machine is shared: the loop's overrun and stall limits and the arms' staleness bound at their most patient (a
-# stop there is safe, and the way on is tested: `follow_home_then_resume`), the RTDE watchdog at its slowest rate
-BUSY = ["--set", "loop.max_consecutive_overruns=100", "--set", "loop.max_stall_s=1.0", "--set",
-        "robot.ur5.watchdog_hz=2", "--set", "robot.ur5.stale_timeout_s=1.0"]
-
-
-def controllers_first(pids) -> None:
-    """The fake controllers stand for controllers on machines of their own: on this shared PC they get the CPU
-    first (nice -10, where this process may set it: root), so a busy machine starves the loop under test, not
-    the 125 Hz state streams the loop must see advancing."""
-    for pid in pids:
-        try:
-            os.setpriority(os.PRIO_PROCESS, pid, -10)
-        except OSError:
-            pass
-
-
-def home_until_done(argv: list[str], cwd, tries: int = 4):
-    """`rodservo home ...` until the arms are back (a busy PC may stop it: a stop is one line, exit 1, and the
-    same command again goes on from where the arms stopped)."""
-    for _ in range(tries):
-        p = _cli(*argv, cwd=cwd, timeout=180)
-        if p.returncode == 0:
-            assert _next(p.stderr).startswith("next: rodservo run ")
-            return p
-        assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
-        assert "home: " in p.stderr.strip().splitlines()[-1]
-    raise AssertionError(f"home did not complete in {tries} tries:\n{p.stderr[-3000:]}")
-
-
-def follow_home_then_resume(nxt: str, cwd, tries: int = 4):
-    """Run the `next: <home>   (...), then <collect --resume>   (...)` line of a stopped collection, as a user
-    pastes it, until the collection completes (a busy PC may stop it again: each stop's own line is followed)."""
-    for _ in range(tries):
-        home, sep, resume = nxt.removeprefix("next: ").partition("   (the arms back to start_pose), then ")
-        assert sep, nxt
-        home_until_done(shlex.split(home)[1:], cwd)
-        p = _cli(*shlex.split(resume.split("   (")[0])[1:], cwd=cwd, timeout=600)
-        if p.returncode == 0:
-            return p
-        assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
-        nxt = _next(p.stderr)
-    raise AssertionError(f"the collection did not complete in {tries} resumes:\n{p.stderr[-3000:]}")
 
 
 # ------------------------------------------------------------------------------------ Ctrl-C in a chunk
@@ -181,7 +127,7 @@ def test_ctrl_c_during_a_collection_on_the_fake_arms_keeps_the_chunk_and_says_ho
             f"rodservo: collect: chunk 0 interrupted by SIGINT after {k} of 300 samples (the {k} samples taken "
             f"before the stop are kept in chunk_00000.npz; --resume continues from sample {k + 1})")
         nxt = _next(err)
-        home, _, resume = nxt.removeprefix("next: ").partition("   (the arms back to start_pose), then ")
+        home, _, resume = nxt.removeprefix("next: ").partition(HOME_THEN)
         resume = resume.split("   (")[0]
         assert shlex.split(home) == ["rodservo", "home", "--config", "dual_ur5.yaml", "--camera", "sim", *arms[:4],
                                      *arms[6:]]  # the same config, arms, camera and --set options
@@ -335,3 +281,48 @@ def test_sigterm_as_a_collection_ends_is_exit_1_with_its_line_and_keeps_every_sa
     assert err[-1] == ("rodservo: collect: every sample is saved and the arms are back at their start_pose; "
                        "interrupted by SIGTERM while they were stopped and disconnected")
     assert len(dsio.load_dataset(tmp_path / "d")) == 30 and dsio.read_manifest(tmp_path / "d")["complete"]
+
+
+# ------------------------------------------------------------------------------------ training budgets
+
+def test_a_model_is_the_same_quiet_or_beside_two_cpu_hogs(tmp_path):
+    """Issue 30, item 1: the epochs decide how long `train` trains, not the wall clock, and it trains on one
+    torch thread by default: the same data and seed give the same weights and the same validation figures with
+    two `yes > /dev/null` beside it."""
+    from rodservo.models import load_feature_map
+
+    data = tmp_path / "data"
+    assert _cli("collect", "--driver", "sim", "--samples", "600", "--workers", "1", "--out", str(data),
+                "--no-progress", cwd=tmp_path).returncode == 0
+    cmd = ["train", "--data", str(data), "--epochs", "6", "--no-prior", "--no-progress"]
+    p = _cli(*cmd, "--out", str(tmp_path / "quiet.pt"), cwd=tmp_path)
+    assert p.returncode in (0, 1), p.stderr[-2000:]
+    hogs = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(2)]
+    try:
+        p = _cli(*cmd, "--out", str(tmp_path / "busy.pt"), cwd=tmp_path)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert p.returncode in (0, 1), p.stderr[-2000:]
+    quiet, busy = load_feature_map(tmp_path / "quiet.pt"), load_feature_map(tmp_path / "busy.pt")
+    for key, value in quiet.state().items():
+        if isinstance(value, np.ndarray):
+            assert np.array_equal(value, busy.state()[key]), key
+    for key in ("val_mean_px", "val_p99_px", "epochs_run", "best_epoch", "stopped"):
+        assert quiet.meta[key] == busy.meta[key], key
+    assert quiet.meta["stopped"] == "epochs"
+
+
+def test_the_wall_clock_cap_says_it_cut_training_short_and_exits_3(tmp_path):
+    data = tmp_path / "data"
+    assert _cli("collect", "--driver", "sim", "--samples", "2000", "--workers", "1", "--out", str(data),
+                "--no-progress", cwd=tmp_path).returncode == 0
+    out = tmp_path / "m.pt"
+    p = _cli("train", "--data", str(data), "--max-minutes", "0.0001", "--no-prior", "--no-progress", "--out", str(out),
+             cwd=tmp_path)
+    assert p.returncode == 3, p.stderr[-2000:]
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("rodservo: train: the wall-clock safety cap (0.0001 min, --max-minutes) cut training "
+                           "short after 1 of 300 epochs: this model depends on the PC's speed and load")
+    assert f"the best epoch's weights are in {out}" in last and out.is_file()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -48,100 +49,243 @@ import shlex  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from ur_fixtures import FakePair, needs_ur_rtde  # noqa: E402
+import pytest  # noqa: E402
+import yaml  # noqa: E402
+from cli_steps import (  # noqa: E402
+    BUSY,
+    controllers_first,
+    follow_home_then_resume,
+    home_until_done,
+    next_command,
+    next_line,
+    run_line,
+)
+from ur_fixtures import FakePair, free_loopback_hosts, needs_ur_rtde, wait_until  # noqa: E402
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
+def readme_section() -> str:
+    text = README.read_text(encoding="utf-8")
+    return text[text.index("## The lab's first day"):text.index("## The loop")]
+
+
 def readme_first_day() -> dict[int, str]:
     """The commands of the README's first-day table, by step (read from README.md: they cannot drift)."""
-    text = README.read_text(encoding="utf-8")
-    section = text[text.index("## The lab's first day"):text.index("## The loop")]
-    steps = {int(n): cmd for n, cmd in re.findall(r"^\| (\d) \| `([^`]+)` \|", section, flags=re.M)}
+    steps = {int(n): cmd for n, cmd in re.findall(r"^\| (\d) \| `([^`]+)` \|", readme_section(), flags=re.M)}
     assert sorted(steps) == [1, 2, 3, 4, 5, 6], steps
     return steps
 
 
+def readme_fakes() -> tuple[list[str], str]:
+    """The README's lines that start the two fake controllers, and the options it says to add for them."""
+    section = readme_section()
+    starts = [x.strip() for x in section.splitlines() if "rodservo.testing.fake_ur" in x and x.strip().endswith("&")]
+    assert len(starts) == 2 and "127.0.0.2" in starts[0] and "127.0.0.3" in starts[1], starts
+    options = re.search(r"add `(--arm-host left=127\.0\.0\.2 --arm-host right=127\.0\.0\.3 --camera sim)`", section)
+    assert options, "the README names the options for the fake arms"
+    return starts, options.group(1)
+
+
 def _step(cmd: str, *extra: str, cwd, timeout=240):
-    argv = shlex.split(cmd)
-    assert argv[0] == "rodservo"
-    env = {k: v for k, v in __import__("os").environ.items() if k != "COLUMNS"}
-    return subprocess.run([sys.executable, "-m", "rodservo.cli", *argv[1:], *extra], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd, env=env)
+    return run_line(cmd, cwd, *extra, timeout=timeout)
 
 
 def _next(p) -> str:
-    """The `next: ...` line a command printed (there must be one)."""
-    lines = [x for x in (p.stdout + p.stderr).splitlines() if x.startswith("next: ")]
-    assert lines, f"no 'next:' line in:\n{p.stderr[-3000:]}"
-    return lines[-1]
+    return next_line(p.stdout + p.stderr)
+
+
+def _merge(into: dict, block: dict) -> None:
+    for k, v in block.items():
+        if isinstance(v, dict) and isinstance(into.get(k), dict):
+            _merge(into[k], v)
+        else:
+            into[k] = v
+
+
+class ShellStartedFakes:
+    """The two fake controllers started as the README shows, from a shell that then exits (so no guard of the
+    tests' own can keep them tied to it), on free loopback addresses instead of the README's 127.0.0.2/3. Each
+    is told a lifetime as the tests' safety net (a killed test run leaves nothing behind for long)."""
+
+    LIFETIME_S = 7200
+
+    def __init__(self, tmp: Path, starts: list[str], hosts: dict[str, str]):
+        self.out, self.err = tmp / "fakes.out", tmp / "fakes.err"
+        lines = []
+        for line in starts:
+            for readme_host, host in (("127.0.0.2", hosts["left"]), ("127.0.0.3", hosts["right"])):
+                line = line.replace(readme_host, host)
+            assert line.startswith("python "), line
+            line = shlex.quote(sys.executable) + line[len("python"):]
+            lines.append(line.removesuffix("&").rstrip() + f" --max-lifetime {self.LIFETIME_S} &")
+        script = f"exec >{shlex.quote(str(self.out))} 2>{shlex.quote(str(self.err))} </dev/null\n" + "\n".join(lines)
+        shell = subprocess.run(["bash", "-c", script], timeout=60)
+        assert shell.returncode == 0  # the shell has exited; the fakes go on
+        ok, _ = wait_until(lambda: self.out.exists() and self.out.read_text().count("fake_ur ready") == 2, 120)
+        assert ok, (self.out.read_text() if self.out.exists() else "", self.err.read_text())
+        self.pids = [int(x.split("pid=")[1]) for x in self.out.read_text().splitlines() if "fake_ur ready" in x]
+        controllers_first(self.pids)
+
+    def alive(self) -> bool:
+        return all(open(f"/proc/{pid}/stat").read().split()[2] != "Z" for pid in self.pids)
+
+    def stop(self) -> list[str]:
+        """SIGTERM, as a user's Ctrl-C or kill ends them: each says why it stopped (its last line)."""
+        import signal
+
+        for pid in self.pids:
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        wait_until(lambda: self.err.read_text().count("stopped: ") >= len(self.pids), 30)
+        for pid in self.pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        return [x for x in self.err.read_text().splitlines() if "stopped: " in x]
+
+
+def _summary(path: Path) -> dict:
+    s = json.loads(path.read_text())
+    keys = ("outcome", "final_t3_px", "j0", "prior_support", "sim_prior_check", "duration_s", "holds", "reason")
+    print(f"{path.name}: " + ", ".join(f"{k} {s.get(k)!r}" for k in keys if k in s), flush=True)
+    return s
 
 
 @needs_ur_rtde
-def test_the_readme_first_day_runs_as_written_on_the_fake_arms(tmp_path):
-    """Steps 1-6 of the README's table, in order, in a fresh folder, against two fake UR controllers
-    (RTDE, the real ur_rtde wheel) and the simulated camera: each step's exit code, and each prints
-    the next step's command exactly as the README writes it. Small counts: 300 samples (a stop on
-    a busy machine is resumed, as the collect line says); the DAE from them is refused with its
-    reason and train's own alternative (PCA) is followed; the target is a pose from the data."""
+@pytest.mark.slow
+def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
+    """Issue 30's closing note: the README's first day, whole, as a user pastes it. The fakes started as the
+    README shows, from a shell that exits; `init`; `check` with the options the README gives for the fakes
+    (and this test's patient limits for a shared machine, `BUSY`); then every command taken from the previous
+    command's `next:` line, the options carried on: `snapshot --tune` (its settings merged into the config, or
+    written by it where it offers `--write`), `collect` with the README's sample count (a stop on a busy PC
+    followed as its line says: home, then --resume), `train` (its verdict: usable), `run` converging, the same
+    `run` again (refused: the arms are at the target) with the `home` its line names, and `run` from home's
+    `next:`, converging. Prints which J0 each run used. Long (the collection runs in real time on the fakes):
+    marked slow; it passes beside two CPU hogs (`yes > /dev/null` x2)."""
+    steps = readme_first_day()
+    starts, fake_options = readme_fakes()
+    work = tmp_path / "lab"
+    work.mkdir()
+    hosts = dict(zip(("left", "right"), free_loopback_hosts(2), strict=True))
+    fakes = ShellStartedFakes(tmp_path, starts, hosts)
+    try:
+        options = fake_options.replace("127.0.0.2", hosts["left"]).replace("127.0.0.3", hosts["right"])
+        p = _step(steps[1], cwd=work, timeout=60)
+        assert p.returncode == 0, p.stderr
+        check = next_command(p.stderr)
+        assert check == steps[2]
+        p = _step(f"{check} {options} {shlex.join(BUSY)}", cwd=work, timeout=180)
+        assert p.returncode == 0, p.stderr
+        assert "rodservo check: all OK" in p.stderr
+        assert fakes.alive()  # the shell that started them is long gone
+
+        snapshot = next_command(p.stderr)
+        assert snapshot.startswith(steps[3]) and options in snapshot  # the options carried on
+        write = "--write" in cli_help("snapshot")
+        p = _step(snapshot + (" --write" if write else ""), cwd=work, timeout=180)
+        assert p.returncode == 0, p.stderr[-3000:]
+        if not write:  # the paste block, merged into the file init wrote
+            block = yaml.safe_load(p.stdout.split("# paste into the config:", 1)[1])
+            config = yaml.safe_load((work / "dual_ur5.yaml").read_text())
+            _merge(config, block)
+            (work / "dual_ur5.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+            print(f"snapshot --tune settings merged: {block}", flush=True)
+
+        collect = next_command(p.stderr, after="then " if "then " in next_line(p.stderr) else "")
+        count = re.search(r"--samples (\d+)", steps[4]).group(1)
+        assert collect.startswith(steps[4].split(" --out")[0].split(" --samples")[0]) and options in collect
+        assert f"--samples {count}" in collect, (collect, steps[4])  # the README's count, from the snapshot's line
+        p = _step(collect, cwd=work, timeout=3600)
+        stops = 0
+        if p.returncode != 0:  # a busy PC: a safe stop; its line says what to do
+            assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
+            p, stops = follow_home_then_resume(next_line(p.stderr), work)
+        print(f"collect: {count} samples, {stops} stop(s) on the way; {p.stderr.strip().splitlines()[-2][:300]}",
+              flush=True)
+
+        train = next_command(p.stderr)
+        assert train == steps[5]
+        p = _step(train, cwd=work, timeout=3600)
+        print("train: " + " / ".join(x for x in p.stderr.splitlines() if x.startswith("model ")), flush=True)
+        assert p.returncode == 0, p.stderr[-3000:]
+        run = next_command(p.stderr)
+        assert run.startswith("rodservo run --config dual_ur5.yaml") and options in run
+        assert run.endswith("--set features.model=models/rod1.pt")
+
+        watch = ["--no-status", "--max-seconds", "240"]
+        p = _step(run, *watch, "--summary-json", "s1.json", cwd=work, timeout=600)
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert _summary(work / "s1.json")["outcome"] == "converged"
+
+        p = _step(run, *watch, cwd=work, timeout=300)  # the arms are at the target: refused, nothing moved
+        assert p.returncode == 2, p.stderr[-3000:]
+        home = p.stderr.strip().splitlines()[-1].split("bring the arms back to their start_pose with: ", 1)[1]
+        assert home.startswith("rodservo home --config dual_ur5.yaml") and options in home
+        p = home_until_done(home, work)
+        again = next_command(p.stderr)
+        assert again == run  # home's next: is the run that got us here, features.model included
+        p = _step(again, *watch, "--summary-json", "s2.json", cwd=work, timeout=600)
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert _summary(work / "s2.json")["outcome"] == "converged"
+    finally:
+        stopped = fakes.stop()
+    assert len(stopped) == 2 and all(x.endswith("stopped: SIGTERM") for x in stopped), stopped
+
+
+def cli_help(command: str) -> str:
+    return subprocess.run([sys.executable, "-m", "rodservo.cli", command, "--help"], capture_output=True, text=True,
+                          timeout=60).stdout
+
+
+@needs_ur_rtde
+def test_a_short_collection_is_refused_for_the_dae_and_the_pca_alternative_converges(tmp_path):
+    """The README's table with a small count (300 samples): the DAE from them is refused with its reason and
+    train's own alternative (PCA, seconds) is followed, each command from the previous `next:` (the fake arms'
+    options carried on); a target pose from the data."""
     steps = readme_first_day()
     work = tmp_path / "lab"
     work.mkdir()
     pair = FakePair(tmp_path)
+    controllers_first(f.proc.pid for f in pair.fakes.values())
     try:
         arms = ["--arm-host", f"left={pair.hosts['left']}", "--arm-host", f"right={pair.hosts['right']}",
-                "--camera", "sim"]
-        # this test protects the commands, not the loop's timing on a machine shared with other tests:
-        # overruns allowed, and the controllers' RTDE watchdog at its slowest allowed rate (2 Hz)
-        busy = ["--set", "loop.max_consecutive_overruns=100", "--set", "robot.ur5.watchdog_hz=2"]
+                "--camera", "sim", *BUSY]
+        assert _step(steps[1], cwd=work, timeout=60).returncode == 0
+        collect = steps[4].replace(re.search(r"--samples \d+", steps[4]).group(0), "--samples 300")
+        p = _step(collect, *arms, "--no-progress", cwd=work, timeout=600)
+        if p.returncode != 0:
+            assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
+            p, _ = follow_home_then_resume(next_line(p.stderr), work)
+        assert next_command(p.stderr) == steps[5]
 
-        p = _step(steps[1], cwd=work, timeout=60)
-        assert p.returncode == 0, p.stderr
-        assert _next(p).startswith(f"next: {steps[2]}")
-        header = (work / "dual_ur5.yaml").read_text().splitlines()[1]
-        assert "rodservo check --config dual_ur5.yaml" in header  # the file's own header says the same
-
-        p = _step(steps[2], *arms, cwd=work, timeout=120)
-        assert p.returncode == 0, p.stderr
-        assert "rodservo check: all OK" in p.stderr and "WARN:" not in p.stderr
-        assert _next(p).startswith(f"next: {steps[3]}")
-
-        p = _step(steps[3], *arms, cwd=work, timeout=120)
-        assert p.returncode == 0, p.stderr
-        assert (work / "tune.png").is_file() and "rod_threshold" in p.stdout
-        assert f"then {steps[4]}" in _next(p)
-
-        collect = steps[4].replace("--samples 40000", "--samples 300")
-        assert collect != steps[4]
-        p = _step(collect, *arms, *busy, "--no-progress", cwd=work, timeout=300)
-        for _ in range(3):  # a stop keeps what was measured; --resume goes on from there
-            if p.returncode == 0:
-                break
-            assert p.returncode == 1 and "--resume" in _next(p), p.stderr[-3000:]
-            p = _step(collect, *arms, *busy, "--no-progress", "--resume", cwd=work, timeout=300)
-        assert p.returncode == 0, p.stderr[-3000:]
-        assert _next(p).startswith(f"next: {steps[5]}")
-
-        p = _step(steps[5], "--no-progress", "--threads", "1", cwd=work, timeout=300)
+        p = _step(steps[5], cwd=work, timeout=600)
         assert p.returncode == 1, p.stderr[-3000:]  # 300 samples: too few for the DAE, and train says so
         verdict = [x for x in p.stderr.splitlines() if x.startswith("model NOT usable by 'rodservo run'")]
-        assert verdict and "collect at least 3000 samples" in verdict[0] and "at most 30 px allowed" in verdict[0]
+        assert verdict and "collect at least" in verdict[0] and "at most 30 px allowed" in verdict[0]
         nxt = _next(p)
-        assert nxt.startswith("next: rodservo collect --config dual_ur5.yaml --samples 5000 --out data/rod1 --resume")
+        more = nxt.removeprefix("next: ").split("   (")[0]
+        assert more.startswith("rodservo collect --config dual_ur5.yaml") and " ".join(arms[:6]) in more
+        assert more.endswith("--out data/rod1 --resume") and "--samples 300" not in more
         pca = nxt.split("or now: ", 1)[1].split("   (")[0]
         assert pca == steps[5] + " --features pca"
 
-        p = _step(pca, "--threads", "1", cwd=work, timeout=120)
+        p = _step(pca, cwd=work, timeout=120)
         assert p.returncode == 0, p.stderr[-3000:]
         assert any(x.startswith("model usable by 'rodservo run'") for x in p.stderr.splitlines())
-        assert _next(p).startswith(f"next: {steps[6]}")
+        run = next_command(p.stderr)
+        assert run.startswith("rodservo run --config dual_ur5.yaml") and " ".join(arms[:6]) in run
 
         poses = np.load(work / "data" / "rod1" / "chunk_00000.npz")["poses"]
         target = "[" + ",".join(f"{x:.4f}" for x in poses[len(poses) * 2 // 3]) + "]"  # a shape the data has seen
-        p = _step(steps[6], *arms, *busy, "--set", f"target.pose={target}", "--no-status", "--max-seconds", "120",
+        p = _step(run, "--set", f"target.pose={target}", "--no-status", "--max-seconds", "120",
                   "--summary-json", "s.json", cwd=work, timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
-        s = json.loads((work / "s.json").read_text())
+        s = _summary(work / "s.json")
         assert s["outcome"] == "converged" and s["stop_confirmed"] is True
         assert "[start] connecting the arms (ur5: left, right)" in p.stderr  # the start-up steps, shown
         assert _next(p).startswith("next: rodservo plot runs/")
@@ -165,7 +309,8 @@ def test_step_6_with_a_dae_model_takes_its_kind_from_the_file(tmp_path):
              "--sim-time", "--no-status", "--summary-json", "s.json", cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
     assert ("rodservo: features: dae p = 6 from models/rod1_dae_p6.pt (the model file's own; the config's "
-            "features.kind 'pca' / features.p 6 choose the packaged model only when features.model is null)") in p.stderr
+            "features.kind 'pca' / features.p 6 choose the packaged model only when features.model is null)"
+            ) in p.stderr
     assert json.loads((tmp_path / "s.json").read_text())["outcome"] == "converged"
     log = next((tmp_path / "runs").glob("*/run.jsonl"))
     header = json.loads(log.read_text().splitlines()[0])
@@ -226,8 +371,8 @@ def test_run_with_no_robot_names_both_arms_and_prints_no_library_noise(tmp_path)
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith("rodservo: stopped: ")
     assert f"arm 'left' ({left}): cannot connect" in last and f"arm 'right' ({right}): cannot connect" in last
-    assert _next(p) == "next: rodservo check --config dual_ur5.yaml   (the arms' health and poses, moves nothing), " \
-                       "then run again"
+    assert _next(p) == (f"next: rodservo check --config dual_ur5.yaml --camera sim --arm-host left={left} --arm-host "
+                        f"right={right}   (the arms' health and poses, moves nothing), then run again")  # (issue 30)
 
 
 def test_an_overrun_stop_says_what_to_do(tmp_path):
