@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ur_fixtures import make_pair, needs_ur_rtde, wait_until  # noqa: F401
+from ur_fixtures import free_loopback_hosts, needs_ur_rtde, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "dual_ur5.yaml"
@@ -52,7 +52,7 @@ def _lab(pair, *extra) -> list[str]:
 def _stopped(pair) -> None:
     """Each fake controller ended with its control script stopped and the arm still."""
     for arm in ("left", "right"):
-        ok, _ = wait_until(lambda: pair[arm].status()["runtime_state"] == "STOPPED", 3.0)
+        ok, _ = wait_until(lambda arm=arm: pair[arm].status()["runtime_state"] == "STOPPED", 3.0)
         assert ok, f"arm {arm}: control script still running"
         assert pair[arm].status()["velocity"] == [0.0] * 6
         names = [c["name"] for c in pair.commands(arm)]
@@ -62,8 +62,9 @@ def _stopped(pair) -> None:
 # --- connect-time failures ---------------------------------------------------------------------
 
 def test_wrong_robot_addresses_end_in_one_line_and_a_clean_clean_up(tmp_path):
-    p = _run(["run", "--config", str(CONFIG), "--camera", "sim", "--arm-host", "left=127.0.0.98", "--arm-host",
-              "right=127.0.0.99", "--no-status", "--max-seconds", "5", "--log-dir", str(tmp_path)], timeout=60)
+    left, right = free_loopback_hosts(2)  # no controller there at this moment, whatever else runs on the machine
+    p = _run(["run", "--config", str(CONFIG), "--camera", "sim", "--arm-host", f"left={left}", "--arm-host",
+              f"right={right}", "--no-status", "--max-seconds", "5", "--log-dir", str(tmp_path)], timeout=60)
     line = _one_line(p, 1, "cannot connect", "verify the IP")
     assert line.startswith("rodservo: stopped:")
     log = next(tmp_path.glob("*/run.jsonl"))

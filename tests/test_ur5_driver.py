@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from ur_fixtures import driver_on, fake_pair, make_pair, needs_ur_rtde, robot_config, wait_until  # noqa: F401
+from ur_fixtures import needs_ur_rtde, robot_config, wait_until
 
 from rodservo.drivers.ur5 import UR5Driver, rotvec_yaw
 from rodservo.errors import DriverError
@@ -394,10 +394,11 @@ def test_worker_stops_the_arm_when_the_driver_process_dies(fake_pair, tmp_path):
                        env=dict(os.environ, PYTHONPATH=os.path.join(root, "src") + os.pathsep + root))
     t_kill = float([ln for ln in p.stdout.splitlines() if ln.startswith("KILL")][0].split()[1])
     for arm in ("left", "right"):
-        stops, _ = wait_until(lambda: [c for c in fake_pair.commands(arm, "speedStop") if c["mono"] > t_kill], 2.0)
+        stops, _ = wait_until(lambda arm=arm: [c for c in fake_pair.commands(arm, "speedStop") if c["mono"] > t_kill],
+                              2.0)
         assert stops, f"arm '{arm}' not stopped after its driver died"
         assert stops[0]["mono"] - t_kill < 0.1
-        ok, _ = wait_until(lambda: fake_pair[arm].status()["velocity"] == [0.0] * 6, 1.0)
+        ok, _ = wait_until(lambda arm=arm: fake_pair[arm].status()["velocity"] == [0.0] * 6, 1.0)
         assert ok
 
 

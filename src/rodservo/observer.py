@@ -158,7 +158,7 @@ class Observer:
     def _model_advice(self) -> str:
         """What to do when the rod in view is outside the model's data: a model for this rod made in simulation
         (a minute, no arm motion) where the model in use is not one already, else a collection."""
-        from rodservo.learning.verdict import RECOMMENDED_SAMPLES
+        from rodservo.models import RECOMMENDED_SAMPLES
 
         p = self.cfg.features.p
         meta = getattr(self.features, "meta", None) or {}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import array
 import json
+import math
 import sys
 import time
 
@@ -169,7 +170,7 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     def on_cycle(loop, rec):
         now = time.monotonic()
         age = rec.record.frame_age
-        if age == age:  # (NaN: no frame yet)
+        if not math.isnan(age):  # (NaN: no frame yet)
             frame_ages.append(age)
         stage = rec.record.stages.get("centerline")
         if rec.centerline is not None and stage is not None:
@@ -221,7 +222,8 @@ def soak(s, seconds: float, interval: float, json_path=None, sinks=(), processes
     if bg:
         print(f"CPUs: background work (renderer, viewer) on CPU {', '.join(map(str, bg))}; the loop's thread on "
               f"{', '.join(map(str, loop.run_cpus or ['?']))} (rodservo.cpus)")
-    print(f"cycle compute  p50 {p50:.2f} ms  p99 {p99:.2f} ms  max {mx:.2f} ms  (budget {1000 / cfg.loop.rate_hz:.1f} ms)")
+    print(f"cycle compute  p50 {p50:.2f} ms  p99 {p99:.2f} ms  max {mx:.2f} ms  (budget {1000 / cfg.loop.rate_hz:.1f} "
+          f"ms)")
     a, b, c = _pc(loop.wake_lateness)
     print(f"wake-up lateness (sleep → cycle start, the OS's share) p50 {a:.3f} ms  p99 {b:.3f} ms  max {c:.2f} ms; "
           f"cycles started > 10 ms late: {int(np.sum(np.asarray(loop.wake_lateness) > 0.010))}")

@@ -11,15 +11,28 @@ uses it: no calibration is needed to servo).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from rodservo.config.addresses import host_problem, parse_ip
-from rodservo.config.caps import MAX_RECONSTRUCTION_PX, MAX_TURN_RAD, UR5_REACH_M, CapsConfig, check_caps
+from rodservo.config.caps import (
+    _UNITS,
+    MAX_RECONSTRUCTION_PX,
+    MAX_TURN_RAD,
+    STOP_COMMAND_RESERVE_S,
+    UR5_REACH_M,
+    CapsConfig,
+    cap_message,
+)
 from rodservo.config.fields import BlockSection, blocks_setting, setting
 from rodservo.config.perception_schema import CameraConfig, PerceptionConfig
 from rodservo.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    import numpy as np
 
 
 @dataclass
@@ -135,15 +148,19 @@ class RodConfig:
 class FeaturesConfig:
     """Shape features s = f(c̄) (paper Section III-A)."""
 
-    kind: Literal["dae", "pca"] = setting("dae", doc="feature extractor: the paper's deep autoencoder, or the PCA baseline")
+    kind: Literal["dae", "pca"] = setting("dae", doc="feature extractor: the paper's deep autoencoder, or the PCA "
+                                                     "baseline")
     p: int = setting(6, min=1, max=64, doc="feature dimension (paper: 4; >= q so every pose direction is seen)")
     model: str | None = setting(None, path=True,
                                 doc="model file (a relative path in a config file is relative to that file's folder); "
                                     "null = the packaged model for kind/p (pca without a model is fitted on simulated "
                                     "shapes); a model file records its kind and p, which then replace kind and p here")
-    max_reconstruction_px: float = setting(8.0, gt=0.0, max=MAX_RECONSTRUCTION_PX, doc="mean reconstruction error [px] above which a shape counts as outside "
+    max_reconstruction_px: float = setting(8.0, gt=0.0, max=MAX_RECONSTRUCTION_PX, doc="mean reconstruction error [px] "
+                                                                                       "above which a shape counts as "
+                                                                                       "outside "
                                                            "the model's training data: flagged and held (no motion); "
-                                                           "raised to 2× the model's validation p99 / 3× its mean where larger")
+                                                           "raised to 2× the model's validation p99 / 3× its mean "
+                                                           "where larger")
 
 
 @dataclass
@@ -153,7 +170,7 @@ class ExplorationConfig:
     step_s: float = setting(0.2, gt=0.0, max=5.0,
                             doc="each motion lasts this long at saturation speed along one axis [s] (0.2: the 2q "
                                 "motions take about 4 s; 0.3 took 5.3 s, too long against the shortest targets' "
-                                "3x bound counted from the start of work: README, No collection)")
+                                "3x bound counted from the start of work: docs/results/features.md)")
     settle_cycles: int = setting(2, min=0, max=100, doc="cycles waited after each motion before measuring")
 
 
@@ -161,11 +178,14 @@ class ExplorationConfig:
 class EstimatorConfig:
     """Online Jacobian estimator (paper eq. 9-13, see controller/control/estimators.py)."""
 
-    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("r1", doc="Broyden-type update (r1 tracks best: rodservo experiment jacobian)")
+    kind: Literal["r1", "sr1", "dfp", "bfgs"] = setting("r1", doc="Broyden-type update (r1 tracks best: rodservo "
+                                                                  "experiment jacobian)")
     min_step: float = setting(0.4, gt=0.0, max=10.0,
                               doc="accumulated motion (in saturation-seconds) needed before an update")
-    eps: float = setting(1e-9, gt=0.0, max=0.1, doc="relative threshold under which an update's denominator counts as zero")
-    max_condition: float = setting(300.0, gt=1.0, max=1e8, doc="updates that would raise cond(J) above this are refused "
+    eps: float = setting(1e-9, gt=0.0, max=0.1, doc="relative threshold under which an update's denominator counts as "
+                                                    "zero")
+    max_condition: float = setting(300.0, gt=1.0, max=1e8, doc="updates that would raise cond(J) above this are "
+                                                               "refused "
                                                        "(the packaged models' true J: cond 3-30)")
     min_agreement: float = setting(0.0, min=0.0, max=1.0,
                                    doc="dfp/bfgs: skip an update when cos∠(measured y, predicted J u) is below this")
@@ -181,7 +201,8 @@ class EstimatorConfig:
                                            "higher is stricter")
     exploration: ExplorationConfig = setting(default_factory=ExplorationConfig)
     divergence_factor: float = setting(3.0, gt=1.0, max=100.0,
-                                       doc="stop when ‖e‖ stays above this × its best value so far (diverging estimate)")
+                                       doc="stop when ‖e‖ stays above this × its best value so far (diverging "
+                                           "estimate)")
     divergence_s: float = setting(1.5, gt=0.0, max=60.0, doc="... for this long [s]")
     starved_s: float = setting(2.0, gt=0.0, max=60.0,
                                doc="stop when the arms travel less than a fifth of the path the sent commands ask "
@@ -228,10 +249,12 @@ class TargetConfig:
     pose, or a sequence of shapes servoed in turn."""
 
     mode: Literal["pose", "file", "random", "sequence"] = setting("random", doc="how the target is obtained")
-    pose: list[float] | None = setting(None, min=-10.0, max=10.0, doc="target gripper poses (3 per arm, base frames) for mode 'pose'")
+    pose: list[float] | None = setting(None, min=-10.0, max=10.0, doc="target gripper poses (3 per arm, base frames) "
+                                                                      "for mode 'pose'")
     file: str | None = setting(None, path=True, doc="centerline file (.npy or .json, N×2 pixels) for mode 'file'")
     seed: int = setting(1, min=0, max=2**32 - 1, doc="seed of mode 'random'")
-    record_speed: float = setting(1.0, gt=0.0, max=1.0, doc="fraction of saturation used to move to / from the target pose")
+    record_speed: float = setting(1.0, gt=0.0, max=1.0, doc="fraction of saturation used to move to / from the target "
+                                                            "pose")
     sequence: list[WaypointConfig] = setting(
         default_factory=list, doc="mode 'sequence': the shapes in order, each reached (its own convergence) before "
                                   "the next; the poses are recorded first, then J_0, then one shape after the other")
@@ -244,7 +267,8 @@ class LoopConfig:
     rate_hz: float = setting(30.0, min=1.0, max=500.0, doc="loop rate [Hz]")
     max_consecutive_overruns: int = setting(30, min=1, max=100,
                                             doc="this many overruns in a row stop the run (30 = 1 s without one cycle "
-                                                "on time; the arms' own command hold stops them sooner if commands stop)")
+                                                "on time; the arms' own command hold stops them sooner if commands "
+                                                "stop)")
     max_seconds: float = setting(120.0, gt=0.0, doc="time limit of a run [s] (exit 3); always finite, capped by "
                                                     "caps.run_time_s")
     hold_timeout_s: float = setting(2.0, gt=0.0, doc="a 'hold' fault that lasts longer stops the run [s] (capped by "
@@ -257,7 +281,8 @@ class LoopConfig:
                         doc="scheduling priority of the run's process and its driver workers (Unix nice value; "
                             "below 0 needs root or CAP_SYS_NICE: without it the run keeps the normal priority and the "
                             "status says so); a busy PC then does not starve the loop")
-    gc_between_cycles: bool = setting(True, doc="Python's cyclic garbage collector runs between cycles, after a cycle's "
+    gc_between_cycles: bool = setting(True, doc="Python's cyclic garbage collector runs between cycles, after a "
+                                                "cycle's "
                                                 "work (the young objects every cycle, all of them every 10 s when the "
                                                 "cycle leaves 20 ms), not when an allocation in a cycle's compute "
                                                 "triggers it (a collection there took 0.8-2 ms, some 3 % of cycles); "
@@ -266,7 +291,7 @@ class LoopConfig:
 
 @dataclass
 class Config:
-    """A whole rodservo configuration (see README, 'Configuration')."""
+    """A whole rodservo configuration (see docs/configuration.md)."""
 
     loop: LoopConfig = setting(default_factory=LoopConfig)
     robot: RobotConfig = setting(default_factory=RobotConfig)
@@ -288,10 +313,12 @@ class Config:
                               f"allowed: 0 < min < max < rod.length")
         q = 3 * len(self.robot.arms)
         if len(self.mpc.q) not in (1, q):
-            raise ConfigError(f"mpc.q: {self.mpc.q} has {len(self.mpc.q)} entries; 1 or {q} (one per command axis) allowed")
+            raise ConfigError(f"mpc.q: {self.mpc.q} has {len(self.mpc.q)} entries; 1 or {q} (one per command axis) "
+                              f"allowed")
         if self.target.mode == "pose":
             if self.target.pose is None or len(self.target.pose) != q:
-                raise ConfigError(f"target.pose: {self.target.pose!r} must list {q} numbers (3 per arm) for mode 'pose'")
+                raise ConfigError(f"target.pose: {self.target.pose!r} must list {q} numbers (3 per arm) for mode "
+                                  f"'pose'")
         if self.target.mode == "file" and not self.target.file:
             raise ConfigError("target.file: null; a centerline file is needed for mode 'file'")
         if self.target.mode == "sequence":
@@ -328,3 +355,115 @@ class Config:
                 raise ConfigError(f"{key}: {os.path.abspath(path)}: file not found (a relative path in a config "
                                   f"file is relative to that file's folder; on the command line, to the current "
                                   f"folder)")
+
+
+def home_pose(cfg: Config) -> np.ndarray:
+    """The arms' start poses as one vector (3 per arm, base frames): where a run starts and `home` returns."""
+    import numpy as np  # (the config itself needs no numpy)
+
+    return np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+
+
+# -- the caps' checks of a whole config (the caps themselves: rodservo.config.caps) ----------------------------
+
+
+@dataclass(frozen=True)
+class _Capped:
+    key: str  # the dotted key of the checked value
+    value: float
+    cap: str  # field of CapsConfig
+    unit: str
+
+
+def _capped_values(cfg: Config) -> Iterator[_Capped]:
+    for i, arm in enumerate(cfg.robot.arms):
+        for j, ax in enumerate(("vx", "vy")):
+            yield _Capped(f"robot.arms[{i}].saturation[{j}] ({arm.name} {ax})", arm.saturation[j], "linear_speed",
+                          "m/s")
+        yield _Capped(f"robot.arms[{i}].saturation[2] ({arm.name} wz)", arm.saturation[2], "angular_speed", "rad/s")
+        yield _Capped(f"robot.arms[{i}].acceleration[0] ({arm.name} linear)", arm.acceleration[0],
+                      "linear_acceleration", "m/s^2")
+        yield _Capped(f"robot.arms[{i}].acceleration[1] ({arm.name} angular)", arm.acceleration[1],
+                      "angular_acceleration", "rad/s^2")
+    ur5 = cfg.robot.blocks.get("ur5")
+    if ur5 is not None:
+        yield _Capped("robot.ur5.acceleration", ur5.acceleration, "linear_acceleration", "m/s^2")
+    yield _Capped("loop.hold_timeout_s", cfg.loop.hold_timeout_s, "hold_timeout_s", "s")
+    yield _Capped("camera.max_frame_age_s", cfg.camera.max_frame_age_s, "frame_age_s", "s")
+    yield _Capped("loop.max_seconds", cfg.loop.max_seconds, "run_time_s", "s")
+
+
+def check_caps(cfg: Config) -> None:
+    """Refuse (ConfigError, one line naming the cap) every safety value above its cap, and every
+    deceleration too weak to stop the arms within ``robot.stop_timeout_s`` (`check_stop_bound`)."""
+    for c in _capped_values(cfg):
+        cap = getattr(cfg.caps, c.cap)
+        if c.value is not None and c.value > cap:
+            raise ConfigError(cap_message(c.key, c.value, c.cap, cap, c.unit))
+    check_stop_bound(cfg)
+
+
+def _decelerations(cfg: Config) -> Iterator[tuple[str, str, float, float, str]]:
+    """(key, arm, deceleration, the arm's top speed it must stop from, unit) for every value that
+    sets how fast an arm stops: robot.ur5.stop_deceleration (the stop) and robot.ur5.acceleration
+    (every zero speedL: a hold, a command not renewed; speedL decelerates the rotation at the same
+    value, rad/s^2) for the ur5 driver's arms; robot.arms[].acceleration for the fake driver's (each
+driver's values where that driver runs: a dry run's sim arms stop as the config's real ones would
+not, so `rodservo run` on the arms refuses what `--driver sim` accepts)."""
+    ur5 = cfg.robot.blocks.get("ur5") if cfg.robot.driver == "ur5" else None
+    for i, arm in enumerate(cfg.robot.arms):
+        sat = arm.saturation
+        # the limits saturate each axis on its own: the TCP moves at up to hypot(vx, vy), not max(vx, vy)
+        linear = math.hypot(sat[0], sat[1])
+        if ur5 is not None:
+            top, unit = (linear, "m/s") if linear >= sat[2] else (sat[2], "rad/s")
+            for key in ("stop_deceleration", "acceleration"):
+                yield f"robot.ur5.{key}", arm.name, getattr(ur5, key), top, unit
+        if cfg.robot.driver == "fake":
+            yield f"robot.arms[{i}].acceleration[0]", arm.name, arm.acceleration[0], linear, "m/s"
+            yield f"robot.arms[{i}].acceleration[1]", arm.name, arm.acceleration[1], sat[2], "rad/s"
+
+
+def check_stop_bound(cfg: Config) -> None:
+    """Floors on every value that lengthens a stop: an arm at its saturation speed must come to
+    rest within ``robot.stop_timeout_s`` less `STOP_COMMAND_RESERVE_S` (ConfigError, one line
+    naming the key, the arm, the time it would take and the least value allowed)."""
+    bound = cfg.robot.stop_timeout_s
+    budget = bound - STOP_COMMAND_RESERVE_S
+    for key, arm, decel, top, unit in _decelerations(cfg):
+        if decel is None or top <= 0:
+            continue
+        t = top / decel
+        if budget <= 0 or t > budget * (1 + 1e-9):
+            if budget <= 0:
+                raise ConfigError(f"robot.stop_timeout_s: {bound:g} s leaves no time to decelerate (the stop command "
+                                  f"itself takes up to {STOP_COMMAND_RESERVE_S:g} s to reach the arm); allowed: more "
+                                  f"than {STOP_COMMAND_RESERVE_S:g} s")
+            acc_unit = unit + "^2" if unit == "m/s" else "rad/s^2"
+            raise ConfigError(f"{key}: {decel:g} stops arm '{arm}' from its saturation {top:.3g} {unit} in {t:.3g} s, "
+                              f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s for "
+                              f"the stop command; allowed: at least {top / budget:.3g} {acc_unit} (or lower the "
+                              f"saturation, or raise robot.stop_timeout_s)")
+
+
+def check_run_time(seconds: float, cfg: Config, key: str = "--max-seconds") -> float:
+    """A run's time limit: finite, > 0 and within caps.run_time_s (ConfigError otherwise)."""
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"{key}: {seconds!r} is not allowed; expected a finite number of seconds > 0")
+    if seconds > cfg.caps.run_time_s:
+        raise ConfigError(cap_message(key, seconds, "run_time_s", cfg.caps.run_time_s, "s"))
+    return float(seconds)
+
+
+def overrides_in_force(cfg: Config) -> list[str]:
+    """The caps this config raises above their defaults, one line each, e.g.
+    ``caps.linear_speed = 0.1 m/s (default 0.05 m/s, ceiling 0.25 m/s)``: for the status display
+    and the run log's header. Empty when every cap is at its default (or lower)."""
+    out = []
+    for f in dataclasses.fields(CapsConfig):
+        value, default = getattr(cfg.caps, f.name), f.default
+        if value > default:
+            unit = _UNITS[f.name]
+            out.append(f"caps.{f.name} = {value:g} {unit} (default {default:g} {unit}, "
+                       f"ceiling {f.metadata['max']:g} {unit})")
+    return out

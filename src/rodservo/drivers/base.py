@@ -211,7 +211,7 @@ def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = Tr
     distance between the two grippers inside ``robot.gripper_distance``."""
     out = []
     poses = []
-    for arm, a in zip(cfg.robot.arms, state.arms):
+    for arm, a in zip(cfg.robot.arms, state.arms, strict=False):
         label = f"arm '{arm.name}'"
         pose = np.asarray(a.pose, dtype=float)
         poses.append(pose)
@@ -232,7 +232,8 @@ def start_envelope(cfg, state: RobotState, limits: Limits, near_start: bool = Tr
         out.append(EnvelopeCheck(f"{label} distance from start_pose", near,
                                  f"{dist * 1000:.1f} mm, {off[2]:+.3f} rad" + (
                                      "" if near else f" (allowed {START_TOLERANCE[0] * 1000:g} mm, "
-                                                     f"{START_TOLERANCE[1]:g} rad; start_pose {numbers(arm.start_pose)})")))
+                                                     f"{START_TOLERANCE[1]:g} rad; start_pose "
+                                                     f"{numbers(arm.start_pose)})")))
     d = limits.gripper_distance(np.concatenate(poses)) if all(np.all(np.isfinite(p)) for p in poses) else None
     if d is not None:
         dmin, dmax = cfg.robot.gripper_distance
@@ -301,7 +302,7 @@ class Camera(ABC):
     def disconnect(self) -> None:
         """Close the device. Safe to call more than once."""
 
-    def cycle_done(self) -> None:
+    def cycle_done(self) -> None:  # noqa: B027 - a hook with a default that does nothing, not abstract
         """The loop has done this cycle's work (read → update → write) and will sleep until the next
         one: a camera that does work of its own in the background (the simulated camera's renderer)
         may start it now, off the loop's compute. Real cameras do nothing here."""

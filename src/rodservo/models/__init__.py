@@ -25,6 +25,12 @@ if TYPE_CHECKING:  # pragma: no cover
 MODEL_FORMAT = "rodservo-features/1"
 MODELS_DIR = Path(__file__).resolve().parent
 
+# How many samples of a collection on the arms (`rodservo collect`: a random walk at full speed, a sample every
+# 0.1 s) the DAE needs for a model `run` takes (`rodservo.learning.verdict` says so after training; the loop's
+# out-of-training-data hold names the count). Measured: docs/first_day.md, "How many samples".
+MIN_SAMPLES = 3000
+RECOMMENDED_SAMPLES = 5000
+
 
 def _plain(meta: dict) -> dict:
     """Meta as plain JSON-able data (what weights_only loading accepts)."""
