@@ -164,12 +164,17 @@ def _tune(args, cfg, frame, current, out) -> int:
         print(f"# note: {note}")
     print("# paste into the config:")
     print(yaml_text(tr.settings), end="")
-    print(f"next: paste the settings, then {_collect_next(args)}   (random safe motions of the arms, ~70 min)",
-          file=sys.stderr)
+    from rodservo.models import RECOMMENDED_SAMPLES, SAMPLES_PER_SECOND
+
+    minutes = RECOMMENDED_SAMPLES / SAMPLES_PER_SECOND / 60
+    print(f"next: paste the settings, then {_collect_next(args)}   (random safe motions of the arms, ~{minutes:.0f} "
+          f"min)", file=sys.stderr)
     return 0
 
 
 def _collect_next(args) -> str:
     """The README's step after the snapshot: the collection, with this command's --config and the options that
     chose its devices (--driver, --camera, --arm-host, --set)."""
-    return same_config_command("collect", args, "--samples", "40000", "--out", "data/rod1")
+    from rodservo.models import RECOMMENDED_SAMPLES
+
+    return same_config_command("collect", args, "--samples", str(RECOMMENDED_SAMPLES), "--out", "data/rod1")

@@ -7,10 +7,12 @@ tell trained shapes from unseen ones). `model_verdict` applies the very same che
 (`rodservo.config.caps.check_model_validation_figures`) to the model just trained, and says
 why and how many samples it needs when it fails.
 
-How many samples: `MIN_SAMPLES` is the smallest simulated collection (fast path, the lab's
-config) from which the default training gave a usable model, measured as validation error against
-sample count (docs/first_day.md). A random walk on the arms covers its workspace
-the same way, at 10 samples a second.
+How many samples: `MIN_SAMPLES` (`rodservo.models`) is the smallest collection *as the arms make it*
+(a sample every 0.1 s of the walk at full speed, the image pipeline's centerlines from the webcam) from
+which the default training gave a usable model, measured as validation error against sample count
+(docs/first_day.md, `bench/sample_count.py`). A count measured on the simulator's fast path, a sample every
+0.3 s of the walk, covers three times as much of the workspace per sample: the DAE needs about three
+times as many samples from the arms (issue 30: 3000 were enough there, 10 000 on the arms).
 """
 from __future__ import annotations
 
@@ -47,9 +49,9 @@ def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = N
     try:
         check_model_validation_figures(meta, "model")
     except InputError:
-        more = (f"collect at least {MIN_SAMPLES} samples (the measured minimum for the DAE, {RECOMMENDED_SAMPLES} "
-                f"leave a margin; this one had {n_samples}) and train again, or train a PCA model now "
-                f"(--features pca)" if few else
+        more = (f"collect at least {MIN_SAMPLES} samples (the measured minimum for the DAE from the arms, "
+                f"{RECOMMENDED_SAMPLES} leave a margin; this one had {n_samples}) and train again, or train a PCA "
+                f"model now (--features pca)" if few else
                 "more samples, or more epochs (--epochs, --patience), or a larger --p")
         return Verdict(False, f"model NOT usable by 'rodservo run': {figures} widen the out-of-training-data limit "
                               f"to {limit:.1f} px, at most {MAX_RECONSTRUCTION_PX:g} px allowed; {more}", limit)
