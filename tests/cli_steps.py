@@ -8,9 +8,12 @@ import subprocess
 import sys
 
 # The machine is shared: the loop's overrun and stall limits and the arms' staleness bound at their most patient
-# (a stop there is safe, and the way on is tested: `follow_home_then_resume`), the RTDE watchdog at its slowest rate.
+# (a stop there is safe, and the way on is tested: `follow_home_then_resume`); the RTDE watchdog at 5 Hz, half its
+# default: at its slowest allowed rate (2 Hz) a controller keeps a starved PC's last command for 0.5 s, and an arm
+# at its box's edge ran 0.05 rad past it (seen in this test on a loaded machine); at 10 Hz a starved driver worker
+# trips it (the program stops: a fault, safe, but again and again on a loaded machine).
 BUSY = ["--set", "loop.max_consecutive_overruns=100", "--set", "loop.max_stall_s=1.0", "--set",
-        "robot.ur5.watchdog_hz=2", "--set", "robot.ur5.stale_timeout_s=1.0"]
+        "robot.ur5.stale_timeout_s=1.0", "--set", "robot.ur5.watchdog_hz=5"]
 
 
 def cli(*args, cwd, timeout=300):

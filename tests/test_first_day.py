@@ -95,6 +95,13 @@ def _next(p) -> str:
     return next_line(p.stdout + p.stderr)
 
 
+def _carries(command: str, options: str) -> bool:
+    """Whether `command` carries every option (flag and value) of `options`, in any order."""
+    words, want = shlex.split(command), shlex.split(options)
+    pairs = set(zip(words, words[1:], strict=False))
+    return all((flag, value) in pairs for flag, value in zip(want[::2], want[1::2], strict=True))
+
+
 def _merge(into: dict, block: dict) -> None:
     for k, v in block.items():
         if isinstance(v, dict) and isinstance(into.get(k), dict):
@@ -179,13 +186,17 @@ def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
         assert p.returncode == 0, p.stderr
         check = next_command(p.stderr)
         assert check == steps[2]
-        p = _step(f"{check} {options} {shlex.join(BUSY)}", cwd=work, timeout=180)
+        for _ in range(3):  # a busy PC can starve a driver worker past the watchdog: a FAIL row; check again
+            p = _step(f"{check} {options} {shlex.join(BUSY)}", cwd=work, timeout=180)
+            if p.returncode == 0:
+                break
+            assert p.returncode == 1 and "rodservo check: FAILED (nothing was moved)" in p.stderr, p.stderr
         assert p.returncode == 0, p.stderr
         assert "rodservo check: all OK" in p.stderr
         assert fakes.alive()  # the shell that started them is long gone
 
         snapshot = next_command(p.stderr)
-        assert snapshot.startswith(steps[3]) and options in snapshot  # the options carried on
+        assert snapshot.startswith(steps[3]) and _carries(snapshot, options)  # the options carried on
         write = "--write" in cli_help("snapshot")
         p = _step(snapshot + (" --write" if write else ""), cwd=work, timeout=180)
         assert p.returncode == 0, p.stderr[-3000:]
@@ -198,15 +209,16 @@ def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
 
         collect = next_command(p.stderr, after="then " if "then " in next_line(p.stderr) else "")
         count = re.search(r"--samples (\d+)", steps[4]).group(1)
-        assert collect.startswith(steps[4].split(" --out")[0].split(" --samples")[0]) and options in collect
+        assert collect.startswith(steps[4]) and _carries(collect, options)
         assert f"--samples {count}" in collect, (collect, steps[4])  # the README's count, from the snapshot's line
         p = _step(collect, cwd=work, timeout=3600)
         stops = 0
         if p.returncode != 0:  # a busy PC: a safe stop; its line says what to do
             assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
             p, stops = follow_home_then_resume(next_line(p.stderr), work)
-        print(f"collect: {count} samples, {stops} stop(s) on the way; {p.stderr.strip().splitlines()[-2][:300]}",
-              flush=True)
+        done = [x for x in p.stdout.splitlines() if x.startswith("collected ")]
+        print(f"collect: {count} samples, {stops} stop(s) on the way (each followed by its home and --resume); "
+              f"{done[-1][:300] if done else ''}", flush=True)
 
         train = next_command(p.stderr)
         assert train == steps[5]
@@ -214,8 +226,7 @@ def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
         print("train: " + " / ".join(x for x in p.stderr.splitlines() if x.startswith("model ")), flush=True)
         assert p.returncode == 0, p.stderr[-3000:]
         run = next_command(p.stderr)
-        assert run.startswith("rodservo run --config dual_ur5.yaml") and options in run
-        assert run.endswith("--set features.model=models/rod1.pt")
+        assert run.startswith(steps[6]) and _carries(run, options)  # (the README's step 6, then the options)
 
         watch = ["--no-status", "--max-seconds", "240"]
         p = _step(run, *watch, "--summary-json", "s1.json", cwd=work, timeout=600)
@@ -225,7 +236,7 @@ def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
         p = _step(run, *watch, cwd=work, timeout=300)  # the arms are at the target: refused, nothing moved
         assert p.returncode == 2, p.stderr[-3000:]
         home = p.stderr.strip().splitlines()[-1].split("bring the arms back to their start_pose with: ", 1)[1]
-        assert home.startswith("rodservo home --config dual_ur5.yaml") and options in home
+        assert home.startswith("rodservo home --config dual_ur5.yaml") and _carries(home, options)
         p = home_until_done(home, work)
         again = next_command(p.stderr)
         assert again == run  # home's next: is the run that got us here, features.model included
@@ -269,8 +280,8 @@ def test_a_short_collection_is_refused_for_the_dae_and_the_pca_alternative_conve
         assert verdict and "collect at least" in verdict[0] and "at most 30 px allowed" in verdict[0]
         nxt = _next(p)
         more = nxt.removeprefix("next: ").split("   (")[0]
-        assert more.startswith("rodservo collect --config dual_ur5.yaml") and " ".join(arms[:6]) in more
-        assert more.endswith("--out data/rod1 --resume") and "--samples 300" not in more
+        assert more.startswith("rodservo collect --config dual_ur5.yaml") and _carries(more, shlex.join(arms))
+        assert "--out data/rod1 --resume" in more and "--samples 300" not in more
         pca = nxt.split("or now: ", 1)[1].split("   (")[0]
         assert pca == steps[5] + " --features pca"
 
@@ -278,7 +289,7 @@ def test_a_short_collection_is_refused_for_the_dae_and_the_pca_alternative_conve
         assert p.returncode == 0, p.stderr[-3000:]
         assert any(x.startswith("model usable by 'rodservo run'") for x in p.stderr.splitlines())
         run = next_command(p.stderr)
-        assert run.startswith("rodservo run --config dual_ur5.yaml") and " ".join(arms[:6]) in run
+        assert run.startswith("rodservo run --config dual_ur5.yaml") and _carries(run, shlex.join(arms))
 
         poses = np.load(work / "data" / "rod1" / "chunk_00000.npz")["poses"]
         target = "[" + ",".join(f"{x:.4f}" for x in poses[len(poses) * 2 // 3]) + "]"  # a shape the data has seen
@@ -438,3 +449,24 @@ def test_train_says_whether_run_will_take_the_model():
     assert not big.usable and "collect at least" not in big.line and "more epochs" in big.line
     pca = model_verdict({"val_mean_px": 3.2, "val_p99_px": 4.8}, 300, kind="pca")
     assert pca.usable and "fewer samples" not in pca.line
+
+
+def test_a_pca_model_from_a_collection_as_dense_as_the_arms_servos_to_the_configs_target(tmp_path):
+    """Issue 30, item 1: every run with a PCA model from the arms stopped on "target shape never seen": the
+    limit was the distance between neighbouring samples of the walk, and the arms record one every 0.1 s. A
+    collection as dense (the simulator's walk at 0.1 s a sample), its PCA model, and the config's own target
+    (not a pose from the data): the run converges, J0 from the prior."""
+    assert _cli("init", cwd=tmp_path, timeout=60).returncode == 0
+    p = _cli("collect", "--config", "dual_ur5.yaml", "--driver", "sim", "--step-s", "0.1", "--samples", "3000",
+             "--workers", "1", "--out", "data/rod1", "--no-progress", cwd=tmp_path, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = _cli("train", "--data", "data/rod1", "--config", "dual_ur5.yaml", "--out", "models/rod1.pt", "--features",
+             "pca", cwd=tmp_path, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    run = next_command(p.stderr)
+    assert run == "rodservo run --config dual_ur5.yaml --set features.model=models/rod1.pt --driver sim"
+    p = run_line(run, tmp_path, "--sim-time", "--no-status", "--summary-json", "s.json", timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["outcome"] == "converged" and "never seen" not in (s.get("reason") or "")
+    assert s["j0"] == "prior"

@@ -390,10 +390,12 @@ def shell_words(words) -> str:
 
 
 def same_config_command(command: str, args, *more: str, drop_keys: tuple[str, ...] = ()) -> str:
-    """The command line of `rodservo <command>` with the same config and overrides as `args`
-    (--config, --driver, --camera, --arm-host, --set), then `more` words, quoted for a shell: the exact
-    next command a line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``)."""
+    """The command line of `rodservo <command>` with the same config as `args`, then `more` words (the command's
+    own), then the same device options and overrides (--driver, --camera, --arm-host, --set), quoted for a
+    shell: the exact next command a line tells the user to run (e.g. ``rodservo home --config dual_ur5.yaml``;
+    ``rodservo snapshot --config dual_ur5.yaml --tune --out tune.png --camera sim``: the README's command first,
+    then what the user added to it)."""
     words = ["rodservo", command]
     if getattr(args, "config", None):
         words += ["--config", str(args.config)]
-    return shell_words([*words, *device_words(args, drop_keys), *more])
+    return shell_words([*words, *more, *device_words(args, drop_keys)])

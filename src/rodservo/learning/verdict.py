@@ -81,11 +81,11 @@ def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = Non
     on_sim = bool(sim) or ("--driver", "sim") in pairs
     out, data = shlex.quote(str(args.out)), shlex.quote(str(args.data))
     if verdict.usable:
-        return (f"rodservo run --config {shlex.quote(conf)}{sim}{more} --set features.model={out}   "
+        return (f"rodservo run --config {shlex.quote(conf)} --set features.model={out}{sim}{more}   "
                 f"(records the target, then servos" + ("; without --driver sim: the arms)" if on_sim else
                                                         "; moves the arms: add --driver sim for a dry run first)"))
     want = max(RECOMMENDED_SAMPLES, 2 * n_samples)
-    line = (f"rodservo collect --config {shlex.quote(conf)}{sim}{more} --samples {want} --out {data} --resume   "
+    line = (f"rodservo collect --config {shlex.quote(conf)} --samples {want} --out {data} --resume{sim}{more}   "
             f"(keeps the {n_samples} samples there; then this train command again)")
     if kind == "dae" and n_samples < MIN_SAMPLES:
         line += (f"; or now: rodservo train --data {data} --config {shlex.quote(conf)} --out {out} --features pca   "
