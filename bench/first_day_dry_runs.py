@@ -73,7 +73,8 @@ def main() -> int:
                      "target.mode=random", "--set", f"target.seed={seed}", *extra, "--summary-json", str(summary),
                      cwd=work)
             s = json.loads(summary.read_text()) if summary.is_file() else {}
-            ep, cyc, other = _holds(Path(s["run_log"]) if s.get("run_log") else work / "none")
+            log = work / s["run_log"] if s.get("run_log") else None
+            ep, cyc, other = _holds(log) if log is not None and log.is_file() else (0, 0, 0)
             rows.append((name, seed, s.get("outcome", f"exit {p.returncode}"), s.get("final_t3_px"), ep, cyc, other,
                          s.get("reason", "")))
             print(f"{name} seed {seed}: {rows[-1][2]}, T3 {rows[-1][3]}, confidence holds {ep} ({cyc} cycles), "
