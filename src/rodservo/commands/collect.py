@@ -7,12 +7,14 @@ from pathlib import Path
 
 from rodservo.commands.common import (
     add_config_arguments,
+    device_words,
     integer,
     load_with_overrides,
     number,
     output_folder,
     same_config_command,
     seed,
+    shell_words,
 )
 
 
@@ -69,20 +71,34 @@ def run(args) -> int:
         raise InputError(f"--workers: {workers} is not allowed; expected >= 1")
     from rodservo.commands.common import overrun_advice
     from rodservo.drivers.base import StartRefused
-    from rodservo.errors import Fault
+    from rodservo.errors import Fault, WriteError
+    from rodservo.learning.collect import CollectInterrupted
     from rodservo.viz import collect_logger_from_args
 
+    on_arms = cfg.robot.driver != "sim" or args.via_drivers
+    home = f"{same_config_command('home', args)}   (the arms back to start_pose), then " if on_arms else ""
     viewer = collect_logger_from_args(args, cfg)  # every recorded sample with its pose (--view, --view-save)
     try:
         rep = collect_to_folder(cfg, args.out, args.samples, seed=args.seed, source=cfg.perception.source,
                                 driver=cfg.robot.driver, chunk_size=args.chunk_size, step_s=args.step_s,
                                 resume=args.resume, workers=workers, via_drivers=args.via_drivers, speed=args.speed,
                                 record_every=args.record_every, show_progress=not args.no_progress,
-                                on_chunk=viewer.samples if viewer else None)
+                                on_chunk=viewer.samples if viewer else None, collected_with=device_words(args))
     except StartRefused as exc:  # the line ends with the exact command that brings the arms back
         raise exc.with_home_command(same_config_command("home", args)) from None
+    except CollectInterrupted as exc:  # Ctrl-C / SIGTERM: the arms are stopped, the samples before it on disk
+        then = (f"{_train_command(args, cfg)}   (the DAE, CPU, a few minutes)" if exc.complete else
+                f"{_resume_command()}   (continues the collection)")
+        print(f"next: {'' if exc.arms_home else home}{then}", file=sys.stderr)
+        print(f"rodservo: {exc.line}", file=sys.stderr)
+        return 1
+    except WriteError as exc:  # a full disk: the chunks before are kept, the temporary files removed
+        print(f"next: free some space, then {home}{_resume_command()}   (continues from the last chunk "
+              f"on disk)", file=sys.stderr)
+        print(f"rodservo: collect: {exc}; the chunks written before it are kept", file=sys.stderr)
+        return 1
     except Fault as exc:  # the arms are stopped; what was measured before the stop is on disk
-        print(f"next: {_resume_command()}   (continues the collection)", file=sys.stderr)
+        print(f"next: {home}{_resume_command()}   (continues the collection)", file=sys.stderr)
         advice = overrun_advice(str(exc), cfg, sim_time_option=False)
         if advice:
             print(f"rodservo: {advice}", file=sys.stderr)
@@ -91,7 +107,9 @@ def run(args) -> int:
     finally:
         if viewer is not None:
             viewer.close()
-    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons.items())) or "none"
+    from rodservo.learning.collect import reasons_text
+
+    reasons = reasons_text(rep.reasons)
     print(f"collected {rep.samples} samples in {rep.chunks_done}/{rep.chunks_total} chunks "
           f"({rep.resumed_chunks} kept from before" + (f", and {rep.continued} samples of a stopped one, continued"
                                                         if rep.continued else "") + f") in {rep.seconds:.1f} s; "
@@ -100,14 +118,15 @@ def run(args) -> int:
         print("collection incomplete: run again with --resume", file=sys.stderr)
         print(f"next: {_resume_command()}", file=sys.stderr)
         return 1
-    from rodservo.streams import shell_word
-
-    model = shell_word(f"models/{Path(args.out).name}.pt")  # the model file records its kind and p
-    conf = f" --config {shell_word(args.config)}" if args.config else ""
-    p = f" --p {cfg.features.p}" if cfg.features.p != 6 else ""
-    print(f"next: rodservo train --data {shell_word(args.out)}{conf}{p} --out {model}   "
-          f"(the DAE, CPU, a few minutes)", file=sys.stderr)
+    print(f"next: {_train_command(args, cfg)}   (the DAE, CPU, a few minutes)", file=sys.stderr)
     return 0
+
+
+def _train_command(args, cfg) -> str:
+    """The training of this collection (the model file records its kind and p)."""
+    words = ["rodservo", "train", "--data", str(args.out)] + (["--config", str(args.config)] if args.config else [])
+    words += ["--p", str(cfg.features.p)] if cfg.features.p != 6 else []
+    return shell_words([*words, "--out", f"models/{Path(args.out).name}.pt"])
 
 
 def _resume_command() -> str:

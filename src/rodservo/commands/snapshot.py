@@ -22,7 +22,14 @@ import sys
 import time
 from pathlib import Path
 
-from rodservo.commands.common import add_config_arguments, integer, load_with_overrides, number, output_file
+from rodservo.commands.common import (
+    add_config_arguments,
+    integer,
+    load_with_overrides,
+    number,
+    output_file,
+    same_config_command,
+)
 from rodservo.drivers.camera import open_camera
 from rodservo.errors import ConfigError, DriverError
 
@@ -98,13 +105,10 @@ def run(args, camera_factory=None) -> int:
         print(f"next: {_collect_next(args)}   (or --tune first: the marker and rod settings)", file=sys.stderr)
     if target_path is not None:
         save_target(target_path, shapes, cfg)
-        from rodservo.streams import shell_word
-
-        conf = f" --config {shell_word(args.config)}" if args.config else ""
+        run = same_config_command("run", args, "--set", "target.mode=file", "--set", f"target.file={target_path}",
+                                  drop_keys=("target.mode", "target.file"))
         print(f"saved the shape in view ({len(shapes)} valid frames averaged) → {target_path}")
-        print(f"next: rodservo run{conf} --set target.mode=file --set {shell_word(f'target.file={target_path}')}   "
-              f"(or list it in "
-              f"target.sequence)", file=sys.stderr)
+        print(f"next: {run}   (or list it in target.sequence)", file=sys.stderr)
     return 0
 
 
@@ -161,15 +165,17 @@ def _tune(args, cfg, frame, current, out) -> int:
         print(f"# note: {note}")
     print("# paste into the config:")
     print(yaml_text(tr.settings), end="")
-    print(f"next: paste the settings, then {_collect_next(args)}   (random safe motions of the arms, ~70 min)",
-          file=sys.stderr)
+    from rodservo.models import RECOMMENDED_SAMPLES, SAMPLES_PER_SECOND
+
+    minutes = RECOMMENDED_SAMPLES / SAMPLES_PER_SECOND / 60
+    print(f"next: paste the settings, then {_collect_next(args)}   (random safe motions of the arms, ~{minutes:.0f} "
+          f"min)", file=sys.stderr)
     return 0
 
 
 def _collect_next(args) -> str:
-    """The README's step after the snapshot: the collection (with this command's --config and --driver)."""
-    from rodservo.streams import shell_word
+    """The README's step after the snapshot: the collection, with this command's --config and the options that
+    chose its devices (--driver, --camera, --arm-host, --set)."""
+    from rodservo.models import RECOMMENDED_SAMPLES
 
-    conf = f" --config {shell_word(args.config)}" if args.config else ""
-    driver = f" --driver {args.driver}" if getattr(args, "driver", None) else ""
-    return f"rodservo collect{conf}{driver} --samples 40000 --out data/rod1"
+    return same_config_command("collect", args, "--samples", str(RECOMMENDED_SAMPLES), "--out", "data/rod1")

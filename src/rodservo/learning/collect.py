@@ -50,7 +50,7 @@ import numpy as np
 from rodservo.config.schema import Config
 from rodservo.controller.control.homing import ReturnToStart  # noqa: F401 - the way back, shared with `rodservo home`
 from rodservo.controller.control.policy import HOLD_CAMERA, Policy, StepInfo
-from rodservo.errors import InputError
+from rodservo.errors import InputError, WriteError
 from rodservo.sim.shapes import ChunkResult, PoseSampler, collect_arrays, sim_chunk, step_sizes  # noqa: F401
 
 # ---------------------------------------------------------------------------------------
@@ -116,6 +116,17 @@ class Stop(Exception):
     """SIGTERM received: finish nothing more, keep what is written."""
 
 
+class CollectInterrupted(KeyboardInterrupt):
+    """A stop signal ended a collection on the arms; `line` says what is kept (the samples taken before it
+    are on disk, `--resume` continues from the next one) and where the arms were left."""
+
+    def __init__(self, line: str, *, complete: bool = False, arms_home: bool = False):
+        super().__init__(line)
+        self.line = line
+        self.complete = complete  # every sample is on disk (the signal came on the way back, or after)
+        self.arms_home = arms_home  # the arms are at their start_pose
+
+
 def _plan(samples: int, chunk_size: int) -> list[tuple[int, int]]:
     n_chunks = int(np.ceil(samples / chunk_size))
     return [(i, min(chunk_size, samples - i * chunk_size)) for i in range(n_chunks)]
@@ -165,9 +176,11 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                       driver: str | None = None, chunk_size: int = 2000, step_s: float = 0.3,
                       resume: bool = False, workers: int = 1, via_drivers: bool = False, speed: float = 1.0,
                       record_every: int = 3, show_progress: bool = True, sinks=(), rig=None,
-                      on_chunk=None) -> CollectReport:
+                      on_chunk=None, collected_with: list[str] | None = None) -> CollectReport:
     """Collect `samples` samples into `out` in chunks (see module docstring and dataset.py).
-    `on_chunk(first_index, centerlines, poses)` is told each chunk written (a viewer)."""
+    `on_chunk(first_index, centerlines, poses)` is told each chunk written (a viewer). `collected_with`: the
+    command line's device options (--arm-host, --camera, --set ...), kept in the manifest so that `train`'s
+    `next:` line carries them on to `run`."""
     from rodservo.learning import dataset as dsio
 
     out = Path(out)
@@ -181,6 +194,8 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
     meta = collection_meta(cfg, source=source, driver=driver if path_kind == "robot" else "sim", seed=seed,
                            chunk_size=chunk_size, step_s=step_s)
     meta["path"] = path_kind
+    if collected_with:
+        meta["collected_with"] = [str(w) for w in collected_with]
 
     existing = dsio.scan_chunks(out)
     manifest = dsio.read_manifest(out) if out.is_dir() else None
@@ -222,7 +237,7 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
 
     header = dict(meta)
     t0 = time.perf_counter()
-    interrupted = False
+    interrupted: BaseException | None = None
 
     def chunk_done(entry: dict) -> None:
         """A chunk is on disk: into the manifest, and to the viewer."""
@@ -260,6 +275,10 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                                                     dict(header, skipped=skipped, reasons=res.reasons,
                                                          **({"stopped": res.stopped} if res.stopped else {}))))
                         _merge(reasons, res.reasons)
+                if stop.requested:  # a signal in the last moments (the arms' stop, the disconnect): still a stop
+                    raise CollectInterrupted(f"collect: every sample is saved and the arms are back at their "
+                                             f"start_pose; {stop.reason} while they were stopped and disconnected",
+                                             complete=True, arms_home=True)
             elif workers <= 1 or len(todo) <= 1:
                 for index, n in todo:
                     e, rs, _ = _run_inline(cfg, index, n, seed, source, step_s, out, header, progress)
@@ -267,8 +286,8 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                     _merge(reasons, rs)
             else:
                 _run_pool(cfg, todo, seed, source, step_s, out, header, workers, progress, reasons, chunk_done)
-    except (KeyboardInterrupt, Stop):
-        interrupted = True
+    except (KeyboardInterrupt, Stop) as exc:
+        interrupted = exc
     finally:
         signal.signal(signal.SIGTERM, old_term)
         if blas_before:
@@ -282,10 +301,19 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
                               "skipped": int(h.get("skipped", 0))}
         complete = all(i in final and final[i]["samples"] == n for i, n in plan)
         seconds = stats["seconds"] + time.perf_counter() - t0
-        dsio.write_manifest(out, meta, list(final.values()), complete=complete, stats={"seconds": round(seconds, 2)})
+        manifest_error = None
+        try:  # the chunk files are the truth (`scan_chunks`): a manifest that cannot be written loses nothing
+            dsio.write_manifest(out, meta, list(final.values()), complete=complete,
+                                stats={"seconds": round(seconds, 2)})
+        except WriteError as exc:
+            manifest_error = exc
         dsio.remove_temporaries(out)
+    if isinstance(interrupted, CollectInterrupted):
+        raise interrupted
     if interrupted:
         raise KeyboardInterrupt
+    if manifest_error is not None:
+        raise manifest_error
     return CollectReport(samples=sum(e["samples"] for e in final.values()),
                          skipped=sum(e["skipped"] for e in final.values()),
                          chunks_done=len(final), chunks_total=len(plan), seconds=time.perf_counter() - t0,
@@ -360,6 +388,36 @@ def _run_pool(cfg, todo, seed, source, step_s, out, header, workers, progress, r
 # the robot path (real arms, or the sim/fake drivers through the registry), through the one loop
 
 
+def reason_kind(why: str) -> str:
+    """A skipped frame's reason as a kind, without its figures ('centerline confidence 0.812 below 0.85 (rod
+    partly hidden?)' → 'centerline confidence below 0.85'), so that a collection counts a few kinds, not one per
+    value."""
+    import re
+
+    if why.startswith("centerline not valid"):
+        return why.split(":")[0]
+    m = re.match(r"centerline confidence [0-9.]+ below ([0-9.eE+-]+)", why)
+    if m:
+        return f"centerline confidence below {m.group(1)}"
+    return re.sub(r"\s*\(.*$", "", re.sub(r"\d+(\.\d+)?", "N", why)).strip() or why
+
+
+def reasons_text(reasons: dict, most: int = 4) -> str:
+    """'centerline confidence below 0.85: 29, centerline not valid: 3' — the `most` commonest kinds of skipped
+    frame, then how many more kinds (one short line however many there were)."""
+    if not reasons:
+        return "none"
+    merged: dict[str, int] = {}
+    for k, v in reasons.items():
+        merged[reason_kind(str(k))] = merged.get(reason_kind(str(k)), 0) + int(v)
+    kinds = sorted(merged.items(), key=lambda kv: (-kv[1], kv[0]))
+    text = ", ".join(f"{k[:80]}: {v}" for k, v in kinds[:most])
+    rest = kinds[most:]
+    if rest:
+        text += f", and {len(rest)} more kind{'s' if len(rest) > 1 else ''} ({sum(v for _, v in rest)} frames)"
+    return text
+
+
 class CollectWalk(Policy):
     """The data-collection walk as a policy of the one loop: random safe waypoints (inside every
     box, the gripper distance allowed), driven at `speed`·saturation; every `record_every` cycles
@@ -419,8 +477,7 @@ class CollectWalk(Policy):
         n_pts = self.cfg.perception.n_points
         c = obs.c
         if c is None or c.shape != (n_pts, 2) or not np.all(np.isfinite(c)):
-            why = obs.hold or "no centerline"
-            why = why.split(":")[0] if why.startswith("centerline not valid") else why
+            why = reason_kind(obs.hold or "no centerline")
             self.skipped += 1
             self.reasons[why] = self.reasons.get(why, 0) + 1
             return
@@ -471,16 +528,17 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
             loop = Loop(cfg, rig.robot, rig.camera, policy, clock, extractor=extractor, pose_tap=rig.pose_tap,
                         stop=stop, sinks=sinks)
             res = loop.run()
-            if res.outcome == "interrupted":
-                raise KeyboardInterrupt
             if res.outcome != "completed":
                 from rodservo.learning.dataset import chunk_name
 
                 got, total = kept + policy.k, kept + n
-                if policy.k:  # measured under the same safety net before the stop: kept
+                if policy.k:  # measured under the same safety net before the stop (a fault, Ctrl-C): kept
                     yield dataclasses.replace(policy.result(index, time.perf_counter() - t0), stopped=res.reason)
                 what = (f"the {got} samples taken before the stop are kept in {chunk_name(index)}; --resume "
                         f"continues from sample {got + 1}") if got else "no sample of it to keep"
+                if res.outcome == "interrupted":
+                    raise CollectInterrupted(f"collect: chunk {index} {res.reason or 'interrupted'} after {got} of "
+                                             f"{total} samples ({what})")
                 raise Fault(f"collect: chunk {index} stopped after {got} of {total} samples: {res.reason} ({what})",
                             "collect")
             yield policy.result(index, time.perf_counter() - t0)
@@ -489,7 +547,8 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
             res = Loop(cfg, rig.robot, rig.camera, back, clock, extractor=extractor, pose_tap=rig.pose_tap,
                        stop=stop, sinks=sinks).run(max_seconds=back.seconds_from(cfg, speed))
             if res.outcome == "interrupted":
-                raise KeyboardInterrupt
+                raise CollectInterrupted(f"collect: every sample is saved; {res.reason or 'interrupted'} on the way "
+                                         f"back to start_pose, where the arms stopped", complete=True)
             if res.outcome != "completed":
                 raise Fault(f"collect: every sample is saved, but the arms did not get back to their start_pose: "
                             f"{res.reason}; bring them back with `rodservo home` (the same --config) before "

@@ -7,10 +7,12 @@ tell trained shapes from unseen ones). `model_verdict` applies the very same che
 (`rodservo.config.caps.check_model_validation_figures`) to the model just trained, and says
 why and how many samples it needs when it fails.
 
-How many samples: `MIN_SAMPLES` is the smallest simulated collection (fast path, the lab's
-config) from which the default training gave a usable model, measured as validation error against
-sample count (docs/first_day.md). A random walk on the arms covers its workspace
-the same way, at 10 samples a second.
+How many samples: `MIN_SAMPLES` (`rodservo.models`) is the smallest collection *as the arms make it*
+(a sample every 0.1 s of the walk at full speed, the image pipeline's centerlines from the webcam) from
+which the default training gave a usable model, measured as validation error against sample count
+(docs/first_day.md, `bench/sample_count.py`). A count measured on the simulator's fast path, a sample every
+0.3 s of the walk, covers three times as much of the workspace per sample: the DAE needs about three
+times as many samples from the arms (issue 30: 3000 were enough there, 10 000 on the arms).
 """
 from __future__ import annotations
 
@@ -18,11 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# measured: rodservo collect --config dual_ur5.yaml --driver sim --samples 20000, then
-# rodservo train --samples N (docs/first_day.md, "How many samples"): 2000 samples were refused (limit 54 px),
-# 3000 passed (20.9 px); 5000 passed at 28.6 px with one seed, 20.8 px with another: the margin
-MIN_SAMPLES = 3000
-RECOMMENDED_SAMPLES = 5000
+from rodservo.models import MIN_SAMPLES, RECOMMENDED_SAMPLES  # noqa: F401 - the measured counts, named here too
 
 
 @dataclass
@@ -51,9 +49,9 @@ def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = N
     try:
         check_model_validation_figures(meta, "model")
     except InputError:
-        more = (f"collect at least {MIN_SAMPLES} samples (the measured minimum for the DAE, {RECOMMENDED_SAMPLES} "
-                f"leave a margin; this one had {n_samples}) and train again, or train a PCA model now "
-                f"(--features pca)" if few else
+        more = (f"collect at least {MIN_SAMPLES} samples (the measured minimum for the DAE from the arms, "
+                f"{RECOMMENDED_SAMPLES} leave a margin; this one had {n_samples}) and train again, or train a PCA "
+                f"model now (--features pca)" if few else
                 "more samples, or more epochs (--epochs, --patience), or a larger --p")
         return Verdict(False, f"model NOT usable by 'rodservo run': {figures} widen the out-of-training-data limit "
                               f"to {limit:.1f} px, at most {MAX_RECONSTRUCTION_PX:g} px allowed; {more}", limit)
@@ -65,22 +63,30 @@ def model_verdict(meta: dict, n_samples: int, default_limit_px: float | None = N
                          f"(at most {MAX_RECONSTRUCTION_PX:g}){note}", limit)
 
 
-def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None, kind: str = "dae") -> str:
+def next_command(verdict: Verdict, args, n_samples: int, meta: dict | None = None, kind: str = "dae",
+                 collected_with: list[str] | None = None) -> str:
     """The command to run after `rodservo train` (args: its --data, --out, --config): the run with this
     model when it is usable, else a longer collection into the same folder (``--resume`` keeps what
-    is there) and the training again — and, for a DAE from a small collection, a PCA model now."""
+    is there) and the training again — and, for a DAE from a small collection, a PCA model now.
+    `collected_with`: the collection's device options (its manifest's), carried on to `run` and `collect`."""
     from rodservo.streams import shell_word
 
     conf = args.config or "dual_ur5.yaml"
-    sim = " --driver sim" if (meta or {}).get("driver") == "sim" else ""
+    carried = [str(w) for w in collected_with or []]
+    pairs = list(zip(carried[::2], carried[1::2], strict=False))
+    carried = [w for flag, value in pairs if not (flag == "--set" and value.startswith("features.model="))
+               for w in (flag, value)]
+    sim = " --driver sim" if (meta or {}).get("driver") == "sim" and "--driver" not in carried else ""
+    more = "".join(f" {shell_word(w)}" for w in carried)
+    on_sim = bool(sim) or ("--driver", "sim") in pairs
     out, data = shell_word(str(args.out)), shell_word(str(args.data))
     if verdict.usable:
-        return (f"rodservo run --config {shell_word(conf)}{sim} --set {shell_word(f'features.model={args.out}')}   "
-                f"(records the target, then servos" + ("; without --driver sim: the arms)" if sim else
+        return (f"rodservo run --config {shell_word(conf)} --set features.model={out}{sim}{more}   "
+                f"(records the target, then servos" + ("; without --driver sim: the arms)" if on_sim else
                                                         "; moves the arms: add --driver sim for a dry run first)"))
     want = max(RECOMMENDED_SAMPLES, 2 * n_samples)
-    line = (f"rodservo collect --config {shell_word(conf)}{sim} --samples {want} --out {data} --resume   (keeps the "
-            f"{n_samples} samples there; then this train command again)")
+    line = (f"rodservo collect --config {shell_word(conf)} --samples {want} --out {data} --resume{sim}{more}   "
+            f"(keeps the {n_samples} samples there; then this train command again)")
     if kind == "dae" and n_samples < MIN_SAMPLES:
         line += (f"; or now: rodservo train --data {data} --config {shell_word(conf)} --out {out} --features pca   "
                  f"(seconds)")
