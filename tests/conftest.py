@@ -81,3 +81,15 @@ def pytest_collection_modifyitems(config, items):
         module = item.module.__name__.rsplit(".", 1)[-1]
         if module in SLOW_MODULES or f"{module}.py::{item.originalname}" in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_signal_state():
+    """Each test starts as a new command would (rodservo.signals.early_signals clears the same state): a stop
+    signal an earlier in-process test delivered and recorded must not be pending in the next one."""
+    from rodservo import signals
+
+    signals._pending.clear()
+    signals._final.clear()
+    signals._started[0] = signals._deferred[0] = signals._raised[0] = False
+    yield
