@@ -8,9 +8,9 @@
   ("outside the feature model's training data"), and so does a shape no elastica takes (a kink);
 * the command line: the model records that it came from simulation and for which rod; bad input is
   one line, exit 2; `--init` fine-tunes a model on a collection;
-* J_0 from the simulator (`sim_prior_for`): confirmed by the first exploration motions it is used (the servo
-  starts after q motions instead of 2q); through a mirrored map it is refused and the exploration goes on;
-  the run's summary says which;
+* J_0 from the simulator (`sim_prior_for`): confirmed by the servo's first steps it is used from the first
+  cycle (no exploration motion); through a mirrored map it is refused and the servo explores; the run's
+  summary says which, and why;
 * the verdict: a from-sim model `run` would not take (1 epoch from scratch on 100 shapes) is written but
   `train` exits 1 with one line saying why (in a subprocess, as the user runs it).
 """
@@ -123,15 +123,22 @@ def _servo_with_sim_prior(cfg, fm, map_error):
     return servo
 
 
-def test_the_simulators_jacobian_is_used_where_the_exploration_confirms_it(short_rod_model):
+def test_the_simulators_jacobian_is_used_from_the_first_cycle_where_the_servos_first_steps_confirm_it(
+        short_rod_model):
     cfg, fm = short_rod_model
     assert sim_prior_for(cfg, load_feature_map(packaged_model_path("dae", 6))) is None  # not from sim
     servo = _servo_with_sim_prior(cfg, fm, "none")
-    assert servo.j0_source == "sim" and len(servo._explore.pairs) == servo.q  # q motions, not 2q
-    assert servo.summary()["j0"] == "sim" and servo.summary()["sim_prior_check"].startswith("confirmed")
+    assert servo.j0_source == "sim" and len(servo._explore.pairs) == 0  # no exploration motion at all
+    summary = servo.summary()
+    assert summary["j0"] == "sim" and summary["sim_prior_check"].startswith("confirmed by the servo's first steps")
+    assert summary["j0_why"].startswith("the simulator's, through the camera fitted to 1 frame")
+    assert summary["j0_checks"][0]["accepted"] and summary["j0_checks"][0]["error"] < 1.0
     mirrored = _servo_with_sim_prior(cfg, fm, "mirrored")
-    assert mirrored.j0_source == "explore" and len(mirrored._explore.pairs) == 2 * mirrored.q
+    assert mirrored.j0_source in ("explore_fwd", "explore") and len(mirrored._explore.pairs) >= mirrored.q
+    check = mirrored.summary()["j0_checks"][0]
+    assert check["source"] == "sim" and not check["accepted"] and check["error"] > 1.0
     assert mirrored.summary()["sim_prior_check"].startswith("refused (")
+    assert "the simulator's J0 was refused by the servo's first steps" in mirrored.summary()["j0_why"]
     assert mirrored.servo_started_at > servo.servo_started_at
 
 
@@ -144,8 +151,9 @@ def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_
         raise RodUnreachable("the gripper distance exceeds the rod's length")
 
     servo = _servo_with_sim_prior(cfg, fm, unreachable)
-    assert servo.j0_source == "explore" and len(servo._explore.pairs) == 2 * servo.q
+    assert servo.j0_source in ("explore_fwd", "explore") and len(servo._explore.pairs) >= servo.q
     assert servo.summary()["sim_prior_check"].startswith("no J_sim (RodUnreachable: the gripper distance")
+    assert "the simulator's J0 could not be made" in servo.summary()["j0_why"]
 
 
 def test_the_out_of_training_data_check_fires_for_a_rod_the_model_does_not_cover(short_rod_model):

@@ -69,6 +69,22 @@ def load_prior(cfg: Config, features):
     return load_jacobian_prior(path, features, min_support=cfg.estimator.prior_min_support)
 
 
+def prior_note(cfg: Config, features, prior) -> str:
+    """Why the run has no data prior for J_0 ('' where it has one, or ``estimator.initial: explore`` asks for
+    none), with what would give one: the run's summary says it (``j0_why``)."""
+    if prior is not None or cfg.estimator.initial != "prior":
+        return ""
+    path = feature_model_path(cfg)
+    if (getattr(features, "meta", None) or {}).get("source") == "simulation":
+        return ("the model was made in simulation (no arm data, so no data prior): a short collection and "
+                f"'rodservo train --data DIR --init {path}' give it one")
+    if path is None:
+        return ("the features are fitted at start-up (no model file, so no data): 'rodservo train --data DIR' makes a "
+                "model with a data prior")
+    return (f"the model file {path} holds no Jacobian prior: 'rodservo train --prior-only {path} --data DIR --out "
+            "FILE' adds one from the collection it was trained on")
+
+
 def load_features(cfg: Config, fit_samples: int = 2000):
     """The feature map the config asks for: ``features.model``, else the packaged model for
     kind/p, else (pca only) PCA fitted on `fit_samples` simulated shapes of this config (a few
@@ -235,5 +251,6 @@ def build_session(cfg: Config, clock: Clock | None = None, *, precomputed_target
 
     servo = ShapeServo(cfg, features.encode, estimator=estimator, sequence=sequence,
                        target_check=target_check(cfg, features, prior), prior=prior,
-                       sim_prior=sim_prior_for(cfg, features) if prior is None else None)
+                       sim_prior=sim_prior_for(cfg, features) if prior is None else None,
+                       prior_note=prior_note(cfg, features, prior))
     return Session(cfg, clock, rig.robot, rig.camera, features, servo, extractor, rig.pose_tap)

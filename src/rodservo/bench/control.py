@@ -36,9 +36,9 @@ def add_arguments(p):
                    help="success counts the time from the start of servoing (the paper's, default) or from the start "
                         "of work on the target (exploration included)")
     p.add_argument("--sim-prior-map", choices=["none", "turned90", "mirrored"], default="none",
-                   help="a model made in simulation: J_0 from the simulator through the map fitted to the first frame "
-                        "(none), or through one turned 90° / mirrored against it (a wrong map: the check must refuse it "
-                        "and explore)")
+                   help="a model made in simulation: J_0 from the simulator through the camera fitted to the first "
+                        "frame (none), or through one turned 90° / mirrored against it (a wrong map: the servo's check "
+                        "must refuse it and explore)")
     p.add_argument("--json", metavar="PATH", help="also write the per-run results as JSON")
 
 
@@ -72,7 +72,10 @@ def run_one(cfg, features, target, estimator: str, max_seconds: float, true_targ
     obs = loop.observer
     return {"outcome": res.outcome, "reason": res.reason, "reach_s": reach, "work_s": work,
             "j0": servo.j0_source, "J0": servo.J0, "sim_prior_check": servo.summary()["sim_prior_check"],
-            "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None, "final_t3_px": res.summary["final_t3_px"],
+            "j0_checks": [c.as_dict() for c in servo.j0_checks], "j0_why": servo.summary()["j0_why"],
+            "explore_motions": servo.summary()["explore_motions"],
+            "explore_s": servo.servo_started_at - loop.t_start if servo.servo_started_at is not None else None,
+            "final_t3_px": res.summary["final_t3_px"],
             "final_true_t3_px": true_t3, "cycle_compute": loop.cycle_times, "overruns": loop.overruns,
             "frames": obs.frames, "frames_invalid": obs.frames_invalid, "frames_audited": obs.frames_audited,
             "frames_valid_wrong": obs.frames_valid_wrong, "valid_error_max_px": obs.valid_error_max_px,
@@ -116,7 +119,7 @@ def run(args) -> int:
     t_wall = time.perf_counter()
     for kind in kinds:
         rows = []
-        for i, (target, bound) in enumerate(zip(targets, bounds)):
+        for target, bound in zip(targets, bounds, strict=True):
             r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior, sim_prior=sim_prior)
             check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
             r["bound_s"] = bound
@@ -176,11 +179,25 @@ def run(args) -> int:
             console.print(f"  {kind} misses: " + "; ".join(
                 f"#{i} {o} ratio {'-' if q is None else f'{q:.2f}'} T3 {'-' if t is None else f'{t:.1f}'}"
                 for i, o, q, t in bad))
-    checks = [r["sim_prior_check"] for rows in results.values() for r in rows if r["sim_prior_check"]]
-    if checks:
-        ok = sum(c.startswith("confirmed") for c in checks)
-        console.print(f"J_sim (the simulator's J_0): confirmed by the exploration in {ok} of {len(checks)} runs; e.g. "
-                      f"{checks[0]}")
+    for kind, rows in results.items():
+        trials = [c for r in rows for c in r["j0_checks"]]
+        if not trials:
+            continue
+        by = {}
+        for r in rows:
+            by[r["j0"] or "-"] = by.get(r["j0"] or "-", 0) + 1
+        first = [r["j0_checks"][0] for r in rows if r["j0_checks"]]
+        ok = [c for c in first if c["accepted"]]
+        err = np.array([c["error"] for c in first])
+        motions = [r["explore_motions"] for r in rows]
+        console.print(f"  {kind} J0: " + ", ".join(f"{k} {v}" for k, v in sorted(by.items())) +
+                      f"; the first J0 tried ({first[0]['source']}) confirmed by the servo's first steps in "
+                      f"{len(ok)} of {len(first)} runs (prediction error median {np.median(err):.2f}, min "
+                      f"{np.min(err):.2f}, max {np.max(err):.2f}); exploration motions median {np.median(motions):g} "
+                      f"(max {max(motions)})")
+        refused = [r["j0_checks"][0] for r in rows if r["j0_checks"] and not r["j0_checks"][0]["accepted"]]
+        if refused:
+            console.print(f"    e.g. refused: {refused[0]['reason']}")
     if args.json:
         out = {k: [{kk: vv for kk, vv in r.items() if kk not in ("cycle_compute", "centerline_s")} for r in rows]
                for k, rows in results.items()}

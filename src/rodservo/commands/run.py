@@ -123,6 +123,8 @@ def print_summary(summary: dict, stream=None) -> None:
         f"cond {_num(summary['jacobian_condition'])}",
         f"robots stopped {stop_text(summary)}",
     ]
+    if summary.get("j0_why"):  # what J_0 was, and why no prior gave it (what to collect where the data is why)
+        lines.insert(5, f"J0             {summary.get('j0') or 'none'}: {summary['j0_why']}")
     print("\n".join(lines), file=stream, flush=True)
 
 

@@ -13,9 +13,10 @@ SOURCE = "simulation"  # a model's meta ``source`` when made by `rodservo train 
 
 def sim_prior_for(cfg, features, map_error: str = "none"):
     """For a model made in simulation (``source: simulation``) and ``estimator.initial: prior``: the
-    servo's `sim_prior`, a callable (r, c̄) → J_sim (`rodservo.sim.shapes_from_sim.sim_jacobian` for the
-    rod length the model was made for, through the map fitted to that centerline), which the servo
-    uses only where its first exploration motions confirm it. None for any other model."""
+    servo's `sim_prior`, a callable (r, c̄, frames=()) → (J_sim, the fitted camera in one line)
+    (`rodservo.sim.shapes_from_sim.sim_jacobian` for the rod length the model was made for, through the
+    camera fitted to that centerline and to the (pose, centerline) `frames`), which the servo uses only
+    where its first steps confirm it (`rodservo.controller.control.sim_prior`). None for any other model."""
     from rodservo.sim.shapes_from_sim import MAP_ERRORS, sim_jacobian
 
     if map_error not in MAP_ERRORS:
@@ -26,8 +27,9 @@ def sim_prior_for(cfg, features, map_error: str = "none"):
     length = (meta.get("from_sim") or {}).get("rod_length_m", cfg.rod.length)
     sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
 
-    def prior(r, c):
-        J, _ = sim_jacobian(cfg, r, c, features.encode_batch, sat, rod_length_m=length, map_error=map_error)
-        return J
+    def prior(r, c, frames=()):
+        J, info = sim_jacobian(cfg, r, c, features.encode_batch, sat, rod_length_m=length, map_error=map_error,
+                               frames=frames)
+        return J, info["view_line"]
 
     return prior

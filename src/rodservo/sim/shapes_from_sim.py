@@ -252,21 +252,25 @@ def _wrong_map(c: np.ndarray, width: int, height: int, map_error: str) -> np.nda
 
 
 def sim_jacobian(cfg: Config, r: np.ndarray, observed_c: np.ndarray, encode_batch, saturation: np.ndarray, *,
-                 rod_length_m: float | None = None, h: float = 0.01, map_error: str = "none"
-                 ) -> tuple[np.ndarray, dict]:
+                 rod_length_m: float | None = None, h: float = 0.01, map_error: str = "none",
+                 terms: tuple[str, ...] = ("tilt", "k1"), frames=()) -> tuple[np.ndarray, dict]:
     """The simulator's Jacobian in the features, J_sim = ∂f(c̄(r̃))/∂r̃ (p × q, features per
     saturation-scaled pose unit as the servo's J of eq. 8), at the pose `r` where the camera shows
     `observed_c` (N, 2) [px], and the pose → pixel map it assumed.
 
-    The map is calibration, so it is only estimated: the similarity (scale, rotation, offset) that puts
-    the simulated rod at `r` (``rod.length`` or `rod_length_m`, the length the model was made for) best
-    onto `observed_c` (`fit_placement`: from the first frame and the known start poses). Tilt and
-    distortion are not in it. J_sim is central differences (step `h` scaled units, as
-    `rodservo.experiments.jacobian.true_jacobian`) of the simulated shapes at r̃ ± h e_j through that map
-    and the feature model's `encode_batch`. `map_error` 'turned90' / 'mirrored' gives the J of a map that
-    is wrong (the camera turned or mirrored against the fitted one): what the check of
-    `rodservo.controller.control.sim_prior` must refuse. The simulator's rod starts from its start
+    The map is calibration, so it is only estimated (`rodservo.sim.view_fit.fit_view`): the camera (scale,
+    rotation, offset, and the `terms` beyond that similarity: tilt, radial distortion k1, k2) that puts the
+    simulated rod at `r` (``rod.length`` or `rod_length_m`, the length the model was made for) best onto
+    `observed_c`, and onto the centerlines of `frames` ([(pose, centerline)], in the order the arms passed
+    them: more of the rod's shapes, where the first frame cannot pin the map down). ``terms=()`` is the
+    similarity alone (`fit_placement`: tilt and distortion not in it). J_sim is central differences (step `h`
+    scaled units, as `rodservo.experiments.jacobian.true_jacobian`) of the simulated shapes at r̃ ± h e_j
+    through that map and the feature model's `encode_batch`. `map_error` 'turned90' / 'mirrored' gives the J
+    of a map that is wrong (the camera turned or mirrored against the fitted one): what the servo's check
+    (`rodservo.controller.control.sim_prior`) must refuse. The simulator's rod starts from its start
     buckle: `r` should be the start pose's branch (the first frame's)."""
+    from rodservo.sim.view_fit import fit_view
+
     if map_error not in MAP_ERRORS:
         raise InputError(f"sim prior map: {map_error!r} is not allowed; expected one of {', '.join(MAP_ERRORS)}")
     if rod_length_m is not None and rod_length_m != cfg.rod.length:
@@ -281,8 +285,11 @@ def sim_jacobian(cfg: Config, r: np.ndarray, observed_c: np.ndarray, encode_batc
     world = SimWorld(cfg)
     world.reset()
     base = world.rod_points(r)
-    center, yaw, scale = fit_placement(base, c_obs, w, hgt)
-    view = NominalView(scale, center, yaw, w, hgt)
+    seen = [(base, c_obs)]
+    for r_k, c_k in frames:  # the rod where the arms took it, from the start branch on
+        seen.append((world.rod_points(np.asarray(r_k, dtype=float)), np.asarray(c_k, dtype=float)))
+    fit = fit_view(seen, w, hgt, terms=tuple(terms))
+    view = fit.view
     shapes = []
     for j in range(r.size):
         for sign in (1.0, -1.0):
@@ -290,11 +297,12 @@ def sim_jacobian(cfg: Config, r: np.ndarray, observed_c: np.ndarray, encode_batc
             d = np.zeros_like(r)
             d[j] = sign * h * sat[j]
             shapes.append(world.rod_points(r + d))
-    c = view_centerlines(np.asarray([base] + shapes), view, n, None, None)
+    c = np.asarray([view.centerline(p, n) for p in [base] + shapes])
     fit_px = float(np.sqrt(np.mean(np.sum((c[0] - c_obs) ** 2, axis=1))))
     if map_error != "none":
         c = _wrong_map(c, w, hgt, map_error)
     s = np.asarray(encode_batch(c[1:]), dtype=float)
     J = ((s[0::2] - s[1::2]) / (2.0 * h)).T
-    return J, {"px_per_m": float(scale), "center": [float(center[0]), float(center[1])], "yaw": float(yaw),
-               "fit_px": fit_px, "map_error": map_error}
+    return J, {"px_per_m": float(view.px_per_m), "center": [float(view.center[0]), float(view.center[1])],
+               "yaw": float(view.yaw), "fit_px": fit_px, "map_error": map_error, "view": view.as_dict(),
+               "view_line": fit.line(), "frames": fit.frames}

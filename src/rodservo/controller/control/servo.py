@@ -107,9 +107,10 @@ class Explore:
     (Δr̃, Δs) is measured. `step` returns (v, note, J_0 or None).
 
     ``plus_first``: the q motions +e_i first, then the q motions −e_i (instead of ± per axis in
-    turn): the first q pairs then measure every column of J once, what the check of a simulator's
-    J₀ needs (`rodservo.controller.control.sim_prior`); where it is refused the −e_i motions follow
-    and bring the arms back, and J₀ is the same least-squares fit over all 2q."""
+    turn): the first q pairs then measure every column of J once, enough for a J₀ that the servo's
+    first steps confirm or refuse (`rodservo.controller.control.sim_prior`); where it is refused the
+    −e_i motions follow and bring the arms back, and J₀ is the least-squares fit over every pair.
+    ``seen`` keeps (pose at the frame's capture time, centerline) at the end of each motion."""
 
     def __init__(self, sat: np.ndarray, dt: float, step_s: float, settle_cycles: int, plus_first: bool = False):
         self.sat, self.dt, self.settle_cycles = sat, dt, settle_cycles
@@ -122,7 +123,12 @@ class Explore:
         if plus_first:
             self.plan = self.plan[0::2] + self.plan[1::2]
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        self.seen: list[tuple[np.ndarray, np.ndarray]] = []
         self._sub: dict | None = None
+
+    @property
+    def between_motions(self) -> bool:
+        return self._sub is None
 
     def step(self, obs: Observation) -> tuple[np.ndarray, str, np.ndarray | None]:
         zero = np.zeros(self.q)
@@ -144,6 +150,8 @@ class Explore:
             sub["settle"] -= 1
             return zero, "settle", None
         self.pairs.append((obs.r_seen / self.sat - sub["r0"], obs.s - sub["s0"]))
+        if obs.c is not None:
+            self.seen.append((np.asarray(obs.r_seen, dtype=float).copy(), np.asarray(obs.c, dtype=float).copy()))
         self._sub = None
         return zero, "measured", None
 
@@ -212,20 +220,34 @@ class ShapeServo(Policy):
     the index of the shape being servoed. `target_check(target)` (optional) says why a target
     cannot be trusted ('' when it can): the servo then holds instead of servoing blind.
 
-    J_0: with a `prior` (the feature model's `JacobianPrior`) and ``estimator.initial: prior``, the
-    first valid observation asks it for the Jacobian at the current pose and shape; where the data
-    covers it, servoing starts at once, else (and with ``initial: explore``) the servo explores.
-    With a `sim_prior` (callable (r, c̄) → J_sim, the simulator's Jacobian through an estimated
-    pose → pixel map: `rodservo.learning.sim_prior.sim_prior_for`) and no data prior, J_sim is taken
-    at the first valid observation, the exploration makes its +e_i motions first, and after those q
-    J_sim is used where they confirm it (`sim_prior.check_sim_jacobian`), else the exploration goes on
-    (``j0``: 'sim' or 'explore'; ``sim_prior_check``: the verdict's line)."""
+    J_0 (``estimator.initial: prior``), in this order:
+
+    1. the feature model's data prior (`prior`, a `JacobianPrior`), asked at the first valid
+       observation for the Jacobian at the current pose and shape; where the data covers it,
+       servoing starts at once with it (``j0`` 'prior');
+    2. else, with a `sim_prior` (a model made in simulation: callable (r, c̄, frames=()) → J_sim, the
+       simulator's Jacobian through a camera fitted to the frames, `rodservo.learning.sim_prior.sim_prior_for`):
+       J_sim at the first valid observation, and servoing starts at once with it, on trial: the MPC's
+       first steps are checked (`rodservo.controller.control.sim_prior.StepsCheck`: the features' measured
+       change against J_sim's prediction) and J_sim kept where they confirm it (``j0`` 'sim'); where they
+       refuse it the servo stops and explores;
+    3. the exploration makes its q motions +e_i first; after them a J_0 is tried on the servo's first steps
+       again: the simulator's, through the camera refitted on those motions' frames too, where it predicts
+       the motions (``j0`` 'sim_motions'), else the least-squares fit of the q motions (``j0`` 'explore_fwd');
+    4. where that is refused as well, the q motions −e_i follow and J_0 is the least-squares fit over every
+       motion made (the paper's procedure, ``j0`` 'explore'), used without a trial.
+
+    ``estimator.initial: explore`` is the paper's procedure alone (2q motions, ± per axis). The trials keep
+    the arms within ± ``exploration.step_s`` of where they began on every axis (what an exploration motion
+    makes), and every command passes the central limits. ``j0_why`` says in one line what J_0 was and why
+    (why no prior was used, and where the reason is the data, what to collect); ``j0_checks`` has each
+    trial's verdict. `prior_note` (from the session) says why there is no data prior, where there is none."""
 
     name = "servo"
 
     def __init__(self, cfg: Config, features_encode, target: Target | None = None,
                  target_pose: np.ndarray | None = None, estimator: str | None = None, *, sequence=None,
-                 target_check=None, prior=None, sim_prior=None):
+                 target_check=None, prior=None, sim_prior=None, prior_note: str = ""):
         self.cfg = cfg
         self.encode = features_encode
         self.dt = 1.0 / cfg.loop.rate_hz
@@ -234,14 +256,19 @@ class ShapeServo(Policy):
         self.home = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
         self.kind = estimator or cfg.estimator.kind
         self.target_check = target_check
-        self.prior = prior if cfg.estimator.initial == "prior" else None
-        self.j0_source: str | None = None  # 'prior' or 'explore', once J_0 is there
+        self.initial = cfg.estimator.initial
+        self.prior = prior if self.initial == "prior" else None
+        self.j0_source: str | None = None  # 'prior', 'sim', 'sim_motions', 'explore_fwd', 'explore': once J_0 is there
         self.J0: np.ndarray | None = None
+        self.j0_why = ""  # what J_0 is and why, one line
         self.prior_support = ""  # the prior's verdict at the start pose (one line)
-        self.sim_prior = sim_prior if cfg.estimator.initial == "prior" else None
+        self._support = None  # ... and the PriorSupport itself
+        self.prior_note = prior_note  # why there is no data prior ('' = there is one, or none was asked for)
+        self.sim_prior = sim_prior if self.initial == "prior" and prior is None else None
         self.J_sim: np.ndarray | None = None
-        self.sim_check = None  # SimPriorCheck, once made
+        self.sim_view = ""  # the camera fitted for J_sim (one line)
         self.sim_prior_note = ""  # why there is no J_sim, when it failed
+        self.j0_checks: list = []  # the trials' verdicts (StepsVerdict)
         self.mpc = MPCController(cfg.mpc.horizon, cfg.mpc.alpha, cfg.mpc.rho, cfg.mpc.q, self.q,
                                  cfg.mpc.coefficients)
         self.estimator: JacobianEstimator | None = None
@@ -266,6 +293,12 @@ class ShapeServo(Policy):
         self._servo: ServoPhase | None = None
         self._explore: Explore | None = None
         self._record: RecordTarget | None = None
+        self._trial = None  # StepsCheck while the servo's first steps try a J_0
+        self._trial_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (ũ, y) the refused trials measured
+        self._trial_frames: list[tuple[np.ndarray, np.ndarray]] = []  # (r, c̄) at their ends
+        self._tried_after_motions = False
+        self._settle = 0
+        self._first_frame: tuple[np.ndarray, np.ndarray] | None = None
         self._check_done = -1
         self._next_record()
 
@@ -282,8 +315,7 @@ class ShapeServo(Policy):
 
     def _start_explore(self) -> None:
         ex = self.cfg.estimator.exploration
-        self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles,
-                                plus_first=self.sim_prior is not None and self.prior is None)
+        self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles, plus_first=self.initial == "prior")
         self._phase = "explore"
 
     # -- what the loop and the status read ---------------------------------------------
@@ -326,9 +358,14 @@ class ShapeServo(Policy):
         servo_time = None
         if self.servo_started_at is not None and self.converged_at is not None:
             servo_time = self.converged_at - self.servo_started_at
+        first_check = self.j0_checks[0].line() if self.j0_checks else None
         out = {"estimator": self.kind, "servo_time_s": servo_time, "j0": self.j0_source,
+               "j0_why": self.j0_why or self._why_not_yet() or None,
+               "j0_checks": [c.as_dict() | {"line": c.line()} for c in self.j0_checks],
                "prior_support": self.prior_support or None,
-               "sim_prior_check": self.sim_check.line() if self.sim_check is not None else self.sim_prior_note or None,
+               "sim_prior_check": self.sim_prior_note or first_check,
+               "sim_view": self.sim_view or None,
+               "explore_motions": len(self._explore.pairs) if self._explore is not None else 0,
                "jacobian_updates": est.updates if est else 0, "jacobian_fallbacks": est.fallbacks if est else 0,
                "jacobian_skipped": dict(est.skipped) if est else {},
                "jacobian_condition": est.condition if est else None}
@@ -360,19 +397,37 @@ class ShapeServo(Policy):
         if why:
             return zero, StepInfo(self._phase, note="target check", hold=why)
         if self._phase == "explore":
+            if self._settle > 0:  # after a refused trial: the arms come to rest before the next motion
+                self._settle -= 1
+                return zero, StepInfo("explore", note="settle")
             J0, source = self._prior_j0(obs), "prior"
             if J0 is None:
-                J0, source = self._sim_j0(obs), "sim"
+                J0, source = self._candidate_j0(obs)
             if J0 is None:
                 v, note, J0 = self._explore.step(obs)
                 if J0 is None:
                     return v, StepInfo("explore", note=note)
                 source = "explore"
+                J0 = self._explored_j0()
             self.estimator = JacobianEstimator.from_config(self.kind, J0, self.cfg.estimator)
             self.j0_source, self.J0 = source, np.array(J0, dtype=float)
             self._start_servo(obs)
+            if source in ("sim", "sim_motions", "explore_fwd"):
+                from rodservo.controller.control.sim_prior import StepsCheck
+
+                self._trial = StepsCheck(self.J0, obs.r_seen / self.sat, obs.s, self.target.s,
+                                         self.cfg.estimator.exploration.step_s, source, dt=self.dt)
+            else:
+                self.j0_why = self._why(source)
         if self._phase == "servo":
+            if self._trial is not None and not self._trial_step(obs):
+                return zero, StepInfo("explore", note=f"J0 ({self.j0_source}) refused by the servo's first steps")
             v, info, converged = self._servo.step(obs)
+            if self._trial is not None:
+                if converged:  # reached before the steps could tell: the J_0 that got it there stays
+                    self._trial_verdict(self._trial.verdict(), converged=True)
+                else:
+                    v = self._trial.limit_command(v / self.sat * self.dt, obs.r / self.sat) * self.sat / self.dt
             if len(self.targets) > 1:
                 info.note = f"shape {self.segment + 1}/{len(self.targets)}"
             if converged:
@@ -382,40 +437,132 @@ class ShapeServo(Policy):
             return v, info
         return zero, StepInfo(self._phase)
 
+    # -- J_0 ----------------------------------------------------------------------------
     def _prior_j0(self, obs: Observation) -> np.ndarray | None:
         """J_0 from the data at this pose and shape, once, before any exploration motion; None
         where the data does not cover it (the servo then explores)."""
-        if self.prior is None or self.prior_support or self._explore.pairs or self._explore._sub is not None:
+        if self.prior is None or self.prior_support or self._explore.pairs or not self._explore.between_motions:
             return None
         J0, support = self.prior.jacobian(obs.r_seen, obs.s, obs.c, saturation=self.sat)
         self.prior_support = support.line()
+        self._support = support
         if J0 is None or support.score < self.cfg.estimator.prior_min_support:
             return None
         return J0
 
-    def _sim_j0(self, obs: Observation) -> np.ndarray | None:
-        """J_sim once the first q exploration motions confirm it; None until then, and for good when they
-        refuse it (the exploration then goes on). J_sim itself is taken at the first observation."""
-        if self.sim_prior is None or self.prior is not None or self.sim_check is not None or self.sim_prior_note:
-            return None
+    def _candidate_j0(self, obs: Observation) -> tuple[np.ndarray | None, str]:
+        """A J_0 to try on the servo's first steps, where there is one to try now (class docstring, 2-3)."""
         ex = self._explore
-        if self.J_sim is None:
-            if ex.pairs or ex._sub is not None:
-                return None
-            try:
-                self.J_sim = np.asarray(self.sim_prior(obs.r_seen, obs.c), dtype=float)
-            except (RodservoError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
-                # the simulator cannot hold the rod there, or the map does not fit: explore, and say why
-                self.sim_prior_note = f"no J_sim ({type(e).__name__}: {e}): explored"
-            return None
-        if len(ex.pairs) < self.q or ex._sub is not None:
-            return None
-        from rodservo.controller.control.sim_prior import check_sim_jacobian
+        if self.initial != "prior" or not ex.between_motions:
+            return None, ""
+        if self.sim_prior is not None and self.J_sim is None and not self.sim_prior_note and not ex.pairs:
+            self._first_frame = (np.asarray(obs.r_seen, dtype=float).copy(), np.asarray(obs.c, dtype=float).copy())
+            J, note = self._ask_sim(obs.r_seen, obs.c)
+            if J is None:
+                self.sim_prior_note = note
+                return None, ""
+            self.J_sim = J
+            return J, "sim"
+        if self._tried_after_motions or len(ex.pairs) != self.q:
+            return None, ""
+        self._tried_after_motions = True  # after the q motions +e_i: one more J_0 on trial
+        U, Y = self._pairs()
+        if self.J_sim is not None and self._first_frame is not None:
+            J, _ = self._ask_sim(*self._first_frame, frames=self._trial_frames + ex.seen)
+            if J is not None:
+                from rodservo.controller.control.sim_prior import prediction_error
 
-        U = np.array([p[0] for p in ex.pairs[:self.q]])
-        Y = np.array([p[1] for p in ex.pairs[:self.q]])
-        self.sim_check = check_sim_jacobian(self.J_sim, U, Y)
-        return self.J_sim if self.sim_check.accepted else None
+                if np.all(prediction_error(U @ J.T, Y) < 1.0):  # it predicts every motion made: try it on the servo
+                    return J, "sim_motions"
+        return initial_jacobian(U, Y), "explore_fwd"
+
+    def _ask_sim(self, r, c, frames=()) -> tuple[np.ndarray | None, str]:
+        """(J_sim, '') or (None, why not) from the simulator prior (first frame, and `frames` to refit on)."""
+        try:
+            out = self.sim_prior(r, c, frames=frames) if frames else self.sim_prior(r, c)
+        except (RodservoError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+            # the simulator cannot hold the rod there, or the map does not fit: explore, and say why
+            return None, f"no J_sim ({type(e).__name__}: {e}): explored"
+        J, view = out if isinstance(out, tuple) else (out, "")
+        J = np.asarray(J, dtype=float)
+        if J.ndim != 2 or J.shape[1] != self.q or not np.all(np.isfinite(J)):
+            return None, f"no J_sim (a {J.shape} Jacobian, not finite or not p × {self.q}): explored"
+        if view:
+            self.sim_view = view
+        return J, ""
+
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        pairs = self._explore.pairs + self._trial_pairs
+        return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+    def _explored_j0(self) -> np.ndarray:
+        """The least-squares J_0 over every motion made: the exploration's and the refused trials' (data too)."""
+        U, Y = self._pairs()
+        return initial_jacobian(U, Y)
+
+    def _trial_step(self, obs: Observation) -> bool:
+        """Feed the trial; False where it refused J_0 (the servo stops and explores)."""
+        verdict = self._trial.observe(obs.r_seen / self.sat, obs.s)
+        if verdict is None:
+            return True
+        if not verdict.accepted:  # its last frame: a view of the rod elsewhere, for the camera's refit
+            self._trial_frames.append((np.asarray(obs.r_seen, dtype=float).copy(),
+                                       np.asarray(obs.c, dtype=float).copy()))
+        self._trial_verdict(verdict)
+        return verdict.accepted
+
+    def _trial_verdict(self, verdict, converged: bool = False) -> None:
+        trial, self._trial = self._trial, None
+        self.j0_checks.append(verdict)
+        if verdict.accepted or converged:
+            self.j0_why = self._why(self.j0_source, verdict if verdict.accepted else None)
+            return
+        # refused: its motion is data too (the exploration's least squares takes it)
+        r_end, s_end = trial.track[-1]
+        self._trial_pairs.append((r_end - trial.r0, s_end - trial.s0))
+        self._servo, self.estimator, self.j0_source, self.J0 = None, None, None, None
+        self.servo_started_at = None
+        self._phase = "explore"
+        self._settle = self.cfg.estimator.exploration.settle_cycles + 1
+
+    # -- why J_0 is what it is (issue: say why a prior was not used, and what to collect) --------------
+    def _why(self, source: str, verdict=None) -> str:
+        checks = "; ".join(f"{c.source} refused (prediction error {c.error:.2f})" for c in self.j0_checks
+                           if not c.accepted)
+        conf = f", confirmed by the servo's first steps (prediction error {verdict.error:.2f} < 1)" if verdict else ""
+        if source == "prior":
+            return f"the model's data prior ({self.prior_support})"
+        if source == "sim":
+            return f"the simulator's, through the {self.sim_view or 'camera fitted to the first frame'}{conf}"
+        if source == "sim_motions":
+            return (f"the simulator's, through the camera refitted on the first frame and {self.q} exploration "
+                    f"motions{conf}; before: {checks}")
+        motions = len(self._explore.pairs) + len(self._trial_pairs)
+        what = (f"fitted on {len(self._explore.pairs)} exploration motions{conf}" if source == "explore_fwd" else
+                f"the exploration's least-squares fit over {motions} motions (the paper's procedure)")
+        return f"{what}; no prior used: {self._why_no_prior()}" + (f"; {checks}" if checks else "")
+
+    def _why_not_yet(self) -> str:
+        return f"no J0 yet; {self._why_no_prior()}" if self.j0_source is None and self._phase != "record_target" else ""
+
+    def _why_no_prior(self) -> str:
+        """Why no prior gave J_0, and (where the data is the reason) what to collect."""
+        if self.initial == "explore":
+            return "estimator.initial is 'explore' (the paper's procedure; 'prior' uses the model's data prior)"
+        if self.prior is not None:
+            sup = getattr(self, "_support", None)
+            line = self.prior_support or "not asked"
+            return f"the data prior does not cover the start pose ({line}); {prior_advice(sup)}"
+        if self.sim_prior_note:
+            return f"the simulator's J0 could not be made ({self.sim_prior_note})"
+        if self.sim_prior is not None:
+            refused = [c for c in self.j0_checks if not c.accepted and c.source.startswith("sim")]
+            if refused:
+                return (f"the simulator's J0 was refused by the servo's first steps ({refused[-1].reason}): the rig "
+                        f"differs from the simulation more than the fitted camera covers (check rod.length and the "
+                        f"start poses); {COLLECT_FOR_PRIOR}")
+            return "the simulator's J0 was not tried"
+        return self.prior_note or "the model has no data prior"
 
     def _untrusted_target(self) -> str:
         """Each shape's check, once, before it is servoed to ('' = fine)."""
@@ -441,3 +588,27 @@ class ShapeServo(Policy):
             self._start_servo(obs)
         else:
             self._phase = "converged"
+
+
+COLLECT_FOR_PRIOR = ("a short collection gives the model a data prior: 'rodservo collect --samples 3000 --out DATA' "
+                     "(5 minutes of arm motion from the start pose), then 'rodservo train --data DATA --init MODEL'")
+
+
+def prior_advice(support) -> str:
+    """What to collect so the data prior covers the start pose, from its `PriorSupport` verdict there."""
+    reason = getattr(support, "reason", "") or ""
+    if reason.startswith("outside the data"):
+        return ("the data has no samples around the start pose and shape: collect there ('rodservo collect --samples "
+                "3000 --out DATA' walks from the start pose; 'rodservo train --data DIR' on the old and the new "
+                "folders together, or --resume into the model's data folder)")
+    if reason.startswith("fit residual"):
+        return ("the data around the start pose holds more than one smooth shape (a snap-through between branches "
+                "near it): collect more there ('rodservo collect --samples 3000 --out DATA' from the start pose), "
+                "with the rod buckled as it lies now")
+    if "another branch" in reason:
+        return ("the rod lies on another branch than the data's at this pose (buckled the other way): buckle it as "
+                "it lay when the data was collected, or collect with it this way ('rodservo collect --samples 3000 "
+                "--out DATA' from the start pose)")
+    if reason:
+        return f"collect around the start pose ('rodservo collect --samples 3000 --out DATA'): {reason}"
+    return "collect around the start pose ('rodservo collect --samples 3000 --out DATA')"

@@ -1,79 +1,173 @@
-"""The simulator's Jacobian prior, confirmed by exploration motions (pure numpy, no I/O).
+"""A J₀ confirmed or refused by the servo's own first steps (pure numpy, no I/O).
 
-A model made in simulation (`rodservo train --from-sim`) has no arm data, so no Jacobian prior from
-data. The simulator gives one, J_sim = ∂f(c̄(r̃))/∂r̃ through the feature model
-(`rodservo.sim.shapes_from_sim.sim_jacobian`), but only through a pose → pixel map that is
-calibration, and so only estimated (from the first frame). This module decides whether the
-arms agree with it: each exploration motion u_k (saturation-scaled, mostly along one axis: one
-column of J) and the feature change y_k it made are compared with J_sim's prediction ŷ_k = J_sim u_k
-(paper eq. 8):
+A J₀ that did not come from the arms' own data (the simulator's J_sim through an estimated camera map:
+`rodservo.learning.sim_prior`; or one fitted on fewer exploration motions than the paper's 2q) is tried
+where it matters, on the servo: the MPC (eq. 15-19) commands its first steps with it, as it would for
+good, and `StepsCheck` compares what J₀ predicted those steps would do to the features with what they
+did (paper eq. 8): over the steps' accumulated motion ũ (saturation-scaled, measured at the frames'
+capture times) the predicted change ŷ = J₀ ũ against the measured y = s − s₀.
 
-* cos_k = ŷ_k·y_k / (‖ŷ_k‖ ‖y_k‖), the column's direction in feature space;
-* ρ_k = ‖y_k‖ / ‖ŷ_k‖, its gain;
-* e_k = ‖y_k − ŷ_k‖ / ‖y_k‖, the relative prediction error (reported).
+The verdict is about the servo, not a band on a number: J₀ is confirmed where its prediction error is
+smaller than both the predicted and the measured change,
 
-J_sim is used where every motion has cos_k ≥ `min_cos` and ρ_k within [1/`max_ratio`, `max_ratio`].
-The thresholds (0.85 and 1.5), measured on the rig of ``bench/rig_differs.yaml`` (webcam frames, a
-camera the map was not told; README, *No collection*): through the fitted map the worst of the six
-motions has cos 0.96 with 0.3 s motions and 0.90 with 0.2 s ones (the default: the feature noise
-grows as the motion shrinks, 1 − cos about ∝ 1/amplitude²), gains 0.76-1.27; through a map turned
-90° the worst motion has cos −0.42 and gains 0.21-0.35 (20 runs, 0.2 s motions), mirrored −0.61 and
-0.18-0.34 (2 runs). 0.85 and 1.5 sit between,
-with a margin on both sides (a thin one on the right map's side: the first-day dry run of a 0.45 m rod
-had cos min 0.86; a refusal there costs the six −e_i motions, not safety); the confirmed motions'
-prediction errors e_k were 0.25-0.35 (median) and ≤ 0.74 — a first estimate the Broyden updates
-(eq. 9-13) correct within the first updates, as they do the explored J₀'s own 0.12-0.24 error.
-Otherwise the exploration goes on and J₀ is its least-squares fit, the paper's procedure.
+    ‖y − ŷ‖ < min(‖ŷ‖, ‖y‖)        (ε = ‖y − ŷ‖ / min(‖ŷ‖, ‖y‖) < 1),
+
+the two things a servo needs of its model:
+
+* ‖y − ŷ‖ < ‖y‖: J₀ predicts the arms' effect better than predicting no change at all would (ŷ = 0
+  errs by ‖y‖); equivalently y·ŷ > ‖ŷ‖²/2, the steps made more than half the progress J₀ planned along
+  its plan. A wrong J₀ (a camera map turned or mirrored) plans large changes the arms do not make:
+  measured gains ‖y‖/‖ŷ‖ of 0.3-0.75 at cos ≤ 0.5, ε 1.7-2.6;
+* ‖y − ŷ‖ < ‖ŷ‖: every MPC step lowers the feature error. The step aims at the error (ŷ = κ e, κ > 0
+  small: the MPC's model), so the measured error after it, ‖e − y‖ ≤ ‖e − ŷ‖ + ‖y − ŷ‖ = (1 − κ (1 − ‖y −
+  ŷ‖/‖ŷ‖)) ‖e‖, falls while the prediction error is below the prediction; equivalently y·ŷ > ‖y‖²/2, the
+  steps did less than twice what was planned (no overshoot).
+
+Together: along its plan J₀ is within a factor 2 of the arms' gain (at the right direction), or within
+60° of their direction (at the right gain), the margins of a gradient step; the Broyden updates (eq.
+9-13) then correct it along the motion. Measured through rendered webcam frames (README, *J₀ from the
+simulator*): the simulator's J₀ through the fitted camera 0.28-0.44, through a map turned 90° or
+mirrored 1.1-2.6. Where ε ≥ 1 J₀ is refused, the servo stops and explores. The measurement's own
+noise (the features' frame-to-frame noise n, from the steps' frames) is counted against J₀: it is
+confirmed only where ‖y − ŷ‖ + n < min(‖ŷ‖, ‖y‖), and only where the steps moved the features clearly
+more than that noise (‖ŷ‖ > `MIN_SNR` n); else refused.
+
+The steps are bounded as one exploration motion is: the check decides once the motion on some axis
+reaches `step_s` saturation-seconds (`estimator.exploration.step_s`, what one exploration motion
+makes), and while it is undecided the servo keeps every axis within ± `step_s` of where the steps began
+(`box`): a wrong J₀ moves the arms no farther than the exploration it replaces would, and every command
+still passes the central limits. Where the steps end before that (the target is that close; `max_s` of
+steps), the verdict is taken on what was measured, refused if the features moved too little to tell.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-DEFAULT_MIN_COS = 0.85
-DEFAULT_MAX_RATIO = 1.5
+MIN_SNR = 5.0  # the predicted change must exceed 5× the measurement noise for a confirmation
+
+
+def prediction_error(predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """ε = ‖y − ŷ‖ / min(‖ŷ‖, ‖y‖) per row of (K, p) predicted and measured changes (module docstring)."""
+    P = np.atleast_2d(np.asarray(predicted, dtype=float))
+    Y = np.atleast_2d(np.asarray(measured, dtype=float))
+    small = np.minimum(np.linalg.norm(P, axis=1), np.linalg.norm(Y, axis=1))
+    return np.linalg.norm(Y - P, axis=1) / np.maximum(small, 1e-12)
 
 
 @dataclass(frozen=True)
-class SimPriorCheck:
-    """The verdict on J_sim against the measured motions (module docstring)."""
+class StepsVerdict:
+    """The verdict on a J₀ from the servo's first steps (module docstring)."""
 
     accepted: bool
-    cos: np.ndarray  # per motion
-    ratio: np.ndarray  # ‖y‖ / ‖J_sim u‖ per motion
-    error: np.ndarray  # ‖y − J_sim u‖ / ‖y‖ per motion
+    source: str  # what J₀ was: 'sim', 'sim_motions', 'explore_fwd'
+    error: float  # ε = ‖y − ŷ‖ / min(‖ŷ‖, ‖y‖)
+    cos: float  # ∠(ŷ, y)
+    gain: float  # ‖y‖ / ‖ŷ‖
+    progress: float  # measured fall of ‖e‖ over the predicted fall
+    motion_s: float  # the steps' largest axis motion [saturation-seconds]
+    cycles: int
+    noise: float  # the measurement's noise on ‖y‖ (features)
+    predicted: float  # ‖ŷ‖
     reason: str = ""
 
     def line(self) -> str:
         """One line for logs and the run's summary."""
         head = "confirmed" if self.accepted else f"refused ({self.reason})"
-        return (f"{head}: {len(self.cos)} motions, cos min {np.min(self.cos):.2f} (median {np.median(self.cos):.2f}), "
-                f"gain {np.min(self.ratio):.2f}-{np.max(self.ratio):.2f}, prediction error median "
-                f"{np.median(self.error):.2f} (max {np.max(self.error):.2f})")
+        return (f"{head} by the servo's first steps ({self.motion_s:.2f} s of motion, {self.cycles} cycles): "
+                f"prediction error {self.error:.2f} of the smaller of the predicted and measured changes (< 1: "
+                f"better than no model, and every step lowers the error), cos {self.cos:.2f}, gain {self.gain:.2f}, "
+                f"the feature error fell {self.progress:.2f}× as much as predicted")
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "source": self.source, "error": self.error, "cos": self.cos,
+                "gain": self.gain, "progress": self.progress, "motion_s": self.motion_s, "cycles": self.cycles,
+                "noise": self.noise, "predicted": self.predicted, "reason": self.reason}
 
 
-def check_sim_jacobian(J_sim: np.ndarray, U: np.ndarray, Y: np.ndarray, *, min_cos: float = DEFAULT_MIN_COS,
-                       max_ratio: float = DEFAULT_MAX_RATIO) -> SimPriorCheck:
-    """Compare J_sim (p × q) with the measured motions U (K × q, scaled) and feature changes Y (K × p)."""
-    J = np.asarray(J_sim, dtype=float)
-    U = np.atleast_2d(np.asarray(U, dtype=float))
-    Y = np.atleast_2d(np.asarray(Y, dtype=float))
-    if U.shape[0] != Y.shape[0] or U.shape[0] == 0 or J.shape != (Y.shape[1], U.shape[1]):
-        raise ValueError(f"check_sim_jacobian: J {J.shape}, U {U.shape}, Y {Y.shape} do not fit")
-    P = U @ J.T
-    tiny = 1e-12
-    ny, npred = np.linalg.norm(Y, axis=1), np.linalg.norm(P, axis=1)
-    cos = np.sum(P * Y, axis=1) / np.maximum(ny * npred, tiny)
-    ratio = ny / np.maximum(npred, tiny)
-    error = np.linalg.norm(Y - P, axis=1) / np.maximum(ny, tiny)
-    if not np.all(np.isfinite(J)):
-        return SimPriorCheck(False, cos, ratio, error, "J_sim is not finite")
-    bad_cos = np.flatnonzero(~(cos >= min_cos))
-    bad_gain = np.flatnonzero(~((ratio >= 1.0 / max_ratio) & (ratio <= max_ratio)))
-    reasons = []
-    if bad_cos.size:
-        reasons.append(f"{bad_cos.size} of {len(cos)} motions point elsewhere: cos {np.min(cos):.2f} < {min_cos:g}")
-    if bad_gain.size:
-        reasons.append(f"{bad_gain.size} of {len(cos)} motions' gain outside 1/{max_ratio:g}..{max_ratio:g}")
-    return SimPriorCheck(not reasons, cos, ratio, error, "; ".join(reasons))
+@dataclass
+class StepsCheck:
+    """Watch the servo's first steps with `J0` from the scaled pose `r0` and features `s0` toward the target
+    features `s_star` (module docstring); `observe` each valid observation until it returns the verdict."""
+
+    J0: np.ndarray
+    r0: np.ndarray  # saturation-scaled pose where the steps begin (at the frame's capture time)
+    s0: np.ndarray
+    s_star: np.ndarray
+    step_s: float
+    source: str = "sim"
+    max_s: float = 1.5  # of steps (simulated or real seconds, the loop's clock) before a verdict is forced
+    dt: float = 1.0 / 30.0
+    track: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.J0 = np.asarray(self.J0, dtype=float)
+        self.r0 = np.asarray(self.r0, dtype=float).copy()
+        self.s0 = np.asarray(self.s0, dtype=float).copy()
+        self.s_star = np.asarray(self.s_star, dtype=float)
+        self.track = [(self.r0.copy(), self.s0.copy())]
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) scaled poses the steps stay within while undecided."""
+        return self.r0 - self.step_s, self.r0 + self.step_s
+
+    def limit_command(self, v_scaled: np.ndarray, r_scaled: np.ndarray) -> np.ndarray:
+        """The per-cycle scaled increment `v_scaled` from `r_scaled`, cut per axis so the pose stays in `box`."""
+        lo, hi = self.box()
+        return np.clip(r_scaled + v_scaled, lo, hi) - r_scaled
+
+    def observe(self, r_scaled: np.ndarray, s: np.ndarray, done: bool = False) -> StepsVerdict | None:
+        """Add a valid observation (scaled pose at the frame's capture time, features); the verdict once the
+        motion reached `step_s` on some axis, after `max_s`, or when `done` (the servo converged)."""
+        self.track.append((np.asarray(r_scaled, dtype=float).copy(), np.asarray(s, dtype=float).copy()))
+        motion = float(np.max(np.abs(self.track[-1][0] - self.r0)))
+        if not done and motion < self.step_s - 1e-9 and (len(self.track) - 1) * self.dt < self.max_s:
+            return None
+        return self.verdict()
+
+    def verdict(self) -> StepsVerdict:
+        R = np.array([t[0] for t in self.track])
+        S = np.array([t[1] for t in self.track])
+        k = min(2, len(R) - 1)  # the steps' end: the last two frames, averaged (halves the frame noise)
+        u = np.mean(R[len(R) - k:], axis=0) - self.r0 if k else np.zeros_like(self.r0)
+        y = np.mean(S[len(S) - k:], axis=0) - self.s0 if k else np.zeros_like(self.s0)
+        y_hat = self.J0 @ u
+        noise = self._noise(R, S) * np.sqrt(1.0 + 1.0 / max(k, 1))
+        tiny = 1e-12
+        n_pred, n_meas = float(np.linalg.norm(y_hat)), float(np.linalg.norm(y))
+        miss = float(np.linalg.norm(y - y_hat))
+        eps = miss / max(min(n_pred, n_meas), tiny)
+        cos = float(y_hat @ y / max(n_pred * n_meas, tiny))
+        e0 = self.s_star - self.s0
+        fall_pred = float(np.linalg.norm(e0) - np.linalg.norm(e0 - y_hat))
+        fall_meas = float(np.linalg.norm(e0) - np.linalg.norm(e0 - y))
+        progress = fall_meas / fall_pred if abs(fall_pred) > tiny else float("nan")
+        motion = float(np.max(np.abs(u))) if u.size else 0.0
+        if not np.all(np.isfinite(self.J0)):
+            accepted, reason = False, "J0 is not finite"
+        elif n_pred <= MIN_SNR * noise or n_pred <= tiny:
+            accepted, reason = False, (f"the steps moved the features too little to tell: predicted change "
+                                       f"{n_pred:.3g} against noise {noise:.3g}")
+        elif miss + noise < min(n_pred, n_meas):
+            accepted, reason = True, ""
+        elif miss + noise >= n_meas:
+            accepted, reason = False, (f"prediction error {eps:.2f} ≥ 1 with the noise: J0 predicts the steps worse "
+                                       f"than no change would (they made {n_meas / max(n_pred, tiny):.2f} of the "
+                                       f"predicted change, at cos {cos:.2f})")
+        else:
+            accepted, reason = False, (f"prediction error {eps:.2f} ≥ 1 with the noise: the steps did more than twice "
+                                       f"what J0 planned (gain {n_meas / max(n_pred, tiny):.2f}, cos {cos:.2f}): a "
+                                       f"step can overshoot")
+        return StepsVerdict(accepted, self.source, eps, cos, n_meas / max(n_pred, tiny), progress, motion,
+                            len(self.track) - 1, float(noise), n_pred, reason)
+
+    @staticmethod
+    def _noise(R: np.ndarray, S: np.ndarray) -> float:
+        """The features' frame noise, as a norm over p: from their second differences frame to frame (a smooth
+        motion's are near zero, a frame's noise σ gives √6 σ), the median over the steps (robust to the few
+        frames where the arms accelerate); 0 with fewer than 3 frames."""
+        if len(S) < 3:
+            return 0.0
+        d2 = np.linalg.norm(S[2:] - 2.0 * S[1:-1] + S[:-2], axis=1)
+        return float(np.median(d2) / np.sqrt(6.0))
