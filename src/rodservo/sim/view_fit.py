@@ -152,16 +152,22 @@ def fit_view(frames, width: int, height: int, *, terms=("tilt", "k1"), start: Ca
         + ([7] if "k2" in terms else [])
     prior_sd = {4: PRIOR_TILT_RAD, 5: PRIOR_TILT_RAD, 6: PRIOR_K1, 7: PRIOR_K2}
     steps = np.array([1e-5, 1e-5, 1e-5, 1e-5, 1e-5, 1e-5, 1e-4, 1e-4])
+    sizes = [len(p) for p, _ in frames]
+    points = np.concatenate([p for p, _ in frames])  # every frame in one projection (the fit's cost is per call)
+    observed = np.stack([c for _, c in frames])
+    if observed.shape[1:] != (n, 2):
+        raise ValueError("fit_view: every frame's centerline needs the same (N, 2) shape")
+
+    def model(v: np.ndarray) -> np.ndarray:
+        px = view0._with(v).project(points)
+        return _resample_batch(np.split(px, np.cumsum(sizes)[:-1]), n)
 
     def residuals(v: np.ndarray) -> np.ndarray:
-        view = view0._with(v)
-        out = [(view.centerline(p, n) - c).ravel() / sigma_px for p, c in frames]
-        out.append(np.array([v[i] / prior_sd[i] for i in free if i in prior_sd]))
-        return np.concatenate(out)
+        pri = np.array([v[i] / prior_sd[i] for i in free if i in prior_sd])
+        return np.concatenate([((model(v) - observed) / sigma_px).ravel(), pri])
 
     def rms(v: np.ndarray) -> float:
-        view = view0._with(v)
-        return float(np.sqrt(np.mean([np.sum((view.centerline(p, n) - c) ** 2, axis=1) for p, c in frames])))
+        return float(np.sqrt(np.mean(np.sum((model(v) - observed) ** 2, axis=2))))
 
     v = view0._vector()
     rms0 = rms(v)
@@ -186,10 +192,28 @@ def fit_view(frames, width: int, height: int, *, terms=("tilt", "k1"), start: Ca
             rt = residuals(t)
             ct = float(rt @ rt)
             if np.isfinite(ct) and ct < cost:
-                v, r, improved = t, rt, cost - ct > 1e-10 * cost
+                v, r, improved = t, rt, cost - ct > 1e-6 * cost
                 cost, lam = ct, max(lam / 3.0, 1e-9)
                 break
             lam *= 4.0
         if not improved:
             break
     return ViewFit(view0._with(v), rms(v), rms0, len(frames), tuple(t for t in TERMS if t in terms))
+
+
+def _resample_batch(polylines, n: int) -> np.ndarray:
+    """(B, n, 2): each (K_b, 2) polyline, reversed (the rod's points run left → right, a centerline from the
+    right gripper), at `n` points of equal arc length (`rodservo.geometry.resample_polyline`, all at once)."""
+    if len({len(p) for p in polylines}) != 1:
+        return np.stack([resample_polyline(p[::-1], n) for p in polylines])
+    P = np.stack(polylines)[:, ::-1]
+    seg = np.linalg.norm(np.diff(P, axis=1), axis=2)
+    s = np.concatenate([np.zeros((len(P), 1)), np.cumsum(seg, axis=1)], axis=1)  # (B, K)
+    t = s[:, -1:] * np.linspace(0.0, 1.0, n)[None, :]  # (B, n)
+    k = np.clip(np.sum(s[:, None, :] <= t[:, :, None], axis=2) - 1, 0, P.shape[1] - 2)  # segment of each target
+    s0 = np.take_along_axis(s, k, axis=1)
+    ds = np.take_along_axis(s, k + 1, axis=1) - s0
+    w = np.where(ds > 0, (t - s0) / np.where(ds > 0, ds, 1.0), 0.0)[:, :, None]
+    a = np.take_along_axis(P, k[:, :, None], axis=1)
+    b = np.take_along_axis(P, k[:, :, None] + 1, axis=1)
+    return a + w * (b - a)

@@ -358,7 +358,7 @@ class ShapeServo(Policy):
         servo_time = None
         if self.servo_started_at is not None and self.converged_at is not None:
             servo_time = self.converged_at - self.servo_started_at
-        first_check = self.j0_checks[0].line() if self.j0_checks else None
+        first_check = next((c.line() for c in self.j0_checks if c.source == "sim"), None)
         out = {"estimator": self.kind, "servo_time_s": servo_time, "j0": self.j0_source,
                "j0_why": self.j0_why or self._why_not_yet() or None,
                "j0_checks": [c.as_dict() | {"line": c.line()} for c in self.j0_checks],
@@ -516,6 +516,8 @@ class ShapeServo(Policy):
         self.j0_checks.append(verdict)
         if verdict.accepted or converged:
             self.j0_why = self._why(self.j0_source, verdict if verdict.accepted else None)
+            if not verdict.accepted:
+                self.j0_why += " (the target was reached before its first steps could tell)"
             return
         # refused: its motion is data too (the exploration's least squares takes it)
         r_end, s_end = trial.track[-1]
