@@ -142,6 +142,46 @@ def test_the_simulators_jacobian_is_used_from_the_first_cycle_where_the_servos_f
     assert mirrored.servo_started_at > servo.servo_started_at
 
 
+def test_a_wrong_jacobians_trial_stays_in_an_exploration_motions_reach_and_the_central_limits(short_rod_model):
+    """A mirrored map's J_sim on trial, then the exploration and the next trial: every command the driver got is
+    the central limiter's own verdict on the servo's (within saturation), every pose stays inside the limits, and
+    until J_0 is settled no axis moves farther from the start pose than the trials and motions reach (the first
+    trial ± step_s, back to the start pose, the +e_i motions and a second trial: −step_s .. 2 step_s)."""
+    from rodservo.controller.control.limits import CommandLimiter
+
+    cfg, fm = short_rod_model
+    home = home_pose(cfg)
+    sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+    target = simulated_target(cfg, home + np.array([0.012, 0.008, 0.06, -0.008, -0.006, -0.05]), fm)
+    clock, rig, extractor = sim_rig(cfg)
+    servo = ShapeServo(cfg, fm.encode, target=target, sim_prior=sim_prior_for(cfg, fm, "mirrored"))
+    limiter = CommandLimiter(cfg)
+    seen = []
+
+    def on_cycle(loop, view):
+        rec = view.record
+        seen.append((rec.phase, np.asarray(rec.r, float), np.asarray(rec.cmd, float), np.asarray(rec.sent, float),
+                     servo._trial is not None))
+
+    rig.robot.connect()
+    rig.camera.connect()
+    loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap,
+                on_cycle=on_cycle)
+    assert loop.run(max_seconds=40.0).outcome == "converged"
+    assert not servo.j0_checks[0].accepted and servo.j0_source in ("explore_fwd", "explore")
+    step = cfg.estimator.exploration.step_s
+    settled = False
+    for phase, r, cmd, sent, trial in seen:
+        assert limiter.pose_violation(r) == ""
+        assert np.all(np.abs(sent) <= sat * (1 + 1e-9))
+        expected, _ = limiter.limit(cmd, r)
+        assert np.allclose(sent, expected, atol=1e-12)  # the driver got what the central limits let through
+        settled = settled or (phase == "servo" and not trial)  # J_0 settled: servoing with no trial on
+        if not settled:
+            k = (r - home) / sat
+            assert np.all(k >= -step - 0.02) and np.all(k <= 2 * step + 0.02), k
+
+
 def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_rod_model):
     from rodservo.errors import RodUnreachable
 

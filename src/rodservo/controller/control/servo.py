@@ -237,9 +237,11 @@ class ShapeServo(Policy):
     4. where that is refused as well, the q motions −e_i follow and J_0 is the least-squares fit over every
        motion made (the paper's procedure, ``j0`` 'explore'), used without a trial.
 
-    ``estimator.initial: explore`` is the paper's procedure alone (2q motions, ± per axis). The trials keep
-    the arms within ± ``exploration.step_s`` of where they began on every axis (what an exploration motion
-    makes), and every command passes the central limits. ``j0_why`` says in one line what J_0 was and why
+    ``estimator.initial: explore`` is the paper's procedure alone (2q motions, ± per axis). A trial keeps
+    the arms within ± ``exploration.step_s`` of where it began on every axis (what an exploration motion
+    makes); after a refused first trial the arms go back to where it began before the exploration starts,
+    so until J_0 is settled no axis leaves the start pose by more than −step_s .. 2 step_s (the +e_i motions
+    and a trial after them); every command passes the central limits. ``j0_why`` says in one line what J_0 was and why
     (why no prior was used, and where the reason is the data, what to collect); ``j0_checks`` has each
     trial's verdict. `prior_note` (from the session) says why there is no data prior, where there is none."""
 
@@ -298,6 +300,7 @@ class ShapeServo(Policy):
         self._trial_frames: list[tuple[np.ndarray, np.ndarray]] = []  # (r, c̄) at their ends
         self._tried_after_motions = False
         self._settle = 0
+        self._return: MoveTo | None = None
         self._first_frame: tuple[np.ndarray, np.ndarray] | None = None
         self._check_done = -1
         self._next_record()
@@ -397,6 +400,11 @@ class ShapeServo(Policy):
         if why:
             return zero, StepInfo(self._phase, note="target check", hold=why)
         if self._phase == "explore":
+            if self._return is not None:  # after a refused first trial: back to where it began, then explore
+                v, arrived = self._return.command(obs.r)
+                if not arrived:
+                    return v, StepInfo("explore", note="back to the start of the refused steps")
+                self._return = None
             if self._settle > 0:  # after a refused trial: the arms come to rest before the next motion
                 self._settle -= 1
                 return zero, StepInfo("explore", note="settle")
@@ -526,6 +534,8 @@ class ShapeServo(Policy):
         self.servo_started_at = None
         self._phase = "explore"
         self._settle = self.cfg.estimator.exploration.settle_cycles + 1
+        if not self._explore.pairs:  # the first trial: explore from where it began, as from the start pose
+            self._return = MoveTo(trial.r0 * self.sat, self.sat, settle=self._settle)
 
     # -- why J_0 is what it is (issue: say why a prior was not used, and what to collect) --------------
     def _why(self, source: str, verdict=None) -> str:
