@@ -98,7 +98,7 @@ def add_arguments(p):
     p.add_argument("--from-sim", action="store_true",
                    help="every cell with a DAE made in simulation for the rod measured in that cell's first frame "
                         "(rodservo train --from-sim: its length and placement from the frame, rod.length from the "
-                        "cell's config), J0 from the simulator where the first exploration motions confirm it, else by "
+                        "cell's config), J0 from the simulator where the servo's first steps confirm it, else by "
                         "exploration; the models are kept in DIR/from_sim/ and reused")
     p.add_argument("--from-sim-samples", type=int, default=16000, help="--from-sim: simulated shapes per model")
     p.add_argument("--from-sim-epochs", type=int, default=30, help="--from-sim: most epochs per model")

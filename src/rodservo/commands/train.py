@@ -315,9 +315,9 @@ def _from_sim(args, p, hidden) -> int:
     conf = f" --config {args.config}" if args.config else ""
     if not v.usable:
         return 1
-    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 from the simulator where the first "
-          f"exploration motions confirm it, else by exploration: no arm data yet; later a short 'rodservo collect' "
-          f"and 'rodservo train --data DIR --init {args.out}' refine it)", file=sys.stderr)
+    print(f"next: rodservo run{conf} --set features.model={args.out}   (J0 from the simulator, servoing from the "
+          f"first cycle where its first steps confirm it, else by exploration: no arm data yet; later a short "
+          f"'rodservo collect' and 'rodservo train --data DIR --init {args.out}' refine it)", file=sys.stderr)
     return 0
 
 

@@ -9,8 +9,8 @@ meta records that it came from simulation (``source: simulation``) and for which
 (``from_sim``: the measured length and width in pixels, the rod's length in metres, the bands).
 
 Such a model has no Jacobian prior from data (there is no arm data): the servo takes the simulator's
-J_0 where its first exploration motions confirm it (`rodservo.learning.sim_prior`,
-`rodservo.controller.control.sim_prior`), else explores (the paper's procedure). `train` then gives
+J_0, through a camera fitted to the first frame, from the first cycle where the servo's first steps confirm
+it (`rodservo.learning.sim_prior`, `rodservo.controller.control.sim_prior`), else explores. `train` then gives
 the verdict `rodservo.learning.verdict.from_sim_verdict` (exit 1 when `run` would refuse the model).
 `fine_tune` refines it later on a short collection on the arms, whose data then also gives the prior.
 """

@@ -570,9 +570,10 @@ class ShapeServo(Policy):
         if self.sim_prior is not None:
             refused = [c for c in self.j0_checks if not c.accepted and c.source.startswith("sim")]
             if refused:
+                view = f" ({self.sim_view})" if self.sim_view else ""
                 return (f"the simulator's J0 was refused by the servo's first steps ({refused[-1].reason}): the rig "
-                        f"differs from the simulation more than the fitted camera covers (check rod.length and the "
-                        f"start poses); {COLLECT_FOR_PRIOR}")
+                        f"differs from the simulation more than the fitted camera{view} covers (check rod.length, the "
+                        f"start poses and the perception settings); {COLLECT_FOR_PRIOR}")
             return "the simulator's J0 was not tried"
         return self.prior_note or "the model has no data prior"
 
