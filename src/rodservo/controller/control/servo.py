@@ -562,8 +562,11 @@ class ShapeServo(Policy):
         if self.initial == "explore":
             return "estimator.initial is 'explore' (the paper's procedure; 'prior' uses the model's data prior)"
         if self.prior is not None:
-            sup = getattr(self, "_support", None)
-            line = self.prior_support or "not asked"
+            sup, line = self._support, self.prior_support or "not asked"
+            need = self.cfg.estimator.prior_min_support
+            if sup is not None and need > 1.0 and sup.score >= 1.0:  # the user asked for more than the data's limits
+                return (f"the data prior's support at the start pose, {sup.score:.2f}, is below "
+                        f"estimator.prior_min_support {need:g} ({line})")
             return f"the data prior does not cover the start pose ({line}); {prior_advice(sup)}"
         if self.sim_prior_note:
             return f"the simulator's J0 could not be made ({self.sim_prior_note})"
