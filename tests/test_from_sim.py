@@ -134,7 +134,7 @@ def test_the_simulators_jacobian_is_used_from_the_first_cycle_where_the_servos_f
     assert summary["j0_why"].startswith("the simulator's, through the camera fitted to 1 frame")
     assert summary["j0_checks"][0]["accepted"] and summary["j0_checks"][0]["error"] < 1.0
     mirrored = _servo_with_sim_prior(cfg, fm, "mirrored")
-    assert mirrored.j0_source in ("explore_fwd", "explore") and len(mirrored._explore.pairs) >= mirrored.q
+    assert mirrored.j0_source == "explore" and len(mirrored._explore.pairs) == 2 * mirrored.q
     check = mirrored.summary()["j0_checks"][0]
     assert check["source"] == "sim" and not check["accepted"] and check["error"] > 1.0
     assert mirrored.summary()["sim_prior_check"].startswith("refused (")
@@ -168,7 +168,7 @@ def test_a_wrong_jacobians_trial_stays_in_an_exploration_motions_reach_and_the_c
     loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap,
                 on_cycle=on_cycle)
     assert loop.run(max_seconds=40.0).outcome == "converged"
-    assert not servo.j0_checks[0].accepted and servo.j0_source in ("explore_fwd", "explore")
+    assert not servo.j0_checks[0].accepted and servo.j0_source == "explore"
     step = cfg.estimator.exploration.step_s
     settled = False
     for phase, r, cmd, sent, trial in seen:
@@ -182,6 +182,25 @@ def test_a_wrong_jacobians_trial_stays_in_an_exploration_motions_reach_and_the_c
             assert np.all(k >= -step - 0.02) and np.all(k <= 2 * step + 0.02), k
 
 
+def test_where_the_first_frame_misleads_the_simulators_j0_refitted_on_six_motions_is_used(short_rod_model):
+    """The first frame's J_sim refused (here: a mirrored map for the first frame only), the arms back, the 6
+    motions +e_i, then the simulator's J_0 through the camera refitted on their frames predicts them: tried on
+    the servo's first steps, confirmed, used (``j0`` 'sim_motions'): 6 motions instead of 12."""
+    cfg, fm = short_rod_model
+    right, wrong = sim_prior_for(cfg, fm), sim_prior_for(cfg, fm, "mirrored")
+
+    def first_frame_misleads(r, c, frames=()):
+        return right(r, c, frames=frames) if frames else wrong(r, c)
+
+    servo = _servo_with_sim_prior(cfg, fm, first_frame_misleads)
+    assert servo.j0_source == "sim_motions" and len(servo._explore.pairs) == servo.q
+    first, second = servo.j0_checks
+    assert first.source == "sim" and not first.accepted and second.source == "sim_motions" and second.accepted
+    assert servo.summary()["j0_why"].startswith("the simulator's, through the camera refitted on the first frame "
+                                                "and 6 exploration motions, confirmed")
+    assert "camera fitted to 8 frames" in servo.sim_view  # the first, the refused steps' end, the 6 motions'
+
+
 def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_rod_model):
     from rodservo.errors import RodUnreachable
 
@@ -191,7 +210,7 @@ def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_
         raise RodUnreachable("the gripper distance exceeds the rod's length")
 
     servo = _servo_with_sim_prior(cfg, fm, unreachable)
-    assert servo.j0_source in ("explore_fwd", "explore") and len(servo._explore.pairs) >= servo.q
+    assert servo.j0_source == "explore" and len(servo._explore.pairs) == 2 * servo.q
     assert servo.summary()["sim_prior_check"].startswith("no J_sim (RodUnreachable: the gripper distance")
     assert "the simulator's J0 could not be made" in servo.summary()["j0_why"]
 

@@ -45,7 +45,7 @@ def _run(tmp_path, name, *extra):
 
 def test_the_run_summary_says_why_the_data_prior_was_not_used_and_what_to_collect(tmp_path):
     s, err = _run(tmp_path, "edge", *EDGE)
-    assert s["converged"] and s["j0"] in ("explore_fwd", "explore") and s["explore_motions"] >= 6
+    assert s["converged"] and s["j0"] == "explore" and s["explore_motions"] == 12 and s["j0_checks"] == []
     why = s["j0_why"]
     assert "no prior used: the data prior does not cover the start pose (not covered (outside the data" in why
     assert "collect there ('rodservo collect --samples 3000" in why

@@ -263,12 +263,11 @@ def test_the_centerline_goes_with_the_poses_at_the_frames_capture_time():
 
 
 @pytest.mark.parametrize("initial,min_support,source", [("prior", 1.0, "prior"), ("explore", 1.0, "explore"),
-                                                       ("prior", 100.0, "explore_fwd")])
+                                                       ("prior", 100.0, "explore")])
 def test_j0_from_the_models_data_or_exploration_where_it_does_not_cover(initial, min_support, source):
     """With the packaged model's prior, servoing starts on the first cycle; with
-    `estimator.initial: explore` the servo makes the paper's 12 exploration motions first; where the
-    prior's support is below `prior_min_support`, the 6 motions +e_i, then their J_0 on trial on the
-    servo's first steps (the −e_i motions follow only where those refuse it). All converge."""
+    `estimator.initial: explore`, or where the prior's support is below `prior_min_support`, the
+    servo explores first (the paper's 12 motions), and its summary says why. Both converge."""
     cfg = near_target_config()
     cfg.estimator.initial, cfg.estimator.prior_min_support = initial, min_support
     loop, s = make_loop(cfg, precomputed_target=True)
@@ -279,16 +278,13 @@ def test_j0_from_the_models_data_or_exploration_where_it_does_not_cover(initial,
     if source == "prior":
         assert started == 0.0 and "covered" in res.summary["prior_support"]
     else:
-        motions = 12 if source == "explore" else 6
         ex = cfg.estimator.exploration
-        assert res.summary["explore_motions"] == motions
-        assert started > motions * (ex.step_s + ex.settle_cycles / 30.0)
-        # the exploration motions of step_s at saturation, each followed by its settle cycles
+        assert res.summary["explore_motions"] == 12 and res.summary["j0_checks"] == []
+        assert started > 12 * (ex.step_s + ex.settle_cycles / 30.0)
+        # 12 exploration motions of step_s at saturation, each followed by its settle cycles
         assert (res.summary["prior_support"] is None) == (initial == "explore")
         why = res.summary["j0_why"]
         assert ("below estimator.prior_min_support 100" if initial == "prior" else "initial is 'explore'") in why
-        if source == "explore_fwd":
-            assert res.summary["j0_checks"][0]["accepted"] and res.summary["j0_checks"][0]["source"] == source
 
 
 def test_every_valid_centerline_is_audited_against_the_simulators_truth():

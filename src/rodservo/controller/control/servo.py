@@ -231,19 +231,23 @@ class ShapeServo(Policy):
        first steps are checked (`rodservo.controller.control.sim_prior.StepsCheck`: the features' measured
        change against J_sim's prediction) and J_sim kept where they confirm it (``j0`` 'sim'); where they
        refuse it the servo stops and explores;
-    3. the exploration makes its q motions +e_i first; after them a J_0 is tried on the servo's first steps
-       again: the simulator's, through the camera refitted on those motions' frames too, where it predicts
-       the motions (``j0`` 'sim_motions'), else the least-squares fit of the q motions (``j0`` 'explore_fwd');
-    4. where that is refused as well, the q motions −e_i follow and J_0 is the least-squares fit over every
-       motion made (the paper's procedure, ``j0`` 'explore'), used without a trial.
+    3. the exploration (from where the refused steps began) makes its q motions +e_i first; after them the
+       simulator's J_0 is tried on the servo's first steps again, through the camera refitted on those
+       motions' frames too, where it predicts every motion made (``j0`` 'sim_motions': J_0 from 6 motions
+       and the simulator's structure, where the first frame could not pin the camera down);
+    4. else, and without a simulator prior, J_0 is the least-squares fit over every motion made (the
+       paper's 2q motions, and a refused trial's: ``j0`` 'explore'), used without a trial. (A J_0 fitted on
+       the q motions +e_i alone was tried too: confirmed by its first steps, it still let BFGS diverge in 4
+       of 20 runs, a forward difference's error in the directions the steps did not take: not used.)
 
-    ``estimator.initial: explore`` is the paper's procedure alone (2q motions, ± per axis). A trial keeps
-    the arms within ± ``exploration.step_s`` of where it began on every axis (what an exploration motion
-    makes); after a refused first trial the arms go back to where it began before the exploration starts,
-    so until J_0 is settled no axis leaves the start pose by more than −step_s .. 2 step_s (the +e_i motions
-    and a trial after them); every command passes the central limits. ``j0_why`` says in one line what J_0 was and why
-    (why no prior was used, and where the reason is the data, what to collect); ``j0_checks`` has each
-    trial's verdict. `prior_note` (from the session) says why there is no data prior, where there is none."""
+    ``estimator.initial: explore``, and a model whose data prior does not cover the start pose, explore
+    as the paper does (2q motions, ± per axis). A trial keeps the arms within ± ``exploration.step_s`` of
+    where it began on every axis (what an exploration motion makes); after a refused first trial the arms
+    go back to where it began before the exploration starts, so until J_0 is settled no axis leaves the
+    start pose by more than −step_s .. 2 step_s (the +e_i motions and a trial after them); every command
+    passes the central limits. ``j0_why`` says in one line what J_0 was and why (why no prior was used, and
+    where the reason is the data, what to collect); ``j0_checks`` has each trial's verdict. `prior_note`
+    (from the session) says why there is no data prior, where there is none."""
 
     name = "servo"
 
@@ -260,7 +264,7 @@ class ShapeServo(Policy):
         self.target_check = target_check
         self.initial = cfg.estimator.initial
         self.prior = prior if self.initial == "prior" else None
-        self.j0_source: str | None = None  # 'prior', 'sim', 'sim_motions', 'explore_fwd', 'explore': once J_0 is there
+        self.j0_source: str | None = None  # 'prior', 'sim', 'sim_motions' or 'explore', once J_0 is there
         self.J0: np.ndarray | None = None
         self.j0_why = ""  # what J_0 is and why, one line
         self.prior_support = ""  # the prior's verdict at the start pose (one line)
@@ -318,7 +322,7 @@ class ShapeServo(Policy):
 
     def _start_explore(self) -> None:
         ex = self.cfg.estimator.exploration
-        self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles, plus_first=self.initial == "prior")
+        self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles, plus_first=self.sim_prior is not None)
         self._phase = "explore"
 
     # -- what the loop and the status read ---------------------------------------------
@@ -420,7 +424,7 @@ class ShapeServo(Policy):
             self.estimator = JacobianEstimator.from_config(self.kind, J0, self.cfg.estimator)
             self.j0_source, self.J0 = source, np.array(J0, dtype=float)
             self._start_servo(obs)
-            if source in ("sim", "sim_motions", "explore_fwd"):
+            if source in ("sim", "sim_motions"):
                 from rodservo.controller.control.sim_prior import StepsCheck
 
                 self._trial = StepsCheck(self.J0, obs.r_seen / self.sat, obs.s, self.target.s,
@@ -471,18 +475,17 @@ class ShapeServo(Policy):
                 return None, ""
             self.J_sim = J
             return J, "sim"
-        if self._tried_after_motions or len(ex.pairs) != self.q:
+        if self._tried_after_motions or len(ex.pairs) != self.q or self.J_sim is None or self._first_frame is None:
             return None, ""
-        self._tried_after_motions = True  # after the q motions +e_i: one more J_0 on trial
+        self._tried_after_motions = True  # after the q motions +e_i: the simulator's J_0 refitted, on trial
         U, Y = self._pairs()
-        if self.J_sim is not None and self._first_frame is not None:
-            J, _ = self._ask_sim(*self._first_frame, frames=self._trial_frames + ex.seen)
-            if J is not None:
-                from rodservo.controller.control.sim_prior import prediction_error
+        J, _ = self._ask_sim(*self._first_frame, frames=self._trial_frames + ex.seen)
+        if J is not None:
+            from rodservo.controller.control.sim_prior import prediction_error
 
-                if np.all(prediction_error(U @ J.T, Y) < 1.0):  # it predicts every motion made: try it on the servo
-                    return J, "sim_motions"
-        return initial_jacobian(U, Y), "explore_fwd"
+            if np.all(prediction_error(U @ J.T, Y) < 1.0):  # it predicts every motion made: try it on the servo
+                return J, "sim_motions"
+        return None, ""
 
     def _ask_sim(self, r, c, frames=()) -> tuple[np.ndarray | None, str]:
         """(J_sim, '') or (None, why not) from the simulator prior (first frame, and `frames` to refit on)."""
@@ -535,7 +538,7 @@ class ShapeServo(Policy):
         self._phase = "explore"
         self._settle = self.cfg.estimator.exploration.settle_cycles + 1
         if not self._explore.pairs:  # the first trial: explore from where it began, as from the start pose
-            self._return = MoveTo(trial.r0 * self.sat, self.sat, settle=self._settle)
+            self._return = MoveTo(trial.r0 * self.sat, self.sat, gain=8.0, settle=1)  # (then `_settle` cycles still)
 
     # -- why J_0 is what it is (issue: say why a prior was not used, and what to collect) --------------
     def _why(self, source: str, verdict=None) -> str:
@@ -550,8 +553,7 @@ class ShapeServo(Policy):
             return (f"the simulator's, through the camera refitted on the first frame and {self.q} exploration "
                     f"motions{conf}; before: {checks}")
         motions = len(self._explore.pairs) + len(self._trial_pairs)
-        what = (f"fitted on {len(self._explore.pairs)} exploration motions{conf}" if source == "explore_fwd" else
-                f"the exploration's least-squares fit over {motions} motions (the paper's procedure)")
+        what = f"the exploration's least-squares fit over {motions} motions (the paper's procedure)"
         return f"{what}; no prior used: {self._why_no_prior()}" + (f"; {checks}" if checks else "")
 
     def _why_not_yet(self) -> str:

@@ -1,11 +1,11 @@
 """A J₀ confirmed or refused by the servo's own first steps (pure numpy, no I/O).
 
 A J₀ that did not come from the arms' own data (the simulator's J_sim through an estimated camera map:
-`rodservo.learning.sim_prior`; or one fitted on fewer exploration motions than the paper's 2q) is tried
-where it matters, on the servo: the MPC (eq. 15-19) commands its first steps with it, as it would for
-good, and `StepsCheck` compares what J₀ predicted those steps would do to the features with what they
-did (paper eq. 8): over the steps' accumulated motion ũ (saturation-scaled, measured at the frames'
-capture times) the predicted change ŷ = J₀ ũ against the measured y = s − s₀.
+`rodservo.learning.sim_prior`) is tried where it matters, on the servo: the MPC (eq. 15-19) commands its
+first steps with it, as it would for good, and `StepsCheck` compares what J₀ predicted those steps would
+do to the features with what they did (paper eq. 8): over the steps' accumulated motion ũ
+(saturation-scaled, measured at the frames' capture times) the predicted change ŷ = J₀ ũ against the
+measured y = s − s₀.
 
 The verdict is about the servo, not a band on a number: J₀ is confirmed where its prediction error is
 smaller than both the predicted and the measured change,
@@ -61,7 +61,7 @@ class StepsVerdict:
     """The verdict on a J₀ from the servo's first steps (module docstring)."""
 
     accepted: bool
-    source: str  # what J₀ was: 'sim', 'sim_motions', 'explore_fwd'
+    source: str  # what J₀ was: 'sim' (the first frame's camera) or 'sim_motions' (refitted on the motions)
     error: float  # ε = ‖y − ŷ‖ / min(‖ŷ‖, ‖y‖)
     cos: float  # ∠(ŷ, y)
     gain: float  # ‖y‖ / ‖ŷ‖
