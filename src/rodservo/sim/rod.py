@@ -471,7 +471,7 @@ class ElasticRod:
         stable = st["stable"]
         for j in range(1, m + 1):
             t = j / m
-            sub = pose if j == m else tuple(a + t * (b - a) for a, b in zip(old, pose))
+            sub = pose if j == m else tuple(a + t * (b - a) for a, b in zip(old, pose, strict=False))
             res = None
             if m == 1 and st.get("prev") is not None:
                 guess = self._secant_predictor(st, pose)
@@ -770,7 +770,7 @@ class ElasticRod:
         sigma_prev = 0.0
         mu = np.zeros(2)
         it = 0
-        for it in range(1, max_iter + 1):
+        for it in range(1, max_iter + 1):  # noqa: B007 - the count is read after the loop
             d = np.diff(np.concatenate(([p0], theta, [p1])))
             wd = self._w * d
             mu = self._ls_multipliers(theta, 2.0 * (wd[:-1] - wd[1:]))

@@ -14,23 +14,33 @@ about 0.7 m above the rod, in typical lab light.
 
 | key | webcam | where the number comes from |
 |---|---|---|
-| `camera.fps` | 30 Hz (unchanged key) | the C270's UVC descriptors offer 640×480 MJPG at 30 fps (the mbed LogitechC270 driver's frame table); the paper runs it at 30 fps |
-| `focal_length_px` | 715 px (the default in both presets) | the Horus/Ciclop 3D-scanner docs calibrate a C270 at 1280×960 to fx = fy = 1430 px → 715 px at 640×480; consistent with Logitech's 55° diagonal field of view at 720p (2·atan(734/1430) = 54°) |
-| `height` | 0.715 m (default in both presets) | chosen so that focal_px = 715 / 0.715 = 1000 px/m, the scale the packaged models were trained on (the image covers 0.64 × 0.48 m of the rod's plane) |
+| `camera.fps` | 30 Hz (unchanged key) | the C270's UVC descriptors offer 640×480 MJPG at 30 fps (the mbed LogitechC270
+driver's frame table); the paper runs it at 30 fps |
+| `focal_length_px` | 715 px (the default in both presets) | the Horus/Ciclop 3D-scanner docs calibrate a C270 at
+1280×960 to fx = fy = 1430 px → 715 px at 640×480; consistent with Logitech's 55° diagonal field of view at 720p
+(2·atan(734/1430) = 54°) |
+| `height` | 0.715 m (default in both presets) | chosen so that focal_px = 715 / 0.715 = 1000 px/m, the scale the
+packaged models were trained on (the image covers 0.64 × 0.48 m of the rod's plane) |
 | `tilt` | [0.026, −0.017] rad (1.5°, −1°) | a camera levelled by hand on a clamp or tripod: typical lab value |
-| `distortion` | [−0.05, 0.02] | mild barrel, ≈ 5 px at the corners. The Horus docs run their C270 with distortion correction off, i.e. it is small; the value is a typical webcam-lens magnitude, not a C270 calibration |
-| `exposure_s` | 0.02 s | indoor auto-exposure under 50 Hz mains light (multiples of 10 ms do not flicker); typical lab value |
-| `latency_s` | 0.05 s | issue #13: MJPG frames arrive 50-100 ms late (readout ≈ one frame, encoding, USB, decoding). Mid-exposure to delivery = exposure/2 + latency = 60 ms; the loop reads each frame 60-93 ms after its timestamp |
+| `distortion` | [−0.05, 0.02] | mild barrel, ≈ 5 px at the corners. The Horus docs run their C270 with distortion
+correction off, i.e. it is small; the value is a typical webcam-lens magnitude, not a C270 calibration |
+| `exposure_s` | 0.02 s | indoor auto-exposure under 50 Hz mains light (multiples of 10 ms do not flicker); typical lab
+value |
+| `latency_s` | 0.05 s | issue #13: MJPG frames arrive 50-100 ms late (readout ≈ one frame, encoding, USB, decoding).
+Mid-exposure to delivery = exposure/2 + latency = 60 ms; the loop reads each frame 60-93 ms after its timestamp |
 | `phase_s` | 0.011 s | the camera's clock is not synchronised with the loop's: any value in [0, 1/fps) |
 | `clock_error_ppm` | 50 | a typical crystal's tolerance (±50 ppm): the frame phase walks one period in ≈ 11 min |
 | `motion_blur` | on | follows from the exposure |
 | `read_noise` | 1.5 grey levels | typical small-pixel CMOS (a few e⁻ at ≈ 0.05 grey levels per e⁻, plus quantisation) |
-| `shot_noise` | 0.05 (variance per grey level) | 255 / full well, ≈ 5000 e⁻ for the C270's ≈ 2.8 µm pixels: std 2.5 grey levels at mid grey |
+| `shot_noise` | 0.05 (variance per grey level) | 255 / full well, ≈ 5000 e⁻ for the C270's ≈ 2.8 µm pixels: std 2.5
+grey levels at mid grey |
 | `jpeg_quality` | 80 | typical webcam MJPG quality (≈ 1-2 bits per pixel); not measured on a C270 |
-| `vignetting` | 0.2 at the corners | what is left after a webcam ISP's lens-shading correction (cos⁴ of the 29° corner angle alone is 43 %) |
+| `vignetting` | 0.2 at the corners | what is left after a webcam ISP's lens-shading correction (cos⁴ of the 29° corner
+angle alone is 43 %) |
 | `light_gradient` | 0.25 across the image | ceiling lights or a window off to one side: typical lab |
 | `light_direction` | azimuth 2.3, elevation 1.05 rad (60°) | one dominant ceiling fixture |
-| `shadow_strength`, `shadow_softness_px` | 0.35, 5 px | diffuse lab light: soft partial shadows from an extended fixture |
+| `shadow_strength`, `shadow_softness_px` | 0.35, 5 px | diffuse lab light: soft partial shadows from an extended
+fixture |
 | `exposure_drift`, `..._period_s` | 4 %, 15 s | auto-exposure hunting and mains/daylight change: typical |
 | `texture`, `texture_scale_px` | 3 %, 1.5 px | a plain laminate table: typical |
 | `rod_sheen` | 0.3 | a glossy plastic-sheathed rod under a ceiling light |
@@ -45,14 +55,22 @@ the arm 12 cm above the rod's plane), so the true centerline and every drawn edg
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
-from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
+from rodservo.sim.camera_model import (  # noqa: F401 - the effects and presets, kept importable from here
+    IDEAL,
+    PRESETS,
+    WEBCAM,
+    Effects,
+    PinholeCamera,
+    SimCameraConfig,
+    resolve_effects,
+)
 from rodservo.sim.draw import (
     _SHIFT,
     FILL_LEVEL,
@@ -63,76 +81,6 @@ from rodservo.sim.draw import (
     marker_points_xy,
     rod_fill_levels_px,
 )
-
-# `PinholeCamera` and `SimCameraConfig` (rodservo.sim.camera) are named in annotations only, as strings:
-# the camera module imports this one, so importing it back, even under TYPE_CHECKING, would close a cycle.
-
-
-@dataclass(frozen=True)
-class Effects:
-    """Every effect key of `SimCameraConfig`, resolved against its preset."""
-
-    exposure_s: float
-    latency_s: float
-    phase_s: float
-    clock_error_ppm: float
-    tilt: tuple[float, float]
-    distortion: tuple[float, float]
-    vignetting: float
-    light_gradient: float
-    light_gradient_angle: float
-    light_direction: tuple[float, float]
-    shadow_strength: float
-    shadow_softness_px: float
-    exposure_drift: float
-    exposure_drift_period_s: float
-    grippers: bool
-    texture: float
-    texture_scale_px: float
-    rod_sheen: float
-    motion_blur: bool
-    read_noise: float
-    shot_noise: float
-    jpeg_quality: int
-
-    @property
-    def image_effects(self) -> bool:
-        """Any effect on the image itself (else the ideal renderer draws the frame)."""
-        return bool(self.vignetting or self.light_gradient or self.shadow_strength or self.exposure_drift
-                    or self.grippers or self.texture or self.rod_sheen or self.read_noise or self.shot_noise
-                    or self.jpeg_quality or self.blurs_motion)
-
-    @property
-    def blurs_motion(self) -> bool:
-        return bool(self.motion_blur and self.exposure_s > 0)
-
-
-IDEAL = Effects(exposure_s=0.0, latency_s=0.0, phase_s=0.0, clock_error_ppm=0.0, tilt=(0.0, 0.0),
-                distortion=(0.0, 0.0), vignetting=0.0, light_gradient=0.0, light_gradient_angle=0.0,
-                light_direction=(2.3, 1.05), shadow_strength=0.0, shadow_softness_px=5.0, exposure_drift=0.0,
-                exposure_drift_period_s=15.0, grippers=False, texture=0.0, texture_scale_px=1.5, rod_sheen=0.0,
-                motion_blur=False, read_noise=0.0, shot_noise=0.0, jpeg_quality=0)
-
-WEBCAM = dataclasses.replace(
-    IDEAL, exposure_s=0.02, latency_s=0.05, phase_s=0.011, clock_error_ppm=50.0, tilt=(0.026, -0.017),
-    distortion=(-0.05, 0.02), vignetting=0.2, light_gradient=0.25, light_gradient_angle=0.6,
-    shadow_strength=0.35, shadow_softness_px=5.0, exposure_drift=0.04, exposure_drift_period_s=15.0,
-    grippers=True, texture=0.03, texture_scale_px=1.5, rod_sheen=0.3, motion_blur=True, read_noise=1.5,
-    shot_noise=0.05, jpeg_quality=80)
-
-PRESETS = {"ideal": IDEAL, "webcam": WEBCAM}
-
-
-def resolve_effects(style: SimCameraConfig) -> Effects:
-    """The preset's effects with every non-null effect key of `style` put in."""
-    base = PRESETS[style.preset]
-    given = {}
-    for f in dataclasses.fields(Effects):
-        v = getattr(style, f.name)
-        if v is not None:
-            given[f.name] = tuple(float(x) for x in v) if isinstance(v, list) else v
-    return dataclasses.replace(base, **given) if given else base
-
 
 # ---------------------------------------------------------------------------------------
 # static layers
@@ -165,7 +113,7 @@ def table_image(width: int, height: int, color, texture: float, scale_px: float,
     img = np.repeat(row, height, axis=0)
     if texture <= 0:
         return img
-    n = np.random.default_rng([int(seed), 7]).standard_normal((height, width)).astype(np.float32)
+    n: np.ndarray = np.random.default_rng([int(seed), 7]).standard_normal((height, width)).astype(np.float32)
     if scale_px > 0:
         n = cv2.GaussianBlur(n, (0, 0), scale_px)
     n /= max(float(n.std()), 1e-6)
@@ -235,7 +183,10 @@ def mjpg_roundtrip(img: np.ndarray, quality: int) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", img, params)
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 BGR image
         raise RuntimeError("cv2.imencode failed")
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if out is None:  # pragma: no cover - it decodes what it encoded
+        raise RuntimeError("cv2.imdecode failed")
+    return out
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -257,19 +208,20 @@ def _outline(xr, yr, step: float) -> np.ndarray:
     """A rectangle's closed outline, edges split every `step` metres (so lens distortion bends them)."""
     c = np.array([[xr[0], yr[0]], [xr[1], yr[0]], [xr[1], yr[1]], [xr[0], yr[1]], [xr[0], yr[0]]], float)
     pts = []
-    for a, b in zip(c[:-1], c[1:]):
+    for a, b in zip(c[:-1], c[1:], strict=True):
         n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
         pts.append(a + (b - a) * (np.arange(n)[:, None] / n))
     return np.concatenate(pts)
 
 
-_PARTS = {"arm": (_outline(*ARM[:2], 0.01), ARM[2]),
+_PARTS: dict[str, Any] = {"arm": (_outline(*ARM[:2], 0.01), ARM[2]),
           "housing": (_outline(*HOUSING[:2], 0.01), HOUSING[2]),
           "fingers": [(_outline(xr, yr, 0.005), z) for xr, yr, z in FINGERS]}
 
 
-_ALL = np.concatenate([_PARTS["arm"][0], _PARTS["housing"][0]] + [o for o, _ in _PARTS["fingers"]])
-_CUTS = np.cumsum([len(_PARTS["arm"][0]), len(_PARTS["housing"][0])] + [len(o) for o, _ in _PARTS["fingers"]])[:-1]
+_ALL: np.ndarray = np.concatenate([_PARTS["arm"][0], _PARTS["housing"][0]] + [o for o, _ in _PARTS["fingers"]])
+_CUTS: np.ndarray = np.cumsum([len(_PARTS["arm"][0]), len(_PARTS["housing"][0])]
+                              + [len(o) for o, _ in _PARTS["fingers"]])[:-1]
 _PER_GRIPPER = 2 + len(FINGERS)  # outlines drawn per gripper: arm, housing, fingers
 
 
@@ -284,7 +236,7 @@ def gripper_parts(pose) -> dict:
     (each (outline, z)) and 'fingers' (a list of two)."""
     arm, housing, *fingers = np.split(_to_table(pose, _ALL), _CUTS)
     return {"arm": (arm, ARM[2]), "housing": (housing, HOUSING[2]),
-            "fingers": [(f, z) for f, (_, z) in zip(fingers, _PARTS["fingers"])]}
+            "fingers": [(f, z) for f, (_, z) in zip(fingers, _PARTS["fingers"], strict=False)]}
 
 
 # ---------------------------------------------------------------------------------------
@@ -327,7 +279,7 @@ class WebcamRenderer:
         self.noise = NoiseBank(h * w * 3, style.seed) if self.noisy else None
         az, el = self.fx.light_direction
         self.shadow_shift = -np.array([np.cos(az), np.sin(az)]) / np.tan(max(el, 0.05))  # per metre of height
-        self._light_img = None
+        self._light_img: float | None = None
         self._backgrounds: list[np.ndarray] | None = None
         self._gain_tiles: np.ndarray | None = None  # `gain` as (rows, columns) of MCUs, each (8, 16, 3)
 
@@ -444,7 +396,7 @@ class WebcamRenderer:
         layer = np.zeros((h // s + 1, w // s + 1), np.uint8)
         thick = max(1, int(round(thick_px / s)))
         cv2.polylines(layer, [_fix((rod_uv - o) / s)], False, 255, thick, cv2.LINE_AA, _SHIFT)
-        for hull, arm in zip(hulls[0::2], hulls[1::2]):
+        for hull, arm in zip(hulls[0::2], hulls[1::2], strict=False):
             cv2.fillPoly(layer, [_fix((hull - o) / s), _fix((arm - o) / s)], 255, cv2.LINE_AA, _SHIFT)
         bx, by, bw, bh = cv2.boundingRect(layer)
         if bw == 0 or bh == 0:
@@ -458,7 +410,8 @@ class WebcamRenderer:
             sub = cv2.GaussianBlur(sub, (0, 0), sig)
         Y0, X0 = y0 * s, x0 * s
         Y1, X1 = min(h, y1 * s), min(w, x1 * s)
-        light = cv2.addWeighted(sub, -float(self.fx.shadow_strength), sub, 0.0, 255.0)  # 255 where lit, 255 (1 - strength) in a shadow's core
+        light = cv2.addWeighted(sub, -float(self.fx.shadow_strength), sub, 0.0, 255.0)  # 255 where lit, 255 (1 -
+        # strength) in a shadow's core
         up = cv2.resize(light, ((x1 - x0) * s, (y1 - y0) * s), interpolation=cv2.INTER_LINEAR)[:Y1 - Y0, :X1 - X0]
         region = img[Y0:Y1, X0:X1]
         region[:] = cv2.multiply(region, cv2.cvtColor(up, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
@@ -477,7 +430,8 @@ class WebcamRenderer:
         if drawn is None:
             return
         levels, box = drawn
-        nz = cv2.findNonZero(levels if levels.dtype == np.uint8 else cv2.compare(levels, 0.0, cv2.CMP_GT))
+        above = cv2.compare(levels, 0.0, cv2.CMP_GT) if levels.dtype != np.uint8 else None  # type: ignore[call-overload]
+        nz = cv2.findNonZero(levels if above is None else above)
         if nz is None:
             return
         bw = box[2] - box[0]
@@ -535,6 +489,7 @@ class WebcamRenderer:
             if ae != 1.0:
                 cv2.addWeighted(f, ae, f, 0.0, 0.0, dst=f)
         if self.noisy:
+            assert self.noise is not None  # made with `noisy`
             add_sensor_noise(f, fx.read_noise, fx.shot_noise, style.noise_std, self.noise.window(rng, f.size))
         cv2.max(f, 0.0, dst=f)
         return cv2.convertScaleAbs(f)  # rounds, saturates at 255
