@@ -106,7 +106,8 @@ def run(args) -> int:
     targets = [simulated_target(cfg, pose, features) for pose in poses]
     bounds = [saturation_bound(cfg, home, pose) for pose in poses]
     j0_how = ("from its prior" if prior is not None else
-              "from the simulator where the servo's first steps confirm it" if sim_prior is not None else "by exploration")
+              "from the simulator where the servo's first steps confirm it" if sim_prior is not None else
+              "by exploration")
     console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed}), features "
                   f"{cfg.features.kind} p={features.p}, perception {cfg.perception.source}, "
                   f"T3 threshold {cfg.convergence.t3_px} px held {cfg.convergence.hold_s} s, "
