@@ -110,17 +110,10 @@ def fit_placement(rod_points_xy: np.ndarray, centerline_px: np.ndarray, width: i
                   ) -> tuple[tuple[float, float], float, float]:
     """(center [m], yaw [rad], px per metre) of the similarity that maps the simulated rod `rod_points_xy`
     (table frame, left → right) best onto the observed `centerline_px` (right → left, the pipeline's
-    order): least squares in complex form, w = a z + b with w = (u − u0) − i (v − v0), z = x + i y,
-    a = scale·e^{−i yaw} (the projection of `rodservo.sim.camera.PinholeCamera` straight down)."""
-    n = len(centerline_px)
-    z = resample_polyline(np.asarray(rod_points_xy, float)[::-1], n)
-    c = np.asarray(centerline_px, float)
-    w = (c[:, 0] - (width - 1) / 2.0) - 1j * (c[:, 1] - (height - 1) / 2.0)
-    zc = z[:, 0] + 1j * z[:, 1]
-    A = np.stack([zc, np.ones(n)], axis=1)
-    (a, b), *_ = np.linalg.lstsq(A, w, rcond=None)
-    center = -b / a
-    return (float(center.real), float(center.imag)), float(-np.angle(a)), float(abs(a))
+    order): `rodservo.sim.view_fit.fit_similarity`."""
+    from rodservo.sim.view_fit import fit_similarity
+
+    return fit_similarity(rod_points_xy, centerline_px, width, height)
 
 
 def walk_shapes(cfg: Config, n: int, rng: np.random.Generator, step_s: float = 0.3, progress=None):

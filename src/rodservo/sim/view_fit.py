@@ -126,12 +126,26 @@ class ViewFit:
                 f"(similarity {self.similarity_rms_px:.2f} px)")
 
 
-def similarity_start(rod_points_xy, centerline_px, width: int, height: int) -> CameraView:
-    """The similarity that puts the rod's points best onto the centerline (least squares in complex form,
-    as `rodservo.sim.shapes_from_sim.fit_placement`): the fit's start."""
-    from rodservo.sim.shapes_from_sim import fit_placement
+def fit_similarity(rod_points_xy, centerline_px, width: int, height: int
+                   ) -> tuple[tuple[float, float], float, float]:
+    """(center [m], yaw [rad], px per metre) of the similarity that maps the rod's points `rod_points_xy`
+    (table frame, left → right) best onto the observed `centerline_px` (right → left, the pipeline's
+    order): least squares in complex form, w = a z + b with w = (u − u0) − i (v − v0), z = x + i y,
+    a = scale·e^{−i yaw} (the projection of `rodservo.sim.camera.PinholeCamera` straight down)."""
+    n = len(centerline_px)
+    z = resample_polyline(np.asarray(rod_points_xy, float)[::-1], n)
+    c = np.asarray(centerline_px, float)
+    w = (c[:, 0] - (width - 1) / 2.0) - 1j * (c[:, 1] - (height - 1) / 2.0)
+    zc = z[:, 0] + 1j * z[:, 1]
+    A = np.stack([zc, np.ones(n)], axis=1)
+    (a, b), *_ = np.linalg.lstsq(A, w, rcond=None)
+    center = -b / a
+    return (float(center.real), float(center.imag)), float(-np.angle(a)), float(abs(a))
 
-    center, yaw, scale = fit_placement(rod_points_xy, centerline_px, width, height)
+
+def similarity_start(rod_points_xy, centerline_px, width: int, height: int) -> CameraView:
+    """The similarity that puts the rod's points best onto the centerline (`fit_similarity`): the fit's start."""
+    center, yaw, scale = fit_similarity(rod_points_xy, centerline_px, width, height)
     return CameraView(center, yaw, scale, int(width), int(height))
 
 
