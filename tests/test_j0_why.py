@@ -29,8 +29,8 @@ def _support(reason: str) -> PriorSupport:
 def test_each_reason_of_the_data_prior_names_what_to_collect():
     assert "collect there" in prior_advice(_support("outside the data: no samples around this pose and shape"))
     assert "snap-through" in prior_advice(_support("fit residual 2.1 px > 1.5 px: the neighbours do not follow"))
-    assert "buckle it as it lay" in prior_advice(_support("observed shape 3 px from the data's shape at this pose > "
-                                                          "2 px: another branch"))
+    branch = prior_advice(_support("observed shape 3 px from the data's shape at this pose > 2 px: another branch"))
+    assert "buckle it as it lay then" in branch and "perception settings changed since the collection" in branch
     for advice in (prior_advice(None), prior_advice(_support("something else"))):
         assert "rodservo collect --samples 3000" in advice
 

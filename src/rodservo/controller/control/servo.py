@@ -624,9 +624,10 @@ def prior_advice(support) -> str:
                 "near it): collect more there ('rodservo collect --samples 3000 --out DATA' from the start pose), "
                 "with the rod buckled as it lies now")
     if "another branch" in reason:
-        return ("the rod lies on another branch than the data's at this pose (buckled the other way): buckle it as "
-                "it lay when the data was collected, or collect with it this way ('rodservo collect --samples 3000 "
-                "--out DATA' from the start pose)")
+        return ("the rod in view is not the data's shape at this pose: buckled the other way than during the "
+                "collection (buckle it as it lay then, or collect with it this way: 'rodservo collect --samples 3000 "
+                "--out DATA' from the start pose), or seen otherwise (perception settings changed since the "
+                "collection: run with the ones it was collected with, or collect again with the new ones)")
     if reason:
         return f"collect around the start pose ('rodservo collect --samples 3000 --out DATA'): {reason}"
     return "collect around the start pose ('rodservo collect --samples 3000 --out DATA')"
