@@ -146,7 +146,7 @@ def test_a_wrong_jacobians_trial_stays_in_an_exploration_motions_reach_and_the_c
     """A mirrored map's J_sim on trial, then the exploration and the next trial: every command the driver got is
     the central limiter's own verdict on the servo's (within saturation), every pose stays inside the limits, and
     until J_0 is settled no axis moves farther from the start pose than the trials and motions reach (the first
-    trial ± step_s, back to the start pose, the +e_i motions and a second trial: −step_s .. 2 step_s)."""
+    trial ± step_s, a motion back toward where it began, a second trial: ± 2 step_s)."""
     from rodservo.controller.control.limits import CommandLimiter
 
     cfg, fm = short_rod_model
@@ -179,7 +179,7 @@ def test_a_wrong_jacobians_trial_stays_in_an_exploration_motions_reach_and_the_c
         settled = settled or (phase == "servo" and not trial)  # J_0 settled: servoing with no trial on
         if not settled:
             k = (r - home) / sat
-            assert np.all(k >= -step - 0.02) and np.all(k <= 2 * step + 0.02), k
+            assert np.all(np.abs(k) <= 2 * step + 0.02), k
 
 
 def test_where_the_first_frame_misleads_the_simulators_j0_refitted_on_six_motions_is_used(short_rod_model):

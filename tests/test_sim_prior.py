@@ -55,13 +55,16 @@ def test_the_servos_first_steps_confirm_a_near_jacobian_and_refuse_a_wrong_one(r
         assert np.max(np.abs(poses)) <= 0.2 + 1e-9  # the box: no axis beyond one exploration motion
     turned = J[:, [1, 0, 3, 2, 5, 4]]  # each column where another axis acts: the plan points elsewhere
     bad, poses = _servo_steps(J, turned, rng)
-    assert not bad.accepted and bad.error > 1.0 and "worse than no change" in bad.reason, bad.line()
+    assert not bad.accepted and bad.error > 1.0 and bad.decisive and "beyond the noise" in bad.reason, bad.line()
     assert bad.line().startswith("refused (") and np.max(np.abs(poses)) <= 0.2 + 1e-9
+    assert bad.motion_s < 0.2  # refused half way, beyond doubt: no need for the whole motion
     mirrored = J.copy()
     mirrored[:, [0, 3]] *= -1.0  # two axes the wrong way round
     assert not _servo_steps(J, mirrored, rng)[0].accepted
     over, _ = _servo_steps(J, J / 3.0, rng)  # the arms do 3× what J0 plans
-    assert not over.accepted and "overshoot" in over.reason, over.line()
+    assert not over.accepted and "a step can raise the feature error" in over.reason, over.line()
+    small, _ = _servo_steps(J, J * 3.0, rng)  # the arms do a third of what J0 plans
+    assert not small.accepted and "worse than no change would" in small.reason, small.line()
     nan = J.copy()
     nan[0, 0] = np.nan
     check = StepsCheck(nan, np.zeros(6), np.zeros(6), np.ones(6), 0.2)
@@ -148,8 +151,9 @@ def test_the_default_exploration_motions_stay_inside_the_limits(name, plus_first
     """Every pose the default exploration passes through, from the start pose, in either order (± per axis, or
     the +e_i first as the servo makes them), is inside the workspace boxes and the gripper distance; and so is
     every pose the servo's J_0 procedure can reach before its J_0 is settled: a trial of the first steps keeps
-    within ± step_s of where it began on every axis, at the start pose or after the +e_i motions, before the
-    −e_i ones: the box start pose + [−step_s, 2 step_s] per axis (its corners and 500 poses inside)."""
+    within ± step_s of where it began on every axis, at the start pose, then the exploration's first motion of
+    each axis goes back toward it, and a second trial: the box start pose ± 2 step_s per axis (its corners
+    and 500 poses inside)."""
     from pathlib import Path
 
     from rodservo.config import load_config
@@ -170,7 +174,7 @@ def test_the_default_exploration_motions_stay_inside_the_limits(name, plus_first
             assert limiter.pose_violation(r + f * d * sat) == "", (name, d)
         r = r + d * sat
     assert np.allclose(r, home)  # back at the start pose
-    corners = np.array(np.meshgrid(*[[-1.0, 2.0]] * sat.size)).reshape(sat.size, -1).T
-    inside = rng.uniform(-1.0, 2.0, size=(500, sat.size))
+    corners = np.array(np.meshgrid(*[[-2.0, 2.0]] * sat.size)).reshape(sat.size, -1).T
+    inside = rng.uniform(-2.0, 2.0, size=(500, sat.size))
     for k in np.concatenate([corners, inside]):
         assert limiter.pose_violation(home + k * step * sat) == "", (name, k)

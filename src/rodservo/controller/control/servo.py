@@ -110,15 +110,19 @@ class Explore:
     turn): the first q pairs then measure every column of J once, enough for a J₀ that the servo's
     first steps confirm or refuse (`rodservo.controller.control.sim_prior`); where it is refused the
     −e_i motions follow and bring the arms back, and J₀ is the least-squares fit over every pair.
-    ``seen`` keeps (pose at the frame's capture time, centerline) at the end of each motion."""
+    ``signs`` (±1 per axis, default +1): each axis's pair the other way round (its −e_i motion first:
+    toward where the arms came from, after a refused trial). ``seen`` keeps (pose at the frame's
+    capture time, centerline) at the end of each motion."""
 
-    def __init__(self, sat: np.ndarray, dt: float, step_s: float, settle_cycles: int, plus_first: bool = False):
+    def __init__(self, sat: np.ndarray, dt: float, step_s: float, settle_cycles: int, plus_first: bool = False,
+                 signs=None):
         self.sat, self.dt, self.settle_cycles = sat, dt, settle_cycles
         self.q = sat.size
+        signs = np.ones(self.q) if signs is None else np.where(np.asarray(signs, dtype=float) < 0, -1.0, 1.0)
         self.plan: list[np.ndarray] = []
         for i in range(self.q):
             d = np.zeros(self.q)
-            d[i] = step_s
+            d[i] = step_s * signs[i]
             self.plan += [d, -d]
         if plus_first:
             self.plan = self.plan[0::2] + self.plan[1::2]
@@ -231,7 +235,7 @@ class ShapeServo(Policy):
        first steps are checked (`rodservo.controller.control.sim_prior.StepsCheck`: the features' measured
        change against J_sim's prediction) and J_sim kept where they confirm it (``j0`` 'sim'); where they
        refuse it the servo stops and explores;
-    3. the exploration (from where the refused steps began) makes its q motions +e_i first; after them the
+    3. the exploration (from where the refused steps ended) makes its q motions ±e_i first; after them the
        simulator's J_0 is tried on the servo's first steps again, through the camera refitted on those
        motions' frames too, where it predicts every motion made (``j0`` 'sim_motions': J_0 from 6 motions
        and the simulator's structure, where the first frame could not pin the camera down);
@@ -242,12 +246,12 @@ class ShapeServo(Policy):
 
     ``estimator.initial: explore``, and a model whose data prior does not cover the start pose, explore
     as the paper does (2q motions, ± per axis). A trial keeps the arms within ± ``exploration.step_s`` of
-    where it began on every axis (what an exploration motion makes); after a refused first trial the arms
-    go back to where it began before the exploration starts, so until J_0 is settled no axis leaves the
-    start pose by more than −step_s .. 2 step_s (the +e_i motions and a trial after them); every command
-    passes the central limits. ``j0_why`` says in one line what J_0 was and why (why no prior was used, and
-    where the reason is the data, what to collect); ``j0_checks`` has each trial's verdict. `prior_note`
-    (from the session) says why there is no data prior, where there is none."""
+    where it began on every axis (what an exploration motion makes); after a refused first trial the
+    exploration starts where it ended, each axis's first motion back toward where it began, so until J_0
+    is settled no axis leaves the start pose by more than 2 step_s (the first trial, a motion back, a
+    second trial); every command passes the central limits. ``j0_why`` says in one line what J_0 was and
+    why (why no prior was used, and where the reason is the data, what to collect); ``j0_checks`` has each
+    trial's verdict. `prior_note` (from the session) says why there is no data prior, where there is none."""
 
     name = "servo"
 
@@ -304,7 +308,6 @@ class ShapeServo(Policy):
         self._trial_frames: list[tuple[np.ndarray, np.ndarray]] = []  # (r, c̄) at their ends
         self._tried_after_motions = False
         self._settle = 0
-        self._return: MoveTo | None = None
         self._first_frame: tuple[np.ndarray, np.ndarray] | None = None
         self._check_done = -1
         self._next_record()
@@ -404,11 +407,6 @@ class ShapeServo(Policy):
         if why:
             return zero, StepInfo(self._phase, note="target check", hold=why)
         if self._phase == "explore":
-            if self._return is not None:  # after a refused first trial: back to where it began, then explore
-                v, arrived = self._return.command(obs.r)
-                if not arrived:
-                    return v, StepInfo("explore", note="back to the start of the refused steps")
-                self._return = None
             if self._settle > 0:  # after a refused trial: the arms come to rest before the next motion
                 self._settle -= 1
                 return zero, StepInfo("explore", note="settle")
@@ -537,8 +535,10 @@ class ShapeServo(Policy):
         self.servo_started_at = None
         self._phase = "explore"
         self._settle = self.cfg.estimator.exploration.settle_cycles + 1
-        if not self._explore.pairs:  # the first trial: explore from where it began, as from the start pose
-            self._return = MoveTo(trial.r0 * self.sat, self.sat, gain=8.0, settle=1)  # (then `_settle` cycles still)
+        if not self._explore.pairs:  # the first trial: explore from where it ended, each axis's first motion back
+            ex = self.cfg.estimator.exploration  # toward where it began (no axis beyond ± step_s of the start then)
+            self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles, plus_first=True,
+                                    signs=-(r_end - trial.r0))
 
     # -- why J_0 is what it is (issue: say why a prior was not used, and what to collect) --------------
     def _why(self, source: str, verdict=None) -> str:

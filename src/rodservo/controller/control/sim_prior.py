@@ -34,10 +34,12 @@ more than that noise (‖ŷ‖ > `MIN_SNR` n); else refused.
 
 The steps are bounded as one exploration motion is: the check decides once the motion on some axis
 reaches `step_s` saturation-seconds (`estimator.exploration.step_s`, what one exploration motion
-makes), and while it is undecided the servo keeps every axis within ± `step_s` of where the steps began
-(`box`): a wrong J₀ moves the arms no farther than the exploration it replaces would, and every command
-still passes the central limits. Where the steps end before that (the target is that close; `max_s` of
-steps), the verdict is taken on what was measured, refused if the features moved too little to tell.
+makes), or half of that where J₀ is refused beyond the noise already (‖y − ŷ‖ − n ≥ min(‖ŷ‖, ‖y‖):
+``decisive``; a confirmation always waits for the whole motion); while it is undecided the servo keeps
+every axis within ± `step_s` of where the steps began (`box`): a wrong J₀ moves the arms no farther than
+the exploration it replaces would, and every command still passes the central limits. Where the steps
+end before that (the target is that close; `max_s` of steps), the verdict is taken on what was measured,
+refused if the features moved too little to tell.
 """
 from __future__ import annotations
 
@@ -71,6 +73,7 @@ class StepsVerdict:
     noise: float  # the measurement's noise on ‖y‖ (features)
     predicted: float  # ‖ŷ‖
     reason: str = ""
+    decisive: bool = False  # refused beyond the noise (‖y − ŷ‖ − n ≥ min(‖ŷ‖, ‖y‖)): no more steps could change it
 
     def line(self) -> str:
         """One line for logs and the run's summary."""
@@ -123,6 +126,10 @@ class StepsCheck:
         self.track.append((np.asarray(r_scaled, dtype=float).copy(), np.asarray(s, dtype=float).copy()))
         motion = float(np.max(np.abs(self.track[-1][0] - self.r0)))
         if not done and motion < self.step_s - 1e-9 and (len(self.track) - 1) * self.dt < self.max_s:
+            if motion >= 0.5 * self.step_s:  # half way: refused already where even the noise cannot excuse it
+                early = self.verdict()
+                if not early.accepted and early.decisive:
+                    return early
             return None
         return self.verdict()
 
@@ -144,23 +151,24 @@ class StepsCheck:
         fall_meas = float(np.linalg.norm(e0) - np.linalg.norm(e0 - y))
         progress = fall_meas / fall_pred if abs(fall_pred) > tiny else float("nan")
         motion = float(np.max(np.abs(u))) if u.size else 0.0
+        decisive = False
         if not np.all(np.isfinite(self.J0)):
-            accepted, reason = False, "J0 is not finite"
+            accepted, reason, decisive = False, "J0 is not finite", True
         elif n_pred <= MIN_SNR * noise or n_pred <= tiny:
             accepted, reason = False, (f"the steps moved the features too little to tell: predicted change "
                                        f"{n_pred:.3g} against noise {noise:.3g}")
         elif miss + noise < min(n_pred, n_meas):
             accepted, reason = True, ""
-        elif miss + noise >= n_meas:
-            accepted, reason = False, (f"prediction error {eps:.2f} ≥ 1 with the noise: J0 predicts the steps worse "
-                                       f"than no change would (they made {n_meas / max(n_pred, tiny):.2f} of the "
-                                       f"predicted change, at cos {cos:.2f})")
         else:
-            accepted, reason = False, (f"prediction error {eps:.2f} ≥ 1 with the noise: the steps did more than twice "
-                                       f"what J0 planned (gain {n_meas / max(n_pred, tiny):.2f}, cos {cos:.2f}): a "
-                                       f"step can overshoot")
+            decisive = miss - noise >= min(n_pred, n_meas)  # beyond doubt: more steps could not change it
+            why = (f"J0 predicts the steps worse than no change would (they made {n_meas / max(n_pred, tiny):.2f} of "
+                   f"the predicted change, at cos {cos:.2f})" if n_meas <= n_pred else
+                   f"its prediction error exceeds its prediction (gain {n_meas / max(n_pred, tiny):.2f}, cos "
+                   f"{cos:.2f}): a step can raise the feature error")
+            accepted = False
+            reason = f"prediction error {eps:.2f} ≥ 1 {'beyond' if decisive else 'with'} the noise: {why}"
         return StepsVerdict(accepted, self.source, eps, cos, n_meas / max(n_pred, tiny), progress, motion,
-                            len(self.track) - 1, float(noise), n_pred, reason)
+                            len(self.track) - 1, float(noise), n_pred, reason, decisive)
 
     @staticmethod
     def _noise(R: np.ndarray, S: np.ndarray) -> float:
