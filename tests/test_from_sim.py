@@ -8,9 +8,9 @@
   ("outside the feature model's training data"), and so does a shape no elastica takes (a kink);
 * the command line: the model records that it came from simulation and for which rod; bad input is
   one line, exit 2; `--init` fine-tunes a model on a collection;
-* J_0 from the simulator (`sim_prior_for`): confirmed by the first exploration motions it is used (the servo
-  starts after q motions instead of 2q); through a mirrored map it is refused and the exploration goes on;
-  the run's summary says which;
+* J_0 from the simulator (`sim_prior_for`): confirmed by the servo's first steps it is used from the first
+  cycle (no exploration motion); through a mirrored map it is refused and the servo explores; the run's
+  summary says which, and why;
 * the verdict: a from-sim model `run` would not take (1 epoch from scratch on 100 shapes) is written but
   `train` exits 1 with one line saying why (in a subprocess, as the user runs it).
 """
@@ -123,16 +123,82 @@ def _servo_with_sim_prior(cfg, fm, map_error):
     return servo
 
 
-def test_the_simulators_jacobian_is_used_where_the_exploration_confirms_it(short_rod_model):
+def test_the_simulators_jacobian_is_used_from_the_first_cycle_where_the_servos_first_steps_confirm_it(
+        short_rod_model):
     cfg, fm = short_rod_model
     assert sim_prior_for(cfg, load_feature_map(packaged_model_path("dae", 6))) is None  # not from sim
     servo = _servo_with_sim_prior(cfg, fm, "none")
-    assert servo.j0_source == "sim" and len(servo._explore.pairs) == servo.q  # q motions, not 2q
-    assert servo.summary()["j0"] == "sim" and servo.summary()["sim_prior_check"].startswith("confirmed")
+    assert servo.j0_source == "sim" and len(servo._explore.pairs) == 0  # no exploration motion at all
+    summary = servo.summary()
+    assert summary["j0"] == "sim" and summary["sim_prior_check"].startswith("confirmed by the servo's first steps")
+    assert summary["j0_why"].startswith("the simulator's, through the camera fitted to 1 frame")
+    assert summary["j0_checks"][0]["accepted"] and summary["j0_checks"][0]["error"] < 1.0
     mirrored = _servo_with_sim_prior(cfg, fm, "mirrored")
     assert mirrored.j0_source == "explore" and len(mirrored._explore.pairs) == 2 * mirrored.q
+    check = mirrored.summary()["j0_checks"][0]
+    assert check["source"] == "sim" and not check["accepted"] and check["error"] > 1.0
     assert mirrored.summary()["sim_prior_check"].startswith("refused (")
+    assert "the simulator's J0 was refused by the servo's first steps" in mirrored.summary()["j0_why"]
     assert mirrored.servo_started_at > servo.servo_started_at
+
+
+def test_a_wrong_jacobians_trial_stays_in_an_exploration_motions_reach_and_the_central_limits(short_rod_model):
+    """A mirrored map's J_sim on trial, then the exploration and the next trial: every command the driver got is
+    the central limiter's own verdict on the servo's (within saturation), every pose stays inside the limits, and
+    until J_0 is settled no axis moves farther from the start pose than the trials and motions reach (the first
+    trial ± step_s, a motion back toward where it began, a second trial: ± 2 step_s)."""
+    from rodservo.controller.control.limits import CommandLimiter
+
+    cfg, fm = short_rod_model
+    home = home_pose(cfg)
+    sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
+    target = simulated_target(cfg, home + np.array([0.012, 0.008, 0.06, -0.008, -0.006, -0.05]), fm)
+    clock, rig, extractor = sim_rig(cfg)
+    servo = ShapeServo(cfg, fm.encode, target=target, sim_prior=sim_prior_for(cfg, fm, "mirrored"))
+    limiter = CommandLimiter(cfg)
+    seen = []
+
+    def on_cycle(loop, view):
+        rec = view.record
+        seen.append((rec.phase, np.asarray(rec.r, float), np.asarray(rec.cmd, float), np.asarray(rec.sent, float),
+                     servo._trial is not None))
+
+    rig.robot.connect()
+    rig.camera.connect()
+    loop = Loop(cfg, rig.robot, rig.camera, servo, clock, features=fm, extractor=extractor, pose_tap=rig.pose_tap,
+                on_cycle=on_cycle)
+    assert loop.run(max_seconds=40.0).outcome == "converged"
+    assert not servo.j0_checks[0].accepted and servo.j0_source == "explore"
+    step = cfg.estimator.exploration.step_s
+    settled = False
+    for phase, r, cmd, sent, trial in seen:
+        assert limiter.pose_violation(r) == ""
+        assert np.all(np.abs(sent) <= sat * (1 + 1e-9))
+        expected, _ = limiter.limit(cmd, r)
+        assert np.allclose(sent, expected, atol=1e-12)  # the driver got what the central limits let through
+        settled = settled or (phase == "servo" and not trial)  # J_0 settled: servoing with no trial on
+        if not settled:
+            k = (r - home) / sat
+            assert np.all(np.abs(k) <= 2 * step + 0.02), k
+
+
+def test_where_the_first_frame_misleads_the_simulators_j0_refitted_on_six_motions_is_used(short_rod_model):
+    """The first frame's J_sim refused (here: a mirrored map for the first frame only), the arms back, the 6
+    motions +e_i, then the simulator's J_0 through the camera refitted on their frames predicts them: tried on
+    the servo's first steps, confirmed, used (``j0`` 'sim_motions'): 6 motions instead of 12."""
+    cfg, fm = short_rod_model
+    right, wrong = sim_prior_for(cfg, fm), sim_prior_for(cfg, fm, "mirrored")
+
+    def first_frame_misleads(r, c, frames=()):
+        return right(r, c, frames=frames) if frames else wrong(r, c)
+
+    servo = _servo_with_sim_prior(cfg, fm, first_frame_misleads)
+    assert servo.j0_source == "sim_motions" and len(servo._explore.pairs) == servo.q
+    first, second = servo.j0_checks
+    assert first.source == "sim" and not first.accepted and second.source == "sim_motions" and second.accepted
+    assert servo.summary()["j0_why"].startswith("the simulator's, through the camera refitted on the first frame "
+                                                "and 6 exploration motions, confirmed")
+    assert "camera fitted to 8 frames" in servo.sim_view  # the first, the refused steps' end, the 6 motions'
 
 
 def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_rod_model):
@@ -146,6 +212,7 @@ def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_
     servo = _servo_with_sim_prior(cfg, fm, unreachable)
     assert servo.j0_source == "explore" and len(servo._explore.pairs) == 2 * servo.q
     assert servo.summary()["sim_prior_check"].startswith("no J_sim (RodUnreachable: the gripper distance")
+    assert "the simulator's J0 could not be made" in servo.summary()["j0_why"]
 
 
 def test_the_out_of_training_data_check_fires_for_a_rod_the_model_does_not_cover(short_rod_model):

@@ -387,9 +387,9 @@ def _from_sim(args, p, hidden) -> int:
     capped = _capped(args, res, settings)
     if not v.usable:
         return capped or 1
-    print(f"next: rodservo run{conf} --set {shell_word(f'features.model={args.out}')}   (J0 from the simulator "
-          f"where the first exploration motions confirm it, else by exploration: no arm data yet; later a short "
-          f"'rodservo collect' and 'rodservo train --data DIR --init {shell_word(args.out)}' refine it)",
+    print(f"next: rodservo run{conf} --set {shell_word(f'features.model={args.out}')}   (J0 from the simulator, "
+          f"servoing from the first cycle where its first steps confirm it, else by exploration: no arm data yet; "
+          f"later a short 'rodservo collect' and 'rodservo train --data DIR --init {shell_word(args.out)}' refine it)",
           file=sys.stderr)
     return capped
 
