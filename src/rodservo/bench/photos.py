@@ -46,12 +46,22 @@ RIGHT_PX = 3.0
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("dir", metavar="DIR", help="folder of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png])")
-    parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs (0 = all)")
+    parser.add_argument("dirs", metavar="DIR", nargs="+",
+                        help="folder(s) of labelled photographs (NAME.jpg + NAME.txt [+ NAME_mask_K.png]); each "
+                             "folder is one set (a background or a dataset), a fold of --folds")
+    parser.add_argument("--limit", type=int, default=0, help="use at most this many photographs per folder (0 = all)")
+    parser.add_argument("--cases", type=int, default=0,
+                        help="score at most this many cases per folder, spread evenly over it (0 = all)")
     parser.add_argument("--json", default=None, help="also write the figures and each case to this JSON file")
     parser.add_argument("--verbose", action="store_true", help="print one line per case")
     parser.add_argument("--repeat", type=int, default=10,
                         help="warm extractions per case for the timing (the first is scored; default 10)")
+    parser.add_argument("--folds", action="store_true",
+                        help="held-apart evaluation: for each folder, choose the method's variant "
+                             "(`tuning.METHOD_VARIANTS`) on the other folders (fewest wrong, then most right) and "
+                             "score the folder left out with it; runs every variant on every case")
+    parser.add_argument("--busy", default="",
+                        help="comma list of folder names that hold busy backgrounds (printed apart: the goals differ)")
     parser.add_argument("--frames-out", metavar="DIR", default=None,
                         help="also write each case's frame with the markers painted to DIR/NAME_cK/frame.png (a "
                              "folder that `rodservo snapshot --tune --camera replay` can play); keep it outside "
@@ -63,7 +73,7 @@ def read_labels(path: Path) -> list[np.ndarray]:
     out = []
     for i, line in enumerate(path.read_text().splitlines()):
         vals = line.split()
-        if not vals:
+        if not vals or vals[0].startswith("#"):
             continue
         try:
             n = int(vals[0])
@@ -74,6 +84,25 @@ def read_labels(path: Path) -> list[np.ndarray]:
             raise ConfigError(f"{path}:{i + 1}: {len(xy)} coordinates for n = {n}; expected 2n, n >= 2")
         out.append(xy.reshape(n, 2))
     return out
+
+
+def read_cases(path: Path) -> list[int] | None:
+    """The cables of a label file that are cases (its line ``# cases: K ...``, written by
+    `rodservo.bench.photo_sets` for a cut case: the others are there for the clean / cluttered
+    split), or None: every cable."""
+    for line in path.read_text().splitlines():
+        if line.startswith("# cases:"):
+            try:
+                return [int(x) for x in line.split(":", 1)[1].split()]
+            except ValueError:
+                raise ConfigError(f"{path}: {line!r}: expected '# cases: K [K ...]'") from None
+    return None
+
+
+def markers_in_frame(path: Path) -> bool:
+    """True when the label file says ``# markers: in frame``: the photograph shows the rig's own
+    markers (frames of the simulated webcam, `rodservo.bench.photo_sets.render_set`); none are painted."""
+    return any(line.strip() == "# markers: in frame" for line in path.read_text().splitlines())
 
 
 def photographs(folder: Path) -> list[tuple[Path, Path]]:
@@ -185,17 +214,20 @@ def score(result, label: np.ndarray) -> tuple[str, float | None, str]:
     return ("right" if e <= RIGHT_PX else "wrong"), e, ""
 
 
-def run_case(image: np.ndarray, label: np.ndarray, repeat: int = 1) -> dict:
-    """tune → cold → warm on the frame with the markers painted; the case's verdict and figures."""
+def run_case(image: np.ndarray, label: np.ndarray, repeat: int = 1, variant: dict | None = None,
+             paint: bool = True) -> dict:
+    """tune → cold → warm on the frame with the markers painted (`paint`; else the frame's own);
+    the case's verdict and figures. `variant`: the method's settings (`tuning.METHOD_VARIANTS`;
+    None: the defaults)."""
     from rodservo.controller.perception.image_pipeline import ImagePipeline
-    from rodservo.controller.perception.tuning import TuneError, tune
+    from rodservo.controller.perception.tuning import TuneError, tune, variant_config
 
     h, w = image.shape[:2]
-    frame = paint_markers(image, marker_positions(label))
+    frame = paint_markers(image, marker_positions(label)) if paint else image
     case = {"tune": "ok", "verdict": None, "reason": "", "errors": {}, "times_ms": {}}
     t0 = time.perf_counter()
     try:
-        tr = tune(frame)
+        tr = tune(frame, variant_config(variant))
     except TuneError as exc:
         case.update(tune="failed", verdict="refused", reason=f"tune: {exc}")
         return case
@@ -247,26 +279,23 @@ def _reason_key(reason: str) -> str:
     return " ".join(r.split())[:110]
 
 
-def run(args) -> int:
-    from rodservo.config.perception_schema import PerceptionConfig
-    from rodservo.session import set_opencv_threads
-
-    set_opencv_threads(PerceptionConfig().opencv_threads)  # as a run's pipeline has it
-    folder = Path(args.dir)
-    if args.repeat < 1:
-        raise ConfigError(f"--repeat: {args.repeat} must be >= 1")
-    if args.limit < 0:
-        raise ConfigError(f"--limit: {args.limit} must be >= 0 (0 = all photographs)")
+def load_cases(folder: Path, limit: int = 0, frames_out: str | None = None, skipped: Counter | None = None):
+    """[(case dict without figures, painted frame's source image, label)] of a folder: every
+    usable cable of every photograph (`usable`; the label file's ``# cases:`` line, if any, says
+    which cables are cases)."""
     pairs = photographs(folder)
-    if args.limit and args.limit > 0:
-        pairs = pairs[:args.limit]
-    cases, skipped = [], Counter()
+    if limit and limit > 0:
+        pairs = pairs[:limit]
+    out = []
+    skipped = skipped if skipped is not None else Counter()
     for img_path, txt in pairs:
         image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
         if image is None:
             raise ConfigError(f"bench photos: cannot read {img_path} as an image")
         h, w = image.shape[:2]
         labels = read_labels(txt)
+        which = read_cases(txt)
+        own = markers_in_frame(txt)
         masks = {}
         for k in range(len(labels)):
             mp = img_path.with_name(f"{img_path.stem}_mask_{k}.png")
@@ -275,35 +304,146 @@ def run(args) -> int:
                 if m is not None and m.shape == (h, w):
                     masks[k] = m
         for k, label in enumerate(labels):
-            ok, why = usable(label, (w, h))
+            if which is not None and k not in which:
+                continue
+            ok, why = (True, "") if own else usable(label, (w, h))
             if not ok:
                 skipped[why] += 1
                 continue
-            if args.frames_out:
-                d = Path(args.frames_out) / f"{img_path.stem}_c{k}"
+            if frames_out:
+                d = Path(frames_out) / f"{img_path.stem}_c{k}"
                 try:
                     d.mkdir(parents=True, exist_ok=True)
-                    ok_w = cv2.imwrite(str(d / "frame.png"), paint_markers(image, marker_positions(label)))
+                    ok_w = cv2.imwrite(str(d / "frame.png"),
+                                       image if own else paint_markers(image, marker_positions(label)))
                 except OSError:
                     ok_w = False
                 if not ok_w:
                     raise ConfigError(f"--frames-out: cannot write {d / 'frame.png'}")
-            case = run_case(image, label, args.repeat)
-            case.update(image=img_path.name, cable=k, clean=is_clean(k, labels, masks, (w, h)))
-            cases.append(case)
-            if args.verbose:
-                err = case["errors"].get("warm")
-                print(f"{img_path.name} cable {k} ({'clean' if case['clean'] else 'cluttered'}): {case['verdict']}"
-                      f"{f' {err:.2f} px' if err is not None else ''} {case['reason'][:150]}")
-    summary = summarise(cases)
+            out.append(({"image": img_path.name, "cable": k, "clean": is_clean(k, labels, masks, (w, h)),
+                         "set": folder.name, "paint": not own}, image, label))
+    return out, len(pairs)
+
+
+def run(args) -> int:
+    from rodservo.config.perception_schema import PerceptionConfig
+    from rodservo.controller.perception.tuning import METHOD_VARIANTS
+    from rodservo.session import set_opencv_threads
+
+    set_opencv_threads(PerceptionConfig().opencv_threads)  # as a run's pipeline has it
+    if args.repeat < 1:
+        raise ConfigError(f"--repeat: {args.repeat} must be >= 1")
+    if args.limit < 0:
+        raise ConfigError(f"--limit: {args.limit} must be >= 0 (0 = all photographs)")
+    folders = [Path(d) for d in args.dirs]
+    names = [f.name for f in folders]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"bench photos: two folders have the same name ({', '.join(names)}); each names a set")
+    busy = {b for b in args.busy.split(",") if b}
+    unknown = busy - set(names)
+    if unknown:
+        raise ConfigError(f"--busy: {', '.join(sorted(unknown))} is not one of the folders ({', '.join(names)})")
+    if args.folds and len(folders) < 2:
+        raise ConfigError("--folds: needs at least two folders (each one is left out in turn)")
+    if args.cases < 0:
+        raise ConfigError(f"--cases: {args.cases} must be >= 0 (0 = all cases)")
+    sets, n_images, skipped = {}, {}, Counter()
+    for f in folders:
+        items, n_images[f.name] = load_cases(f, args.limit, args.frames_out, skipped)
+        if args.cases and len(items) > args.cases:
+            items = [items[int(i)] for i in np.linspace(0, len(items) - 1, args.cases).round().astype(int)]
+        sets[f.name] = items
+    variants = list(METHOD_VARIANTS.items()) if args.folds else [("default", METHOD_VARIANTS["default"])]
+    results: dict[str, dict[str, list[dict]]] = {v: {} for v, _ in variants}
+    for vname, variant in variants:
+        for sname, items in sets.items():
+            res = []
+            for meta, image, label in items:
+                case = run_case(image, label, args.repeat if vname == "default" else 1, variant, meta["paint"])
+                case.update(meta, variant=vname)
+                res.append(case)
+                if args.verbose:
+                    err = case["errors"].get("warm")
+                    print(f"[{vname}] {sname}/{meta['image']} cable {meta['cable']} "
+                          f"({'clean' if meta['clean'] else 'cluttered'}): {case['verdict']}"
+                          f"{f' {err:.2f} px' if err is not None else ''} {case['reason'][:150]}", flush=True)
+            results[vname][sname] = res
+    default = results["default"]
+    all_cases = [c for cs in default.values() for c in cs]
+    summary = summarise(all_cases)
     summary["skipped"] = dict(skipped)
-    print_summary(summary, folder, len(pairs))
+    summary["sets"] = {n: summarise(cs) for n, cs in default.items()}
+    print_summary(summary, ", ".join(str(f) for f in folders), sum(n_images.values()))
+    print_sets(summary["sets"], busy)
+    if args.folds:
+        summary["folds"] = held_apart(results, names)
+        print_folds(summary["folds"], busy)
     if args.json:
         try:
-            Path(args.json).write_text(json.dumps({"summary": summary, "cases": cases}, indent=1, default=float))
+            Path(args.json).write_text(json.dumps({"summary": summary, "cases": {v: r for v, r in results.items()}},
+                                                  indent=1, default=float))
         except OSError as exc:
             raise ConfigError(f"--json {args.json}: cannot write ({(exc.strerror or '').lower()})") from None
     return 0
+
+
+def held_apart(results: dict[str, dict[str, list[dict]]], names: list[str]) -> dict:
+    """Per folder left out: the variant chosen on the other folders (fewest wrong, then the
+    highest mean of their right fractions; ties → the earlier variant, `default` first) and the
+    held-out folder's figures with it."""
+    out = {}
+    for held in names:
+        best, best_key = None, None
+        for vname, by_set in results.items():
+            train = [s for s in names if s != held]
+            wrong = sum(c["verdict"] == "wrong" for s in train for c in by_set[s])
+            fr = [np.mean([c["verdict"] == "right" for c in by_set[s]]) for s in train if by_set[s]]
+            key = (-wrong, float(np.mean(fr)) if fr else 0.0)
+            if best_key is None or key > best_key:
+                best, best_key = vname, key
+        s = summarise(results[best][held])
+        s["variant"] = best
+        s["train_wrong"] = -best_key[0]
+        s["train_right_mean"] = best_key[1]
+        out[held] = s
+    return out
+
+
+def print_sets(sets: dict, busy: set) -> None:
+    print("  per set (the default method):")
+    print(f"    {'set':22s} {'kind':5s} | {'clean right':>15s} {'refused':>7s} {'wrong':>5s} | {'all right':>15s} "
+          f"{'refused':>7s} {'wrong':>5s}")
+    for name, s in sets.items():
+        c, a = s["clean"], s["all"]
+        print(f"    {name:22s} {'busy' if name in busy else 'plain':5s} | {_frac(c['right'], c['cases']):>15s} "
+              f"{c['refused']:7d} {c['wrong']:5d} | {_frac(a['right'], a['cases']):>15s} {a['refused']:7d} "
+              f"{a['wrong']:5d}")
+
+
+def print_folds(folds: dict, busy: set) -> None:
+    print("  held apart (each set scored with the variant chosen on the others):")
+    print(f"    {'left out':22s} {'kind':5s} {'variant':14s} | {'clean right':>15s} {'wrong':>5s} | "
+          f"{'all right':>15s} {'refused':>7s} {'wrong':>5s}")
+    for name, s in folds.items():
+        c, a = s["clean"], s["all"]
+        print(f"    {name:22s} {'busy' if name in busy else 'plain':5s} {s['variant']:14s} | "
+              f"{_frac(c['right'], c['cases']):>15s} {c['wrong']:5d} | {_frac(a['right'], a['cases']):>15s} "
+              f"{a['refused']:7d} {a['wrong']:5d}")
+    for kind in ("plain", "busy"):
+        sel = [s for n, s in folds.items() if (n in busy) == (kind == "busy")]
+        if not sel:
+            continue
+        cr = sum(s["clean"]["right"] for s in sel)
+        cn = sum(s["clean"]["cases"] for s in sel)
+        ar = sum(s["all"]["right"] for s in sel)
+        an = sum(s["all"]["cases"] for s in sel)
+        wr = sum(s["all"]["wrong"] for s in sel)
+        print(f"    {'all ' + kind + ' folds':22s} {kind:5s} {'':14s} | {_frac(cr, cn):>15s} {'':5s} | "
+              f"{_frac(ar, an):>15s} {'':7s} {wr:5d}")
+
+
+def _frac(k: int, n: int) -> str:
+    return f"{k}/{n} ({100.0 * k / n:.0f} %)" if n else "-"
 
 
 def summarise(cases: list[dict]) -> dict:

@@ -41,7 +41,11 @@ def add_arguments(p) -> None:
                         "target file (.json or .npy) for target.mode file or a target.sequence waypoint")
     p.add_argument("--tune", action="store_true",
                    help="propose marker and rod settings from the frame: print them as YAML to paste into the "
-                        "config, and save the frame annotated with what they select")
+                        "config, and save the frame annotated with what they select; the proposal is checked "
+                        "against the current settings on the frames read (at least 5)")
+    p.add_argument("--write", action="store_true",
+                   help="with --tune: also set the proposed settings in the --config file's perception: section, "
+                        "in place (its comments and other keys kept)")
 
 
 def open_camera(cfg, clock):
@@ -60,6 +64,7 @@ def run(args, camera_factory=None) -> int:
     from rodservo.controller.perception.image_pipeline import ImagePipeline
 
     cfg = load_with_overrides(args)
+    write_to = _write_target(args) if getattr(args, "write", False) else None
     out = Path(args.out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp"):
         raise ConfigError(f"--out: {args.out!r} must end in .png, .jpg or .bmp")
@@ -74,13 +79,15 @@ def run(args, camera_factory=None) -> int:
         frame, result, last_index = None, None, None
         deadline = time.monotonic() + args.timeout
         done = 0
-        shapes = []
-        while done < max(1, args.frames) and time.monotonic() < deadline:
+        shapes, seen = [], []
+        want = max(1, args.frames, TUNE_FRAMES if args.tune else 1)
+        while done < want and time.monotonic() < deadline:
             f = camera.read_latest()
             if f is None or f.image is None or f.index == last_index:
                 time.sleep(0.005)
                 continue
             frame, last_index = f, f.index
+            seen.append(f.image)
             result = pipe.extract(f.image, timestamp=f.timestamp)
             if result.valid:
                 shapes.append(result.points)
@@ -93,7 +100,7 @@ def run(args, camera_factory=None) -> int:
     if args.raw and not _imwrite(args.raw, frame.image):
         raise ConfigError(f"--raw: cannot write {args.raw}")
     if args.tune:
-        return _tune(args, cfg, frame, result, out)
+        return _tune(args, cfg, frame, result, out, seen[:-1], write_to)
     if not _imwrite(out, ImagePipeline.draw(frame.image, result)):
         raise ConfigError(f"--out: cannot write {out}")
     verdict = "valid" if result.valid else f"INVALID ({result.reason})"
@@ -142,13 +149,73 @@ def save_target(path: Path, shapes: list, cfg) -> None:
         raise InputError(f"--save-target {path}: cannot write ({(exc.strerror or '').lower()})") from None
 
 
-def _tune(args, cfg, frame, current, out) -> int:
+TUNE_FRAMES = 5  # --tune reads at least this many frames: the proposal is checked on them all
+
+
+def _write_target(args) -> Path:
+    """The config file `--write` edits: --config's file, never the packaged one (exit 2 otherwise)."""
+    from rodservo.config import PACKAGED_CONFIGS, resolve_config_path
+    from rodservo.errors import InputError
+
+    if not args.tune:
+        raise InputError("--write: only with --tune (it writes the proposed settings into the config)")
+    if not args.config:
+        raise InputError("--write: needs --config FILE (the config to update; 'rodservo init' writes one here)")
+    p = resolve_config_path(args.config)
+    try:
+        packaged = p.resolve().parent == PACKAGED_CONFIGS.resolve()
+    except OSError:
+        packaged = False
+    if packaged:
+        raise InputError(f"--write: {args.config} is the packaged config, which is not edited; 'rodservo init' writes "
+                         "an editable copy here, then --config that file")
+    return p
+
+
+def write_settings(path: Path, settings: dict) -> list:
+    """Set the settings in `path`'s perception: section in place (`rodservo.config.edit`), the file
+    checked by loading it before it replaces the old one; [(key, old, new)] changed."""
+    import os
+    import tempfile
+
+    from rodservo.config import load_config
+    from rodservo.config.edit import merge_section
+    from rodservo.controller.perception.tuning import KEYS, yaml_value
+    from rodservo.errors import InputError
+
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise InputError(f"--write {path}: cannot read ({(exc.strerror or '').lower()})") from None
+    values = {k: yaml_value(settings[k]) for k in KEYS if k in settings}
+    new, changes = merge_section(text, "perception", values, where=str(path))
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".yaml", dir=str(path.parent))
+        with os.fdopen(fd, "w") as fh:
+            fh.write(new)
+        load_config(tmp)  # (the merged file must load as the old one did)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise InputError(f"--write {path}: cannot write ({(exc.strerror or '').lower()}); the file is unchanged") \
+            from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+    return changes
+
+
+def _tune(args, cfg, frame, current, out, more=(), write_to=None) -> int:
 
     from rodservo.controller.perception.image_pipeline import ImagePipeline
     from rodservo.controller.perception.tuning import TuneError, draw_tuning, seen_line, tune, yaml_text
 
     try:
-        tr = tune(frame.image, cfg.perception)
+        tr = tune(frame.image, cfg.perception, frames=list(more))
     except TuneError as exc:
         _imwrite(out, ImagePipeline.draw(frame.image, current))
         raise TuneError(f"snapshot --tune: {exc} (the frame with the current settings: {out})") from None
@@ -160,10 +227,19 @@ def _tune(args, cfg, frame, current, out) -> int:
     print(f"# saw: {seen_line(tr.seen)}")
     for note in tr.notes:
         print(f"# note: {note}")
-    print("# paste into the config:")
+    if write_to is not None:
+        changes = write_settings(write_to, tr.settings)
+        changed = [c for c in changes if c[1] != c[2]]
+        print(f"# wrote {len(changed)} setting(s) into {write_to}'s perception: section (comments and other keys "
+              "kept): " + (", ".join(f"{k} {o if o is not None else '(new)'} -> {v}" for k, o, v in changed)
+                           or "none changed"))
+        print(f"next: {_collect_next(args)}   (random safe motions of the arms, ~70 min)", file=sys.stderr)
+        return 0
+    print("# these keys belong in the config's perception: section (replace the ones it has; "
+          "--write sets them there for you):")
     print(yaml_text(tr.settings), end="")
-    print(f"next: paste the settings, then {_collect_next(args)}   (random safe motions of the arms, ~70 min)",
-          file=sys.stderr)
+    print(f"next: the settings into the config (or --tune --write), then {_collect_next(args)}   (random safe "
+          "motions of the arms, ~70 min)", file=sys.stderr)
     return 0
 
 

@@ -105,6 +105,14 @@ class ValidityConfig:
         35.0, min=10.0, max=90.0,
         doc="another object meeting the rod at a smaller angle than this (touching it alongside, or a cable "
             "joining it at a shallow Y) leaves the rod's course unclear: invalid, the line says where")
+    max_colour_shift: float = setting(
+        0.5, gt=0.0, max=3.0,
+        doc="perception.rod_colour_ratio: the B, G, R of the pixels under the chain over the table's beside it may "
+            "differ from the rod's by this much (natural log of the ratio in the worst channel: 0.5 = 1.65x)")
+    max_end_asymmetry_px: float = setting(
+        20.0, gt=0.0, max=100.0,
+        doc="rodservo snapshot --tune: the rod's two ends may lie at distances to their markers that differ by at "
+            "most this (the rig holds both ends alike; more: one end of the chain is not the rod's)")
     max_end_shift_px: float | None = setting(
         15.0, gt=0.0,
         doc="each chain end's distance to its marker may differ from the one learned at the first unoccluded "
@@ -138,15 +146,27 @@ class PerceptionConfig:
         doc="rod pixels: 'normalised' = rod_channel divided by the table's brightness there (a closing over "
             "background_kernel_px) beyond halfway to rod_contrast (holds under gradients, shadows, dimming); "
             "'dark' = darker than rod_value_max; 'hsv' = inside the HSV range")
-    rod_channel: Literal["value", "gray", "min", "blue", "green", "red"] = setting(
+    rod_channel: Literal["value", "gray", "min", "blue", "green", "red", "blue/red", "green/red", "blue/green"] = setting(
         "value",
         doc="'normalised': the channel the rod differs from the table in: value = max(B, G, R) (a dark rod; red "
             "markers, skin and most coloured objects are bright in it), gray (luma), min = min(B, G, R) (a coloured "
-            "rod on a grey table), or blue / green / red (rodservo snapshot --tune picks it)")
+            "rod on a grey table), blue / green / red, or a chroma ratio blue/red, green/red, blue/green (a rod told "
+            "apart by its colour, not its brightness; a shadow does not show in them) (rodservo snapshot --tune "
+            "picks it)")
     rod_contrast: float = setting(
         0.2, gt=0.0, max=50.0,
         doc="'normalised': the rod's brightness / the table's in rod_channel, under the same light (< 1 a rod "
             "darker than the table, > 1 lighter); pixels beyond halfway between 1 and this are rod")
+    rod_threshold_ratio: float | None = setting(
+        None, gt=0.0, max=50.0,
+        doc="'normalised', rod_threshold 'contrast': pixels beyond this ratio to the table are rod, between "
+            "rod_contrast and 1; null = halfway. rodservo snapshot --tune sets it below the darkest other things "
+            "beside the rod (a shadow, a gripper's gap) where halfway would take them in")
+    rod_chroma_box: list[float] | None = setting(
+        None, length=4, gt=0.0, max=10.0,
+        doc="'normalised': rod pixels must also have the rod's colour: B/R and G/R (each +8 grey levels) within "
+            "[b/r low, b/r high, g/r low, g/r high] (rodservo snapshot --tune learns it from the rod; light does not "
+            "move it; the table, shadows and objects of other hues fall outside); null = any colour")
     rod_threshold: Literal["contrast", "otsu"] = setting(
         "contrast",
         doc="'normalised': threshold halfway to rod_contrast, or chosen per frame by Otsu's method on the "
@@ -167,6 +187,16 @@ class PerceptionConfig:
                                                doc="rod length in the image [px]; null = learned at the first valid frame")
     expected_width_px: float | None = setting(
         None, gt=0.0, doc="rod width in the image [px]; null = learned at the first valid frame")
+    expected_end_distance_px: list[float] | None = setting(
+        None, length=2, gt=0.0, max=200.0,
+        doc="distance of the rod's right and left end to its marker on this rig [px] (rodservo snapshot --tune "
+            "measures it); each chain end must stay within validity.max_end_shift_px of it; null = learned at the "
+            "first valid unoccluded frame")
+    rod_colour_ratio: list[float] | None = setting(
+        None, length=3, gt=0.0, max=50.0,
+        doc="the rod's B, G, R over the table's beside it (rodservo snapshot --tune measures it); a centerline "
+            "whose pixels differ from it by more than validity.max_colour_shift is refused (a shadow beside the rod, "
+            "another cable); null = no check")
     opencv_threads: int = setting(
         1, min=0, max=64,
         doc="OpenCV's worker threads in the process that runs the pipeline (0 = OpenCV's default, one per core). "
@@ -179,6 +209,14 @@ class PerceptionConfig:
     validity: ValidityConfig = setting(default_factory=ValidityConfig)
 
     def validate(self) -> None:
+        b = self.rod_chroma_box
+        if b is not None and not (b[0] < b[1] and b[2] < b[3]):
+            raise ConfigError(f"rod_chroma_box: {b} is not [b/r low, b/r high, g/r low, g/r high] with each low "
+                              "below its high")
+        t = self.rod_threshold_ratio
+        if t is not None and not (min(self.rod_contrast, 1.0) < t < max(self.rod_contrast, 1.0)):
+            raise ConfigError(f"rod_threshold_ratio: {t:g} does not lie between rod_contrast {self.rod_contrast:g} "
+                              "and 1 (the table); allowed: a ratio between them, or null (halfway)")
         if abs(self.rod_contrast - 1.0) < 0.05:
             raise ConfigError(f"rod_contrast: {self.rod_contrast:g} leaves no contrast between rod and table; "
                               "allowed: below 0.95 (a rod darker than the table) or above 1.05 (lighter)")

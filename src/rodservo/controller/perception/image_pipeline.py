@@ -75,7 +75,13 @@ from rodservo.controller.perception.centerline import (
     som_fit,
 )
 from rodservo.controller.perception.rodpath import marker_path, split, through_crossings
-from rodservo.controller.perception.segmentation import channel_image, marker_blobs, marker_mask, normalised_mask
+from rodservo.controller.perception.segmentation import (
+    channel_image,
+    chroma_gate,
+    marker_blobs,
+    marker_mask,
+    normalised_mask,
+)
 from rodservo.geometry import polyline_length, resample_polyline
 
 _perf = time.perf_counter
@@ -94,7 +100,8 @@ class ImagePipeline:
         self.expected_half_width: float | None = self._configured_half_width()
         self.marker_radii = np.zeros(0)  # (K,) px, of the markers `find_markers` returned last
         self.background: np.ndarray | None = None  # ROI-sized table brightness of the last `segment` ('normalised')
-        self.expected_end_marker: np.ndarray | None = None  # (2,) px: right end ↔ right marker, left ↔ left
+        self.expected_end_marker: np.ndarray | None = self._configured_end_distance()  # (2,) px: right end ↔ right
+        # marker, left ↔ left (perception.expected_end_distance_px, else learned)
         self.tuning = False  # `tuning.tune`: pick the rod out of clutter before its length is known
         self.reset()
 
@@ -108,11 +115,15 @@ class ImagePipeline:
         if forget:
             self.expected_length = self.cfg.expected_length_px
             self.expected_half_width = self._configured_half_width()
-            self.expected_end_marker = None
+            self.expected_end_marker = self._configured_end_distance()
 
     def _configured_half_width(self) -> float | None:
         w = self.cfg.expected_width_px
         return None if w is None else 0.5 * float(w)
+
+    def _configured_end_distance(self) -> np.ndarray | None:
+        d = self.cfg.expected_end_distance_px
+        return None if d is None else np.asarray(d, float).copy()
 
     @property
     def previous(self) -> np.ndarray | None:
@@ -221,7 +232,10 @@ class ImagePipeline:
         if c.rod_segmentation == "normalised":
             ch = self.fill_markers(channel_image(crop, c.rod_channel), roi, markers)
             mask, self.background, _ = normalised_mask(ch, c.rod_contrast, c.background_kernel_px,
-                                                       c.background_scale, otsu=c.rod_threshold == "otsu")
+                                                       c.background_scale, otsu=c.rod_threshold == "otsu",
+                                                       threshold=c.rod_threshold_ratio)
+            if c.rod_chroma_box is not None:  # and of the rod's own colour (the table, shadows, other hues: not)
+                cv2.bitwise_and(mask, chroma_gate(crop, c.rod_chroma_box), dst=mask)
         elif c.rod_segmentation == "dark":
             t = int(c.rod_value_max)
             mask = cv2.inRange(crop, (0, 0, 0), (t, t, t))
@@ -440,6 +454,8 @@ class ImagePipeline:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
+        if ok:
+            ok, reason, conf = self._check_colour(image, fit, conf)
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
@@ -476,6 +492,27 @@ class ImagePipeline:
                 return False, (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
                                f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped"), 0.0
         return True, reason, conf
+
+    def _check_colour(self, image, fit, conf) -> tuple[bool, str, float]:
+        """The pixels under the chain must be the rod's colour relative to the table beside them
+        (`perception.rod_colour_ratio`, measured by `tuning.tune`; `colour_ratio`): a chain on the
+        rod's shadow beside it, or on another cable it left the rod for, is refused."""
+        ref = self.cfg.rod_colour_ratio
+        if ref is None:
+            return True, "", conf
+        hw = self.expected_half_width or fit.half_width
+        ratio = colour_ratio(image, fit.points, hw, fit.point_support)
+        if ratio is None:
+            return True, "", conf
+        v = self.cfg.validity
+        shift = np.abs(np.log(ratio / np.asarray(ref, float)))
+        k = int(np.argmax(shift))
+        if shift[k] > v.max_colour_shift:
+            name = ("blue", "green", "red")[k]
+            return False, (f"the chain's pixels are not the rod's colour: {name} {ratio[k]:.2f}x the table beside "
+                           f"them, the rod's {ref[k]:.2f}x (validity.max_colour_shift {v.max_colour_shift:g}): a "
+                           "shadow beside the rod, or another object"), 0.0
+        return True, "", min(conf, _margin(float(shift[k]) / v.max_colour_shift))
 
     def _attempt_path(self, image, markers, warm, roi, tm, t0, t3, timestamp, simple) -> CenterlineResult:
         """The rod as the path through the mask that joins the markers (`rodpath`); the rest of
@@ -543,6 +580,8 @@ class ImagePipeline:
             conf = min(conf, conf2)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
+        if ok:
+            ok, reason, conf = self._check_colour(image, fit, conf)
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
@@ -701,3 +740,30 @@ class ImagePipeline:
 
 
 CenterlineExtractor = ImagePipeline
+
+
+def colour_ratio(image: np.ndarray, points: np.ndarray, half_width: float, support: np.ndarray | None = None,
+                 gap: float = 5.0) -> np.ndarray | None:
+    """(3,) median over the chain's points of the B, G, R under each point over the table's beside
+    it (the brighter of the two pixels `half_width` + `gap` px off the chain on either side: a
+    shadow darkens one side only), or None when fewer than 10 points lie in the image. `support`
+    (per point, bool): the points seen (the rest, hidden by an occluder, are left out)."""
+    p = np.asarray(points, float)
+    if len(p) < 3:
+        return None
+    t = np.gradient(p, axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    n = np.stack([-t[:, 1], t[:, 0]], axis=1) * (half_width + gap)
+    if support is not None and len(support) == len(p) and support.sum() >= 10:
+        p, n = p[support], n[support]
+    h, w = image.shape[:2]
+    q = np.round(np.concatenate([p, p + n, p - n])).astype(np.intp)
+    ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+    m = len(p)
+    ok = ok[:m] & ok[m:2 * m] & ok[2 * m:]
+    if ok.sum() < 10:
+        return None
+    px = image[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)].astype(np.float32)
+    on, a, b = px[:m][ok], px[m:2 * m][ok], px[2 * m:][ok]
+    side = np.where((a.sum(axis=1) >= b.sum(axis=1))[:, None], a, b)
+    return np.median((on + 1.0) / (side + 1.0), axis=0)

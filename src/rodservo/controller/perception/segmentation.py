@@ -34,10 +34,19 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-CHANNELS = ("value", "gray", "min", "blue", "green", "red")
+CHANNELS = ("value", "gray", "min", "blue", "green", "red", "blue/red", "green/red", "blue/green")
 """Image channels the rod may be told apart in: value = max(B, G, R) (HSV value; the red
 markers, skin and most coloured objects are bright in it), gray (luma), min = min(B, G, R) (a
-saturated colour is dark in it), or one of B, G, R."""
+saturated colour is dark in it), one of B, G, R, or a ratio of two of them (*chroma*, `CHROMA`)."""
+
+CHROMA = {"blue/red": (0, 2), "green/red": (1, 2), "blue/green": (0, 1)}
+"""Chroma channels: 64 × (X + 8) / (Y + 8) of two of B, G, R (saturated at 255, a ratio of 4): a
+colour told apart from the table by its hue (a tan rod on a blue table, a green one on dark
+paper), not its brightness. Light acts as a gain on both, so the ratio does not see it: a shadow
+(the table under less light, the same chroma) is not in these channels at all."""
+
+CHROMA_OFFSET = 8  # (grey levels added to both: a dark pixel's ratio is not its noise)
+CHROMA_SCALE = 64.0
 
 
 def channel_image(bgr: np.ndarray, name: str) -> np.ndarray:
@@ -46,6 +55,11 @@ def channel_image(bgr: np.ndarray, name: str) -> np.ndarray:
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     if name in ("blue", "green", "red"):
         return np.ascontiguousarray(bgr[:, :, ("blue", "green", "red").index(name)])
+    if name in CHROMA:
+        i, j = CHROMA[name]
+        num = cv2.add(cv2.extractChannel(bgr, i), CHROMA_OFFSET)
+        den = cv2.add(cv2.extractChannel(bgr, j), CHROMA_OFFSET)
+        return cv2.divide(num, den, scale=CHROMA_SCALE)
     if name in ("value", "min"):
         # max / min over each pixel's B, G, R: a 1×3 dilation / erosion of the H × 3W array, read
         # at the G columns (3× faster than splitting the channels)
@@ -111,12 +125,14 @@ def _beyond(ch: np.ndarray, ref: np.ndarray, t: float, dark: bool) -> np.ndarray
 
 
 def normalised_mask(ch: np.ndarray, contrast: float, kernel_px: float, scale: int = 1,
-                    otsu: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+                    otsu: bool = False, threshold: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """(uint8 0/255 rod mask, table background, ratio threshold used) of channel `ch`.
 
     Rod pixels: darker than t × the table's brightness there (`table_background`; brighter for
-    a light rod, `contrast` > 1), t halfway between 1 and `contrast`, or with `otsu` chosen on
-    this image's ratio histogram within the middle half of that interval. Where the rod
+    a light rod, `contrast` > 1), t halfway between 1 and `contrast` (or `threshold` itself: the
+    ratio `tuning.tune` places between the rod and the darkest other things beside it, a shadow or
+    a gripper's gap), or with `otsu` chosen on this image's ratio histogram within the middle half
+    of that interval. Where the rod
     touches a larger dark region (it lies along a shadow's edge), the closing takes the rod for
     part of that region; there a pixel is rod too when it is beyond t × the brightest table
     next to it (`nearby`) and beyond (1 + t) / 2 × the closing (darker than the shadow it
@@ -132,7 +148,7 @@ def normalised_mask(ch: np.ndarray, contrast: float, kernel_px: float, scale: in
     # threshold on the channel itself (smoothing would round off the rod's tips)
     sm = cv2.blur(ch, (3, 3))
     bg, nearby = table_background(sm, kernel_px, dark, scale, with_nearby=True)
-    t = ratio_threshold(c)
+    t = ratio_threshold(c) if threshold is None else float(threshold)
     if otsu:
         num, den = (ch, bg) if dark else (bg, ch)  # ratio in 1/128 steps, the rod side low
         r8 = cv2.divide(num, cv2.max(den, 1), scale=128.0)
@@ -148,6 +164,19 @@ def normalised_mask(ch: np.ndarray, contrast: float, kernel_px: float, scale: in
 
 
 _GAP_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 5))
+
+
+def chroma_gate(bgr: np.ndarray, box) -> np.ndarray:
+    """uint8 0/255: the pixels whose chroma (B over R, G over R, as the `CHROMA` channels have
+    them: (X + 8) / (Y + 8)) lies in `box` = [b/r low, b/r high, g/r low, g/r high]: the rod's own
+    colour, learned by `tuning.tune`. Light is a gain on B, G and R alike, so the gate does not
+    move with it; a table, a shadow or another object of another hue falls outside."""
+    br = channel_image(bgr, "blue/red")
+    gr = channel_image(bgr, "green/red")
+    s = CHROMA_SCALE
+    g1 = cv2.inRange(br, int(np.floor(box[0] * s)), int(min(255, np.ceil(box[1] * s))))
+    g2 = cv2.inRange(gr, int(np.floor(box[2] * s)), int(min(255, np.ceil(box[3] * s))))
+    return cv2.bitwise_and(g1, g2)
 
 
 def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float, kernel_px: float,
@@ -189,14 +218,15 @@ def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float,
 
 def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float,
                  need: int = 2) -> list[tuple[float, tuple[float, float], float]]:
-    """[(area, (u, v) centroid, radius)] of the compact blobs of a marker mask, largest first:
-    area ≥ `min_area` and area ≥ `min_fill` × the area of the blob's enclosing circle. When fewer
+    """[(area, (u, v) centroid, radius)] of the compact blobs of a marker mask, largest first (but
+    with `need` 2 the likely pair of markers first, `round_pair_first`): area ≥ `min_area` and
+    area ≥ `min_fill` × the area of the blob's enclosing circle. When fewer
     than `need` are compact, a disc inside a blob that a thinner object touches (`_disc_in_blob`:
     a red cable, copper strands reaching the marker) follows them, if its radius is within
     0.6-1.6× the compact one's (`need` 2: the whole image; 1: a window around one previous
     marker, whose radius the caller compares)."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    blobs, discs = [], []
+    blobs, discs, fills = [], [], []
     for cnt in contours:
         x, y, w, h = cv2.boundingRect(cnt)
         mo = cv2.moments(mask[y:y + h, x:x + w], binaryImage=True)
@@ -208,7 +238,11 @@ def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float,
             discs.append((cnt, x, y, w, h))  # (examined below, only when too few blobs are compact)
             continue
         blobs.append((a, (x + mo["m10"] / a, y + mo["m01"] / a), float(np.sqrt(a / np.pi))))
-    blobs.sort(key=lambda b: -b[0])
+        fills.append(a / (np.pi * (rad + 0.5) ** 2))
+    order = np.argsort([-b[0] for b in blobs], kind="stable")
+    blobs, fills = [blobs[i] for i in order], [fills[i] for i in order]
+    if need >= 2 and len(blobs) > 2:
+        blobs = round_pair_first(blobs, fills)
     if discs and (blobs or need == 1) and len(blobs) < need:
         # a marker that something thinner touches: only beside a compact marker of about its size
         r0 = blobs[0][2] if need >= 2 else None
@@ -216,6 +250,24 @@ def marker_blobs(mask: np.ndarray, min_area: float, min_fill: float,
         found = [d for d in found if r0 is None or 0.6 * r0 <= d[2] <= 1.6 * r0]
         blobs += sorted(found, key=lambda b: -b[0])
     return blobs
+
+
+def round_pair_first(blobs: list, fills: list, disc_fill: float = 0.65) -> list:
+    """`blobs` (largest first) with the markers' likely pair first: the two markers are discs of
+    one size, so among the blobs that fill at least `disc_fill` of their enclosing circle (`fills`),
+    the pair of about the same size (areas within 2x) whose smaller one is largest; the order is
+    kept when fewer than two are round (a red print's blobs are seldom round, seldom two alike)."""
+    discs = [i for i, f in enumerate(fills) if f >= disc_fill]
+    best, best_a = None, -1.0
+    for x in range(len(discs)):
+        for y in range(x + 1, len(discs)):
+            i, j = discs[x], discs[y]
+            ai, aj = blobs[i][0], blobs[j][0]
+            if max(ai, aj) <= 2.0 * min(ai, aj) and min(ai, aj) > best_a:
+                best, best_a = (i, j), min(ai, aj)
+    if best is None or best == (0, 1):
+        return blobs
+    return [blobs[best[0]], blobs[best[1]]] + [b for k, b in enumerate(blobs) if k not in best]
 
 
 def _disc_in_blob(mask, cnt, x, y, w, h, min_area):

@@ -1,0 +1,251 @@
+"""Never confidently wrong on a table nobody tuned for (issue #31), on frames these tests draw.
+
+The cases that made the first-day path say "valid" on a wrong centerline, drawn in the format of
+`rodservo bench photos` (red markers 30 px beyond the rod's ends along its end tangents):
+
+- a white cable on grey paper with its own shadow beside it: tuning must take the cable (the
+  lighter path), never the shadow; and a pipeline that does segment the shadow (a rod tuned
+  darker than the table) is refused by the rod's colour (`perception.rod_colour_ratio`);
+- an end of the chain that leaves the rod for another path near a marker: tuning measures where
+  the rod's ends sit against the markers (`perception.expected_end_distance_px`) and a chain end
+  off that by more than `validity.max_end_shift_px` is refused, however close to 60 px it is;
+- two different paths joining the markers at tuning: refused, with the place;
+- a tan rod on a blue table, a dark green one on dark paper: no single brightness channel tells
+  them from the table, their colour does (the chroma channels, `segmentation.CHROMA`).
+
+Each asserts right (the bench's mean symmetric error <= 3 px and the right end within 12 px of the
+rod's) or refused; none may be valid and wrong.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from rodservo.bench import photos
+from rodservo.controller.perception.image_pipeline import ImagePipeline, colour_ratio
+from rodservo.controller.perception.segmentation import channel_image, chroma_gate
+from rodservo.controller.perception.tuning import TuneError, tune
+from rodservo.geometry import polyline_length
+
+W, H = 640, 480
+
+
+def bezier(p0, c, p1, n: int = 160) -> np.ndarray:
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    p0, c, p1 = (np.asarray(x, float) for x in (p0, c, p1))
+    return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * c + t ** 2 * p1
+
+
+ROD = bezier((170, 300), (320, 150), (470, 300))
+
+
+def draw(img: np.ndarray, pts: np.ndarray, colour, width: int = 8) -> None:
+    p = np.round(np.asarray(pts) * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(img, [p], False, tuple(float(c) for c in colour), width, cv2.LINE_AA, 4)
+
+
+def finish(img: np.ndarray, rod: np.ndarray, seed: int, noise: float = 2.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.clip(img + rng.normal(0, noise, img.shape).astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
+    out = photos.paint_markers(out, photos.marker_positions(rod))
+    ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def right_end(rod: np.ndarray) -> np.ndarray:
+    return rod[0] if rod[0, 0] > rod[-1, 0] else rod[-1]
+
+
+def never_wrong(res, rod, what: str) -> bool:
+    """True when right; False when refused; fails the test when valid and wrong."""
+    if not res.valid:
+        assert res.reason, what
+        return False
+    e = photos.symmetric_error(res.points, rod)
+    end = float(np.hypot(*(res.points[0] - right_end(rod))))
+    assert e <= 3.0 and end < 12.0, f"{what}: valid but {e:.1f} px off on average, right end {end:.0f} px off"
+    return True
+
+
+def white_with_shadow(seed: int = 0, shadow: float = 0.55, offset=(3.0, 7.0)):
+    """A white cable (8 px) on grey paper, its shadow beside it (offset, blurred, `shadow`x the light)."""
+    img = np.ones((H, W, 3), np.float32) * np.array([150, 152, 150], np.float32)
+    layer = np.zeros((H, W), np.float32)
+    draw(layer, ROD + np.asarray(offset), (1.0,), 9)
+    layer = cv2.GaussianBlur(layer, (0, 0), 2.0)
+    img *= (1.0 - (1.0 - shadow) * layer)[..., None]
+    draw(img, ROD, (232, 234, 235), 8)
+    return finish(img, ROD, seed), finish(img, ROD, seed + 1)
+
+
+def test_a_white_cable_beside_its_own_shadow_is_the_cable_never_the_shadow():
+    f1, f2 = white_with_shadow()
+    try:
+        tr = tune(f1)
+    except TuneError as exc:  # refused: safe, and it says why
+        assert "rod" in str(exc)
+        return
+    assert tr.settings["rod_contrast"] > 1.0, tr.settings  # the lighter path: the cable
+    pipe = ImagePipeline(tr.config, W, H)
+    for what, res in (("tune", tr.result), ("cold", pipe.extract(f1)), ("warm", pipe.extract(f2))):
+        assert never_wrong(res, ROD, what), f"{what}: {res.reason}"
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_centerline_on_the_shadow_beside_the_rod_is_refused_by_the_rods_colour(seed):
+    """A pipeline that segments the shadow (the rod taken darker than the table, as tuning once
+    chose here): the chain lies on the shadow, 7 px beside the cable; with the cable's colour
+    against the table (measured at tuning) it is refused; without it, it was valid and wrong."""
+    f1, _ = white_with_shadow(seed)
+    hw = 4.0
+    ratio = colour_ratio(f1, ROD[::3], hw)
+    assert ratio is not None and float(ratio.min()) > 1.2  # the cable: lighter than the paper beside it
+    shadow_cfg = dataclasses.replace(tune(f1).config, rod_contrast=0.6, rod_threshold_ratio=None, rod_chroma_box=None,
+                                     expected_width_px=None, expected_end_distance_px=None)
+    without = ImagePipeline(dataclasses.replace(shadow_cfg, rod_colour_ratio=None), W, H).extract(f1)
+    with_colour = ImagePipeline(dataclasses.replace(shadow_cfg, rod_colour_ratio=[float(x) for x in ratio]),
+                                W, H).extract(f1)
+    assert not with_colour.valid or never_wrong(with_colour, ROD, "shadow config")
+    if without.valid and photos.symmetric_error(without.points, ROD) > 3.0:  # (the case the check exists for)
+        assert not with_colour.valid and "colour" in with_colour.reason, with_colour.reason
+
+
+def leaving_end(cover_px: float = 60.0, angle_deg: float = 25.0, seed: int = 0):
+    """(clean frame, frame with the rod's last `cover_px` near the right marker covered by a paper
+    scrap and a dark cable leaving the rod there at `angle_deg`, ending inside the old 60 px reach
+    of the marker but 15+ px off the rod's own end distance, rod, the other cable's end)."""
+    rod = ROD
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(rod, axis=0), axis=1))])
+    right_first = rod[0, 0] > rod[-1, 0]
+    arc = s if right_first else s[-1] - s  # arc length from the right end
+    k = int(np.argmin(np.abs(arc - cover_px)))
+    c = rod[k]
+    t = rod[k - 1] - rod[k + 1] if right_first else rod[k + 1] - rod[k - 1]
+    t = t / np.hypot(*t)  # the rod's direction towards its right end at the cover
+    a = np.radians(angle_deg)
+    d = np.array([t[0] * np.cos(a) + t[1] * np.sin(a), -t[0] * np.sin(a) + t[1] * np.cos(a)])
+    other = np.array([c + d * x for x in np.linspace(0.0, 0.75 * cover_px, 30)])
+    base = np.ones((H, W, 3), np.float32) * np.array([228, 230, 232], np.float32)
+    clean = base.copy()
+    draw(clean, rod, (40, 40, 40), 8)
+    img = base.copy()
+    draw(img, rod, (40, 40, 40), 8)
+    cover = rod[arc <= cover_px - 4.0]
+    draw(img, cover, (228, 230, 232), 14)  # the scrap: the table's colour over the rod's end
+    draw(img, other, (42, 42, 42), 8)
+    return finish(clean, rod, seed), finish(img, rod, seed + 1), rod, other[-1]
+
+
+def test_a_chain_end_that_leaves_the_rod_for_another_path_is_refused():
+    clean, leaving, rod, e = leaving_end()
+    marker = photos.marker_positions(rod)[0 if rod[0, 0] > rod[-1, 0] else 1]
+    d_other = float(np.hypot(*(e - marker)))
+    assert d_other < 60.0 and d_other > photos.MARKER_OFFSET + 15.0  # inside the old reach, off the rod's own
+    tr = tune(clean)
+    d0 = tr.settings["expected_end_distance_px"]
+    assert abs(d0[0] - photos.MARKER_OFFSET) < 8.0 and abs(d0[1] - photos.MARKER_OFFSET) < 8.0, d0
+    for what, pipe in (("cold", ImagePipeline(tr.config, W, H)), ("warm", None)):
+        if pipe is None:  # warm: the pipeline that saw the clean frame first
+            pipe = ImagePipeline(tr.config, W, H)
+            assert pipe.extract(clean).valid
+        res = pipe.extract(leaving)
+        never_wrong(res, rod, what)
+    # without the tuned end distances the same frame was the case of the issue: a cold start
+    # with the rod's length and width only (as before) ends the chain on the other cable
+    old = dataclasses.replace(tr.config, expected_end_distance_px=None, rod_colour_ratio=None)
+    res = ImagePipeline(old, W, H).extract(leaving)
+    if res.valid:
+        end = float(np.hypot(*(res.points[0] - right_end(rod))))
+        assert end > 12.0  # (the chain left the rod: what the tuned end distances refuse)
+
+
+def test_tuning_refuses_a_chain_whose_ends_sit_unlike_each_other():
+    """Tuned on the frame with the leaving cable itself: the chain's right end on the other cable
+    sits 15+ px farther from its marker than the left end from its own: refused, or right."""
+    _, leaving, rod, _ = leaving_end()
+    try:
+        tr = tune(leaving)
+    except TuneError as exc:
+        assert "marker" in str(exc) or "rod" in str(exc)
+        return
+    never_wrong(tr.result, rod, "tune")
+
+
+def test_two_paths_joining_the_markers_are_refused_at_tuning_with_the_place():
+    """Two dark cables side by side from marker to marker, 14 px apart (neither touching the
+    other): which is the rod? Refused (or right, never the other one)."""
+    img = np.ones((H, W, 3), np.float32) * np.array([228, 230, 232], np.float32)
+    draw(img, ROD, (40, 40, 40), 7)
+    twin = ROD.copy()
+    twin[20:-20, 1] -= 14.0 * np.sin(np.linspace(0, np.pi, len(ROD) - 40))
+    draw(img, twin, (45, 45, 45), 7)
+    frame = finish(img, ROD, 5)
+    try:
+        tr = tune(frame)
+    except TuneError as exc:
+        assert "at (" in str(exc) or "rod" in str(exc), str(exc)
+        return
+    never_wrong(tr.result, ROD, "tune")
+    never_wrong(ImagePipeline(tr.config, W, H).extract(frame), ROD, "cold")
+
+
+@pytest.mark.parametrize("rod_bgr, table_bgr", [((110, 160, 195), (185, 150, 120)),  # tan on light blue
+                                                 ((40, 75, 35), (45, 48, 52))])       # dark green on dark paper
+def test_a_rod_told_apart_by_its_colour_only(rod_bgr, table_bgr):
+    rng = np.random.default_rng(3)
+    img = np.ones((H, W, 3), np.float32) * np.asarray(table_bgr, np.float32)
+    tex = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), 3.0)
+    img *= (1.0 + 0.06 * tex / max(float(tex.std()), 1e-6))[..., None]  # a textured table
+    draw(img, ROD, rod_bgr, 8)
+    f1, f2 = finish(img, ROD, 1), finish(img, ROD, 2)
+    tr = tune(f1)
+    pipe = ImagePipeline(tr.config, W, H)
+    for what, res in (("cold", pipe.extract(f1)), ("warm", pipe.extract(f2))):
+        assert never_wrong(res, ROD, what), f"{what}: {res.reason}"
+    assert abs(tr.settings["expected_length_px"] / polyline_length(ROD) - 1.0) < 0.1
+
+
+def test_chroma_channels_do_not_see_a_shadow_and_the_gate_keeps_the_rods_colour():
+    img = np.ones((60, 80, 3), np.uint8) * np.array([120, 150, 200], np.uint8)  # a warm table
+    img[:, 40:] = (img[:, 40:] * 0.4).astype(np.uint8)  # its right half in a shadow
+    br = channel_image(img, "blue/red")
+    assert abs(int(br[:, :40].mean()) - int(br[:, 41:].mean())) <= 3  # the same chroma in the shadow
+    img[20:30, 10:70] = (200, 120, 40)  # a blue rod across both halves
+    gate = chroma_gate(img, [3.0, 6.0, 2.0, 4.0])  # blue over red 3-6, green over red 2-4: the rod's
+    assert gate[20:30, 10:70].all() and not gate[:15].any() and not gate[35:].any()
+
+
+def test_proposed_settings_never_do_worse_than_the_ones_they_replace():
+    """Issue #30: on the simulated webcam's frames the proposal of the tuning frame is checked on
+    the others against the current settings; it does as well as them there (no confidence it
+    loses), frame by frame in turn as the loop sees them."""
+    from rodservo.config import load_config
+    from rodservo.controller.perception.tuning import _sequence_score
+    from rodservo.session import sim_rig
+
+    cfg = load_config(None)
+    cfg.perception.source = "image"
+    cfg.camera.sim.preset = "webcam"
+    clock, rig, _ = sim_rig(cfg)
+    rig.robot.connect()
+    rig.camera.connect()
+    frames = []
+    try:
+        for k in range(90):
+            clock.advance(1 / 30)
+            rig.robot.read()
+            rig.robot.send(np.array([0.01, -0.01, 0.05, -0.008, 0.01, -0.06]) * np.sin(k / 12))
+            f = rig.camera.read_latest()
+            if f is not None and k % 9 == 0:
+                frames.append(f.image)
+    finally:
+        rig.camera.disconnect()
+        rig.robot.disconnect()
+    base = cfg.perception
+    tr = tune(frames[0], base, frames=frames[1:4])
+    old = _sequence_score(base, frames, W, H)
+    new = _sequence_score(tr.config, frames, W, H)
+    assert new[0] >= old[0] and new[1] >= old[1] - 0.01 and new[2] >= old[2] - 0.02, (old, new, tr.settings)
