@@ -117,7 +117,8 @@ def _row(errs, confs, valid, times, min_conf) -> dict:
             "conf_min": float(c.min()) if len(c) else float("nan"),
             "conf_med": float(np.median(c)) if len(c) else float("nan"),
             "conf_max": float(c.max()) if len(c) else float("nan"),
-            "hold": float(np.mean([(not v) or cc < min_conf for v, cc in zip(valid, confs)])) if n else float("nan"),
+            "hold": (float(np.mean([(not v) or cc < min_conf for v, cc in zip(valid, confs, strict=False)])) if n
+                     else float("nan")),
             "ms_p50": float(np.median(times) * 1e3) if len(times) else float("nan"),
             "ms_max": float(np.max(times) * 1e3) if len(times) else float("nan")}
 
@@ -125,7 +126,7 @@ def _row(errs, confs, valid, times, min_conf) -> dict:
 def run(args) -> int:
     cfg = PerceptionConfig(source="image")
     min_conf = cfg.min_confidence
-    groups = {}  # (phase, level) → lists
+    groups: dict = {}  # (phase, level) → lists
     examples = []
     cold_reasons: dict[str, int] = {}
     fi = 0
@@ -133,7 +134,7 @@ def run(args) -> int:
         for shape in SHAPES:
             for place in PLACES:
                 for kind in KINDS:
-                    for k in range(args.frames):
+                    for _ in range(args.frames):
                         rng = np.random.default_rng(args.seed * 10007 + fi)
                         fi += 1
                         prev, img, img2, rod, truth = occluded_case(shape, level, place, kind, rng)
@@ -154,6 +155,7 @@ def run(args) -> int:
                             g["times"].append(res.timings.get("total", np.nan))
                             g["confs"].append(res.confidence if res.valid else 0.0)
                             if res.valid:
+                                assert res.points is not None  # a valid result has its points
                                 g["errs"].append(errors(res.points, rod, truth))
                             elif len(examples) < 8:
                                 examples.append(f"{phase} {level:.0%} {shape}/{place}/{kind}: {res.reason}")
@@ -165,6 +167,7 @@ def run(args) -> int:
                         g["times"].append(time.perf_counter() - t0)
                         g["confs"].append(rc.confidence if rc.valid else 0.0)
                         if rc.valid:
+                            assert rc.points is not None  # a valid result has its points
                             g["errs"].append(errors(rc.points, rod, truth))
                         elif level > 0:
                             key = ("end off its marker distance" if "marker (max" in rc.reason else
@@ -187,7 +190,8 @@ def run(args) -> int:
             r = rows.get(f"{ph}@{lv:.2f}")
             if r is None:
                 continue
-            print(f"{lv * 100:5.0f}% {ph:>5s} {r['n']:4d} {r['valid'] * 100:5.0f}% {r['mean_px']:8.2f} {r['max_px']:7.2f} "
+            print(f"{lv * 100:5.0f}% {ph:>5s} {r['n']:4d} {r['valid'] * 100:5.0f}% {r['mean_px']:8.2f} "
+                  f"{r['max_px']:7.2f} "
                   f"{r['end_mean_px']:8.2f} {r['end_max_px']:8.2f} {r['conf_min']:8.2f} {r['conf_med']:5.2f} "
                   f"{r['conf_max']:5.2f} {r['hold'] * 100:5.0f}% {r['ms_p50']:7.2f} {r['ms_max']:7.2f}")
     if cold_reasons:

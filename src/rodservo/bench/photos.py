@@ -23,7 +23,8 @@ the path, *cluttered* otherwise.
 
 Printed: counts per class, tune's success on clean cables, the median error of the right ones,
 the refusal reasons, and frame → centerline p50 / p99 (cold and warm: the pipeline's own
-`timings['total']`, wall clock, over `--repeat` warm frames per case, and the CPU time of the extracting thread, which a machine shared
+`timings['total']`, wall clock, over `--repeat` warm frames per case, and the CPU time of the extracting thread, which
+a machine shared
 with other work does not inflate, and the process's CPU time, which also counts the work OpenCV hands to
 its own worker threads: the bench runs nothing else).
 """
