@@ -77,8 +77,11 @@ def _crossing_number(skel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     number of 0 → 1 transitions around the pixel's 8 neighbours (1 an end, 2 a run, 3+ a junction)."""
     p = np.pad(skel.astype(np.uint8), 1)
     ring = [p[:-2, 1:-1], p[:-2, 2:], p[1:-1, 2:], p[2:, 2:], p[2:, 1:-1], p[2:, :-2], p[1:-1, :-2], p[:-2, :-2]]
-    count = sum(r.astype(np.int16) for r in ring)
-    cn = sum(((ring[i] == 0) & (ring[(i + 1) % 8] == 1)).astype(np.int16) for i in range(8))
+    count = np.zeros(skel.shape, np.int16)
+    cn = np.zeros(skel.shape, np.int16)
+    for i, r in enumerate(ring):
+        count += r
+        cn += (r == 0) & (ring[(i + 1) % 8] == 1)
     return count, cn
 
 
@@ -129,7 +132,7 @@ def _graph(skel: np.ndarray):
     edges: list[_Edge] = []
     for k in range(1, nb):
         ys, xs = np.nonzero(blab == k)
-        pix = set(zip(xs.tolist(), ys.tolist()))
+        pix = set(zip(xs.tolist(), ys.tolist(), strict=True))
         # the branch's extremities: its pixels with a crossing number of at most 1 within it
         ext = [(x, y) for x, y in pix if rest_cn[y, x] <= 1]
         if not ext:  # a closed loop
@@ -214,7 +217,7 @@ def trace_centerline(mask: np.ndarray, width: float | None = None, border: int =
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
     keep = np.zeros(n, bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= 40
-    m = keep[lab]
+    m = keep[np.asarray(lab, np.intp)]
     if not m.any():
         return None
     m = _fill_holes(m, 20.0 * (width or 8.0) ** 2)
@@ -294,7 +297,9 @@ def trace_centerline(mask: np.ndarray, width: float | None = None, border: int =
                         continue
                     ahead, along = float(v @ d_in) / dist, float(_direction(q, span) @ d_in)
                     lateral = abs(float(v[0] * d_in[1] - v[1] * d_in[0]))
-                    if not ((ahead >= 0.8 and along >= 0.7) or (ahead >= 0.6 and along >= 0.85 and lateral <= 1.5 * width)):
+                    straight = ahead >= 0.8 and along >= 0.7
+                    beside = ahead >= 0.6 and along >= 0.85 and lateral <= 1.5 * width
+                    if not (straight or beside):
                         continue
                     gap_best, gd = (j, r), dist
                 if gap_best is not None:
@@ -447,18 +452,18 @@ def cut_case(image: np.ndarray, p: np.ndarray, mask: np.ndarray, ij: tuple[int, 
         d2 = ((q[k:k + 20000, None, :] - dense[None, :, :]) ** 2).sum(-1)
         near[k:k + 20000] = d2.argmin(axis=1)
     inside = (near >= i) & (near <= j)
-    keep = np.zeros((h, w), np.uint8)
-    keep[ys[inside], xs[inside]] = 255
+    kept = np.zeros((h, w), np.uint8)
+    kept[ys[inside], xs[inside]] = 255
     # the stretch's band: its own pixels near the cut ends stay, cut square
     band = np.zeros((h, w), np.uint8)
     poly = np.round(p[i:j + 1] * 16).astype(np.int32).reshape(-1, 1, 2)
     cv2.polylines(band, [poly], False, 255, int(np.ceil(width)) + 3, cv2.LINE_8, 4)
-    keep = cv2.bitwise_and(keep, band)
-    off = np.zeros((h, w), np.uint8)
-    off[ys[~inside], xs[~inside]] = 255
+    keep = np.asarray(cv2.bitwise_and(kept, band))
+    out = np.zeros((h, w), np.uint8)
+    out[ys[~inside], xs[~inside]] = 255
     g = 2 * int(np.ceil(grow)) + 1
-    off = cv2.dilate(off, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g)))
-    off = cv2.subtract(off, cv2.dilate(keep, np.ones((3, 3), np.uint8)))
+    grown = cv2.dilate(out, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (g, g)))
+    off = np.asarray(cv2.subtract(grown, cv2.dilate(keep, np.ones((3, 3), np.uint8))))
     if others is not None:  # (the other cables stay as they are)
         off[others] = 0
     painted = cv2.inpaint(image, off, radius, cv2.INPAINT_TELEA)
@@ -521,14 +526,17 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
     whose ends leave the frame (`cut`). Returns counts."""
     from rodservo.bench.photos import read_labels, usable
 
-    items = []
+    items: list[tuple[str, Path, Path | None]] = []
     if fmt == "cables":
         for img in sorted(src.glob("*.jpg")) + sorted(src.glob("*.png")):
             if "_mask" in img.stem or not img.with_suffix(".txt").is_file():
                 continue
             items.append((img.stem, img, None))
     elif fmt == "mbest":
-        for img in sorted((src / "images").glob("*.jpg"), key=lambda f: int("".join(c for c in f.stem if c.isdigit()) or 0)):
+        def number(f: Path) -> int:
+            return int("".join(c for c in f.stem if c.isdigit()) or 0)
+
+        for img in sorted((src / "images").glob("*.jpg"), key=number):
             lab = src / "gt_labels" / f"{img.stem}.npy"
             if lab.is_file():
                 items.append((img.stem, img, lab))
@@ -555,10 +563,15 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
                 mm = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) if mp.is_file() else None
                 masks.append(mm > 0 if mm is not None and mm.shape == (h, w) else np.zeros((h, w), bool))
         else:
+            if lab_path is None:
+                continue
             if fmt == "mbest":
                 masks = mbest_instances(np.load(lab_path))
             else:
-                masks = ewd_instances(cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED))
+                label = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
+                if label is None:
+                    continue
+                masks = ewd_instances(label)
             polys = []
             keep = []
             for mk in masks:

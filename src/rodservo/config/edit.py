@@ -42,7 +42,7 @@ def merge_section(text: str, section: str, values: dict[str, str], where: str = 
                 lines[i] = f"{section}:" + (f"  #{comment}" if comment is not None else "") + "\n"
             start = i
             break
-    changes = []
+    changes: list[tuple[str, str | None, str]] = []
     if start is None:
         out = lines + ([] if not lines or lines[-1].strip() == "" else ["\n"]) + [f"{section}:\n"]
         for k, v in values.items():
@@ -62,7 +62,7 @@ def merge_section(text: str, section: str, values: dict[str, str], where: str = 
                 indent = len(line) - len(line.lstrip(" "))
         end += 1
     indent = indent or 2
-    key_re = re.compile(r"^( {%d})([A-Za-z_][A-Za-z0-9_]*)\s*:(\s*)([^#\n]*?)(\s*#.*)?$" % indent)
+    key_re = re.compile(r"^( {" + str(indent) + r"})([A-Za-z_][A-Za-z0-9_]*)\s*:(\s*)([^#\n]*?)(\s*#.*)?$")
     found = {}
     for i in range(start + 1, last + 1):
         m = key_re.match(lines[i].rstrip("\n"))

@@ -152,7 +152,8 @@ class PerceptionConfig:
         doc="rod pixels: 'normalised' = rod_channel divided by the table's brightness there (a closing over "
             "background_kernel_px) beyond halfway to rod_contrast (holds under gradients, shadows, dimming); "
             "'dark' = darker than rod_value_max; 'hsv' = inside the HSV range")
-    rod_channel: Literal["value", "gray", "min", "blue", "green", "red", "blue/red", "green/red", "blue/green"] = setting(
+    rod_channel: Literal["value", "gray", "min", "blue", "green", "red", "blue/red", "green/red",
+                         "blue/green"] = setting(
         "value",
         doc="'normalised': the channel the rod differs from the table in: value = max(B, G, R) (a dark rod; red "
             "markers, skin and most coloured objects are bright in it), gray (luma), min = min(B, G, R) (a coloured "

@@ -625,7 +625,8 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
         p = other["res"].points[int(np.argmax(np.sqrt(((other["res"].points[:, None] - best["res"].points[None])
                                                         ** 2).sum(-1)).min(axis=1)))]
         raise TuneError(f"rod: two different paths join the markers ({best['name']} and {other['name']}, "
-                        f"{d:.0f} px apart along most of them, farthest at ({p[0]:.0f}, {p[1]:.0f})): another object or a "
+                        f"{d:.0f} px apart along most of them, farthest at ({p[0]:.0f}, {p[1]:.0f})): another object "
+                        "or a "
                         "shadow beside the rod; clear the table around the rod, or a rod that differs more from "
                         "the table, then tune again")
     # the brightness channel first (it needs the table's light, measured; the rod's colour then gates it,
