@@ -658,7 +658,8 @@ def textures_of(folder: Path, size=(640, 480), limit: int = 0) -> list[tuple[str
 def render_frame(texture: np.ndarray, rod_colour, width_px: float, seed: int, steps: int = 60):
     """(frame, true centerline (100 points), rod mask) of the simulated webcam (the dry run's
     `webcam` preset: grippers, markers on them, shadows, light, noise, MJPG) looking at the rod
-    held by the arms after `steps` frames of random arm motion, on the table `texture`."""
+    held by the arms from random start poses in their workspaces after `steps` frames of random
+    arm motion, on the table `texture`."""
     from rodservo.config import load_config
     from rodservo.session import sim_rig
 
@@ -671,13 +672,16 @@ def render_frame(texture: np.ndarray, rod_colour, width_px: float, seed: int, st
     cam.rod_width_px = float(width_px)
     cam.background = [int(c) for c in np.median(texture.reshape(-1, 3), axis=0)]
     cam.seed = int(seed)
+    rng = np.random.default_rng(seed)
+    for arm in cfg.robot.arms:  # a random shape: the grippers anywhere in their workspaces
+        lo, hi = np.asarray(arm.workspace_min, float), np.asarray(arm.workspace_max, float)
+        arm.start_pose = [float(x) for x in lo + (hi - lo) * rng.uniform(0.1, 0.9, 3)]
     clock, rig, _ = sim_rig(cfg)
     rig.robot.connect()
     renderer = rig.camera._webcam()
     renderer.table = np.ascontiguousarray(texture)
     renderer._backgrounds = None
     rig.camera.connect()
-    rng = np.random.default_rng(seed)
     v = rng.uniform(-1, 1, 6) * np.array([0.01, 0.01, 0.1, 0.01, 0.01, 0.1])
     frame = None
     try:
