@@ -249,3 +249,16 @@ def test_proposed_settings_never_do_worse_than_the_ones_they_replace():
     old = _sequence_score(base, frames, W, H)
     new = _sequence_score(tr.config, frames, W, H)
     assert new[0] >= old[0] and new[1] >= old[1] - 0.01 and new[2] >= old[2] - 0.02, (old, new, tr.settings)
+
+
+def test_the_warm_frames_gate_is_the_gate_at_the_masks_pixels():
+    """`gate_by_chroma` (the pipeline's: the mask's pixels only) gives the pixels of
+    mask & `chroma_gate` (the whole image's, what tuning learns with), on random pixels."""
+    from rodservo.controller.perception.segmentation import gate_by_chroma
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    mask = (rng.random((120, 160)) < 0.3).astype(np.uint8) * 255
+    for box in ([0.5, 1.5, 0.6, 1.4], [2.0, 6.0, 0.1, 0.9], [0.02, 0.3, 1.5, 9.0]):
+        want = cv2.bitwise_and(mask, chroma_gate(img, box))
+        assert np.array_equal(gate_by_chroma(mask.copy(), img, box), want), box

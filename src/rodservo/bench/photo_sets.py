@@ -405,6 +405,12 @@ def cut_stretch(p: np.ndarray, size, others: np.ndarray | None = None, min_len: 
         xi, yi = int(round(q[0])), int(round(q[1]))
         return not (0 <= xi < w and 0 <= yi < h) or not others[yi, xi]
 
+    # pairs of points where the cable comes back near itself (a loop, a crossing): each (i, j) with
+    # the two at least `clear_px` apart along it but nearer than that in the image
+    q = p[idx]
+    near = np.sqrt(((q[:, None] - q[None]) ** 2).sum(-1)) < clear_px
+    near &= np.abs(s[idx][:, None] - s[idx][None]) > 2.0 * clear_px
+    close = [(int(idx[a]), int(idx[b])) for a, b in zip(*np.nonzero(near), strict=True) if a < b]
     good_start = {}
     for i in idx:
         mk = p[i] + MARKER_OFFSET * _tangent_out(p, i, s, first=True)
@@ -424,10 +430,7 @@ def cut_stretch(p: np.ndarray, size, others: np.ndarray | None = None, min_len: 
                 continue
             if not all(ok_point(q, 2) for q in p[a:b + 1:4]):
                 continue
-            kept = p[a:b + 1:2]
-            rest = np.concatenate([p[:max(0, int(np.searchsorted(s, s[a] - clear_px)))],
-                                   p[int(np.searchsorted(s, s[b] + clear_px)):]])[::2]
-            if len(rest) and float(np.sqrt(((kept[:, None] - rest[None]) ** 2).sum(-1)).min()) < clear_px:
+            if any((a <= i <= b) != (a <= j <= b) for i, j in close):  # (kept near a painted-out part)
                 continue
             best, bl = (int(a), int(b)), L
             break

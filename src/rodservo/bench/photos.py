@@ -344,8 +344,9 @@ def run(args) -> int:
     unknown = busy - set(names)
     if unknown:
         raise ConfigError(f"--busy: {', '.join(sorted(unknown))} is not one of the folders ({', '.join(names)})")
-    if args.folds and len(folders) < 2:
-        raise ConfigError("--folds: needs at least two folders (each one is left out in turn)")
+    groups = fold_groups(names)
+    if args.folds and len(groups) < 2:
+        raise ConfigError("--folds: needs at least two folds (folders; FOLD.PART folders are parts of one fold)")
     if args.cases < 0:
         raise ConfigError(f"--cases: {args.cases} must be >= 0 (0 = all cases)")
     sets, n_images, skipped = {}, {}, Counter()
@@ -377,8 +378,8 @@ def run(args) -> int:
     print_summary(summary, ", ".join(str(f) for f in folders), sum(n_images.values()))
     print_sets(summary["sets"], busy)
     if args.folds:
-        summary["folds"] = held_apart(results, names)
-        print_folds(summary["folds"], busy)
+        summary["folds"] = held_apart(results, groups)
+        print_folds(summary["folds"], busy, groups)
     if args.json:
         try:
             Path(args.json).write_text(json.dumps({"summary": summary, "cases": {v: r for v, r in results.items()}},
@@ -388,24 +389,35 @@ def run(args) -> int:
     return 0
 
 
-def held_apart(results: dict[str, dict[str, list[dict]]], names: list[str]) -> dict:
-    """Per folder left out: the variant chosen on the other folders (fewest wrong, then the
-    highest mean of their right fractions; ties → the earlier variant, `default` first) and the
-    held-out folder's figures with it."""
+def fold_groups(names: list[str]) -> dict[str, list[str]]:
+    """{fold: [set names]}: a folder named FOLD.PART is a part of fold FOLD (the cut cases of a
+    background beside its photographs, the parts of a dataset); any other folder is a fold of its own."""
+    out: dict[str, list[str]] = {}
+    for n in names:
+        out.setdefault(n.split(".", 1)[0], []).append(n)
+    return out
+
+
+def held_apart(results: dict[str, dict[str, list[dict]]], groups: dict[str, list[str]]) -> dict:
+    """Per fold left out: the variant chosen on the other folds (fewest wrong, then the highest
+    mean of their right fractions; ties → the earlier variant, `default` first) and the held-out
+    fold's figures with it."""
     out = {}
-    for held in names:
+    for held, parts in groups.items():
         best, best_key = None, None
+        train = [f for f in groups if f != held]
         for vname, by_set in results.items():
-            train = [s for s in names if s != held]
-            wrong = sum(c["verdict"] == "wrong" for s in train for c in by_set[s])
-            fr = [np.mean([c["verdict"] == "right" for c in by_set[s]]) for s in train if by_set[s]]
+            cases = {f: [c for s in groups[f] for c in by_set[s]] for f in train}
+            wrong = sum(c["verdict"] == "wrong" for cs in cases.values() for c in cs)
+            fr = [np.mean([c["verdict"] == "right" for c in cs]) for cs in cases.values() if cs]
             key = (-wrong, float(np.mean(fr)) if fr else 0.0)
             if best_key is None or key > best_key:
                 best, best_key = vname, key
-        s = summarise(results[best][held])
+        s = summarise([c for p in parts for c in results[best][p]])
         s["variant"] = best
         s["train_wrong"] = -best_key[0]
         s["train_right_mean"] = best_key[1]
+        s["parts"] = parts
         out[held] = s
     return out
 
@@ -421,17 +433,20 @@ def print_sets(sets: dict, busy: set) -> None:
               f"{a['wrong']:5d}")
 
 
-def print_folds(folds: dict, busy: set) -> None:
-    print("  held apart (each set scored with the variant chosen on the others):")
+def print_folds(folds: dict, busy: set, groups: dict[str, list[str]]) -> None:
+    print("  held apart (each fold scored with the method's variant chosen on the other folds):")
     print(f"    {'left out':22s} {'kind':5s} {'variant':14s} | {'clean right':>15s} {'wrong':>5s} | "
           f"{'all right':>15s} {'refused':>7s} {'wrong':>5s}")
+    def is_busy(fold):
+        return any(p in busy for p in groups[fold])
+
     for name, s in folds.items():
         c, a = s["clean"], s["all"]
-        print(f"    {name:22s} {'busy' if name in busy else 'plain':5s} {s['variant']:14s} | "
+        print(f"    {name:22s} {'busy' if is_busy(name) else 'plain':5s} {s['variant']:14s} | "
               f"{_frac(c['right'], c['cases']):>15s} {c['wrong']:5d} | {_frac(a['right'], a['cases']):>15s} "
               f"{a['refused']:7d} {a['wrong']:5d}")
     for kind in ("plain", "busy"):
-        sel = [s for n, s in folds.items() if (n in busy) == (kind == "busy")]
+        sel = [s for n, s in folds.items() if is_busy(n) == (kind == "busy")]
         if not sel:
             continue
         cr = sum(s["clean"]["right"] for s in sel)

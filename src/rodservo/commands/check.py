@@ -154,6 +154,6 @@ def run(args) -> int:
               file=sys.stderr)
         if not rep.failed:
             conf = f" --config {args.config}" if args.config else ""
-            print(f"next: rodservo snapshot{conf} --tune --out tune.png   (proposes the marker and rod "
-                  f"settings from one frame; moves nothing)", file=sys.stderr)
+            print(f"next: rodservo snapshot{conf} --tune --write --out tune.png   (proposes the marker and rod "
+                  f"settings from a few frames and writes them into the config; moves nothing)", file=sys.stderr)
     return 1 if rep.failed else 0

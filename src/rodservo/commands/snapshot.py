@@ -228,7 +228,8 @@ def _tune(args, cfg, frame, current, out, more=(), write_to=None) -> int:
         print(f"# wrote {len(changed)} setting(s) into {write_to}'s perception: section (comments and other keys "
               "kept): " + (", ".join(f"{k} {o if o is not None else '(new)'} -> {v}" for k, o, v in changed)
                            or "none changed"))
-        print(f"next: {_collect_next(args)}   (random safe motions of the arms, ~70 min)", file=sys.stderr)
+        print(f"next: the settings are in {write_to}; then {_collect_next(args)}   (random safe motions of the "
+              "arms, ~70 min)", file=sys.stderr)
         return 0
     print("# these keys belong in the config's perception: section (replace the ones it has; "
           "--write sets them there for you):")

@@ -116,9 +116,14 @@ class ValidityConfig:
         doc="perception.rod_colour_ratio: the B, G, R of the pixels under the chain over the table's beside it may "
             "differ from the rod's by this much (natural log of the ratio in the worst channel: 0.5 = 1.65x)")
     max_end_asymmetry_px: float = setting(
-        20.0, gt=0.0, max=100.0,
-        doc="rodservo snapshot --tune: the rod's two ends may lie at distances to their markers that differ by at "
-            "most this (the rig holds both ends alike; more: one end of the chain is not the rod's)")
+        15.0, gt=0.0, max=100.0,
+        doc="rodservo snapshot --tune: the rig holds both ends of the rod alike, so where their distances to the "
+            "markers differ by more than this the farther end must point at its marker (within max_end_angle_deg), "
+            "and by more than twice this the frame is refused (one end of the chain is not the rod's)")
+    max_end_angle_deg: float = setting(
+        20.0, gt=0.0, max=90.0,
+        doc="rodservo snapshot --tune: see max_end_asymmetry_px (the angle between the chain's last 20 px and the "
+            "line from its end to the marker)")
     max_end_shift_px: float | None = setting(
         15.0, gt=0.0,
         doc="each chain end's distance to its marker may differ from the one learned at the first unoccluded "

@@ -77,7 +77,7 @@ from rodservo.controller.perception.centerline import (
 from rodservo.controller.perception.rodpath import marker_path, split, through_crossings
 from rodservo.controller.perception.segmentation import (
     channel_image,
-    chroma_gate,
+    gate_by_chroma,
     marker_blobs,
     marker_mask,
     normalised_mask,
@@ -236,7 +236,7 @@ class ImagePipeline:
                                                        c.background_scale, otsu=c.rod_threshold == "otsu",
                                                        threshold=c.rod_threshold_ratio)
             if c.rod_chroma_box is not None:  # and of the rod's own colour (the table, shadows, other hues: not)
-                cv2.bitwise_and(mask, chroma_gate(crop, c.rod_chroma_box), dst=mask)
+                gate_by_chroma(mask, crop, c.rod_chroma_box)
         elif c.rod_segmentation == "dark":
             t = int(c.rod_value_max)
             mask = cv2.inRange(crop, (0, 0, 0), (t, t, t))
@@ -515,6 +515,11 @@ class ImagePipeline:
             return False, (f"the chain's pixels are not the rod's colour: {name} {ratio[k]:.2f}x the table beside "
                            f"them, the rod's {ref[k]:.2f}x (validity.max_colour_shift {v.max_colour_shift:g}): a "
                            "shadow beside the rod, or another object"), 0.0
+        if side_colours_differ(image, fit.points, hw, fit.point_support):
+            p = fit.points[len(fit.points) // 2]
+            return False, (f"the chain's two sides differ in colour all along it (at ({p[0]:.0f}, {p[1]:.0f})): it "
+                           "runs on one stripe of a two-tone rod, or beside another object, not on the rod's "
+                           "middle"), 0.0
         return True, "", min(conf, _margin(float(shift[k]) / v.max_colour_shift))
 
     def _attempt_path(self, image, markers, warm, roi, tm, t0, t3, timestamp, simple) -> CenterlineResult:
@@ -745,28 +750,69 @@ class ImagePipeline:
 CenterlineExtractor = ImagePipeline
 
 
+def _chain_samples(image: np.ndarray, points: np.ndarray, half_width: float, support: np.ndarray | None,
+                   gap: float):
+    """(on, side a, side b) float32 B, G, R (+1) under each of the chain's points and `half_width` +
+    `gap` px off it on either side, the points whose three pixels lie in the image; None when fewer
+    than 10 do. `support` (per point, bool): the points seen (the rest are left out)."""
+    p = np.asarray(points, float)
+    if len(p) < 3:
+        return None
+    t = np.empty_like(p)  # the chain's direction at each point (central differences)
+    t[1:-1] = p[2:] - p[:-2]
+    t[0] = p[1] - p[0]
+    t[-1] = p[-1] - p[-2]
+    scale = (half_width + gap) / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)
+    nu, nv = -t[:, 1] * scale, t[:, 0] * scale  # the normal, half_width + gap long
+    if support is not None and len(support) == len(p) and int(np.count_nonzero(support)) >= 10:
+        keep = np.asarray(support, bool)
+        p, nu, nv = p[keep], nu[keep], nv[keep]
+    m = len(p)
+    h, w = image.shape[:2]
+    uu = np.rint(np.concatenate([p[:, 0], p[:, 0] + nu, p[:, 0] - nu])).astype(np.intp)
+    vv = np.rint(np.concatenate([p[:, 1], p[:, 1] + nv, p[:, 1] - nv])).astype(np.intp)
+    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    ok = inside[:m] & inside[m:2 * m] & inside[2 * m:]
+    if int(np.count_nonzero(ok)) < 10:
+        return None
+    np.clip(uu, 0, w - 1, out=uu)
+    np.clip(vv, 0, h - 1, out=vv)
+    px = image[vv, uu].astype(np.float32)
+    px += 1.0
+    return px[:m][ok], px[m:2 * m][ok], px[2 * m:][ok]
+
+
 def colour_ratio(image: np.ndarray, points: np.ndarray, half_width: float, support: np.ndarray | None = None,
                  gap: float = 5.0) -> np.ndarray | None:
     """(3,) median over the chain's points of the B, G, R under each point over the table's beside
     it (the brighter of the two pixels `half_width` + `gap` px off the chain on either side: a
     shadow darkens one side only), or None when fewer than 10 points lie in the image. `support`
     (per point, bool): the points seen (the rest, hidden by an occluder, are left out)."""
-    p = np.asarray(points, float)
-    if len(p) < 3:
+    got = _chain_samples(image, points, half_width, support, gap)
+    if got is None:
         return None
-    t = np.gradient(p, axis=0)
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
-    n = np.stack([-t[:, 1], t[:, 0]], axis=1) * (half_width + gap)
-    if support is not None and len(support) == len(p) and support.sum() >= 10:
-        p, n = p[support], n[support]
-    h, w = image.shape[:2]
-    q = np.round(np.concatenate([p, p + n, p - n])).astype(np.intp)
-    ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
-    m = len(p)
-    ok = ok[:m] & ok[m:2 * m] & ok[2 * m:]
-    if ok.sum() < 10:
-        return None
-    px = image[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)].astype(np.float32)
-    on, a, b = px[:m][ok], px[m:2 * m][ok], px[2 * m:][ok]
+    on, a, b = got
     side = np.where((a.sum(axis=1) >= b.sum(axis=1))[:, None], a, b)
-    return np.median((on + 1.0) / (side + 1.0), axis=0)
+    r = on / side
+    k = len(r) // 2
+    return np.partition(r, k, axis=0)[k]  # (the upper median: as good, and cheaper than np.median)
+
+
+def side_colours_differ(image: np.ndarray, points: np.ndarray, half_width: float,
+                        support: np.ndarray | None = None, gap: float = 3.0, bound: float = 0.25) -> bool:
+    """True when the two sides of the chain have different colours along it: the median over its
+    points of the difference of log chroma (B over R, G over R) between the pixels `half_width` +
+    `gap` px off it on the one side and on the other exceeds `bound` (1.28x). The table lies on
+    both sides of a rod; an object of another colour all along one side (the rest of a two-tone
+    cable the chain runs on a stripe of, a cable lying alongside, a paper's edge) means the chain is
+    not on the rod's middle. A shadow beside the rod has the table's colour: it does not count."""
+    got = _chain_samples(image, points, half_width, support, gap)
+    if got is None:
+        return False
+    _, a, b = got
+    ca = np.log(a[:, (0, 1)] / a[:, 2:3])
+    cb = np.log(b[:, (0, 1)] / b[:, 2:3])
+    d = ca - cb
+    k = len(d) // 2
+    med = np.partition(d, k, axis=0)[k]
+    return bool(np.abs(med).max() > bound)

@@ -47,6 +47,7 @@ paper), not its brightness. Light acts as a gain on both, so the ratio does not 
 
 CHROMA_OFFSET = 8  # (grey levels added to both: a dark pixel's ratio is not its noise)
 CHROMA_SCALE = 64.0
+CHROMA_DARK = 40  # a pixel whose B, G and R are all below this has no colour to speak of: neutral (64)
 
 
 def channel_image(bgr: np.ndarray, name: str) -> np.ndarray:
@@ -59,7 +60,10 @@ def channel_image(bgr: np.ndarray, name: str) -> np.ndarray:
         i, j = CHROMA[name]
         num = cv2.add(cv2.extractChannel(bgr, i), CHROMA_OFFSET)
         den = cv2.add(cv2.extractChannel(bgr, j), CHROMA_OFFSET)
-        return cv2.divide(num, den, scale=CHROMA_SCALE)
+        out = cv2.divide(num, den, scale=CHROMA_SCALE)
+        dark = cv2.compare(channel_image(bgr, "value"), CHROMA_DARK, cv2.CMP_LT)
+        out[dark > 0] = int(CHROMA_SCALE)  # (a dark pixel's ratio is its noise: neutral, as a table's)
+        return out
     if name in ("value", "min"):
         # max / min over each pixel's B, G, R: a 1×3 dilation / erosion of the H × 3W array, read
         # at the G columns (3× faster than splitting the channels)
@@ -164,6 +168,33 @@ def normalised_mask(ch: np.ndarray, contrast: float, kernel_px: float, scale: in
 
 
 _GAP_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 5))
+
+
+def gate_by_chroma(mask: np.ndarray, bgr: np.ndarray, box) -> np.ndarray:
+    """`mask` (uint8 0/255, of the image `bgr`) with its pixels outside the chroma `box` cleared, in
+    place: the same pixels as ``mask & chroma_gate(bgr, box)``, computed at the mask's pixels only
+    (a few thousand, not the whole ROI: the warm frame's budget)."""
+    nz = cv2.findNonZero(mask)
+    if nz is None:
+        return mask
+    xy = nz.reshape(-1, 2)
+    raw = bgr[xy[:, 1], xy[:, 0]].astype(np.int32)
+    px = np.minimum(raw + CHROMA_OFFSET, 255)  # (cv2.add saturates)
+    s = CHROMA_SCALE
+    # the channel values as `channel_image` has them (cv2.divide: round(64 x num / den), saturated; dark: 64)
+    den = 1.0 / px[:, 2]
+    br = np.minimum(np.rint(px[:, 0] * s * den), 255.0)
+    gr = np.minimum(np.rint(px[:, 1] * s * den), 255.0)
+    dark = raw.max(axis=1) < CHROMA_DARK
+    br[dark] = s
+    gr[dark] = s
+    lo1, hi1 = int(np.floor(box[0] * s)), int(min(255, np.ceil(box[1] * s)))
+    lo2, hi2 = int(np.floor(box[2] * s)), int(min(255, np.ceil(box[3] * s)))
+    out = (br < lo1) | (br > hi1) | (gr < lo2) | (gr > hi2)
+    if out.any():
+        bad = xy[out]
+        mask[bad[:, 1], bad[:, 0]] = 0
+    return mask
 
 
 def chroma_gate(bgr: np.ndarray, box) -> np.ndarray:

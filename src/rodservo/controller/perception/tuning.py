@@ -76,9 +76,16 @@ KEYS = ("marker_hsv_low", "marker_hsv_high", "marker_hue_wrap", "marker_value_mi
 
 METHOD_VARIANTS: dict[str, dict] = {
     "default": {},
+    # tighter: the ends held closer to where tuning saw them, the rod's colour closer to its own
+    "strict": {"validity.max_end_shift_px": 10.0, "validity.max_end_asymmetry_px": 15.0,
+               "validity.max_colour_shift": 0.4},
+    # looser: ends less alike, more colour change, crossings at shallower angles followed through
+    "tolerant": {"validity.max_end_asymmetry_px": 25.0, "validity.max_colour_shift": 0.7,
+                 "validity.min_crossing_deg": 28.0},
 }
 """The method's free choices that `rodservo bench photos --folds` picks per fold on the other
-folds (dotted perception keys → values, over the defaults)."""
+folds (dotted perception keys → values, over the defaults): the held-apart evaluation scores each
+fold with the variant that did best on the rest, so no fold's own figures choose its settings."""
 
 
 def variant_config(variant: dict | None, base: PerceptionConfig | None = None) -> PerceptionConfig:
@@ -489,17 +496,22 @@ def chroma_box_of(crop: np.ndarray, rod: np.ndarray, table: np.ndarray, margin: 
     halfway: the rod's anti-aliased rim is rod, and on the other side to 1.5x: a dark channel's
     noise, where no table lies), or None when it does not tell the rod from the
     `table` pixels (40 % or more of them fall inside)."""
-    from rodservo.controller.perception.segmentation import CHROMA_OFFSET
+    from rodservo.controller.perception.segmentation import CHROMA_DARK, CHROMA_OFFSET
 
     if np.count_nonzero(rod) < 30 or np.count_nonzero(table) < 50:
         return None
-    px_r = crop[rod].astype(np.float32) + CHROMA_OFFSET
-    px_t = crop[table].astype(np.float32) + CHROMA_OFFSET
-    br, gr = px_r[:, 0] / px_r[:, 2], px_r[:, 1] / px_r[:, 2]
+
+    def chroma(px):  # (as the chroma channels have it: a dark pixel neutral)
+        f = np.minimum(px.astype(np.float32) + CHROMA_OFFSET, 255.0)
+        out = f[:, :2] / f[:, 2:3]
+        out[px.max(axis=1) < CHROMA_DARK] = 1.0
+        return out[:, 0], out[:, 1]
+
+    br, gr = chroma(crop[rod])
     lo1, hi1 = np.percentile(br, [3, 97])
     lo2, hi2 = np.percentile(gr, [3, 97])
     box = [float(lo1) / margin, float(hi1) * margin, float(lo2) / margin, float(hi2) * margin]
-    tb, tg = px_t[:, 0] / px_t[:, 2], px_t[:, 1] / px_t[:, 2]
+    tb, tg = chroma(crop[table])
     far = 1.5 / margin  # (away from the table: a dark channel's noise, MJPG; the table is not there)
     for k, t in ((0, float(np.median(tb))), (2, float(np.median(tg)))):  # halfway (in log terms) to the
         if t < box[k]:                                                     # table's: the rod's rim, half
@@ -529,6 +541,21 @@ def _chroma_box(image: np.ndarray, res: CenterlineResult, margin: float = 1.15) 
     return chroma_box_of(image[v0:v1, u0:u1], core, ring, margin)
 
 
+def end_angle(points: np.ndarray, markers: np.ndarray, k: int, back_px: float = 20.0) -> float:
+    """Angle [deg] between the chain's last `back_px` at end `k` (0: the first point, the right
+    marker's; 1: the last) and the line from that end to its marker: about 0 where the rod runs
+    into its gripper, large where the chain left the rod for something else near the marker."""
+    q = np.asarray(points, float) if k == 0 else np.asarray(points, float)[::-1]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    j = min(int(np.searchsorted(s, back_px)), len(q) - 1)
+    t = q[0] - q[j]
+    d = np.asarray(markers, float)[k] - q[0]
+    nt, nd = float(np.hypot(*t)), float(np.hypot(*d))
+    if nt < 1e-9 or nd < 1e-9:
+        return 0.0
+    return float(np.degrees(np.arccos(np.clip(float(t @ d) / (nt * nd), -1.0, 1.0))))
+
+
 def _sequence_score(cfg: PerceptionConfig, frames: list, w: int, h: int) -> tuple[int, float, float]:
     """(valid frames, mean confidence, lowest confidence) of one pipeline over the frames in turn
     (a cold start, then warm ones), as the loop would see them."""
@@ -556,7 +583,8 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
     and the frame is refused, unless it is the rod's shadow beside it (`_is_shadow_of`: the rod is
     the lighter one). Then: the threshold placed below a shadow beside the rod (`_threshold_between`),
     the rod's width, length, its ends' distances to the markers (which must be alike: the rig
-    holds both ends the same way, `validity.max_end_asymmetry_px`) and its colour against the table
+    holds both ends the same way: where they differ, the farther end must point at its marker,
+    `validity.max_end_asymmetry_px`, `max_end_angle_deg`) and its colour against the table
     (`image_pipeline.colour_ratio`). Last, the proposal is run with `base` (the settings it would
     replace) on `image` and `frames` (more frames of the same scene, in turn): where it does worse
     than `base` (fewer valid frames, lower confidence) the rod's segmentation is kept as `base` has it."""
@@ -668,14 +696,17 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
     width = 2.0 * res_t.half_width_px
     rod_settings.update(expected_width_px=round(width, 1), expected_length_px=round(float(res_t.length_px), 1))
     ends = ImagePipeline._end_marker(res_t.points, markers)
-    tol = base.validity.max_end_asymmetry_px
-    if abs(float(ends[0] - ends[1])) > tol:
-        k = int(np.argmax(ends))
+    tol, max_angle = base.validity.max_end_asymmetry_px, base.validity.max_end_angle_deg
+    asym = abs(float(ends[0] - ends[1]))
+    k = int(np.argmax(ends))
+    angle = end_angle(res_t.points, markers, k)
+    if asym > 2.0 * tol or (asym > tol and angle > max_angle):
         e = res_t.points[0 if k == 0 else -1]
-        raise TuneError(f"rod: its ends lie {ends[0]:.0f} px (right) and {ends[1]:.0f} px (left) from their markers; "
-                        f"the rig holds both alike (within validity.max_end_asymmetry_px {tol:g}): the "
-                        f"{'right' if k == 0 else 'left'} end at ({e[0]:.0f}, {e[1]:.0f}) is not the rod's (the chain "
-                        "left it for another path), or a marker sits elsewhere on its gripper")
+        raise TuneError(f"rod: its ends lie {ends[0]:.0f} px (right) and {ends[1]:.0f} px (left) from their markers, "
+                        f"the {'right' if k == 0 else 'left'} one at ({e[0]:.0f}, {e[1]:.0f}) {angle:.0f} deg off the "
+                        f"line to its marker; the rig holds both alike (validity.max_end_asymmetry_px {tol:g}, "
+                        f"max_end_angle_deg {max_angle:g}): that end is not the rod's (the chain left it for another "
+                        "path), or a marker sits elsewhere on its gripper")
     rod_settings["expected_end_distance_px"] = [round(float(x), 1) for x in ends]
     cr = colour_ratio(image, res_t.points, res_t.half_width_px)
     if cr is not None:
