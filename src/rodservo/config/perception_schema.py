@@ -121,9 +121,10 @@ class ValidityConfig:
             "markers differ by more than this the farther end must point at its marker (within max_end_angle_deg), "
             "and by more than twice this the frame is refused (one end of the chain is not the rod's)")
     max_end_angle_deg: float = setting(
-        20.0, gt=0.0, max=90.0,
+        20.0, gt=0.0, max=60.0,
         doc="rodservo snapshot --tune: see max_end_asymmetry_px (the angle between the chain's last 20 px and the "
-            "line from its end to the marker)")
+            "line from its end to the marker); an end more than 3x this off that line is refused in any case (it "
+            "turns away from its gripper)")
     max_end_shift_px: float | None = setting(
         15.0, gt=0.0,
         doc="each chain end's distance to its marker may differ from the one learned at the first unoccluded "

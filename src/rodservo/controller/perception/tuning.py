@@ -698,9 +698,12 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
     ends = ImagePipeline._end_marker(res_t.points, markers)
     tol, max_angle = base.validity.max_end_asymmetry_px, base.validity.max_end_angle_deg
     asym = abs(float(ends[0] - ends[1]))
+    angles = [end_angle(res_t.points, markers, j) for j in (0, 1)]
     k = int(np.argmax(ends))
-    angle = end_angle(res_t.points, markers, k)
-    if asym > 2.0 * tol or (asym > tol and angle > max_angle):
+    if max(angles) > 3.0 * max_angle:  # (an end that turns away from its marker: not the rod into its gripper)
+        k = int(np.argmax(angles))
+    angle = angles[k]
+    if asym > 2.0 * tol or (asym > tol and angle > max_angle) or angle > 3.0 * max_angle:
         e = res_t.points[0 if k == 0 else -1]
         raise TuneError(f"rod: its ends lie {ends[0]:.0f} px (right) and {ends[1]:.0f} px (left) from their markers, "
                         f"the {'right' if k == 0 else 'left'} one at ({e[0]:.0f}, {e[1]:.0f}) {angle:.0f} deg off the "
