@@ -8,6 +8,8 @@ same process, so the ratios compare like with like.
 
     python bench/centerline_cadence.py                     # back to back, sleep 28 ms, spin 28 ms, 25 + 3
     python bench/centerline_cadence.py --waits 0:0,0.028:0
+    python bench/centerline_cadence.py --tuned             # with the settings `snapshot --tune` proposes
+                                                           # from the first frames (the lab's first day)
 """
 from __future__ import annotations
 
@@ -61,6 +63,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--passes", type=int, default=3)
+    ap.add_argument("--tuned", action="store_true",
+                    help="the pipeline with the settings tuning proposes from the first 5 frames (as snapshot --tune)")
     ap.add_argument("--waits", default="0:0,0.028:0,0:0.028,0.025:0.003",
                     help="comma-separated SLEEP:SPIN pairs [s] between frames")
     a = ap.parse_args()
@@ -76,6 +80,13 @@ def main() -> int:
             return 2
         waits.append((sl, sp))
     ex, images = frames(a.frames)
+    if a.tuned:
+        from rodservo.controller.perception.image_pipeline import ImagePipeline
+        from rodservo.controller.perception.tuning import tune
+
+        tr = tune(images[0], ex.cfg, frames=images[1:5])
+        print("tuned: " + ", ".join(f"{k} {v}" for k, v in tr.settings.items() if not k.startswith("marker")))
+        ex = ImagePipeline(tr.config, ex.width, ex.height)
     for img in images[:20]:  # warm the pipeline's own state (warm starts)
         ex.extract(img)
     print(f"frame -> centerline on {len(images)} webcam frames, {a.passes} passes each [ms wall]:")
