@@ -61,6 +61,9 @@ def add_arguments(parser) -> None:
                         help="held-apart evaluation: for each folder, choose the method's variant "
                              "(`tuning.METHOD_VARIANTS`) on the other folders (fewest wrong, then most right) and "
                              "score the folder left out with it; runs every variant on every case")
+    parser.add_argument("--variants", default="",
+                        help="with --folds: comma list of the method's variants to choose from (default: all of "
+                             "`tuning.METHOD_VARIANTS`; 'default' is always among them)")
     parser.add_argument("--busy", default="",
                         help="comma list of folder names that hold busy backgrounds (printed apart: the goals differ)")
     parser.add_argument("--frames-out", metavar="DIR", default=None,
@@ -349,13 +352,20 @@ def run(args) -> int:
         raise ConfigError("--folds: needs at least two folds (folders; FOLD.PART folders are parts of one fold)")
     if args.cases < 0:
         raise ConfigError(f"--cases: {args.cases} must be >= 0 (0 = all cases)")
+    if args.json and not Path(args.json).resolve().parent.is_dir():
+        raise ConfigError(f"--json {args.json}: its folder does not exist")
     sets, n_images, skipped = {}, {}, Counter()
     for f in folders:
         items, n_images[f.name] = load_cases(f, args.limit, args.frames_out, skipped)
         if args.cases and len(items) > args.cases:
             items = [items[int(i)] for i in np.linspace(0, len(items) - 1, args.cases).round().astype(int)]
         sets[f.name] = items
-    variants = list(METHOD_VARIANTS.items()) if args.folds else [("default", METHOD_VARIANTS["default"])]
+    chosen = [v for v in args.variants.split(",") if v] or list(METHOD_VARIANTS)
+    bad = [v for v in chosen if v not in METHOD_VARIANTS]
+    if bad:
+        raise ConfigError(f"--variants: {', '.join(bad)} not known; one of {', '.join(METHOD_VARIANTS)}")
+    chosen = ["default"] + [v for v in chosen if v != "default"]
+    variants = [(v, METHOD_VARIANTS[v]) for v in chosen] if args.folds else [("default", METHOD_VARIANTS["default"])]
     results: dict[str, dict[str, list[dict]]] = {v: {} for v, _ in variants}
     for vname, variant in variants:
         for sname, items in sets.items():
@@ -370,6 +380,8 @@ def run(args) -> int:
                           f"({'clean' if meta['clean'] else 'cluttered'}): {case['verdict']}"
                           f"{f' {err:.2f} px' if err is not None else ''} {case['reason'][:150]}", flush=True)
             results[vname][sname] = res
+            if args.json:  # (as it goes: a long run stopped keeps what it measured)
+                _write_json(args.json, {"partial": True, "cases": results})
     default = results["default"]
     all_cases = [c for cs in default.values() for c in cs]
     summary = summarise(all_cases)
@@ -381,12 +393,15 @@ def run(args) -> int:
         summary["folds"] = held_apart(results, groups)
         print_folds(summary["folds"], busy, groups)
     if args.json:
-        try:
-            Path(args.json).write_text(json.dumps({"summary": summary, "cases": {v: r for v, r in results.items()}},
-                                                  indent=1, default=float))
-        except OSError as exc:
-            raise ConfigError(f"--json {args.json}: cannot write ({(exc.strerror or '').lower()})") from None
+        _write_json(args.json, {"summary": summary, "cases": results})
     return 0
+
+
+def _write_json(path: str, data: dict) -> None:
+    try:
+        Path(path).write_text(json.dumps(data, indent=1, default=float))
+    except OSError as exc:
+        raise ConfigError(f"--json {path}: cannot write ({(exc.strerror or '').lower()})") from None
 
 
 def fold_groups(names: list[str]) -> dict[str, list[str]]:
