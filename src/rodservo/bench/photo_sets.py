@@ -277,7 +277,8 @@ def trace_centerline(mask: np.ndarray, width: float | None = None, border: int =
                 s = float(d_in @ d_out)
                 if s > bs and j not in used:
                     best, bs = (j, r), s
-            if best is not None and bs > 0.3:
+            others = [c for c in cands if c[0] != i and c[0] not in used]
+            if best is not None and (bs > 0.3 or len(others) == 1):  # (one way on: no choice to make)
                 i, rev = best
                 continue
             # an end (or no straight continuation): bridge a gap that continues the direction
@@ -578,8 +579,10 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
             polys = []
             keep = []
             for mk in masks:
-                p = trace_centerline(mk, _width_of(mk))
-                if p is not None and polyline_length(p) > 60:
+                wd = _width_of(mk)
+                p = trace_centerline(mk, wd)
+                # (a trace much shorter than the mask is long stopped at a crossing it could not read: no label)
+                if p is not None and polyline_length(p) > max(60.0, 0.8 * float(mk.sum()) / max(wd, 1.0)):
                     polys.append(p)
                     keep.append(mk)
             masks = keep
