@@ -160,7 +160,7 @@ def run(args) -> int:
         print(("rodservo check: FAILED" if rep.failed else "rodservo check: all OK") + " (nothing was moved)",
               file=sys.stderr)
         if not rep.failed:
-            snapshot = same_config_command("snapshot", args, "--tune", "--out", "tune.png")
-            print(f"next: {snapshot}   (proposes the marker and rod "
-                  f"settings from one frame; moves nothing)", file=sys.stderr)
+            snapshot = same_config_command("snapshot", args, "--tune", "--write", "--out", "tune.png")
+            print(f"next: {snapshot}   (proposes the marker and rod settings from a few frames and writes them "
+                  f"into the config; moves nothing)", file=sys.stderr)
     return 1 if rep.failed else 0

@@ -75,7 +75,13 @@ from rodservo.controller.perception.centerline import (
     som_fit,
 )
 from rodservo.controller.perception.rodpath import marker_path, split, through_crossings
-from rodservo.controller.perception.segmentation import channel_image, marker_blobs, marker_mask, normalised_mask
+from rodservo.controller.perception.segmentation import (
+    channel_image,
+    gate_by_chroma,
+    marker_blobs,
+    marker_mask,
+    normalised_mask,
+)
 from rodservo.geometry import polyline_length, resample_polyline
 
 _perf = time.perf_counter
@@ -94,7 +100,8 @@ class ImagePipeline:
         self.expected_half_width: float | None = self._configured_half_width()
         self.marker_radii = np.zeros(0)  # (K,) px, of the markers `find_markers` returned last
         self.background: np.ndarray | None = None  # ROI-sized table brightness of the last `segment` ('normalised')
-        self.expected_end_marker: np.ndarray | None = None  # (2,) px: right end ↔ right marker, left ↔ left
+        self.expected_end_marker: np.ndarray | None = self._configured_end_distance()  # (2,) px: right end ↔ right
+        # marker, left ↔ left (perception.expected_end_distance_px, else learned)
         self.tuning = False  # `tuning.tune`: pick the rod out of clutter before its length is known
         self.reset()
 
@@ -108,11 +115,15 @@ class ImagePipeline:
         if forget:
             self.expected_length = self.cfg.expected_length_px
             self.expected_half_width = self._configured_half_width()
-            self.expected_end_marker = None
+            self.expected_end_marker = self._configured_end_distance()
 
     def _configured_half_width(self) -> float | None:
         w = self.cfg.expected_width_px
         return None if w is None else 0.5 * float(w)
+
+    def _configured_end_distance(self) -> np.ndarray | None:
+        d = self.cfg.expected_end_distance_px
+        return None if d is None else np.asarray(d, float).copy()
 
     @property
     def previous(self) -> np.ndarray | None:
@@ -222,7 +233,10 @@ class ImagePipeline:
         if c.rod_segmentation == "normalised":
             ch = self.fill_markers(channel_image(crop, c.rod_channel), roi, markers)
             mask, self.background, _ = normalised_mask(ch, c.rod_contrast, c.background_kernel_px,
-                                                       c.background_scale, otsu=c.rod_threshold == "otsu")
+                                                       c.background_scale, otsu=c.rod_threshold == "otsu",
+                                                       threshold=c.rod_threshold_ratio)
+            if c.rod_chroma_box is not None:  # and of the rod's own colour (the table, shadows, other hues: not)
+                gate_by_chroma(mask, crop, c.rod_chroma_box)
         elif c.rod_segmentation == "dark":
             t = int(c.rod_value_max)
             mask = cv2.inRange(crop, (0, 0, 0), (t, t, t))
@@ -442,6 +456,8 @@ class ImagePipeline:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
+        if ok:
+            ok, reason, conf = self._check_colour(image, fit, conf)
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
@@ -479,6 +495,32 @@ class ImagePipeline:
                 return False, (f"{'right' if k == 0 else 'left'} end {shift[k]:.0f} px off its usual distance to the "
                                f"marker (max {v.max_end_shift_px:g}): end hidden, or the rod slipped"), 0.0
         return True, reason, conf
+
+    def _check_colour(self, image, fit, conf) -> tuple[bool, str, float]:
+        """The pixels under the chain must be the rod's colour relative to the table beside them
+        (`perception.rod_colour_ratio`, measured by `tuning.tune`; `colour_ratio`): a chain on the
+        rod's shadow beside it, or on another cable it left the rod for, is refused."""
+        ref = self.cfg.rod_colour_ratio
+        if ref is None:
+            return True, "", conf
+        hw = self.expected_half_width or fit.half_width
+        ratio = colour_ratio(image, fit.points, hw, fit.point_support)
+        if ratio is None:
+            return True, "", conf
+        v = self.cfg.validity
+        shift = np.abs(np.log(ratio / np.asarray(ref, float)))
+        k = int(np.argmax(shift))
+        if shift[k] > v.max_colour_shift:
+            name = ("blue", "green", "red")[k]
+            return False, (f"the chain's pixels are not the rod's colour: {name} {ratio[k]:.2f}x the table beside "
+                           f"them, the rod's {ref[k]:.2f}x (validity.max_colour_shift {v.max_colour_shift:g}): a "
+                           "shadow beside the rod, or another object"), 0.0
+        if side_colours_differ(image, fit.points, hw, fit.point_support):
+            p = fit.points[len(fit.points) // 2]
+            return False, (f"the chain's two sides differ in colour all along it (at ({p[0]:.0f}, {p[1]:.0f})): it "
+                           "runs on one stripe of a two-tone rod, or beside another object, not on the rod's "
+                           "middle"), 0.0
+        return True, "", min(conf, _margin(float(shift[k]) / v.max_colour_shift))
 
     def _attempt_path(self, image, markers, warm, roi, tm, t0, t3, timestamp, simple) -> CenterlineResult:
         """The rod as the path through the mask that joins the markers (`rodpath`); the rest of
@@ -546,6 +588,8 @@ class ImagePipeline:
             conf = min(conf, conf2)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
+        if ok:
+            ok, reason, conf = self._check_colour(image, fit, conf)
         t4 = _perf()
         tm["som"] = t4 - t3
         tm["total"] = t4 - t0
@@ -704,3 +748,71 @@ class ImagePipeline:
 
 
 CenterlineExtractor = ImagePipeline
+
+
+def _chain_samples(image: np.ndarray, points: np.ndarray, half_width: float, support: np.ndarray | None,
+                   gap: float):
+    """(on, side a, side b) float32 B, G, R (+1) under each of the chain's points and `half_width` +
+    `gap` px off it on either side, the points whose three pixels lie in the image; None when fewer
+    than 10 do. `support` (per point, bool): the points seen (the rest are left out)."""
+    p = np.asarray(points, float)
+    if len(p) < 3:
+        return None
+    t = np.empty_like(p)  # the chain's direction at each point (central differences)
+    t[1:-1] = p[2:] - p[:-2]
+    t[0] = p[1] - p[0]
+    t[-1] = p[-1] - p[-2]
+    scale = (half_width + gap) / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)
+    nu, nv = -t[:, 1] * scale, t[:, 0] * scale  # the normal, half_width + gap long
+    if support is not None and len(support) == len(p) and int(np.count_nonzero(support)) >= 10:
+        keep = np.asarray(support, bool)
+        p, nu, nv = p[keep], nu[keep], nv[keep]
+    m = len(p)
+    h, w = image.shape[:2]
+    uu = np.rint(np.concatenate([p[:, 0], p[:, 0] + nu, p[:, 0] - nu])).astype(np.intp)
+    vv = np.rint(np.concatenate([p[:, 1], p[:, 1] + nv, p[:, 1] - nv])).astype(np.intp)
+    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    ok = inside[:m] & inside[m:2 * m] & inside[2 * m:]
+    if int(np.count_nonzero(ok)) < 10:
+        return None
+    np.clip(uu, 0, w - 1, out=uu)
+    np.clip(vv, 0, h - 1, out=vv)
+    px = image[vv, uu].astype(np.float32)
+    px += 1.0
+    return px[:m][ok], px[m:2 * m][ok], px[2 * m:][ok]
+
+
+def colour_ratio(image: np.ndarray, points: np.ndarray, half_width: float, support: np.ndarray | None = None,
+                 gap: float = 5.0) -> np.ndarray | None:
+    """(3,) median over the chain's points of the B, G, R under each point over the table's beside
+    it (the brighter of the two pixels `half_width` + `gap` px off the chain on either side: a
+    shadow darkens one side only), or None when fewer than 10 points lie in the image. `support`
+    (per point, bool): the points seen (the rest, hidden by an occluder, are left out)."""
+    got = _chain_samples(image, points, half_width, support, gap)
+    if got is None:
+        return None
+    on, a, b = got
+    side = np.where((a.sum(axis=1) >= b.sum(axis=1))[:, None], a, b)
+    r = on / side
+    k = len(r) // 2
+    return np.partition(r, k, axis=0)[k]  # (the upper median: as good, and cheaper than np.median)
+
+
+def side_colours_differ(image: np.ndarray, points: np.ndarray, half_width: float,
+                        support: np.ndarray | None = None, gap: float = 3.0, bound: float = 0.25) -> bool:
+    """True when the two sides of the chain have different colours along it: the median over its
+    points of the difference of log chroma (B over R, G over R) between the pixels `half_width` +
+    `gap` px off it on the one side and on the other exceeds `bound` (1.28x). The table lies on
+    both sides of a rod; an object of another colour all along one side (the rest of a two-tone
+    cable the chain runs on a stripe of, a cable lying alongside, a paper's edge) means the chain is
+    not on the rod's middle. A shadow beside the rod has the table's colour: it does not count."""
+    got = _chain_samples(image, points, half_width, support, gap)
+    if got is None:
+        return False
+    _, a, b = got
+    ca = np.log(a[:, (0, 1)] / a[:, 2:3])
+    cb = np.log(b[:, (0, 1)] / b[:, 2:3])
+    d = ca - cb
+    k = len(d) // 2
+    med = np.partition(d, k, axis=0)[k]
+    return bool(np.abs(med).max() > bound)
