@@ -93,7 +93,7 @@ def test_the_readme_first_day_runs_as_written_on_the_fake_arms(tmp_path):
                 "--camera", "sim"]
         # this test protects the commands, not the loop's timing on a machine shared with other tests:
         # overruns allowed, and the controllers' RTDE watchdog at its slowest allowed rate (2 Hz)
-        busy = ["--set", "loop.max_consecutive_overruns=100", "--set", "robot.ur5.watchdog_hz=2"]
+        busy = ["--set", "loop.max_consecutive_overruns=100", "--set", "robot.ur5.watchdog_hz=2.5"]
 
         p = _step(steps[1], cwd=work, timeout=60)
         assert p.returncode == 0, p.stderr

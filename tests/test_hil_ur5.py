@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -183,9 +184,9 @@ def _stop_after(fake, t_kill: float) -> tuple[float, str] | None:
 
 def test_hil_kill_9_of_one_worker_stops_both_arms_within_the_bound(fakes, tmp_path):
     """The dead worker's arm is stopped by rodservo itself (its dashboard, from the main process),
-    the other through its worker; a slow watchdog (2 Hz, the lowest allowed) shows it was not the watchdog."""
+    the other through its worker; a slow watchdog (2.5 Hz, the lowest that robot.stop_timeout_s 0.5 s allows) shows it was not the watchdog."""
     cfg, started = fakes
-    p = _start_and_wait_for_motion(fakes, tmp_path, ["--set", "robot.ur5.watchdog_hz=2"])
+    p = _start_and_wait_for_motion(fakes, tmp_path, ["--set", "robot.ur5.watchdog_hz=2.5"])
     try:
         workers = _children(p.pid)
         assert len(workers) >= 2, workers
@@ -212,7 +213,7 @@ def test_hil_kill_9_of_one_worker_stops_both_arms_within_the_bound(fakes, tmp_pa
 def test_hil_kill_9_of_the_main_process_stops_both_arms_within_the_bound(fakes, tmp_path):
     """The workers see their parent gone and stop their arms."""
     cfg, started = fakes
-    p = _start_and_wait_for_motion(fakes, tmp_path, ["--set", "robot.ur5.watchdog_hz=2"])
+    p = _start_and_wait_for_motion(fakes, tmp_path, ["--set", "robot.ur5.watchdog_hz=2.5"])
     t_kill = time.monotonic()
     p.kill()
     p.communicate(timeout=30)
@@ -246,3 +247,95 @@ def test_hil_disk_full_mid_run_stops_both_arms_with_one_line(fakes, tmp_path):
     assert text.endswith("\n") and sum(r["type"] == "cycle" for r in rows) > 30
     for name, _, rows in _check_commands(cfg, started):  # a speedStop after each arm's last motion
         pass
+
+
+# --- states that cannot be true (rodservo.controller.control.state_check), through the real wheel -----------
+
+def _first_stop(fake, t: float, stop_decel: float) -> tuple[float, str] | None:
+    """(mono time, how) of the first stop a controller received after `t`: a speedStop or stopScript, the
+    driver's zero speedL at the stop deceleration, a dashboard `stop`, or its own watchdog."""
+    found = []
+    for r in fake.records():
+        if r["mono"] <= t:
+            continue
+        if r["kind"] == "command" and r["name"] in ("speedStop", "stopScript"):
+            found.append((r["mono"], r["name"]))
+        elif r["kind"] == "command" and r["name"] == "speedL" and not any(r["xd"]) and r["acceleration"] == stop_decel:
+            found.append((r["mono"], "zero speedL"))
+        elif r["kind"] == "dashboard" and r["line"] == "stop":
+            found.append((r["mono"], "dashboard stop"))
+        elif r["kind"] == "event" and r["event"] == "watchdog":
+            found.append((r["mono"], "watchdog"))
+    return min(found) if found else None
+
+
+def _assert_stopped_and_nothing_but_zero_after(cfg, started, t_fault):
+    """Each arm received a stop after the fault within the bound, and no non-zero speedL after it."""
+    out = {}
+    for name, fake in started.items():
+        stop = _first_stop(fake, t_fault, cfg.robot.ur5.stop_deceleration)
+        assert stop is not None, f"arm '{name}' received no stop after the fault"
+        moves = [r for r in fake.records("command") if r["name"] == "speedL" and any(r["xd"]) and r["mono"] > stop[0]]
+        assert not moves, f"arm '{name}' was sent a motion {moves[0]['mono'] - stop[0]:.3f} s after its stop: {moves[0]}"
+        out[name] = (stop[0] - t_fault, stop[1])
+    return out
+
+
+IMPLAUSIBLE = [("offset 0.1,0", "measured pose jumped"),  # the reported TCP 10 cm further in x, for good
+               ("clock_step -5", "controller clock stepped back 5.0"),
+               ("clock_step -0.05", "controller clock stepped back 0.05"),
+               ("latency 0.2", "stale"),  # every state 0.2 s late from now on
+               ("drift 0.008,0", "outside its workspace box"),  # the arm moves out of its box by itself
+               ("drop 0", "connection")]  # a drop that comes back at once (ur_rtde would reconnect)
+
+
+@pytest.mark.parametrize("fault,words", IMPLAUSIBLE, ids=[f for f, _ in IMPLAUSIBLE])
+def test_hil_a_state_that_cannot_be_true_stops_both_arms_and_nothing_but_zero_follows(fault, words, fakes, tmp_path):
+    cfg, started = fakes
+    p = _start_and_wait_for_motion(fakes, tmp_path)
+    try:
+        t_fault = time.monotonic()
+        assert started["left"].command(fault).startswith("ok")
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    time.sleep(0.6)  # what the controllers received after the exit, too
+    reason = [line for line in err.splitlines() if line.startswith("rodservo: stopped:")]
+    assert p.returncode == 1 and "Traceback" not in err, err[-2000:]
+    assert reason and "arm 'left'" in reason[-1] and words in reason[-1], err[-2000:]
+    stops = _assert_stopped_and_nothing_but_zero_after(cfg, started, t_fault)
+    print(f"{fault}: {reason[-1]}; first stops {stops}")
+    if fault.startswith("offset"):  # the arm, the jump and the bound named
+        assert re.search(r"jumped \d+\.\d mm in \d+ ms.*at most \d+\.\d mm", reason[-1]), reason[-1]
+
+
+@pytest.mark.parametrize("command", ["home", "collect"])
+def test_hil_a_pose_jump_stops_home_and_collect_too(command, fakes, tmp_path):
+    """The same check in every command that moves the arms: `home` must not report success."""
+    cfg, started = fakes
+    if command == "home":  # away from start_pose, so that home moves
+        started["left"].command("pose " + ",".join(map(str, tool_down_pose(0.33, 0.02, 0.0, z=0.2))))
+    cmd, env = _run_cmd(tmp_path, 60)
+    cmd = [c for c in cmd if c not in ("--no-status", "--max-seconds", "60", "--summary-json",
+                                       str(tmp_path / "summary.json"), "--log-dir", str(tmp_path / "runs"))]
+    cmd[cmd.index("run")] = command
+    if command == "collect":
+        cmd += ["--samples", "3000", "--out", str(tmp_path / "data"), "--no-progress"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    try:
+        ok, _ = wait_until(lambda: p.poll() is not None or sum(
+            1 for r in started["left"].records("command") if r["name"] == "speedL" and any(r["xd"])) >= 10, 90, 0.1)
+        assert ok and p.poll() is None, "the command did not get to moving the arms"
+        t_fault = time.monotonic()
+        assert started["left"].command("offset 0.1,0").startswith("ok")
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    time.sleep(0.6)
+    assert p.returncode == 1 and "Traceback" not in err, err[-2000:]
+    assert "arm 'left'" in err and "measured pose jumped" in err, err[-2000:]
+    _assert_stopped_and_nothing_but_zero_after(cfg, started, t_fault)

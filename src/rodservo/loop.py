@@ -408,6 +408,7 @@ class Loop:
         self._gc_full_at = self.clock.now() + self.gc_full_every_s
         self.run_background_cpus = sorted(self.background_cpus())
         cpus_before = None
+        self.robot.halted = False  # a new run: the stop of an earlier one no longer holds the arms at zero
         t_start = self.t_start = self.clock.now()
         try:
             cpus_before = cpus.keep_off(self.run_background_cpus)  # (restored in the finally below)
@@ -441,7 +442,11 @@ class Loop:
                     self._collect_garbage(t_start + (k + 1) * self.dt)
                 if rec.refused:
                     self.fault_at = t0
-                    raise Fault(f"the {self.robot.name or 'robot'} driver refused the command: {rec.refused}", "limits")
+                    # the driver judged a newer state than the cycle's: one that cannot be true (a pose that
+                    # jumped since the read) or an unhealthy arm is the cause to name, not the refusal it led to
+                    cause = self.observer.recheck_state()
+                    raise Fault(cause or f"the {self.robot.name or 'robot'} driver refused the command: {rec.refused}",
+                                "robot" if cause else "limits")
                 self._check_following(t0, obs.r)
                 if self.policy.done:
                     outcome, reason = self.policy.outcome()
@@ -484,6 +489,7 @@ class Loop:
             except Exception as exc:  # noqa: BLE001
                 acknowledged = False
                 reason = reason or f"stop failed: {exc}"
+            self.robot.halted = True  # nothing but zero reaches the arms until a new run starts
             stop_call_s = self.clock.now() - t_stop
             self.stop_record = self._verify_stop(t_stop, acknowledged)
             self.stop_confirmed = acknowledged and self.stop_record["verified"] is not False
@@ -591,6 +597,7 @@ class Loop:
             "stop_confirmed": self.stop_confirmed,
             "stop": self.stop_record,
             "fault_to_stop_s": self.stop_latency,
+            "state_age_s": self.observer.state_check.age_summary(),
         }
         out.update(pol.summary())
         return out

@@ -2,8 +2,11 @@
 
 `Observer.observe(t)` does, in order (each stage timed):
 
-1. ``robot``: read the arms (any unhealthy arm is a `Fault`: the run stops); keep the
-   measured poses in a short history; feed the simulated camera's `PoseTap` (HIL runs);
+1. ``robot``: read the arms (any unhealthy arm is a `Fault`: the run stops; so is a state that
+   cannot be true, `rodservo.controller.control.state_check`: a clock that steps back or runs at
+   another rate, a state too old, a pose that jumps further than any command can move it, an arm
+   outside its workspace box); keep the measured poses in a short history; feed the simulated
+   camera's `PoseTap` (HIL runs);
 2. ``camera``: the newest frame; none yet, or older than `camera.max_frame_age_s` → a camera
    hold (no motion on a stale image);
 3. ``centerline``: the simulator's truth, or the image pipeline; not valid, or its confidence
@@ -26,6 +29,7 @@ import numpy as np
 
 from rodservo.controller.control.policy import HOLD_CAMERA, HOLD_FEATURES, HOLD_PERCEPTION, Observation
 from rodservo.controller.control.servo import shape_error_px
+from rodservo.controller.control.state_check import StateBounds, StateCheck
 from rodservo.errors import Fault
 from rodservo.geometry import PoseHistory
 
@@ -49,6 +53,9 @@ class Observer:
         self.pose_tap = pose_tap
         self.truth = cfg.perception.source == "truth"
         self._history = PoseHistory(history_s)
+        # what a measured state must be to be believed (the driver's look-ahead and tolerance set the box margin)
+        self.state_check = StateCheck(StateBounds.from_config(cfg, getattr(robot, "limits", None),
+                                                              getattr(robot, "tolerance", None)))
         self.last_state = None
         self.last_frame = None
         self.last_centerline = None  # the image pipeline's last result (CenterlineResult)
@@ -76,6 +83,17 @@ class Observer:
         self.valid_error_max_px = max(self.valid_error_max_px, err)
         return err
 
+    def recheck_state(self) -> str:
+        """A fresh read of the arms judged as `observe` judges it: the reason ('' when healthy and
+        plausible). The loop asks it when the driver refused a command, to name the cause."""
+        try:
+            state = self.robot.read()
+        except Exception:  # noqa: BLE001 - the refusal's own reason stands
+            return ""
+        if not state.healthy:
+            return state.fault_reason
+        return self.state_check.check(state)
+
     def pose_at(self, t: float) -> np.ndarray | None:
         """The measured poses at clock time `t`, interpolated between the two reads around it
         (the nearest read outside the history's span)."""
@@ -88,6 +106,9 @@ class Observer:
         self.last_state = state
         if not state.healthy:
             raise Fault(state.fault_reason, "robot")
+        implausible = self.state_check.check(state)
+        if implausible:
+            raise Fault(implausible, "robot")
         r = state.pose_vector
         self._history.add(t0, r)
         if self.pose_tap is not None:

@@ -3,8 +3,9 @@
 Checks, one line each (OK / FAIL / WARN), exit 0 when none failed, 1 otherwise (2: bad config):
 
 * each arm connects within ``robot.ur5.connect_timeout_s`` (the control script starts);
-* its state is healthy (connected, program running, no protective / emergency stop) and its
-  controller time stamp advances;
+* its state is healthy (connected, program running, no protective / emergency stop) and, over one
+  second of states, plausible as the loop judges states (its controller time stamp advances at the
+  host's rate and never steps back, the state is fresh, the pose does not jump);
 * the start envelope, as a run checks it before its first motion (`rodservo.drivers.base.start_envelope`):
   each gripper inside its workspace box and near ``start_pose``, the distance between the two
   grippers inside ``robot.gripper_distance``;
@@ -25,6 +26,7 @@ import time
 import numpy as np
 
 from rodservo.commands.common import add_config_arguments, load_with_overrides, number
+from rodservo.controller.control.state_check import RATE_BOUNDS
 from rodservo.errors import RodservoError
 
 
@@ -69,19 +71,27 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
         return None
     try:
         rep.add("OK", f"connect {rc.driver} arms ({hosts})", f"{time.monotonic() - t0:.2f} s")
-        s1 = robot.read()
-        time.sleep(0.2)
-        s2 = robot.read()
+        states, implausible = _sample_states(cfg, robot, clock)
+        s1, s2 = states[0], states[-1]
+        span = s2.t_read - s1.t_read
         poses = []
-        for arm, a1, a2 in zip(rc.arms, s1.arms, s2.arms):
+        for i, (arm, a1, a2) in enumerate(zip(rc.arms, s1.arms, s2.arms, strict=True)):
             label = f"arm '{arm.name}'"
+            rate = (a2.timestamp - a1.timestamp) / span if span > 0 else float("nan")
             if not (a2.connected and a2.healthy):
                 rep.add("FAIL", f"{label} state", a2.reason or "unhealthy")
+            elif implausible[i]:
+                rep.add("FAIL", f"{label} state", implausible[i])
             elif not a2.timestamp > a1.timestamp:
                 rep.add("FAIL", f"{label} state", f"controller time stamp not advancing ({a2.timestamp})")
+            elif not RATE_BOUNDS[0] <= rate <= RATE_BOUNDS[1]:
+                rep.add("FAIL", f"{label} state", f"controller time stamp runs at {rate:.2f} x the host's clock "
+                                                  f"({a2.timestamp - a1.timestamp:.3f} s in {span:.2f} s; allowed "
+                                                  f"{RATE_BOUNDS[0]:g}-{RATE_BOUNDS[1]:g})")
             else:
-                rep.add("OK", f"{label} state", f"healthy, time stamp advancing ({a2.timestamp - a1.timestamp:.3f} s "
-                                                f"in 0.2 s)")
+                rep.add("OK", f"{label} state", f"healthy, time stamp advancing at {rate:.2f} x the host's clock "
+                                                f"({a2.timestamp - a1.timestamp:.3f} s in {span:.2f} s), never back, "
+                                                f"pose steady")
             poses.append(np.asarray(a2.pose, float))
         from rodservo.drivers.base import start_envelope
 
@@ -93,6 +103,33 @@ def _check_robot(cfg, rep: _Report, clock) -> np.ndarray | None:
         return np.concatenate(poses) if poses else None
     finally:
         robot.disconnect()
+
+
+SAMPLE_S = 1.0  # how long `check` watches the arms' states
+
+
+def _sample_states(cfg, robot, clock) -> tuple[list, list[str]]:
+    """The arms' states over `SAMPLE_S` at the loop's rate, and per arm the first verdict of the loop's
+    check of measured states (`rodservo.controller.control.state_check`: a clock that steps or runs at
+    another rate, a state too old, a pose that jumps; '' when plausible)."""
+    from rodservo.controller.control.state_check import StateBounds, StateCheck
+
+    check = StateCheck(StateBounds.from_config(cfg, robot.limits, getattr(robot, "tolerance", None)))
+    verdicts = [""] * len(cfg.robot.arms)
+    states = []
+    t_end = clock.now() + SAMPLE_S
+    while True:
+        st = robot.read()
+        states.append(st)
+        if st.healthy:
+            why = check.check(st)
+            for i, arm in enumerate(cfg.robot.arms):
+                if why.startswith(f"arm '{arm.name}': ") and not verdicts[i]:
+                    verdicts[i] = why[len(f"arm '{arm.name}': "):]
+                    check = StateCheck(check.bounds)  # judge the others from here on
+        if clock.now() >= t_end:
+            return states, verdicts
+        time.sleep(1.0 / cfg.loop.rate_hz)
 
 
 def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:

@@ -29,8 +29,9 @@ reach the arm): a deceleration of 1e-6 would "stop" an arm in days.
 
 Fixed bounds (no override): the gripper distance lies inside (0, rod.length); each workspace
 box lies within a UR5's reach (`UR5_REACH_M` of its base) and turns the gripper at most
-`MAX_TURN_RAD` either way; the ur5 driver's controller watchdog runs at 2 Hz or more (an arm
-whose commands stop is stopped by the controller within 0.5 s) and is kicked at least twice
+`MAX_TURN_RAD` either way; the ur5 driver's controller watchdog runs at 2 Hz or more, and its
+period fits in robot.stop_timeout_s less 0.1 s (`check_stop_bound`: an arm whose link drops, so that
+no stop command reaches it, is stopped by its controller within the bound) and is kicked at least twice
 per period; a feature model may widen the out-of-training-data limit to at most
 `MAX_RECONSTRUCTION_PX`.
 """
@@ -169,6 +170,13 @@ def check_stop_bound(cfg: Config) -> None:
                               f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s for "
                               f"the stop command; allowed: at least {top / budget:.3g} {acc_unit} (or lower the "
                               f"saturation, or raise robot.stop_timeout_s)")
+    ur5 = cfg.robot.blocks.get("ur5") if cfg.robot.driver == "ur5" else None
+    if ur5 is not None and budget > 0 and 1.0 / ur5.watchdog_hz > budget * (1 + 1e-9):
+        # an arm that no stop can reach (its link dropped) is stopped by its controller's watchdog alone
+        raise ConfigError(f"robot.ur5.watchdog_hz: {ur5.watchdog_hz:g} Hz lets an arm that no stop command can reach "
+                          f"(its link dropped) move for {1.0 / ur5.watchdog_hz:.3g} s before its controller stops it, "
+                          f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s; allowed: "
+                          f"at least {1.0 / budget:.3g} Hz (or raise robot.stop_timeout_s)")
 
 
 def check_run_time(seconds: float, cfg: Config, key: str = "--max-seconds") -> float:

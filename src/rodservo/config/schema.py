@@ -91,6 +91,14 @@ class RobotConfig(BlockSection):
                                             doc="allowed distance between the two grippers [m]: [min, max] with "
                                                 "0 < min < max < rod.length (the rod is never stretched)")
     stop_timeout_s: float = setting(0.5, gt=0.0, max=5.0, doc="bound on stopping every arm [s]")
+    pose_jump_m: float = setting(0.003, gt=0.0, max=0.01,
+                                 doc="a measured TCP position that moves more than 1.5 x the saturation allows between "
+                                     "two states, plus this, stops the run (a bad encoder, a re-homed controller) [m]")
+    pose_jump_rad: float = setting(0.03, gt=0.0, max=0.1,
+                                   doc="the same for the TCP's yaw [rad]")
+    max_state_age_s: float = setting(0.15, gt=0.0, max=0.3,
+                                     doc="an arm state whose time stamp lags the host's clock by more than this beyond "
+                                         "the freshest state of the run stops the run [s]")
     blocks: dict = blocks_setting()
 
     @classmethod

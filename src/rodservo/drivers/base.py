@@ -97,6 +97,10 @@ class RobotDriver(ABC):
     # start envelope (`start_envelope`) before its first motion command after each connect.
     checks_start_envelope: bool = False
     start_envelope_pending: bool = False
+    # After a stop nothing but zero reaches the arms until a new run starts: the loop sets `halted` once it
+    # has stopped the arms (a driver's own `stop` may set it too) and clears it when a run begins; `gate`
+    # then passes only zero.
+    halted: bool = False
 
     @classmethod
     def from_config(cls, cfg, clock) -> RobotDriver:
@@ -124,7 +128,8 @@ class RobotDriver(ABC):
 
     def gate(self, command, pose: np.ndarray, refusal: str = "") -> np.ndarray:
         """The command to send: `command` when the verdict (and `refusal`, a driver's own
-        reason, e.g. an unhealthy arm) allows it, else zero with the refusal recorded."""
+        reason, e.g. an unhealthy arm) allows it, else zero with the refusal recorded; zero
+        whatever the command while the driver is `halted` (after a stop)."""
         try:
             cmd = np.asarray(command, dtype=float).reshape(-1)
         except (TypeError, ValueError):
@@ -133,6 +138,8 @@ class RobotDriver(ABC):
         if reason:
             self.refusals += 1
             self.last_refusal = reason
+            return np.zeros(self.n_axes)
+        if self.halted:
             return np.zeros(self.n_axes)
         return cmd.copy()
 

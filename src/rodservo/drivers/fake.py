@@ -11,7 +11,10 @@ advancing, commands acknowledged within `call_timeout_s`).
 It records every command it received, moves the simulated rod (the sim camera renders from
 its true arm poses), and can be told to fail, now or at a given run time:
 ``disconnect``, ``protective_stop``, ``emergency_stop``, ``program_stopped``, ``frozen``
-(state stops updating), ``slow`` (acknowledges late), ``die`` (controller thread ends).
+(state stops updating), ``slow`` (acknowledges late), ``die`` (controller thread ends), and
+states that cannot be true: ``pose_jump`` (the reported pose 10 cm further in x from then on,
+the arm itself unmoved), ``clock_back`` (the controller's time stamp steps back 5 s),
+``late`` (every state published 0.2 s after it was sampled).
 """
 from __future__ import annotations
 
@@ -42,7 +45,11 @@ class FakeRobotConfig:
     latency_s: float = setting(0.008, min=0.0, max=1.0, doc="command latency [s]")
     call_timeout_s: float = setting(0.05, gt=0.0, max=5.0, doc="bound on each driver call [s]")
 
-FAULTS = ("disconnect", "protective_stop", "emergency_stop", "program_stopped", "frozen", "slow", "die")
+FAULTS = ("disconnect", "protective_stop", "emergency_stop", "program_stopped", "frozen", "slow", "die",
+          "pose_jump", "clock_back", "late")
+JUMP = np.array([0.1, 0.0, 0.0])  # `pose_jump`: the reported pose's offset from the true one [m, m, rad]
+CLOCK_STEP_S = -5.0  # `clock_back`: the time stamp's step [s]
+LATE_S = 0.2  # `late`: a state's delay from its sampling to its publication [s]
 
 
 class _FakeArmController:
@@ -76,6 +83,8 @@ class _FakeArmController:
         self.published_velocity = np.zeros(3)  # the arm's velocity at the published state (its measured speed)
         self.scheduled: list[tuple[float, str]] = []  # (host monotonic time, fault) applied at that tick
         self.dead = False  # the `die` fault ended the controller
+        self.clock_stepped = False  # `clock_back` applied
+        self.sampled: collections.deque = collections.deque()  # (tick time, state) for `late`
         self.tick_t: float | None = None  # host time of the last tick run
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name=f"fake-arm-{name}", daemon=True)
@@ -121,8 +130,19 @@ class _FakeArmController:
             if "frozen" not in self.faults:
                 self.arm.step(self.dt, self.active)
                 self.controller_time += self.dt
-                self.published = (self.arm.pose.copy(), self.controller_time, self.acked_seq)
-                self.published_velocity = self.arm.velocity.copy()
+                if "clock_back" in self.faults and not self.clock_stepped:
+                    self.controller_time += CLOCK_STEP_S
+                    self.clock_stepped = True
+                pose = self.arm.pose + JUMP if "pose_jump" in self.faults else self.arm.pose.copy()
+                state = ((pose, self.controller_time, self.acked_seq), self.arm.velocity.copy())
+                if "late" in self.faults:
+                    self.sampled.append((t, state))
+                    while len(self.sampled) > 1 and self.sampled[1][0] <= t - LATE_S:
+                        self.sampled.popleft()
+                    if self.sampled[0][0] > t - LATE_S:
+                        continue  # nothing sampled long enough ago: the last publication stands
+                    state = self.sampled[0][1]
+                self.published, self.published_velocity = state
 
     def _run(self):
         next_t = time.monotonic()

@@ -26,8 +26,9 @@ class SimRobotConfig:
     """The in-process simulated arms (driver `sim`)."""
 
     latency_s: float = setting(0.0, min=0.0, max=1.0, doc="command latency [s]")
-    pose_noise: list[float] = setting([0.0, 0.0, 0.0], length=3, min=0.0, max=0.1,
-                                      doc="std of the noise on read-back poses (m, m, rad)")
+    pose_noise: list[float] = setting([0.0, 0.0, 0.0], length=3, min=0.0, max=0.0005,
+                                      doc="std of the noise on read-back poses (m, m, rad); at most 0.5 mm / 0.5 mrad "
+                                          "(a UR's repeatability is 0.1 mm: more is a jump, robot.pose_jump_m)")
     command_noise: float = setting(0.0, min=0.0, max=0.5, doc="relative std of multiplicative velocity noise")
 
 

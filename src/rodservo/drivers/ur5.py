@@ -140,6 +140,12 @@ MODE_IDLE, MODE_RUN, MODE_STOP, MODE_SHUTDOWN = 0, 1, 2, 3
 S_LEN = 27
 PHASE_STARTING, PHASE_CONNECTING, PHASE_READY, PHASE_FAILED, PHASE_LOST, PHASE_EXITED = range(6)
 ERR_LEN = 600
+EXIT_LINK_LOST = 17  # a worker's exit code: ur_rtde said the link was lost (`_watch_library`); the text is in `err`
+# What ur_rtde 1.6 prints (std::cerr) when its control interface's link breaks, each line *before* it reconnects by
+# itself, re-uploads its control script and re-sends the command it was sending (`sendCommand`: reconnect(), then
+# `return sendCommand(cmd)`): a stale speedL reaching an arm rodservo has stopped. The worker ends on the first one.
+LINK_LOST_LINES = ("closed the connection", "Lost connection to robot", "reconnecting", "Could not receive data",
+                   "Could not recover from losing connection")
 
 PLAYING = 2
 DASHBOARD_PORT = 29999
@@ -275,6 +281,44 @@ def _restore_stderr(saved: int | None) -> None:  # pragma: no cover - child
             pass
 
 
+def _watch_library(err) -> bool:  # pragma: no cover - child
+    """Point this process's fd 2 (where ur_rtde's std::cerr goes) at a pipe that a thread reads: the
+    library's lines go on to the real stderr, and the first one that says the control link broke
+    (`LINK_LOST_LINES`) ends the process at once (exit `EXIT_LINK_LOST`, the line in `err`), before the
+    library's own reconnect can re-send a command. False when the pipe could not be set up."""
+    try:
+        read_fd, write_fd = os.pipe()
+        real = os.dup(2)
+        os.dup2(write_fd, 2)
+        os.close(write_fd)
+    except OSError:
+        return False
+
+    def watch():
+        buf = b""
+        while True:
+            try:
+                chunk = os.read(read_fd, 4096)
+            except OSError:
+                return
+            if not chunk:
+                return
+            try:
+                os.write(real, chunk)
+            except OSError:
+                pass
+            buf = (buf + chunk)[-4096:]
+            text = buf.decode("utf-8", "replace")
+            hit = next((line for line in text.splitlines() if any(k in line for k in LINK_LOST_LINES)), None)
+            if hit is not None:
+                _write_text(err, f"RTDE connection to the controller lost (ur_rtde: {hit.strip()[:200]}); its "
+                                 f"reconnect refused, the worker ended")
+                os._exit(EXIT_LINK_LOST)
+
+    threading.Thread(target=watch, name="ur_rtde-stderr", daemon=True).start()
+    return True
+
+
 def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int) -> None:  # pragma: no cover - child
     """One arm: own the ur_rtde interfaces, forward commands, publish state. Runs in a child process."""
     try:
@@ -331,6 +375,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
                 pass
         fail(_library_failure(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__))
     _restore_stderr(quiet)
+    _watch_library(err)  # from here on, the library's own reconnect ends the worker
 
     accel = float(ucfg["acceleration"])
     t_speedl = float(ucfg["speedl_time"])
@@ -466,6 +511,19 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
 
 
 # --- the driver --------------------------------------------------------------------------------
+
+def dashboard_stop_until(host: str, deadline: float, port: int = DASHBOARD_PORT, retry_s: float = 0.02) -> str:
+    """`dashboard_stop`, tried again every `retry_s` while the controller cannot be reached (a dropped
+    link coming back), until time.monotonic() reaches `deadline`; the last reply."""
+    while True:
+        left = deadline - time.monotonic()
+        reply = dashboard_stop(host, max(0.01, left), port)
+        if reply.startswith("Stopped") or not reply.startswith("dashboard not reachable"):
+            return reply
+        if deadline - time.monotonic() <= retry_s:
+            return reply
+        time.sleep(retry_s)
+
 
 def dashboard_stop(host: str, timeout: float, port: int = DASHBOARD_PORT) -> str:
     """Send ``stop`` to a UR controller's dashboard server on a fresh connection: the running
@@ -623,6 +681,7 @@ class UR5Driver(RobotDriver):
             arm.connected = True
         self._health.reset()
         self._connected = True
+        self.halted = False
         self.start_envelope_pending = True
 
     def reconnect(self) -> None:
@@ -726,6 +785,8 @@ class UR5Driver(RobotDriver):
             bits = int(s[S_SAFETY])
             if phase == PHASE_LOST:
                 reason, connected = f"{_read_text(arm.err) or 'connection lost'} {where}", False
+            elif not alive and arm.proc.exitcode == EXIT_LINK_LOST:
+                reason, connected = f"{_read_text(arm.err) or 'RTDE connection lost'} {where}", False
             elif not alive or phase == PHASE_EXITED:
                 reason, connected = f"driver worker died (exit code {arm.proc.exitcode}) {where}", False
             elif t - s[S_HEARTBEAT] > u.call_timeout_s:
@@ -792,6 +853,8 @@ class UR5Driver(RobotDriver):
             cmd = np.full(self.n_axes + 1, np.nan)
         unhealthy = self.unhealthy_refusal(cmd, state) if cmd.shape == (self.n_axes,) else ""
         out = self.gate(cmd, state.pose_vector, refusal=unhealthy)
+        if self.halted:  # stopped: the workers keep their stop (zero), nothing is posted until the next run
+            return out
         for i, arm in enumerate(self._arms):
             if arm.proc is not None:
                 self._post(arm, mode=MODE_RUN, v=out[AXES_PER_ARM * i: AXES_PER_ARM * (i + 1)], basis_t=basis)
@@ -804,30 +867,64 @@ class UR5Driver(RobotDriver):
         s = _read_block(arm.st) or arm.last_state
         return s is not None and now - s[S_HEARTBEAT] > self.ucfg.call_timeout_s
 
+    def _link_lost(self, arm: _Arm) -> bool:
+        """The arm's worker reported its RTDE link lost (or ended on it): stops through it cannot be trusted."""
+        s = _read_block(arm.st) if arm.st is not None else None
+        if s is not None and (int(s[S_PHASE]) == PHASE_LOST or (s[S_HAVE_STATE] and not s[S_CONNECTED])):
+            return True
+        return arm.proc is not None and arm.proc.exitcode == EXIT_LINK_LOST
+
     def stop(self, timeout: float = 0.5) -> bool:
-        deadline = time.monotonic() + max(0.0, float(timeout))
-        waiting, rescue = [], {}
+        """Zero velocity to every arm within `timeout`; True when every arm confirmed.
+
+        Each arm is stopped through its worker (speedL to zero, then speedStop). An arm whose worker
+        cannot do it — dead, stuck in a ur_rtde call (no heartbeat within ``call_timeout_s``: it is
+        killed first, so that a call blocked in the library's own reconnect can never complete and
+        re-send a motion), or whose RTDE link was lost — is stopped from this process through its
+        controller's dashboard (``stop``, retried while the controller cannot be reached, until the
+        deadline). An arm whose worker has not confirmed by half the timeout gets the dashboard
+        stop as well. After a stop, `send` sends only zero until the next `connect` or run
+        (`RobotDriver.halted`)."""
+        start = time.monotonic()
+        deadline = start + max(0.0, float(timeout))
+        escalate_at = start + max(0.0, float(timeout)) / 2.0
+        self.halted = True
+        rescue: dict[str, tuple] = {}
+
+        def rescue_arm(arm: _Arm) -> None:
+            if arm.name in rescue:
+                return
+            if arm.proc is not None and arm.proc.is_alive() and self._worker_gone(arm, time.monotonic()):
+                arm.proc.kill()  # stuck in the library: never let that call finish
+            box: dict = {}
+            th = threading.Thread(target=lambda a=arm, b=box: b.update(reply=dashboard_stop_until(a.host, deadline)),
+                                  name=f"dashboard-stop-{arm.name}", daemon=True)
+            th.start()
+            rescue[arm.name] = (th, box)
+
+        waiting = []
         now = time.monotonic()
         for arm in self._arms:
-            if arm.cmd is not None and self._worker_gone(arm, now):
-                # the worker cannot stop its arm: stop it from here, through the dashboard server
-                box: dict = {}
-                th = threading.Thread(target=lambda a=arm, b=box: b.update(reply=dashboard_stop(a.host, timeout)),
-                                      name=f"dashboard-stop-{arm.name}", daemon=True)
-                th.start()
-                rescue[arm.name] = (th, box)
-            elif arm.proc is not None and arm.cmd is not None:
+            if arm.cmd is None:
+                continue
+            if self._worker_gone(arm, now) or self._link_lost(arm):
+                rescue_arm(arm)
+            if arm.proc is not None and arm.proc.is_alive():
                 self._post(arm, mode=MODE_STOP)
                 waiting.append(arm)
         confirmed = {a.name: False for a in self._arms}
         while waiting:
+            now = time.monotonic()
             for arm in list(waiting):
                 s = _read_block(arm.st)
                 if s is not None and s[S_STOP_SEQ] >= arm.stop_seq:
                     confirmed[arm.name] = bool(s[S_STOP_OK])
                     waiting.remove(arm)
-                elif arm.proc is None or not arm.proc.is_alive():
+                elif self._worker_gone(arm, now) or self._link_lost(arm):  # gone or stuck while we wait
+                    rescue_arm(arm)
                     waiting.remove(arm)
+                elif now >= escalate_at:
+                    rescue_arm(arm)  # slow to confirm: the dashboard as well, the worker may still confirm
             if not waiting:
                 break
             left = deadline - time.monotonic()
@@ -839,7 +936,7 @@ class UR5Driver(RobotDriver):
             th.join(max(0.0, deadline - time.monotonic()))
             reply = box.get("reply", "no reply within the stop timeout")
             self.dashboard_stops[name] = reply
-            confirmed[name] = reply.startswith("Stopped")
+            confirmed[name] = confirmed[name] or reply.startswith("Stopped")
         self.last_stop = confirmed
         return all(confirmed.values())
 

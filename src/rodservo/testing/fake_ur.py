@@ -46,11 +46,19 @@ printed on stdout says which). One command per line, one reply line each::
     unlock           release a protective stop (the program stays stopped)
     reset            clear every fault (safety normal, power on, program stopped)
     pose x,y,z,rx,ry,rz   set the TCP pose
+    offset dx,dy[,dtheta] report the TCP pose this far from the true one from now on (a bad encoder, a
+                          re-homed controller): the arm does not move, its reading jumps [m, rad]
+    clock_step S     the RTDE time stamp steps by S s (negative: back) and runs on from there
+    clock_rate R     the RTDE time stamp runs R times as fast as real time from now on (1: normal)
+    latency S        every RTDE output package leaves S s after it was sampled (0: off)
+    drift vx,vy      the arm moves by itself at this velocity from now on, on top of its commands (as
+                     another program or a push would move it) [m/s]
     status           one JSON line with the state
     quit             exit cleanly
 
 Every command received (each RTDE data package with a non-zero command id, each script or
-dashboard line) and every event (script start, faults, watchdog) is appended to the
+dashboard line) and every event (script start, faults, watchdog, ``still``: the integrated
+velocity reached zero after motion) is appended to the
 ``--record`` JSONL file with ``mono`` (CLOCK_MONOTONIC, comparable between processes on one
 Linux host) and ``wall`` time stamps, and flushed at once.
 
@@ -274,6 +282,11 @@ class Robot:
         self.rec = Recorder(opts.record, opts.host)
         self.t0 = time.monotonic()
         self.timestamp = 0.0
+        self.ts_base, self.t_base, self.ts_rate = 0.0, self.t0, 1.0  # the RTDE time stamp's clock (clock_*)
+        self.pose_offset = [0.0, 0.0, 0.0]  # reported minus true pose: x, y [m], yaw [rad] (offset)
+        self.latency = 0.0  # output packages leave this long after they were sampled [s] (latency)
+        self.moving = False  # the integrated velocity is non-zero (for the `still` event)
+        self.drift = [0.0, 0.0]  # a velocity of its own, on top of the commands (drift) [m/s]
         self.pos = list(map(float, opts.pose[:3]))
         self.rot = rotvec_to_matrix(opts.pose[3:6])
         self.vel = [0.0] * 6  # actual TCP velocity (base frame)
@@ -311,6 +324,13 @@ class Robot:
     # --- state helpers -------------------------------------------------------------------
     @property
     def tcp_pose(self) -> list[float]:
+        """The TCP pose as reported (the true one plus `pose_offset`)."""
+        dx, dy, dth = self.pose_offset
+        rot = _matmul(_axis_angle_matrix([0.0, 0.0, dth], 1.0), self.rot) if dth else self.rot
+        return [self.pos[0] + dx, self.pos[1] + dy, self.pos[2]] + matrix_to_rotvec(rot)
+
+    @property
+    def true_tcp_pose(self) -> list[float]:
         return self.pos + matrix_to_rotvec(self.rot)
 
     @property
@@ -323,7 +343,8 @@ class Robot:
         return bits
 
     def status(self) -> dict:
-        return {"host": self.o.host, "timestamp": self.timestamp, "pose": self.tcp_pose, "velocity": self.vel,
+        return {"host": self.o.host, "timestamp": self.timestamp, "pose": self.tcp_pose,
+                "true_pose": self.true_tcp_pose, "velocity": self.vel,
                 "target": self.target, "runtime_state": RUNTIME_NAMES[self.runtime],
                 "safety_status_bits": self.safety_bits, "robot_status_bits": self.robot_status_bits,
                 "watchdog_hz": self.watchdog_hz, "script_state": self.out_int[0], "slow": self.slow,
@@ -473,6 +494,8 @@ class Robot:
                 dv = [x * lim / n for x in dv]
             self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv)]
         self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3])]
+        if any(self.drift):
+            self.pos = [self.pos[0] + self.drift[0] * dt, self.pos[1] + self.drift[1] * dt, self.pos[2]]
         w = self.vel[3:6]
         if any(w):
             self.rot = _matmul(_axis_angle_matrix(w, dt), self.rot)
@@ -480,7 +503,7 @@ class Robot:
     def tick(self) -> None:
         now = time.monotonic()
         dt = 1.0 / self.o.rate
-        self.timestamp = now - self.t0
+        self.timestamp = self.ts_base + (now - self.t_base) * self.ts_rate
         self.n_ticks += 1
         self._script_step()
         if self.runtime == PLAYING and self.watchdog_hz > 0 and now - self.last_input > 1.0 / self.watchdog_hz:
@@ -488,6 +511,10 @@ class Robot:
                            silent_s=round(now - self.last_input, 4))
             self.stop_program("RTDE watchdog: input_int_register_0 not updated")
         self._integrate(dt, now)
+        moving = any(self.vel) or any(self.drift)
+        if self.moving != moving:
+            self.rec.write("event", event="moving" if moving else "still")
+        self.moving = moving
         if not self.frozen:
             for c in list(self.rtde_conns):
                 c.maybe_stream(now)
@@ -560,6 +587,35 @@ class Robot:
             self.pos = vals[:3]
             self.rot = rotvec_to_matrix(vals[3:])
             return "ok pose"
+        if cmd == "offset":
+            vals = [float(v) for v in " ".join(args).replace(" ", ",").split(",") if v]
+            if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+                return "error offset needs dx,dy[,dtheta]"
+            self.pose_offset = (vals + [0.0])[:3]
+            return "ok offset"
+        if cmd in ("clock_step", "clock_rate"):
+            val = float(args[0]) if args else math.nan
+            if not math.isfinite(val) or (cmd == "clock_rate" and val <= 0):
+                return f"error {cmd} needs a finite number" + (" > 0" if cmd == "clock_rate" else "")
+            now = time.monotonic()
+            self.ts_base, self.t_base = self.ts_base + (now - self.t_base) * self.ts_rate, now
+            if cmd == "clock_step":
+                self.ts_base += val
+            else:
+                self.ts_rate = val
+            return f"ok {cmd} {val:g}"
+        if cmd == "drift":
+            vals = [float(v) for v in " ".join(args).replace(" ", ",").split(",") if v]
+            if len(vals) != 2 or not all(math.isfinite(v) and abs(v) <= 1.0 for v in vals):
+                return "error drift needs vx,vy within 1 m/s"
+            self.drift = vals
+            return "ok drift"
+        if cmd == "latency":
+            val = float(args[0]) if args else 0.0
+            if not math.isfinite(val) or not 0.0 <= val <= 10.0:
+                return "error latency needs 0 <= S <= 10"
+            self.latency = val
+            return f"ok latency {val:g}"
         if cmd == "quit":
             self.loop.call_soon(self.loop.stop)
             return "ok bye"
@@ -758,7 +814,11 @@ class RTDEConn(_Conn):
             else:
                 flat.append(v)
         try:
-            self.write(_msg(T_DATA, struct.pack(self.out_fmt, *flat)))
+            data = _msg(T_DATA, struct.pack(self.out_fmt, *flat))
+            if self.r.latency > 0:
+                self.r.loop.call_later(self.r.latency, self.write, data)
+            else:
+                self.write(data)
         except struct.error as exc:
             self.r.rec.write("protocol_error", what=f"packing outputs: {exc}")
 
