@@ -208,7 +208,7 @@ def main() -> int:
 
         def mmm(v):
             if any(x is None for x in v):
-                return "missing in %d run(s)" % sum(x is None for x in v)
+                return f"missing in {sum(x is None for x in v)} run(s)"
             return f"{min(v) * 1000:.0f} / {statistics.median(v) * 1000:.0f} / {max(v) * 1000:.0f} ms"
 
         exits = ",".join(str(r["exit"]) for r in good)

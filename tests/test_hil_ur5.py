@@ -184,7 +184,8 @@ def _stop_after(fake, t_kill: float) -> tuple[float, str] | None:
 
 def test_hil_kill_9_of_one_worker_stops_both_arms_within_the_bound(fakes, tmp_path):
     """The dead worker's arm is stopped by rodservo itself (its dashboard, from the main process),
-    the other through its worker; a slow watchdog (2.5 Hz, the lowest that robot.stop_timeout_s 0.5 s allows) shows it was not the watchdog."""
+    the other through its worker; a slow watchdog (2.5 Hz, the lowest that robot.stop_timeout_s 0.5 s allows)
+    shows it was not the watchdog."""
     cfg, started = fakes
     p = _start_and_wait_for_motion(fakes, tmp_path, ["--set", "robot.ur5.watchdog_hz=2.5"])
     try:
@@ -218,7 +219,7 @@ def test_hil_kill_9_of_the_main_process_stops_both_arms_within_the_bound(fakes, 
     p.kill()
     p.communicate(timeout=30)
     for name in ("left", "right"):
-        ok, _ = wait_until(lambda: _stop_after(started[name], t_kill) is not None, 2.0)
+        ok, _ = wait_until(lambda name=name: _stop_after(started[name], t_kill) is not None, 2.0)
         stop = _stop_after(started[name], t_kill)
         assert stop is not None, f"arm '{name}' received no stop"
         assert stop[0] < FAULT_BOUND_S, f"arm '{name}': {stop}"
@@ -245,7 +246,7 @@ def test_hil_disk_full_mid_run_stops_both_arms_with_one_line(fakes, tmp_path):
     text = log.read_text()
     rows = [json.loads(x) for x in text.splitlines()]
     assert text.endswith("\n") and sum(r["type"] == "cycle" for r in rows) > 30
-    for name, _, rows in _check_commands(cfg, started):  # a speedStop after each arm's last motion
+    for _name, _, _rows in _check_commands(cfg, started):  # a speedStop after each arm's last motion
         pass
 
 
@@ -276,7 +277,7 @@ def _assert_stopped_and_nothing_but_zero_after(cfg, started, t_fault):
         stop = _first_stop(fake, t_fault, cfg.robot.ur5.stop_deceleration)
         assert stop is not None, f"arm '{name}' received no stop after the fault"
         moves = [r for r in fake.records("command") if r["name"] == "speedL" and any(r["xd"]) and r["mono"] > stop[0]]
-        assert not moves, f"arm '{name}' was sent a motion {moves[0]['mono'] - stop[0]:.3f} s after its stop: {moves[0]}"
+        assert not moves, f"arm '{name}' was sent a motion {moves[0]['mono'] - stop[0]:.3f} s after its stop"
         out[name] = (stop[0] - t_fault, stop[1])
     return out
 

@@ -386,7 +386,7 @@ class Robot:
     # --- inputs / script -----------------------------------------------------------------
     def apply_inputs(self, names: list[str], values: list, conn) -> None:
         cmd = None
-        for name, val in zip(names, values):
+        for name, val in zip(names, values, strict=False):
             if name.startswith("input_int_register_"):
                 i = int(name.rsplit("_", 1)[1])
                 self.in_int[i] = int(val)
@@ -487,13 +487,13 @@ class Robot:
             self.speed_until = math.inf
             self.rec.write("event", event="speedl_time_elapsed")
         for sl in (slice(0, 3), slice(3, 6)):
-            dv = [t - v for t, v in zip(self.target[sl], self.vel[sl])]
+            dv = [t - v for t, v in zip(self.target[sl], self.vel[sl], strict=False)]
             n = math.sqrt(sum(x * x for x in dv))
             lim = self.accel * dt
             if n > lim > 0:
                 dv = [x * lim / n for x in dv]
-            self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv)]
-        self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3])]
+            self.vel[sl] = [v + x for v, x in zip(self.vel[sl], dv, strict=False)]
+        self.pos = [p + v * dt for p, v in zip(self.pos, self.vel[0:3], strict=False)]
         if any(self.drift):
             self.pos = [self.pos[0] + self.drift[0] * dt, self.pos[1] + self.drift[1] * dt, self.pos[2]]
         w = self.vel[3:6]
@@ -1046,7 +1046,8 @@ def parse_args(argv=None) -> Options:
         if len(version) != 4 or min(version) < 0 or max(version) >= 2 ** 32:
             raise ValueError
     except ValueError:
-        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD")
+        raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD") \
+            from None
     if a.pose:
         pose = _floats(a.pose, 6, "--pose")
     elif a.planar_pose:

@@ -112,8 +112,8 @@ class StateCheck:
         out = {}
         for name, ages in zip(self.bounds.arm_names, self.ages, strict=True):
             a = np.asarray(ages, dtype=float)
-            out[name] = (None if a.size == 0 else
-                         {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())})
+            out[name] = None if a.size == 0 else {"p50": float(np.percentile(a, 50)),
+                                                  "p99": float(np.percentile(a, 99)), "max": float(a.max())}
         return {"bound_s": self.bounds.max_age_s, "arms": out}
 
     def _check_arm(self, i: int, arm, t: float) -> str:
@@ -160,12 +160,15 @@ class StateCheck:
             lin_max = b.speed[i, 0] * span + b.jump_tolerance[0]
             ang_max = b.speed[i, 1] * span + b.jump_tolerance[1]
             if d_lin > lin_max or d_ang > ang_max:
-                what = (f"{d_lin * 1000:.1f} mm" if d_lin > lin_max else f"{d_ang:.3f} rad")
-                bound = (f"{lin_max * 1000:.1f} mm: {SPEED_FACTOR:g} x the saturation ({b.speed[i, 0] / SPEED_FACTOR:.3g} "
-                         f"m/s) for {span * 1000:.0f} ms + robot.pose_jump_m {b.jump_tolerance[0] * 1000:g} mm"
-                         if d_lin > lin_max else
-                         f"{ang_max:.3f} rad: {SPEED_FACTOR:g} x the saturation ({b.speed[i, 1] / SPEED_FACTOR:.3g} "
-                         f"rad/s) for {span * 1000:.0f} ms + robot.pose_jump_rad {b.jump_tolerance[1]:g} rad")
+                sat_lin, sat_ang = b.speed[i] / SPEED_FACTOR
+                if d_lin > lin_max:
+                    what = f"{d_lin * 1000:.1f} mm"
+                    bound = (f"{lin_max * 1000:.1f} mm: {SPEED_FACTOR:g} x the saturation ({sat_lin:.3g} m/s) for "
+                             f"{span * 1000:.0f} ms + robot.pose_jump_m {b.jump_tolerance[0] * 1000:g} mm")
+                else:
+                    what = f"{d_ang:.3f} rad"
+                    bound = (f"{ang_max:.3f} rad: {SPEED_FACTOR:g} x the saturation ({sat_ang:.3g} rad/s) for "
+                             f"{span * 1000:.0f} ms + robot.pose_jump_rad {b.jump_tolerance[1]:g} rad")
                 return (f"measured pose jumped {what} in {span * 1000:.0f} ms, more than any command sent can move it "
                         f"(at most {bound}); a bad encoder, a re-homed controller, or another controller at this "
                         f"address?")
