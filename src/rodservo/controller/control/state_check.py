@@ -29,15 +29,30 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
     from rodservo.controller.control.limits import Limits, Tolerance
-    from rodservo.drivers.base import RobotState
+
+
+class ArmReading(Protocol):
+    """What the check reads of one arm's state (`rodservo.drivers.base.ArmState` is one)."""
+
+    name: str
+    pose: np.ndarray  # x [m], y [m], theta [rad]
+    timestamp: float  # the controller's own time stamp [s]
+
+
+class StateReading(Protocol):
+    """What the check reads of a read of every arm (`rodservo.drivers.base.RobotState` is one)."""
+
+    arms: Sequence[ArmReading]
+    t_read: float  # the host's clock at the read [s]
 
 SPEED_FACTOR = 1.5  # a measured speed above this multiple of the saturation is no command's doing
 RATE_WINDOW_S = 3.0  # the controller's clock rate is judged over at least this much host time ...
@@ -98,7 +113,7 @@ class StateCheck:
         self._arms = [_ArmTrack() for _ in bounds.arm_names]
         self.ages: list[list[float]] = [[] for _ in bounds.arm_names]  # per arm, each state's age [s]
 
-    def check(self, state: RobotState) -> str:
+    def check(self, state: StateReading) -> str:
         """'' when every arm's state is plausible; else the first reason (one line)."""
         t = float(state.t_read)
         for i, arm in enumerate(state.arms[:len(self._arms)]):
@@ -116,7 +131,7 @@ class StateCheck:
                                                   "p99": float(np.percentile(a, 99)), "max": float(a.max())}
         return {"bound_s": self.bounds.max_age_s, "arms": out}
 
-    def _check_arm(self, i: int, arm, t: float) -> str:
+    def _check_arm(self, i: int, arm: ArmReading, t: float) -> str:
         b, k = self.bounds, self._arms[i]
         pose = np.asarray(arm.pose, dtype=float)
         ts = float(arm.timestamp)
