@@ -26,7 +26,7 @@ CONFIG = ROOT / "config" / "dual_ur5.yaml"
 BOUND_S = 0.5  # robot.stop_timeout_s
 # This CI VM stalls processes for up to ~130 ms now and then (as in test_hil_ur5.py's convergence run)
 WIDE = ["--set", "robot.ur5.watchdog_hz=4", "--set", "robot.ur5.call_timeout_s=0.25",
-        "--set", "robot.ur5.stale_timeout_s=0.3"]
+        "--set", "robot.ur5.stale_timeout_s=0.3", "--set", "robot.max_state_age_s=0.3"]
 
 
 def _env():

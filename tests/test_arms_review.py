@@ -23,6 +23,7 @@ CONFIG = ROOT / "config" / "dual_ur5.yaml"
 BOUND_S = 0.5  # robot.stop_timeout_s
 WIDE = ["--set", "robot.ur5.watchdog_hz=4", "--set", "robot.ur5.call_timeout_s=0.25",
         "--set", "robot.ur5.stale_timeout_s=0.3",  # this shared VM stalls processes ~130 ms now and then
+        "--set", "robot.max_state_age_s=0.3",
         "--set", "loop.rate_hz=15", "--set", "loop.max_consecutive_overruns=100", "--set", "loop.max_stall_s=1.0"]
 
 

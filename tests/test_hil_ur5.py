@@ -93,7 +93,8 @@ def test_hil_run_converges_and_every_command_is_within_limits(fakes, tmp_path):
     # worker bound then stop the arms (safely) mid-run. The convergence run widens them to 250 ms;
     # the fault tests below and tests/test_ur5_driver.py keep the defaults.
     cmd, env = _run_cmd(tmp_path, 90, ["--set", "robot.ur5.watchdog_hz=4", "--set", "robot.ur5.call_timeout_s=0.25",
-                                       "--set", "robot.ur5.stale_timeout_s=0.3"])
+                                       "--set", "robot.ur5.stale_timeout_s=0.3",
+                                       "--set", "robot.max_state_age_s=0.3"])
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env, cwd=tmp_path)
     tail = "\n".join(line for line in p.stderr.splitlines() if not line.startswith("RTDE"))[-3000:]
     assert p.returncode == 0, f"rodservo run exited {p.returncode}:\n{tail}"

@@ -122,12 +122,12 @@ def test_a_state_older_than_the_bound_stops_and_younger_ones_are_measured():
     cfg = Config()
     check, _ = _check(cfg)
     assert _walk(check, cfg, 1.0) == ""
-    # the link gets slower: the time stamp pauses, then runs on 100 ms behind (within the 150 ms allowed)
-    assert _walk(check, cfg, 1.0, start=1.0, stamp=lambda t: t - min(0.1, t - 1.0)) == ""
-    assert check.age_summary()["arms"]["left"]["max"] == pytest.approx(0.1, abs=1e-9)
-    why = _walk(check, cfg, 1.0, start=2.0, stamp=lambda t: t - 0.1 - min(0.1, t - 2.0))  # then 200 ms
-    assert why.startswith("arm 'left': state stale: 167 ms late"), why
-    assert "robot.max_state_age_s = 0.15 s" in why, why
+    # the link gets slower: the time stamp pauses, then runs on 150 ms behind (within the 200 ms allowed)
+    assert _walk(check, cfg, 1.0, start=1.0, stamp=lambda t: t - min(0.15, t - 1.0)) == ""
+    assert check.age_summary()["arms"]["left"]["max"] == pytest.approx(0.15, abs=1e-9)
+    why = _walk(check, cfg, 1.0, start=2.0, stamp=lambda t: t - 0.15 - min(0.15, t - 2.0))  # then 300 ms
+    assert why.startswith("arm 'left': state stale: 217 ms late"), why
+    assert "robot.max_state_age_s = 0.2 s" in why, why
 
 
 def test_an_arm_measured_outside_its_box_stops():

@@ -109,7 +109,7 @@ class RobotConfig(BlockSection):
                                      "two states, plus this, stops the run (a bad encoder, a re-homed controller) [m]")
     pose_jump_rad: float = setting(0.03, gt=0.0, max=0.1,
                                    doc="the same for the TCP's yaw [rad]")
-    max_state_age_s: float = setting(0.15, gt=0.0, max=0.3,
+    max_state_age_s: float = setting(0.2, gt=0.0, max=0.3,
                                      doc="an arm state whose time stamp lags the host's clock by more than this beyond "
                                          "the freshest state of the run stops the run [s]")
     blocks: dict = blocks_setting()

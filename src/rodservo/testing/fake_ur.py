@@ -271,6 +271,7 @@ class Options:
     record: str | None = None
     program_running: bool = False
     controller_version: tuple = CONTROLLER_VERSION
+    latency: float = 0.0
 
 
 class Robot:
@@ -284,7 +285,7 @@ class Robot:
         self.timestamp = 0.0
         self.ts_base, self.t_base, self.ts_rate = 0.0, self.t0, 1.0  # the RTDE time stamp's clock (clock_*)
         self.pose_offset = [0.0, 0.0, 0.0]  # reported minus true pose: x, y [m], yaw [rad] (offset)
-        self.latency = 0.0  # output packages leave this long after they were sampled [s] (latency)
+        self.latency = opts.latency  # output packages leave this long after they were sampled [s] (latency)
         self.moving = False  # the integrated velocity is non-zero (for the `still` event)
         self.drift = [0.0, 0.0]  # a velocity of its own, on top of the commands (drift) [m/s]
         self.pos = list(map(float, opts.pose[:3]))
@@ -1029,6 +1030,8 @@ def parse_args(argv=None) -> Options:
     p.add_argument("--controller-version", default=".".join(map(str, CONTROLLER_VERSION)),
                    help="the controller version the RTDE server reports: MAJOR.MINOR.BUGFIX.BUILD (e.g. 1.8.0.0 for "
                         "a controller ur_rtde does not support)")
+    p.add_argument("--latency", type=float, default=0.0,
+                   help="every RTDE output package leaves this long after it was sampled, from the start [s]")
     p.add_argument("--rtde-port", type=int, default=RTDE_PORT)
     p.add_argument("--script-port", type=int, default=SCRIPT_PORT)
     p.add_argument("--dashboard-port", type=int, default=DASHBOARD_PORT)
@@ -1048,6 +1051,8 @@ def parse_args(argv=None) -> Options:
     except ValueError:
         raise SystemExit(f"fake_ur: --controller-version {a.controller_version!r}: expected MAJOR.MINOR.BUGFIX.BUILD") \
             from None
+    if not (math.isfinite(a.latency) and 0.0 <= a.latency <= 10.0):
+        raise SystemExit(f"fake_ur: --latency {a.latency!r}: expected 0 to 10 s")
     if a.pose:
         pose = _floats(a.pose, 6, "--pose")
     elif a.planar_pose:
@@ -1061,7 +1066,7 @@ def parse_args(argv=None) -> Options:
                    speedl_time_stops=a.speedl_time_stops, rtde_port=a.rtde_port, script_port=a.script_port,
                    dashboard_port=a.dashboard_port, control_port=a.control_port, idle_exit=a.idle_exit,
                    max_lifetime=a.max_lifetime, parent_pid=a.parent_pid, record=a.record,
-                   program_running=a.program_running, controller_version=version)
+                   program_running=a.program_running, controller_version=version, latency=a.latency)
 
 
 def main(argv=None) -> int:
