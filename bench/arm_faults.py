@@ -47,7 +47,7 @@ FAULTS: dict[str, tuple[list[str], str]] = {
     "clock_back_50ms": (["clock_step -0.05"], "clock"),
     "clock_fast": (["clock_rate 1.5"], "clock"),
     "latency_200ms": (["latency 0.2"], "late"),
-    "outside_box": (["drift 0.008,0"], "outside its workspace box"),
+    "outside_box": (["drift 0.02,0"], "outside its workspace box"),
 }
 
 

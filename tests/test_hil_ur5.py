@@ -284,10 +284,10 @@ def _assert_stopped_and_nothing_but_zero_after(cfg, started, t_fault):
 
 
 IMPLAUSIBLE = [("offset 0.1,0", "measured pose jumped"),  # the reported TCP 10 cm further in x, for good
-               ("clock_step -5", "controller clock stepped back 5.0"),
-               ("clock_step -0.05", "controller clock stepped back 0.05"),
+               ("clock_step -5", "controller clock stepped back"),  # 5 s, then from there
+               ("clock_step -0.05", "controller clock stepped back"),  # 50 ms: seen by the worker at 125 Hz
                ("latency 0.2", "stale"),  # every state 0.2 s late from now on
-               ("drift 0.008,0", "outside its workspace box"),  # the arm moves out of its box by itself
+               ("drift 0.02,0", "outside its workspace box"),  # the arm moves out of its box by itself (3 s)
                ("drop 0", "connection")]  # a drop that comes back at once (ur_rtde would reconnect)
 
 

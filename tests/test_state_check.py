@@ -97,7 +97,8 @@ def test_a_controller_clock_that_steps_back_stops(step):
     check, cfg = _check()
     assert _walk(check, cfg, 1.0) == ""
     why = _walk(check, cfg, 1.0, start=1.0, stamp=lambda t: t + step)
-    assert why.startswith(f"arm 'left': controller clock stepped back {-step:.3f} s"), why
+    shown = f"{-step:.3f} s" if step <= -1 else f"{-step * 1000:.1f} ms"
+    assert why.startswith(f"arm 'left': controller clock stepped back {shown}"), why
 
 
 def test_a_controller_clock_that_jumps_ahead_stops():

@@ -136,10 +136,12 @@ C_SEQ, C_CMD_SEQ, C_T_POST, C_VX, C_VY, C_WZ, C_MODE, C_STOP_SEQ, C_T_BASIS = ra
 C_LEN = 9
 MODE_IDLE, MODE_RUN, MODE_STOP, MODE_SHUTDOWN = 0, 1, 2, 3
 # state block
+# S_TS_BACK: the largest step back of the controller's time stamp between two of its states (the worker sees
+# every state, 125-500 Hz: the loop, at 30 Hz, would miss a step back shorter than its own period)
 (S_SEQ, S_PHASE, S_HEARTBEAT, S_X, S_Y, S_Z, S_RX, S_RY, S_RZ, S_TS, S_CONNECTED, S_RUNTIME, S_SAFETY,
  S_STATUS, S_SENT_SEQ, S_SENT_T, S_SENT_OK, S_STOP_SEQ, S_STOP_OK, S_TS_ADVANCED, S_N_SENDS, S_ROBOT_MODE,
- S_SAFETY_MODE, S_MAX_CALL, S_HAVE_STATE, S_V_LINEAR, S_V_ANGULAR) = range(27)
-S_LEN = 27
+ S_SAFETY_MODE, S_MAX_CALL, S_HAVE_STATE, S_V_LINEAR, S_V_ANGULAR, S_TS_BACK, S_TS_BACK_FROM) = range(29)
+S_LEN = 29
 PHASE_STARTING, PHASE_CONNECTING, PHASE_READY, PHASE_FAILED, PHASE_LOST, PHASE_EXITED = range(6)
 ERR_LEN = 600
 EXIT_LINK_LOST = 17  # a worker's exit code: ur_rtde said the link was lost (`_watch_library`); the text is in `err`
@@ -394,6 +396,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
     active = False  # a non-zero velocity may be in force
     last_ts = -1.0
     ts_advanced = now()
+    ts_back, ts_back_from = 0.0, 0.0  # the largest step back of the time stamp, and the stamp it stepped from
     n_sends = 0
     max_call = 0.0
     playing = True
@@ -487,6 +490,8 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
             os._exit(0)
         playing = runtime == PLAYING
         if ts != last_ts:
+            if 0.0 <= last_ts and ts < last_ts and last_ts - ts > ts_back:
+                ts_back, ts_back_from = last_ts - ts, last_ts
             last_ts, ts_advanced = ts, now()
         if len(pose) != 6:
             pose = [math.nan] * 6
@@ -500,7 +505,8 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
                 S_STATUS: status, S_SENT_SEQ: sent_seq, S_SENT_T: sent_t, S_SENT_OK: sent_ok,
                 S_STOP_SEQ: stop_seq_done, S_STOP_OK: stop_ok, S_TS_ADVANCED: ts_advanced, S_N_SENDS: n_sends,
                 S_ROBOT_MODE: rmode, S_SAFETY_MODE: smode, S_MAX_CALL: max_call, S_HAVE_STATE: 1.0,
-                S_PHASE: PHASE_READY, S_V_LINEAR: v_lin, S_V_ANGULAR: v_ang}
+                S_PHASE: PHASE_READY, S_V_LINEAR: v_lin, S_V_ANGULAR: v_ang, S_TS_BACK: ts_back,
+                S_TS_BACK_FROM: ts_back_from}
         if not connected:
             # Never let the library reconnect behind our back: latch, report and leave.
             _write_text(err, "RTDE connection to the controller lost")
@@ -808,6 +814,11 @@ class UR5Driver(RobotDriver):
             elif int(s[S_RUNTIME]) != PLAYING:
                 rs = RUNTIME_NAMES.get(int(s[S_RUNTIME]), str(int(s[S_RUNTIME])))
                 reason = f"control program not running (runtime state {rs}) {where}"
+            elif s[S_TS_BACK] > 0.0:
+                reason = (f"controller clock stepped back {s[S_TS_BACK] * 1000:.1f} ms (time stamp "
+                          f"{s[S_TS_BACK_FROM]:.3f} s, then {s[S_TS_BACK_FROM] - s[S_TS_BACK]:.3f} s): a controller's "
+                          f"time stamp never goes back: was the controller restarted, or does another controller "
+                          f"answer at this address? {where}")
             elif t - s[S_TS_ADVANCED] > u.stale_timeout_s:
                 reason = f"controller state stale: time stamp not advancing for {t - s[S_TS_ADVANCED]:.2f} s {where}"
             elif not all(math.isfinite(v) for v in s[S_X:S_RZ + 1]):

@@ -93,6 +93,10 @@ class StateBounds:
                    max_age_s=float(cfg.robot.max_state_age_s))
 
 
+def _duration(seconds: float) -> str:
+    return f"{seconds:.3f} s" if seconds >= 1.0 else f"{seconds * 1000:.1f} ms"
+
+
 class _ArmTrack:
     __slots__ = ("pose", "ts", "t", "base_offset", "rate", "age_max")
 
@@ -142,8 +146,8 @@ class StateCheck:
         if k.pose is not None:
             dts, dt = ts - k.ts, t - k.t
             if dts < -STEP_BACK_TOLERANCE_S:
-                return (f"controller clock stepped back {-dts:.3f} s (time stamp {k.ts:.3f} s, then {ts:.3f} s); a "
-                        f"controller's time stamp never goes back: was the controller restarted, or does another "
+                return (f"controller clock stepped back {_duration(-dts)} (time stamp {k.ts:.3f} s, then {ts:.3f} s): "
+                        f"a controller's time stamp never goes back: was the controller restarted, or does another "
                         f"controller answer at this address?")
             if dts - dt > b.max_age_s + 0.02:
                 return (f"controller clock jumped {dts - dt:.3f} s ahead of the host's (its time stamp advanced "
