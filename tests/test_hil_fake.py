@@ -50,8 +50,14 @@ def test_loop_converges_through_the_fake_arms():
 def test_each_robot_fault_stops_both_arms_within_half_a_second(fault):
     cfg = near_target_config()
     loop, s = fake_loop(cfg)
-    t_fault = 1.5
-    s.robot.inject("right", fault, at=t_fault)
+    injected = []
+
+    def inject(loop_, view):  # 1.5 s into the run (not after the connect: a loaded PC may start the loop late)
+        if not injected and view.record.t >= 1.5:
+            injected.append(s.robot.clock.now() - s.robot._t0)
+            s.robot.inject("right", fault)
+
+    loop.on_cycle = inject
     try:
         t0 = time.monotonic()
         res = loop.run(max_seconds=20)
@@ -60,6 +66,7 @@ def test_each_robot_fault_stops_both_arms_within_half_a_second(fault):
     assert res.exit_code == EXIT_FAULT
     assert res.reason.startswith("arm 'right'"), res.reason
     # time from the fault to the stop command (both arms commanded at once)
+    t_fault = injected[0]
     t_stop = s.robot.stop_calls[0] - s.robot._t0
     assert t_stop - t_fault <= 0.5, f"stop {t_stop - t_fault:.3f} s after the fault"
     left = s.robot.received("left")
