@@ -157,12 +157,14 @@ class install_signal_handlers:
         return False
 
 
-def raise_priority(nice: int) -> str:
+def raise_priority(nice: int, clock: Clock | None = None) -> str:
     """Give this process (and the worker processes it starts afterwards) the scheduling priority
-    `nice`; '' when done (or asked for 0), else why not, in one line (the run goes on)."""
+    `nice`; '' when done (or asked for 0), else why not, in one line (the run goes on). Not on a
+    simulated `clock`: a run as fast as the CPU allows has no deadline to keep, and at a raised
+    priority it would starve everything else on the PC."""
     import os
 
-    if nice >= 0 or not hasattr(os, "setpriority"):
+    if nice >= 0 or not hasattr(os, "setpriority") or (clock is not None and clock.simulated):
         return ""
     try:
         if os.getpriority(os.PRIO_PROCESS, 0) > nice:

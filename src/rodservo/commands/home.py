@@ -76,7 +76,7 @@ def _home(args, cfg, clock, stop) -> int:
     try:
         stop.check()
         rig = build_rig(cfg, clock)
-        why = raise_priority(cfg.loop.nice)  # before the driver's workers start: they inherit it
+        why = raise_priority(cfg.loop.nice, clock)  # before the driver's workers start: they inherit it
         if why:
             print(f"home: {why}", file=sys.stderr)
         extractor = make_extractor(cfg)

@@ -271,7 +271,7 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             recorder = VideoRecorder(str(video_path), cfg)
         from rodservo.loop import raise_priority
 
-        priority = raise_priority(cfg.loop.nice)  # before the driver starts its workers: they inherit it
+        priority = raise_priority(cfg.loop.nice, clock)  # before the driver starts its workers: they inherit it
         if priority:
             log.event("priority", reason=priority)
         board.notes += [priority] if priority else []

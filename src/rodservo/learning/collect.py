@@ -456,7 +456,7 @@ def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, spee
 
         rig = build_rig(cfg, SimClock() if robot_simulated(cfg) else RealClock())
     clock = rig.clock
-    why = raise_priority(cfg.loop.nice)  # before the driver's workers start: they inherit it
+    why = raise_priority(cfg.loop.nice, clock)  # before the driver's workers start: they inherit it
     if why:
         print(f"collect: {why}", file=sys.stderr)
     extractor = make_extractor(cfg)
