@@ -13,7 +13,8 @@ import sys
 # at its box's edge ran 0.05 rad past it (seen in this test on a loaded machine); at 10 Hz a starved driver worker
 # trips it (the program stops: a fault, safe, but again and again on a loaded machine).
 BUSY = ["--set", "loop.max_consecutive_overruns=100", "--set", "loop.max_stall_s=1.0", "--set",
-        "robot.ur5.stale_timeout_s=1.0", "--set", "robot.ur5.watchdog_hz=5"]
+        "robot.ur5.stale_timeout_s=1.0", "--set", "robot.ur5.watchdog_hz=5",
+        "--set", "robot.max_state_age_s=0.3"]
 
 
 def cli(*args, cwd, timeout=300):

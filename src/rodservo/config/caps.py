@@ -31,8 +31,9 @@ reach the arm): a deceleration of 1e-6 would "stop" an arm in days.
 
 Fixed bounds (no override): the gripper distance lies inside (0, rod.length); each workspace
 box lies within a UR5's reach (`UR5_REACH_M` of its base) and turns the gripper at most
-`MAX_TURN_RAD` either way; the ur5 driver's controller watchdog runs at 2 Hz or more (an arm
-whose commands stop is stopped by the controller within 0.5 s) and is kicked at least twice
+`MAX_TURN_RAD` either way; the ur5 driver's controller watchdog runs at 2 Hz or more, and its
+period fits in robot.stop_timeout_s less 0.1 s (`check_stop_bound`: an arm whose link drops, so that
+no stop command reaches it, is stopped by its controller within the bound) and is kicked at least twice
 per period; a feature model may widen the out-of-training-data limit to at most
 `MAX_RECONSTRUCTION_PX`.
 """

@@ -104,6 +104,14 @@ class RobotConfig(BlockSection):
                                             doc="allowed distance between the two grippers [m]: [min, max] with "
                                                 "0 < min < max < rod.length (the rod is never stretched)")
     stop_timeout_s: float = setting(0.5, gt=0.0, max=5.0, doc="bound on stopping every arm [s]")
+    pose_jump_m: float = setting(0.003, gt=0.0, max=0.01,
+                                 doc="a measured TCP position that moves more than 1.5 x the saturation allows between "
+                                     "two states, plus this, stops the run (a bad encoder, a re-homed controller) [m]")
+    pose_jump_rad: float = setting(0.03, gt=0.0, max=0.1,
+                                   doc="the same for the TCP's yaw [rad]")
+    max_state_age_s: float = setting(0.2, gt=0.0, max=0.3,
+                                     doc="an arm state whose time stamp lags the host's clock by more than this beyond "
+                                         "the freshest state of the run stops the run [s]")
     blocks: dict = blocks_setting()
 
     @classmethod
@@ -444,6 +452,13 @@ def check_stop_bound(cfg: Config) -> None:
                               f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s for "
                               f"the stop command; allowed: at least {top / budget:.3g} {acc_unit} (or lower the "
                               f"saturation, or raise robot.stop_timeout_s)")
+    ur5 = cfg.robot.blocks.get("ur5") if cfg.robot.driver == "ur5" else None
+    if ur5 is not None and budget > 0 and 1.0 / ur5.watchdog_hz > budget * (1 + 1e-9):
+        # an arm that no stop can reach (its link dropped) is stopped by its controller's watchdog alone
+        raise ConfigError(f"robot.ur5.watchdog_hz: {ur5.watchdog_hz:g} Hz lets an arm that no stop command can reach "
+                          f"(its link dropped) move for {1.0 / ur5.watchdog_hz:.3g} s before its controller stops it, "
+                          f"more than robot.stop_timeout_s = {bound:g} s less {STOP_COMMAND_RESERVE_S:g} s; allowed: "
+                          f"at least {1.0 / budget:.3g} Hz (or raise robot.stop_timeout_s)")
 
 
 def check_run_time(seconds: float, cfg: Config, key: str = "--max-seconds") -> float:
