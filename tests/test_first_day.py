@@ -162,8 +162,22 @@ def _summary(path: Path) -> dict:
     return s
 
 
+LONG_TESTS = "RODSERVO_LONG_TESTS"  # =1: also the tests that run for tens of minutes (docs/development.md)
+
+
+def _long_test_reason() -> str:
+    """Why the whole first day is opt-in: its collection runs in real time on the fakes (the README's count at
+    the arms' rate), far more than a CI run of the suite may spend on one test."""
+    from rodservo.models import SAMPLES_PER_SECOND
+
+    count = int(re.search(r"--samples (\d+)", readme_first_day()[4]).group(1))
+    return (f"the README's whole first day in real time on the fake arms (collect {count} samples, "
+            f"~{count / SAMPLES_PER_SECOND / 60:.0f} min, then train and two runs): set {LONG_TESTS}=1 to run it")
+
+
 @needs_ur_rtde
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get(LONG_TESTS) != "1", reason=_long_test_reason())
 def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
     """Issue 30's closing note: the README's first day, whole, as a user pastes it. The fakes started as the
     README shows, from a shell that exits; `init`; `check` with the options the README gives for the fakes
@@ -470,3 +484,30 @@ def test_a_pca_model_from_a_collection_as_dense_as_the_arms_servos_to_the_config
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["outcome"] == "converged" and "never seen" not in (s.get("reason") or "")
     assert s["j0"] == "prior"
+
+
+def _spaced(n: int) -> str:
+    """10000 as the README and the docs write it: '10 000'."""
+    return f"{n:,}".replace(",", " ")
+
+
+def test_the_sample_counts_agree_in_the_readme_the_docs_and_the_code():
+    """Issue 30: the counts measured on the fake arms (`rodservo.models`: MIN_SAMPLES, RECOMMENDED_SAMPLES, the
+    rate) are the ones the README's step 4 collects (and its time), docs/first_day.md's table concludes, and
+    snapshot's and train's `next:` lines name (they read the constants)."""
+    from rodservo.models import MIN_SAMPLES, RECOMMENDED_SAMPLES, SAMPLES_PER_SECOND
+
+    step4 = readme_first_day()[4]
+    assert re.search(r"--samples (\d+)", step4).group(1) == str(RECOMMENDED_SAMPLES), step4
+    row = next(x for x in readme_section().splitlines() if x.startswith("| 4 |"))
+    minutes = round(RECOMMENDED_SAMPLES / SAMPLES_PER_SECOND / 60)
+    assert f"≈ {minutes} min** for {_spaced(RECOMMENDED_SAMPLES)}" in row, row
+    row5 = next(x for x in readme_section().splitlines() if x.startswith("| 5 |"))
+    assert f"below {_spaced(MIN_SAMPLES)} samples" in row5, row5
+    docs = (README.parent / "docs" / "first_day.md").read_text(encoding="utf-8")
+    how_many = docs[docs.index("## How many samples"):docs.index("## The first day on the fake arms")]
+    assert f"needs **at least {_spaced(MIN_SAMPLES)} samples**" in how_many
+    assert f"take {_spaced(RECOMMENDED_SAMPLES)}" in how_many
+    assert re.search(rf"\| samples \|.* {_spaced(MIN_SAMPLES)} \|", how_many)  # the table measured the minimum
+    trouble = (README.parent / "docs" / "troubleshooting.md").read_text(encoding="utf-8")
+    assert f"collect at least {_spaced(MIN_SAMPLES)}" in trouble
