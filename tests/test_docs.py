@@ -88,7 +88,10 @@ def test_the_docs_site_builds_strictly(tmp_path):
     api = (tmp_path / "site" / "api" / "estimators" / "index.html").read_text()
     assert "secant condition" in api  # the docstrings made it into the reference
     first_day = (tmp_path / "site" / "first_day" / "index.html").read_text()
-    assert "rodservo collect --config dual_ur5.yaml --samples 40000 --out data/rod1" in first_day  # the README's table
+    from rodservo.models import RECOMMENDED_SAMPLES
+
+    collect = f"rodservo collect --config dual_ur5.yaml --samples {RECOMMENDED_SAMPLES} --out data/rod1"
+    assert collect in first_day  # the README's table, with the measured count
 
 
 def test_the_shared_options_table_is_current():

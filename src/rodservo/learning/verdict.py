@@ -9,10 +9,11 @@ why and how many samples it needs when it fails.
 
 How many samples: `MIN_SAMPLES` (`rodservo.models`) is the smallest collection *as the arms make it*
 (a sample every 0.1 s of the walk at full speed, the image pipeline's centerlines from the webcam) from
-which the default training gave a usable model, measured as validation error against sample count
-(docs/first_day.md, `bench/sample_count.py`). A count measured on the simulator's fast path, a sample every
-0.3 s of the walk, covers three times as much of the workspace per sample: the DAE needs about three
-times as many samples from the arms (issue 30: 3000 were enough there, 10 000 on the arms).
+which the default training gave a usable model, measured as validation error against sample count on the
+two fake UR controllers (docs/first_day.md, `bench/fake_arm_collection.sh`, `bench/sample_count.py`). A count
+measured on the simulator's fast path, a sample every 0.3 s of the walk, covers three times as much of the
+workspace per sample: the DAE needs more samples from the arms (the same 3000 true centerlines: usable at 0.3 s a
+sample, not at 0.1 s; issue 30).
 """
 from __future__ import annotations
 

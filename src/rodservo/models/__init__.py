@@ -27,9 +27,11 @@ MODELS_DIR = Path(__file__).resolve().parent
 
 # How many samples of a collection on the arms (`rodservo collect`: a random walk at full speed, a sample every
 # 0.1 s) the DAE needs for a model `run` takes (`rodservo.learning.verdict` says so after training; the loop's
-# out-of-training-data hold names the count). Measured: docs/first_day.md, "How many samples".
-MIN_SAMPLES = 10000  # 17 min on the arms: validation mean 4.2 px, p99 14.0 px, limit 28.1 px (at most 30)
-RECOMMENDED_SAMPLES = 20000  # 34 min: the first day's count (the README's step 4)
+# out-of-training-data hold names the count). Measured on the two fake UR controllers with the simulated camera and
+# the settings `snapshot --tune --write` gives (bench/fake_arm_collection.sh, bench/sample_count.py; the same
+# figures quiet and beside two CPU hogs): docs/first_day.md, "How many samples".
+MIN_SAMPLES = 5000  # ~8.5 min on the arms: validation mean 4.2 px, p99 14.9 px, limit 29.8 px (at most 30; 4000: 31.3)
+RECOMMENDED_SAMPLES = 10000  # ~17 min: the first day's count (the README's step 4)
 SAMPLES_PER_SECOND = 9.8  # a collection's rate on the arms (300 samples in 30.6 s on the fake arms)
 
 
