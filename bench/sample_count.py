@@ -12,9 +12,11 @@ hogs: only the wall times differ (timings: measure them on a quiet machine).
     python bench/sample_count.py --data DIR [--counts 1000,2000,3000,5000,10000,20000] [--hogs 2]
         [--features dae] [--threads 1] [--seed 0] [--train-arg=--epochs=300 ...]
 
-The collection that stands for the arms (10 samples a second at full speed, the pipeline's centerlines
-from the simulated webcam): ``rodservo collect --config dual_ur5.yaml --driver sim --source image
---step-s 0.1 --samples 20000 --workers 1 --out DIR``.
+The collection the README's counts come from: the first day's, on the two fake UR controllers with the simulated
+camera and the settings `snapshot --tune --write` gives (``bench/fake_arm_collection.sh DIR 10000``, real time,
+~17 min; the data in DIR/data/rod1). A simulated stand-in, as dense (a sample every 0.1 s of the walk) but with
+the simulator's motion: ``rodservo collect --config dual_ur5.yaml --driver sim --source image --step-s 0.1
+--samples 20000 --workers 1 --out DIR``.
 """
 from __future__ import annotations
 
