@@ -1,8 +1,9 @@
 """Dry runs of the first day's config with and without the settings `snapshot --tune` proposes: confidence holds
 and final T3 for each (issue 30's closing note).
 
-In a fresh folder: `rodservo init` (the lab's dual_ur5.yaml), `rodservo snapshot --config dual_ur5.yaml --driver sim
---tune --out tune.png`, its paste block merged into a copy of the config (tuned.yaml); then for each config and each
+In a fresh folder: `rodservo init` (the lab's dual_ur5.yaml), a copy of it (tuned.yaml) and `rodservo snapshot
+--config tuned.yaml --driver sim --tune --write --out tune.png` (the settings written into the copy, as the README's
+step 3 does); then for each config and each
 target seed `rodservo run --config C --driver sim --sim-time --set target.mode=random --set target.seed=S` (the
 simulated webcam and the whole image pipeline, on a simulated clock: the figures are not timings). Reported per run:
 outcome, final T3, the 'centerline confidence below ...' holds (episodes, cycles) and every other hold.
@@ -23,14 +24,6 @@ import yaml
 
 def _cli(*args, cwd):
     return subprocess.run([sys.executable, "-m", "rodservo.cli", *args], capture_output=True, text=True, cwd=cwd)
-
-
-def _merge(into: dict, block: dict) -> None:
-    for k, v in block.items():
-        if isinstance(v, dict) and isinstance(into.get(k), dict):
-            _merge(into[k], v)
-        else:
-            into[k] = v
 
 
 def _holds(log: Path) -> tuple[int, int, int]:
@@ -55,14 +48,15 @@ def main() -> int:
     a = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="first_day_dry_"))
     assert _cli("init", cwd=work).returncode == 0
-    p = _cli("snapshot", "--config", "dual_ur5.yaml", "--driver", "sim", "--tune", "--out", "tune.png", cwd=work)
+    (work / "tuned.yaml").write_text((work / "dual_ur5.yaml").read_text())
+    p = _cli("snapshot", "--config", "tuned.yaml", "--driver", "sim", "--tune", "--write", "--out", "tune.png",
+             cwd=work)
     if p.returncode != 0:
         print(p.stderr)
         return 1
-    block = yaml.safe_load(p.stdout.split("# paste into the config:", 1)[1])
-    config = yaml.safe_load((work / "dual_ur5.yaml").read_text())
-    _merge(config, block)
-    (work / "tuned.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    block = yaml.safe_load((work / "tuned.yaml").read_text())["perception"]
+    untuned = yaml.safe_load((work / "dual_ur5.yaml").read_text()).get("perception") or {}
+    block = {k: v for k, v in block.items() if untuned.get(k, object()) != v}  # what --write changed
     print(f"folder {work}; snapshot --tune proposed: {json.dumps(block)}", flush=True)
     extra = [w for kv in a.overrides for w in ("--set", kv)]
     rows = []
