@@ -31,7 +31,7 @@ MODELS_DIR = Path(__file__).resolve().parent
 # the settings `snapshot --tune --write` gives (bench/fake_arm_collection.sh, bench/sample_count.py; the same
 # figures quiet and beside two CPU hogs): docs/first_day.md, "How many samples".
 MIN_SAMPLES = 5000  # ~8.5 min on the arms: validation mean 4.2 px, p99 14.9 px, limit 29.8 px (at most 30; 4000: 31.3)
-RECOMMENDED_SAMPLES = 10000  # ~17 min: the first day's count (the README's step 4)
+RECOMMENDED_SAMPLES = 10000  # ~17 min: mean 2.5 px, p99 6.7 px, limit 13.4 px; the first day's (README step 4)
 SAMPLES_PER_SECOND = 9.8  # a collection's rate on the arms (300 samples in 30.6 s on the fake arms)
 
 
