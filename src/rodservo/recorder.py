@@ -19,7 +19,7 @@ class VideoRecorder(Sink):
         self.cv2 = cv2
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fourcc = cv2.VideoWriter_fourcc(*("mp4v" if self.path.suffix.lower() in (".mp4", ".m4v") else "MJPG"))
+        fourcc = cv2.VideoWriter.fourcc(*("mp4v" if self.path.suffix.lower() in (".mp4", ".m4v") else "MJPG"))
         self.size = (cfg.camera.width, cfg.camera.height)
         from rodservo.cvio import open_video_writer
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from typing import TypeGuard
 
 import numpy as np
 
@@ -72,7 +73,8 @@ class StatusBoard(Sink):
         return snap
 
 
-def _finite(x) -> bool:
+def _finite(x: object) -> TypeGuard[float]:
+    """`x` is a finite number (an int or a float, not a bool)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and bool(np.isfinite(x))
 
 
