@@ -35,9 +35,13 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import quote
 
 from rodservo.errors import InputError
+
+if TYPE_CHECKING:  # the viz extra; imported where a stream is opened
+    import rerun as rr
 
 LOOPBACK = "127.0.0.1"
 START_TIMEOUT_S = 15.0  # the viewer binary is ~300 MB; a cold start on a slow disk takes seconds
@@ -86,7 +90,7 @@ class ViewTarget:
 class ViewStream:
     """An open recording stream (``rec``: a `rerun.RecordingStream`) and where it goes."""
 
-    rec: object
+    rec: rr.RecordingStream
     save: Path | None = None
     url: str | None = None  # the gRPC proxy the stream is sent to
     page: str | None = None  # the web viewer's address (web mode)
