@@ -44,5 +44,6 @@ class Sink:
     def on_event(self, name: str, fields: dict) -> None:
         pass
 
-    def close(self) -> None:
-        pass
+    def close(self) -> dict | None:
+        """At the end of the run; a sink may return its own counts (`RerunSink`: enqueued, logged, dropped)."""
+        return None

@@ -44,6 +44,7 @@ import collections
 import math
 import struct
 import zlib
+from typing import TypeGuard
 
 import numpy as np
 
@@ -62,7 +63,7 @@ LEVELS = {"hold": "WARN", "resume": "INFO", "phase": "INFO", "target": "INFO", "
           "fault": "ERROR"}
 
 
-def _finite(x) -> bool:
+def _finite(x: object) -> TypeGuard[float | np.floating]:
     return x is not None and isinstance(x, (int, float, np.floating)) and math.isfinite(float(x))
 
 
@@ -211,8 +212,8 @@ class CycleLogger:
         self.images = 0
         self.last_t = 0.0
         self._next_image_t = -math.inf
-        self._target_c = None
-        self._target_s = None
+        self._target_c: np.ndarray | None = None
+        self._target_s: np.ndarray | None = None
         self._states: dict[str, str] = {}
         self._shown: set[str] = set()  # 2D entities currently showing something
         self._updates = 0
@@ -298,9 +299,10 @@ class CycleLogger:
         self._state("status/limit", limit)
         self._log_shapes(r)
         self._yield()
-        if self.wants_image(t) and (view.frame is not None or view.centerline is not None):
+        period = self.image_period  # (not None when wants_image)
+        if period is not None and self.wants_image(t) and (view.frame is not None or view.centerline is not None):
             self._log_camera(view)  # (a cycle without a new frame leaves the layers as they are: the next one)
-            self._next_image_t = t + self.image_period
+            self._next_image_t = t + period
         self._add_scalars(view)
         self.cycles += 1
         if self.cycles % self.flush_every == 0:
@@ -576,10 +578,11 @@ class JacobianLogger:
                                       columns=rr.Scalars.columns(scalars=vals))
         jnames = [k for k in self.names if tracks[k].jt]
         if jnames:
-            m = min(len(tracks[k].jt) for k in jnames)
+            steps = min(len(tracks[k].jt) for k in jnames)
             self.cols.style(rr, "jacobian/J_error", jnames)
-            vals = np.array([tracks[k].jerr[:m] for k in jnames]).T
-            self.rec.send_columns("jacobian/J_error", indexes=[rr.TimeColumn("t", duration=tracks[jnames[0]].jt[:m])],
+            vals = np.array([tracks[k].jerr[:steps] for k in jnames]).T
+            jt = tracks[jnames[0]].jt[:steps]
+            self.rec.send_columns("jacobian/J_error", indexes=[rr.TimeColumn("t", duration=jt)],
                                   columns=rr.Scalars.columns(scalars=vals))
         if len(res.poses):
             self.rec.send_columns("jacobian/pose", indexes=[rr.TimeColumn("t", duration=np.asarray(res.pose_t))],

@@ -37,6 +37,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import IO
 
 from rodservo.cpus import pin_to_background
 from rodservo.errors import InputError
@@ -100,7 +101,10 @@ class RerunSink(Sink):
         # on the background CPU (`rodservo.cpus`), before it starts Rerun's threads (they inherit it);
         # the loop keeps off that CPU while it runs
         self.background_cpu = pin_to_background(self.proc.pid)
-        self._fd = self.proc.stdin.fileno()
+        assert self.proc.stdin is not None and self.proc.stdout is not None  # both are pipes (PIPE above)
+        self._stdin: IO[bytes] = self.proc.stdin
+        self._stdout: IO[bytes] = self.proc.stdout
+        self._fd = self._stdin.fileno()
         opts = {"save": None if save is None else str(save), "url": url, "name": name,
                 "flush_timeout_s": float(flush_timeout_s), "logger": logger_options}
         try:
@@ -122,10 +126,10 @@ class RerunSink(Sink):
         import selectors
 
         with selectors.DefaultSelector() as sel:
-            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            sel.register(self._stdout, selectors.EVENT_READ)
             if not sel.select(timeout=timeout_s):
                 return ""
-        return self.proc.stdout.readline().decode(errors="replace").strip()
+        return self._stdout.readline().decode(errors="replace").strip()
 
     # -- the control thread's side: return at once ----------------------------------------
     def on_cycle(self, view: CycleView) -> None:
@@ -147,9 +151,9 @@ class RerunSink(Sink):
         self._q.append(("event", name, dict(fields)))
 
     # -- the sender ------------------------------------------------------------------------
-    def _payload(self, view: CycleView) -> dict:
+    def _payload(self, view: CycleView) -> dict[str, object]:
         """What the logger reads of a view (the image only at the image cadence)."""
-        d = {"record": view.record, "target_c": view.target_c, "target_s": view.target_s,
+        d: dict[str, object] = {"record": view.record, "target_c": view.target_c, "target_s": view.target_s,
              "saturation": view.saturation, "axis_names": list(view.axis_names), "policy": view.policy,
              "status": view.status}
         t = float(view.record.t)
@@ -208,7 +212,7 @@ class RerunSink(Sink):
             except OSError as exc:
                 self._gone(f"the viewer process ended ({exc.strerror or exc.__class__.__name__})")
         try:
-            self.proc.stdin.close()
+            self._stdin.close()
         except OSError:
             pass
 
@@ -221,7 +225,7 @@ class RerunSink(Sink):
 
     def _read(self) -> None:
         """The viewer process's lines: notes (one rodservo line each) and its final stats."""
-        for raw in self.proc.stdout:
+        for raw in self._stdout:
             line = raw.decode(errors="replace").strip()
             if line.startswith("note "):
                 _warn(line[5:])
