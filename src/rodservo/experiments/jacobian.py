@@ -211,7 +211,7 @@ class CirclePolicy(Policy):
         self.explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles)
         self._phase = "explore"
         self._done = False
-        self.J0 = None
+        self.J0: np.ndarray | None = None  # from the exploration; the circle starts with it
         self.ests: dict = {}
         self.tracks: dict = {}
         self.steps = 0
@@ -343,15 +343,17 @@ def run_jacobian_experiment(cfg: Config, features, spec: CircleSpec, seconds: fl
         rig.camera.disconnect()
     if res.outcome != "completed":
         raise Fault(f"experiment jacobian: {res.reason}", "experiment")
+    J0, t0, t_end = policy.J0, policy.t_circle, policy.t_end
+    if J0 is None or t0 is None or t_end is None:  # (the policy is done only at the circle's end)
+        raise Fault("experiment jacobian: the run ended before the circle did", "experiment")
     ests = policy.ests
     info = {"skipped": {k: dict(e.skipped) for k, e in ests.items()},
             "updates": {k: e.updates for k, e in ests.items()},
             "final_condition": {k: e.condition for k, e in ests.items()},
-            "J0_condition": float(np.linalg.cond(policy.J0)),
+            "J0_condition": float(np.linalg.cond(J0)),
             "true_condition_final": float(np.linalg.cond(policy.J_true))}
-    t0 = policy.t_circle
-    return JacobianResult(policy.tracks, list(kinds), policy.J0, policy.steps, loop.cycles, loop.holds, t0,
-                          policy.t_end, len(policy.explore.pairs), policy.du_norm, policy.dy_norm,
+    return JacobianResult(policy.tracks, list(kinds), J0, policy.steps, loop.cycles, loop.holds, t0,
+                          t_end, len(policy.explore.pairs), policy.du_norm, policy.dy_norm,
                           np.array(policy.poses), np.array(policy.pose_t) - t0, policy.sample_c, info)
 
 
