@@ -36,7 +36,7 @@ from rodservo.geometry import PoseHistory
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
-    from rodservo.drivers.base import Camera, RobotDriver
+    from rodservo.drivers.base import Camera, Frame, RobotDriver, RobotState
 
 _perf = time.perf_counter
 
@@ -57,8 +57,8 @@ class Observer:
         # what a measured state must be to be believed (the driver's look-ahead and tolerance set the box margin)
         self.state_check = StateCheck(StateBounds.from_config(cfg, getattr(robot, "limits", None),
                                                               getattr(robot, "tolerance", None)))
-        self.last_state = None
-        self.last_frame = None
+        self.last_state: RobotState | None = None
+        self.last_frame: Frame | None = None
         self.last_centerline = None  # the image pipeline's last result (CenterlineResult)
         self.reconstruction_px = float("nan")
         self.frames = 0  # new frames processed
@@ -69,8 +69,8 @@ class Observer:
         self.frames_audited = 0  # valid, confident centerlines compared with the truth
         self.frames_valid_wrong = 0  # ... whose mean point-wise error exceeds WRONG_PX
         self.valid_error_max_px = 0.0  # the largest such mean error
-        self._seen: tuple | None = None  # (frame index, timestamp) of the frame last processed
-        self._cached: tuple | None = None  # (c, s, hold, kind) for that frame
+        # ((frame index, timestamp), (c, s, hold, kind)) of the frame last processed
+        self._perceived: tuple[tuple[int, float], tuple] | None = None
         floor = cfg.features.max_reconstruction_px
         self.reconstruction_limit = features.reconstruction_limit(floor) if features is not None else floor
 
@@ -126,17 +126,18 @@ class Observer:
         obs.r_frame = self.pose_at(frame.timestamp)
         age = t0 - frame.timestamp
         key = (frame.index, frame.timestamp)
-        obs.new_frame = key != self._seen
+        last = self._perceived
+        obs.new_frame = last is None or key != last[0]
         if age > self.cfg.camera.max_frame_age_s:
             obs.hold, obs.hold_kind = (f"camera frame too old ({age * 1000:.0f} ms > "
                                        f"{self.cfg.camera.max_frame_age_s * 1000:.0f} ms)"), HOLD_CAMERA
             return obs
-        if obs.new_frame:
-            self._seen = key
-            self._cached = self._perceive(frame, stages)
+        if last is None or key != last[0]:
+            last = (key, self._perceive(frame, stages))
+            self._perceived = last
             self.frames += 1
-            self.frames_invalid += self._cached[3] == HOLD_PERCEPTION
-        obs.c, obs.s, obs.hold, obs.hold_kind = self._cached
+            self.frames_invalid += last[1][3] == HOLD_PERCEPTION
+        obs.c, obs.s, obs.hold, obs.hold_kind = last[1]
         return obs
 
     def _perceive(self, frame, stages: dict) -> tuple:

@@ -41,18 +41,27 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 class ArmReading(Protocol):
-    """What the check reads of one arm's state (`rodservo.drivers.base.ArmState` is one)."""
+    """What the check reads of one arm's state (`rodservo.drivers.base.ArmState` is one); read only."""
 
-    name: str
-    pose: np.ndarray  # x [m], y [m], theta [rad]
-    timestamp: float  # the controller's own time stamp [s]
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def pose(self) -> np.ndarray: ...  # x [m], y [m], theta [rad]
+
+    @property
+    def timestamp(self) -> float: ...  # the controller's own time stamp [s]
 
 
 class StateReading(Protocol):
-    """What the check reads of a read of every arm (`rodservo.drivers.base.RobotState` is one)."""
+    """What the check reads of a read of every arm (`rodservo.drivers.base.RobotState` is one); read only."""
 
-    arms: Sequence[ArmReading]
-    t_read: float  # the host's clock at the read [s]
+    @property
+    def arms(self) -> Sequence[ArmReading]: ...
+
+    @property
+    def t_read(self) -> float: ...  # the host's clock at the read [s]
+
 
 SPEED_FACTOR = 1.5  # a measured speed above this multiple of the saturation is no command's doing
 RATE_WINDOW_S = 3.0  # the controller's clock rate is judged over at least this much host time ...
