@@ -48,6 +48,7 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -55,13 +56,19 @@ from rodservo import cpus
 from rodservo.clock import Clock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter
-from rodservo.controller.control.policy import Policy
+from rodservo.controller.control.policy import Observation, Policy
 from rodservo.drivers.base import STILL_SPEED, Camera, RobotDriver, refuse_outside_envelope
 from rodservo.errors import Fault, RodservoError
 from rodservo.observer import Observer
 from rodservo.runlog import CycleRecord
 from rodservo.signals import Interrupted
 from rodservo.sinks import CycleView, Sink
+
+if TYPE_CHECKING:  # pragma: no cover
+    from collections.abc import Callable
+    from types import FrameType
+
+    _Handler = Callable[[int, FrameType | None], object] | int | None  # what signal.signal takes and returns
 
 EXIT_CONVERGED, EXIT_FAULT, EXIT_USAGE, EXIT_TIME_LIMIT = 0, 1, 2, 3
 
@@ -138,7 +145,7 @@ class install_signal_handlers:
 
     def __init__(self, stop: StopRequest, pending: str = ""):
         self.stop = stop
-        self._old = {}
+        self._old: dict[signal.Signals, _Handler] = {}
         if pending:
             stop.request(pending)
 
@@ -212,7 +219,7 @@ class Loop:
         self.stop_latency: float | None = None
         self.fault_at: float | None = None
         self.t_start: float | None = None  # clock time of the first cycle (CycleRecord.t counts from it)
-        self._phase_logged = None
+        self._phase_logged: str | None = None
         self._target_logged = None
         self._follow: collections.deque = collections.deque()
         self._last_r: np.ndarray | None = None
@@ -271,7 +278,7 @@ class Loop:
             except Exception:  # noqa: BLE001
                 pass
 
-    def _cycle(self, t0: float, t_rel: float) -> tuple[CycleRecord, object]:
+    def _cycle(self, t0: float, t_rel: float) -> tuple[CycleRecord, Observation]:
         stages: dict[str, float] = {}
         obs = self.observer.observe(t0, stages)
         ts = time.perf_counter()
@@ -342,7 +349,9 @@ class Loop:
         """After the stop command: each arm's measured TCP speed (`RobotDriver.arm_speeds`) until
         every arm is still (`STILL_SPEED`) or `robot.stop_timeout_s` after `t_stop` has passed."""
         bound = self.cfg.robot.stop_timeout_s
-        record = {"bound_s": bound, "acknowledged": bool(acknowledged), "measured": False, "arms": {}}
+        arms: dict[str, dict[str, float | None]] = {}
+        record: dict[str, object] = {"bound_s": bound, "acknowledged": bool(acknowledged), "measured": False,
+                                     "arms": arms}
         try:
             speeds = self.robot.arm_speeds()
         except Exception:  # noqa: BLE001 - a driver that cannot measure: say so, never fail the stop
@@ -351,8 +360,7 @@ class Loop:
             record["verified"] = None
             return record
         record["measured"] = True
-        arms = record["arms"]
-        while True:
+        while speeds is not None:
             now = self.clock.now()
             for name, (lin, ang) in speeds.items():
                 a = arms.setdefault(name, {"speed_m_s": None, "angular_rad_s": None, "still_after_s": None})
@@ -390,8 +398,8 @@ class Loop:
             self._follow.popleft()
         if len(self._follow) < 2 or t - self._follow[0][0] < 0.9 * window:
             return
-        asked_sum = sum(a for _, a, _ in self._follow)
-        moved_sum = sum(m for _, _, m in self._follow)
+        asked_sum = sum((a for _, a, _ in self._follow), np.zeros_like(asked))
+        moved_sum = sum((m for _, _, m in self._follow), np.zeros_like(asked))
         i = int(np.argmax(asked_sum))
         if asked_sum[i] >= 0.3 * window and moved_sum[i] < 0.2 * asked_sum[i]:
             self.fault_at = t
