@@ -457,3 +457,19 @@ def test_keep_off_leaves_the_loop_at_least_two_cpus(monkeypatch):
     assert cpus.keep_off({2}) == {0, 1, 2} and mask["now"] == {0, 1}
     cpus.restore(None)  # nothing to do
     assert mask["now"] == {0, 1}
+
+
+def test_a_driver_that_stops_measuring_during_the_stop_check_leaves_the_stop_unverified():
+    """A (plug-in) driver whose arm_speeds answers once, the arms moving, then None (it can measure no
+    more): the stop is not verified, and the run still ends with its summary (no exception in the stop path)."""
+    cfg = near_target_config()
+    loop, s = make_loop(cfg)
+    answers = [{name: (0.05, 0.0) for name in s.robot.arm_names}]
+    s.robot.arm_speeds = lambda: answers.pop() if answers else None
+    res = loop.run(max_seconds=1)
+    assert res.exit_code == EXIT_TIME_LIMIT, res.reason
+    stop = res.summary["stop"]
+    assert stop["measured"] and stop["verified"] is False, stop
+    assert res.summary["stop_confirmed"] is False
+    assert set(stop["arms"]) == set(s.robot.arm_names)
+    assert all(a["still_after_s"] is None and a["speed_m_s"] == 0.05 for a in stop["arms"].values()), stop
