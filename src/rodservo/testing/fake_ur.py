@@ -85,8 +85,10 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 _START_PPID = os.getppid()  # the parent at start (module docstring)
 
@@ -323,6 +325,7 @@ class Robot:
         self.n_ticks = 0
         self.speedl_packages = 0  # speedL data packages received
         self.speedl_seen = 0  # ... of which the script has taken the time of
+        self.stop_fake: Callable[[str], None] | None = None  # set by `serve`: ends the fake, saying why
         if opts.program_running:
             self._start_program()
 
@@ -622,7 +625,7 @@ class Robot:
             self.latency = val
             return f"ok latency {val:g}"
         if cmd == "quit":
-            stop = getattr(self, "stop_fake", None)
+            stop = self.stop_fake
             self.loop.call_soon(stop or self.loop.stop, *(("'quit' on the control port",) if stop else ()))
             return "ok bye"
         return f"error unknown command {cmd!r}"
@@ -1126,22 +1129,24 @@ class FakeURProcess:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        self._errlog = open(self.record + ".stderr", "a") if self.record else subprocess.DEVNULL
+        self._errlog: IO[str] | int = open(self.record + ".stderr", "a") if self.record else subprocess.DEVNULL
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=self._errlog, env=env, text=True,
                                      stdin=subprocess.DEVNULL)
+        assert self.proc.stdout is not None  # a pipe (PIPE above)
+        self._stdout: IO[str] = self.proc.stdout
         self.control_port = self._wait_ready(start_timeout)
 
     def _wait_ready(self, timeout: float) -> int:
         import selectors
 
         sel = selectors.DefaultSelector()
-        sel.register(self.proc.stdout, selectors.EVENT_READ)
+        sel.register(self._stdout, selectors.EVENT_READ)
         deadline = time.monotonic() + timeout
         try:
             while time.monotonic() < deadline:
                 if not sel.select(timeout=max(0.0, deadline - time.monotonic())):
                     continue
-                line = self.proc.stdout.readline()
+                line = self._stdout.readline()
                 if not line:
                     raise RuntimeError(f"fake_ur on {self.host} exited before ready (rc {self.proc.poll()}; "
                                        f"see {self.record}.stderr)")
@@ -1192,9 +1197,9 @@ class FakeURProcess:
             self.proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
             pass
-        for s in (self.proc.stdout, self._errlog):
+        for s in (self._stdout, self._errlog):
             try:
-                if s is not subprocess.DEVNULL:
+                if not isinstance(s, int):  # (subprocess.DEVNULL)
                     s.close()
             except Exception:
                 pass
