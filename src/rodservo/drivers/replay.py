@@ -55,7 +55,7 @@ class ReplayRobotDriver(RobotDriver):
         self.limits = self.limits_from_config(cfg)
         self.t: np.ndarray | None = None
         self.poses: np.ndarray | None = None
-        self._t0: float | None = None
+        self._t0 = 0.0  # the clock at connect: the recording's time 0
         self.commands: list[tuple[float, np.ndarray]] = []
 
     def connect(self) -> None:
@@ -77,17 +77,19 @@ class ReplayRobotDriver(RobotDriver):
         return (self.clock.now() - self._t0) * self.rc.speed
 
     def true_pose_vector(self) -> np.ndarray:
-        if self.poses is None:
+        t, poses = self.t, self.poses
+        if t is None or poses is None:
             return np.concatenate([a.start_pose for a in self.cfg.robot.arms]).astype(float)
         te = self._elapsed()
-        return np.array([np.interp(te, self.t, self.poses[:, i]) for i in range(self.poses.shape[1])])
+        return np.array([np.interp(te, t, poses[:, i]) for i in range(poses.shape[1])])
 
     def read(self) -> RobotState:
-        if self.poses is None:
+        t = self.t
+        if t is None or self.poses is None:
             raise DriverError("replay driver: read before connect", "robot")
         now = self.clock.now()
         pose = self.true_pose_vector()
-        ended = self._elapsed() > self.t[-1] and self.rc.at_end == "error"
+        ended = self._elapsed() > t[-1] and self.rc.at_end == "error"
         arms = tuple(ArmState(name, pose[3 * i:3 * i + 3].copy(), float(now - self._t0),
                               healthy=not ended, reason="replay ended" if ended else "")
                      for i, name in enumerate(self.arm_names))
