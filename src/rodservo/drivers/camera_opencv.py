@@ -96,7 +96,8 @@ class OpenCVCamera(Camera):
     config_cls = OpenCVCameraConfig
 
     @classmethod
-    def from_config(cls, cfg, clock: Clock) -> OpenCVCamera:
+    def from_config(cls, cfg, clock: Clock, **context) -> OpenCVCamera:
+        """(`context`: what the factory hands a camera that draws the simulated rod; none is used here.)"""
         return cls(cfg.camera, clock)
 
     def __init__(self, cfg: CameraConfig, clock: Clock | None = None, capture_factory=None):
@@ -105,7 +106,7 @@ class OpenCVCamera(Camera):
         self.clock = clock or RealClock()
         self.capture_factory = capture_factory or cv2.VideoCapture
         self.width, self.height = int(cfg.width), int(cfg.height)
-        self._cap = None
+        self._cap: cv2.VideoCapture | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -140,7 +141,7 @@ class OpenCVCamera(Camera):
         self._stop.clear()
         self._last_good = self._last_return = self.clock.now()
         self._why = ""
-        self._thread = threading.Thread(target=self._grab_loop, name="camera-grab", daemon=True)
+        self._thread = threading.Thread(target=self._grab_loop, args=(cap,), name="camera-grab", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.ocfg.open_timeout_s
         while time.monotonic() < deadline:
@@ -165,7 +166,7 @@ class OpenCVCamera(Camera):
                 return False
 
         if o.fourcc:
-            put(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*o.fourcc))
+            put(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*o.fourcc))
         put(cv2.CAP_PROP_FRAME_WIDTH, self.cfg.width)
         put(cv2.CAP_PROP_FRAME_HEIGHT, self.cfg.height)
         put(cv2.CAP_PROP_FPS, self.cfg.fps)
@@ -208,14 +209,15 @@ class OpenCVCamera(Camera):
                 pass
 
     # ------------------------------------------------------------------ grabbing
-    def _fail(self, reason: str) -> None:
+    def _fail(self, reason: str) -> str:
+        """Record why the camera is lost (the first reason stands); returns the reason recorded."""
         with self._lock:
             if self._error is None:
                 self._error = f"camera {self.cfg.device!r}: {reason}"
+            return self._error
 
-    def _grab_loop(self) -> None:
+    def _grab_loop(self, cap: cv2.VideoCapture) -> None:
         o = self.ocfg
-        cap = self._cap
         fail_since = None
         same_since, last_sig = None, None
         black_since = None
@@ -283,10 +285,10 @@ class OpenCVCamera(Camera):
         age = now - last
         if age > self.ocfg.lost_timeout_s:
             if now - self._last_return <= self.ocfg.lost_timeout_s and self._why:
-                self._fail(f"lost: {self._why} for {age:.2f} s")
+                error = self._fail(f"lost: {self._why} for {age:.2f} s")
             else:
-                self._fail(f"lost: no frame for {age:.2f} s (read hangs)")
-            raise DriverError(self._error, "camera")
+                error = self._fail(f"lost: no frame for {age:.2f} s (read hangs)")
+            raise DriverError(error, "camera")
         return frame
 
     def describe(self) -> dict:
