@@ -34,6 +34,7 @@ from rodservo.errors import DriverError, InputError
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.perception_schema import CameraConfig
+    from rodservo.cvio import VideoCapture
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
 MAX_SCALE = 2  # frames up to this many times camera.width / camera.height are resized; larger: refused
@@ -63,7 +64,7 @@ def check_replay_path(path: Path) -> None:
                 raise InputError(f"camera.replay.path: {path} holds {p.name}, {kind(p)}, not an image file")
 
 
-def open_video(path: Path, timeout: float = OPEN_TIMEOUT_S):
+def open_video(path: Path, timeout: float = OPEN_TIMEOUT_S) -> VideoCapture:
     """The video capture of `path` (`rodservo.cvio.open_video_capture`: any path), waited for at most
     `timeout` s in short steps, so that a stop
     signal (its handler runs between the steps) interrupts the wait; DriverError on time-out."""
@@ -130,7 +131,8 @@ class ReplayCamera(Camera):
     config_cls = ReplayConfig
 
     @classmethod
-    def from_config(cls, cfg, clock: Clock) -> ReplayCamera:
+    def from_config(cls, cfg, clock: Clock, **context) -> ReplayCamera:
+        """(`context`: what the factory hands a camera that draws the simulated rod; none is used here.)"""
         return cls(cfg.camera, clock)
 
     def __init__(self, cfg: CameraConfig, clock: Clock | None = None):
@@ -139,7 +141,7 @@ class ReplayCamera(Camera):
         self.path = Path(cfg.replay.path)
         self.width, self.height = int(cfg.width), int(cfg.height)
         self._files: list[Path] | None = None
-        self._cap = None
+        self._cap: VideoCapture | None = None
         self._n = 0
         self._rate = float(cfg.fps)
         self._t0 = 0.0
@@ -186,10 +188,10 @@ class ReplayCamera(Camera):
             recorded = None
             self.check_frame_sizes(files=self._files)
         else:
-            self._open_video()
-            self.check_frame_sizes(cap=self._cap)
-            recorded = self._cap.get(cv2.CAP_PROP_FPS) or None
-            n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+            cap = self._open_video()
+            self.check_frame_sizes(cap=cap)
+            recorded = cap.get(cv2.CAP_PROP_FPS) or None
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
             self._n = n if n > 0 else 1 << 62
         self._rate = float(self.cfg.replay.rate or (recorded if recorded and recorded > 0 else self.cfg.fps))
         self._t0 = self.clock.now()
@@ -204,12 +206,13 @@ class ReplayCamera(Camera):
                              f"({MAX_SCALE * self.width}x{MAX_SCALE * self.height}; resized to "
                              f"{self.width}x{self.height}): set camera.width/height or scale the recording")
 
-    def _open_video(self) -> None:
+    def _open_video(self) -> VideoCapture:
         if self._cap is not None:
             self._cap.release()
-        self._cap = open_video(self.path)
-        if not self._cap.isOpened():
+        cap = self._cap = open_video(self.path)
+        if not cap.isOpened():
             raise DriverError(f"replay: cannot open video {self.path}", "camera")
+        return cap
 
     @property
     def rate(self) -> float:
@@ -226,9 +229,12 @@ class ReplayCamera(Camera):
             if img is None:
                 raise DriverError(f"replay: cannot read {self._files[i]}", "camera")
             return img
+        cap = self._cap
+        if cap is None:
+            raise DriverError("replay: not connected", "camera")
         img = None
         while self._pos < i:  # decode forward, dropping frames that were not picked in time
-            ok, img = self._cap.read()
+            ok, img = cap.read()
             if not ok:
                 return None
             self._pos += 1
