@@ -282,7 +282,7 @@ class TruePoseSource(Protocol):
 class Frame:
     """One camera image with its capture time on the loop's clock."""
 
-    image: np.ndarray  # H×W×3 BGR uint8
+    image: np.ndarray | None  # H×W×3 BGR uint8; None from a simulated camera that does not render (a truth run)
     timestamp: float  # capture time [s], same clock as the loop
     index: int  # frame counter from the device (repeats mean a frozen camera)
     truth: np.ndarray | None = None  # (N, 2) true centerline in pixels (simulated cameras only)

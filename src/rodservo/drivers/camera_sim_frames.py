@@ -56,9 +56,17 @@ class SimFrames:
         self._lock = threading.Lock()  # the history (and, in SimCamera, the rendered frames and the error)
 
     # -- the camera's clock ------------------------------------------------------------
+    @property
+    def t0(self) -> float:
+        """When frame 0's exposure begins on the loop's clock (set when the camera connects)."""
+        t0 = self._t0
+        if t0 is None:
+            raise DriverError("sim camera: its clock has not started (read before connect)", "camera")
+        return t0
+
     def capture_interval(self, k: int) -> tuple[float, float]:
         """(start, end) of frame k's exposure on the loop's clock."""
-        t = self._t0 + k * self.period
+        t = self.t0 + k * self.period
         return t, t + self.exposure
 
     def delivery_time(self, k: int) -> float:
@@ -66,12 +74,12 @@ class SimFrames:
 
     def newest_delivered(self, now: float) -> int:
         """Index of the newest frame delivered by `now` (−1: none yet)."""
-        return math.floor((now - self._t0 - self.exposure - self.latency) / self.period + _DUE_FRAMES)
+        return math.floor((now - self.t0 - self.exposure - self.latency) / self.period + _DUE_FRAMES)
 
     def newest_covered(self, seen: float) -> int:
         """Index of the newest frame whose exposure has ended by `seen` (the newest pose time a
         renderer has): where a renderer that fell behind skips to, as a camera drops frames."""
-        return math.floor((seen - self._t0 - self.exposure) / self.period + _DUE_FRAMES)
+        return math.floor((seen - self.t0 - self.exposure) / self.period + _DUE_FRAMES)
 
     # -- one frame ------------------------------------------------------------------------
     def _own(self):
@@ -97,8 +105,8 @@ class SimFrames:
         g_start = np.asarray(scene.grippers_at(t_start), dtype=float) if blur else None
         g_end = np.asarray(scene.grippers_at(t_end), dtype=float) if blur else None
         # a quasi-static rod moves only with the grippers; a rod with dynamics may move by itself
-        moving = blur and (not getattr(scene, "quasi_static", True)
-                           or self._gripper_motion_px(g_start, g_end) >= self.min_motion_px)
+        moving = blur and g_start is not None and g_end is not None and (
+            not getattr(scene, "quasi_static", True) or self._gripper_motion_px(g_start, g_end) >= self.min_motion_px)
         points_start = self._rod(t_start) if moving else None  # solved in time order (warm starts)
         points = self._rod(t_mid)
         points_end = self._rod(t_end) if moving else None
@@ -113,7 +121,7 @@ class SimFrames:
                 if moving:
                     rods, grips = self._exposure_samples(points_start, points, points_end, g_start, g_mid, g_end)
                 image = self._webcam().render(rods, [list(g) for g in grips], frame_index=k,
-                                              t=t_mid - self._t0, occluders=self.occluders or None)
+                                              t=t_mid - self.t0, occluders=self.occluders or None)
         meta = {"pose": r_mid, "exposure": (t_start, t_end), "delivered": self.delivery_time(k)}
         return Frame(image=image, timestamp=t_mid, index=k, truth=truth, meta=meta)
 
