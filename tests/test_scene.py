@@ -133,3 +133,39 @@ def test_a_rod_that_moves_by_itself_is_drawn_right_by_the_rendering_process_on_a
             assert f.image is not None and f.image.shape == (cfg.camera.height, cfg.camera.width, 3)
     finally:
         cam.disconnect()
+
+
+class NoForkScene:
+    """A lab's scene with the five calls of the interface and no `fork`."""
+
+    quasi_static = True
+
+    def __init__(self, cfg):
+        r = np.concatenate([a.start_pose for a in cfg.robot.arms]).astype(float)
+        self._inner = ElasticaScene(cfg, lambda: r)
+        self.record, self.latest_t, self.poses_at = self._inner.record, self._inner.latest_t, self._inner.poses_at
+        self.grippers_at, self.rod_at = self._inner.grippers_at, self._inner.rod_at
+
+
+def test_a_scene_without_fork_is_refused_in_one_line_where_the_camera_renders_in_a_thread():
+    from rodservo.drivers.scene import ForkableScene
+    from rodservo.errors import DriverError
+
+    cfg = Config()
+    cfg.camera.sim.render_in = "thread"
+    scene = NoForkScene(cfg)
+    assert isinstance(scene, RodScene) and not isinstance(scene, ForkableScene)
+    assert isinstance(ElasticaScene(cfg, lambda: np.zeros(6)), ForkableScene)
+    assert isinstance(SampledScene(6, 5), ForkableScene)
+    cam = SimCamera(cfg, scene, None, RealClock(), render=True, threaded=True)
+    try:
+        with pytest.raises(DriverError, match=r"rendering in a thread needs a scene with fork\(\).*NoForkScene"):
+            cam.connect()
+    finally:
+        cam.disconnect()
+    cam = SimCamera(cfg, scene, None, SimClock(), render=True)  # on a simulated clock: no thread, no fork needed
+    cam.connect()
+    try:
+        assert cam.read_latest() is None or cam.read_latest().image is not None
+    finally:
+        cam.disconnect()

@@ -87,12 +87,13 @@ from rodservo.clock import Clock
 from rodservo.config.fields import setting
 from rodservo.drivers.base import Camera, Frame
 from rodservo.drivers.camera_sim_frames import PoseHistory, SimFrames  # noqa: F401 (PoseHistory: re-exported)
-from rodservo.drivers.scene import ElasticaScene, RodScene, scene_row
+from rodservo.drivers.scene import ElasticaScene, ForkableScene, RodScene, scene_row
 from rodservo.errors import DriverError
 from rodservo.sim.camera import SimCameraConfig
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
+    from rodservo.drivers.camera_sim_process import RenderProcess
 
 def render_priority(loop_nice: int, by: int) -> int:
     """The rendering thread's nice value beside a loop thread at `loop_nice`: `by` levels lower,
@@ -149,8 +150,10 @@ class SimCamera(SimFrames, Camera):
 
     @classmethod
     def from_config(cls, cfg: Config, clock: Clock, *, scene: RodScene | None = None,
-                    pose_source: Callable[[], np.ndarray] | None = None, render: bool = False) -> SimCamera:
-        """The camera drawing `scene` (or the elastica between the poses of `pose_source`)."""
+                    pose_source: Callable[[], np.ndarray] | None = None, render: bool = False,
+                    **context) -> SimCamera:
+        """The camera drawing `scene` (or the elastica between the poses of `pose_source`); the factory's
+        other `context`, if any, is not used."""
         if scene is None:
             if pose_source is None:
                 raise DriverError("sim camera: needs a scene or a pose source", "camera")
@@ -174,7 +177,7 @@ class SimCamera(SimFrames, Camera):
         self.threaded = (not clock.simulated) if threaded is None else bool(threaded)  # module docstring
         self.render_in = getattr(self.style, "render_in", "process")  # (threaded) a process or a thread: module
         # docstring
-        self._proc = None  # the rendering process (threaded, render_in 'process'): camera_sim_process.RenderProcess
+        self._proc: RenderProcess | None = None  # the rendering process (threaded, render_in 'process')
         self._loop_scene: RodScene | None = None  # the loop's own rod solver for a frame it renders itself (threaded)
         self._loop_rng = np.random.default_rng(2)
         self.loop_rendered = 0  # frames the loop's read rendered itself (the thread was late: a starved CPU)
@@ -184,7 +187,8 @@ class SimCamera(SimFrames, Camera):
         self.take_late_within_s = max(0.5 * float(cfg.camera.max_frame_age_s),
                                       float(cfg.camera.max_frame_age_s) - 1.0 / float(cfg.camera.fps))
         # rendered frames kept: those still in flight (delivered `latency` after their exposure) and the newest one
-        self._ready: collections.deque = collections.deque(maxlen=int(math.ceil(self.latency / self.period)) + 3)
+        self._keep = int(math.ceil(self.latency / self.period)) + 3
+        self._ready: collections.deque = collections.deque(maxlen=self._keep)
         self._error: Exception | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -224,7 +228,11 @@ class SimCamera(SimFrames, Camera):
             except RenderProcessUnavailable as exc:  # no shared memory here (a file-size limit, no memfd): a thread
                 self.render_in, self.render_fallback = "thread", str(exc)
         if self.threaded and self._loop_scene is None:
-            self._loop_scene = self.scene.fork()
+            scene = self.scene
+            if not isinstance(scene, ForkableScene):
+                raise DriverError(f"sim camera: rendering in a thread needs a scene with fork() (a copy for the "
+                                  f"loop's reads); {type(scene).__name__} has none", "camera")
+            self._loop_scene = scene.fork()
         self._start_clock()
         if self.threaded:
             self._stop = threading.Event()
@@ -247,7 +255,7 @@ class SimCamera(SimFrames, Camera):
         except (AttributeError, OSError):
             nice = None
         sampled = None if self.scene.quasi_static else (pose.size, int(self.scene.rod_at(now).shape[0]))
-        proc = RenderProcess(self.cfg, render=self.render, n_slots=self._ready.maxlen + 1, pose_len=pose.size,
+        proc = RenderProcess(self.cfg, render=self.render, n_slots=self._keep + 1, pose_len=pose.size,
                              height=self.height, width=self.width, nice=nice, sampled=sampled)
         try:
             proc.wait_ready()
@@ -258,7 +266,7 @@ class SimCamera(SimFrames, Camera):
         self._drawn = ()
         now = self._start_clock()
         proc.push_pose(now, self._row(now))
-        proc.start_clock(self._t0)
+        proc.start_clock(self.t0)
 
     def _row(self, now: float) -> np.ndarray:
         """What the rendering process is handed at `now`: the poses (a quasi-static scene: it solves
@@ -280,15 +288,14 @@ class SimCamera(SimFrames, Camera):
             self._error = None
         return now
 
-    def _read_from_process(self, now: float) -> Frame | None:
+    def _read_from_process(self, now: float, proc: RenderProcess) -> Frame | None:
         """`read_latest` with the rendering process (module docstring of camera_sim_process)."""
-        proc = self._proc
         drawn = tuple(id(o) for o in self.occluders)
         if drawn != self._drawn:
             proc.set_occluders(self.occluders)
             self._drawn = drawn
         proc.push_pose(now, self._row(now))
-        for frame, wall, cpu in proc.take(self._ready.maxlen):
+        for frame, wall, cpu in proc.take(self._keep):
             if self._ready and frame.index <= self._ready[-1].index:
                 continue  # rendered by a read meanwhile (the renderer was late): that frame stays the one served
             self._ready.append(frame)
@@ -325,8 +332,9 @@ class SimCamera(SimFrames, Camera):
             raise DriverError("sim camera: read before connect", "camera")
         now = self.clock.now()
         self.scene.record(now)  # on the loop's thread: a simulator advances to now here
-        if self._proc is not None:
-            return self._read_from_process(now)
+        proc = self._proc
+        if proc is not None:
+            return self._read_from_process(now, proc)
         if self._thread is not None:
             with self._lock:
                 error = self._error

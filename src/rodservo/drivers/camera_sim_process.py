@@ -48,6 +48,8 @@ import os
 import pickle
 import select
 import time
+from collections.abc import Callable
+from typing import TypedDict
 
 import numpy as np
 
@@ -70,6 +72,18 @@ M_FIXED = 7
 
 def meta_len(pose_len: int, n_points: int) -> int:
     return M_FIXED + pose_len + 2 * n_points
+
+
+class _Dims(TypedDict):
+    """The sizes the shared memory is laid out by (`Blocks`), as handed to the rendering process."""
+
+    n_slots: int
+    pose_len: int
+    n_points: int
+    height: int
+    width: int
+    render: bool
+    row_len: int
 
 
 class Blocks:
@@ -165,8 +179,14 @@ def _serve(cfg, b: Blocks, wake_fd: int, parent_pid: int, nice: int | None, samp
     except OSError:
         header[H_NICE] = math.nan
     cv2.setNumThreads(1)  # the second core, not both
-    scene = ElasticaScene(cfg) if sampled is None else SampledScene(*sampled)
-    add = scene.add if sampled is None else scene.add_row
+    scene: ElasticaScene | SampledScene
+    add: Callable[[float, np.ndarray], None]
+    if sampled is None:  # rows are poses: the elastica is solved here
+        scene = elastica = ElasticaScene(cfg)
+        add = elastica.add
+    else:  # rows are whole states (`rodservo.drivers.scene.scene_row`)
+        scene = samples = SampledScene(*sampled)
+        add = samples.add_row
     cam = SimFrames(cfg, scene, render=render)
     if render and cam.effects.image_effects:
         cam._webcam().background(0)  # the caches built before the first frame
@@ -273,8 +293,8 @@ class RenderProcess:
         import rodservo
 
         row_len = int(pose_len) if sampled is None else int(sampled[0]) + 6 + 2 * int(sampled[1])
-        dims = {"n_slots": int(n_slots), "pose_len": int(pose_len), "n_points": int(cfg.perception.n_points),
-                "height": int(height), "width": int(width), "render": bool(render), "row_len": row_len}
+        dims = _Dims(n_slots=int(n_slots), pose_len=int(pose_len), n_points=int(cfg.perception.n_points),
+                     height=int(height), width=int(width), render=bool(render), row_len=row_len)
         self.row_len = row_len
         self.n_slots, self.pose_len, self.n_points = dims["n_slots"], dims["pose_len"], dims["n_points"]
         size = Blocks.size(**dims)
@@ -304,10 +324,12 @@ class RenderProcess:
             except OSError as exc:
                 os.close(self._wake_w)
                 raise RenderProcessUnavailable(f"cannot start it ({exc})") from None
+            stdin = self.proc.stdin
+            assert stdin is not None  # a pipe (PIPE above)
             try:
                 pickle.dump(dict(dims, cfg=cfg, mem_fd=mem_fd, wake_fd=wake_r, parent_pid=os.getpid(), nice=nice,
-                                 sampled=None if sampled is None else tuple(int(v) for v in sampled)), self.proc.stdin)
-                self.proc.stdin.close()
+                                 sampled=None if sampled is None else tuple(int(v) for v in sampled)), stdin)
+                stdin.close()
             except OSError:  # it died at once: wait_ready says so
                 pass
         finally:

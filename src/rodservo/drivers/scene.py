@@ -11,6 +11,9 @@ A **scene** answers, for a time t on the loop's clock, where the rod and the gri
                                                 #   left then right (φ: where the rod leaves the gripper)
         def rod_at(self, t) -> np.ndarray       # (K, 2) the rod's points, table frame [m], left → right
 
+and, for a camera that renders in a thread of its own (`ForkableScene`), ``fork()``: a copy on the
+same record with a solver of its own, for the loop's reads.
+
 `t` is any time from about a second before the newest `record` up to it (the camera asks for
 its frames' exposure instants, which lie in the past: a frame is delivered its latency after
 its exposure ends). The camera calls `record(now)` on the loop's thread only, so a simulator
@@ -61,6 +64,14 @@ class RodScene(Protocol):
     def grippers_at(self, t: float) -> np.ndarray: ...
 
     def rod_at(self, t: float) -> np.ndarray: ...
+
+
+@runtime_checkable
+class ForkableScene(RodScene, Protocol):
+    """A scene another thread can have a copy of (the simulated camera rendering in a thread: the
+    loop's reads solve on the copy, so no solver state is shared between threads)."""
+
+    def fork(self) -> RodScene: ...
 
 
 class ElasticaScene:
