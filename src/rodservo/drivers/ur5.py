@@ -61,7 +61,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, NoReturn
 
 import numpy as np
 
@@ -242,7 +242,8 @@ def controller_version(host: str, timeout: float, port: int = RTDE_PORT) -> tupl
         body = reply(sock, 118)
         if len(body) < 16:
             raise ValueError("short controller version reply")
-        return tuple(int(v) for v in struct.unpack_from(">IIII", body))
+        major, minor, bugfix, build = struct.unpack_from(">IIII", body)
+        return int(major), int(minor), int(bugfix), int(build)
 
 
 def version_problem(version) -> str:
@@ -338,7 +339,7 @@ def _worker_main(name: str, host: str, ucfg: dict, cmd, st, err, parent_pid: int
     now = time.monotonic
     _write_block(st, {S_PHASE: PHASE_CONNECTING, S_HEARTBEAT: now()})
 
-    def fail(text: str) -> None:
+    def fail(text: str) -> NoReturn:
         _write_text(err, text)
         _write_block(st, {S_PHASE: PHASE_FAILED, S_HEARTBEAT: now()})
         os._exit(0)
@@ -638,6 +639,7 @@ class UR5Driver(RobotDriver):
                                             "keepalive_s", "command_hold_s", "stop_deceleration", "poll_s",
                                             "receive_variables", "connect_timeout_s")}
         ucfg["receive_variables"] = list(ucfg["receive_variables"])
+        workers: dict[int, mp.process.BaseProcess] = {}  # id(arm): its worker
         for arm in self._arms:
             arm.cmd = self._ctx.RawArray("d", C_LEN)
             arm.st = self._ctx.RawArray("d", S_LEN)
@@ -645,9 +647,11 @@ class UR5Driver(RobotDriver):
             arm.cmd_seq = arm.stop_seq = 0
             arm.theta = None
             arm.last_state = None
-            arm.proc = self._ctx.Process(target=_worker_main, name=f"rodservo-ur5-{arm.name}", daemon=True,
-                                         args=(arm.name, arm.host, ucfg, arm.cmd, arm.st, arm.err, os.getpid()))
-            arm.proc.start()
+            proc = arm.proc = self._ctx.Process(target=_worker_main, name=f"rodservo-ur5-{arm.name}", daemon=True,
+                                                args=(arm.name, arm.host, ucfg, arm.cmd, arm.st, arm.err,
+                                                      os.getpid()))
+            proc.start()
+            workers[id(arm)] = proc
         deadline = time.monotonic() + u.connect_timeout_s
         failures: list[tuple] = []
         grace_until = None  # after a first failure, a moment for the other arms' own verdicts (all named)
@@ -656,13 +660,14 @@ class UR5Driver(RobotDriver):
             for arm in list(pending):
                 s = _read_block(arm.st)
                 phase = int(s[S_PHASE]) if s else PHASE_STARTING
-                if phase == PHASE_READY and s[S_HAVE_STATE]:
+                if s and phase == PHASE_READY and s[S_HAVE_STATE]:
                     pending.remove(arm)
                 elif phase in (PHASE_FAILED, PHASE_LOST, PHASE_EXITED):
                     failures.append((arm, _read_text(arm.err) or "worker failed"))
                     pending.remove(arm)
-                elif not arm.proc.is_alive():
-                    failures.append((arm, f"driver worker died during connect (exit code {arm.proc.exitcode})"))
+                elif not workers[id(arm)].is_alive():
+                    failures.append((arm, f"driver worker died during connect (exit code "
+                                          f"{workers[id(arm)].exitcode})"))
                     pending.remove(arm)
             if failures and grace_until is None:
                 grace_until = min(deadline, time.monotonic() + 1.0)
@@ -716,15 +721,15 @@ class UR5Driver(RobotDriver):
         deadline = t_post + self.ucfg.disconnect_timeout_s
         grace = max(0.5, self.ucfg.call_timeout_s)
         while time.monotonic() < deadline:
-            alive = [a for a in self._arms if a.proc is not None and a.proc.is_alive()]
+            alive = [(a, p) for a in self._arms if (p := a.proc) is not None and p.is_alive()]
             if not alive:
                 break
-            for arm in alive:
+            for arm, proc in alive:
                 s = _read_block(arm.st)
                 # a worker stuck in a ur_rtde call (frozen controller) never gets to shut down: kill it now
                 if (s is not None and int(s[S_PHASE]) != PHASE_EXITED and s[S_HEARTBEAT] < t_post
                         and time.monotonic() - t_post > grace):
-                    arm.proc.kill()
+                    proc.kill()
             time.sleep(0.005)
         self._kill_all()
 
