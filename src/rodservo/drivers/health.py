@@ -13,7 +13,7 @@ from __future__ import annotations
 class HealthLatch:
     """First unhealthy reason per arm, kept until `reset()` (see module docstring)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._first: dict[str, tuple[str, bool]] = {}
 
     def judge(self, arm: str, reason: str, connected: bool = True) -> tuple[bool, bool, str]:

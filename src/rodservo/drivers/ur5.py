@@ -74,7 +74,9 @@ from rodservo.errors import ConfigError, DriverError
 from rodservo.geometry import wrap_angle
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rodservo.config.schema import Config
+    import ctypes
+
+    from rodservo.config.schema import ArmConfig, Config
 
 
 @dataclass
@@ -551,14 +553,15 @@ def dashboard_stop(host: str, timeout: float, port: int = DASHBOARD_PORT) -> str
 
 
 class _Arm:
-    def __init__(self, cfg):
+    def __init__(self, cfg: ArmConfig) -> None:
         self.cfg = cfg
         self.name = cfg.name
         self.host = cfg.host
         self.proc: mp.process.BaseProcess | None = None
-        self.cmd = None
-        self.st = None
-        self.err = None
+        # the blocks shared with the worker (RawArray 'd' and 'c', made at connect): command, state, error text
+        self.cmd: ctypes.Array[ctypes.c_double] | None = None
+        self.st: ctypes.Array[ctypes.c_double] | None = None
+        self.err: ctypes.Array[ctypes.c_char] | None = None
         self.cmd_seq = 0
         self.stop_seq = 0
         self.theta: float | None = None

@@ -725,7 +725,7 @@ def _msg(mtype: int, payload: bytes = b"") -> bytes:
 
 
 class RTDEConn(_Conn):
-    def __init__(self, robot):
+    def __init__(self, robot: Robot) -> None:
         super().__init__(robot)
         self.started = False
         self.out_names: list[str] = []

@@ -109,7 +109,7 @@ def _duration(seconds: float) -> str:
 class _ArmTrack:
     __slots__ = ("pose", "ts", "t", "base_offset", "rate", "age_max")
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.pose: np.ndarray | None = None
         self.ts = math.nan  # the controller time stamp of the last state
         self.t = math.nan  # the host time of its read
