@@ -76,8 +76,10 @@ def test_a_second_run_on_the_same_arms_is_refused_and_the_first_converges(make_p
     before it connects (exit 2, one line naming the first run's process) and the first run
     converges undisturbed. The first run's summary records the measured stop."""
     pair = make_pair()
-    p1 = subprocess.Popen(_run_argv(pair, tmp_path, "first"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True, env=_env(), cwd=tmp_path)
+    # the first run holds its converged shape 20 s, so it still owns the arms however late a loaded PC starts the
+    # second (once it had ended, the second one would connect and be refused for the arms' distance instead)
+    p1 = subprocess.Popen(_run_argv(pair, tmp_path, "first", "--set", "convergence.hold_s=20"), stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, env=_env(), cwd=tmp_path)
     try:
         _moving(pair, p1)
         scripts = {arm: len(pair[arm].records("script")) for arm in ("left", "right")}

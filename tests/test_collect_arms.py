@@ -103,7 +103,7 @@ def test_a_protective_stop_during_a_collection_stops_both_arms_within_the_bound(
     clock = RealClock()
     rig = build_rig(cfg, clock)
     t_fault = 1.3
-    rig.robot.inject("left", "protective_stop", at=t_fault)
+    rig.robot.inject("left", "protective_stop", at=t_fault, after_motion=True)  # (a loaded PC starts late)
     out = tmp_path / "d"
     t0 = time.monotonic()
     with pytest.raises(Fault) as err:
@@ -111,8 +111,8 @@ def test_a_protective_stop_during_a_collection_stops_both_arms_within_the_bound(
     assert "arm 'left': protective stop" in str(err.value)
     chunks = _intact(out, 15)
     assert 1 <= len(chunks) < 7
-    # the fault came at connect + t_fault; the loop's stop call (both arms at once) within the bound
-    fault_at = rig.robot._t0 + t_fault
+    # the fault came t_fault after the first motion; the loop's stop call (both arms at once) within the bound
+    fault_at = rig.robot.motion_started_at + t_fault
     stops = [t for t in rig.robot.stop_calls if t >= fault_at]
     assert stops, "no stop after the fault"
     latency = stops[0] - fault_at
@@ -129,7 +129,7 @@ def test_a_stopped_chunk_keeps_its_samples_and_resume_continues_from_the_last_ke
     cfg = _cfg()
     out = tmp_path / "d"
     rig = build_rig(cfg, RealClock())
-    rig.robot.inject("left", "protective_stop", at=1.6)  # ~1.6 s at 30 Hz, a sample a cycle: inside chunk 0
+    rig.robot.inject("left", "protective_stop", at=1.6, after_motion=True)  # ~48 samples at 30 Hz: inside chunk 0
     with pytest.raises(Fault) as err:
         collect_to_folder(cfg, out, 80, chunk_size=60, via_drivers=True, record_every=1, show_progress=False, rig=rig)
     msg = str(err.value)

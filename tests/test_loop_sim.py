@@ -184,6 +184,27 @@ def test_a_diverging_jacobian_estimate_stops_the_run():
     assert res.exit_code == EXIT_FAULT and "feature error diverging" in res.reason
 
 
+def test_noise_at_the_target_is_no_divergence_however_small_the_best_error_was():
+    """At the target ‖e‖ is noise: a long hold whose noise rises to several times the smallest seen (here the
+    best error set to nearly zero once the shape is within the threshold) converges; it stopped on 'feature
+    error diverging' before (seen: a 20 s hold on the fake arms under load)."""
+    cfg = near_target_config()
+    cfg.convergence.hold_s = 4.0
+    loop, s = make_loop(cfg)
+    tiny = []
+
+    def unlucky(lp, rec):
+        servo = s.servo._servo  # the servo phase (rodservo.controller.control.servo.ServoPhase)
+        if servo is not None and servo.t3 <= cfg.convergence.t3_px:
+            servo.best_e = 1e-9  # as if one cycle's noise had been nearly zero
+            tiny.append(servo.e_norm)
+
+    loop.on_cycle = unlucky
+    res = loop.run(max_seconds=60)
+    assert res.exit_code == EXIT_CONVERGED, res.reason
+    assert tiny and max(tiny) > cfg.estimator.divergence_factor * 1e-9  # the old rule would have counted it
+
+
 def test_arms_that_do_not_follow_starve_the_estimator_and_stop_the_run():
     cfg = near_target_config()
     loop, s = make_loop(cfg)

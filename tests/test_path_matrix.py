@@ -127,7 +127,7 @@ CASES = [
           "--workers", "1", "--out", "{out_dir}"], (0, 1), ("out_dir",)),
     Case("bench segmentation", ("json",), ["bench", "segmentation", "--sequences", "1", "--frames", "2", "--hard", "0",
                                            "--json", "{out_json}"], (0,), ("out_json",)),
-    Case("bench photos", ("dir", "json", "frames_out"),
+    Case("bench photos", ("dirs", "json", "frames_out"),
          ["bench", "photos", "{photos}", "--repeat", "1", "--json", "{out_json}", "--frames-out", "{out_dir}"], (0,),
          ("out_json", "out_dir")),
     Case("check", ("config",), ["check", "--config", "{config}", "--no-camera"], (0,)),
@@ -312,7 +312,8 @@ PATH_WORDS = ("file", "folder", "path", "dir", "yaml", "json", "video", "model",
 NOT_PATHS = {("init", "config"): "a packaged config's name, not a path (rodservo init --config sim.yaml)",
              ("check", "json"): "a flag: the results as JSON on stdout",
              ("run", "overwrite_summary"): "a flag", ("view", "no_video"): "a flag",
-             ("collect", "record_every"): "a count of cycles"}
+             ("collect", "record_every"): "a count of cycles",
+             ("bench photos", "busy"): "folder names among the DIRs (which sets are busy backgrounds), not paths"}
 
 
 def test_no_option_names_a_file_without_a_path_type():

@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from rodservo.controller.perception.centerline import zhang_suen_thinning
+from rodservo.cvio import read_image, write_image
 from rodservo.geometry import polyline_length, resample_polyline
 
 _NB = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
@@ -511,7 +512,7 @@ def _width_of(mask: np.ndarray) -> float:
 def write_case(dst: Path, name: str, image: np.ndarray, polylines: list[np.ndarray], masks: list[np.ndarray],
                cases: list[int] | None, header: list[str] | None = None) -> None:
     dst.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(dst / f"{name}.png"), image):
+    if not write_image(dst / f"{name}.png", image):
         raise OSError(f"cannot write {dst / name}.png")
     lines = list(header or [])
     if cases is not None:
@@ -520,7 +521,7 @@ def write_case(dst: Path, name: str, image: np.ndarray, polylines: list[np.ndarr
         lines.append(f"{len(p)} " + " ".join(f"{x:.1f} {y:.1f}" for x, y in p))
     (dst / f"{name}.txt").write_text("\n".join(lines) + "\n")
     for k, m in enumerate(masks):
-        cv2.imwrite(str(dst / f"{name}_mask_{k}.png"), m.astype(np.uint8) * 255)
+        write_image(dst / f"{name}_mask_{k}.png", m.astype(np.uint8) * 255)
 
 
 def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True, prefix: str = "",
@@ -555,7 +556,7 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
         items = [it for it in items if it[0] in names]
     counts = {"photographs": 0, "whole": 0, "cut": 0, "no_cut": 0}
     for stem, img_path, lab_path in items:
-        image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+        image = read_image(img_path, cv2.IMREAD_COLOR)
         if image is None:
             continue
         h, w = image.shape[:2]
@@ -564,7 +565,7 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
             masks = []
             for k in range(len(polys)):
                 mp = img_path.with_name(f"{stem}_mask_{k}.png")
-                mm = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) if mp.is_file() else None
+                mm = read_image(mp, cv2.IMREAD_GRAYSCALE) if mp.is_file() else None
                 masks.append(mm > 0 if mm is not None and mm.shape == (h, w) else np.zeros((h, w), bool))
         else:
             if lab_path is None:
@@ -572,7 +573,7 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
             if fmt == "mbest":
                 masks = mbest_instances(np.load(lab_path))
             else:
-                label = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
+                label = read_image(lab_path, cv2.IMREAD_UNCHANGED)
                 if label is None:
                     continue
                 masks = ewd_instances(label)
@@ -595,11 +596,11 @@ def convert(fmt: str, src: Path, dst: Path, cut: bool = True, whole: bool = True
         for k, p in enumerate(polys):
             if usable(p, (w, h))[0] or not masks[k].any():
                 continue
-            others = np.zeros((h, w), np.uint8)
+            others_u8 = np.zeros((h, w), np.uint8)
             for j, mj in enumerate(masks):
                 if j != k:
-                    others |= mj.astype(np.uint8)
-            others = cv2.dilate(others, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (41, 41))) > 0
+                    others_u8 |= mj.astype(np.uint8)
+            others = cv2.dilate(others_u8, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (41, 41))) > 0
             width = _width_of(masks[k])
             ij = cut_stretch(p, (w, h), others)
             if ij is None:
@@ -640,14 +641,14 @@ def textures_of(folder: Path, size=(640, 480), limit: int = 0) -> list[tuple[str
     for img_path, txt in photographs(folder):
         if "_cut" in img_path.stem:
             continue
-        image = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+        image = read_image(img_path, cv2.IMREAD_COLOR)
         if image is None:
             continue
         H, W = image.shape[:2]
         cables = np.zeros((H, W), bool)
         for k in range(len(read_labels(txt))):
             mp = img_path.with_name(f"{img_path.stem}_mask_{k}.png")
-            m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) if mp.is_file() else None
+            m = read_image(mp, cv2.IMREAD_GRAYSCALE) if mp.is_file() else None
             if m is not None and m.shape == (H, W):
                 cables |= m > 0
         grown = cv2.dilate(cables.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))) > 0

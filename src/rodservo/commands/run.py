@@ -42,7 +42,7 @@ def add_arguments(p):
                    help="run on a simulated clock, as fast as the CPU allows (a simulated robot driver: sim, mujoco, "
                         "a plug-in's)")
     p.add_argument("--inject-fault", action="append", default=[], metavar="ARM:FAULT@SECONDS", type=_parse_fault,
-                   help="fake driver: make ARM fail with FAULT at run time SECONDS (faults: "
+                   help="fake driver: make ARM fail with FAULT SECONDS after the arms first move (faults: "
                         "disconnect, protective_stop, emergency_stop, program_stopped, frozen, slow, die)")
     p.add_argument("--record", metavar="VIDEO", type=output_file(),
                    help="record the camera view with centerlines to a video file")
@@ -267,7 +267,7 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             log.event("features", reason=args.features_note)
         stop.check()
         for arm, fault, at in faults:
-            session.robot.inject(arm, fault, at=at)
+            session.robot.inject(arm, fault, at=at, after_motion=True)  # (a loaded PC starts the loop late)
         recorder = None
         if video_path:
             from rodservo.recorder import VideoRecorder

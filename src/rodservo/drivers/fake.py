@@ -189,20 +189,25 @@ class FakeRobotDriver(RobotDriver):
         self._scheduled: list[tuple[float, str, str]] = []  # (run time, arm, fault)
         self._t0: float | None = None
         self._t0_host: float | None = None
+        self._after_motion: list[tuple[float, str, str]] = []  # (s after the first motion, arm, fault)
+        self.motion_started_at: float | None = None  # clock time of the first non-zero command
         self.connected = False
         self.commands_sent: list[tuple[float, np.ndarray]] = []
         self.stop_calls: list[float] = []  # clock times of each stop() call
 
     # -- fault injection ---------------------------------------------------
-    def inject(self, arm: str, fault: str, at: float | None = None) -> None:
-        """Make `arm` fail with `fault` now, or at run time `at` [s after connect]; the arm's
-        controller thread applies it at that time, whatever the loop is doing."""
+    def inject(self, arm: str, fault: str, at: float | None = None, after_motion: bool = False) -> None:
+        """Make `arm` fail with `fault` now, or at run time `at` [s after connect; with `after_motion`, s
+        after the first non-zero command: a loaded machine starts the loop late]; the arm's controller
+        thread applies it at that time, whatever the loop is doing."""
         if fault not in FAULTS:
             raise ValueError(f"unknown fault {fault!r}; allowed: {', '.join(FAULTS)}")
         if arm not in self.arm_names:
             raise ValueError(f"unknown arm {arm!r}; arms: {', '.join(self.arm_names)}")
         c = self.controllers[self.arm_names.index(arm)]
-        if at is None:
+        if after_motion:
+            self._after_motion.append((0.0 if at is None else float(at), arm, fault))
+        elif at is None:
             with c.lock:
                 c.faults.add(fault)
         elif self._t0_host is None:
@@ -299,6 +304,13 @@ class FakeRobotDriver(RobotDriver):
         now = time.monotonic()
         if len(self._sent_at) < 1000:
             self._sent_at[self._seq] = now
+        if self.motion_started_at is None and np.any(cmd != 0):
+            self.motion_started_at = self.clock.now()
+            for at, arm, fault in self._after_motion:
+                c = self.controllers[self.arm_names.index(arm)]
+                with c.lock:
+                    c.scheduled.append((now + at, fault))
+            self._after_motion.clear()
         for i, c in enumerate(self.controllers):
             with c.lock:
                 c.inbox.append((now, self._seq, cmd[3 * i:3 * i + 3].copy()))

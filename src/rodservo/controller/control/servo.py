@@ -190,9 +190,13 @@ class ServoPhase:
             self.anchor = (r_s, obs.s.copy())
         e = self.target.s - obs.s
         self.e_norm = info.e_norm = float(np.linalg.norm(e))
-        # a diverging estimate drives the error up: stop instead of chasing it
+        self.t3 = info.t3 = shape_error_px(obs.c, self.target.c)
+        cc = self.cfg.convergence  # converged: T3 below threshold for hold_s
+        # a diverging estimate drives the error up: stop instead of chasing it. Counted only while the shape is
+        # outside the convergence threshold: at the target ‖e‖ is noise, and noise of a few times the smallest
+        # noise seen (a long hold, a sequence's shared shape) is no divergence
         self.best_e = min(self.best_e, self.e_norm)
-        if self.e_norm > ec.divergence_factor * self.best_e:
+        if self.e_norm > ec.divergence_factor * self.best_e and self.t3 > cc.t3_px:
             if self.above_since is None:
                 self.above_since = obs.t
             elif obs.t - self.above_since > ec.divergence_s:
@@ -200,9 +204,7 @@ class ServoPhase:
                             f"{self.best_e:.3g} for {ec.divergence_s:g} s", "estimator")
         else:
             self.above_since = None
-        self.t3 = info.t3 = shape_error_px(obs.c, self.target.c)
         info.cond = est.condition
-        cc = self.cfg.convergence  # converged: T3 below threshold for hold_s
         if self.t3 <= cc.t3_px:
             if self.below_since is None:
                 self.below_since = obs.t
