@@ -210,7 +210,8 @@ class EstimatorConfig:
     exploration: ExplorationConfig = setting(default_factory=ExplorationConfig)
     divergence_factor: float = setting(3.0, gt=1.0, max=100.0,
                                        doc="stop when ‖e‖ stays above this × its best value so far (diverging "
-                                           "estimate)")
+                                           "estimate), counted while T3 is above convergence.t3_px (at the "
+                                           "target ‖e‖ is noise)")
     divergence_s: float = setting(1.5, gt=0.0, max=60.0, doc="... for this long [s]")
     starved_s: float = setting(2.0, gt=0.0, max=60.0,
                                doc="stop when the arms travel less than a fifth of the path the sent commands ask "
