@@ -13,6 +13,10 @@ The cases that made the first-day path say "valid" on a wrong centerline, drawn 
 - a tan rod on a blue table, a dark green one on dark paper: no single brightness channel tells
   them from the table, their colour does (the chroma channels, `segmentation.CHROMA`).
 
+Unfinished, marked xfail (strict: it fails once the case is fixed): a mid-grey cable beside a
+shadow as dark as itself, of the same neutral colour, is segmented with it and judged valid 4 px
+off (`bench photos`' one wrong case on the development sets, ewd_plain/c1_36_cut0).
+
 Each asserts right (the bench's mean symmetric error <= 3 px and the right end within 12 px of the
 rod's) or refused; none may be valid and wrong.
 """
@@ -111,6 +115,36 @@ def test_a_centerline_on_the_shadow_beside_the_rod_is_refused_by_the_rods_colour
     assert not with_colour.valid or never_wrong(with_colour, ROD, "shadow config")
     if without.valid and photos.symmetric_error(without.points, ROD) > 3.0:  # (the case the check exists for)
         assert not with_colour.valid and "colour" in with_colour.reason, with_colour.reason
+
+
+def grey_with_shadow(seed: int = 0, shadow: float = 0.3, offset=(0.0, 9.0)):
+    """A mid-grey cable (10 px, 85 grey levels) on light grey paper (160), its shadow 10 px wide
+    beside it, `offset` px off, at `shadow`x the light: the shadow is about as dark as the cable
+    and has its (neutral) colour, so neither brightness nor chroma tells them apart. The case of
+    `ewd_plain/c1_36_cut0` (`rodservo bench photos`, issue #31): the mask is the cable and its
+    shadow together, and the chain runs along their middle, 4-6 px off the cable's."""
+    img = np.ones((H, W, 3), np.float32) * np.array([160, 162, 166], np.float32)
+    layer = np.zeros((H, W), np.float32)
+    draw(layer, ROD + np.asarray(offset), (1.0,), 10)
+    layer = cv2.GaussianBlur(layer, (0, 0), 1.5)
+    img *= (1.0 - (1.0 - shadow) * layer)[..., None]
+    draw(img, ROD, (85, 84, 86), 10)
+    return finish(img, ROD, seed), finish(img, ROD, seed + 1)
+
+
+@pytest.mark.xfail(strict=True, reason="unfinished (issue #31): a neutral grey cable whose shadow beside it is as "
+                                       "dark as the cable is segmented with it; the chain runs between them, 4 px "
+                                       "off, judged valid. Neither brightness nor chroma separates them; the rod's "
+                                       "own width (not measured by tuning, which takes the union's) would")
+def test_a_grey_cable_merged_with_its_equally_dark_shadow_is_refused_or_right():
+    f1, f2 = grey_with_shadow()
+    try:
+        tr = tune(f1)
+    except TuneError:
+        return
+    pipe = ImagePipeline(tr.config, W, H)
+    for what, res in (("tune", tr.result), ("cold", pipe.extract(f1)), ("warm", pipe.extract(f2))):
+        never_wrong(res, ROD, what)
 
 
 def leaving_end(cover_px: float = 60.0, angle_deg: float = 25.0, seed: int = 0):
