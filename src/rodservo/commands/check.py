@@ -164,6 +164,10 @@ def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:
         if not frames:
             rep.add("FAIL", f"camera ({kind})", f"no frame within {timeout:g} s")
             return
+        if frames[0].image is None:  # a simulated camera with perception.source truth draws no image
+            rep.add("OK", f"camera ({kind})", f"{len(frames)} frames without images (perception.source "
+                                              f"{cfg.perception.source!r}: the simulated camera draws none)")
+            return
         h, w = frames[0].image.shape[:2]
         detail = f"{w}x{h}, first frame after {frames[0].timestamp - t0:.2f} s" if frames[0].timestamp >= t0 \
             else f"{w}x{h}"
