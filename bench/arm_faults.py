@@ -4,9 +4,12 @@ arms move, then what each controller received and did.
 
     python bench/arm_faults.py [--repeats 3] [--faults drop_return,jump,...] [--command run|collect|home]
 
-Per fault and run: the exit code and the stop line; for each arm the first stop it received after the
-fault (a speedStop, a zero speedL, a stopScript or a dashboard `stop`), when it was still (its
-integrated velocity zero), and any non-zero speedL it received after its first stop (must be none).
+Per fault and run: the exit code and the stop line; for each arm the first stop after the fault (a
+speedStop, a zero speedL, a stopScript or a dashboard `stop` it received, or the controller's own stop:
+a protective stop, an e-stop, a stopped program, its watchdog, its death), when it was still (its
+integrated velocity zero; a controller that died measures nothing: the other arm), and any non-zero
+speedL it received with its program running after its first stop (must be none). `outside_box` drifts
+the arm out of its box by itself (a push), so it never becomes still: its first stop is what counts.
 The table gives min / median / max over the runs of fault → first stop (the later of the two arms) and
 fault → both arms still, against `robot.stop_timeout_s`.
 """
@@ -79,13 +82,22 @@ def first_stop(rows: list[dict], t: float, stop_decel: float) -> tuple[float, st
             found.append((r["mono"], "zero speedL"))  # the stop's: at the stop deceleration
         elif k == "dashboard" and r["line"] == "stop":
             found.append((r["mono"], "dashboard stop"))
-        elif k == "event" and r.get("event") in ("program_stopped",) and "watchdog" in str(r.get("why", "")):
-            found.append((r["mono"], "watchdog"))
+        elif k == "event" and r.get("event") == "program_stopped":  # the controller's own stop (a protective
+            found.append((r["mono"], f"controller: {r.get('why', '')}"))  # stop, an e-stop, its watchdog, ...)
+        elif k == "event" and r.get("event") == "died":
+            found.append((r["mono"], "controller died"))
     return min(found) if found else None
 
 
 def moves_after(rows: list[dict], t: float) -> list[dict]:
-    return [r for r in rows if r.get("kind") == "command" and r["name"] == "speedL" and any(r["xd"]) and r["mono"] > t]
+    """The non-zero speedL a controller received after `t` with its program running (one that arrives at a
+    controller that stopped itself, a protective stop, moves nothing)."""
+    return [r for r in rows if r.get("kind") == "command" and r["name"] == "speedL" and any(r["xd"]) and r["mono"] > t
+            and r.get("running", True)]
+
+
+def died(rows: list[dict]) -> bool:
+    return any(r.get("kind") == "event" and r.get("event") == "died" for r in rows)
 
 
 def still_at(rows: list[dict], t: float) -> float | None:
@@ -157,7 +169,7 @@ def one(fault: str, command: str, tmp: Path, timeout_s: float = 60.0, sets: tupl
             st = first_stop(rows, t_fault, cfg.robot.ur5.stop_deceleration)
             still = still_at(rows, t_fault)
             after = moves_after(rows, st[0]) if st else moves_after(rows, t_fault)
-            res["arms"][name] = {"first_stop_s": None if st is None else st[0] - t_fault,
+            res["arms"][name] = {"died": died(rows), "first_stop_s": None if st is None else st[0] - t_fault,
                                  "how": None if st is None else st[1],
                                  "still_s": None if still is None else still - t_fault,
                                  "moves_after_stop": len(after),
@@ -199,8 +211,8 @@ def main() -> int:
             print(f"{fault:<16} {runs[0]['error']}")
             continue
 
-        def worst(r, key):
-            vals = [a[key] for a in r["arms"].values()]
+        def worst(r, key):  # (a controller that died stops nothing and measures nothing: the other arm)
+            vals = [a[key] for a in r["arms"].values() if key == "first_stop_s" or not a.get("died")]
             return None if any(v is None for v in vals) else max(vals)
 
         stops = [worst(r, "first_stop_s") for r in good]

@@ -406,8 +406,8 @@ class Robot:
             self.last_input = time.monotonic()
             if cmd == CMD_SPEEDL:
                 self.speedl_packages += 1
-            if cmd != 0:
-                row = {"id": cmd, "name": CMD_NAMES.get(cmd, f"cmd{cmd}")}
+            if cmd != 0:  # (running: the control script was there to act on it)
+                row = {"id": cmd, "name": CMD_NAMES.get(cmd, f"cmd{cmd}"), "running": self.runtime == PLAYING}
                 if cmd == CMD_SPEEDL or cmd == CMD_SPEEDJ:
                     row.update(xd=self.in_double[0:6], acceleration=self.in_double[6], time=self.in_double[7])
                 elif cmd in (CMD_SPEED_STOP, CMD_SERVO_STOP, CMD_STOPL, CMD_STOPJ):
@@ -542,6 +542,7 @@ class Robot:
             self.drop(refuse)
             return f"ok dropped; refusing connections for {refuse:g} s"
         if cmd == "die":
+            self.rec.write("event", event="died")
             self.rec.close()
             os._exit(3)
         if cmd == "protective_stop":
