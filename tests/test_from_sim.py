@@ -201,6 +201,23 @@ def test_where_the_first_frame_misleads_the_simulators_j0_refitted_on_six_motion
     assert "camera fitted to 8 frames" in servo.sim_view  # the first, the refused steps' end, the 6 motions'
 
 
+def test_first_steps_that_move_the_features_too_little_to_tell_are_no_evidence_against_the_simulator(short_rod_model):
+    """A J_sim whose predicted change stays below the noise (here: one that predicts none) cannot be confirmed; the
+    servo explores, and the summary says the steps could not tell, not that the rig differs from the simulation."""
+    cfg, fm = short_rod_model
+    right = sim_prior_for(cfg, fm)
+
+    def predicts_nothing(r, c, frames=()):
+        J, view = right(r, c, frames=frames) if frames else right(r, c)
+        return np.zeros_like(J), view
+
+    servo = _servo_with_sim_prior(cfg, fm, predicts_nothing)
+    assert servo.j0_source == "explore" and servo.j0_checks[0].inconclusive
+    why = servo.summary()["j0_why"]
+    assert "was not confirmed by the servo's first steps (the steps moved the features too little to tell" in why
+    assert "no evidence against it" in why and "differs from the simulation" not in why
+
+
 def test_a_simulator_that_cannot_give_its_jacobian_leaves_the_exploration(short_rod_model):
     from rodservo.errors import RodUnreachable
 

@@ -577,6 +577,10 @@ class ShapeServo(Policy):
             return f"the simulator's J0 could not be made ({self.sim_prior_note})"
         if self.sim_prior is not None:
             refused = [c for c in self.j0_checks if not c.accepted and c.source.startswith("sim")]
+            if refused and all(c.inconclusive for c in refused):  # no evidence against it: say so, not 'the rig'
+                return (f"the simulator's J0 was not confirmed by the servo's first steps ({refused[-1].reason}: they "
+                        f"end at ± exploration.step_s, too short a motion here to judge J0 against the features' "
+                        f"noise; no evidence against it); explored instead, as without a prior")
             if refused:
                 view = f" ({self.sim_view})" if self.sim_view else ""
                 return (f"the simulator's J0 was refused by the servo's first steps ({refused[-1].reason}): the rig "

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MIN_SNR = 5.0  # the predicted change must exceed 5× the measurement noise for a confirmation
+TOO_LITTLE = "the steps moved the features too little to tell"  # a refusal for want of evidence, not against J₀
 
 
 def prediction_error(predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
@@ -74,6 +75,12 @@ class StepsVerdict:
     predicted: float  # ‖ŷ‖
     reason: str = ""
     decisive: bool = False  # refused beyond the noise (‖y − ŷ‖ − n ≥ min(‖ŷ‖, ‖y‖)): no more steps could change it
+
+    @property
+    def inconclusive(self) -> bool:
+        """Refused for want of evidence (the steps moved the features too little against their noise), not
+        because J₀ mispredicted them."""
+        return not self.accepted and self.reason.startswith(TOO_LITTLE)
 
     def line(self) -> str:
         """One line for logs and the run's summary."""
@@ -155,7 +162,7 @@ class StepsCheck:
         if not np.all(np.isfinite(self.J0)):
             accepted, reason, decisive = False, "J0 is not finite", True
         elif n_pred <= MIN_SNR * noise or n_pred <= tiny:
-            accepted, reason = False, (f"the steps moved the features too little to tell: predicted change "
+            accepted, reason = False, (f"{TOO_LITTLE}: predicted change "
                                        f"{n_pred:.3g} against noise {noise:.3g}")
         elif miss + noise < min(n_pred, n_meas):
             accepted, reason = True, ""
