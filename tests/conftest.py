@@ -89,7 +89,5 @@ def _fresh_signal_state():
     signal an earlier in-process test delivered and recorded must not be pending in the next one."""
     from rodservo import signals
 
-    signals._pending.clear()
-    signals._final.clear()
-    signals._started[0] = signals._deferred[0] = signals._raised[0] = False
+    signals.reset()
     yield

@@ -47,6 +47,13 @@ _raised = [False]  # a handler raised Interrupted once already in this command
 _final: dict = {}  # the process's exit code as `finish` decided it, and how many signals it had seen
 
 
+def reset() -> None:
+    """Forget every stop signal and the command's state: as a new command starts (`early_signals`)."""
+    _pending.clear()
+    _final.clear()
+    _started[0] = _deferred[0] = _raised[0] = False
+
+
 def pending() -> str:
     """The stop signal received before the command took over ('' when none)."""
     return _pending[0] if _pending else ""
@@ -97,9 +104,7 @@ class early_signals:
         self.process = process
 
     def __enter__(self):
-        _pending.clear()
-        _final.clear()
-        _started[0] = _deferred[0] = _raised[0] = False
+        reset()
         if self.process:
             import atexit
 
