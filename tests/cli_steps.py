@@ -83,7 +83,7 @@ def follow_home_then_resume(nxt: str, cwd, tries: int = 6):
         home, sep, resume = nxt.removeprefix("next: ").partition(HOME_THEN)
         assert sep, nxt
         home_until_done(home, cwd)
-        p = run_line(resume.split("   (")[0], cwd, timeout=900)
+        p = run_line(resume.split("   (")[0], cwd, timeout=3600)  # the rest of a collection at a busy PC's rate
         if p.returncode == 0:
             return p, k + 1
         assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
