@@ -60,6 +60,9 @@ SLOW_MODULES = {
     "test_loop_sim", "test_sequence", "test_ur5_driver",
     # a run, a bench or a viewer process per test (or per module, in a fixture)
     "test_driver_replay", "test_experiment", "test_plot", "test_viz",
+    # collections on the fake arms and trainings (test_collect_stops), a run per test (test_j0_why), a plug-in
+    # package installed into a temporary folder and run (test_plugins)
+    "test_collect_stops", "test_j0_why", "test_plugins",
 }
 # single slow tests in modules of the unit layer (a command in a subprocess, a bench, a copy of the package)
 SLOW_TESTS = {
@@ -67,7 +70,10 @@ SLOW_TESTS = {
     "test_jacobian_prior.py::test_train_command_stores_a_prior_and_prior_only_keeps_the_weights",
     "test_layering.py::test_a_planted_arrow_up_and_a_planted_cycle_fail_in_a_copy_of_the_package",
     "test_limits.py::test_whatever_the_limiter_emits_every_driver_accepts",
+    "test_mujoco.py::test_an_engine_that_cannot_keep_up_with_a_real_clock_is_an_arm_fault",  # a real clock
+    "test_mujoco.py::test_plasticity_keeps_a_bend_that_an_elastic_cable_gives_back",  # seconds of simulated cable
     "test_occlusion.py::test_bench_occlusion_runs_and_prints_a_table",
+    "test_photo_sets.py::test_the_bench_scores_several_sets_and_holds_each_fold_apart",
     "test_real_frames.py::test_the_bench_refuses_a_bad_label_line_in_one_line",
     "test_segmentation.py::test_bench_segmentation_runs_and_prints_a_table",
     "test_segmentation.py::test_hard_frames_are_never_judged_valid_and_wrong",
