@@ -4,6 +4,7 @@ import pytest
 from rodservo.bench.centerline import errors, make_frame
 from rodservo.controller.perception import centerline as cl
 from rodservo.geometry import polyline_length
+from rodservo.sim.camera import SimCameraConfig
 
 
 def _mask(img, t=120):
@@ -134,6 +135,28 @@ def test_bench_centerline_smoke(tmp_path, capsys):
     data = json.loads(out.read_text())
     assert data["methods"]["som_cold"]["mean_px"] < 1.0 and not data["invalid"]
     assert "som_warm" in capsys.readouterr().out
+
+
+def test_bench_centerline_frames_without_markers(tmp_path, monkeypatch, capsys):
+    """A frame whose markers are not found (no ROI, no mask) is counted invalid and left out of the
+    method comparison; the bench used to fail on it (TypeError: the missing ROI was indexed)."""
+    import argparse
+    import json
+
+    from rodservo.bench import centerline as bench
+
+    # markers drawn in the rod's own dark colour: the pipeline finds no red marker
+    monkeypatch.setattr(bench, "SimCameraConfig", lambda: SimCameraConfig(marker_color=[40, 40, 40]))
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    out = tmp_path / "b.json"
+    args = p.parse_args(["--frames", "1", "--skip-slow", "--repeat", "1", "--sequence", "0", "--json", str(out)])
+    assert bench.run(args) == 0
+    data = json.loads(out.read_text())
+    assert data["methods"] == {}
+    cold = [line for line in data["invalid"] if "(cold): markers:" in line]
+    assert len(cold) == len(bench.SHAPES)
+    assert "invalid:" in capsys.readouterr().out
 
 
 def _self_intersects_all_pairs(points) -> bool:

@@ -43,7 +43,7 @@ def analytic_rod_px(kind: str, length: float = 500.0, rng: np.random.Generator |
         th = amp * 1.3 * np.pi * (t - 0.5)
     elif kind == "random":
         a = rng.normal(0.0, [0.9, 0.6, 0.35])
-        th = sum(a[k] * np.sin((k + 1) * np.pi * t) for k in range(3))
+        th = sum((a[k] * np.sin((k + 1) * np.pi * t) for k in range(3)), np.zeros_like(t))
     else:
         raise ValueError(f"unknown shape {kind!r}")
     th = th + (rng.uniform(-0.3, 0.3) if kind != "straight" else rng.uniform(-0.1, 0.1))
@@ -165,7 +165,8 @@ def _sequence(cfg, style, n: int, rng) -> dict:
                + 20 * np.array([np.sin(ph), np.cos(2 * ph)]))
         frames.append(make_frame("random", CONDITIONS[k % 2], rng, style, rod_px=xy))
     pipe = ImagePipeline(cfg, 640, 480)
-    wall, cpu, errs, invalid, steps = [], [], [], 0, {}
+    wall, cpu, errs, invalid = [], [], [], 0
+    steps: dict[str, list[float]] = {}
     for img, rod, truth in frames:
         c0 = time.thread_time()
         res = pipe.extract(img)
@@ -173,7 +174,7 @@ def _sequence(cfg, style, n: int, rng) -> dict:
         wall.append(res.timings["total"])
         for k, v in res.timings.items():
             steps.setdefault(k, []).append(v)
-        if res.valid:
+        if res.valid and res.points is not None:
             errs.append(errors(res.points, rod, truth))
         else:
             invalid += 1
@@ -193,16 +194,21 @@ def run(args) -> int:
     style = SimCameraConfig()
     N = cfg.n_points
     s = cfg.som
-    fit_kw = dict(warm_iterations=s.warm_iterations, cold_iterations=s.cold_iterations, max_samples=s.max_samples,
-                  sigma_start=s.sigma_start, sigma_end=s.sigma_end, end_correction=s.end_correction,
-                  end_inset=s.end_inset)
+
+    def som(mask: np.ndarray, off, init: np.ndarray | None) -> np.ndarray:
+        """The pipeline's SOM (its settings) on the mask's points."""
+        return cl.som_fit(cl.mask_points(mask, off), N, init, warm_iterations=s.warm_iterations,
+                          cold_iterations=s.cold_iterations, max_samples=s.max_samples, sigma_start=s.sigma_start,
+                          sigma_end=s.sigma_end, end_correction=s.end_correction, end_inset=s.end_inset).points
+
     methods = ["skeleton", "competitive", "som_per_sample", "som_cold", "som_warm"]
     if args.skip_slow:
         methods = ["skeleton", "som_cold", "som_warm"]
-    times = {m: [] for m in methods}
-    cpu_times = {m: [] for m in methods}
-    errs = {m: [] for m in methods}
-    per_shape = {}
+    Errors = tuple[float, float, float, bool]  # what `errors` returns
+    times: dict[str, list[float]] = {m: [] for m in methods}
+    cpu_times: dict[str, list[float]] = {m: [] for m in methods}
+    errs: dict[str, list[Errors]] = {m: [] for m in methods}
+    per_shape: dict[str, dict[str, list[Errors]]] = {}
     stage_cold, stage_warm, stage_errs, invalid = [], [], [], []
     stage_cold_cpu, stage_warm_cpu = [], []
 
@@ -233,7 +239,7 @@ def run(args) -> int:
             res_warm = pipe.extract(img)
             stage_warm_cpu.append(time.thread_time() - c0)
             stage_warm.append(res_warm.timings["total"])
-            if not res_warm.valid:
+            if not res_warm.valid or res_warm.points is None:
                 invalid.append(f"{kind}/{cond}: {res_warm.reason}")
             else:
                 stage_errs.append(errors(res_warm.points, rod, truth))
@@ -243,6 +249,9 @@ def run(args) -> int:
             rc = cold_pipe.extract(img)
             stage_cold_cpu.append(time.thread_time() - c0)
             stage_cold.append(rc.timings["total"])
+            if rc.mask is None or rc.roi is None or rc.markers is None:  # no mask to compare the methods on
+                invalid.append(f"{kind}/{cond} (cold): {rc.reason}")
+                continue
             mask, off = rc.mask, rc.roi[:2]
             right = rc.markers[0]
             init = pres.points if pres.valid else None
@@ -256,13 +265,11 @@ def run(args) -> int:
                     out, dt = timed(lambda mask=mask, off=off, fi=fi: cl.som_per_sample(
                         mask, N, steps=args.steps, offset=off, rng=np.random.default_rng(fi)), 1)
                 elif m == "som_cold":
-                    out, dt = timed(lambda mask=mask, off=off: cl.som_fit(cl.mask_points(mask, off), N, None,
-                                                                          **fit_kw).points, args.repeat)
+                    out, dt = timed(lambda mask=mask, off=off: som(mask, off, None), args.repeat)
                 else:
                     if init is None:
                         continue
-                    out, dt = timed(lambda mask=mask, off=off, init=init: cl.som_fit(
-                        cl.mask_points(mask, off), N, init, **fit_kw).points, args.repeat)
+                    out, dt = timed(lambda mask=mask, off=off, init=init: som(mask, off, init), args.repeat)
                 times[m].append(dt[0])
                 cpu_times[m].append(dt[1])
                 e = errors(out, rod, truth)
@@ -283,8 +290,8 @@ def run(args) -> int:
     for m in rows:
         cells = []
         for kind in SHAPES:
-            e = np.asarray(per_shape[m].get(kind, [[np.nan] * 4]))
-            cells.append(f"{kind} {e[:, 1].max():.2f}/{e[:, 2].max():.2f}")
+            ea = np.asarray(per_shape[m].get(kind, [(np.nan,) * 4]))
+            cells.append(f"{kind} {ea[:, 1].max():.2f}/{ea[:, 2].max():.2f}")
         print(f"  {m:16s} " + "  ".join(cells))
     sw, sc = np.asarray(stage_warm) * 1e3, np.asarray(stage_cold) * 1e3
     swc, scc = np.asarray(stage_warm_cpu) * 1e3, np.asarray(stage_cold_cpu) * 1e3

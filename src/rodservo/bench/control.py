@@ -263,7 +263,7 @@ def run(args) -> int:
         trials = [c for r in rows for c in r["j0_checks"]]
         if not trials:
             continue
-        by = {}
+        by: dict[str, int] = {}
         for r in rows:
             by[r["j0"] or "-"] = by.get(r["j0"] or "-", 0) + 1
         first = [r["j0_checks"][0] for r in rows if r["j0_checks"]]

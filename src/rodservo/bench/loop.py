@@ -107,6 +107,7 @@ def worker_pids(pid: int | None = None) -> list[int]:
 
 def run(args) -> int:
     from rodservo.clock import RealClock
+    from rodservo.drivers.camera_sim import SimCamera
     from rodservo.session import build_session
     from rodservo.viz import sink_from_args
 
@@ -121,7 +122,7 @@ def run(args) -> int:
     viewer = sink_from_args(args, cfg, name="bench loop")
     try:
         s = build_session(cfg, RealClock())
-        if hasattr(s.camera, "threaded") and args.camera_render is not None:
+        if isinstance(s.camera, SimCamera) and args.camera_render is not None:
             s.camera.threaded = args.camera_render != "loop"
             s.camera.render_in = args.camera_render if args.camera_render != "loop" else s.camera.render_in
 

@@ -35,6 +35,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -250,7 +251,7 @@ def run_case(image: np.ndarray, label: np.ndarray, repeat: int = 1, variant: dic
 
     h, w = image.shape[:2]
     frame = paint_markers(image, marker_positions(label)) if paint else image
-    case = {"tune": "ok", "verdict": None, "reason": "", "errors": {}, "times_ms": {}}
+    case: dict[str, Any] = {"tune": "ok", "verdict": None, "reason": "", "errors": {}, "times_ms": {}}
     t0 = time.perf_counter()
     try:
         tr = tune(frame, variant_config(variant))
@@ -389,7 +390,8 @@ def run(args) -> int:
         raise ConfigError(f"--cases: {args.cases} must be >= 0 (0 = all cases)")
     if args.json and not Path(args.json).resolve().parent.is_dir():
         raise ConfigError(f"--json {args.json}: its folder does not exist")
-    sets, n_images, skipped, skipped_photos = {}, {}, Counter(), 0
+    sets, n_images, skipped_photos = {}, {}, 0
+    skipped: Counter[str] = Counter()
     for f in folders:
         items, n_images[f.name], n_skipped = load_cases(f, args.limit, args.frames_out, skipped)
         skipped_photos += n_skipped
@@ -456,7 +458,8 @@ def held_apart(results: dict[str, dict[str, list[dict]]], groups: dict[str, list
     fold's figures with it."""
     out = {}
     for held, parts in groups.items():
-        best, best_key = None, None
+        best: str | None = None
+        best_key: tuple[int, float] | None = None
         train = [f for f in groups if f != held]
         for vname, by_set in results.items():
             cases = {f: [c for s in groups[f] for c in by_set[s]] for f in train}
@@ -465,6 +468,7 @@ def held_apart(results: dict[str, dict[str, list[dict]]], groups: dict[str, list
             key = (-wrong, float(np.mean(fr)) if fr else 0.0)
             if best_key is None or key > best_key:
                 best, best_key = vname, key
+        assert best is not None and best_key is not None  # `results` holds the default variant at least
         s = summarise([c for p in parts for c in results[best][p]])
         s["variant"] = best
         s["train_wrong"] = -best_key[0]
@@ -515,7 +519,7 @@ def _frac(k: int, n: int) -> str:
 
 
 def summarise(cases: list[dict]) -> dict:
-    out = {}
+    out: dict[str, Any] = {}
     for cls, sel in (("clean", [c for c in cases if c["clean"]]), ("cluttered", [c for c in cases if not c["clean"]]),
                      ("all", cases)):
         cnt = Counter(c["verdict"] for c in sel)
@@ -539,7 +543,7 @@ def summarise(cases: list[dict]) -> dict:
     return out
 
 
-def print_summary(s: dict, folder: Path, n_images: int) -> None:
+def print_summary(s: dict, folder: str, n_images: int) -> None:
     print(f"bench photos: {folder} ({n_images} photographs); markers r {MARKER_RADIUS} px painted "
           f"{MARKER_OFFSET:g} px beyond each end; right = mean symmetric error <= {RIGHT_PX:g} px")
     if s.get("skipped_photographs"):

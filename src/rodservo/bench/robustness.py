@@ -249,9 +249,9 @@ def summarize(results: list[dict], kinds: list[str]) -> dict:
     by_cell: dict[str, list[dict]] = {}
     for r in results:
         by_cell.setdefault(r["cell"], []).append(r)
-    table = {}
+    table: dict[str, dict[str, object]] = {}
     for label, rows in by_cell.items():
-        s = {"n": len(rows)}
+        s: dict[str, object] = {"n": len(rows)}
         runs_all = [run for r in rows for run in r["runs"].values()]
         frames = sum(run["frames"] for run in runs_all)
         invalid = sum(run["frames_invalid"] for run in runs_all)

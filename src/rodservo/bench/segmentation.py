@@ -76,7 +76,10 @@ def add_noise(img: np.ndarray, std: float, rng) -> np.ndarray:
 def mjpg(img: np.ndarray, quality: int) -> np.ndarray:
     """The image after an MJPG round trip through OpenCV's codec at `quality`."""
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    out = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+    if out is None:
+        raise ValueError(f"the MJPG round trip of a {img.shape} image at quality {quality} failed")
+    return out
 
 
 def _half_plane_quad(point, normal, reach: float = 2000.0) -> np.ndarray:
@@ -234,7 +237,7 @@ def hard_frame(rng, kind: str | None = None, size=SIZE) -> dict:
     quality = int(rng.choice([40, 60, 75, 90, 95]))
     light: dict = {"quality": quality}
     occluders = None
-    should = True
+    should: bool | None = True  # None: either verdict is acceptable
     text = kind
     if kind in ("light", "dim_shadow"):
         # 'light': the darkest place no darker than 0.15x (gradient x dimming x shadows); 'dim_shadow'
@@ -366,7 +369,7 @@ class ColourModelPipeline(ImagePipeline):
         """Learn the two colour models from `image` (even light); False when no valid rod was found."""
         cfg = dataclasses.replace(self.cfg, rod_segmentation="dark")
         res = ImagePipeline(cfg, self.width, self.height).extract(image)
-        if not res.valid:
+        if not res.valid or res.roi is None or res.mask is None:
             return False
         u0, v0, u1, v1 = res.roi
         crop = image[v0:v1, u0:u1].reshape(-1, 3).astype(np.float64)
@@ -455,7 +458,8 @@ def _summary(rows: list[dict], times: list[float], cpu: list[float]) -> dict:
 def run_condition(method: str, cond: str, sequences: int, frames: int, seed: int, cfg=None) -> dict:
     """{'warm': summary, 'cold': summary, 'reasons': {reason: count}} of one method on one condition."""
     cfg = cfg or PerceptionConfig(source="image")
-    warm_rows, warm_t, cold_rows, cold_t, reasons = [], [], [], [], {}
+    warm_rows, warm_t, cold_rows, cold_t = [], [], [], []
+    reasons: dict[str, int] = {}
     warm_c, cold_c = [], []
     for s in range(sequences):
         rng = np.random.default_rng([seed, CONDITIONS.index(cond), s])

@@ -65,7 +65,7 @@ class TrainSettings:
 
 @dataclass
 class TrainResult:
-    model: object
+    model: DAEFeatures
     history: list = field(default_factory=list)  # per epoch: (epoch, train_px, val_px, lr)
     best_epoch: int = 0
     seconds: float = 0.0
