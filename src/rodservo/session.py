@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,9 @@ from rodservo.controller.control.servo import ShapeServo, Target, shape_error_px
 from rodservo.errors import ConfigError, InputError
 from rodservo.pipeline import make_extractor, set_opencv_threads  # noqa: F401 - kept importable from here
 
+if TYPE_CHECKING:
+    from rodservo.drivers.base import Camera, RobotDriver
+
 
 @dataclass
 class Session:
@@ -24,8 +28,8 @@ class Session:
 
     cfg: Config
     clock: Clock
-    robot: object
-    camera: object
+    robot: RobotDriver
+    camera: Camera
     features: object
     servo: ShapeServo
     extractor: object = None

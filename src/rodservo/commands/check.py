@@ -133,6 +133,7 @@ def _sample_states(cfg, robot, clock) -> tuple[list, list[str]]:
 
 
 def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:
+    from rodservo.drivers.base import Frame
     from rodservo.drivers.registry import PoseTap, camera_driver_class, make_camera
     from rodservo.session import home_pose
 
@@ -155,7 +156,7 @@ def _check_camera(cfg, rep: _Report, clock, poses, timeout: float) -> None:
     try:
         cam.connect()
         t0 = time.monotonic()
-        frames = []
+        frames: list[Frame] = []
         while time.monotonic() - t0 < timeout and len(frames) < 5:
             f = cam.read_latest()
             if f is not None and (not frames or f.index != frames[-1].index):

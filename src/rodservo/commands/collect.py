@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Literal
 
 from rodservo.commands.common import (
     add_config_arguments,
@@ -58,7 +59,8 @@ def run(args) -> int:
     from rodservo.drivers.registry import camera_ground_truth, robot_simulated
 
     simulator = cfg.robot.driver == "sim" and not args.via_drivers  # the elastica's shapes directly, no loop
-    source = args.source or ("truth" if simulator or (robot_simulated(cfg) and camera_ground_truth(cfg)) else "image")
+    source: Literal["image", "truth"] = args.source or (
+        "truth" if simulator or (robot_simulated(cfg) and camera_ground_truth(cfg)) else "image")
     cfg = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, source=source))
     if not 0 < args.speed <= 1:
         raise InputError(f"--speed: {args.speed} is not allowed; expected a fraction in (0, 1]")

@@ -64,7 +64,7 @@ def _set_key(data: dict, dotted: str, value, source: str) -> None:
                               f"[index] joined by dots, e.g. robot.arms[0].host")
         steps.append(m.group(1))
         steps.extend(int(i) for i in re.findall(r"\[([0-9]+)\]", m.group(2)))
-    node = data
+    node: dict | list = data
     for step, nxt in zip(steps[:-1], steps[1:], strict=True):
         if isinstance(step, int):  # node is a list (checked below)
             if step >= len(node):

@@ -37,14 +37,14 @@ def add_arguments(p):
 
 def pick_progress(run: RunData, n_trans: int) -> tuple[list[np.ndarray], list[float], list[str]]:
     """Initial, `n_trans` transitional and the final centerline: of the servo phase when there is one."""
-    with_c = [rec for rec in run.cycles if rec.c is not None]
+    with_c = [(rec, rec.c) for rec in run.cycles if rec.c is not None]
     if not with_c:
         return [], [], []
-    servo = [rec for rec in with_c if rec.phase in ("servo", "converged")]
+    servo = [(rec, c) for rec, c in with_c if rec.phase in ("servo", "converged")]
     pool = servo if len(servo) >= 2 else with_c
     idx = np.unique(np.round(np.linspace(0, len(pool) - 1, n_trans + 2)).astype(int))
     chosen = [pool[i] for i in idx]
-    return [rec.c for rec in chosen], [rec.t for rec in chosen], [rec.phase for rec in chosen]
+    return [c for _, c in chosen], [rec.t for rec, _ in chosen], [rec.phase for rec, _ in chosen]
 
 
 def _drawable(text: str) -> str:

@@ -10,6 +10,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -141,7 +142,7 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
     def why(exc: OSError) -> str:
         return (exc.strerror or exc.__class__.__name__).lower()
 
-    found = []
+    found: list[Path | None] = []
     for flag, value in (("--summary-json", args.summary_json), ("--record", args.record)):
         if not value:
             found.append(None)
@@ -175,11 +176,11 @@ def check_output_paths(args) -> tuple[Path, Path | None, Path | None]:
 class _Cleanup:
     """Clean-up steps run in order, each guarded: a failing step never skips the next."""
 
-    def __init__(self):
-        self.steps: list[tuple[str, object]] = []
+    def __init__(self) -> None:
+        self.steps: list[tuple[str, Callable[[], object]]] = []
         self.failures: list[str] = []
 
-    def add(self, name: str, fn) -> None:
+    def add(self, name: str, fn: Callable[[], object]) -> None:
         self.steps.append((name, fn))
 
     def run(self) -> None:
@@ -266,8 +267,12 @@ def _run(args, cfg, clock, max_seconds, faults, stop, log_path, summary_path, vi
             print(f"rodservo: {args.features_note}", file=sys.stderr)
             log.event("features", reason=args.features_note)
         stop.check()
-        for arm, fault, at in faults:
-            session.robot.inject(arm, fault, at=at, after_motion=True)  # (a loaded PC starts the loop late)
+        if faults:
+            from rodservo.drivers.fake import FakeRobotDriver
+
+            assert isinstance(session.robot, FakeRobotDriver)  # --inject-fault is refused up front on other drivers
+            for arm, fault, at in faults:
+                session.robot.inject(arm, fault, at=at, after_motion=True)  # (a loaded PC starts the loop late)
         recorder = None
         if video_path:
             from rodservo.recorder import VideoRecorder

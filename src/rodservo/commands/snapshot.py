@@ -92,7 +92,7 @@ def run(args, camera_factory=None) -> int:
             if result.valid:
                 shapes.append(result.points)
             done += 1
-        if frame is None:
+        if frame is None or frame.image is None or result is None:  # (a frame read is one extracted)
             raise DriverError(f"snapshot: no frame from camera '{cfg.camera.driver}' within {args.timeout:g} "
                               f"s", "camera")
     finally:

@@ -398,12 +398,13 @@ def _fine_tune(args, ds, settings, meta, cfg) -> int:
     """--init MODEL: refine MODEL on the data (and fit the data's Jacobian prior)."""
     import dataclasses
 
+    from rodservo.controller.features import DAEFeatures
     from rodservo.errors import InputError
     from rodservo.learning.train import fine_tune_dae
     from rodservo.models import load_feature_map
 
     fm = load_feature_map(args.init)
-    if fm.kind != "dae":
+    if not isinstance(fm, DAEFeatures):
         raise InputError(f"--init {args.init}: a {fm.kind!r} model; only a DAE can be fine-tuned")
     if args.p is not None and args.p != fm.p:
         raise InputError(f"--init {args.init}: the model has p = {fm.p}, --p asks for {args.p}")
