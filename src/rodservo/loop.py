@@ -56,7 +56,7 @@ from rodservo import cpus
 from rodservo.clock import Clock
 from rodservo.config.schema import Config
 from rodservo.controller.control.limits import CommandLimiter
-from rodservo.controller.control.policy import Observation, Policy
+from rodservo.controller.control.policy import Observation, Policy, Target
 from rodservo.drivers.base import STILL_SPEED, Camera, RobotDriver, refuse_outside_envelope
 from rodservo.errors import Fault, RodservoError
 from rodservo.observer import Observer
@@ -220,7 +220,7 @@ class Loop:
         self.fault_at: float | None = None
         self.t_start: float | None = None  # clock time of the first cycle (CycleRecord.t counts from it)
         self._phase_logged: str | None = None
-        self._target_logged = None
+        self._target_logged: Target | None = None
         self._follow: collections.deque = collections.deque()
         self._last_r: np.ndarray | None = None
         self._starts: collections.deque = collections.deque(maxlen=max(2, int(2 * cfg.loop.rate_hz)))

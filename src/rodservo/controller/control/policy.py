@@ -17,8 +17,11 @@ walking, but it holds on a stale camera like every other policy.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from rodservo.controller.control.estimators import JacobianEstimator
 
 HOLD_CAMERA = "camera"  # no frame yet, or the newest frame is too old
 HOLD_PERCEPTION = "perception"  # the centerline is not valid, or its confidence is too low
@@ -48,6 +51,15 @@ class Observation:
 
 
 @dataclass
+class Target:
+    """The desired shape c̄* and its features s* = f(c̄*)."""
+
+    c: np.ndarray
+    s: np.ndarray
+    pose: np.ndarray | None = None  # the pose it was recorded at, when known
+
+
+@dataclass
 class StepInfo:
     """What a policy did this cycle (for the run log and the status)."""
 
@@ -71,10 +83,23 @@ class Policy:
     # the loop's start check (rodservo.drivers.base.start_envelope) asks for the arms near start_pose;
     # False only for the way back there (`rodservo.controller.control.homing.ReturnToStart`)
     needs_start_pose: bool = True
-    target = None  # the target shape (a `Target`: c̄*, s*) where the policy has one
-    estimator = None  # the Jacobian estimator where the policy has one
-    t3: float = float("nan")  # the shape error now, where the policy measures one
-    e_norm: float = float("nan")
+    estimator: JacobianEstimator | None = None  # the Jacobian estimator where the policy has one
+    if TYPE_CHECKING:  # what the loop reads; a subclass gives them as attributes or (the servo) as properties
+        @property
+        def target(self) -> Target | None:  # the target shape (c̄*, s*) where the policy has one
+            ...
+
+        @property
+        def t3(self) -> float:  # the shape error now, where the policy measures one
+            ...
+
+        @property
+        def e_norm(self) -> float:
+            ...
+    else:
+        target = None
+        t3: float = float("nan")
+        e_norm: float = float("nan")
     segment: int = 0  # which of the policy's targets it works on (a sequence of shapes)
 
     @property

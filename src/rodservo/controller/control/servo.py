@@ -19,18 +19,18 @@ centerline are those measured at the frame's capture time (`Observation.r_seen`)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rodservo.controller.control.estimators import JacobianEstimator, initial_jacobian
 from rodservo.controller.control.mpc import MPCController
-from rodservo.controller.control.policy import Observation, Policy, StepInfo
+from rodservo.controller.control.policy import Observation, Policy, StepInfo, Target
 from rodservo.errors import Fault, RodservoError
 
 if TYPE_CHECKING:  # pragma: no cover
     from rodservo.config.schema import Config
+    from rodservo.controller.control.sim_prior import StepsCheck, StepsVerdict
 
 PHASES = ("connect", "record_target", "explore", "servo", "converged", "stopped")
 
@@ -38,15 +38,6 @@ PHASES = ("connect", "record_target", "explore", "servo", "converged", "stopped"
 def shape_error_px(c: np.ndarray, c_star: np.ndarray) -> float:
     """T3 (eq. 25) reported as the mean per-point distance ‖c_i − c*_i‖ in pixels."""
     return float(np.mean(np.linalg.norm(np.asarray(c) - np.asarray(c_star), axis=1)))
-
-
-@dataclass
-class Target:
-    """The desired shape c̄* and its features s* = f(c̄*)."""
-
-    c: np.ndarray
-    s: np.ndarray
-    pose: np.ndarray | None = None  # the pose it was recorded at, when known
 
 
 class MoveTo:
@@ -77,14 +68,16 @@ class RecordTarget:
 
     frames = 5
 
-    def __init__(self, target_pose, home, sat, speed, encode):
+    def __init__(self, target_pose, home, sat, speed, encode) -> None:
         self.home, self.sat, self.speed, self.encode = home, sat, speed, encode
-        self.stage, self.mover = "to_target", MoveTo(target_pose, sat, speed)
+        self.stage = "to_target"
+        self.mover: MoveTo | None = MoveTo(target_pose, sat, speed)  # None while recording
         self._record: list[np.ndarray] = []
         self.target: Target | None = None
 
     def step(self, obs: Observation) -> tuple[np.ndarray, str, bool]:
         if self.stage in ("to_target", "home"):
+            assert self.mover is not None  # the stages that move have one
             v, arrived = self.mover.command(obs.r)
             stage = self.stage
             if arrived and stage == "to_target":
@@ -135,6 +128,7 @@ class Explore:
         return self._sub is None
 
     def step(self, obs: Observation) -> tuple[np.ndarray, str, np.ndarray | None]:
+        assert obs.s is not None  # the servo explores on usable observations only (it holds on the others)
         zero = np.zeros(self.q)
         if self._sub is None:  # start the next motion from here
             if not self.plan:
@@ -166,6 +160,7 @@ class ServoPhase:
 
     def __init__(self, cfg: Config, estimator: JacobianEstimator, target: Target, mpc: MPCController,
                  sat: np.ndarray, dt: float, obs: Observation):
+        assert obs.s is not None  # the servo starts on a usable observation
         self.cfg, self.estimator, self.target, self.mpc = cfg, estimator, target, mpc
         self.sat, self.dt = sat, dt
         self.anchor = (obs.r_seen / sat, obs.s.copy())
@@ -179,6 +174,7 @@ class ServoPhase:
         self.below_since = None  # convergence must be seen without a break
 
     def step(self, obs: Observation) -> tuple[np.ndarray, StepInfo, bool]:
+        assert obs.c is not None and obs.s is not None  # the servo steps on usable observations only
         est = self.estimator
         info = StepInfo("servo")
         r_s = obs.r_seen / self.sat
@@ -306,7 +302,7 @@ class ShapeServo(Policy):
         self._servo: ServoPhase | None = None
         self._explore: Explore | None = None
         self._record: RecordTarget | None = None
-        self._trial = None  # StepsCheck while the servo's first steps try a J_0
+        self._trial: StepsCheck | None = None  # while the servo's first steps try a J_0
         self._trial_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (ũ, y) the refused trials measured
         self._trial_frames: list[tuple[np.ndarray, np.ndarray]] = []  # (r, c̄) at their ends
         self._tried_after_motions = False
@@ -330,6 +326,12 @@ class ShapeServo(Policy):
         ex = self.cfg.estimator.exploration
         self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles, plus_first=self.sim_prior is not None)
         self._phase = "explore"
+
+    @property
+    def _exploration(self) -> Explore:
+        """The exploration: there from the end of the recording on (every phase but record_target)."""
+        assert self._explore is not None
+        return self._explore
 
     # -- what the loop and the status read ---------------------------------------------
     @property
@@ -396,9 +398,11 @@ class ShapeServo(Policy):
         """Desired velocity (m/s, rad/s) for this cycle, and what happened."""
         zero = np.zeros(self.q)
         if self._phase == "record_target":
-            v, note, done = self._record.step(obs)
-            if self._record.target is not None:
-                self.targets[self._recording] = self._record.target
+            record = self._record
+            assert record is not None  # the phase has one
+            v, note, done = record.step(obs)
+            if record.target is not None:
+                self.targets[self._recording] = record.target
             if done:
                 self._next_record()
                 if self._phase != "record_target":  # every shape recorded, the arms home: the work starts
@@ -419,7 +423,7 @@ class ShapeServo(Policy):
             if J0 is None:
                 J0, source = self._candidate_j0(obs)
             if J0 is None:
-                v, note, J0 = self._explore.step(obs)
+                v, note, J0 = self._exploration.step(obs)
                 if J0 is None:
                     return v, StepInfo("explore", note=note)
                 source = "explore"
@@ -430,13 +434,16 @@ class ShapeServo(Policy):
             if source in ("sim", "sim_motions"):
                 from rodservo.controller.control.sim_prior import StepsCheck
 
-                self._trial = StepsCheck(self.J0, obs.r_seen / self.sat, obs.s, self.target.s,
+                target = self.target
+                assert target is not None  # every shape recorded (the servo started on it just above)
+                self._trial = StepsCheck(self.J0, obs.r_seen / self.sat, obs.s, target.s,
                                          self.cfg.estimator.exploration.step_s, source, dt=self.dt)
             else:
                 self.j0_why = self._why(source)
         if self._phase == "servo":
             if self._trial is not None and not self._trial_step(obs):
                 return zero, StepInfo("explore", note=f"J0 ({self.j0_source}) refused by the servo's first steps")
+            assert self._servo is not None  # the phase has one
             v, info, converged = self._servo.step(obs)
             if self._trial is not None:
                 if converged:  # reached before the steps could tell: the J_0 that got it there stays
@@ -456,7 +463,8 @@ class ShapeServo(Policy):
     def _prior_j0(self, obs: Observation) -> np.ndarray | None:
         """J_0 from the data at this pose and shape, once, before any exploration motion; None
         where the data does not cover it (the servo then explores)."""
-        if self.prior is None or self.prior_support or self._explore.pairs or not self._explore.between_motions:
+        ex = self._exploration
+        if self.prior is None or self.prior_support or ex.pairs or not ex.between_motions:
             return None
         J0, support = self.prior.jacobian(obs.r_seen, obs.s, obs.c, saturation=self.sat)
         self.prior_support = support.line()
@@ -467,7 +475,7 @@ class ShapeServo(Policy):
 
     def _candidate_j0(self, obs: Observation) -> tuple[np.ndarray | None, str]:
         """A J_0 to try on the servo's first steps, where there is one to try now (class docstring, 2-3)."""
-        ex = self._explore
+        ex = self._exploration
         if self.initial != "prior" or not ex.between_motions:
             return None, ""
         if self.sim_prior is not None and self.J_sim is None and not self.sim_prior_note and not ex.pairs:
@@ -492,8 +500,10 @@ class ShapeServo(Policy):
 
     def _ask_sim(self, r, c, frames=()) -> tuple[np.ndarray | None, str]:
         """(J_sim, '') or (None, why not) from the simulator prior (first frame, and `frames` to refit on)."""
+        sim_prior = self.sim_prior
+        assert sim_prior is not None  # asked only where there is one
         try:
-            out = self.sim_prior(r, c, frames=frames) if frames else self.sim_prior(r, c)
+            out = sim_prior(r, c, frames=frames) if frames else sim_prior(r, c)
         except (RodservoError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
             # the simulator cannot hold the rod there, or the map does not fit: explore, and say why
             return None, f"no J_sim ({type(e).__name__}: {e}): explored"
@@ -506,7 +516,7 @@ class ShapeServo(Policy):
         return J, ""
 
     def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        pairs = self._explore.pairs + self._trial_pairs
+        pairs = self._exploration.pairs + self._trial_pairs
         return np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
 
     def _explored_j0(self) -> np.ndarray:
@@ -516,6 +526,7 @@ class ShapeServo(Policy):
 
     def _trial_step(self, obs: Observation) -> bool:
         """Feed the trial; False where it refused J_0 (the servo stops and explores)."""
+        assert self._trial is not None and obs.s is not None  # a trial on, a usable observation
         verdict = self._trial.observe(obs.r_seen / self.sat, obs.s)
         if verdict is None:
             return True
@@ -525,8 +536,9 @@ class ShapeServo(Policy):
         self._trial_verdict(verdict)
         return verdict.accepted
 
-    def _trial_verdict(self, verdict, converged: bool = False) -> None:
+    def _trial_verdict(self, verdict: StepsVerdict, converged: bool = False) -> None:
         trial, self._trial = self._trial, None
+        assert trial is not None and self.j0_source is not None  # a trial of a J_0 was on
         self.j0_checks.append(verdict)
         if verdict.accepted or converged:
             self.j0_why = self._why(self.j0_source, verdict if verdict.accepted else None)
@@ -540,7 +552,7 @@ class ShapeServo(Policy):
         self.servo_started_at = None
         self._phase = "explore"
         self._settle = self.cfg.estimator.exploration.settle_cycles + 1
-        if not self._explore.pairs:  # the first trial: explore from where it ended, each axis's first motion back
+        if not self._exploration.pairs:  # the first trial: explore from where it ended, each axis's first motion back
             ex = self.cfg.estimator.exploration  # toward where it began (no axis beyond ± step_s of the start then)
             self._explore = Explore(self.sat, self.dt, ex.step_s, ex.settle_cycles, plus_first=True,
                                     signs=-(r_end - trial.r0))
@@ -557,7 +569,7 @@ class ShapeServo(Policy):
         if source == "sim_motions":
             return (f"the simulator's, through the camera refitted on the first frame and {self.q} exploration "
                     f"motions{conf}; before: {checks}")
-        motions = len(self._explore.pairs) + len(self._trial_pairs)
+        motions = len(self._exploration.pairs) + len(self._trial_pairs)
         what = f"the exploration's least-squares fit over {motions} motions (the paper's procedure)"
         return f"{what}; no prior used: {self._why_no_prior()}" + (f"; {checks}" if checks else "")
 
@@ -603,9 +615,12 @@ class ShapeServo(Policy):
     def _start_servo(self, obs: Observation) -> None:
         self._phase = "servo"
         self.servo_started_at = obs.t
-        self._servo = ServoPhase(self.cfg, self.estimator, self.target, self.mpc, self.sat, self.dt, obs)
+        target = self.target
+        assert self.estimator is not None and target is not None  # J_0 made, every shape recorded
+        self._servo = ServoPhase(self.cfg, self.estimator, target, self.mpc, self.sat, self.dt, obs)
 
     def _segment_converged(self, obs: Observation) -> None:
+        assert self._servo is not None  # a shape converged under it
         self.converged_at = obs.t
         self.reached_at = self._servo.below_since
         self.segments.append({"shape": self.segment, "started_s": self.servo_started_at, "reached_s": self.reached_at,
