@@ -213,7 +213,7 @@ def split(mask: np.ndarray, chain: np.ndarray, offset, radius: float, min_piece_
         touch = cv2.bitwise_and(cv2.dilate(rod, _K3, iterations=2), clutter)
         nz = cv2.findNonZero(touch)
         if nz is not None:
-            pts = nz.reshape(-1, 2)
+            pts: np.ndarray = nz.reshape(-1, 2)  # int32 (u, v) (cv2's stubs: any number type)
             labs = lab[pts[:, 1] // 2, pts[:, 0] // 2]
             keep = big[labs]
             pts, labs = pts[keep], labs[keep]

@@ -61,7 +61,8 @@ def channel_image(bgr: np.ndarray, name: str) -> np.ndarray:
         num = cv2.add(cv2.extractChannel(bgr, i), CHROMA_OFFSET)
         den = cv2.add(cv2.extractChannel(bgr, j), CHROMA_OFFSET)
         out = cv2.divide(num, den, scale=CHROMA_SCALE)
-        dark = cv2.compare(channel_image(bgr, "value"), CHROMA_DARK, cv2.CMP_LT)
+        # (cv2.compare takes a scalar for src2; its stubs know arrays only)
+        dark = cv2.compare(channel_image(bgr, "value"), CHROMA_DARK, cv2.CMP_LT)  # type: ignore[call-overload]
         out[dark > 0] = int(CHROMA_SCALE)  # (a dark pixel's ratio is its noise: neutral, as a table's)
         return out
     if name in ("value", "min"):
@@ -93,11 +94,12 @@ def table_background(ch: np.ndarray, kernel_px: float, dark_rod: bool = True, sc
     small = cv2.resize(ch, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA) if shrink else ch
     k = max(3, int(round(kernel_px / (s if shrink else 1))) | 1)
     kernel = _square(k)
-    nearby = cv2.dilate(small, kernel) if dark_rod else cv2.erode(small, kernel)
-    bg = cv2.erode(nearby, kernel) if dark_rod else cv2.dilate(nearby, kernel)
+    near = cv2.dilate(small, kernel) if dark_rod else cv2.erode(small, kernel)
+    bg = cv2.erode(near, kernel) if dark_rod else cv2.dilate(near, kernel)
+    nearby: np.ndarray | None = near
     if shrink:
         bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
-        nearby = cv2.resize(nearby, (w, h), interpolation=cv2.INTER_LINEAR) if with_nearby else None
+        nearby = cv2.resize(near, (w, h), interpolation=cv2.INTER_LINEAR) if with_nearby else None
     return (bg, nearby) if with_nearby else bg
 
 
@@ -177,7 +179,7 @@ def gate_by_chroma(mask: np.ndarray, bgr: np.ndarray, box) -> np.ndarray:
     nz = cv2.findNonZero(mask)
     if nz is None:
         return mask
-    xy = nz.reshape(-1, 2)
+    xy: np.ndarray = nz.reshape(-1, 2)  # int32 (u, v) (cv2's stubs: any number type)
     raw = bgr[xy[:, 1], xy[:, 0]].astype(np.int32)
     px = np.minimum(raw + CHROMA_OFFSET, 255)  # (cv2.add saturates)
     s = CHROMA_SCALE
@@ -217,7 +219,7 @@ def marker_mask(hsv: np.ndarray, low, high, hue_wrap: int, value_min_rel: float,
     around it (`table_background` of the value channel with `kernel_px`, computed around each
     candidate piece of at least `min_area` pixels only; smaller pieces are left out)."""
     lo, hi = tuple(int(x) for x in low), tuple(int(x) for x in high)
-    m = cv2.inRange(hsv, lo, hi)
+    m: np.ndarray = cv2.inRange(hsv, lo, hi)  # uint8 (cv2's stubs: any number type)
     if hue_wrap < 180:
         m = cv2.bitwise_or(m, cv2.inRange(hsv, (int(hue_wrap), lo[1], lo[2]), (180, hi[1], hi[2])))
     if value_min_rel <= 0:

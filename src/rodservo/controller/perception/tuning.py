@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -218,7 +219,7 @@ def _path_candidate(m0: np.ndarray, r8: np.ndarray, crop: np.ndarray, keep: np.n
         on_path = core if np.count_nonzero(core) >= 30 else rod > 0
         if np.count_nonzero(on_path) < 30:
             break
-        found = (rp, on_path, m, box)
+        found = (rp.path, on_path, m, box)
         if not refine or box is not None:
             break
         ring = (band(m.shape, rp.path, off, hw + 12.0) > 0) & ~(band(m.shape, rp.path, off, hw + 3.0) > 0)
@@ -228,10 +229,10 @@ def _path_candidate(m0: np.ndarray, r8: np.ndarray, crop: np.ndarray, keep: np.n
         m = cv2.bitwise_and(m0, chroma_gate(crop, box))
     if found is None:
         return None
-    rp, on_path, m, box = found
+    path, on_path, m, box = found
     ratio = r8.astype(float) / 128.0
     r_rod = float(np.median(ratio[on_path]))
-    near = band(m.shape, rp.path, off, 25.0) > 0
+    near = band(m.shape, path, off, 25.0) > 0
     table = near & (cv2.dilate(m0, np.ones((7, 7), np.uint8)) == 0) & (keep > 0)
     if np.count_nonzero(table) < 30 or r_rod <= 0 or r_rod >= 0.8:
         return None
@@ -270,7 +271,8 @@ def _end_colours(crop: np.ndarray, keep: np.ndarray, markers_roi: np.ndarray, ra
         hist = np.bincount(idx[sel], minlength=1024).astype(float).reshape(32, 32)
         hist = cv2.blur(hist, (3, 3), borderType=cv2.BORDER_CONSTANT) * 9.0  # (a colour spreads over a few bins)
         both = hist if both is None else np.minimum(both, hist)
-    out = []
+    assert both is not None  # (two markers)
+    out: list[list] = []
     taken = np.zeros((32, 32), bool)
     for k in np.argsort(-both.reshape(-1)):
         i, j = divmod(int(k), 32)
@@ -334,7 +336,8 @@ def _rod_candidates(image: np.ndarray, markers: np.ndarray, radii, kernel_px: in
             continue
         name, dark, med = best
         r8 = splits[(name, dark)]
-        m0 = cv2.bitwise_and(cv2.compare(r8, int(64 + 64 * med), cv2.CMP_LE), keep)  # (halfway to the colour's)
+        # (halfway to the colour's; cv2.compare takes a scalar for src2: its stubs know arrays only)
+        m0 = cv2.bitwise_and(cv2.compare(r8, int(64 + 64 * med), cv2.CMP_LE), keep)  # type: ignore[call-overload]
         m0 = cv2.morphologyEx(m0, cv2.MORPH_OPEN, opening)
         found = _path_candidate(m0, r8, crop, keep, off, markers, reach_px, box=box)
         if found is None:
@@ -355,7 +358,7 @@ _COLOURS = {"black": (30, 30, 30), "grey": (128, 128, 128), "white": (235, 235, 
 
 def colour_name(bgr) -> str:
     """A plain name for a BGR colour (the nearest of a few, by hue, saturation and value)."""
-    px = np.uint8([[np.clip(np.asarray(bgr, float), 0, 255)]])
+    px = np.array([[np.clip(np.asarray(bgr, float), 0, 255)]], dtype=np.uint8)
     h, s_, v = (float(x) for x in cv2.cvtColor(px, cv2.COLOR_BGR2HSV)[0, 0])
     if v < 60:
         return "black"
@@ -365,7 +368,7 @@ def colour_name(bgr) -> str:
     for name, ref in _COLOURS.items():
         if name in ("black", "grey", "white"):
             continue
-        rh, rs, rv = (float(x) for x in cv2.cvtColor(np.uint8([[ref]]), cv2.COLOR_BGR2HSV)[0, 0])
+        rh, rs, rv = (float(x) for x in cv2.cvtColor(np.array([[ref]], dtype=np.uint8), cv2.COLOR_BGR2HSV)[0, 0])
         dh = min(abs(h - rh), 180 - abs(h - rh))
         d = dh * 3 + abs(v - rv) * 0.3
         if d < bd:
@@ -377,7 +380,7 @@ def seen_in(image: np.ndarray, res: CenterlineResult, contrast: float, score: fl
     """What tuning saw: the rod's and the table's colour (median B, G, R and a name; the table
     within 25 px of the rod), the contrast, and the clutter ignored (pieces of the mask off the
     rod's path)."""
-    out = {"rod_contrast": round(float(contrast), 3), "separation": round(float(score), 1),
+    out: dict[str, object] = {"rod_contrast": round(float(contrast), 3), "separation": round(float(score), 1),
            "clutter_pieces": int(res.clutter_pieces), "clutter_px": 0}
     if res.roi is None or res.mask is None:
         return out
@@ -617,7 +620,8 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
         if extra is not None and extra not in first:       # looked at, so that a shadow or another path shows)
             first.append(extra)
     order = first + [(n, float(c) ** 1.5, sc, bx) for n, c, sc, bx in first]
-    tried, valid = [], []
+    tried: list[tuple[str, float, float, str]] = []  # (channel, contrast, score, verdict)
+    valid: list[dict[str, Any]] = []  # name, contrast, score, res (the pipeline's result), rod (its settings)
     for i, (name, contrast, score, box) in enumerate(order):
         if valid and i >= len(first):
             break  # (the stricter ones only when none was valid)
@@ -685,33 +689,36 @@ def tune(image: np.ndarray, base: PerceptionConfig | None = None, max_candidates
         if not res_t.valid:
             raise TuneError(f"rod: {name} {contrast:.2f} gives a valid centerline, but not with the closing's kernel "
                             f"set to {kernel} px: {res_t.reason}")
+    points = res_t.points
+    assert points is not None  # (valid: a chain)
     box = None if rod_settings.get("rod_chroma_box") is not None else _chroma_box(image, res_t)
     if box is not None:
         res_b = _tuning_pipeline(dataclasses.replace(cfg_t, rod_chroma_box=box), w, h).extract(image)
-        if res_b.valid and _paths_apart(res_b.points, res_t.points, res_t.half_width_px) == 0.0:
+        if res_b.valid and res_b.points is not None and _paths_apart(res_b.points, points,
+                                                                     res_t.half_width_px) == 0.0:
             rod_settings["rod_chroma_box"] = box
-            res_t = res_b
+            res_t, points = res_b, res_b.points
         else:
             tried.append((name, contrast, score, f"valid, but not with the rod's colour as a gate: {res_b.reason}"))
     width = 2.0 * res_t.half_width_px
     rod_settings.update(expected_width_px=round(width, 1), expected_length_px=round(float(res_t.length_px), 1))
-    ends = ImagePipeline._end_marker(res_t.points, markers)
+    ends = ImagePipeline._end_marker(points, markers)
     tol, max_angle = base.validity.max_end_asymmetry_px, base.validity.max_end_angle_deg
     asym = abs(float(ends[0] - ends[1]))
-    angles = [end_angle(res_t.points, markers, j) for j in (0, 1)]
+    angles = [end_angle(points, markers, j) for j in (0, 1)]
     k = int(np.argmax(ends))
     if max(angles) > 3.0 * max_angle:  # (an end that turns away from its marker: not the rod into its gripper)
         k = int(np.argmax(angles))
     angle = angles[k]
     if asym > 2.0 * tol or (asym > tol and angle > max_angle) or angle > 3.0 * max_angle:
-        e = res_t.points[0 if k == 0 else -1]
+        e = points[0 if k == 0 else -1]
         raise TuneError(f"rod: its ends lie {ends[0]:.0f} px (right) and {ends[1]:.0f} px (left) from their markers, "
                         f"the {'right' if k == 0 else 'left'} one at ({e[0]:.0f}, {e[1]:.0f}) {angle:.0f} deg off the "
                         f"line to its marker; the rig holds both alike (validity.max_end_asymmetry_px {tol:g}, "
                         f"max_end_angle_deg {max_angle:g}): that end is not the rod's (the chain left it for another "
                         "path), or a marker sits elsewhere on its gripper")
     rod_settings["expected_end_distance_px"] = [round(float(x), 1) for x in ends]
-    cr = colour_ratio(image, res_t.points, res_t.half_width_px)
+    cr = colour_ratio(image, points, res_t.half_width_px)
     if cr is not None:
         rod_settings["rod_colour_ratio"] = [round(float(x), 3) for x in cr]
     final_cfg = dataclasses.replace(cfg_m, **rod_settings)
