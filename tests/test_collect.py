@@ -60,6 +60,15 @@ def test_collect_folder_manifest_refuse_and_resume(tmp_path):
     assert rep2.resumed_chunks == 2 and rep2.samples == 650  # chunk 2 grows from 50 to 200, chunk 3 is new
 
 
+def test_collect_refuses_an_unknown_source_before_it_writes(tmp_path):
+    """A library call's source other than 'image' / 'truth' is refused in one line; it used to collect
+    the simulator's truth silently and write the unknown name into the manifest as the data's source."""
+    out = tmp_path / "d"
+    with pytest.raises(InputError, match="source: 'images' is not allowed; expected 'image' or 'truth'"):
+        collect_to_folder(Config(), out, 20, chunk_size=20, source="images", show_progress=False)
+    assert not out.exists() or not any(out.iterdir())
+
+
 def _chunk_bytes(folder: Path) -> dict[int, bytes]:
     return {i: p.read_bytes() for i, p in dsio.scan_chunks(folder).items()}
 

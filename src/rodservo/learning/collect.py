@@ -42,8 +42,10 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
@@ -172,7 +174,8 @@ class CollectReport:
     continued: int = 0  # samples of a stopped chunk kept from before and continued (the robot path)
 
 
-def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int = 0, source: str | None = None,
+def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int = 0,
+                      source: Literal["image", "truth"] | None = None,
                       driver: str | None = None, chunk_size: int = 2000, step_s: float = 0.3,
                       resume: bool = False, workers: int = 1, via_drivers: bool = False, speed: float = 1.0,
                       record_every: int = 3, show_progress: bool = True, sinks=(), rig=None,
@@ -185,6 +188,8 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
 
     out = Path(out)
     source = source or cfg.perception.source
+    if source not in ("image", "truth"):  # (what a library call may pass; the command line has choices)
+        raise InputError(f"source: {source!r} is not allowed; expected 'image' or 'truth'")
     driver = driver or cfg.robot.driver
     if samples < 1:
         raise InputError(f"--samples: {samples} is not allowed; expected >= 1")
@@ -293,7 +298,7 @@ def collect_to_folder(cfg: Config, out: str | Path, samples: int, *, seed: int =
         if blas_before:
             limit_blas_threads(blas_before)
         # record every chunk that made it to disk (workers may have finished one after the last update)
-        final = {}
+        final: dict[int, dict[str, Any]] = {}
         for idx, path in dsio.scan_chunks(out).items():
             if idx in planned:
                 h = dsio.read_chunk_header(path)
@@ -491,7 +496,7 @@ class CollectWalk(Policy):
         return ChunkResult(index, self.cs[:k], self.ps[:k], self.ts[:k], self.skipped, self.reasons, seconds)
 
 
-def collect_on_arms(cfg: Config, todo: list[tuple[int, ...]], *, seed: int, speed: float = 1.0,
+def collect_on_arms(cfg: Config, todo: Sequence[tuple[int, ...]], *, seed: int, speed: float = 1.0,
                     record_every: int = 3, progress=None, stop=None, sinks=(), rig=None):
     """Yield a `ChunkResult` for each (index, n) or (index, n, kept) of `todo` (`kept`: samples of the
     chunk already on disk, which these n continue), collected on the arms through the one

@@ -49,14 +49,10 @@ def write_chunk(folder: str | Path, index: int, centerlines: np.ndarray, poses: 
     folder.mkdir(parents=True, exist_ok=True)
     c = np.ascontiguousarray(np.asarray(centerlines, dtype=np.float32))
     header = dict(header, index=int(index), samples=int(len(c)))
-    arrays = {
-        "centerlines": c,
-        "poses": np.asarray(poses, dtype=np.float64),
-        "t": np.asarray(t, dtype=np.float64),
-        "header": np.array(json.dumps(header, sort_keys=True)),
-    }
+    poses_a, t_a = np.asarray(poses, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    header_a = np.array(json.dumps(header, sort_keys=True))
     path = folder / chunk_name(index)
-    _atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
+    _atomic_write_bytes(path, lambda fh: np.savez(fh, centerlines=c, poses=poses_a, t=t_a, header=header_a))
     return {"file": path.name, "index": int(index), "samples": int(len(c)),
             "skipped": int(header.get("skipped", 0)), "sha256": hashlib.sha256(c.tobytes()).hexdigest()[:16]}
 

@@ -157,7 +157,10 @@ def measure_rod(cfg, frames: int = 5, timeout: float = 5.0, camera=None) -> tupl
 
     camera = camera if camera is not None else open_camera(cfg, RealClock())
     pipe = ImagePipeline(cfg.perception, cfg.camera.width, cfg.camera.height)
-    lengths, widths, shapes, last = [], [], [], None
+    lengths: list[float] = []
+    widths: list[float] = []
+    shapes: list[np.ndarray] = []
+    last: int | None = None
     camera.connect()
     try:
         deadline = time.monotonic() + timeout

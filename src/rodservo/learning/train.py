@@ -200,6 +200,7 @@ def _run_epochs(model, x_tr, x_va, to_px, s: TrainSettings, device, progress=Non
 
     gen = torch.Generator().manual_seed(int(s.seed))
     opt = torch.optim.Adam(model.parameters(), lr=s.lr)
+    sched: torch.optim.lr_scheduler.ReduceLROnPlateau | torch.optim.lr_scheduler.CosineAnnealingLR
     if s.schedule == "plateau":
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
                                                            patience=s.lr_patience, min_lr=s.min_lr)
@@ -243,7 +244,7 @@ def _run_epochs(model, x_tr, x_va, to_px, s: TrainSettings, device, progress=Non
         train_px = float(np.sqrt(total / max(count, 1)))
         lr = opt.param_groups[0]["lr"]
         history.append((epoch, train_px, float(np.sqrt(val)), lr))
-        if s.schedule == "plateau":
+        if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):  # (schedule 'plateau')
             sched.step(val)
         else:
             sched.step()

@@ -140,7 +140,7 @@ def load_jacobian_prior(path: str | Path, features: FeatureMap | None = None, **
         raise InputError(f"{path}: damaged Jacobian prior ({exc.__class__.__name__}: {exc})") from None
 
 
-def load_feature_map(path: str | Path) -> FeatureMap:
+def load_feature_map(path: str | Path) -> PCAFeatures | DAEFeatures:
     """Read a model file written by `save_feature_map`; bad files raise InputError (one line)."""
     import torch
 
@@ -158,7 +158,7 @@ def load_feature_map(path: str | Path) -> FeatureMap:
     meta = dict(payload.get("meta") or {})
     try:
         if kind == "pca":
-            fm: FeatureMap = PCAFeatures(state["mean"], state["components"], meta)
+            fm: PCAFeatures | DAEFeatures = PCAFeatures(state["mean"], state["components"], meta)
         elif kind == "dae":
             fm = DAEFeatures.from_state(state, meta)
         else:

@@ -19,6 +19,8 @@ builds the network and folds it into this form) and to read model files (`rodser
 """
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
 from rodservo.controller.features.base import FeatureMap
@@ -34,7 +36,7 @@ def _relu_(x: np.ndarray) -> np.ndarray:
 class DAEFeatures(FeatureMap):
     """Encoder s = f(c̄) and decoder ĉ = g(s) of a trained DAE (numpy inference)."""
 
-    kind = "dae"
+    kind: Literal["dae"] = "dae"
 
     def __init__(self, mean: np.ndarray, scale: float, enc: list[tuple[np.ndarray, np.ndarray]],
                  dec: list[tuple[np.ndarray, np.ndarray]], meta: dict | None = None):

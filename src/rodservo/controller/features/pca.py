@@ -6,6 +6,8 @@ two shapes' projections.
 """
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
 from rodservo.controller.features.base import FeatureMap, data_hash
@@ -14,7 +16,7 @@ from rodservo.controller.features.base import FeatureMap, data_hash
 class PCAFeatures(FeatureMap):
     """PCA on flattened centerlines: s = Vᵀ(c̄ − μ) (k = p components, pixels)."""
 
-    kind = "pca"
+    kind: Literal["pca"] = "pca"
 
     def __init__(self, mean: np.ndarray, components: np.ndarray, meta: dict | None = None):
         mean = np.asarray(mean, dtype=np.float64).reshape(-1)
