@@ -13,9 +13,13 @@ The cases that made the first-day path say "valid" on a wrong centerline, drawn 
 - a tan rod on a blue table, a dark green one on dark paper: no single brightness channel tells
   them from the table, their colour does (the chroma channels, `segmentation.CHROMA`).
 
-Unfinished, marked xfail (strict: it fails once the case is fixed): a mid-grey cable beside a
-shadow as dark as itself, of the same neutral colour, is segmented with it and judged valid 4 px
-off (`bench photos`' one wrong case on the development sets, ewd_plain/c1_36_cut0).
+- a mid-grey cable beside a shadow as dark as itself, of the same neutral colour (`bench photos`'
+  one wrong case on the development sets, ewd_plain/c1_36_cut0): neither brightness nor chroma
+  tells them apart and the mask takes both, so its width is theirs together; the chain running
+  between two things side by side is refused (`image_pipeline.side_by_side`), whether the two are
+  of different darkness or have the table between them under the chain; and the rods that must
+  not be refused by it: a rod with its soft shadow half in the mask, a glossy rod with a highlight
+  along its middle, a rod shaded darker on one side.
 
 Each asserts right (the bench's mean symmetric error <= 3 px and the right end within 12 px of the
 rod's) or refused; none may be valid and wrong.
@@ -132,19 +136,106 @@ def grey_with_shadow(seed: int = 0, shadow: float = 0.3, offset=(0.0, 9.0)):
     return finish(img, ROD, seed), finish(img, ROD, seed + 1)
 
 
-@pytest.mark.xfail(strict=True, reason="unfinished (issue #31): a neutral grey cable whose shadow beside it is as "
-                                       "dark as the cable is segmented with it; the chain runs between them, 4 px "
-                                       "off, judged valid. Neither brightness nor chroma separates them; the rod's "
-                                       "own width (not measured by tuning, which takes the union's) would")
 def test_a_grey_cable_merged_with_its_equally_dark_shadow_is_refused_or_right():
     f1, f2 = grey_with_shadow()
     try:
         tr = tune(f1)
-    except TuneError:
+    except TuneError as exc:
+        assert "side by side" in str(exc) or "rod" in str(exc), str(exc)
         return
     pipe = ImagePipeline(tr.config, W, H)
     for what, res in (("tune", tr.result), ("cold", pipe.extract(f1)), ("warm", pipe.extract(f2))):
         never_wrong(res, ROD, what)
+
+
+def test_the_grey_cable_and_its_shadow_are_refused_as_two_things_side_by_side(monkeypatch):
+    """Without the check (as before it existed) tuning proposes the cable and its shadow together
+    and the pipeline says valid, 4 px off: the case the check exists for; with the check the same
+    proposal is refused on the same frame, and says why."""
+    f1, _ = grey_with_shadow()
+    with monkeypatch.context() as m:
+        m.setattr(ImagePipeline, "_check_bands", lambda self, mask, roi, fit, conf: (True, "", conf))
+        cfg = tune(f1).config
+        res = ImagePipeline(cfg, W, H).extract(f1)
+    assert res.valid and photos.symmetric_error(res.points, ROD) > 3.0, res.reason
+    res = ImagePipeline(cfg, W, H).extract(f1)
+    assert not res.valid and "side by side" in res.reason, res.reason
+
+
+def grey_apart_from_shadow(seed: int = 0, gap: float = 4.0):
+    """The cable of `grey_with_shadow` with its shadow `gap` px below it, the table between them:
+    the mask's closing joins the two over most of the rod and the chain runs on the table between
+    them (the other half of ewd_plain/c1_36_cut0)."""
+    img = np.ones((H, W, 3), np.float32) * np.array([160, 162, 166], np.float32)
+    layer = np.zeros((H, W), np.float32)
+    draw(layer, ROD + np.array([0.0, 10.0 + gap]), (1.0,), 10)
+    layer = cv2.GaussianBlur(layer, (0, 0), 1.0)
+    img *= (1.0 - 0.75 * layer)[..., None]
+    draw(img, ROD, (85, 84, 86), 10)
+    return finish(img, ROD, seed), finish(img, ROD, seed + 1)
+
+
+@pytest.mark.parametrize("gap", [2.5, 4.0])
+def test_a_cable_and_its_shadow_with_the_table_between_them_are_refused_or_right(gap):
+    f1, f2 = grey_apart_from_shadow(gap=gap)
+    try:
+        tr = tune(f1)
+    except TuneError as exc:
+        assert "rod" in str(exc), str(exc)
+        return
+    pipe = ImagePipeline(tr.config, W, H)
+    for what, res in (("tune", tr.result), ("cold", pipe.extract(f1)), ("warm", pipe.extract(f2))):
+        never_wrong(res, ROD, what)
+
+
+def dark_rod(seed: int = 0, kind: str = "plain"):
+    """A dark rod (10 px) on grey paper, right as it is: 'plain'; 'soft_shadow': its soft, lighter
+    shadow beside it (0.7x the light), partly in the mask; 'highlight': a glossy rod with a light stripe along its
+    middle; 'shaded': lit from one side, its far half darker (a rod's own shading, one band)."""
+    img = np.ones((H, W, 3), np.float32) * np.array([168, 170, 172], np.float32)
+    if kind == "soft_shadow":
+        layer = np.zeros((H, W), np.float32)
+        draw(layer, ROD + np.array([0.0, 7.0]), (1.0,), 12)
+        layer = cv2.GaussianBlur(layer, (0, 0), 3.0)
+        img *= (1.0 - 0.3 * layer)[..., None]
+    draw(img, ROD, (45, 45, 48), 10)
+    if kind == "highlight":
+        draw(img, ROD, (150, 150, 152), 2)
+    if kind == "shaded":
+        draw(img, ROD + np.array([0.0, 2.5]), (22, 22, 24), 5)
+    return finish(img, ROD, seed), finish(img, ROD, seed + 1)
+
+
+@pytest.mark.parametrize("kind", ["plain", "soft_shadow", "highlight", "shaded"])
+def test_a_rod_that_is_one_thing_is_not_refused_as_two_side_by_side(kind):
+    f1, f2 = dark_rod(kind=kind)
+    tr = tune(f1)
+    pipe = ImagePipeline(tr.config, W, H)
+    for what, res in (("tune", tr.result), ("cold", pipe.extract(f1)), ("warm", pipe.extract(f2))):
+        assert never_wrong(res, ROD, what), f"{kind} {what}: {res.reason}"
+
+
+def test_side_by_side_tells_two_bands_from_one_rod_on_profiles():
+    """`side_by_side` on drawn cross-sections (log ratio to the table, 0.5 px apart): one rod of
+    constant darkness, a rod with a highlight, a rod shaded smoothly across: 0; a rod beside a band
+    of another darkness, each 8 px: the side of the darker one; two bands with the table between them
+    under the chain: 2."""
+    from rodservo.controller.perception.image_pipeline import side_by_side
+
+    t = np.arange(-20.0, 20.01, 0.5)
+
+    def rows(*profiles):
+        p = np.array(profiles, float)
+        return p, (p < -0.2).astype(float)
+
+    flat = np.where(np.abs(t) <= 5, -1.2, 0.0)
+    highlight = np.where(np.abs(t) <= 1, -0.1, flat)
+    ramp = np.where(np.abs(t) <= 5, -0.6 - 0.08 * t, 0.0)
+    step = np.where((t >= -8) & (t < 0), -0.6, np.where((t >= 0) & (t <= 8), -1.2, 0.0))
+    apart = np.where((np.abs(t) >= 2) & (np.abs(t) <= 8), -1.3, np.where(np.abs(t) < 2, -0.05, 0.0))
+    p, m = rows(flat, highlight, ramp, step, apart)
+    m[4, np.abs(t) < 2] = 1.0  # (the mask closed over the gap)
+    assert side_by_side(t, p, m).tolist() == [0, 0, 0, 1, 2]
 
 
 def leaving_end(cover_px: float = 60.0, angle_deg: float = 25.0, seed: int = 0):

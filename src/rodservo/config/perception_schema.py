@@ -115,6 +115,17 @@ class ValidityConfig:
         0.5, gt=0.0, max=3.0,
         doc="perception.rod_colour_ratio: the B, G, R of the pixels under the chain over the table's beside it may "
             "differ from the rod's by this much (natural log of the ratio in the worst channel: 0.5 = 1.65x)")
+    max_two_band_fraction: float = setting(
+        0.25, min=0.05, max=0.9,
+        doc="the chain must not run between two things side by side: where, across more than this fraction of "
+            "its nodes, the mask is two bands (of different darkness, or two dark bands with the table between "
+            "them under the chain) whose middles both lie two_band_offset_px or more off the chain, it is "
+            "refused (a rod and its shadow, as dark and as neutral as each other, segmented together: whichever "
+            "is the rod, the chain runs beside it). 'normalised' segmentation only")
+    two_band_offset_px: float = setting(
+        3.5, min=2.0, max=10.0,
+        doc="see max_two_band_fraction: how far off the chain both bands' middles must lie for a node to count "
+            "(a rod of up to twice this width with a shaded side is one band)")
     max_end_asymmetry_px: float = setting(
         15.0, gt=0.0, max=100.0,
         doc="rodservo snapshot --tune: the rig holds both ends of the rod alike, so where their distances to the "

@@ -21,7 +21,9 @@ Steps, each timed (`CenterlineResult.timings`, seconds):
 5. ``checks``: `assess_centerline` (area, width bound, gaps, folds, length, width overall and
    per node, jump), the mask against the chain (`_check_mask`: at most
    `validity.max_outside_fraction` of the mask away from the chain, no rod running off the
-   image) and the distance of each end to its marker; a warm start that fails the checks is
+   image), the chain against two things side by side (`_check_bands`: a rod and its shadow as
+   dark and as neutral as it, segmented together) and the distance of each end to its marker; a
+   warm start that fails the checks is
    retried once from a cold start. Never confidently wrong: a mask that holds more than the rod
    (a shadow, a dark object beside it) or less (a rod cut short) is invalid, also on the very
    first frame, before any size is learned.
@@ -66,6 +68,7 @@ import numpy as np
 from rodservo.config.perception_schema import PerceptionConfig
 from rodservo.controller.perception.centerline import (
     CenterlineResult,
+    SOMFit,
     _margin,
     assess_centerline,
     chain_band,
@@ -100,6 +103,7 @@ class ImagePipeline:
         self.expected_half_width: float | None = self._configured_half_width()
         self.marker_radii = np.zeros(0)  # (K,) px, of the markers `find_markers` returned last
         self.background: np.ndarray | None = None  # ROI-sized table brightness of the last `segment` ('normalised')
+        self._channel: np.ndarray | None = None  # ROI-sized rod channel of the last `segment` ('normalised')
         self.expected_end_marker: np.ndarray | None = self._configured_end_distance()  # (2,) px: right end ↔ right
         # marker, left ↔ left (perception.expected_end_distance_px, else learned)
         self.tuning = False  # `tuning.tune`: pick the rod out of clutter before its length is known
@@ -230,8 +234,10 @@ class ImagePipeline:
         crop = image[v0:v1, u0:u1]
         c = self.cfg
         self.background = None
+        self._channel = None
         if c.rod_segmentation == "normalised":
             ch = self.fill_markers(channel_image(crop, c.rod_channel), roi, markers)
+            self._channel = ch
             mask, self.background, _ = normalised_mask(ch, c.rod_contrast, c.background_kernel_px,
                                                        c.background_scale, otsu=c.rod_threshold == "otsu",
                                                        threshold=c.rod_threshold_ratio)
@@ -455,6 +461,8 @@ class ImagePipeline:
         if ok:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
         if ok:
+            ok, reason, conf = self._check_bands(mask, roi, fit, conf)
+        if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
         if ok:
             ok, reason, conf = self._check_colour(image, fit, conf)
@@ -587,6 +595,8 @@ class ImagePipeline:
             ok, reason, conf2 = self._check_mask(sel.rod, roi, fit, conf, edge_radius=hw2 + 2.0)
             conf = min(conf, conf2)
         if ok:
+            ok, reason, conf = self._check_bands(sel.rod, roi, fit, conf)
+        if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
         if ok:
             ok, reason, conf = self._check_colour(image, fit, conf)
@@ -654,6 +664,32 @@ class ImagePipeline:
         if v.max_outside_fraction > 0:  # one more of the checks' margins (confidence = support × the smallest)
             conf = min(conf, min(max(float(fit.support), 0.0), 1.0) * _margin(frac / v.max_outside_fraction))
         return True, "", conf
+
+    def _check_bands(self, mask: np.ndarray, roi, fit: SOMFit, conf: float) -> tuple[bool, str, float]:
+        """The chain must run along one thing, not between two side by side (`side_by_side`, on the
+        profiles across it of the rod channel over the table's brightness, `cross_profiles`): over
+        more than `validity.max_two_band_fraction` of its nodes two bands, both with their middles
+        `validity.two_band_offset_px` or more off the chain, is refused. A rod and its shadow as dark
+        and as neutral as the rod are segmented together and the chain runs between them; the rod's
+        width measured then is theirs together, so no width check can tell (issue #31's
+        ewd_plain/c1_36_cut0). 'normalised' segmentation only (it has the table's brightness)."""
+        v = self.cfg.validity
+        if self.background is None or self._channel is None or len(fit.points) < 9:
+            return True, "", conf
+        hw = max(self.expected_half_width or 0.0, float(fit.half_width))
+        t, prof, m = cross_profiles(self._channel, self.background, mask, fit.points, roi[:2], 2.0 * hw + 6.0,
+                                    self.cfg.rod_contrast < 1.0)
+        codes = side_by_side(t, prof, m, min_offset=v.two_band_offset_px)[3:-3]
+        n = max(len(codes), 1)
+        step = max(int(np.count_nonzero(codes == 1)), int(np.count_nonzero(codes == -1)))
+        frac = (step + int(np.count_nonzero(codes == 2))) / n
+        if frac > v.max_two_band_fraction:
+            k = 3 + int(np.flatnonzero(codes != 0)[len(np.flatnonzero(codes != 0)) // 2])
+            p = fit.points[k]
+            return False, (f"the chain runs between two things side by side over {frac * 100:.0f}% of it (at "
+                           f"({p[0]:.0f}, {p[1]:.0f}); max {v.max_two_band_fraction * 100:.0f}%): the rod and its "
+                           "shadow, or another object alongside it, segmented together"), 0.0
+        return True, "", min(conf, _margin(frac / v.max_two_band_fraction))
 
     @staticmethod
     def _end_marker(points: np.ndarray, markers: np.ndarray) -> np.ndarray:
@@ -816,3 +852,100 @@ def side_colours_differ(image: np.ndarray, points: np.ndarray, half_width: float
     k = len(d) // 2
     med = np.partition(d, k, axis=0)[k]
     return bool(np.abs(med).max() > bound)
+
+
+def cross_profiles(channel: np.ndarray, background: np.ndarray, mask: np.ndarray, points: np.ndarray, offset,
+                   reach: float, dark: bool, step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t (K,), log ratio (N, K), mask (N, K)) across the chain: at each of its N `points` (image
+    pixels), along the normal, at t = -`reach` .. `reach` px every `step` (bilinear), the log of
+    the ROI's `channel` over its `background` (the table's brightness: 0 = the table, the rod's
+    side negative: for a light rod, `dark` False, the inverse ratio) and the ROI's `mask` (0..1).
+    `offset` = the ROI's (u0, v0)."""
+    p = np.asarray(points, np.float32) - np.asarray(offset, np.float32)
+    tan = np.empty_like(p)
+    tan[1:-1] = p[2:] - p[:-2]
+    tan[0] = p[1] - p[0]
+    tan[-1] = p[-1] - p[-2]
+    tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-6)[:, None]
+    t = np.arange(-reach, reach + 0.5 * step, step, dtype=np.float32)
+    xs = np.ascontiguousarray(p[:, :1] - tan[:, 1:2] * t[None, :])
+    ys = np.ascontiguousarray(p[:, 1:2] + tan[:, :1] * t[None, :])
+    ch = cv2.remap(channel, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    bg = cv2.remap(background, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    m = cv2.remap(mask, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    num, den = (ch, bg) if dark else (bg, ch)
+    return t, np.log((num + 1.0) / (den + 1.0)), m.astype(np.float32) / 255.0
+
+
+def side_by_side(t: np.ndarray, profile: np.ndarray, mask: np.ndarray, min_offset: float = 3.5,
+                 min_step: float = 0.3, min_explained: float = 0.7, trim: float = 1.5,
+                 gap_level: float = 0.2, min_band: float = 2.5, min_apart: float = 8.0) -> np.ndarray:
+    """(N,) int per node of `cross_profiles`: 0, or the node's cross-section is two things side by
+    side, each with its middle at least `min_offset` px from the chain's: +1 / -1 two bands of
+    different darkness (the darker on the side of +t / -t: a rod and its shadow, as dark as each
+    other or not, but not alike), 2 two dark bands with the table between them under the chain
+    (the mask closed over the gap between a rod and its shadow). Whichever of the two is the rod,
+    the chain runs `min_offset` px or more beside it.
+
+    The mask's run across the node (the samples of `mask` > 0.5 joined to t = 0) is split in two
+    where the log ratio is best fitted by two levels (the run's first and last `trim` px left out:
+    its edges); a step is two bands when the levels differ by `min_step` or more (natural log:
+    0.3 = 1.35x), the split explains `min_explained` of the run's variance (a rod's own shading is
+    smooth; a highlight is a peak), and each band is at least 2 `min_offset` wide. A gap: the
+    darkest the profile gets on each side, the lighter of the two `ref`, and the chain's own
+    pixels (|t| <= 1 px) brighter than `gap_level` x `ref` (nearly the table: a highlight on a
+    glossy rod is darker than that), the bands beside the gap (down to half of `ref`) with their
+    middles `min_offset` or more off the chain."""
+    n, k = profile.shape
+    step = float(t[1] - t[0])
+    c = int(np.argmin(np.abs(t)))
+    on = mask > 0.5
+    out = np.zeros(n, np.int8)
+    left = on[:, c::-1]  # from the chain outwards
+    right = on[:, c:]
+    nl = np.where(left.all(axis=1), left.shape[1], np.argmin(left, axis=1))
+    nr = np.where(right.all(axis=1), right.shape[1], np.argmin(right, axis=1))
+    a, b = c - nl + 1, c + nr - 1  # the run [a, b] of mask samples joined to the chain (empty: nl = 0)
+    idx = np.arange(k)[None, :]
+    tr = int(round(trim / step))
+    lo, hi = (a + tr)[:, None], (b - tr)[:, None]
+    inside = (idx >= lo) & (idx <= hi) & (nl > 0)[:, None]
+    q = np.where(inside, profile, 0.0)
+    cs, cs2, cn = np.cumsum(q, axis=1), np.cumsum(q * q, axis=1), np.cumsum(inside, axis=1)
+    tot, tot2, ntot = cs[:, -1:], cs2[:, -1:], cn[:, -1:]
+    # split before sample s: left = [lo, s-1], right = [s, hi]; each band (edges included) >= 2 min_offset
+    s1, s1b, n1 = cs[:, :-1], cs2[:, :-1], cn[:, :-1]  # sums up to s-1 for s = 1..k-1
+    n2 = ntot - n1
+    w_left = (idx[:, 1:] - a[:, None]) * step
+    w_right = (b[:, None] + 1 - idx[:, 1:]) * step
+    ok = (n1 >= 2) & (n2 >= 2) & (w_left >= 2.0 * min_offset) & (w_right >= 2.0 * min_offset)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sse = (s1b - s1 * s1 / n1) + ((tot2 - s1b) - (tot - s1) ** 2 / n2)
+        sse0 = tot2 - tot * tot / np.maximum(ntot, 1)
+        sse = np.where(ok, sse, np.inf)
+        j = np.argmin(sse, axis=1)
+        rows = np.arange(n)
+        best = sse[rows, j]
+        d = (tot[:, 0] - s1[rows, j]) / n2[rows, j] - s1[rows, j] / n1[rows, j]  # right level - left level
+        explained = 1.0 - best / np.maximum(sse0[:, 0], 1e-12)
+    two = np.isfinite(best) & (np.abs(d) >= min_step) & (explained >= min_explained)
+    out[two] = np.where(d[two] < 0, 1, -1)  # (darker on the +t side: +1)
+    # two dark bands apart: the mask's samples darker than `gap_level` x the node's darkest, in runs
+    # (holes of one sample closed) of `min_band` px or more; two or more runs = two things across the chain
+    low = np.where(on, profile, np.inf).min(axis=1)
+    dark = on & (profile < gap_level * low[:, None]) & (low < -0.1)[:, None]
+    dark[:, 1:-1] |= dark[:, :-2] & dark[:, 2:]
+    starts = dark & ~np.concatenate([np.zeros((n, 1), bool), dark[:, :-1]], axis=1)
+    ids = np.cumsum(starts, axis=1) + (np.arange(n) * (k + 1))[:, None]
+    lengths = np.bincount(ids[dark], minlength=n * (k + 1))
+    first = np.bincount(ids[dark], weights=np.broadcast_to(idx, dark.shape)[dark], minlength=n * (k + 1))
+    long_runs = np.flatnonzero(lengths * step >= min_band)
+    if len(long_runs):
+        mid = t[0] + step * (first[long_runs] / lengths[long_runs])  # each run's middle [px]
+        row = long_runs // (k + 1)
+        far = np.full(n, -np.inf)
+        near_ = np.full(n, np.inf)
+        np.maximum.at(far, row, mid)
+        np.minimum.at(near_, row, mid)
+        out[(far - near_ >= min_apart) & ~two] = 2  # (two runs whose middles lie min_apart or more apart)
+    return out
