@@ -154,7 +154,7 @@ def test_the_grey_cable_and_its_shadow_are_refused_as_two_things_side_by_side(mo
     proposal is refused on the same frame, and says why."""
     f1, _ = grey_with_shadow()
     with monkeypatch.context() as m:
-        m.setattr(ImagePipeline, "_check_bands", lambda self, mask, roi, fit, conf: (True, "", conf))
+        m.setattr(ImagePipeline, "_check_bands", lambda self, mask, roi, fit, conf, warm=False: (True, "", conf))
         cfg = tune(f1).config
         res = ImagePipeline(cfg, W, H).extract(f1)
     assert res.valid and photos.symmetric_error(res.points, ROD) > 3.0, res.reason

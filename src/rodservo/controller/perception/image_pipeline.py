@@ -461,7 +461,7 @@ class ImagePipeline:
         if ok:
             ok, reason, conf = self._check_mask(mask, roi, fit, conf)
         if ok:
-            ok, reason, conf = self._check_bands(mask, roi, fit, conf)
+            ok, reason, conf = self._check_bands(mask, roi, fit, conf, warm)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
         if ok:
@@ -595,7 +595,7 @@ class ImagePipeline:
             ok, reason, conf2 = self._check_mask(sel.rod, roi, fit, conf, edge_radius=hw2 + 2.0)
             conf = min(conf, conf2)
         if ok:
-            ok, reason, conf = self._check_bands(sel.rod, roi, fit, conf)
+            ok, reason, conf = self._check_bands(sel.rod, roi, fit, conf, warm)
         if ok:
             ok, reason, conf = self._check_ends(fit.points, markers, reason, conf)
         if ok:
@@ -665,27 +665,34 @@ class ImagePipeline:
             conf = min(conf, min(max(float(fit.support), 0.0), 1.0) * _margin(frac / v.max_outside_fraction))
         return True, "", conf
 
-    def _check_bands(self, mask: np.ndarray, roi, fit: SOMFit, conf: float) -> tuple[bool, str, float]:
+    def _check_bands(self, mask: np.ndarray, roi, fit: SOMFit, conf: float,
+                     warm: bool = False) -> tuple[bool, str, float]:
         """The chain must run along one thing, not between two side by side (`side_by_side`, on the
         profiles across it of the rod channel over the table's brightness, `cross_profiles`): over
         more than `validity.max_two_band_fraction` of its nodes two bands, both with their middles
         `validity.two_band_offset_px` or more off the chain, is refused. A rod and its shadow as dark
         and as neutral as the rod are segmented together and the chain runs between them; the rod's
         width measured then is theirs together, so no width check can tell (issue #31's
-        ewd_plain/c1_36_cut0). 'normalised' segmentation only (it has the table's brightness)."""
+        ewd_plain/c1_36_cut0). 'normalised' segmentation only (it has the table's brightness).
+
+        A warm start whose mask is no wider than the rod's known width (+ 10 %) is not looked at:
+        the frame it follows passed the check, and two things side by side are wider than one."""
         v = self.cfg.validity
         if self.background is None or self._channel is None or len(fit.points) < 9:
             return True, "", conf
+        if warm and self.expected_half_width and fit.half_width <= 1.1 * self.expected_half_width:
+            return True, "", conf
         hw = max(self.expected_half_width or 0.0, float(fit.half_width))
+        rows = slice(3, len(fit.points) - 3, 2)  # (every other interior point: the ends taper)
         t, prof, m = cross_profiles(self._channel, self.background, mask, fit.points, roi[:2], 2.0 * hw + 6.0,
-                                    self.cfg.rod_contrast < 1.0)
-        codes = side_by_side(t, prof, m, min_offset=v.two_band_offset_px)[3:-3]
+                                    self.cfg.rod_contrast < 1.0, rows=rows)
+        codes = side_by_side(t, prof, m, min_offset=v.two_band_offset_px)
         n = max(len(codes), 1)
         step = max(int(np.count_nonzero(codes == 1)), int(np.count_nonzero(codes == -1)))
         frac = (step + int(np.count_nonzero(codes == 2))) / n
         if frac > v.max_two_band_fraction:
-            k = 3 + int(np.flatnonzero(codes != 0)[len(np.flatnonzero(codes != 0)) // 2])
-            p = fit.points[k]
+            hits = np.flatnonzero(codes != 0)
+            p = fit.points[3 + 2 * int(hits[len(hits) // 2])]
             return False, (f"the chain runs between two things side by side over {frac * 100:.0f}% of it (at "
                            f"({p[0]:.0f}, {p[1]:.0f}); max {v.max_two_band_fraction * 100:.0f}%): the rod and its "
                            "shadow, or another object alongside it, segmented together"), 0.0
@@ -855,17 +862,20 @@ def side_colours_differ(image: np.ndarray, points: np.ndarray, half_width: float
 
 
 def cross_profiles(channel: np.ndarray, background: np.ndarray, mask: np.ndarray, points: np.ndarray, offset,
-                   reach: float, dark: bool, step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   reach: float, dark: bool, step: float = 0.5,
+                   rows: slice | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t (K,), log ratio (N, K), mask (N, K)) across the chain: at each of its N `points` (image
-    pixels), along the normal, at t = -`reach` .. `reach` px every `step` (bilinear), the log of
-    the ROI's `channel` over its `background` (the table's brightness: 0 = the table, the rod's
-    side negative: for a light rod, `dark` False, the inverse ratio) and the ROI's `mask` (0..1).
-    `offset` = the ROI's (u0, v0)."""
+    pixels; `rows`: those of them only), along the normal, at t = -`reach` .. `reach` px every
+    `step` (bilinear), the log of the ROI's `channel` over its `background` (the table's
+    brightness: 0 = the table, the rod's side negative: for a light rod, `dark` False, the inverse
+    ratio) and the ROI's `mask` (0..1). `offset` = the ROI's (u0, v0)."""
     p = np.asarray(points, np.float32) - np.asarray(offset, np.float32)
     tan = np.empty_like(p)
     tan[1:-1] = p[2:] - p[:-2]
     tan[0] = p[1] - p[0]
     tan[-1] = p[-1] - p[-2]
+    if rows is not None:
+        p, tan = p[rows], tan[rows]
     tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-6)[:, None]
     t = np.arange(-reach, reach + 0.5 * step, step, dtype=np.float32)
     xs = np.ascontiguousarray(p[:, :1] - tan[:, 1:2] * t[None, :])
