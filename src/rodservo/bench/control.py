@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from rodservo.commands.common import add_config_arguments, load_with_overrides, output_file, parse_estimators
+from rodservo.errors import InputError
 from rodservo.signals import check_stop
 
 
@@ -48,8 +49,25 @@ def add_arguments(p):
     p.add_argument("--record-targets", choices=["rig", "sim"], default="rig",
                    help="the target shapes recorded through the configured driver and camera (rig: the paper's "
                         "procedure, the default) or the elastica's exact shapes (sim: as measured before)")
+    p.add_argument("--runs", metavar="I-J", type=run_range, default=None,
+                   help="run only the targets #I to #J (from 0, as --progress numbers them) of the seeded set of "
+                        "--targets: a long bench split over several sittings (each run starts from a fresh rig, so "
+                        "its figures are those of the full bench's same run); the table then counts those runs")
     p.add_argument("--progress", action="store_true", help="one line per run as it ends")
     p.add_argument("--json", metavar="PATH", type=output_file(), help="also write the per-run results as JSON")
+
+
+def run_range(text: str) -> tuple[int, int]:
+    """argparse type of --runs: 'I-J' (or 'I'), 0 <= I <= J: the targets #I to #J of the seeded set."""
+    import argparse
+    import re
+
+    m = re.fullmatch(r"\s*([0-9]{1,9})\s*(?:-\s*([0-9]{1,9})\s*)?", text)
+    first, last = (int(m.group(1)), int(m.group(2) or m.group(1))) if m else (None, None)
+    if first is None or last < first:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed; expected I-J (0 <= I <= J, from 0 as --progress "
+                                         f"numbers the targets) or I")
+    return first, last
 
 
 def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
@@ -154,6 +172,10 @@ def run(args) -> int:
     from rodservo.sim.world import SimWorld
 
     kinds = parse_estimators(args.estimators)
+    first, last = args.runs if args.runs is not None else (0, args.targets - 1)
+    if args.runs is not None and last >= args.targets:
+        raise InputError(f"bench control: --runs {first}-{last} is outside the {args.targets} targets of --targets "
+                         f"(numbered 0 to {args.targets - 1})")
     cfg = load_with_overrides(args)
     console = Console(stderr=False, width=200)
     features = load_features(cfg)
@@ -163,14 +185,17 @@ def run(args) -> int:
     sat = np.concatenate([a.saturation for a in cfg.robot.arms]).astype(float)
     J_home = true_jacobian(SimWorld(cfg), sim_camera_model(cfg), features, home, sat, cfg.perception.n_points)
     rng = np.random.default_rng(args.seed)
-    poses = [random_reachable_pose(cfg, rng) for _ in range(args.targets)]
+    poses = [random_reachable_pose(cfg, rng) for _ in range(args.targets)]  # the whole seeded set, then --runs
+    index = list(range(first, last + 1))
+    poses = poses[first:last + 1]
     targets = ([simulated_target(cfg, pose, features) for pose in poses] if args.record_targets == "sim"
                else poses)  # rig: each recorded through the configured driver and camera, in its run
     bounds = [saturation_bound(cfg, home, pose) for pose in poses]
     j0_how = ("from its prior" if prior is not None else
               "from the simulator where the servo's first steps confirm it" if sim_prior is not None else
               "by exploration")
-    console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed}), features "
+    console.print(f"[bold]bench control[/]: {args.targets} targets (seed {args.seed})"
+                  f"{f', runs #{first}-#{last} only' if args.runs is not None else ''}, features "
                   f"{cfg.features.kind} p={features.p}, perception {cfg.perception.source}, "
                   f"T3 threshold {cfg.convergence.t3_px} px held {cfg.convergence.hold_s} s, "
                   f"success = converged within {args.ratio_limit:g}× the saturation bound (counted from the start of "
@@ -186,9 +211,10 @@ def run(args) -> int:
     t_wall = time.perf_counter()
     for kind in kinds:
         rows = []
-        for i, (target, bound) in enumerate(zip(targets, bounds, strict=True)):
+        for i, target, bound in zip(index, targets, bounds, strict=True):
             r = run_one(cfg, features, target, kind, args.max_seconds, prior=prior, sim_prior=sim_prior)
             check_stop()  # a stop signal ended that run: the bench ends too (not one run per signal)
+            r["target"] = i
             r["bound_s"] = bound
             r["ratio"] = None if r["reach_s"] is None else r["reach_s"] / bound
             r["work_ratio"] = None if r["work_s"] is None else r["work_s"] / bound
@@ -254,7 +280,7 @@ def run(args) -> int:
                   f"ratio = from the start of servoing, work ratio = from the start of work, ÷ the bound); "
                   f"wall time {time.perf_counter() - t_wall:.1f} s")
     for kind, rows in results.items():
-        bad = [(i, r["outcome"], r["ratio"], r["final_t3_px"]) for i, r in enumerate(rows) if not r["success"]]
+        bad = [(r["target"], r["outcome"], r["ratio"], r["final_t3_px"]) for r in rows if not r["success"]]
         if bad:
             console.print(f"  {kind} misses: " + "; ".join(
                 f"#{i} {o} ratio {'-' if q is None else f'{q:.2f}'} T3 {'-' if t is None else f'{t:.1f}'}"
@@ -295,5 +321,6 @@ def run(args) -> int:
         out = {k: [{kk: vv for kk, vv in r.items() if kk not in ("cycle_compute", "centerline_s")} for r in rows]
                for k, rows in results.items()}
         with open(args.json, "w") as fh:
-            json.dump({"summary": summary, "runs": out, "bounds": bounds}, fh, indent=1, default=float)
+            json.dump({"summary": summary, "runs": out, "bounds": bounds, "targets": index}, fh, indent=1,
+                      default=float)
     return 0
