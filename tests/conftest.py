@@ -63,6 +63,7 @@ SLOW_MODULES = {
     # collections on the fake arms and trainings (test_collect_stops), a run per test (test_j0_why), a plug-in
     # package installed into a temporary folder and run (test_plugins)
     "test_collect_stops", "test_j0_why", "test_plugins",
+    "test_bench_control",  # the control bench, whole and in parts
 }
 # single slow tests in modules of the unit layer (a command in a subprocess, a bench, a copy of the package)
 SLOW_TESTS = {

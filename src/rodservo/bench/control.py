@@ -63,11 +63,10 @@ def run_range(text: str) -> tuple[int, int]:
     import re
 
     m = re.fullmatch(r"\s*([0-9]{1,9})\s*(?:-\s*([0-9]{1,9})\s*)?", text)
-    first, last = (int(m.group(1)), int(m.group(2) or m.group(1))) if m else (None, None)
-    if first is None or last < first:
+    if m is None or int(m.group(2) or m.group(1)) < int(m.group(1)):
         raise argparse.ArgumentTypeError(f"{text!r} is not allowed; expected I-J (0 <= I <= J, from 0 as --progress "
                                          f"numbers the targets) or I")
-    return first, last
+    return int(m.group(1)), int(m.group(2) or m.group(1))
 
 
 def saturation_bound(cfg, home: np.ndarray, goal: np.ndarray) -> float:
