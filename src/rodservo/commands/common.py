@@ -298,6 +298,17 @@ def device_words(args, drop_keys: tuple[str, ...] = ()) -> list[str]:
     return words
 
 
+def run_command(args) -> str:
+    """The `rodservo run` line that repeats the run `args` came from (home's `next:`), in the form train's `next:`
+    gave it (the README's step 6: `rodservo run --config C --set features.model=M`, then the device options and
+    the other overrides in the order typed), so that a user who pasted train's line gets the same line back."""
+    models = [item.partition("=")[2].strip() for item in getattr(args, "overrides", None) or []
+              if item.partition("=")[0].strip() == "features.model"]
+    if not models:
+        return same_config_command("run", args)
+    return same_config_command("run", args, "--set", f"features.model={models[-1]}", drop_keys=("features.model",))
+
+
 def shell_words(words) -> str:
     """Words quoted for a shell, joined: a command line to paste (each as `rodservo.streams.shell_word`
     quotes it: pasteable whatever bytes a name has)."""

@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from rodservo.commands.common import add_config_arguments, load_with_overrides, same_config_command
+from rodservo.commands.common import add_config_arguments, load_with_overrides, run_command, same_config_command
 
 MIN_SPEED = 0.05  # 0.5 mm/s at the default saturation: the default boxes' time bound is then 8 minutes
 HANDLES_SIGNALS = True  # a stop signal at any moment ends through the one clean-up (rodservo/signals.py)
@@ -129,7 +129,7 @@ def _home(args, cfg, clock, stop) -> int:
         print(f"rodservo: home: {stop.reason} as the arms were stopped at their start_pose and disconnected",
               file=sys.stderr)
         return EXIT_FAULT
-    print(f"next: {same_config_command('run', args)}", file=sys.stderr)
+    print(f"next: {run_command(args)}", file=sys.stderr)
     return 0
 
 
