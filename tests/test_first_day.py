@@ -187,7 +187,7 @@ def test_the_readme_first_day_as_a_user_pastes_it_on_the_fake_arms(tmp_path):
     followed as its line says: home, then --resume), `train` (its verdict: usable), `run` converging, the same
     `run` again (refused: the arms are at the target) with the `home` its line names, and `run` from home's
     `next:`, converging. Prints which J0 each run used. Long (the collection runs in real time on the fakes):
-    marked slow; it passes beside two CPU hogs (`yes > /dev/null` x2)."""
+    marked slow; meant to pass beside two CPU hogs (`yes > /dev/null` x2): docs/development.md says how far it got."""
     steps = readme_first_day()
     starts, fake_options = readme_fakes()
     work = tmp_path / "lab"
