@@ -793,6 +793,16 @@ class ImagePipeline:
 CenterlineExtractor = ImagePipeline
 
 
+def chain_directions(p: np.ndarray) -> np.ndarray:
+    """(N, 2) the chain's direction at each of its N >= 2 points `p` (central differences; one-sided at
+    the ends), not normalised, in `p`'s dtype."""
+    t = np.empty_like(p)
+    t[1:-1] = p[2:] - p[:-2]
+    t[0] = p[1] - p[0]
+    t[-1] = p[-1] - p[-2]
+    return t
+
+
 def _chain_samples(image: np.ndarray, points: np.ndarray, half_width: float, support: np.ndarray | None,
                    gap: float):
     """(on, side a, side b) float32 B, G, R (+1) under each of the chain's points and `half_width` +
@@ -801,10 +811,7 @@ def _chain_samples(image: np.ndarray, points: np.ndarray, half_width: float, sup
     p = np.asarray(points, float)
     if len(p) < 3:
         return None
-    t = np.empty_like(p)  # the chain's direction at each point (central differences)
-    t[1:-1] = p[2:] - p[:-2]
-    t[0] = p[1] - p[0]
-    t[-1] = p[-1] - p[-2]
+    t = chain_directions(p)
     scale = (half_width + gap) / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)
     nu, nv = -t[:, 1] * scale, t[:, 0] * scale  # the normal, half_width + gap long
     if support is not None and len(support) == len(p) and int(np.count_nonzero(support)) >= 10:
@@ -870,10 +877,7 @@ def cross_profiles(channel: np.ndarray, background: np.ndarray, mask: np.ndarray
     brightness: 0 = the table, the rod's side negative: for a light rod, `dark` False, the inverse
     ratio) and the ROI's `mask` (0..1). `offset` = the ROI's (u0, v0)."""
     p = np.asarray(points, np.float32) - np.asarray(offset, np.float32)
-    tan = np.empty_like(p)
-    tan[1:-1] = p[2:] - p[:-2]
-    tan[0] = p[1] - p[0]
-    tan[-1] = p[-1] - p[-2]
+    tan = chain_directions(p)
     if rows is not None:
         p, tan = p[rows], tan[rows]
     tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-6)[:, None]
